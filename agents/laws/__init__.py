@@ -1,0 +1,1 @@
+"""Control and consensus laws: pure functions of (time, measurements, own state, parameters)."""

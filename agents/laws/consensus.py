@@ -1,0 +1,271 @@
+"""Follower consensus observers of chapters 2-4: each follower's estimate of the
+leader's tracking error, reconstructed from the payload's motion alone.
+
+One signature for the role (every observer here implements it; a test enumerates
+them):
+
+    step(state, meas, dt) -> state            the agent's own discrete integrator,
+                                              measurement held over ``dt`` (ZOH)
+    rate(state, meas) -> d state / dt         the continuous law, as in the thesis
+    control_inputs(state, meas) -> ControlInputs  what the follower's wrench law feeds back
+    estimate6(state) -> (..., n, 6)           the 6-vector tracking-error estimate e_i
+                                              (MRP part, position part) for metrics;
+                                              accepts states stacked over time too
+    init_state(meas, guess) -> state          from the followers' initial guesses
+
+``state`` is stacked over followers (leading axis n).  All gains are diagonal
+entries; ``k_sum``/``zeta_sum`` are the sums over every agent, leader included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.laws.wrench import ControlInputs
+from towline.attitude import antisym_vee, dcm_to_mrp, hat, so3_exp
+from towline.measurement import PayloadMeasurement
+from towline.payload import j_apply, jinvt_apply, jt_apply
+
+Array = NDArray[np.float64]
+
+
+class DesiredGuess(NamedTuple):
+    """Followers' initial guesses of the desired configuration (C-1): MRPs ``sigma``
+    (n, 3), the same attitude as ``R`` (n, 3, 3), position ``r`` (n, 3) world, and a
+    twist guess ``nu`` (n, 6) for the velocity observers."""
+
+    sigma: Array
+    R: Array
+    r: Array
+    nu: Array
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The leader's desired configuration: MRPs, the same attitude as a matrix, position."""
+
+    sigma: Array
+    R: Array
+    r: Array
+
+
+def _zoh_first_order(x: Array, rate: Array, u: Array, dt: float) -> Array:
+    """Exact step of ``x_dot = -rate * x + u`` with ``u`` held: the discrete form of
+    ``e_dot = ... - Gamma K_sum e`` that keeps the disagreement decay exactly
+    ``exp(-Gamma K_sum t)`` at any control rate."""
+    a = np.exp(-rate * dt)
+    return a * x + (1.0 - a) / rate * u
+
+
+def _rk4_held(f, x: Array, dt: float) -> Array:
+    k1 = f(x)
+    k2 = f(x + 0.5 * dt * k1)
+    k3 = f(x + 0.5 * dt * k2)
+    k4 = f(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+# --- chapter 2: MRPs, acceleration measurements -----------------------------------
+
+@dataclass(frozen=True)
+class MrpAccelerationObserver:
+    """Props 2-2.1 and 2-3.1: ``e_dot_i = (1 + eps_i) J nu - Gamma_i (K_sum e_i - y)``,
+    ``y = -J^-T (nu_dot + zeta_sum nu)``, ``eps_i = Gamma_i eps``.
+
+    Erratum: 2-10 prints ``y`` without the minus sign; the reduced dynamics (2-7,
+    2-33) give ``y = K_l e_l + sum_i K_i e_i`` only with it (2-32), used here.
+    With identical gains and eps = 0 this is Prop 2-3.1; the disagreement then
+    decays as exp(-Gamma K_sum t) (what 2-31 implies; 2-37 states n_f Gamma K).
+    """
+
+    gamma: Array  # (n, 6)
+    k_sum: Array  # (6,)
+    zeta_sum: Array  # (6,)
+    epsilon: float = 0.0
+    needs_acceleration = True
+
+    def measurement(self, meas: PayloadMeasurement) -> Array:
+        return -jinvt_apply(meas.Xi_inv, meas.nu_dot + self.zeta_sum * meas.nu)
+
+    def rate(self, e: Array, meas: PayloadMeasurement) -> Array:
+        q_dot = meas.q_dot
+        return (1.0 + self.gamma * self.epsilon) * q_dot - self.gamma * (self.k_sum * e - self.measurement(meas))
+
+    def step(self, e: Array, meas: PayloadMeasurement, dt: float) -> Array:
+        q_dot = meas.q_dot
+        u = (1.0 + self.gamma * self.epsilon) * q_dot + self.gamma * self.measurement(meas)
+        return _zoh_first_order(e, self.gamma * self.k_sum, u, dt)
+
+    def control_inputs(self, e: Array, meas: PayloadMeasurement) -> ControlInputs:
+        return ControlInputs(jt_apply(meas.Xi, e), meas.nu)
+
+    def estimate6(self, e: Array) -> Array:
+        return e
+
+    def init_state(self, meas: PayloadMeasurement, guess: DesiredGuess) -> Array:
+        return np.concatenate([meas.sigma - guess.sigma, meas.position_m - guess.r], axis=-1)
+
+
+# --- chapter 3: rotation matrices, acceleration measurements -----------------------
+
+class GeometricState(NamedTuple):
+    E: Array  # (n, 3, 3) estimate of E_i = R_des,i^T R_o
+    e_r: Array  # (n, 3) estimate of r_o - r_des,i
+
+
+@dataclass(frozen=True)
+class GeometricAccelerationObserver:
+    """Props 3-2.1, 3-3.1 and 3-4.1 (3-11, 3-27, 3-65):
+    ``E_dot = E hat(Omega) - gamma E (k_sum P_a{E} - hat(y_R))``,
+    ``e_r_dot = v - Gamma (K_sum e_r - y_r)``, ``y_R = -Omega_dot - zeta_sum Omega``,
+    ``y_r = -v_dot - beta_sum v`` (3-12).  Without a leader (3-2.1) ``k_sum`` and
+    ``K_sum`` are the followers' sums only.
+
+    The SO(3) part is integrated on the group (second-order Runge-Kutta-Munthe-Kaas:
+    ``E_dot = E S(E)`` with ``S`` skew), so ``E`` stays a rotation at any rate.
+    """
+
+    gamma_R: float  # identical for all followers (the proof needs it)
+    k_sum: float
+    zeta_sum: Array  # (3,) attitude damping sum
+    gamma_r: Array  # (n, 3)
+    K_r_sum: Array  # (3,)
+    beta_sum: Array  # (3,)
+    needs_acceleration = True
+
+    def _spin(self, E: Array, meas: PayloadMeasurement) -> Array:
+        y_R = -meas.omega_dot_rad_s2 - self.zeta_sum * meas.omega_rad_s
+        return meas.omega_rad_s - self.gamma_R * (self.k_sum * antisym_vee(E) - y_R)
+
+    def _y_r(self, meas: PayloadMeasurement) -> Array:
+        return -meas.accel_m_s2 - self.beta_sum * meas.velocity_m_s
+
+    def rate(self, state: GeometricState, meas: PayloadMeasurement) -> GeometricState:
+        E_dot = state.E @ hat(self._spin(state.E, meas))
+        e_r_dot = meas.velocity_m_s - self.gamma_r * (self.K_r_sum * state.e_r - self._y_r(meas))
+        return GeometricState(E_dot, e_r_dot)
+
+    def step(self, state: GeometricState, meas: PayloadMeasurement, dt: float) -> GeometricState:
+        k1 = self._spin(state.E, meas)
+        k2 = self._spin(state.E @ so3_exp(dt * k1), meas)
+        E = state.E @ so3_exp(0.5 * dt * (k1 + k2))
+        u = meas.velocity_m_s + self.gamma_r * self._y_r(meas)
+        e_r = _zoh_first_order(state.e_r, self.gamma_r * self.K_r_sum, u, dt)
+        return GeometricState(E, e_r)
+
+    def control_inputs(self, state: GeometricState, meas: PayloadMeasurement) -> ControlInputs:
+        err = np.concatenate([antisym_vee(state.E), state.e_r], axis=-1)
+        return ControlInputs(err, meas.nu)
+
+    def estimate6(self, state: GeometricState) -> Array:
+        """MRP of E_i (principal set) with e_r: the same 6-vector the MRP chapters use."""
+        return np.concatenate([dcm_to_mrp(state.E), state.e_r], axis=-1)
+
+    def init_state(self, meas: PayloadMeasurement, guess: DesiredGuess) -> GeometricState:
+        return GeometricState(np.swapaxes(guess.R, -1, -2) @ meas.R, meas.position_m - guess.r)
+
+
+# --- chapter 4: MRPs, velocity measurements ----------------------------------------
+
+@dataclass(frozen=True)
+class MrpVelocityObserver:
+    """Props 4-1.1 (individual gains, coupling eps) and 4-2.1 (identical gains):
+
+        nu_hat_dot = -zeta_sum nu_hat - K_sum J^T e_hat - Gamma_nu (nu_hat - nu) + eps_nu nu
+        e_hat_dot  =  J nu_hat + Gamma_e J (nu_hat - nu) + eps_e J nu
+
+    Erratum: 4-15 prints ``-zeta_sum nu_i``; by 4-4 (a copy of the reduced dynamics)
+    it is the estimate ``nu_hat_i``, used here.  ``Gamma_e`` has the structure (2-6)
+    so it commutes with J.  State (n, 12) = [nu_hat, e_hat].
+    """
+
+    gamma_nu: Array  # (n, 6)
+    gamma_e: Array  # (n, 6)
+    k_sum: Array  # (6,)
+    zeta_sum: Array  # (6,)
+    epsilon_nu: Array | float = 0.0
+    epsilon_e: Array | float = 0.0
+    needs_acceleration = False
+
+    def rate(self, x: Array, meas: PayloadMeasurement) -> Array:
+        nu = meas.nu
+        nu_hat, e_hat = x[..., :6], x[..., 6:]
+        d_nu = nu_hat - nu
+        nu_hat_dot = -self.zeta_sum * nu_hat - self.k_sum * jt_apply(meas.Xi, e_hat) - self.gamma_nu * d_nu + self.epsilon_nu * nu
+        e_hat_dot = j_apply(meas.Xi, nu_hat + self.gamma_e * d_nu + self.epsilon_e * nu)
+        return np.concatenate([nu_hat_dot, e_hat_dot], axis=-1)
+
+    def step(self, x: Array, meas: PayloadMeasurement, dt: float) -> Array:
+        return _rk4_held(lambda s: self.rate(s, meas), x, dt)
+
+    def control_inputs(self, x: Array, meas: PayloadMeasurement) -> ControlInputs:
+        return ControlInputs(jt_apply(meas.Xi, x[..., 6:]), x[..., :6])
+
+    def estimate6(self, x: Array) -> Array:
+        return x[..., 6:]
+
+    def init_state(self, meas: PayloadMeasurement, guess: DesiredGuess) -> Array:
+        e = np.concatenate([meas.sigma - guess.sigma, meas.position_m - guess.r], axis=-1)
+        return np.concatenate([guess.nu, e], axis=-1)
+
+
+@dataclass(frozen=True)
+class NdiVelocityObserver:
+    """Prop 4-3.1 (4-27), in configuration coordinates:
+
+        q_hat_ddot = -zeta_sum q_hat_dot - K_sum e_hat - Gamma_nu (q_hat_dot - q_dot)
+        e_hat_dot  =  q_hat_dot + Gamma_e (q_hat_dot - q_dot)
+
+    State (n, 12) = [q_hat_dot, e_hat].
+    """
+
+    gamma_nu: Array  # (n, 6)
+    gamma_e: Array  # (n, 6)
+    k_sum: Array  # (6,)
+    zeta_sum: Array  # (6,)
+    needs_acceleration = False
+
+    def rate(self, x: Array, meas: PayloadMeasurement) -> Array:
+        q_dot = meas.q_dot
+        qh_dot, e_hat = x[..., :6], x[..., 6:]
+        d = qh_dot - q_dot
+        return np.concatenate(
+            [-self.zeta_sum * qh_dot - self.k_sum * e_hat - self.gamma_nu * d, qh_dot + self.gamma_e * d], axis=-1
+        )
+
+    def step(self, x: Array, meas: PayloadMeasurement, dt: float) -> Array:
+        return _rk4_held(lambda s: self.rate(s, meas), x, dt)
+
+    def control_inputs(self, x: Array, meas: PayloadMeasurement) -> ControlInputs:
+        return ControlInputs(x[..., 6:], x[..., :6])
+
+    def estimate6(self, x: Array) -> Array:
+        return x[..., 6:]
+
+    def init_state(self, meas: PayloadMeasurement, guess: DesiredGuess) -> Array:
+        e = np.concatenate([meas.sigma - guess.sigma, meas.position_m - guess.r], axis=-1)
+        return np.concatenate([j_apply(meas.Xi, guess.nu), e], axis=-1)
+
+
+OBSERVERS = (MrpAccelerationObserver, GeometricAccelerationObserver, MrpVelocityObserver, NdiVelocityObserver)
+
+
+# --- the leader's side: its true error, in each family's coordinates -----------------
+
+def leader_inputs(family: str, meas: PayloadMeasurement, ref: Reference) -> tuple[ControlInputs, Array]:
+    """The leader's wrench-law inputs from its known reference, and its true e_l as the
+    6-vector the followers estimate (``estimate6``'s counterpart), each (1, 6)."""
+    e_pos = meas.position_m - ref.r
+    if family == "geometric_acceleration":
+        E_l = ref.R.T @ meas.R  # E_l = R_des^T R_o (3-25)
+        err = np.concatenate([antisym_vee(E_l), e_pos])
+        e6 = np.concatenate([dcm_to_mrp(E_l), e_pos])
+        return ControlInputs(err[None], meas.nu[None]), e6[None]
+    e_l = np.concatenate([meas.sigma - ref.sigma, e_pos])  # 2-4
+    if family == "ndi_velocity":
+        return ControlInputs(e_l[None], meas.q_dot[None]), e_l[None]
+    return ControlInputs(jt_apply(meas.Xi, e_l)[None], meas.nu[None]), e_l[None]

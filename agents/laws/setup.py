@@ -1,0 +1,185 @@
+"""From a scenario to the laws every agent runs: gains split over the agents (C-2-1),
+the observer with its gains, the wrench law, the followers' initial guesses (C-1).
+
+The agent process and the study runner both call ``build_laws``, so a follower in
+SITL runs exactly what it runs in the study.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.laws.consensus import (
+    DesiredGuess,
+    GeometricAccelerationObserver,
+    MrpAccelerationObserver,
+    MrpVelocityObserver,
+    NdiVelocityObserver,
+    Reference,
+)
+from agents.laws.wrench import Gains, ndi_wrench, pd_wrench
+from towline.attitude import axis_angle_to_dcm, axis_angle_to_mrp
+from towline.payload import PayloadModel, disc_attachment_points
+from towline.scenario import Scenario, ScenarioError
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LawSet:
+    family: str
+    n_agents: int  # leader(s) + followers sharing the gravity compensation
+    leader_gains: Gains  # (n_leaders, 6)
+    follower_gains: Gains  # (n_f, 6)
+    observer: object | None  # one of consensus.OBSERVERS, None without followers
+    wrench: Callable  # pd_wrench or ndi_wrench
+    follower_actuation: str  # "force" (at the attachment point) or "wrench" (at the CoG)
+    k_sum: Array  # (6,)
+    zeta_sum: Array  # (6,)
+
+
+def payload_model(sc: Scenario) -> PayloadModel:
+    p, a = sc.payload, sc.agents
+    slots = a.attachment_slots or None
+    pts = disc_attachment_points(a.n_followers, p.radius_m, np.array(p.cog_offset_m), slots)
+    return PayloadModel(
+        mass_kg=p.mass_kg, inertia_kgm2=np.diag(p.inertia_kgm2), attachment_m=pts, gravity_m_s2=p.gravity_m_s2
+    )
+
+
+def gain_sums(sc: Scenario) -> tuple[Array, Array]:
+    """K_sum and zeta_sum as 6-vectors [attitude; position] (Table C-2).  The MRP laws
+    with ``J^T`` in the feedback see the attitude gain divided by 16 when linearised
+    (Xi ~ I/4 twice), hence ``mrp_gain_factor`` (C-2-1); the geometric law (sin th ~ th)
+    and the NDI law (which imposes sigma_ddot = -zeta sigma_dot - K e) use factor 1,
+    which their scenario files set."""
+    L = sc.law
+    k_att = L.k_sum * (L.mrp_gain_factor if L.family in ("mrp_acceleration", "mrp_velocity", "ndi_velocity") else 1.0)
+    k_sum = np.array([k_att] * 3 + [L.k_sum] * 3)
+    zeta_sum = np.full(6, L.zeta_sum)
+    return k_sum, zeta_sum
+
+
+def gain_shares(sc: Scenario, alone: bool = False) -> Array:
+    """Each agent's share of the centralised gains (leader first): even by default (C-2-1)."""
+    n = 1 if alone else sc.agents.n_agents
+    if alone:
+        return np.ones(1)
+    if sc.agents.gain_shares:
+        s = np.asarray(sc.agents.gain_shares, dtype=float)
+        return s / s.sum()
+    return np.full(n, 1.0 / n)
+
+
+def build_laws(sc: Scenario, alone: bool = False) -> LawSet:
+    """``alone=True`` is the benchmark: the leader with the full gains and no followers."""
+    L, a = sc.law, sc.agents
+    k_sum, zeta_sum = gain_sums(sc)
+    shares = gain_shares(sc, alone)
+    n_l = a.n_leaders
+    n_f = 0 if alone else a.n_followers
+    K = shares[:, None] * k_sum
+    Z = shares[:, None] * zeta_sum
+    leader = Gains(Z[:n_l], K[:n_l])
+    follower = Gains(Z[n_l:], K[n_l:])
+    obs = None
+    if n_f:
+        ones = np.ones((n_f, 6))
+        if L.family == "mrp_acceleration":
+            gamma = ones * np.array([L.gamma_attitude] * 3 + [L.gamma_position] * 3)
+            obs = MrpAccelerationObserver(gamma=gamma, k_sum=k_sum, zeta_sum=zeta_sum, epsilon=L.epsilon)
+        elif L.family == "geometric_acceleration":
+            obs = GeometricAccelerationObserver(
+                gamma_R=L.gamma_attitude,
+                k_sum=float(k_sum[0]),
+                zeta_sum=zeta_sum[:3],
+                gamma_r=ones[:, :3] * L.gamma_position,
+                K_r_sum=k_sum[3:],
+                beta_sum=zeta_sum[3:],
+            )
+        elif L.family == "mrp_velocity":
+            obs = MrpVelocityObserver(
+                gamma_nu=ones * L.gamma_nu,
+                gamma_e=ones * L.gamma_e,
+                k_sum=k_sum,
+                zeta_sum=zeta_sum,
+                epsilon_nu=L.epsilon_nu,
+                epsilon_e=L.epsilon_e,
+            )
+            check_observer_gain_constraint(sc, obs, leader, follower)
+        else:
+            obs = NdiVelocityObserver(gamma_nu=ones * L.gamma_nu, gamma_e=ones * L.gamma_e, k_sum=k_sum, zeta_sum=zeta_sum)
+    return LawSet(
+        family=L.family,
+        n_agents=n_l + n_f,
+        leader_gains=leader,
+        follower_gains=follower,
+        observer=obs,
+        wrench=ndi_wrench if L.family == "ndi_velocity" else pd_wrench,
+        follower_actuation=a.follower_actuation,
+        k_sum=k_sum,
+        zeta_sum=zeta_sum,
+    )
+
+
+def check_observer_gain_constraint(sc: Scenario, obs: MrpVelocityObserver, leader: Gains, follower: Gains) -> None:
+    """The constraint (4-5) of Prop 4-1.1, per follower i and diagonal entry:
+
+    Gamma_v,i > -zeta_l - 1/2 sum_j zeta_j + 1/2 K_i^-1 (Gamma_e,i + I)^-1 (sum_j (Gamma_e,j + I) K_j) zeta_i
+    """
+    zl = leader.zeta.sum(axis=0)
+    zsum_f = follower.zeta.sum(axis=0)
+    ge1 = obs.gamma_e + 1.0
+    total = (ge1 * follower.K).sum(axis=0)
+    bound = -zl - 0.5 * zsum_f + 0.5 * total * follower.zeta / (follower.K * ge1)
+    bad = np.argwhere(obs.gamma_nu <= bound)
+    if bad.size:
+        i, j = bad[0]
+        raise ScenarioError(
+            sc.source,
+            "law.gamma_nu",
+            f"violates the observer gain constraint (4-5) for follower {i + 1}, axis {j}: "
+            f"needs > {bound[i, j]:.4g}, has {obs.gamma_nu[i, j]:.4g}",
+        )
+
+
+def reference_at(sc: Scenario, t_s: float) -> Reference:
+    """The leader's reference: the origin until the step, then the scenario's step (C-1)."""
+    if t_s < sc.reference.step_time_s:
+        return Reference(np.zeros(3), np.eye(3), np.zeros(3))
+    ref = sc.reference
+    th = np.radians(ref.angle_deg)
+    return Reference(axis_angle_to_mrp(np.array(ref.axis), th), axis_angle_to_dcm(np.array(ref.axis), th), np.array(ref.position_m))
+
+
+def initial_guesses(sc: Scenario, r0: Array, nu0: Array) -> DesiredGuess:
+    """C-1: the followers' guesses of the desired attitude spread over the scenario's
+    angle range with equal spacing, about random axes (standard normal, seeded);
+    positions and twist guesses random around the true start (``init_*_spread``).
+
+    ``linspace`` spans [min, max] inclusive (the thesis' -180..+180 deg, C-1);
+    ``split`` puts half in [min, max] and half in [-max, -min], at the midpoints of
+    equal sub-intervals so that no estimate sits on the +-90 deg border (3-6).
+    """
+    n = sc.agents.n_followers
+    f = sc.followers
+    rng = np.random.default_rng(sc.scenario.seed)
+    axes = rng.standard_normal((n, 3))
+    if f.init_angle_mode == "linspace":
+        ang = np.linspace(f.init_angle_min_deg, f.init_angle_max_deg, n) if n > 1 else np.array([f.init_angle_min_deg])
+    else:
+        n_neg = n // 2
+        n_pos = n - n_neg
+
+        def mids(m):
+            return f.init_angle_min_deg + (f.init_angle_max_deg - f.init_angle_min_deg) * (np.arange(m) + 0.5) / max(m, 1)
+
+        ang = np.concatenate([-mids(n_neg)[::-1], mids(n_pos)])
+    th = np.radians(ang)
+    r = r0 + f.init_position_spread_m * rng.standard_normal((n, 3))
+    nu = nu0 + f.init_velocity_spread * rng.standard_normal((n, 6))
+    return DesiredGuess(axis_angle_to_mrp(axes, th), axis_angle_to_dcm(axes, th), r, nu)

@@ -1,0 +1,1 @@
+"""What is flown: scenarios, gain design, the study runner, metrics, reports, the CLI."""

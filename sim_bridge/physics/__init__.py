@@ -1,0 +1,1 @@
+"""Physics: the payload rigid body (and, later, cables and vehicles)."""

@@ -1,0 +1,1 @@
+"""Towline: cooperative aerial towing with consensus through the payload's motion."""

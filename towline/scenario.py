@@ -1,0 +1,393 @@
+"""Scenario schema: frozen dataclasses, TOML loading, ``--set`` overrides, validation.
+
+A scenario file is TOML with the sections below. Every key is declared once in
+``_SCHEMA`` with its type, default, allowed range and unit; anything else in a
+file is an error that names the file, the key and what is allowed.  Agents and
+the simulator read scenarios too, so the schema lives here, below them.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+class ScenarioError(ValueError):
+    """A bad scenario file, key or value. ``str()`` is the one-line message for users."""
+
+    def __init__(self, source: str, key: str, problem: str):
+        self.source, self.key, self.problem = source, key, problem
+        super().__init__(f"{source}: {key}: {problem}")
+
+
+# --- field specifications -------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Spec:
+    kind: str  # "float" "int" "str" "bool" "vec3" "floats"
+    default: Any
+    check: Callable[[Any], str | None] | None = None  # returns a problem or None
+    allowed: str = ""  # human text for the error message
+    choices: tuple[str, ...] = ()
+
+
+def _range(lo=None, hi=None, lo_open=False, hi_open=False):
+    def check(x):
+        vals = np.atleast_1d(np.asarray(x, dtype=float))
+        for v in vals:
+            if lo is not None and (v < lo or (lo_open and v == lo)):
+                return "out of range"
+            if hi is not None and (v > hi or (hi_open and v == hi)):
+                return "out of range"
+        return None
+
+    lo_s = "" if lo is None else (f"> {lo}" if lo_open else f">= {lo}")
+    hi_s = "" if hi is None else (f"< {hi}" if hi_open else f"<= {hi}")
+    return check, " and ".join(s for s in (lo_s, hi_s) if s)
+
+
+def _f(default, lo=None, hi=None, lo_open=False, hi_open=False, kind="float"):
+    check, txt = _range(lo, hi, lo_open, hi_open)
+    return _Spec(kind, default, check, f"a number {txt}".strip() if kind == "float" else f"{kind} {txt}")
+
+
+def _i(default, lo=None, hi=None):
+    check, txt = _range(lo, hi)
+    return _Spec("int", default, check, f"an integer {txt}".strip())
+
+
+def _v3(default, nonzero=False, lo=None, lo_open=False):
+    check, txt = _range(lo, None, lo_open)
+
+    def chk(x):
+        if nonzero and np.linalg.norm(x) == 0.0:
+            return "must not be the zero vector"
+        return check(x)
+
+    return _Spec("vec3", default, chk, "three numbers" + (f" {txt}" if txt else "") + (", not all zero" if nonzero else ""))
+
+
+def _s(default, *choices):
+    return _Spec("str", default, None, "one of " + ", ".join(repr(c) for c in choices) if choices else "a string", choices)
+
+
+FAMILIES = ("mrp_acceleration", "geometric_acceleration", "mrp_velocity", "ndi_velocity")
+
+_SCHEMA: dict[str, dict[str, _Spec]] = {
+    "scenario": {
+        "name": _s(""),
+        "description": _s(""),
+        "thesis": _s(""),
+        "duration_s": _f(20.0, 0.0, 3600.0, lo_open=True),
+        "seed": _i(1, 0, 2**32 - 1),
+        "start": _s("airborne", "airborne", "ground"),
+    },
+    "payload": {
+        "mass_kg": _f(10.0, 0.0, 1e4, lo_open=True),
+        "radius_m": _f(1.59, 0.0, 100.0, lo_open=True),
+        "inertia_kgm2": _v3([6.333, 6.333, 12.665], lo=0.0, lo_open=True),
+        "cog_offset_m": _v3([0.1, 0.0, 0.0]),
+        "initial_omega_rad_s": _v3([0.3, 0.2, 0.1]),
+        "initial_velocity_m_s": _v3([0.3, 0.2, 0.1]),
+        "gravity_m_s2": _f(9.81, 0.0, 30.0),
+    },
+    "reference": {
+        "step_time_s": _f(4.0, 0.0),
+        "angle_deg": _f(60.0, -359.0, 359.0),
+        "axis": _v3([3.0, 2.0, 1.0], nonzero=True),
+        "position_m": _v3([3.0, 2.0, 1.0]),
+    },
+    "agents": {
+        "n_leaders": _i(1, 1, 1),
+        "n_followers": _i(10, 0, 200),
+        "follower_actuation": _s("force", "force", "wrench"),
+        "attachment_slots": _i(0, 0, 1000),
+        "gain_shares": _Spec("floats", [], None, "a list of positive numbers, one per agent (leader first)"),
+    },
+    "law": {
+        "family": _s("mrp_acceleration", *FAMILIES),
+        "k_sum": _f(2.53, 0.0, 1e4, lo_open=True),
+        "zeta_sum": _f(3.16, 0.0, 1e4, lo_open=True),
+        "mrp_gain_factor": _f(16.0, 0.0, 1e3, lo_open=True),
+        "epsilon": _f(0.0, 0.0, 1.0),
+        "gamma_attitude": _f(0.40, 0.0, 1e4, lo_open=True),
+        "gamma_position": _f(6.32, 0.0, 1e4, lo_open=True),
+        "gamma_nu": _f(2.27, -1e4, 1e4),
+        "gamma_e": _f(9.04, 0.0, 1e4, lo_open=True),
+        "epsilon_nu": _f(0.0, 0.0, 1.0),
+        "epsilon_e": _f(0.0, 0.0, 1.0),
+    },
+    "followers": {
+        "init_angle_mode": _s("linspace", "linspace", "split"),
+        "init_angle_min_deg": _f(-180.0, -180.0, 180.0),
+        "init_angle_max_deg": _f(180.0, -180.0, 180.0),
+        "init_position_spread_m": _f(1.0, 0.0, 100.0),
+        "init_velocity_spread": _f(0.1, 0.0, 100.0),
+    },
+    "rates": {
+        "physics_dt_s": _f(0.001, 1e-5, 0.1),
+        "control_rate_hz": _f(1000.0, 1.0, 1e5),
+        "trace_rate_hz": _f(100.0, 1.0, 1e5),
+    },
+}
+
+
+# --- the dataclasses ---------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ScenarioMeta:
+    name: str
+    description: str
+    thesis: str
+    duration_s: float
+    seed: int
+    start: str
+
+
+@dataclass(frozen=True)
+class PayloadSpec:
+    mass_kg: float
+    radius_m: float
+    inertia_kgm2: tuple[float, float, float]
+    cog_offset_m: tuple[float, float, float]
+    initial_omega_rad_s: tuple[float, float, float]
+    initial_velocity_m_s: tuple[float, float, float]
+    gravity_m_s2: float
+
+
+@dataclass(frozen=True)
+class ReferenceSpec:
+    step_time_s: float
+    angle_deg: float
+    axis: tuple[float, float, float]
+    position_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class AgentsSpec:
+    n_leaders: int
+    n_followers: int
+    follower_actuation: str
+    attachment_slots: int
+    gain_shares: tuple[float, ...]
+
+    @property
+    def n_agents(self) -> int:
+        return self.n_leaders + self.n_followers
+
+
+@dataclass(frozen=True)
+class LawSpec:
+    family: str
+    k_sum: float
+    zeta_sum: float
+    mrp_gain_factor: float
+    epsilon: float
+    gamma_attitude: float
+    gamma_position: float
+    gamma_nu: float
+    gamma_e: float
+    epsilon_nu: float
+    epsilon_e: float
+
+
+@dataclass(frozen=True)
+class FollowersSpec:
+    init_angle_mode: str
+    init_angle_min_deg: float
+    init_angle_max_deg: float
+    init_position_spread_m: float
+    init_velocity_spread: float
+
+
+@dataclass(frozen=True)
+class RatesSpec:
+    physics_dt_s: float
+    control_rate_hz: float
+    trace_rate_hz: float
+
+    @property
+    def physics_steps_per_control(self) -> int:
+        return int(round(1.0 / (self.physics_dt_s * self.control_rate_hz)))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    source: str
+    scenario: ScenarioMeta
+    payload: PayloadSpec
+    reference: ReferenceSpec
+    agents: AgentsSpec
+    law: LawSpec
+    followers: FollowersSpec
+    rates: RatesSpec
+    raw: dict = field(repr=False, compare=False, default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.scenario.name
+
+
+_SECTION_TYPES = {
+    "scenario": ScenarioMeta,
+    "payload": PayloadSpec,
+    "reference": ReferenceSpec,
+    "agents": AgentsSpec,
+    "law": LawSpec,
+    "followers": FollowersSpec,
+    "rates": RatesSpec,
+}
+
+
+# --- loading ------------------------------------------------------------------------
+
+def resolve(name_or_path: str, shipped_dir: Path) -> Path:
+    """A shipped scenario name (a ``NAME.toml`` in ``shipped_dir``) or a path to a TOML file."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ScenarioError(str(p), "file", "no such scenario file")
+        return p
+    shipped = shipped_dir / f"{name_or_path}.toml"
+    if shipped.is_file():
+        return shipped
+    names = sorted(q.stem for q in shipped_dir.glob("*.toml"))
+    raise ScenarioError(name_or_path, "scenario", "not a shipped scenario or a file (shipped: " + ", ".join(names) + ")")
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``section.key=value``; the value is read as a TOML value (numbers, booleans,
+    arrays, quoted strings); anything that is not valid TOML is taken as a bare string."""
+    if "=" not in text:
+        raise ScenarioError("--set", text, "expected KEY=VALUE, e.g. payload.mass_kg=4")
+    key, value = text.split("=", 1)
+    key = key.strip()
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return key, parsed
+
+
+def load(path: Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Read, override and validate one scenario file (see ``resolve`` for shipped names)."""
+    path = Path(path)
+    source = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, "file", f"not valid TOML ({exc})") from None
+    except OSError as exc:
+        raise ScenarioError(source, "file", f"cannot be read ({exc.strerror})") from None
+    for text in overrides:
+        key, value = parse_override(text)
+        parts = key.split(".")
+        if len(parts) != 2:
+            raise ScenarioError("--set", key, "keys are SECTION.KEY, sections: " + ", ".join(_SCHEMA))
+        data.setdefault(parts[0], {})
+        if not isinstance(data[parts[0]], dict):
+            raise ScenarioError("--set", key, f"{parts[0]} is not a section")
+        data[parts[0]][parts[1]] = value
+    return from_dict(data, source, default_name=path.stem)
+
+
+def _coerce(source: str, key: str, spec: _Spec, value: Any) -> Any:
+    def bad(problem: str):
+        return ScenarioError(source, key, f"{problem}; allowed: {spec.allowed}")
+
+    if spec.kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad(f"expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise bad(f"{value!r} is not finite")
+    elif spec.kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad(f"expected an integer, got {value!r}")
+    elif spec.kind == "str":
+        if not isinstance(value, str):
+            raise bad(f"expected a string, got {value!r}")
+        if spec.choices and value not in spec.choices:
+            raise bad(f"{value!r} is not allowed")
+        return value
+    elif spec.kind in ("vec3", "floats"):
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+            raise bad(f"expected a list of numbers, got {value!r}")
+        if spec.kind == "vec3" and len(value) != 3:
+            raise bad(f"expected 3 numbers, got {len(value)}")
+        if not all(math.isfinite(v) for v in value):
+            raise bad("values must be finite")
+        value = tuple(float(v) for v in value)
+    if spec.check is not None:
+        problem = spec.check(value)
+        if problem:
+            raise bad(f"{value!r} is {problem}" if "range" in problem else problem)
+    return value
+
+
+def from_dict(data: dict, source: str = "<scenario>", default_name: str = "scenario") -> Scenario:
+    for section in data:
+        if section not in _SCHEMA:
+            raise ScenarioError(source, section, "unknown section; allowed: " + ", ".join(_SCHEMA))
+        if not isinstance(data[section], dict):
+            raise ScenarioError(source, section, "must be a table ([section])")
+    built = {}
+    for section, specs in _SCHEMA.items():
+        given = data.get(section, {})
+        for key in given:
+            if key not in specs:
+                raise ScenarioError(source, f"{section}.{key}", "unknown key; allowed: " + ", ".join(specs))
+        values = {}
+        for key, spec in specs.items():
+            values[key] = _coerce(source, f"{section}.{key}", spec, given[key]) if key in given else spec.default
+            if spec.kind in ("vec3", "floats") and key not in given:
+                values[key] = tuple(float(v) for v in spec.default)
+        built[section] = _SECTION_TYPES[section](**values)
+    if not built["scenario"].name:
+        built["scenario"] = ScenarioMeta(**{**built["scenario"].__dict__, "name": default_name})
+    sc = Scenario(source=source, raw=data, **built)
+    _cross_checks(sc)
+    return sc
+
+
+def _cross_checks(sc: Scenario) -> None:
+    src = sc.source
+    r = sc.rates
+    ratio = 1.0 / (r.physics_dt_s * r.control_rate_hz)
+    if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+        raise ScenarioError(
+            src,
+            "rates.control_rate_hz",
+            f"the physics rate ({1.0 / r.physics_dt_s:g} Hz) must be an integer multiple of the control rate "
+            f"({r.control_rate_hz:g} Hz)",
+        )
+    if sc.reference.step_time_s >= sc.scenario.duration_s:
+        raise ScenarioError(src, "reference.step_time_s", "must be before the end of the run (scenario.duration_s)")
+    a = sc.agents
+    if a.follower_actuation == "force" and 0 < a.n_followers < 3:
+        raise ScenarioError(
+            src, "agents.n_followers", "force-actuated followers need at least 3 (the generalized inverse 2-25 needs them)"
+        )
+    if a.gain_shares:
+        if len(a.gain_shares) != a.n_agents:
+            raise ScenarioError(src, "agents.gain_shares", f"needs {a.n_agents} entries (leader first), got {len(a.gain_shares)}")
+        if min(a.gain_shares) <= 0.0:
+            raise ScenarioError(src, "agents.gain_shares", "entries must be positive")
+        if a.follower_actuation == "force" or sc.law.family not in ("mrp_acceleration", "mrp_velocity"):
+            raise ScenarioError(
+                src,
+                "agents.gain_shares",
+                "individual gains are only allowed for wrench-actuated followers with the mrp_acceleration or "
+                "mrp_velocity law (Props 2-2.1, 4-1.1); the other laws need identical gains",
+            )
+    if sc.law.family == "ndi_velocity" and a.follower_actuation != "force":
+        raise ScenarioError(src, "agents.follower_actuation", "the NDI law (Prop 4-3.1) is the underactuated case: 'force'")
+    f = sc.followers
+    if f.init_angle_min_deg > f.init_angle_max_deg:
+        raise ScenarioError(src, "followers.init_angle_min_deg", "must not exceed followers.init_angle_max_deg")
+    if f.init_angle_mode == "split" and f.init_angle_min_deg < 0.0:
+        raise ScenarioError(src, "followers.init_angle_min_deg", "'split' spreads over [min, max] and [-max, -min]: min must be >= 0")
