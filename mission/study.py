@@ -121,6 +121,7 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True) -> Study
     ref_before, ref_after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
     zeros33 = np.zeros((3, 3))
     states = []  # observer states per step, converted to estimates in one batch afterwards
+    rigid_body.warm_up()  # load the compiled integrator before the clock starts
     wall0 = time.perf_counter()
     next_report = 0.1
     for k in range(n_steps):

@@ -111,3 +111,11 @@ def derivative(x, tau_body, f_world, moment_arms, inertia, mass, g):
         np.asarray(inertia, float), np.linalg.inv(inertia), float(mass), float(g), out,
     )
     return out
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the integrator, so timing excludes it."""
+    x = np.zeros(STATE_SIZE)
+    x[0] = 1.0
+    z3, eye = np.zeros(3), np.eye(3)
+    rk4_step(x, z3, z3, np.zeros((3, 3)), eye, eye, 1.0, 9.81, 1e-3, 1, np.zeros(6))

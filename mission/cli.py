@@ -1,0 +1,136 @@
+"""The ``towline`` command line (DESIGN.md, CLI contract).
+
+Errors a user can cause (a bad scenario, key, value or argument) print one line
+naming the file, key and what is allowed, and exit with code 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from towline.scenario import ScenarioError
+
+log = logging.getLogger("towline")
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", metavar="SCENARIO", help="a shipped scenario name or a path to a TOML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. --set payload.mass_kg=4 (repeatable)")
+
+
+def _load(args, extra: list[str] = ()):
+    from mission.catalog import load_scenario
+
+    return load_scenario(args.scenario, list(args.overrides) + list(extra))
+
+
+def cmd_study(args) -> int:
+    from mission.metrics import summarize
+    from mission.study import run_study
+    from mission.trace import write_trace
+
+    extra = []
+    if args.duration is not None:
+        extra.append(f"scenario.duration_s={args.duration}")
+    if args.seed is not None:
+        extra.append(f"scenario.seed={args.seed}")
+    sc = _load(args, extra)
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+    res = run_study(sc, progress=not args.quiet)
+    bench = run_study(sc, alone=True, progress=not args.quiet) if args.benchmark else None
+    summary = summarize(res, bench)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_trace(out / "trace.npz", res, bench)
+    _print_summary(summary, out)
+    return 0
+
+
+def _print_summary(s: dict, out: Path) -> None:
+    p, lead, tim = s["payload"], s["leader"], s["timing"]
+
+    def g(x, fmt):
+        return "n/a" if x is None else format(x, fmt)
+
+    print(f"{s['scenario']} ({s['mode']}, {s['n_leaders']} leader(s), {s['n_followers']} followers, {s['duration_s']:.1f} s)")
+    print(f"  payload: final position error {g(p['final_position_error_m'], '.3g')} m, attitude error "
+          f"{g(p['final_attitude_error_deg'], '.3g')} deg, settling {g(p['settling_time_s'], '.2f')} s after the step")
+    print(f"  leader: force RMS {lead['force_rms_N']:.3f} N (feedback {lead['feedback_force_rms_N']:.3f} N), "
+          f"torque RMS {lead['torque_rms_Nm']:.3f} N m")
+    if "amplification" in s:
+        a = s["amplification"]
+        print(f"  amplification vs leader alone: force RMS x{g(a['force_rms'], '.2f')}, feedback force RMS "
+              f"x{g(a['feedback_force_rms'], '.2f')}, torque RMS x{g(a['torque_rms'], '.2f')}")
+    c = s.get("consensus") or {}
+    if c:
+        print(f"  consensus: disagreement {c['disagreement_initial']:.3g} -> {c['disagreement_final']:.3g}, "
+              f"1 % after {g(c['time_to_1pct_disagreement_s'], '.2f')} s, decay rate "
+              f"{g(c['disagreement_decay_rate_per_s'], '.2f')}/s")
+    print(f"  timing: {tim['wall_s']:.2f} s wall, {tim['realtime_factor']:.1f}x real time")
+    print(f"  wrote {out}/summary.json and {out}/trace.npz (towline report {out})")
+
+
+def cmd_gains(args) -> int:
+    from mission.gains import design, format_design
+
+    sc = _load(args)
+    d = design(sc)
+    print(json.dumps(d.as_json(), indent=2) if args.json else format_design(d, sc))
+    return 0
+
+
+def cmd_report(args) -> int:
+    from mission.report import make_report
+
+    paths = make_report(Path(args.dir))
+    for p in paths:
+        print(p)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="towline", description="Cooperative aerial towing: studies, SITL runs, reports")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("study", help="in-process lockstep study of a scenario, as fast as possible")
+    _scenario_args(p)
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (scenario.duration_s)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-study-TIME)")
+    p.add_argument("--seed", type=int, metavar="N", help="seed of the followers' initial estimates")
+    p.add_argument("--benchmark", action="store_true", help="also run the leader alone with the full gains")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("gains", help="the LQ design of the tracking and observer gains")
+    _scenario_args(p)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_gains)
+
+    p = sub.add_parser("report", help="thesis-style figures of a study or run directory into DIR/figures/")
+    p.add_argument("dir", metavar="DIR")
+    p.set_defaults(func=cmd_report)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s", stream=sys.stderr)
+    try:
+        return args.func(args)
+    except ScenarioError as exc:
+        print(f"towline: error: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, NotADirectoryError) as exc:
+        print(f"towline: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
