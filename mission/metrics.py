@@ -71,6 +71,10 @@ def _rms_peak(x: Array) -> tuple[float, float]:
 
 def leader_metrics(res: StudyResult) -> dict:
     sel = res.t_s >= res.scenario.reference.step_time_s
+    if not sel.any():  # the run ended before the step: no effort after it to report
+        keys = ("force_rms_N", "force_peak_N", "torque_rms_Nm", "torque_peak_Nm", "feedback_force_rms_N",
+                "feedback_torque_rms_Nm", "uav_force_rms_N", "uav_force_peak_N")
+        return dict.fromkeys(keys)
     w, fb = res.leader_wrench[sel], res.leader_feedback[sel]
     f_rms, f_peak = _rms_peak(w[..., 3:])
     t_rms, t_peak = _rms_peak(w[..., :3])

@@ -365,8 +365,6 @@ def _cross_checks(sc: Scenario) -> None:
             f"the physics rate ({1.0 / r.physics_dt_s:g} Hz) must be an integer multiple of the control rate "
             f"({r.control_rate_hz:g} Hz)",
         )
-    if sc.reference.step_time_s >= sc.scenario.duration_s:
-        raise ScenarioError(src, "reference.step_time_s", "must be before the end of the run (scenario.duration_s)")
     a = sc.agents
     if a.follower_actuation == "force" and 0 < a.n_followers < 3:
         raise ScenarioError(

@@ -1,0 +1,28 @@
+"""Shared helpers: the total wrench every agent applies, as the study runner applies it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.laws.consensus import leader_inputs
+from agents.laws.wrench import attachment_forces
+from towline.payload import accel_full, adjoint_transpose
+
+
+def total_wrench(laws, model, meas, ref, follower_state) -> np.ndarray:
+    """Sum at the CoG of the leader's wrench and the followers' wrenches or forces (6,)."""
+    l_in, _ = leader_inputs(laws.family, meas, ref)
+    w = laws.wrench(model, meas, l_in, laws.leader_gains, laws.n_agents).total.sum(axis=0)
+    if laws.observer is not None:
+        fw = laws.wrench(model, meas, laws.observer.control_inputs(follower_state, meas), laws.follower_gains, laws.n_agents).total
+        if laws.follower_actuation == "force":
+            F = attachment_forces(model, meas.R, fw)
+            w = w + np.einsum("nij,nj->i", adjoint_transpose(meas.R, model.attachment_m), F)
+        else:
+            w = w + fw.sum(axis=0)
+    return w
+
+
+def true_accel(laws, model, meas, ref, follower_state) -> np.ndarray:
+    """nu_dot of the full model (2-2) under every agent's command."""
+    return accel_full(model, meas.nu, total_wrench(laws, model, meas, ref, follower_state))
