@@ -20,8 +20,14 @@ log = logging.getLogger("towline")
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", metavar="SCENARIO", help="a shipped scenario name or a path to a TOML file")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field, e.g. --set payload.mass_kg=4 (repeatable)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set payload.mass_kg=4 (repeatable)",
+    )
 
 
 def _load(args, extra: list[str] = ()):
@@ -58,20 +64,31 @@ def _print_summary(s: dict, out: Path) -> None:
     def g(x, fmt):
         return "n/a" if x is None else format(x, fmt)
 
-    print(f"{s['scenario']} ({s['mode']}, {s['n_leaders']} leader(s), {s['n_followers']} followers, {s['duration_s']:.1f} s)")
-    print(f"  payload: final position error {g(p['final_position_error_m'], '.3g')} m, attitude error "
-          f"{g(p['final_attitude_error_deg'], '.3g')} deg, settling {g(p['settling_time_s'], '.2f')} s after the step")
-    print(f"  leader: force RMS {lead['force_rms_N']:.3f} N (feedback {lead['feedback_force_rms_N']:.3f} N), "
-          f"torque RMS {lead['torque_rms_Nm']:.3f} N m")
+    print(
+        f"{s['scenario']} ({s['mode']}, {s['n_leaders']} leader(s), {s['n_followers']} followers, "
+        f"{s['duration_s']:.1f} s)"
+    )
+    print(
+        f"  payload: final position error {g(p['final_position_error_m'], '.3g')} m, attitude error "
+        f"{g(p['final_attitude_error_deg'], '.3g')} deg, settling {g(p['settling_time_s'], '.2f')} s after the step"
+    )
+    print(
+        f"  leader: force RMS {lead['force_rms_N']:.3f} N (feedback {lead['feedback_force_rms_N']:.3f} N), "
+        f"torque RMS {lead['torque_rms_Nm']:.3f} N m"
+    )
     if "amplification" in s:
         a = s["amplification"]
-        print(f"  amplification vs leader alone: force RMS x{g(a['force_rms'], '.2f')}, feedback force RMS "
-              f"x{g(a['feedback_force_rms'], '.2f')}, torque RMS x{g(a['torque_rms'], '.2f')}")
+        print(
+            f"  amplification vs leader alone: force RMS x{g(a['force_rms'], '.2f')}, feedback force RMS "
+            f"x{g(a['feedback_force_rms'], '.2f')}, torque RMS x{g(a['torque_rms'], '.2f')}"
+        )
     c = s.get("consensus") or {}
     if c:
-        print(f"  consensus: disagreement {c['disagreement_initial']:.3g} -> {c['disagreement_final']:.3g}, "
-              f"1 % after {g(c['time_to_1pct_disagreement_s'], '.2f')} s, decay rate "
-              f"{g(c['disagreement_decay_rate_per_s'], '.2f')}/s")
+        print(
+            f"  consensus: disagreement {c['disagreement_initial']:.3g} -> {c['disagreement_final']:.3g}, "
+            f"1 % after {g(c['time_to_1pct_disagreement_s'], '.2f')} s, decay rate "
+            f"{g(c['disagreement_decay_rate_per_s'], '.2f')}/s"
+        )
     print(f"  timing: {tim['wall_s']:.2f} s wall, {tim['realtime_factor']:.1f}x real time")
     print(f"  wrote {out}/summary.json and {out}/trace.npz (towline report {out})")
 

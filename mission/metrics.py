@@ -72,8 +72,16 @@ def _rms_peak(x: Array) -> tuple[float, float]:
 def leader_metrics(res: StudyResult) -> dict:
     sel = res.t_s >= res.scenario.reference.step_time_s
     if not sel.any():  # the run ended before the step: no effort after it to report
-        keys = ("force_rms_N", "force_peak_N", "torque_rms_Nm", "torque_peak_Nm", "feedback_force_rms_N",
-                "feedback_torque_rms_Nm", "uav_force_rms_N", "uav_force_peak_N")
+        keys = (
+            "force_rms_N",
+            "force_peak_N",
+            "torque_rms_Nm",
+            "torque_peak_Nm",
+            "feedback_force_rms_N",
+            "feedback_torque_rms_Nm",
+            "uav_force_rms_N",
+            "uav_force_peak_N",
+        )
         return dict.fromkeys(keys)
     w, fb = res.leader_wrench[sel], res.leader_feedback[sel]
     f_rms, f_peak = _rms_peak(w[..., 3:])
@@ -182,5 +190,7 @@ def summarize(res: StudyResult, bench: StudyResult | None = None) -> dict:
             "feedback_torque_rms": ratio(b_lead["feedback_torque_rms_Nm"], lead["feedback_torque_rms_Nm"]),
         }
         st, bst = summary["payload"]["settling_time_s"], b_pay["settling_time_s"]
-        summary["payload"]["settling_delay_vs_benchmark_s"] = _f(st - bst) if st is not None and bst is not None else None
+        summary["payload"]["settling_delay_vs_benchmark_s"] = (
+            _f(st - bst) if st is not None and bst is not None else None
+        )
     return summary

@@ -24,8 +24,8 @@ from agents.laws.consensus import leader_inputs
 from agents.laws.setup import LawSet, build_laws, initial_guesses, payload_model, reference_at
 from agents.laws.wrench import attachment_forces
 from sim_bridge.physics import rigid_body
-from towline.measurement import PayloadMeasurement, continuous_quat
 from towline.attitude import quat_to_dcm, quat_to_mrp
+from towline.measurement import PayloadMeasurement, continuous_quat
 from towline.payload import PayloadModel
 from towline.scenario import Scenario
 
@@ -158,27 +158,50 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True) -> Study
         out_le[k] = e_l[0]
         if k + 1 < n_steps:
             x = rigid_body.rk4_step(
-                x, tau, force, arms, inertia, inertia_inv, model.mass_kg,
-                model.gravity_m_s2, dt, n_sub, accel,
+                x,
+                tau,
+                force,
+                arms,
+                inertia,
+                inertia_inv,
+                model.mass_kg,
+                model.gravity_m_s2,
+                dt,
+                n_sub,
+                accel,
             )
             if k % 100 == 0 and not np.all(np.isfinite(x)):
                 raise FloatingPointError(f"{sc.name}: the payload state diverged at t = {t:.3f} s")
         if progress and (k + 1) / n_steps >= next_report:
             log.info(
                 "%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)",
-                sc.name, " benchmark" if alone else "", 100.0 * (k + 1) / n_steps, t, sc.scenario.duration_s,
+                sc.name,
+                " benchmark" if alone else "",
+                100.0 * (k + 1) / n_steps,
+                t,
+                sc.scenario.duration_s,
                 time.perf_counter() - wall0,
             )
             next_report += 0.1
     if n_f:
         if isinstance(est_state, tuple):
-            stacked = type(est_state)(*(np.stack(parts) for parts in zip(*states)))
+            stacked = type(est_state)(*(np.stack(parts) for parts in zip(*states, strict=True)))
         else:
             stacked = np.stack(states)
         out_est[:] = obs.estimate6(stacked)
     wall = time.perf_counter() - wall0
     return StudyResult(
-        scenario=sc, alone=alone, t_s=t_s, state=out_state, mrp=out_mrp, ref=out_ref, leader_wrench=out_lw,
-        leader_feedback=out_lfb, leader_error6=out_le, estimates=out_est, follower_command=out_fc, wall_s=wall,
+        scenario=sc,
+        alone=alone,
+        t_s=t_s,
+        state=out_state,
+        mrp=out_mrp,
+        ref=out_ref,
+        leader_wrench=out_lw,
+        leader_feedback=out_lfb,
+        leader_error6=out_le,
+        estimates=out_est,
+        follower_command=out_fc,
+        wall_s=wall,
         model=model,
     )

@@ -14,7 +14,9 @@ def total_wrench(laws, model, meas, ref, follower_state) -> np.ndarray:
     l_in, _ = leader_inputs(laws.family, meas, ref)
     w = laws.wrench(model, meas, l_in, laws.leader_gains, laws.n_agents).total.sum(axis=0)
     if laws.observer is not None:
-        fw = laws.wrench(model, meas, laws.observer.control_inputs(follower_state, meas), laws.follower_gains, laws.n_agents).total
+        fw = laws.wrench(
+            model, meas, laws.observer.control_inputs(follower_state, meas), laws.follower_gains, laws.n_agents
+        ).total
         if laws.follower_actuation == "force":
             F = attachment_forces(model, meas.R, fw)
             w = w + np.einsum("nij,nj->i", adjoint_transpose(meas.R, model.attachment_m), F)

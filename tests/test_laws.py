@@ -52,12 +52,16 @@ def random_state(rng):
 
 
 def meas_of(q, r, omega, v, accel=None, t=10.0) -> PayloadMeasurement:
-    return from_quaternion(t, q, omega, r, v, None if accel is None else accel[:3], None if accel is None else accel[3:])
+    return from_quaternion(
+        t, q, omega, r, v, None if accel is None else accel[:3], None if accel is None else accel[3:]
+    )
 
 
 def truth_guess(ref, n, nu) -> DesiredGuess:
     """Every follower guesses the leader's true reference and the true twist."""
-    return DesiredGuess(np.tile(ref.sigma, (n, 1)), np.tile(ref.R, (n, 1, 1)), np.tile(ref.r, (n, 1)), np.tile(nu, (n, 1)))
+    return DesiredGuess(
+        np.tile(ref.sigma, (n, 1)), np.tile(ref.R, (n, 1, 1)), np.tile(ref.r, (n, 1)), np.tile(nu, (n, 1))
+    )
 
 
 def flat(state) -> np.ndarray:
@@ -89,7 +93,7 @@ def test_observer_initialised_at_the_truth_stays_there(family, actuation):
         meas_a = meas_of(q, r, om, v, acc)
         rate = flat(obs.rate(state, meas_a))
 
-        def truth_at(h):
+        def truth_at(h, q=q, r=r, om=om, v=v, acc=acc):
             qd = 0.5 * quat_multiply(q, np.concatenate([[0.0], om]))
             qh = q + h * qd
             qh /= np.linalg.norm(qh)
@@ -220,7 +224,9 @@ def test_agreed_followers_apply_their_wrench_exactly():
         R = meas_of(q, np.zeros(3), np.zeros(3), np.zeros(3)).R
         w = rng.standard_normal(6)
         F = attachment_forces(model, R, np.tile(w, (n, 1)))
-        np.testing.assert_allclose(np.einsum("nij,nj->i", adjoint_transpose(R, model.attachment_m), F), n * w, atol=1e-10)
+        np.testing.assert_allclose(
+            np.einsum("nij,nj->i", adjoint_transpose(R, model.attachment_m), F), n * w, atol=1e-10
+        )
 
 
 def test_gravity_is_shared_and_the_hover_is_an_equilibrium():
@@ -230,7 +236,9 @@ def test_gravity_is_shared_and_the_hover_is_an_equilibrium():
         sc = scenario_for(family)
         laws, model = build_laws(sc), payload_model(sc)
         ref = reference_at(sc, 10.0)
-        q = np.concatenate([[np.cos(0.5 * np.radians(60))], np.sin(0.5 * np.radians(60)) * np.array([3, 2, 1]) / np.sqrt(14)])
+        q = np.concatenate(
+            [[np.cos(0.5 * np.radians(60))], np.sin(0.5 * np.radians(60)) * np.array([3, 2, 1]) / np.sqrt(14)]
+        )
         meas = meas_of(q, ref.r, np.zeros(3), np.zeros(3))
         state = laws.observer.init_state(meas, truth_guess(ref, sc.agents.n_followers, meas.nu))
         w = total_wrench(laws, model, meas, ref, state)

@@ -19,7 +19,9 @@ def reference_rhs(tau_body, f_world, forces):
     def rhs(_t, y):
         q = y[:4] / np.linalg.norm(y[:4])
         R = quat_to_dcm(q)
-        w = np.concatenate([tau_body, f_world]) + np.einsum("nij,nj->i", adjoint_transpose(R, MODEL.attachment_m), forces)
+        w = np.concatenate([tau_body, f_world]) + np.einsum(
+            "nij,nj->i", adjoint_transpose(R, MODEL.attachment_m), forces
+        )
         nu_dot = accel_full(MODEL, y[7:13], w)
         q_dot = 0.5 * quat_multiply(q, np.concatenate([[0.0], y[7:10]]))
         return np.concatenate([q_dot, y[10:13], nu_dot])
@@ -40,8 +42,17 @@ def test_rk4_matches_an_independent_integration():
     x0[10:13] = [0.3, 0.2, 0.1]
     acc = np.zeros(6)
     x = rigid_body.rk4_step(
-        x0, tau, f + F.sum(axis=0), MODEL.attachment_m.T @ F, MODEL.inertia_kgm2, np.linalg.inv(MODEL.inertia_kgm2),
-        MODEL.mass_kg, MODEL.gravity_m_s2, 1e-3, 1000, acc,
+        x0,
+        tau,
+        f + F.sum(axis=0),
+        MODEL.attachment_m.T @ F,
+        MODEL.inertia_kgm2,
+        np.linalg.inv(MODEL.inertia_kgm2),
+        MODEL.mass_kg,
+        MODEL.gravity_m_s2,
+        1e-3,
+        1000,
+        acc,
     )
     sol = solve_ivp(reference_rhs(tau, f, F), (0.0, 1.0), x0, method="DOP853", rtol=1e-12, atol=1e-12)
     ref = sol.y[:, -1]

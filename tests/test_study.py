@@ -107,7 +107,7 @@ def _second_order_disagreement(res, sc, A_of_t):
     for k in range(1, res.t_s.size):
         damping, stiffness, kinematics = A_of_t(k)  # held over the step, as the observer holds J
 
-        def f(y):
+        def f(y, damping=damping, stiffness=stiffness, kinematics=kinematics):
             return np.concatenate([-damping * y[:, :6] - stiffness(y[:, 6:]), kinematics(y[:, :6])], axis=-1)
 
         k1 = f(z)
@@ -187,9 +187,14 @@ def test_ch3_converges_from_outside_the_proof_region():
     estimate of the attitude error outside +-90 deg."""
     sc = load_scenario("ch3_geometric")
     laws = build_laws(sc)
-    meas0, _ = measure(0.0, run_study(load_scenario("ch3_geometric", ["scenario.duration_s=0.01",
-                                                                      "reference.step_time_s=0.005"]),
-                                      progress=False).state[0], None, None)
+    meas0, _ = measure(
+        0.0,
+        run_study(
+            load_scenario("ch3_geometric", ["scenario.duration_s=0.01", "reference.step_time_s=0.005"]), progress=False
+        ).state[0],
+        None,
+        None,
+    )
     E0 = laws.observer.init_state(meas0, initial_guesses(sc, meas0.position_m, meas0.nu)).E
     assert np.all(np.degrees(rotation_angle_rad(E0)) > 90.0)
     assert sc.reference.angle_deg == 135.0

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+
 
 class ScenarioError(ValueError):
     """A bad scenario file, key or value. ``str()`` is the one-line message for users."""
@@ -25,6 +27,7 @@ class ScenarioError(ValueError):
 
 
 # --- field specifications -------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class _Spec:
@@ -68,11 +71,15 @@ def _v3(default, nonzero=False, lo=None, lo_open=False):
             return "must not be the zero vector"
         return check(x)
 
-    return _Spec("vec3", default, chk, "three numbers" + (f" {txt}" if txt else "") + (", not all zero" if nonzero else ""))
+    return _Spec(
+        "vec3", default, chk, "three numbers" + (f" {txt}" if txt else "") + (", not all zero" if nonzero else "")
+    )
 
 
 def _s(default, *choices):
-    return _Spec("str", default, None, "one of " + ", ".join(repr(c) for c in choices) if choices else "a string", choices)
+    return _Spec(
+        "str", default, None, "one of " + ", ".join(repr(c) for c in choices) if choices else "a string", choices
+    )
 
 
 FAMILIES = ("mrp_acceleration", "geometric_acceleration", "mrp_velocity", "ndi_velocity")
@@ -137,6 +144,7 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
 
 
 # --- the dataclasses ---------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class ScenarioMeta:
@@ -245,6 +253,7 @@ _SECTION_TYPES = {
 
 # --- loading ------------------------------------------------------------------------
 
+
 def resolve(name_or_path: str, shipped_dir: Path) -> Path:
     """A shipped scenario name (a ``NAME.toml`` in ``shipped_dir``) or a path to a TOML file."""
     p = Path(name_or_path)
@@ -256,7 +265,9 @@ def resolve(name_or_path: str, shipped_dir: Path) -> Path:
     if shipped.is_file():
         return shipped
     names = sorted(q.stem for q in shipped_dir.glob("*.toml"))
-    raise ScenarioError(name_or_path, "scenario", "not a shipped scenario or a file (shipped: " + ", ".join(names) + ")")
+    raise ScenarioError(
+        name_or_path, "scenario", "not a shipped scenario or a file (shipped: " + ", ".join(names) + ")"
+    )
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -368,11 +379,15 @@ def _cross_checks(sc: Scenario) -> None:
     a = sc.agents
     if a.follower_actuation == "force" and 0 < a.n_followers < 3:
         raise ScenarioError(
-            src, "agents.n_followers", "force-actuated followers need at least 3 (the generalized inverse 2-25 needs them)"
+            src,
+            "agents.n_followers",
+            "force-actuated followers need at least 3 (the generalized inverse 2-25 needs them)",
         )
     if a.gain_shares:
         if len(a.gain_shares) != a.n_agents:
-            raise ScenarioError(src, "agents.gain_shares", f"needs {a.n_agents} entries (leader first), got {len(a.gain_shares)}")
+            raise ScenarioError(
+                src, "agents.gain_shares", f"needs {a.n_agents} entries (leader first), got {len(a.gain_shares)}"
+            )
         if min(a.gain_shares) <= 0.0:
             raise ScenarioError(src, "agents.gain_shares", "entries must be positive")
         if a.follower_actuation == "force" or sc.law.family not in ("mrp_acceleration", "mrp_velocity"):
@@ -383,9 +398,13 @@ def _cross_checks(sc: Scenario) -> None:
                 "mrp_velocity law (Props 2-2.1, 4-1.1); the other laws need identical gains",
             )
     if sc.law.family == "ndi_velocity" and a.follower_actuation != "force":
-        raise ScenarioError(src, "agents.follower_actuation", "the NDI law (Prop 4-3.1) is the underactuated case: 'force'")
+        raise ScenarioError(
+            src, "agents.follower_actuation", "the NDI law (Prop 4-3.1) is the underactuated case: 'force'"
+        )
     f = sc.followers
     if f.init_angle_min_deg > f.init_angle_max_deg:
         raise ScenarioError(src, "followers.init_angle_min_deg", "must not exceed followers.init_angle_max_deg")
     if f.init_angle_mode == "split" and f.init_angle_min_deg < 0.0:
-        raise ScenarioError(src, "followers.init_angle_min_deg", "'split' spreads over [min, max] and [-max, -min]: min must be >= 0")
+        raise ScenarioError(
+            src, "followers.init_angle_min_deg", "'split' spreads over [min, max] and [-max, -min]: min must be >= 0"
+        )

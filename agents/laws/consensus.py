@@ -71,6 +71,7 @@ def _rk4_held(f, x: Array, dt: float) -> Array:
 
 # --- chapter 2: MRPs, acceleration measurements -----------------------------------
 
+
 @dataclass(frozen=True)
 class MrpAccelerationObserver:
     """Props 2-2.1 and 2-3.1: ``e_dot_i = (1 + eps_i) J nu - Gamma_i (K_sum e_i - y)``,
@@ -111,6 +112,7 @@ class MrpAccelerationObserver:
 
 
 # --- chapter 3: rotation matrices, acceleration measurements -----------------------
+
 
 class GeometricState(NamedTuple):
     E: Array  # (n, 3, 3) estimate of E_i = R_des,i^T R_o
@@ -171,6 +173,7 @@ class GeometricAccelerationObserver:
 
 # --- chapter 4: MRPs, velocity measurements ----------------------------------------
 
+
 @dataclass(frozen=True)
 class MrpVelocityObserver:
     """Props 4-1.1 (individual gains, coupling eps) and 4-2.1 (identical gains):
@@ -195,7 +198,12 @@ class MrpVelocityObserver:
         nu = meas.nu
         nu_hat, e_hat = x[..., :6], x[..., 6:]
         d_nu = nu_hat - nu
-        nu_hat_dot = -self.zeta_sum * nu_hat - self.k_sum * jt_apply(meas.Xi, e_hat) - self.gamma_nu * d_nu + self.epsilon_nu * nu
+        nu_hat_dot = (
+            -self.zeta_sum * nu_hat
+            - self.k_sum * jt_apply(meas.Xi, e_hat)
+            - self.gamma_nu * d_nu
+            + self.epsilon_nu * nu
+        )
         e_hat_dot = j_apply(meas.Xi, nu_hat + self.gamma_e * d_nu + self.epsilon_e * nu)
         return np.concatenate([nu_hat_dot, e_hat_dot], axis=-1)
 
@@ -255,6 +263,7 @@ OBSERVERS = (MrpAccelerationObserver, GeometricAccelerationObserver, MrpVelocity
 
 
 # --- the leader's side: its true error, in each family's coordinates -----------------
+
 
 def leader_inputs(family: str, meas: PayloadMeasurement, ref: Reference) -> tuple[ControlInputs, Array]:
     """The leader's wrench-law inputs from its known reference, and its true e_l as the

@@ -7,8 +7,8 @@ SITL runs exactly what it runs in the study.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -112,7 +112,9 @@ def build_laws(sc: Scenario, alone: bool = False) -> LawSet:
             )
             check_observer_gain_constraint(sc, obs, leader, follower)
         else:
-            obs = NdiVelocityObserver(gamma_nu=ones * L.gamma_nu, gamma_e=ones * L.gamma_e, k_sum=k_sum, zeta_sum=zeta_sum)
+            obs = NdiVelocityObserver(
+                gamma_nu=ones * L.gamma_nu, gamma_e=ones * L.gamma_e, k_sum=k_sum, zeta_sum=zeta_sum
+            )
     return LawSet(
         family=L.family,
         n_agents=n_l + n_f,
@@ -153,7 +155,9 @@ def reference_at(sc: Scenario, t_s: float) -> Reference:
         return Reference(np.zeros(3), np.eye(3), np.zeros(3))
     ref = sc.reference
     th = np.radians(ref.angle_deg)
-    return Reference(axis_angle_to_mrp(np.array(ref.axis), th), axis_angle_to_dcm(np.array(ref.axis), th), np.array(ref.position_m))
+    return Reference(
+        axis_angle_to_mrp(np.array(ref.axis), th), axis_angle_to_dcm(np.array(ref.axis), th), np.array(ref.position_m)
+    )
 
 
 def initial_guesses(sc: Scenario, r0: Array, nu0: Array) -> DesiredGuess:
@@ -176,7 +180,9 @@ def initial_guesses(sc: Scenario, r0: Array, nu0: Array) -> DesiredGuess:
         n_pos = n - n_neg
 
         def mids(m):
-            return f.init_angle_min_deg + (f.init_angle_max_deg - f.init_angle_min_deg) * (np.arange(m) + 0.5) / max(m, 1)
+            return f.init_angle_min_deg + (f.init_angle_max_deg - f.init_angle_min_deg) * (np.arange(m) + 0.5) / max(
+                m, 1
+            )
 
         ang = np.concatenate([-mids(n_neg)[::-1], mids(n_pos)])
     th = np.radians(ang)

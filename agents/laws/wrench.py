@@ -49,7 +49,7 @@ class Gains:
     zeta: Array
     K: Array
 
-    def rows(self, idx) -> "Gains":
+    def rows(self, idx) -> Gains:
         return Gains(self.zeta[idx], self.K[idx])
 
 
@@ -67,7 +67,9 @@ def compensation_share(model: PayloadModel, meas: PayloadMeasurement, n_agents: 
     return (coriolis(model, meas.nu) + model.gravity_term) / n_agents
 
 
-def pd_wrench(model: PayloadModel, meas: PayloadMeasurement, inputs: ControlInputs, gains: Gains, n_agents: int) -> WrenchCommand:
+def pd_wrench(
+    model: PayloadModel, meas: PayloadMeasurement, inputs: ControlInputs, gains: Gains, n_agents: int
+) -> WrenchCommand:
     """w = (C + G)/n - M (zeta nu + K J^T e)   (2-3 leader, 2-5 follower, 4-1 with estimates).
 
     The geometric law (3-7) is the same expression with ``J^T e`` replaced by
@@ -80,7 +82,9 @@ def pd_wrench(model: PayloadModel, meas: PayloadMeasurement, inputs: ControlInpu
     return WrenchCommand(total=fb + compensation_share(model, meas, n_agents), feedback=fb)
 
 
-def ndi_wrench(model: PayloadModel, meas: PayloadMeasurement, inputs: ControlInputs, gains: Gains, n_agents: int) -> WrenchCommand:
+def ndi_wrench(
+    model: PayloadModel, meas: PayloadMeasurement, inputs: ControlInputs, gains: Gains, n_agents: int
+) -> WrenchCommand:
     """NDI wrench (4-23): w = J^T (C_check + G)/n - J^T M_check (zeta q_dot + K e).
 
     Erratum (DESIGN.md): 4-23 prints ``zeta_l q_dot - K_l e_l``; the reduced dynamics

@@ -107,8 +107,15 @@ def derivative(x, tau_body, f_world, moment_arms, inertia, mass, g):
     """The continuous-time right-hand side (for tests and reference integrators)."""
     out = np.empty(STATE_SIZE)
     _derivative(
-        np.asarray(x, float), np.asarray(tau_body, float), np.asarray(f_world, float), np.asarray(moment_arms, float),
-        np.asarray(inertia, float), np.linalg.inv(inertia), float(mass), float(g), out,
+        np.asarray(x, float),
+        np.asarray(tau_body, float),
+        np.asarray(f_world, float),
+        np.asarray(moment_arms, float),
+        np.asarray(inertia, float),
+        np.linalg.inv(inertia),
+        float(mass),
+        float(g),
+        out,
     )
     return out
 
