@@ -321,6 +321,8 @@ def _consensus_figure(meta: dict, run: _Run, summary: dict) -> plt.Figure:
     mean_err = run.mean_estimation_error()
     parts = (("6-vector", slice(0, 6), "k", 1.6), ("attitude part [0:3]", slice(0, 3), "tab:purple", 1.1),
              ("position part [3:6]", slice(3, 6), "tab:green", 1.1))
+    axes[0].set_title("(a) disagreement $\\max_i \\|e_i - \\overline{e_j}\\|$", fontsize=10)
+    axes[1].set_title("(b) mean estimation error $\\|\\overline{e_i} - e_l\\|$", fontsize=10)
     if dis is None:
         for a in axes:
             _no_data(a, "no followers")
@@ -331,7 +333,6 @@ def _consensus_figure(meta: dict, run: _Run, summary: dict) -> plt.Figure:
             d = np.linalg.norm(dis[..., sl], axis=-1).max(axis=-1)
             norms[name] = d
             ax.semilogy(t, _positive(d), color=c, lw=lw, label=f"{name}")
-        ax.set_title("(a) disagreement $\\max_i \\|e_i - \\overline{e_j}\\|$", fontsize=10)
         rate = (summary.get("consensus") or {}).get("disagreement_decay_rate_per_s")
         d = norms["6-vector"]
         if rate is not None and d.size and d[0] > 0:
@@ -355,7 +356,6 @@ def _consensus_figure(meta: dict, run: _Run, summary: dict) -> plt.Figure:
         ax = axes[1]
         for name, sl, c, lw in parts:
             ax.semilogy(t, _positive(np.linalg.norm(mean_err[:, sl], axis=-1)), color=c, lw=lw, label=name)
-        ax.set_title("(b) mean estimation error $\\|\\overline{e_i} - e_l\\|$", fontsize=10)
         ax.set_ylabel("norm (MRP and m mixed)")
         final = (summary.get("consensus") or {}).get("final_mean_estimation_error")
         if final is not None:
