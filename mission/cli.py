@@ -73,8 +73,8 @@ def _print_summary(s: dict, out: Path) -> None:
         f"{g(p['final_attitude_error_deg'], '.3g')} deg, settling {g(p['settling_time_s'], '.2f')} s after the step"
     )
     print(
-        f"  leader: force RMS {lead['force_rms_N']:.3f} N (feedback {lead['feedback_force_rms_N']:.3f} N), "
-        f"torque RMS {lead['torque_rms_Nm']:.3f} N m"
+        f"  leader: force RMS {g(lead['force_rms_N'], '.3f')} N (feedback {g(lead['feedback_force_rms_N'], '.3f')} N), "
+        f"torque RMS {g(lead['torque_rms_Nm'], '.3f')} N m"
     )
     if "amplification" in s:
         a = s["amplification"]
@@ -85,7 +85,7 @@ def _print_summary(s: dict, out: Path) -> None:
     c = s.get("consensus") or {}
     if c:
         print(
-            f"  consensus: disagreement {c['disagreement_initial']:.3g} -> {c['disagreement_final']:.3g}, "
+            f"  consensus: disagreement {g(c['disagreement_initial'], '.3g')} -> {g(c['disagreement_final'], '.3g')}, "
             f"1 % after {g(c['time_to_1pct_disagreement_s'], '.2f')} s, decay rate "
             f"{g(c['disagreement_decay_rate_per_s'], '.2f')}/s"
         )

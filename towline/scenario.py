@@ -289,8 +289,9 @@ def load(path: Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     path = Path(path)
     source = str(path)
     try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
+        with path.open("rb") as fh:  # TOML is UTF-8 by definition, whatever the locale says
+            data = tomllib.load(fh)
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError(source, "file", f"not valid TOML ({exc})") from None
     except OSError as exc:
         raise ScenarioError(source, "file", f"cannot be read ({exc.strerror})") from None
@@ -382,6 +383,13 @@ def _cross_checks(sc: Scenario) -> None:
             src,
             "agents.n_followers",
             "force-actuated followers need at least 3 (the generalized inverse 2-25 needs them)",
+        )
+    if a.follower_actuation == "force" and a.n_followers and 0 < a.attachment_slots < 3:
+        raise ScenarioError(
+            src,
+            "agents.attachment_slots",
+            "fewer than 3 attachment slots put every force follower's point on one line: the generalized "
+            "inverse (2-25) is singular; allowed: 0 (n_followers + 1, the thesis' C-1) or >= 3",
         )
     if a.gain_shares:
         if len(a.gain_shares) != a.n_agents:

@@ -1,0 +1,267 @@
+"""Scenario loading, validation and the CLI's error contract.
+
+Every bad input is one row of BAD_INPUTS; the same rows run in-process (a
+ScenarioError naming the source, the key and a helpful problem) and through the
+real CLI as a subprocess (exit code 2, one line on stderr, no traceback).  A CLI
+row only runs after the in-process check proved it invalid, so no study starts.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from mission import catalog
+from mission.catalog import load_scenario
+from towline.scenario import ScenarioError
+
+SHIPPED_DIR = catalog.SCENARIO_DIR
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_every_shipped_scenario_loads():
+    names = catalog.shipped()
+    assert names, "no shipped scenarios found"
+    assert names == sorted(p.stem for p in SHIPPED_DIR.glob("*.toml"))
+    for name in names:
+        sc = load_scenario(name)
+        assert sc.name == name  # the name is the file stem
+        assert Path(sc.source).resolve() == (SHIPPED_DIR / f"{name}.toml").resolve()
+        # loading by path gives the same scenario as loading by name
+        by_path = load_scenario(str(SHIPPED_DIR / f"{name}.toml"))
+        assert by_path == sc
+        assert sc.rates.physics_steps_per_control >= 1
+        assert sc.reference.step_time_s < sc.scenario.duration_s
+
+
+# --- the table of bad inputs ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Bad:
+    id: str
+    key: str  # expected ScenarioError.key
+    snippets: tuple[str, ...]  # substrings the problem text must contain (the helpful part)
+    overrides: tuple[str, ...] = ()
+    scenario: str = "ch2_full_actuation"  # a shipped name, or "FILE" for file_text, or a literal name
+    file_text: str | bytes | None = None  # written to tmp_path/bad.toml when scenario == "FILE"
+    source: str = "SCENARIO"  # "SCENARIO": the file that was loaded; otherwise the literal source
+
+
+ALLOWED_PAYLOAD_KEYS = ("mass_kg", "radius_m", "inertia_kgm2", "cog_offset_m")
+SHIPPED_NAMES = ("ch2_full_actuation", "ch2_underactuated", "ch3_geometric", "ch4_ndi", "ch4_velocity_observer")
+
+BAD_INPUTS = [
+    Bad("unknown-section-file", "bogus", ("unknown section", "payload", "rates"),
+        scenario="FILE", file_text="[bogus]\nx = 1\n"),
+    Bad("unknown-section-set", "bogus", ("unknown section", "payload"), overrides=("bogus.x=1",)),
+    Bad("section-not-a-table", "payload", ("table",), scenario="FILE", file_text="payload = 3\n"),
+    Bad("unknown-key", "payload.mass", ("unknown key", *ALLOWED_PAYLOAD_KEYS), overrides=("payload.mass=4",)),
+    Bad("unknown-key-file", "law.gain", ("unknown key", "k_sum", "zeta_sum"),
+        scenario="FILE", file_text="[law]\ngain = 2.0\n"),
+    Bad("string-for-number-quoted", "payload.mass_kg", ("expected a number", "'heavy'", "> 0.0"),
+        overrides=('payload.mass_kg="heavy"',)),
+    Bad("string-for-number-bare", "payload.mass_kg", ("expected a number", "'heavy'"),
+        overrides=("payload.mass_kg=heavy",)),
+    Bad("string-for-number-file", "payload.mass_kg", ("expected a number", "'10'"),
+        scenario="FILE", file_text='[payload]\nmass_kg = "10"\n'),
+    Bad("bool-for-number", "law.k_sum", ("expected a number", "True"), overrides=("law.k_sum=true",)),
+    Bad("float-for-integer", "agents.n_followers", ("expected an integer", "3.5"),
+        overrides=("agents.n_followers=3.5",)),
+    Bad("negative-mass", "payload.mass_kg", ("-1.0", "out of range", "> 0.0"), overrides=("payload.mass_kg=-1",)),
+    Bad("zero-mass", "payload.mass_kg", ("out of range", "> 0.0"), overrides=("payload.mass_kg=0",)),
+    Bad("negative-followers", "agents.n_followers", ("-1", "out of range", ">= 0"),
+        overrides=("agents.n_followers=-1",)),
+    Bad("angle-400", "reference.angle_deg", ("400", "out of range", "<= 359"), overrides=("reference.angle_deg=400",)),
+    Bad("negative-inertia", "payload.inertia_kgm2", ("out of range", "> 0.0"),
+        overrides=("payload.inertia_kgm2=[1,-1,1]",)),
+    Bad("nan-mass", "payload.mass_kg", ("nan", "not finite"), overrides=("payload.mass_kg=nan",)),
+    Bad("inf-mass", "payload.mass_kg", ("inf", "not finite"), overrides=("payload.mass_kg=inf",)),
+    Bad("minus-inf-gain", "law.k_sum", ("not finite",), overrides=("law.k_sum=-inf",)),
+    Bad("overflow-to-inf", "scenario.duration_s", ("not finite",), overrides=("scenario.duration_s=1e400",)),
+    Bad("nan-in-vec3", "reference.axis", ("finite",), overrides=("reference.axis=[nan,0,0]",)),
+    Bad("vec3-two-elements", "reference.axis", ("expected 3 numbers", "got 2"), overrides=("reference.axis=[1,0]",)),
+    Bad("vec3-not-a-list", "payload.cog_offset_m", ("expected a list of numbers",),
+        overrides=("payload.cog_offset_m=0.1",)),
+    Bad("zero-axis", "reference.axis", ("zero vector",), overrides=("reference.axis=[0,0,0]",)),
+    Bad("enum-pid", "law.family", ("'pid'", "not allowed", "mrp_acceleration", "ndi_velocity"),
+        overrides=("law.family=pid",)),
+    Bad("enum-actuation", "agents.follower_actuation", ("'rope'", "'force'", "'wrench'"),
+        overrides=("agents.follower_actuation=rope",)),
+    Bad("rate-not-multiple", "rates.control_rate_hz", ("integer multiple", "1000 Hz", "300 Hz"),
+        overrides=("rates.physics_dt_s=0.001", "rates.control_rate_hz=300")),
+    Bad("control-faster-than-physics", "rates.control_rate_hz", ("integer multiple",),
+        overrides=("rates.physics_dt_s=0.01", "rates.control_rate_hz=1000")),
+    Bad("two-force-followers", "agents.n_followers", ("at least 3",), scenario="ch2_underactuated",
+        overrides=("agents.n_followers=2",)),
+    Bad("gain-shares-wrong-length", "agents.gain_shares", ("needs 11 entries", "got 2"),
+        overrides=("agents.gain_shares=[1,1]",)),
+    Bad("gain-shares-not-positive", "agents.gain_shares", ("positive",),
+        overrides=("agents.gain_shares=[1,1,1,1,1,1,1,1,1,1,0]",)),
+    Bad("gain-shares-with-force", "agents.gain_shares", ("wrench-actuated",), scenario="ch2_underactuated",
+        overrides=("agents.gain_shares=[2,1,1,1,1,1,1,1,1,1,1]",)),
+    # two slots put all ten force followers' points on one line through the CoG offset: the sum
+    # in the generalized inverse (2-25) is singular, the study runs on NaNs
+    Bad("attachment-slots-collinear", "agents.attachment_slots", ("attachment",), scenario="ch2_underactuated",
+        overrides=("agents.attachment_slots=2",)),
+    Bad("ndi-with-wrench", "agents.follower_actuation", ("'force'",), scenario="ch4_ndi",
+        overrides=("agents.follower_actuation=wrench",)),
+    Bad("init-angle-min-above-max", "followers.init_angle_min_deg", ("init_angle_max_deg",),
+        overrides=("followers.init_angle_min_deg=10", "followers.init_angle_max_deg=0")),
+    Bad("set-without-equals", "payload.mass_kg", ("KEY=VALUE",), overrides=("payload.mass_kg",), source="--set"),
+    Bad("set-three-part-key", "payload.mass.kg", ("SECTION.KEY", "payload"), overrides=("payload.mass.kg=4",),
+        source="--set"),
+    Bad("set-one-part-key", "mass_kg", ("SECTION.KEY",), overrides=("mass_kg=4",), source="--set"),
+    Bad("unknown-scenario-name", "scenario", ("not a shipped scenario", *SHIPPED_NAMES),
+        scenario="no_such_scenario", source="no_such_scenario"),
+    Bad("invalid-toml", "file", ("not valid TOML",), scenario="FILE", file_text="[payload\nmass_kg = \n"),
+    Bad("invalid-toml-value", "file", ("not valid TOML",), scenario="FILE", file_text="[payload]\nmass_kg = 1 2\n"),
+    # TOML files are UTF-8 by the spec: invalid bytes are a bad file like any other syntax error
+    Bad("not-utf8", "file", ("TOML",), scenario="FILE", file_text=b"[payload]\nmass_kg = 1.0\n# \xff\xfe\n"),
+    Bad("missing-file", "file", ("no such scenario file",), scenario="MISSING"),
+]
+
+
+def _materialise(case: Bad, tmp_path: Path) -> tuple[str, str]:
+    """The SCENARIO argument and the expected ``ScenarioError.source`` for a row."""
+    if case.scenario == "FILE":
+        path = tmp_path / "bad.toml"
+        if isinstance(case.file_text, bytes):
+            path.write_bytes(case.file_text)
+        else:
+            path.write_text(case.file_text, encoding="utf-8")
+        arg = str(path)
+    elif case.scenario == "MISSING":
+        arg = str(tmp_path / "does_not_exist.toml")
+    else:
+        arg = case.scenario
+    if case.source != "SCENARIO":
+        return arg, case.source
+    if case.scenario in catalog.shipped():
+        return arg, str(SHIPPED_DIR / f"{case.scenario}.toml")
+    return arg, arg
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS, ids=lambda c: c.id)
+def test_bad_input_raises_scenario_error(case: Bad, tmp_path: Path):
+    arg, source = _materialise(case, tmp_path)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(arg, list(case.overrides))
+    err = info.value
+    assert err.key == case.key
+    assert err.source == source
+    for s in case.snippets:
+        assert s in err.problem, f"{s!r} not in problem {err.problem!r}"
+    assert str(err) == f"{err.source}: {err.key}: {err.problem}"
+    assert "\n" not in str(err)  # one line for the CLI
+    assert isinstance(err, ValueError)
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS, ids=lambda c: c.id)
+def test_bad_input_through_the_cli(case: Bad, tmp_path: Path):
+    arg, source = _materialise(case, tmp_path)
+    # guard: only a row that fails to load in-process goes to the CLI, so no study ever runs
+    # (the in-process test above checks the details; here the CLI's contract for the same row;
+    # a row that crashes with another exception still runs, to show what a user would see)
+    try:
+        load_scenario(arg, list(case.overrides))
+    except Exception:
+        pass
+    else:
+        pytest.fail("the input loads: refusing to run a study from the CLI test")
+    argv = [sys.executable, "-m", "mission.cli", "study", arg, "--out", str(tmp_path / "out"), "-q"]
+    for o in case.overrides:
+        argv += ["--set", o]
+    proc = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=60, env=_env())
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1, proc.stderr
+    line = lines[0]
+    assert line.startswith("towline: error: ")
+    assert source in line  # the file (or --set / the name) ...
+    assert f": {case.key}: " in line  # ... and the key
+    assert proc.stdout == ""
+    assert not (tmp_path / "out").exists()
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def test_cli_argparse_error_exits_2(tmp_path: Path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "mission.cli", "study", "ch2_full_actuation", "--no-such-option"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=60, env=_env(),
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert "unrecognized arguments: --no-such-option" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "mission.cli", "nosuchcommand"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60, env=_env())
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+
+
+# --- overrides ------------------------------------------------------------------------------
+
+
+def test_override_changes_a_number():
+    base = load_scenario("ch2_full_actuation")
+    sc = load_scenario("ch2_full_actuation", ["payload.mass_kg=4"])
+    assert base.payload.mass_kg == 10.0
+    assert sc.payload.mass_kg == 4.0 and isinstance(sc.payload.mass_kg, float)
+    # everything else is untouched
+    assert sc.payload.inertia_kgm2 == base.payload.inertia_kgm2
+    assert sc.law == base.law
+    # a later --set wins
+    sc2 = load_scenario("ch2_full_actuation", ["payload.mass_kg=4", "payload.mass_kg=5.5"])
+    assert sc2.payload.mass_kg == 5.5
+
+
+def test_override_parses_a_list():
+    sc = load_scenario("ch2_full_actuation", ["reference.axis=[1,0,0]"])
+    assert sc.reference.axis == (1.0, 0.0, 0.0)
+    assert all(isinstance(v, float) for v in sc.reference.axis)
+    sc = load_scenario("ch2_full_actuation", ["reference.axis = [0.5, -1, 2e0]"])
+    assert sc.reference.axis == (0.5, -1.0, 2.0)
+
+
+def test_override_bare_and_quoted_strings():
+    sc = load_scenario("ch2_full_actuation", ["law.family=mrp_velocity"])
+    assert sc.law.family == "mrp_velocity"
+    sc = load_scenario("ch2_full_actuation", ['law.family="mrp_velocity"'])
+    assert sc.law.family == "mrp_velocity"
+    # a value that itself contains '=' is kept whole
+    sc = load_scenario("ch2_full_actuation", ["scenario.description=a=b"])
+    assert sc.scenario.description == "a=b"
+
+
+def test_override_gain_shares_for_wrench_followers():
+    shares = "[" + ",".join(["2"] + ["1"] * 10) + "]"
+    sc = load_scenario("ch2_full_actuation", [f"agents.gain_shares={shares}"])
+    assert sc.agents.gain_shares == (2.0,) + (1.0,) * 10
+    assert sc.agents.n_agents == 11
+
+
+def test_override_adds_a_section_missing_from_the_file(tmp_path: Path):
+    path = tmp_path / "minimal.toml"
+    path.write_text("[payload]\nmass_kg = 3\n", encoding="utf-8")
+    sc = load_scenario(str(path), ["rates.control_rate_hz=500"])
+    assert sc.name == "minimal"  # default name: the file stem
+    assert sc.payload.mass_kg == 3.0
+    assert sc.rates.control_rate_hz == 500.0
+    assert sc.rates.physics_steps_per_control == 2
+
+
+def test_int_for_float_key_and_integers_stay_integers():
+    sc = load_scenario("ch2_full_actuation", ["law.k_sum=3", "agents.n_followers=4"])
+    assert sc.law.k_sum == 3.0 and isinstance(sc.law.k_sum, float)
+    assert sc.agents.n_followers == 4 and isinstance(sc.agents.n_followers, int)
