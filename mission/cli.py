@@ -102,6 +102,38 @@ def cmd_gains(args) -> int:
     return 0
 
 
+def _axis(text: str):
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3 or not any(v):
+        raise ScenarioError("--axis", "axis", f"expected three comma-separated numbers, not all zero, got {text!r}")
+    return v
+
+
+def cmd_ikp(args) -> int:
+    import numpy as np
+
+    from agents.laws.ikp import as_json, default_geometry_6_2_5, format_solution, solve_ikp
+    from towline.attitude import axis_angle_to_dcm
+
+    if args.scenario:
+        from agents.laws.winch import build_winch_leader
+
+        sc = _load(args)
+        law = build_winch_leader(sc)
+        geom, dz = law.geometry, law.dz_m if args.dz is None else args.dz
+    else:
+        geom, dz = default_geometry_6_2_5(args.mass_kg), 1.5 if args.dz is None else args.dz
+    if not (dz > 0):
+        raise ScenarioError("--dz", "dz", "the payload hangs below the leader: dz must be > 0 m")
+    R = axis_angle_to_dcm(np.array(_axis(args.axis)), np.radians(args.angle_deg))
+    sol = solve_ikp(geom, R, dz)
+    print(json.dumps(as_json(sol), indent=2) if args.json else format_solution(sol))
+    return 0 if sol.converged else 1
+
+
 def cmd_report(args) -> int:
     from mission.report import make_report
 
@@ -130,6 +162,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_gains)
 
+    p = sub.add_parser("ikp", help="solve the inverse kinematics problem of the chapter 6 leader (Prop 6-2.1)")
+    p.add_argument("--angle-deg", type=float, required=True, help="desired payload rotation angle")
+    p.add_argument("--axis", required=True, metavar="X,Y,Z", help="rotation axis, e.g. 3,2,1")
+    p.add_argument("--dz", type=float, metavar="M", help="vertical distance leader -> payload (default 1.5 m)")
+    p.add_argument("--mass-kg", type=float, default=10.0, help="payload mass for the 6-2-5 geometry (default 10)")
+    p.add_argument("--scenario", metavar="SCENARIO", help="take geometry and mass from a chapter 6 scenario")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_ikp)
+
     p = sub.add_parser("report", help="thesis-style figures of a study or run directory into DIR/figures/")
     p.add_argument("dir", metavar="DIR")
     p.set_defaults(func=cmd_report)
@@ -147,6 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, NotADirectoryError) as exc:
         print(f"towline: error: {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader (e.g. `| head`) went away: not an error of ours
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":
