@@ -49,9 +49,23 @@ def cmd_study(args) -> int:
     sc = _load(args, extra)
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
+    ideal = None
+    issues: list[str] = []
+    if sc.towed:
+        from mission.towing_study import feasibility, ideal_wrench_scenario
+
+        issues = feasibility(sc)
+        for line in issues:  # point masses: reported, not refused (DESIGN.md)
+            log.warning("feasibility: %s", line)
+        if sc.vehicles.model != "point" and issues:
+            raise ScenarioError(sc.source, "vehicles", issues[0])
     res = run_study(sc, progress=not args.quiet)
     bench = run_study(sc, alone=True, progress=not args.quiet) if args.benchmark else None
-    summary = summarize(res, bench)
+    if sc.towed:
+        ideal = run_study(ideal_wrench_scenario(sc), progress=False)
+    summary = summarize(res, bench, ideal)
+    if sc.towed:
+        summary["feasibility"] = issues
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     write_trace(out / "trace.npz", res, bench)
     _print_summary(summary, out)
@@ -88,6 +102,19 @@ def _print_summary(s: dict, out: Path) -> None:
             f"  consensus: disagreement {g(c['disagreement_initial'], '.3g')} -> {g(c['disagreement_final'], '.3g')}, "
             f"1 % after {g(c['time_to_1pct_disagreement_s'], '.2f')} s, decay rate "
             f"{g(c['disagreement_decay_rate_per_s'], '.2f')}/s"
+        )
+    cab = s.get("cables") or {}
+    if cab.get("min_tension_N") is not None:
+        print(
+            f"  cables: tension {cab['min_tension_N']:.2f} .. {cab['max_tension_N']:.2f} N, direction error "
+            f"{g(cab['final_direction_error_deg'], '.2g')} deg at the end, below 1 deg "
+            f"{g(cab['direction_settling_time_s'], '.2f')} s after the step"
+        )
+    if "ideal_wrench" in s:
+        iw = s["ideal_wrench"]
+        print(
+            f"  vs the ideal wrench at the CoG: largest deviation {iw['max_position_deviation_m']:.3g} m, "
+            f"{iw['max_attitude_deviation_deg']:.3g} deg after the step"
         )
     print(f"  timing: {tim['wall_s']:.2f} s wall, {tim['realtime_factor']:.1f}x real time")
     print(f"  wrote {out}/summary.json and {out}/trace.npz (towline report {out})")

@@ -100,6 +100,61 @@ def leader_metrics(res: StudyResult) -> dict:
     }
 
 
+def towing_leader_metrics(res: StudyResult) -> dict:
+    """UAV leaders: the commanded force on the UAV body (5-8, 6-15) over [step, end]."""
+    f = res.extra.get("leader_uav_force")
+    sel = res.t_s >= res.scenario.reference.step_time_s
+    if f is None or not f.shape[1] or not sel.any():
+        return {}
+    rms, peak = _rms_peak(f[sel])
+    return {"uav_force_rms_N": rms, "uav_force_peak_N": peak}
+
+
+CABLE_SETTLE_DEG = 1.0
+
+
+def cable_metrics(res: StudyResult) -> dict:
+    """Single cables (chapters 5-6): direction error to the reference eta_des (5-21, as an
+    angle), tensions over the run (after the first step: the start has no tension sample)."""
+    keys = ("final_direction_error_deg", "min_tension_N", "max_tension_N", "direction_settling_time_s")
+    err, ten = res.extra.get("cable_err_deg"), res.extra.get("tension")
+    out = dict.fromkeys(keys)
+    if err is not None and err.shape[1]:
+        worst = err.max(axis=1)
+        out["final_direction_error_deg"] = _f(worst[-1])
+        out["direction_settling_time_s"] = _f(
+            stays_below_from(res.t_s, worst < CABLE_SETTLE_DEG, res.scenario.reference.step_time_s)
+        )
+        out["min_tension_N"] = _f(ten[1:].min())
+        out["max_tension_N"] = _f(ten[1:].max())
+        pushing = ten[1:] < 0.0
+        out["rigid_pushing_fraction"] = _f(pushing.any(axis=1).mean())  # of steps where some cable would push
+    w = res.extra.get("winch_tension")
+    if w is not None:
+        out["winch_min_tension_N"] = _f(w.min())
+        out["winch_max_tension_N"] = _f(w.max())
+        out["winch_final_length_error_m"] = _f(np.abs(res.extra["winch_length_error"][-1]).max())
+    return out
+
+
+def deviation(res: StudyResult, other: StudyResult) -> dict:
+    """Largest difference after the step between two runs of the same reference (e.g. the
+    towed payload against the ideal case of a wrench at the CoG): position (m) and the
+    angle between the two attitudes (deg), both sampled at the coarser run's times."""
+    t0 = res.scenario.reference.step_time_s
+    sel = res.t_s >= t0
+    idx = np.clip(np.searchsorted(other.t_s, res.t_s[sel]), 0, other.t_s.size - 1)
+    dp = np.linalg.norm(res.state[sel, 4:7] - other.state[idx, 4:7], axis=-1)
+    da = attitude_error_deg(quat_to_dcm(other.state[idx, :4]), quat_to_dcm(res.state[sel, :4]))
+    k = int(np.argmax(dp))
+    return {
+        "max_position_deviation_m": _f(dp.max()),
+        "max_position_deviation_at_s": _f(res.t_s[sel][k]),
+        "max_attitude_deviation_deg": _f(da.max()),
+        "max_attitude_deviation_at_s": _f(res.t_s[sel][int(np.argmax(da))]),
+    }
+
+
 def disagreement(est: Array, part: slice = slice(0, 6)) -> Array:
     """max_i || e_i - mean_j e_j || over followers, per step; est (N, n_f, 6)."""
     e = est[..., part]
@@ -149,7 +204,9 @@ def consensus_metrics(res: StudyResult) -> dict:
     return out
 
 
-def summarize(res: StudyResult, bench: StudyResult | None = None) -> dict:
+def summarize(res: StudyResult, bench: StudyResult | None = None, ideal: StudyResult | None = None) -> dict:
+    """The summary of a study; ``bench`` the leader(s)-alone run, ``ideal`` (towing) the
+    same reference flown by a wrench at the CoG (the thesis' ideal case of 5-4-1)."""
     sc = res.scenario
     summary = {
         "scenario": sc.name,
@@ -165,16 +222,12 @@ def summarize(res: StudyResult, bench: StudyResult | None = None) -> dict:
         "payload": payload_metrics(res),
         "leader": leader_metrics(res),
         "consensus": consensus_metrics(res),
-        "cables": {
-            "final_direction_error_deg": None,
-            "min_tension_N": None,
-            "max_tension_N": None,
-            "direction_settling_time_s": None,
-        },
+        "cables": cable_metrics(res),
         "timing": {"wall_s": res.wall_s, "realtime_factor": float(res.t_s[-1] / res.wall_s) if res.wall_s else None},
     }
+    summary["leader"].update(towing_leader_metrics(res))
     if bench is not None:
-        b_pay, b_lead = payload_metrics(bench), leader_metrics(bench)
+        b_pay, b_lead = payload_metrics(bench), {**leader_metrics(bench), **towing_leader_metrics(bench)}
         summary["benchmark"] = {"payload": b_pay, "leader": b_lead}
         lead = summary["leader"]
 
@@ -193,4 +246,6 @@ def summarize(res: StudyResult, bench: StudyResult | None = None) -> dict:
         summary["payload"]["settling_delay_vs_benchmark_s"] = (
             _f(st - bst) if st is not None and bst is not None else None
         )
+    if ideal is not None:
+        summary["ideal_wrench"] = {"payload": payload_metrics(ideal), **deviation(res, ideal)}
     return summary

@@ -136,8 +136,7 @@ def _xyz(ax, t, y, ls="-", lw=1.3, label=True, alpha=1.0) -> None:
     if t is None or y is None:
         return
     for j in range(3):
-        ax.plot(t, y[:, j], ls=ls, lw=lw, color=XYZ_COLORS[j], alpha=alpha,
-                label=XYZ[j] if label else None)
+        ax.plot(t, y[:, j], ls=ls, lw=lw, color=XYZ_COLORS[j], alpha=alpha, label=XYZ[j] if label else None)
 
 
 def _no_data(ax, text: str) -> None:
@@ -154,7 +153,7 @@ def _symlog(ax, data: np.ndarray) -> None:
     ax.set_yscale("symlog", linthresh=peak * 1e-8, linscale=0.3)
     top = 10 ** np.ceil(np.log10(peak))
     ax.set_ylim(-top, top)
-    ticks = [top * 10.0 ** -k for k in range(0, 7, 2)]
+    ticks = [top * 10.0**-k for k in range(0, 7, 2)]
     ax.set_yticks([-v for v in ticks] + [0.0] + ticks[::-1])
     ax.yaxis.set_major_formatter(ticker.FuncFormatter(_sym_fmt))
     ax.yaxis.set_minor_locator(ticker.NullLocator())
@@ -221,8 +220,11 @@ def _motion_figure(meta: dict, run: _Run, bench: _Run | None, kind: str) -> plt.
             "rate": ("(a) payload angular velocity $\\Omega$ (body)", "rad/s"),
             "pose": ("(b) payload MRPs $\\sigma$", "MRP (-)"),
             "effort": ("(c) leader torque $\\tau_l$ (body)", "N m"),
-            "error": ("(d) leader attitude error $e_l$[0:3]" + (" (MRP of $R_d^T R$)" if geometric else
-                                                               " ($\\sigma - \\sigma_d$)"), "MRP (-)"),
+            "error": (
+                "(d) leader attitude error $e_l$[0:3]"
+                + (" (MRP of $R_d^T R$)" if geometric else " ($\\sigma - \\sigma_d$)"),
+                "MRP (-)",
+            ),
             "mean": ("(e) mean estimation error $\\overline{e_i} - e_l$ [0:3]", "MRP (-)"),
             "dis": ("(f) disagreement $e_i - \\overline{e_j}$ [0:3]", "MRP (-)"),
         }
@@ -319,8 +321,11 @@ def _consensus_figure(meta: dict, run: _Run, summary: dict) -> plt.Figure:
     t = run.t
     dis = run.disagreement_components()
     mean_err = run.mean_estimation_error()
-    parts = (("6-vector", slice(0, 6), "k", 1.6), ("attitude part [0:3]", slice(0, 3), "tab:purple", 1.1),
-             ("position part [3:6]", slice(3, 6), "tab:green", 1.1))
+    parts = (
+        ("6-vector", slice(0, 6), "k", 1.6),
+        ("attitude part [0:3]", slice(0, 3), "tab:purple", 1.1),
+        ("position part [3:6]", slice(3, 6), "tab:green", 1.1),
+    )
     axes[0].set_title("(a) disagreement $\\max_i \\|e_i - \\overline{e_j}\\|$", fontsize=10)
     axes[1].set_title("(b) mean estimation error $\\|\\overline{e_i} - e_l\\|$", fontsize=10)
     if dis is None:
@@ -343,11 +348,19 @@ def _consensus_figure(meta: dict, run: _Run, summary: dict) -> plt.Figure:
                 t_fit = t[k0:]
                 y_fit = d[k0] * np.exp(-rate * (t_fit - t[k0]))
                 keep = y_fit > d[0] * 1e-12
-                ax.semilogy(t_fit[keep], y_fit[keep], color="tab:orange", ls=":", lw=2.0,
-                            label=f"slope of exp(-{rate:.2f} t)")
-            ax.text(0.98, 0.97, f"decay rate {rate:.2f} /s (summary.json)", transform=ax.transAxes,
-                    ha="right", va="top", fontsize=10,
-                    bbox={"boxstyle": "round", "fc": "white", "ec": "0.7"})
+                ax.semilogy(
+                    t_fit[keep], y_fit[keep], color="tab:orange", ls=":", lw=2.0, label=f"slope of exp(-{rate:.2f} t)"
+                )
+            ax.text(
+                0.98,
+                0.97,
+                f"decay rate {rate:.2f} /s (summary.json)",
+                transform=ax.transAxes,
+                ha="right",
+                va="top",
+                fontsize=10,
+                bbox={"boxstyle": "round", "fc": "white", "ec": "0.7"},
+            )
         elif summary:
             ax.text(0.98, 0.97, "decay rate: n/a", transform=ax.transAxes, ha="right", va="top", fontsize=10)
         ax.set_ylabel("norm (MRP and m mixed)")
@@ -359,8 +372,16 @@ def _consensus_figure(meta: dict, run: _Run, summary: dict) -> plt.Figure:
         ax.set_ylabel("norm (MRP and m mixed)")
         final = (summary.get("consensus") or {}).get("final_mean_estimation_error")
         if final is not None:
-            ax.text(0.98, 0.97, f"final {final:.3g} (summary.json)", transform=ax.transAxes, ha="right",
-                    va="top", fontsize=10, bbox={"boxstyle": "round", "fc": "white", "ec": "0.7"})
+            ax.text(
+                0.98,
+                0.97,
+                f"final {final:.3g} (summary.json)",
+                transform=ax.transAxes,
+                ha="right",
+                va="top",
+                fontsize=10,
+                bbox={"boxstyle": "round", "fc": "white", "ec": "0.7"},
+            )
         ax.legend(loc="lower left", fontsize=8)
     for a in axes:
         a.set_xlabel("time (s)")
@@ -387,20 +408,33 @@ def _effort_figure(meta: dict, run: _Run, bench: _Run | None, summary: dict) -> 
         for label, fb, c, lw in series:
             w = run.leader_total(fb)
             if w is not None:
-                ax.semilogy(run.t, _positive(np.linalg.norm(w[:, sl], axis=-1)), color=c, lw=lw, alpha=0.9,
-                            label=f"cooperative leader, {label}")
+                ax.semilogy(
+                    run.t,
+                    _positive(np.linalg.norm(w[:, sl], axis=-1)),
+                    color=c,
+                    lw=lw,
+                    alpha=0.9,
+                    label=f"cooperative leader, {label}",
+                )
                 plotted = True
             bw = bench.leader_total(fb) if bench else None
             if bw is not None:
-                ax.semilogy(bench.t, _positive(np.linalg.norm(bw[:, sl], axis=-1)), color=c, lw=0.8 * lw, ls="--",
-                            label=f"leader alone, {label}")
+                ax.semilogy(
+                    bench.t,
+                    _positive(np.linalg.norm(bw[:, sl], axis=-1)),
+                    color=c,
+                    lw=0.8 * lw,
+                    ls="--",
+                    label=f"leader alone, {label}",
+                )
         if not plotted:
             _no_data(ax, "no leader wrench")
             continue
         _floor(ax)
         sym = "F" if what == "force" else "\\tau"
-        ax.set_title(f"leader {what} norm $\\|{sym}_l\\|$" + (" (sum over leaders)" if run.n_leaders > 1 else ""),
-                     fontsize=10)
+        ax.set_title(
+            f"leader {what} norm $\\|{sym}_l\\|$" + (" (sum over leaders)" if run.n_leaders > 1 else ""), fontsize=10
+        )
         ax.set_ylabel(f"{what} ({unit})")
         ax.set_xlabel("time (s)")
         ax.grid(True, which="major", lw=0.4, alpha=0.5)
@@ -410,8 +444,16 @@ def _effort_figure(meta: dict, run: _Run, bench: _Run | None, summary: dict) -> 
         axes[0].set_xlim(float(run.t[0]), float(run.t[-1]))
     text = _effort_text(summary)
     if text:
-        fig.text(0.5, 0.015, text, ha="center", va="bottom", fontsize=9.5, family="monospace",
-                 bbox={"boxstyle": "round", "fc": "white", "ec": "0.7"})
+        fig.text(
+            0.5,
+            0.015,
+            text,
+            ha="center",
+            va="bottom",
+            fontsize=9.5,
+            family="monospace",
+            bbox={"boxstyle": "round", "fc": "white", "ec": "0.7"},
+        )
     fig.suptitle(_title(meta, "leader effort vs the leader alone", None), fontsize=12)
     fig.tight_layout(rect=(0, 0.11 if text else 0, 1, 1))
     return fig
@@ -436,8 +478,13 @@ def _effort_text(summary: dict) -> str:
         lines.append(
             f"after the step - cooperative leader: force RMS {g(lead.get('force_rms_N'))} N "
             f"(feedback {g(lead.get('feedback_force_rms_N'))} N), torque RMS {g(lead.get('torque_rms_Nm'))} N m"
-            + (f"  |  leader alone: force RMS {g(bl.get('force_rms_N'))} N, torque RMS {g(bl.get('torque_rms_Nm'))} N m"
-               if bl else ""))
+            + (
+                f"  |  leader alone: force RMS {g(bl.get('force_rms_N'))} N, "
+                f"torque RMS {g(bl.get('torque_rms_Nm'))} N m"
+                if bl
+                else ""
+            )
+        )
     amp = summary.get("amplification")
     if amp:
         lines.append(
@@ -445,7 +492,8 @@ def _effort_text(summary: dict) -> str:
             f"force RMS x{g(amp.get('force_rms'), '.2f')}, peak x{g(amp.get('force_peak'), '.2f')}, "
             f"feedback force RMS x{g(amp.get('feedback_force_rms'), '.2f')}; "
             f"torque RMS x{g(amp.get('torque_rms'), '.2f')}, peak x{g(amp.get('torque_peak'), '.2f')}, "
-            f"feedback torque RMS x{g(amp.get('feedback_torque_rms'), '.2f')}")
+            f"feedback torque RMS x{g(amp.get('feedback_torque_rms'), '.2f')}"
+        )
     return "\n".join(lines)
 
 

@@ -60,6 +60,7 @@ class StudyResult:
     follower_command: Array
     wall_s: float = 0.0
     model: PayloadModel | None = field(default=None, repr=False)
+    extra: dict = field(default_factory=dict, repr=False)  # towing series (mission.towing_study)
 
 
 def measure(t_s: float, x: Array, accel: Array | None, q_prev: Array | None) -> tuple[PayloadMeasurement, Array]:
@@ -80,9 +81,13 @@ def measure(t_s: float, x: Array, accel: Array | None, q_prev: Array | None) -> 
 
 
 def run_study(sc: Scenario, alone: bool = False, progress: bool = True) -> StudyResult:
-    """Integrate one scenario; ``alone`` runs the benchmark (the leader with the full gains)."""
+    """Integrate one scenario; ``alone`` runs the benchmark (the leader(s) with the full gains)."""
+    if sc.towed:
+        from mission.towing_study import run_towing_study
+
+        return run_towing_study(sc, alone, progress)
     laws: LawSet = build_laws(sc, alone)
-    model = payload_model(sc)
+    model = payload_model(sc, alone)
     p = sc.payload
     dt = sc.rates.physics_dt_s
     n_sub = sc.rates.physics_steps_per_control

@@ -38,6 +38,16 @@ def hat(a: Vec3) -> Mat3:
     return out
 
 
+def cross(a: Vec3, b: Vec3) -> Vec3:
+    """a x b for broadcastable (..., 3) arrays: the same as ``np.cross``, several times
+    faster for the small stacks the laws use (np.cross moves axes on every call)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def vee(S: Mat3) -> Vec3:
     """The untilde operator (A-11) of the skew part's entries; (..., 3, 3) -> (..., 3).
 

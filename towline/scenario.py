@@ -109,7 +109,9 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "position_m": _v3([3.0, 2.0, 1.0]),
     },
     "agents": {
-        "n_leaders": _i(1, 1, 1),
+        "n_leaders": _i(1, 1, 20),
+        "leader_kind": _s("wrench", "wrench", "uav", "winch"),
+        "leader_slots": _Spec("ints", [], None, "a list of distinct attachment slot indices, one per leader"),
         "n_followers": _i(10, 0, 200),
         "follower_actuation": _s("force", "force", "wrench"),
         "attachment_slots": _i(0, 0, 1000),
@@ -139,6 +141,42 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "physics_dt_s": _f(0.001, 1e-5, 0.1),
         "control_rate_hz": _f(1000.0, 1.0, 1e5),
         "trace_rate_hz": _f(100.0, 1.0, 1e5),
+    },
+    # chapters 5-6: UAVs on cables
+    "vehicles": {
+        "model": _s("point", "point", "jsbsim"),
+        "mass_kg": _f(1.0, 0.0, 100.0, lo_open=True),
+        "inertia_kgm2": _v3([0.062, 0.062, 0.125], lo=0.0, lo_open=True),
+        "max_thrust_N": _f(30.0, 0.0, 1e4, lo_open=True),
+        "max_tilt_deg": _f(45.0, 0.0, 90.0, lo_open=True),
+        "min_separation_m": _f(0.5, 0.0, 100.0),
+    },
+    "cables": {
+        "model": _s("rigid", "rigid", "elastic"),
+        "length_m": _f(1.0, 0.0, 100.0, lo_open=True),
+        "angle_deg": _f(45.0, 0.0, 80.0),
+        "lean": _s("inward", "inward", "outward"),
+        "stiffness_N_m": _f(2e4, 0.0, 1e8, lo_open=True),
+        "damping_N_s_m": _f(50.0, 0.0, 1e6),
+        "k_p": _f(100.0, 0.0, 1e6, lo_open=True),
+        "k_d": _f(14.14, 0.0, 1e6, lo_open=True),
+        "law": _s("decentralized", "decentralized", "centralized"),
+    },
+    "winch_leader": {
+        "mass_kg": _f(1.0, 0.0, 100.0, lo_open=True),
+        "inertia_kgm2": _v3([0.062, 0.062, 0.125], lo=0.0, lo_open=True),
+        "attach_leader_radius_m": _f(0.5, 0.0, 10.0, lo_open=True),
+        "attach_payload_radius_m": _f(0.9, 0.0, 10.0, lo_open=True),
+        "dz_m": _f(1.5, 0.0, 100.0, lo_open=True),
+        "k_p": _f(31.62, 0.0, 1e6, lo_open=True),
+        "k_d": _f(25.35, 0.0, 1e6),
+        "K": _f(31.62, 0.0, 1e6, lo_open=True),
+        "k": _f(31.62, 0.0, 1e6, lo_open=True),
+        "zeta": _f(2.53, 0.0, 1e6, lo_open=True),
+        "beta": _f(2.53, 0.0, 1e6, lo_open=True),
+        "payload_damping": _f(25.35, 0.0, 1e6),
+        "torque_law": _s("geometric", "geometric", "mrp"),
+        "ikp_tolerance": _f(1e-8, 1e-14, 1e-2),
     },
 }
 
@@ -178,6 +216,8 @@ class ReferenceSpec:
 @dataclass(frozen=True)
 class AgentsSpec:
     n_leaders: int
+    leader_kind: str
+    leader_slots: tuple[int, ...]
     n_followers: int
     follower_actuation: str
     attachment_slots: int
@@ -224,6 +264,47 @@ class RatesSpec:
 
 
 @dataclass(frozen=True)
+class VehiclesSpec:
+    model: str
+    mass_kg: float
+    inertia_kgm2: tuple[float, float, float]
+    max_thrust_N: float
+    max_tilt_deg: float
+    min_separation_m: float
+
+
+@dataclass(frozen=True)
+class CablesSpec:
+    model: str
+    length_m: float
+    angle_deg: float
+    lean: str
+    stiffness_N_m: float
+    damping_N_s_m: float
+    k_p: float
+    k_d: float
+    law: str
+
+
+@dataclass(frozen=True)
+class WinchLeaderSpec:
+    mass_kg: float
+    inertia_kgm2: tuple[float, float, float]
+    attach_leader_radius_m: float
+    attach_payload_radius_m: float
+    dz_m: float
+    k_p: float
+    k_d: float
+    K: float
+    k: float
+    zeta: float
+    beta: float
+    payload_damping: float
+    torque_law: str
+    ikp_tolerance: float
+
+
+@dataclass(frozen=True)
 class Scenario:
     source: str
     scenario: ScenarioMeta
@@ -233,11 +314,19 @@ class Scenario:
     law: LawSpec
     followers: FollowersSpec
     rates: RatesSpec
+    vehicles: VehiclesSpec
+    cables: CablesSpec
+    winch_leader: WinchLeaderSpec
     raw: dict = field(repr=False, compare=False, default_factory=dict)
 
     @property
     def name(self) -> str:
         return self.scenario.name
+
+    @property
+    def towed(self) -> bool:
+        """Chapters 5-6: the payload hangs from UAVs on cables (otherwise it is actuated directly)."""
+        return self.agents.leader_kind != "wrench"
 
 
 _SECTION_TYPES = {
@@ -248,6 +337,9 @@ _SECTION_TYPES = {
     "law": LawSpec,
     "followers": FollowersSpec,
     "rates": RatesSpec,
+    "vehicles": VehiclesSpec,
+    "cables": CablesSpec,
+    "winch_leader": WinchLeaderSpec,
 }
 
 
@@ -326,6 +418,10 @@ def _coerce(source: str, key: str, spec: _Spec, value: Any) -> Any:
         if spec.choices and value not in spec.choices:
             raise bad(f"{value!r} is not allowed")
         return value
+    elif spec.kind == "ints":
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise bad(f"expected a list of integers, got {value!r}")
+        value = tuple(value)
     elif spec.kind in ("vec3", "floats"):
         if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
             raise bad(f"expected a list of numbers, got {value!r}")
@@ -358,6 +454,8 @@ def from_dict(data: dict, source: str = "<scenario>", default_name: str = "scena
             values[key] = _coerce(source, f"{section}.{key}", spec, given[key]) if key in given else spec.default
             if spec.kind in ("vec3", "floats") and key not in given:
                 values[key] = tuple(float(v) for v in spec.default)
+            if spec.kind == "ints" and key not in given:
+                values[key] = tuple(spec.default)
         built[section] = _SECTION_TYPES[section](**values)
     if not built["scenario"].name:
         built["scenario"] = ScenarioMeta(**{**built["scenario"].__dict__, "name": default_name})
@@ -378,7 +476,7 @@ def _cross_checks(sc: Scenario) -> None:
             f"({r.control_rate_hz:g} Hz)",
         )
     a = sc.agents
-    if a.follower_actuation == "force" and 0 < a.n_followers < 3:
+    if a.follower_actuation == "force" and 0 < a.n_followers < 3 and a.leader_kind != "uav":
         raise ScenarioError(
             src,
             "agents.n_followers",
@@ -409,6 +507,30 @@ def _cross_checks(sc: Scenario) -> None:
         raise ScenarioError(
             src, "agents.follower_actuation", "the NDI law (Prop 4-3.1) is the underactuated case: 'force'"
         )
+    if a.leader_kind == "wrench" and a.n_leaders != 1:
+        raise ScenarioError(src, "agents.n_leaders", "a wrench leader (chapters 2-4) is one agent at the CoG: 1")
+    if a.leader_kind == "winch" and a.n_leaders != 1:
+        raise ScenarioError(src, "agents.n_leaders", "the chapter 6 winch leader is a single UAV: 1")
+    if a.leader_kind == "uav":
+        if a.n_leaders < 3:
+            raise ScenarioError(
+                src, "agents.n_leaders", "UAV leaders on single cables need at least 3 to control the payload (5-5)"
+            )
+        n = a.n_agents
+        if a.leader_slots:
+            if len(a.leader_slots) != a.n_leaders or len(set(a.leader_slots)) != a.n_leaders:
+                raise ScenarioError(src, "agents.leader_slots", f"needs {a.n_leaders} distinct slot indices")
+            if min(a.leader_slots) < 0 or max(a.leader_slots) >= n:
+                raise ScenarioError(src, "agents.leader_slots", f"slot indices must be in 0..{n - 1}")
+    if sc.towed:
+        if sc.law.family not in ("mrp_velocity", "mrp_acceleration"):
+            raise ScenarioError(
+                src, "law.family", "UAVs on cables use the MRP wrench laws: 'mrp_velocity' (5-3) or 'mrp_acceleration'"
+            )
+        if a.follower_actuation != "force":
+            raise ScenarioError(src, "agents.follower_actuation", "UAV followers pull on cables: 'force'")
+        if a.gain_shares:
+            raise ScenarioError(src, "agents.gain_shares", "towing scenarios split the gains evenly (C-2-1)")
     f = sc.followers
     if f.init_angle_min_deg > f.init_angle_max_deg:
         raise ScenarioError(src, "followers.init_angle_min_deg", "must not exceed followers.init_angle_max_deg")

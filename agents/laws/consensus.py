@@ -207,8 +207,42 @@ class MrpVelocityObserver:
         e_hat_dot = j_apply(meas.Xi, nu_hat + self.gamma_e * d_nu + self.epsilon_e * nu)
         return np.concatenate([nu_hat_dot, e_hat_dot], axis=-1)
 
+    def linear_form(self, meas: PayloadMeasurement) -> tuple[Array, Array]:
+        """With the measurement held, ``rate(x) = A x + c``: A (n, 12, 12) — or (12, 12)
+        when every follower has the same gains (Prop 4-2.1) — and c (n, 12):
+
+        A = [[-(zeta_sum + Gamma_nu), -K_sum J^T], [J (1 + Gamma_e), 0]],
+        c = [(Gamma_nu + eps_nu) nu; J (eps_e - Gamma_e) nu]  (Gamma_e commutes with J, 2-6)."""
+        g_nu, g_e = np.atleast_2d(self.gamma_nu), np.atleast_2d(self.gamma_e)
+        same = bool(np.all(g_nu == g_nu[0]) and np.all(g_e == g_e[0]))
+        rows = 1 if same else g_nu.shape[0]
+        J = np.eye(6)
+        J[:3, :3] = meas.Xi
+        A = np.zeros((rows, 12, 12))
+        idx = np.arange(6)
+        A[:, idx, idx] = -(self.zeta_sum + g_nu[:rows])
+        A[:, :6, 6:] = -self.k_sum[:, None] * J.T
+        A[:, 6:, :6] = J * (1.0 + g_e[:rows])[:, None, :]
+        nu = meas.nu
+        c = np.concatenate([(g_nu + self.epsilon_nu) * nu, ((self.epsilon_e - g_e) * nu) @ J.T], axis=-1)
+        return (A[0] if same else A), c
+
     def step(self, x: Array, meas: PayloadMeasurement, dt: float) -> Array:
-        return _rk4_held(lambda s: self.rate(s, meas), x, dt)
+        """Classical RK4 over the held measurement, evaluated through the linear form
+        (a test checks it equals RK4 on ``rate``): a few matrix products instead of
+        four evaluations of the law."""
+        A, c = self.linear_form(meas)
+        if A.ndim == 2:
+
+            def f(y):
+                return y @ A.T + c
+
+        else:
+
+            def f(y):
+                return np.einsum("nij,nj->ni", A, y) + c
+
+        return _rk4_held(f, x, dt)
 
     def control_inputs(self, x: Array, meas: PayloadMeasurement) -> ControlInputs:
         return ControlInputs(jt_apply(meas.Xi, x[..., 6:]), x[..., :6])

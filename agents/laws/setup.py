@@ -42,12 +42,52 @@ class LawSet:
     zeta_sum: Array  # (6,)
 
 
-def payload_model(sc: Scenario) -> PayloadModel:
+@dataclass(frozen=True)
+class AgentLayout:
+    """Where the force-actuated agents pull. ``attach_m`` (n, 3) body-frame points from the
+    CoG are the rows of ``PayloadModel.attachment_m`` the wrench is distributed over (2-25);
+    ``leader_rows`` / ``follower_rows`` index them.  A CoG-wrench leader (chapters 2-4) or the
+    winch leader (chapter 6) has no row: its ``leader_rows`` is empty."""
+
+    attach_m: Array
+    leader_rows: Array
+    follower_rows: Array
+
+
+def default_leader_slots(n_agents: int, n_leaders: int) -> tuple[int, ...]:
+    """Leaders spread evenly over the rim (section 5-4: three leaders ~120 deg apart)."""
+    return tuple(int(round(j * n_agents / n_leaders)) % n_agents for j in range(n_leaders))
+
+
+def agent_layout(sc: Scenario, alone: bool = False) -> AgentLayout:
+    """Chapters 2-4 and 6: the followers on the rim at the C-1 points (slot 0 of n_f + 1
+    left free: the leader acts at the CoG or through its own cables).  Chapter 5: every
+    agent on the rim, equally spaced (slot k at 2 pi k / n), leaders at ``leader_slots``.
+    ``alone`` (the benchmark) keeps the leaders' rows only."""
     p, a = sc.payload, sc.agents
-    slots = a.attachment_slots or None
-    pts = disc_attachment_points(a.n_followers, p.radius_m, np.array(p.cog_offset_m), slots)
+    b = np.array(p.cog_offset_m)
+    if a.leader_kind == "uav":
+        n = a.n_agents
+        th = 2.0 * np.pi * np.arange(n) / n
+        pts = np.stack([p.radius_m * np.cos(th), p.radius_m * np.sin(th), np.zeros(n)], axis=-1) + b
+        lead = np.array(a.leader_slots or default_leader_slots(n, a.n_leaders))
+        if alone:
+            return AgentLayout(pts[lead], np.arange(lead.size), np.arange(0))
+        foll = np.array([k for k in range(n) if k not in set(lead.tolist())])
+        return AgentLayout(pts, lead, foll)
+    if alone:
+        return AgentLayout(np.zeros((0, 3)), np.arange(0), np.arange(0))
+    pts = disc_attachment_points(a.n_followers, p.radius_m, b, a.attachment_slots or None)
+    return AgentLayout(pts, np.arange(0), np.arange(a.n_followers))
+
+
+def payload_model(sc: Scenario, alone: bool = False) -> PayloadModel:
+    p = sc.payload
     return PayloadModel(
-        mass_kg=p.mass_kg, inertia_kgm2=np.diag(p.inertia_kgm2), attachment_m=pts, gravity_m_s2=p.gravity_m_s2
+        mass_kg=p.mass_kg,
+        inertia_kgm2=np.diag(p.inertia_kgm2),
+        attachment_m=agent_layout(sc, alone).attach_m,
+        gravity_m_s2=p.gravity_m_s2,
     )
 
 
@@ -65,14 +105,14 @@ def gain_sums(sc: Scenario) -> tuple[Array, Array]:
 
 
 def gain_shares(sc: Scenario, alone: bool = False) -> Array:
-    """Each agent's share of the centralised gains (leader first): even by default (C-2-1)."""
-    n = 1 if alone else sc.agents.n_agents
+    """Each agent's share of the centralised gains (leaders first): even by default (C-2-1).
+    ``alone`` (the benchmark): the leaders alone share the full gains."""
     if alone:
-        return np.ones(1)
+        return np.full(sc.agents.n_leaders, 1.0 / sc.agents.n_leaders)
     if sc.agents.gain_shares:
         s = np.asarray(sc.agents.gain_shares, dtype=float)
         return s / s.sum()
-    return np.full(n, 1.0 / n)
+    return np.full(sc.agents.n_agents, 1.0 / sc.agents.n_agents)
 
 
 def build_laws(sc: Scenario, alone: bool = False) -> LawSet:

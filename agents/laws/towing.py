@@ -1,0 +1,401 @@
+"""UAV cable-tracking laws of chapter 5: how a UAV on one cable makes its cable apply
+the force its wrench law asks for at the attachment point.
+
+Every function is vectorised over the agents that call it (leading axis n) and pure.
+Cable geometry (5-1): ``r_i = r_o + R_o p_i + l_i eta_i``, ``eta_i`` from the
+attachment point to the UAV, tension pulls the payload along ``+eta_i``.
+
+Law (Theorem 5-1.1, 5-8..5-12):
+    F_i = eta eta^T h + (-m l hat(eta) varpi) + m(-g b3 + r_o_ddot + R hat(Om)^2 p - R hat(p) Om_dot - l |w|^2 eta)
+with the desired attachment force ``h = mu R p^c + n J_pi^dagger w_i`` (5-12) and the cable
+direction reference ``eta_des = h/|h|``, ``w_des``, ``w_dot_des`` from h and its time
+derivatives (5-14).  Theorem 5-1.1 needs the derivatives along the true closed loop
+(centralised, 5-17); Proposition 5-2.1 takes them along the desired payload motion
+(5-18..5-20), computed step by step as in appendix B-3-2 (``desired_force_derivatives``).
+
+Errata (DESIGN.md): in 5-14/5-20 ``||h~||^2`` is ``||h||^2`` (``eta_des x eta_des_dot =
+h x h_dot / |h|^2``); B-77 writes ``(h~^T h_dot)`` where ``h^T h_dot`` is meant; B-64 has a
+spurious ``w~`` in the last term of varpi, 5-10 is the consistent form (the term equals
+``-(eta . w_des) eta_dot``, the feed-forward that keeps ``w - P w_des`` a PD error).
+Appendix B-3-2 leaves the Coriolis term out of the desired torque (B-70, B-72); here the
+desired closed loop is exactly the reduced dynamics (2-7) the wrench laws produce, with
+the Coriolis cancellation of 2-3/4-1 included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from towline.attitude import cross
+from towline.payload import PayloadModel
+
+Array = NDArray[np.float64]
+
+
+class CableKinematics(NamedTuple):
+    eta: Array  # (n, 3) unit cable direction, attachment point -> UAV, world
+    eta_dot: Array  # (n, 3)
+    omega: Array  # (n, 3) cable angular velocity eta x eta_dot (5-4), world
+    length_m: Array  # (n,) current distance attachment point -> UAV
+
+
+class ForceDerivatives(NamedTuple):
+    """The desired attachment force ``h`` (5-12) and its first two time derivatives, world, N."""
+
+    h: Array
+    h_dot: Array
+    h_ddot: Array
+
+
+class CableReference(NamedTuple):
+    eta: Array  # (n, 3)
+    omega: Array  # (n, 3)
+    omega_dot: Array  # (n, 3)
+
+
+@dataclass(frozen=True)
+class CableGains:
+    """Cable-direction PD gains of 5-10 (section 5-4: k_p = 100, k_d = 14.14)."""
+
+    k_p: float
+    k_d: float
+
+
+def cable_kinematics(
+    R: Array, r_o: Array, v_o: Array, omega_o: Array, attach_m: Array, r_uav: Array, v_uav: Array
+) -> CableKinematics:
+    """Cable state from the payload pose/twist and each UAV's own position and velocity
+    (all an agent can measure locally: its vehicle and the payload stream)."""
+    n = attach_m.shape[0]
+    eta, eta_dot, omega, L = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty(n)
+    _cable_kinematics_kernel(
+        np.ascontiguousarray(R, dtype=float), np.asarray(r_o, float), np.asarray(v_o, float),
+        np.asarray(omega_o, float), np.ascontiguousarray(attach_m, dtype=float),
+        np.ascontiguousarray(r_uav, dtype=float), np.ascontiguousarray(v_uav, dtype=float), eta, eta_dot, omega, L,
+    )  # fmt: skip
+    return CableKinematics(eta, eta_dot, omega, L)
+
+
+@njit(cache=True)
+def _cable_kinematics_kernel(R, r_o, v_o, omega_o, attach, r_uav, v_uav, eta, eta_dot, omega, L):
+    w_world = _mv(R, omega_o)
+    for i in range(attach.shape[0]):
+        p_w = _mv(R, attach[i])
+        d = r_uav[i] - (r_o + p_w)
+        Li = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        e = d / Li
+        d_dot = v_uav[i] - (v_o + _cross(w_world, p_w))
+        ed = (d_dot - e * (e[0] * d_dot[0] + e[1] * d_dot[1] + e[2] * d_dot[2])) / Li
+        eta[i], eta_dot[i], omega[i], L[i] = e, ed, _cross(e, ed), Li
+
+
+def radial_term(mu: float, R: Array, attach_m: Array) -> Array:
+    """F_mu,i = mu R p_i^c (5-5): zero net wrench, sets the cables' lean in hover.
+
+    ``p^c`` is relative to the centroid of the points the agents distribute over."""
+    pc = attach_m - attach_m.mean(axis=0)
+    return mu * pc @ R.T
+
+
+def mu_for_cable_angle(
+    payload_mass_kg: float, gravity_m_s2: float, attach_m: Array, angle_deg: float, lean: str
+) -> float:
+    """The radial gain of 5-5 that tilts the hover cables by ``angle_deg`` from the vertical.
+
+    In hover each point carries about ``m_o g / n`` vertically, the radial term adds
+    ``|mu| |p^c|`` horizontally, so ``tan(angle) = |mu| |p^c| n / (m_o g)``.  The thesis'
+    ``mu = -m_o g / n`` (5-4) gives 58 deg with |p^c| = 1.59 m, not the 45 deg it states
+    (erratum, DESIGN.md); the angle is therefore the setting, mu derived from it.
+    ``lean = "inward"`` (mu < 0, the thesis' sign) pulls the payload's points toward the
+    centre, so the UAVs sit inside the rim; ``"outward"`` (mu > 0) spreads them."""
+    n = attach_m.shape[0]
+    rad = float(np.mean(np.linalg.norm(attach_m - attach_m.mean(axis=0), axis=-1)))
+    mag = payload_mass_kg * gravity_m_s2 / n * np.tan(np.radians(angle_deg)) / rad
+    return -mag if lean == "inward" else mag
+
+
+class DesiredMotion(NamedTuple):
+    """Payload twist derivatives along which ``h`` is differentiated: nu_dot and nu_ddot
+    (n, 6) [body angular; world linear].  ``desired_motion`` gives the decentralised
+    (5-18) ones; a centralised caller passes the true payload accelerations instead."""
+
+    nu_dot: Array
+    nu_ddot: Array
+
+
+def desired_motion(
+    model: PayloadModel, sigma: Array, nu: Array, e: Array, zeta_sum: Array, k_sum: Array
+) -> DesiredMotion:
+    """B-3-2 steps 1-2 with the consistent closed loop (2-7): along the desired motion
+    ``nu_dot = -zeta_sum nu - K_sum J^T e``, ``e_dot = J nu``; hence
+    ``nu_ddot = -zeta_sum nu_dot - K_sum (J_dot^T e + J^T e_dot)``.  ``e`` (n, 6) is each
+    agent's own tracking error (true for leaders, estimated for followers)."""
+    n = e.shape[0]
+    nd, ndd = np.empty((n, 6)), np.empty((n, 6))
+    _desired_motion_kernel(
+        np.asarray(sigma, float), np.asarray(nu, float), np.ascontiguousarray(e, dtype=float),
+        np.asarray(zeta_sum, float), np.asarray(k_sum, float), nd, ndd,
+    )  # fmt: skip
+    return DesiredMotion(nd, ndd)
+
+
+@njit(cache=True)
+def _mv(A, x):
+    return np.array(
+        [
+            A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
+            A[1, 0] * x[0] + A[1, 1] * x[1] + A[1, 2] * x[2],
+            A[2, 0] * x[0] + A[2, 1] * x[1] + A[2, 2] * x[2],
+        ]
+    )
+
+
+@njit(cache=True)
+def _mtv(A, x):
+    return np.array(
+        [
+            A[0, 0] * x[0] + A[1, 0] * x[1] + A[2, 0] * x[2],
+            A[0, 1] * x[0] + A[1, 1] * x[1] + A[2, 1] * x[2],
+            A[0, 2] * x[0] + A[1, 2] * x[1] + A[2, 2] * x[2],
+        ]
+    )
+
+
+@njit(cache=True)
+def _dmv(D, off, x):
+    """D[:, off:off+3] @ x for a (3, 6) block (without a non-contiguous slice)."""
+    out = np.zeros(3)
+    for r in range(3):
+        for j in range(3):
+            out[r] += D[r, off + j] * x[j]
+    return out
+
+
+@njit(cache=True)
+def _cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@njit(cache=True)
+def _hat(a):
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+@njit(cache=True)
+def _xi(s):
+    """Xi(sigma) (A-28)."""
+    d = 1.0 - (s[0] * s[0] + s[1] * s[1] + s[2] * s[2])
+    out = 2.0 * _hat(s)
+    for i in range(3):
+        out[i, i] += d
+        for j in range(3):
+            out[i, j] += 2.0 * s[i] * s[j]
+    return 0.25 * out
+
+
+@njit(cache=True)
+def _xi_rate(s, sd, sdd):
+    """d/dt Xi for sigma_dot = sd (sdd = 0), or its second derivative's sigma_ddot part
+    plus the sigma_dot^2 part when sdd is given: Xi is quadratic in sigma, so
+    Xi_dot = Xi'(s; sd) and Xi_ddot = Xi'(s; sdd) + Xi''(sd, sd) (A-28)."""
+    a = -2.0 * (sd[0] * sd[0] + sd[1] * sd[1] + sd[2] * sd[2]) if sdd is not None else 0.0
+    out = np.zeros((3, 3))
+    if sdd is None:
+        v = sd
+        tr = -2.0 * (s[0] * v[0] + s[1] * v[1] + s[2] * v[2])
+        out = 2.0 * _hat(v)
+        for i in range(3):
+            out[i, i] += tr
+            for j in range(3):
+                out[i, j] += 2.0 * (v[i] * s[j] + s[i] * v[j])
+        return 0.25 * out
+    tr = a - 2.0 * (s[0] * sdd[0] + s[1] * sdd[1] + s[2] * sdd[2])
+    out = 2.0 * _hat(sdd)
+    for i in range(3):
+        out[i, i] += tr
+        for j in range(3):
+            out[i, j] += 2.0 * (sdd[i] * s[j] + 2.0 * sd[i] * sd[j] + s[i] * sdd[j])
+    return 0.25 * out
+
+
+@njit(cache=True)
+def _desired_motion_kernel(sigma, nu, e, zeta_sum, k_sum, nd, ndd):
+    Om = nu[:3]
+    Xi = _xi(sigma)
+    sig_dot = _mv(Xi, Om)
+    Xi_d = _xi_rate(sigma, sig_dot, None)
+    for i in range(e.shape[0]):
+        es = e[i, :3]
+        jte = _mtv(Xi, es)
+        d_jte = _mtv(Xi_d, es) + _mtv(Xi, sig_dot)
+        for j in range(3):
+            nd[i, j] = -zeta_sum[j] * nu[j] - k_sum[j] * jte[j]
+            nd[i, 3 + j] = -zeta_sum[3 + j] * nu[3 + j] - k_sum[3 + j] * e[i, 3 + j]
+            ndd[i, j] = -zeta_sum[j] * nd[i, j] - k_sum[j] * d_jte[j]
+            ndd[i, 3 + j] = -zeta_sum[3 + j] * nd[i, 3 + j] - k_sum[3 + j] * nu[3 + j]
+
+
+@njit(cache=True)
+def _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, inertia, mass, gravity, n_agents,
+                              n_pts, mu, h, h_d, h_dd):  # fmt: skip
+    Om = nu[:3]
+    Xi = _xi(sigma)
+    sig_dot = _mv(Xi, Om)
+    Xi_d = _xi_rate(sigma, sig_dot, None)
+    Wh = _hat(Om)
+    Rd = R @ Wh
+    WW = Wh @ Wh
+    IOm = _mv(inertia, Om)
+    C = _cross(Om, IOm)
+    for i in range(e.shape[0]):
+        Om_d, Om_dd = nd[i, :3], ndd[i, :3]
+        sig_dd = _mv(Xi_d, Om) + _mv(Xi, Om_d)
+        Xi_dd = _xi_rate(sigma, sig_dot, sig_dd)
+        es, er = e[i, :3], e[i, 3:]
+        # J^T e and its derivatives along the motion (e_dot = J nu, e_ddot = J_dot nu + J nu_dot)
+        jte_s = _mtv(Xi, es)
+        jte_d_s = _mtv(Xi_d, es) + _mtv(Xi, sig_dot)
+        jte_dd_s = _mtv(Xi_dd, es) + 2.0 * _mtv(Xi_d, sig_dot) + _mtv(Xi, sig_dd)
+        C_d = _cross(Om_d, IOm) + _cross(Om, _mv(inertia, Om_d))
+        C_dd = _cross(Om_dd, IOm) + 2.0 * _cross(Om_d, _mv(inertia, Om_d)) + _cross(Om, _mv(inertia, Om_dd))
+        z, k, r6 = zeta[i], K[i], rate6[i]
+        # w = (C + G)/n - M (zeta rate + K J^T e), M = blkdiag(I, m 1)
+        tau = C / n_agents - _mv(inertia, z[:3] * r6[:3] + k[:3] * jte_s)
+        f = -mass * (z[3:] * r6[3:] + k[3:] * er)
+        f[2] -= mass * gravity / n_agents
+        tau_d = C_d / n_agents - _mv(inertia, z[:3] * Om_d + k[:3] * jte_d_s)
+        f_d = -mass * (z[3:] * nd[i, 3:] + k[3:] * nu[3:])
+        tau_dd = C_dd / n_agents - _mv(inertia, z[:3] * Om_dd + k[:3] * jte_dd_s)
+        f_dd = -mass * (z[3:] * ndd[i, 3:] + k[3:] * nd[i, 3:])
+        Rdd = R @ (WW + _hat(Om_d))
+        RTf = _mtv(R, f)
+        RTf_d = _mtv(Rd, f) + _mtv(R, f_d)
+        RTf_dd = _mtv(Rdd, f) + 2.0 * _mtv(Rd, f_d) + _mtv(R, f_dd)
+        Di = D[i]
+        b = mu * pc[i] + n_pts * (_dmv(Di, 0, tau) + _dmv(Di, 3, RTf))
+        b_d = n_pts * (_dmv(Di, 0, tau_d) + _dmv(Di, 3, RTf_d))
+        b_dd = n_pts * (_dmv(Di, 0, tau_dd) + _dmv(Di, 3, RTf_dd))
+        h[i] = _mv(R, b)
+        h_d[i] = _mv(Rd, b) + _mv(R, b_d)
+        h_dd[i] = _mv(Rdd, b) + 2.0 * _mv(Rd, b_d) + _mv(R, b_dd)
+
+
+def desired_force_derivatives(
+    model: PayloadModel,
+    R: Array,
+    sigma: Array,
+    nu: Array,
+    e: Array,
+    rate6: Array,
+    zeta: Array,
+    K: Array,
+    n_agents: int,
+    mu: float,
+    motion: DesiredMotion,
+    attach_idx: Array,
+) -> ForceDerivatives:
+    """h = mu R p^c + n R D_i [tau; R^T f] (5-12 in the body form B-73) and its time
+    derivatives (B-74..B-76), for the agents ``attach_idx`` of ``model.attachment_m``.
+
+    The wrench share ``w_i = (C(nu) + G)/n - M (zeta_i rate6_i + K_i J^T e_i)`` is each
+    agent's wrench law (2-3 / 4-1; ``rate6`` is nu for leaders, nu_hat for followers); its
+    derivatives follow ``motion`` with e_dot = J nu, treating rate6's rate as nu_dot
+    (for a follower the estimate nu_hat tracks nu within the observer's time constant).
+    Shapes: e, rate6, zeta, K (n, 6); returns (n, 3) each.  The per-agent arithmetic
+    (about a thousand flops of 3-vectors) is compiled with numba: numpy's per-call
+    overhead on such small arrays is what would otherwise dominate a 13-UAV study.
+    """
+    n = e.shape[0]
+    h, h_d, h_dd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    pc = model.attachment_m[attach_idx] - model.attachment_m.mean(axis=0)
+    _force_derivatives_kernel(
+        np.ascontiguousarray(R, dtype=float), np.asarray(sigma, float), np.asarray(nu, float),
+        np.ascontiguousarray(e, dtype=float), np.ascontiguousarray(np.broadcast_to(rate6, e.shape), dtype=float),
+        np.ascontiguousarray(zeta, dtype=float), np.ascontiguousarray(K, dtype=float),
+        np.ascontiguousarray(motion.nu_dot, dtype=float), np.ascontiguousarray(motion.nu_ddot, dtype=float),
+        np.ascontiguousarray(model.distribution_body[attach_idx]), np.ascontiguousarray(pc), model.inertia_kgm2,
+        float(model.mass_kg), float(model.gravity_m_s2), float(n_agents), float(model.attachment_m.shape[0]),
+        float(mu), h, h_d, h_dd,
+    )  # fmt: skip
+    return ForceDerivatives(h, h_d, h_dd)
+
+
+def cable_reference(fd: ForceDerivatives) -> CableReference:
+    """eta_des = h/|h|, w_des = h x h_dot/|h|^2, w_dot_des = (h x h_ddot - 2 (h.h_dot) w_des)/|h|^2
+    (5-14/5-20, B-77 with the errata above)."""
+    n = fd.h.shape[0]
+    eta, w, w_dot = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    _cable_reference_kernel(
+        np.ascontiguousarray(fd.h, dtype=float), np.ascontiguousarray(fd.h_dot, dtype=float),
+        np.ascontiguousarray(fd.h_ddot, dtype=float), eta, w, w_dot,
+    )  # fmt: skip
+    return CableReference(eta, w, w_dot)
+
+
+@njit(cache=True)
+def _cable_reference_kernel(h, h_d, h_dd, eta, w, w_dot):
+    for i in range(h.shape[0]):
+        hi = h[i]
+        h2 = hi[0] * hi[0] + hi[1] * hi[1] + hi[2] * hi[2]
+        eta[i] = hi / np.sqrt(h2)
+        wi = _cross(hi, h_d[i]) / h2
+        w[i] = wi
+        w_dot[i] = (_cross(hi, h_dd[i]) - 2.0 * (hi[0] * h_d[i, 0] + hi[1] * h_d[i, 1] + hi[2] * h_d[i, 2]) * wi) / h2
+
+
+def uav_force(
+    cable: CableKinematics,
+    ref: CableReference,
+    h: Array,
+    uav_mass_kg: Array,
+    cable_length_m: Array,
+    R: Array,
+    omega_o: Array,
+    omega_dot_o: Array,
+    accel_o: Array,
+    attach_m: Array,
+    gains: CableGains,
+    gravity_m_s2: float,
+) -> Array:
+    """F_i of (5-8)-(5-10): tension along the cable, cable-direction PD, and cancellation
+    of the UAV's share of the payload-point acceleration. ``omega_dot_o`` (n, 3) body and
+    ``accel_o`` (n, 3) world are the payload accelerations the agent assumes (desired or true)."""
+    n = h.shape[0]
+    out = np.empty((n, 3))
+    _uav_force_kernel(
+        np.ascontiguousarray(cable.eta), np.ascontiguousarray(cable.omega), np.ascontiguousarray(ref.eta),
+        np.ascontiguousarray(ref.omega), np.ascontiguousarray(ref.omega_dot), np.ascontiguousarray(h, dtype=float),
+        np.asarray(uav_mass_kg, float), np.asarray(cable_length_m, float), np.ascontiguousarray(R, dtype=float),
+        np.asarray(omega_o, float), np.ascontiguousarray(np.broadcast_to(omega_dot_o, (n, 3)), dtype=float),
+        np.ascontiguousarray(np.broadcast_to(accel_o, (n, 3)), dtype=float),
+        np.ascontiguousarray(attach_m, dtype=float), float(gains.k_p), float(gains.k_d), float(gravity_m_s2), out,
+    )  # fmt: skip
+    return out
+
+
+@njit(cache=True)
+def _uav_force_kernel(eta, w, eta_d, w_d, w_dot_d, h, m, l, R, omega_o, omega_dot_o, accel_o, attach, k_p, k_d,
+                      g, out):  # fmt: skip
+    for i in range(h.shape[0]):
+        e, wi = eta[i], w[i]
+        tension = e * (e[0] * h[i, 0] + e[1] * h[i, 1] + e[2] * h[i, 2])
+        varpi = w_dot_d[i] - k_d * (wi - w_d[i]) - k_p * _cross(eta_d[i], e) + _cross(e, _cross(w_d[i], _cross(wi, e)))
+        direction = -m[i] * l[i] * _cross(e, varpi)
+        # R hat(Om)^2 p - R hat(p) Om_dot = R (Om x (Om x p)) + R (Om_dot x p)
+        p = attach[i]
+        centripetal = _mv(R, _cross(omega_o, _cross(omega_o, p)))
+        tangential = _mv(R, _cross(omega_dot_o[i], p))
+        w2 = wi[0] * wi[0] + wi[1] * wi[1] + wi[2] * wi[2]
+        cancel = m[i] * (accel_o[i] + centripetal + tangential - l[i] * w2 * e)
+        cancel[2] -= m[i] * g
+        out[i] = tension + direction + cancel
+
+
+def cable_direction_error(eta: Array, eta_des: Array) -> Array:
+    """e_cable = || hat(eta)^2 eta_des || (5-21), equal to sin of the angle between them."""
+    return np.linalg.norm(cross(eta, cross(eta, eta_des)), axis=-1)

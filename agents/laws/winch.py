@@ -1,0 +1,154 @@
+"""The chapter 6 single leader: a UAV body towing the payload by three extendable
+cables whose tensions it sets (Proposition 6-3.1).
+
+    lambda_i = k_p (|rho_i| - l_i,des) + lambda_i,des + k_d rho_dot_i . rho_bar_i      (6-14)
+    F_l = -(m_l + m_o) g b3 - beta v_l - K (r_l - r_l,des)                             (6-15)
+    tau_l = sum hat(p_i^l) R_l^T rho_bar_i,des lambda_i,des - zeta Omega_l
+            - k P_a{R_l,des^T R_l}^V                      (6-16, geometric)
+          or  ... - k Xi(sigma_l)^T (sigma_l - sigma_l,des)    (B-95, MRPs)
+
+with rho_i = (r_l + R_l p_i^l) - (r_o + R_o p_i^o) (6-1) and the references of (6-11)
+from the IKP (Proposition 6-2.1, ``agents.laws.ikp``).  6-16 prints ``p_bar``; by its
+proof (B-90) it is ``hat(p_i^l)``.  With followers (6-4, 6-5): the payload mass in the
+IKP and in 6-15 is divided by the number of agents, every Table 6-1 gain too except the
+leader body damping (zeta, beta), and the external payload damping (6-13) is removed.
+A winch cannot push: negative tensions are clipped by the physics and reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.laws.consensus import Reference
+from agents.laws.ikp import IkpGeometry, IkpSolution, leader_reference, solve_ikp
+from sim_bridge.physics.towing import LeaderBodySpec
+from towline.attitude import antisym_vee, cross, dcm_to_mrp, mrp_kinematics, quat_to_dcm
+from towline.measurement import PayloadMeasurement
+from towline.payload import E3
+from towline.scenario import Scenario, ScenarioError
+
+Array = NDArray[np.float64]
+
+
+class WinchCommand(NamedTuple):
+    force_N: Array  # (3,) on the leader body, world (without gravity: the physics adds it)
+    torque_Nm: Array  # (3,) leader body axes
+    tension_N: Array  # (3,) commanded winch tensions (may be negative: clipped by the winch)
+    payload_wrench: Array  # (6,) [torque body; force world] the (clipped) winch cables apply at the CoG
+    payload_feedback_wrench: Array  # (6,) the same minus the IKP's static share
+    length_error_m: Array  # (3,) |rho_i| - l_i,des
+
+
+def _ring(radius: float) -> Array:
+    th = np.radians([0.0, 120.0, 240.0])
+    return radius * np.stack([np.cos(th), np.sin(th), np.zeros(3)], axis=-1)
+
+
+@dataclass
+class WinchLeaderLaw:
+    """Gains (already divided by the number of agents where 6-5 says so), the body, and
+    the IKP solutions per reference (solved once per reference change)."""
+
+    body: LeaderBodySpec
+    geometry: IkpGeometry
+    dz_m: float
+    k_p: float
+    k_d: float
+    K: float
+    k: float
+    zeta: float
+    beta: float
+    payload_damping: float
+    torque_law: str
+    payload_mass_share_kg: float
+    gravity_m_s2: float
+    tol: float
+    source: str
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def ikp(self, R_o_des: Array) -> IkpSolution:
+        key = tuple(np.round(R_o_des, 12).ravel())
+        if key not in self._cache:
+            sol = solve_ikp(self.geometry, R_o_des, self.dz_m, tol=self.tol)
+            if not sol.converged:
+                problem = f"the IKP (Prop 6-2.1) has no usable solution: {sol.message}"
+                raise ScenarioError(self.source, "reference", problem)
+            self._cache[key] = sol
+        return self._cache[key]
+
+    def initial_state(self, v0: Array) -> Array:
+        """Leader pose over the payload at rest at the identity attitude (the IKP at 0 deg),
+        moving with the payload's initial velocity: [q, r, Omega, v] (13,)."""
+        sol = self.ikp(np.eye(3))
+        r_l, _ = leader_reference(sol, np.zeros(3))
+        psi = sol.leader_yaw_rad
+        return np.concatenate([[np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2)], r_l, np.zeros(3), v0])
+
+    def command(self, st, meas: PayloadMeasurement, ref: Reference) -> WinchCommand:
+        """``st``: the leader's own state (``towing.unpack`` fields leader_q/r/omega/v) —
+        what its autopilot knows — and the payload measurement."""
+        sol = self.ikp(ref.R)
+        r_l_des, R_l_des = leader_reference(sol, ref.r)
+        R_l = quat_to_dcm(st.leader_q)
+        p_l, p_o = self.body.attach_leader_m, self.body.attach_payload_m
+        R_o = meas.R
+        pl_w, po_w = p_l @ R_l.T, p_o @ R_o.T
+        rho = (st.leader_r + pl_w) - (meas.position_m + po_w)
+        L = np.linalg.norm(rho, axis=-1)
+        rho_bar = rho / L[:, None]
+        rho_dot = (st.leader_v + cross(R_l @ st.leader_omega, pl_w)) - (
+            meas.velocity_m_s + cross(R_o @ meas.omega_rad_s, po_w)
+        )
+        lam = self.k_p * (L - sol.cable_lengths_m) + sol.tensions_N + self.k_d * np.sum(rho_dot * rho_bar, -1)
+        g = self.gravity_m_s2
+        force = -(self.body.mass_kg + self.payload_mass_share_kg) * g * E3 - self.beta * st.leader_v
+        force = force - self.K * (st.leader_r - r_l_des)
+        static = np.sum(cross(p_l, (sol.cable_dirs * sol.tensions_N[:, None]) @ R_l), axis=0)
+        if self.torque_law == "geometric":
+            att = antisym_vee(R_l_des.T @ R_l)
+        else:
+            s, s_des = dcm_to_mrp(R_l), dcm_to_mrp(R_l_des)
+            att = mrp_kinematics(s).T @ (s - s_des)
+        torque = static - self.zeta * st.leader_omega - self.k * att
+        lam_applied = np.maximum(lam, 0.0)
+        f_cab = rho_bar * lam_applied[:, None]
+        f_des = sol.cable_dirs * sol.tensions_N[:, None]
+        wrench = np.concatenate([cross(p_o, f_cab @ R_o).sum(0), f_cab.sum(0)])
+        fb = f_cab - f_des
+        feedback = np.concatenate([cross(p_o, fb @ R_o).sum(0), fb.sum(0)])
+        return WinchCommand(force, torque, lam, wrench, feedback, L - sol.cable_lengths_m)
+
+
+def build_winch_leader(sc: Scenario, alone: bool = False) -> WinchLeaderLaw:
+    w, p = sc.winch_leader, sc.payload
+    n = 1 if alone else sc.agents.n_agents
+    b = np.array(p.cog_offset_m)
+    body = LeaderBodySpec(
+        mass_kg=w.mass_kg,
+        inertia_kgm2=np.diag(w.inertia_kgm2),
+        attach_leader_m=_ring(w.attach_leader_radius_m),
+        attach_payload_m=_ring(w.attach_payload_radius_m) + b,
+    )
+    share = p.mass_kg / n
+    geom = IkpGeometry(body.attach_leader_m, body.attach_payload_m, share, p.gravity_m_s2)
+    return WinchLeaderLaw(
+        body=body,
+        geometry=geom,
+        dz_m=w.dz_m,
+        k_p=w.k_p / n,
+        k_d=w.k_d / n,
+        K=w.K / n,
+        k=w.k / n,
+        zeta=w.zeta,
+        beta=w.beta,
+        payload_damping=w.payload_damping if n == 1 else 0.0,
+        torque_law=w.torque_law,
+        payload_mass_share_kg=share,
+        gravity_m_s2=p.gravity_m_s2,
+        tol=w.ikp_tolerance,
+        source=sc.source,
+    )

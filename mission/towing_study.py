@@ -1,0 +1,327 @@
+"""The lockstep study of the towed payload (chapters 5-6): UAVs on cables.
+
+Each control period every UAV agent reads the payload measurement (the truth here)
+and its own vehicle's position and velocity, advances its observer (followers),
+computes its wrench share (2-3 leaders, 4-1 followers), the desired force at its
+attachment point h (5-12) with the cable reference (Theorem 5-1.1 centralised or
+Proposition 5-2.1 decentralised) and its force F_i (5-8); the chapter 6 leader sets
+its three winch tensions, its body force and torque (Proposition 6-3.1).  The
+commands are held while the multibody physics (payload, point-mass UAVs, rigid or
+elastic cables, leader body) integrates at ``dt``.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.laws.consensus import Reference
+from agents.laws.setup import agent_layout, build_laws, initial_guesses, payload_model, reference_at
+from agents.laws.towing import (
+    CableGains,
+    DesiredMotion,
+    cable_kinematics,
+    cable_reference,
+    desired_force_derivatives,
+    desired_motion,
+    mu_for_cable_angle,
+    uav_force,
+)
+from agents.laws.winch import WinchLeaderLaw, build_winch_leader
+from mission.study import StudyResult, measure
+from sim_bridge.physics import towing
+from towline.attitude import cross
+from towline.payload import E3
+from towline.scenario import Scenario, from_dict
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+
+def towing_spec(sc: Scenario, alone: bool, winch: WinchLeaderLaw | None) -> towing.TowingSpec:
+    model = payload_model(sc, alone)
+    n = model.attachment_m.shape[0]
+    c, v = sc.cables, sc.vehicles
+    damping = np.full(3, winch.payload_damping if winch is not None else 0.0)
+    return towing.TowingSpec(
+        payload=model,
+        uav_mass_kg=np.full(n, v.mass_kg),
+        cable_length_m=np.full(n, c.length_m),
+        cable_model=c.model,
+        stiffness_N_m=c.stiffness_N_m,
+        damping_N_s_m=c.damping_N_s_m,
+        payload_damping=(damping, damping),
+        leader=winch.body if winch is not None else None,
+    )
+
+
+def hover_directions(model, laws, rows_gains, mu: float) -> Array:
+    """Cable directions at the equilibrium everyone agrees on (zero error, at rest): the
+    airborne start (DESIGN.md) hangs the payload on taut cables along them."""
+    n = model.attachment_m.shape[0]
+    zeta, K = rows_gains
+    e = np.zeros((n, 6))
+    nu = np.zeros(6)
+    motion = desired_motion(model, np.zeros(3), nu, e, laws.zeta_sum, laws.k_sum)
+    fd = desired_force_derivatives(
+        model, np.eye(3), np.zeros(3), nu, e, e, zeta, K, laws.n_agents, mu, motion, np.arange(n)
+    )
+    return fd.h / np.linalg.norm(fd.h, axis=-1, keepdims=True)
+
+
+def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -> StudyResult:
+    laws = build_laws(sc, alone)
+    lay = agent_layout(sc, alone)
+    model = payload_model(sc, alone)
+    winch = build_winch_leader(sc, alone) if sc.agents.leader_kind == "winch" else None
+    spec = towing_spec(sc, alone, winch)
+    n_c = model.attachment_m.shape[0]  # UAVs on single cables
+    n_l = sc.agents.n_leaders
+    n_f = 0 if alone else sc.agents.n_followers
+    obs = laws.observer
+    g = model.gravity_m_s2
+    P = model.attachment_m
+    dt = sc.rates.physics_dt_s
+    n_sub = sc.rates.physics_steps_per_control
+    dt_c = dt * n_sub
+    n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
+    centralized = sc.cables.law == "centralized"
+    gains = CableGains(sc.cables.k_p, sc.cables.k_d)
+    mu = mu_for_cable_angle(model.mass_kg, g, P, sc.cables.angle_deg, sc.cables.lean) if n_c else 0.0
+
+    # per-row gains (rows = single-cable UAVs in attachment order)
+    Z = np.zeros((n_c, 6))
+    K = np.zeros((n_c, 6))
+    uav_leaders = sc.agents.leader_kind == "uav"
+    if uav_leaders:
+        Z[lay.leader_rows], K[lay.leader_rows] = laws.leader_gains.zeta, laws.leader_gains.K
+    if n_f:
+        Z[lay.follower_rows], K[lay.follower_rows] = laws.follower_gains.zeta, laws.follower_gains.K
+    masses = np.full(n_c, sc.vehicles.mass_kg)
+    lengths = np.full(n_c, sc.cables.length_m)
+
+    # airborne start: payload at the origin with the scenario's twist, cables taut along the hover directions
+    p = sc.payload
+    q0 = np.array([1.0, 0.0, 0.0, 0.0])
+    om0, v0 = np.array(p.initial_omega_rad_s), np.array(p.initial_velocity_m_s)
+    eta0 = hover_directions(model, laws, (Z, K), mu) if n_c else np.zeros((0, 3))
+    uav_pos = P + lengths[:, None] * eta0
+    uav_vel = v0 + cross(om0, P)  # R = I: the points' velocity, cables not turning
+    leader_state = winch.initial_state(v0) if winch is not None else None
+    x = towing.initial_state(spec, q0, np.zeros(3), om0, v0, uav_pos, uav_vel, leader_state)
+    towing.warm_up()
+
+    t_s = np.arange(n_steps) * dt_c
+    n_lw = n_l if uav_leaders or winch is not None else 0
+    out = {
+        "state": np.empty((n_steps, 13)),
+        "mrp": np.empty((n_steps, 3)),
+        "ref": np.empty((n_steps, 6)),
+        "lw": np.zeros((n_steps, n_lw, 6)),
+        "lfb": np.zeros((n_steps, n_lw, 6)),
+        "le": np.empty((n_steps, 6)),
+        "est": np.empty((n_steps, n_f, 6)),
+        "fc": np.empty((n_steps, n_f, 3)),
+        "uav_pos": np.empty((n_steps, n_c, 3)),
+        "uav_force": np.empty((n_steps, n_c, 3)),
+        "tension": np.empty((n_steps, n_c)),
+        "cable_err_deg": np.empty((n_steps, n_c)),
+        "leader_uav_force": np.zeros((n_steps, n_lw, 3)),
+    }
+    if winch is not None:
+        out["winch_tension"] = np.empty((n_steps, 3))
+        out["winch_length_error"] = np.empty((n_steps, 3))
+        out["leader_body_pose"] = np.empty((n_steps, 7))
+    accel = np.zeros(6)
+    accel_prev = np.zeros(6)
+    tension = np.zeros(n_c)
+    meas, q_prev = measure(0.0, x[:13], accel, None)
+    est = obs.init_state(meas, initial_guesses(sc, meas.position_m, meas.nu)) if n_f else None
+    ref_before, ref_after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
+    rows = np.arange(n_c)
+    states = []
+    wall0 = time.perf_counter()
+    next_report = 0.1
+    for k in range(n_steps):
+        t = t_s[k]
+        if k:
+            meas, q_prev = measure(t, x[:13], accel, q_prev)
+            if n_f:
+                est = obs.step(est, meas, dt_c)
+        ref: Reference = ref_after if t >= sc.reference.step_time_s else ref_before
+        R = meas.R
+        e_l = np.concatenate([meas.sigma - ref.sigma, meas.position_m - ref.r])
+        st = towing.unpack(spec, x)
+        F = np.zeros((n_c, 3))
+        if n_c:
+            e_rows = np.zeros((n_c, 6))
+            rate_rows = np.zeros((n_c, 6))
+            if uav_leaders:
+                e_rows[lay.leader_rows] = e_l
+                rate_rows[lay.leader_rows] = meas.nu
+            if n_f:
+                e_rows[lay.follower_rows] = obs.estimate6(est)
+                rate_rows[lay.follower_rows] = obs.control_inputs(est, meas).rate6
+            if centralized:
+                # Theorem 5-1.1 reads the full state: the true payload acceleration, and its rate from the
+                # last two steps (the jerk along the true closed loop, one control period late)
+                nu_ddot = (accel - accel_prev) / dt_c if k > 1 else np.zeros(6)
+                motion = DesiredMotion(np.tile(accel, (n_c, 1)), np.tile(nu_ddot, (n_c, 1)))
+            else:
+                motion = desired_motion(model, meas.sigma, meas.nu, e_rows, laws.zeta_sum, laws.k_sum)
+            fd = desired_force_derivatives(
+                model, R, meas.sigma, meas.nu, e_rows, rate_rows, Z, K, laws.n_agents, mu, motion, rows
+            )
+            cref = cable_reference(fd)
+            cab = cable_kinematics(R, meas.position_m, meas.velocity_m_s, meas.omega_rad_s, P, st.uav_pos, st.uav_vel)
+            F = uav_force(
+                cab,
+                cref,
+                fd.h,
+                masses,
+                lengths,
+                R,
+                meas.omega_rad_s,
+                motion.nu_dot[:, :3],
+                motion.nu_dot[:, 3:],
+                P,
+                gains,
+                g,
+            )
+            out["cable_err_deg"][k] = np.degrees(np.arccos(np.clip(np.sum(cab.eta * cref.eta, -1), -1.0, 1.0)))
+            cable_force = tension[:, None] * cab.eta  # on the payload, world
+            if uav_leaders:
+                lr = lay.leader_rows
+                fl = cable_force[lr]
+                out["lw"][k] = np.concatenate([cross(P[lr], fl @ R), fl], axis=-1)
+                fb = (
+                    -(Z[lr] * meas.nu + K[lr] * np.concatenate([e_l[:3] @ meas.Xi, e_l[3:]])[None])
+                    @ model.mass_tensor.T
+                )
+                D = model.distribution_body[lr]
+                f_fb = n_c * np.einsum("nij,nj->ni", D, np.concatenate([fb[:, :3], fb[:, 3:] @ R], -1)) @ R.T
+                out["lfb"][k] = np.concatenate([cross(P[lr], f_fb @ R), f_fb], axis=-1)
+                out["leader_uav_force"][k] = F[lr]
+            if n_f:
+                out["fc"][k] = cable_force[lay.follower_rows]
+        f_l = tau_l = lam = None
+        if winch is not None:
+            cmd = winch.command(towing.unpack(spec, x), meas, ref)
+            f_l, tau_l, lam = cmd.force_N, cmd.torque_Nm, cmd.tension_N
+            out["lw"][k, 0] = cmd.payload_wrench
+            out["lfb"][k, 0] = cmd.payload_feedback_wrench
+            out["leader_uav_force"][k, 0] = f_l
+            out["winch_tension"][k] = np.maximum(lam, 0.0)
+            out["winch_length_error"][k] = cmd.length_error_m
+            out["leader_body_pose"][k] = np.concatenate([st.leader_q, st.leader_r])
+        if n_f:
+            states.append(est)
+        out["state"][k] = x[:13]
+        out["mrp"][k] = meas.sigma
+        out["ref"][k, :3] = ref.sigma
+        out["ref"][k, 3:] = ref.r
+        out["le"][k] = e_l
+        out["uav_pos"][k] = st.uav_pos
+        out["uav_force"][k] = F
+        out["tension"][k] = tension
+        if k + 1 < n_steps:
+            res = towing.step(spec, x, F, f_l, tau_l, lam, dt, n_sub)
+            x = res.x
+            accel_prev = accel
+            accel = res.payload_accel
+            tension = res.tension_N
+        if progress and (k + 1) / n_steps >= next_report:
+            log.info(
+                "%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)",
+                sc.name, " benchmark" if alone else "", 100.0 * (k + 1) / n_steps, t, sc.scenario.duration_s,
+                time.perf_counter() - wall0,
+            )  # fmt: skip
+            next_report += 0.1
+    if n_f:
+        stacked = (
+            np.stack(states)
+            if not isinstance(est, tuple)
+            else type(est)(*(np.stack(s) for s in zip(*states, strict=True)))
+        )
+        out["est"][:] = obs.estimate6(stacked)
+    wall = time.perf_counter() - wall0
+    extra = {k: out[k] for k in ("uav_pos", "uav_force", "tension", "cable_err_deg", "leader_uav_force")}
+    extra["attach_m"] = P
+    for key in ("winch_tension", "winch_length_error", "leader_body_pose"):
+        if key in out:
+            extra[key] = out[key]
+    return StudyResult(
+        scenario=sc, alone=alone, t_s=t_s, state=out["state"], mrp=out["mrp"], ref=out["ref"],
+        leader_wrench=out["lw"], leader_feedback=out["lfb"], leader_error6=out["le"], estimates=out["est"],
+        follower_command=out["fc"], wall_s=wall, model=model, extra=extra,
+    )  # fmt: skip
+
+
+def hover_forces(sc: Scenario) -> tuple[Array, Array]:
+    """Each single-cable UAV's hover force at the airborne equilibrium (N, world) and its
+    position (m): F_i = lambda_i eta_i - m_i g e3 (5-2 at rest)."""
+    laws = build_laws(sc)
+    lay = agent_layout(sc)
+    model = payload_model(sc)
+    n = model.attachment_m.shape[0]
+    if not n:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    Z = np.zeros((n, 6))
+    K = np.zeros((n, 6))
+    if sc.agents.leader_kind == "uav":
+        Z[lay.leader_rows], K[lay.leader_rows] = laws.leader_gains.zeta, laws.leader_gains.K
+    if sc.agents.n_followers:
+        Z[lay.follower_rows], K[lay.follower_rows] = laws.follower_gains.zeta, laws.follower_gains.K
+    mu = mu_for_cable_angle(model.mass_kg, model.gravity_m_s2, model.attachment_m, sc.cables.angle_deg, sc.cables.lean)
+    e = np.zeros((n, 6))
+    motion = desired_motion(model, np.zeros(3), np.zeros(6), e, laws.zeta_sum, laws.k_sum)
+    fd = desired_force_derivatives(
+        model, np.eye(3), np.zeros(3), np.zeros(6), e, e, Z, K, laws.n_agents, mu, motion, np.arange(n)
+    )
+    eta = fd.h / np.linalg.norm(fd.h, axis=-1, keepdims=True)
+    F = fd.h - sc.vehicles.mass_kg * model.gravity_m_s2 * E3
+    return F, model.attachment_m + sc.cables.length_m * eta
+
+
+def feasibility(sc: Scenario) -> list[str]:
+    """DESIGN.md's checks: each vehicle's hover thrust <= 70 % of its maximum and tilt <=
+    35 deg (for 6-DoF vehicles), and a minimum separation between UAVs. Returns one
+    line per problem, naming the vehicle and the limit; empty when it fits."""
+    if not sc.towed:
+        return []
+    F, pos = hover_forces(sc)
+    v = sc.vehicles
+    issues = []
+    for i, f in enumerate(F):
+        thrust = float(np.linalg.norm(f))
+        tilt = float(np.degrees(np.arccos(np.clip(-f[2] / thrust, -1.0, 1.0))))
+        if thrust > 0.7 * v.max_thrust_N:
+            issues.append(
+                f"UAV {i}: hover thrust {thrust:.1f} N exceeds 70 % of vehicles.max_thrust_N ({v.max_thrust_N:g} N)"
+            )
+        if tilt > 35.0:
+            issues.append(f"UAV {i}: hover tilt {tilt:.1f} deg exceeds 35 deg")
+    if len(pos) > 1:
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        d[np.diag_indices(len(pos))] = np.inf
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        if d[i, j] < v.min_separation_m:
+            issues.append(
+                f"UAVs {i} and {j}: {d[i, j]:.2f} m apart in hover, below vehicles.min_separation_m "
+                f"({v.min_separation_m:g} m); cables.lean = 'outward' spreads them"
+            )
+    return issues
+
+
+def ideal_wrench_scenario(sc: Scenario) -> Scenario:
+    """The same payload, reference, laws and rates with the towing replaced by one wrench
+    at the CoG carrying the full gains: the ideal case the thesis compares against (5-4-1)."""
+    data = copy.deepcopy(sc.raw)
+    data.setdefault("agents", {}).update(
+        {"leader_kind": "wrench", "n_leaders": 1, "n_followers": 0, "leader_slots": []}
+    )
+    return from_dict(data, sc.source + " (ideal wrench)", default_name=sc.name)
