@@ -16,6 +16,17 @@ import numpy as np
 from mission.study import StudyResult
 
 TRACE_VERSION = 1
+# towing runs (chapters 5-6) add these series, see docs/trace.md
+_TOWING_SERIES = (
+    "uav_pos",
+    "uav_force",
+    "tension",
+    "cable_err_deg",
+    "leader_uav_force",
+    "winch_tension",
+    "winch_length_error",
+    "leader_body_pose",
+)
 
 
 def _arrays(res: StudyResult, prefix: str) -> dict[str, np.ndarray]:
@@ -39,6 +50,8 @@ def _arrays(res: StudyResult, prefix: str) -> dict[str, np.ndarray]:
         f"{prefix}leader_error6": res.leader_error6[idx],
         f"{prefix}follower_estimate6": res.estimates[idx],
         f"{prefix}follower_command": res.follower_command[idx],
+        **{f"{prefix}{k}": v[idx] for k, v in res.extra.items() if k in _TOWING_SERIES},
+        **({f"{prefix}attach_m": res.extra["attach_m"]} if "attach_m" in res.extra else {}),
     }
 
 
@@ -56,7 +69,21 @@ def write_trace(path: Path, res: StudyResult, bench: StudyResult | None = None) 
         "n_leaders": sc.agents.n_leaders,
         "n_followers": sc.agents.n_followers,
         "mode": "study",
+        "leader_kind": sc.agents.leader_kind,
+        "cable_length_m": sc.cables.length_m,
     }
+    if sc.agents.leader_kind == "winch":
+        w = sc.winch_leader
+        meta["winch_attach_leader_radius_m"] = w.attach_leader_radius_m
+        meta["winch_attach_payload_radius_m"] = w.attach_payload_radius_m
+        meta["payload_cog_offset_m"] = list(sc.payload.cog_offset_m)
+    if sc.towed:
+        from agents.laws.setup import agent_layout
+
+        lay = agent_layout(sc)
+        meta["leader_rows"] = [int(i) for i in lay.leader_rows]
+        meta["follower_rows"] = [int(i) for i in lay.follower_rows]
+    meta["payload_radius_m"] = sc.payload.radius_m
     np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
 
 
