@@ -1,0 +1,128 @@
+"""Simulated vehicles behind the autopilot: one interface, two models.
+
+The autopilot (embedded, ``sim_bridge.autopilot``) turns MAVLink setpoints into a
+``VehicleCommand``; a vehicle model realises it and integrates its own motion under
+gravity, ground contact and an external (cable) force the server passes in.
+
+    class Vehicle:
+        mass_kg, max_thrust_N, max_tilt_rad
+        state() -> VehicleState
+        step(dt_s, cmd: VehicleCommand, external_force_N: (3,) world) -> None
+
+``PointVehicle`` is the thesis' fully actuated point mass: it applies the commanded
+force (limited to the maximum thrust, and to the maximum tilt from the vertical) as
+it is.  ``sim_bridge.physics.jsbsim_vehicle.JsbsimVehicle`` is the 6-DoF multirotor
+with the inner loops a real autopilot runs.
+
+Frames: world NED with the shared scenario origin, body FRD; the ground is the plane
+z = 0 (z > 0 is underground).  SI units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+GRAVITY_M_S2 = 9.81
+
+
+@dataclass
+class VehicleState:
+    """position_m, velocity_m_s, accel_m_s2 (3,) world NED; quat_wxyz (4,) body FRD -> NED;
+    omega_rad_s (3,) body; landed: resting on the ground."""
+
+    position_m: Array
+    velocity_m_s: Array
+    quat_wxyz: Array
+    omega_rad_s: Array
+    accel_m_s2: Array
+    landed: bool
+
+
+@dataclass(frozen=True)
+class VehicleCommand:
+    """What the vehicle must produce.
+
+    force_N (3,) world: the thrust force (gravity excluded), e.g. ``m (a_sp - g e3)`` for an
+    acceleration setpoint ``a_sp`` (DESIGN.md: a = F/m + g e3); ``yaw_rad`` the heading to
+    hold.  ``motors_on`` False: disarmed, no thrust.  For SET_ATTITUDE_TARGET the autopilot
+    fills ``attitude_wxyz`` and ``thrust_fraction`` (0..1 of max thrust along body -z)
+    instead, and leaves ``force_N`` as the equivalent world force."""
+
+    force_N: Array
+    yaw_rad: float = 0.0
+    motors_on: bool = True
+    attitude_wxyz: Array | None = None
+    thrust_fraction: float | None = None
+
+
+IDLE = VehicleCommand(np.zeros(3), 0.0, False)
+
+
+def limit_force(force_N: Array, max_thrust_N: float, max_tilt_rad: float) -> Array:
+    """Clip a thrust force to the vehicle's envelope: at most ``max_thrust_N``, at most
+    ``max_tilt_rad`` from straight up (-e3), never pushing down."""
+    f = np.asarray(force_N, dtype=float)
+    up = -f[2]
+    horiz = np.hypot(f[0], f[1])
+    if up <= 0.0:
+        return np.zeros(3)
+    max_h = up * np.tan(max_tilt_rad)
+    if horiz > max_h:
+        f = np.array([f[0] * max_h / horiz, f[1] * max_h / horiz, f[2]])
+    n = np.linalg.norm(f)
+    return f * (max_thrust_N / n) if n > max_thrust_N else f
+
+
+@dataclass
+class PointVehicle:
+    """A point mass (5-2) with a ground plane: the autopilot's force acts directly.
+
+    Ground contact: below z = 0 a stiff spring-damper pushes up and Coulomb-like viscous
+    friction holds it; it counts as landed when on the ground with no upward net force.
+    Integration: semi-implicit Euler at the server's dt (exact for constant force in
+    velocity, second order in position for the 1 ms steps used)."""
+
+    mass_kg: float
+    max_thrust_N: float
+    max_tilt_rad: float
+    position_m: Array
+    velocity_m_s: Array = field(default_factory=lambda: np.zeros(3))
+    yaw_rad: float = 0.0
+    gravity_m_s2: float = GRAVITY_M_S2
+    ground_stiffness_N_m: float = 2e4
+    ground_damping_N_s_m: float = 400.0
+    _accel: Array = field(default_factory=lambda: np.zeros(3))
+    _landed: bool = False
+
+    def __post_init__(self) -> None:
+        self.position_m = np.array(self.position_m, dtype=float)
+        self.velocity_m_s = np.array(self.velocity_m_s, dtype=float)
+        self._landed = self.position_m[2] >= -1e-6
+
+    def state(self) -> VehicleState:
+        c, s = np.cos(self.yaw_rad / 2), np.sin(self.yaw_rad / 2)
+        return VehicleState(
+            self.position_m.copy(), self.velocity_m_s.copy(), np.array([c, 0.0, 0.0, s]), np.zeros(3),
+            self._accel.copy(), self._landed,
+        )  # fmt: skip
+
+    def step(self, dt_s: float, cmd: VehicleCommand, external_force_N: Array) -> None:
+        thrust = limit_force(cmd.force_N, self.max_thrust_N, self.max_tilt_rad) if cmd.motors_on else np.zeros(3)
+        f = thrust + np.asarray(external_force_N, dtype=float)
+        f[2] += self.mass_kg * self.gravity_m_s2
+        z, vz = self.position_m[2], self.velocity_m_s[2]
+        on_ground = z >= 0.0
+        if on_ground:
+            f[2] -= self.ground_stiffness_N_m * z + self.ground_damping_N_s_m * vz
+            f[0] -= self.ground_damping_N_s_m * self.velocity_m_s[0]
+            f[1] -= self.ground_damping_N_s_m * self.velocity_m_s[1]
+        self._accel = f / self.mass_kg
+        self.velocity_m_s = self.velocity_m_s + dt_s * self._accel
+        self.position_m = self.position_m + dt_s * self.velocity_m_s
+        self._landed = on_ground and thrust[2] > -self.mass_kg * self.gravity_m_s2 and abs(self.velocity_m_s[2]) < 0.2
+        if cmd.motors_on:
+            self.yaw_rad = float(cmd.yaw_rad)
