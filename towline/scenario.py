@@ -92,8 +92,13 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "duration_s": _f(20.0, 0.0, 3600.0, lo_open=True),
         "seed": _i(1, 0, 2**32 - 1),
         "start": _s("airborne", "airborne", "ground"),
+        "start_altitude_m": _f(5.0, 0.5, 1000.0),
+        "origin_lat_deg": _f(52.0, -89.0, 89.0),
+        "origin_lon_deg": _f(4.37, -180.0, 180.0),
+        "origin_alt_m": _f(0.0, -500.0, 9000.0),
     },
     "payload": {
+        "present": _Spec("bool", True, None, "true or false"),
         "mass_kg": _f(10.0, 0.0, 1e4, lo_open=True),
         "radius_m": _f(1.59, 0.0, 100.0, lo_open=True),
         "inertia_kgm2": _v3([6.333, 6.333, 12.665], lo=0.0, lo_open=True),
@@ -145,6 +150,7 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
     # chapters 5-6: UAVs on cables
     "vehicles": {
         "model": _s("point", "point", "jsbsim"),
+        "count": _i(1, 1, 100),
         "mass_kg": _f(1.0, 0.0, 100.0, lo_open=True),
         "inertia_kgm2": _v3([0.062, 0.062, 0.125], lo=0.0, lo_open=True),
         "max_thrust_N": _f(30.0, 0.0, 1e4, lo_open=True),
@@ -192,10 +198,15 @@ class ScenarioMeta:
     duration_s: float
     seed: int
     start: str
+    start_altitude_m: float
+    origin_lat_deg: float
+    origin_lon_deg: float
+    origin_alt_m: float
 
 
 @dataclass(frozen=True)
 class PayloadSpec:
+    present: bool
     mass_kg: float
     radius_m: float
     inertia_kgm2: tuple[float, float, float]
@@ -266,6 +277,7 @@ class RatesSpec:
 @dataclass(frozen=True)
 class VehiclesSpec:
     model: str
+    count: int
     mass_kg: float
     inertia_kgm2: tuple[float, float, float]
     max_thrust_N: float
@@ -326,7 +338,12 @@ class Scenario:
     @property
     def towed(self) -> bool:
         """Chapters 5-6: the payload hangs from UAVs on cables (otherwise it is actuated directly)."""
-        return self.agents.leader_kind != "wrench"
+        return self.payload.present and self.agents.leader_kind != "wrench"
+
+    @property
+    def free_flight(self) -> bool:
+        """Vehicles with no payload (autopilot checks with any MAVLink client)."""
+        return not self.payload.present
 
 
 _SECTION_TYPES = {
@@ -417,6 +434,10 @@ def _coerce(source: str, key: str, spec: _Spec, value: Any) -> Any:
             raise bad(f"expected a string, got {value!r}")
         if spec.choices and value not in spec.choices:
             raise bad(f"{value!r} is not allowed")
+        return value
+    elif spec.kind == "bool":
+        if not isinstance(value, bool):
+            raise bad(f"expected true or false, got {value!r}")
         return value
     elif spec.kind == "ints":
         if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
