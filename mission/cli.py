@@ -47,6 +47,8 @@ def cmd_study(args) -> int:
     if args.seed is not None:
         extra.append(f"scenario.seed={args.seed}")
     sc = _load(args, extra)
+    if sc.free_flight:
+        raise ScenarioError(sc.source, "payload.present", "a study needs a payload; fly free_flight with towline sim")
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     ideal = None
@@ -161,6 +163,47 @@ def cmd_ikp(args) -> int:
     return 0 if sol.converged else 1
 
 
+def cmd_keygen(args) -> int:
+    from towline.keys import write_key
+
+    write_key(args.file, overwrite=args.force)
+    print(f"wrote a MAVLink signing key (64 hex characters) to {args.file}")
+    return 0
+
+
+def cmd_sim(args) -> int:
+    from sim_bridge.server import ServerOptions, SimServer
+    from towline.keys import load_key
+
+    extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
+    sc = _load(args, extra)
+    if sc.towed:
+        from mission.towing_study import feasibility
+
+        issues = feasibility(sc)
+        for line in issues:
+            log.warning("feasibility: %s", line)
+        if sc.vehicles.model != "point" and issues:
+            raise ScenarioError(sc.source, "vehicles", issues[0])
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}"
+    key = load_key(args.key) if args.key else None
+    if key is None:
+        log.warning("no --key: the payload stream is sent unsigned (agents will reject it)")
+    opts = ServerOptions(
+        vehicle=sc.vehicles.model, autopilot=args.autopilot, key=key, out_dir=out, duration_s=args.duration
+    )
+    server = SimServer(sc, opts)
+    server.install_signal_handlers()
+    log.info("%s: serving %d vehicle(s); Ctrl-C stops", sc.name, len(server.vehicles))
+    stats = server.run()
+    print(
+        f"{sc.name}: {stats['sim_time_s']:.1f} s simulated in {stats['wall_s']:.1f} s, real-time factor "
+        f"{stats['realtime_factor']:.3f}, step lag p99 {stats['step_lag_ms_p99']:.2f} ms, max "
+        f"{stats['step_lag_ms_max']:.2f} ms; wrote {out}"
+    )
+    return 0
+
+
 def cmd_report(args) -> int:
     from mission.report import make_report
 
@@ -199,6 +242,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_ikp)
 
+    p = sub.add_parser("sim", help="the real-time simulation server alone (bring your own agents or MAVLink client)")
+    _scenario_args(p)
+    p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
+    p.add_argument("--autopilot", choices=("embedded",), default="embedded", help="PX4-compatible embedded autopilot")
+    p.add_argument("--key", metavar="FILE", help="MAVLink signing key for the payload stream (towline keygen)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")
+    p.add_argument("file", metavar="FILE")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    p.set_defaults(func=cmd_keygen)
+
     p = sub.add_parser("report", help="thesis-style figures of a study or run directory into DIR/figures/")
     p.add_argument("dir", metavar="DIR")
     p.set_defaults(func=cmd_report)
@@ -210,7 +267,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
         return args.func(args)
-    except ScenarioError as exc:
+    except (ScenarioError, ValueError) as exc:
+        from towline.keys import KeyFileError
+
+        if not isinstance(exc, (ScenarioError, KeyFileError)):
+            raise
         print(f"towline: error: {exc}", file=sys.stderr)
         return 2
     except (FileNotFoundError, NotADirectoryError) as exc:

@@ -20,17 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.laws.consensus import Reference
-from agents.laws.setup import agent_layout, build_laws, initial_guesses, payload_model, reference_at
-from agents.laws.towing import (
-    CableGains,
-    DesiredMotion,
-    cable_kinematics,
-    cable_reference,
-    desired_force_derivatives,
-    desired_motion,
-    mu_for_cable_angle,
-    uav_force,
-)
+from agents.laws.setup import agent_layout, build_laws, cable_agents, initial_guesses, payload_model, reference_at
+from agents.laws.towing import CableAgents, DesiredMotion, cable_commands
 from agents.laws.winch import WinchLeaderLaw, build_winch_leader
 from mission.study import StudyResult, measure
 from sim_bridge.physics import towing
@@ -59,18 +50,14 @@ def towing_spec(sc: Scenario, alone: bool, winch: WinchLeaderLaw | None) -> towi
     )
 
 
-def hover_directions(model, laws, rows_gains, mu: float) -> Array:
-    """Cable directions at the equilibrium everyone agrees on (zero error, at rest): the
-    airborne start (DESIGN.md) hangs the payload on taut cables along them."""
-    n = model.attachment_m.shape[0]
-    zeta, K = rows_gains
+def hover_command(ca: CableAgents):
+    """The cable law at the equilibrium everyone agrees on (level payload at rest, zero
+    error): its desired attachment forces give the airborne start's cable directions
+    (DESIGN.md) and the hover forces of the feasibility check."""
+    n = ca.rows.size
     e = np.zeros((n, 6))
-    nu = np.zeros(6)
-    motion = desired_motion(model, np.zeros(3), nu, e, laws.zeta_sum, laws.k_sum)
-    fd = desired_force_derivatives(
-        model, np.eye(3), np.zeros(3), nu, e, e, zeta, K, laws.n_agents, mu, motion, np.arange(n)
-    )
-    return fd.h / np.linalg.norm(fd.h, axis=-1, keepdims=True)
+    pos = ca.model.attachment_m[ca.rows] + ca.cable_length_m[:, None] * np.array([0.0, 0.0, -1.0])
+    return cable_commands(ca, np.eye(3), np.zeros(3), np.zeros(6), np.zeros(3), e, e, pos, np.zeros((n, 3)))
 
 
 def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -> StudyResult:
@@ -83,32 +70,22 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -
     n_l = sc.agents.n_leaders
     n_f = 0 if alone else sc.agents.n_followers
     obs = laws.observer
-    g = model.gravity_m_s2
     P = model.attachment_m
     dt = sc.rates.physics_dt_s
     n_sub = sc.rates.physics_steps_per_control
     dt_c = dt * n_sub
     n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
     centralized = sc.cables.law == "centralized"
-    gains = CableGains(sc.cables.k_p, sc.cables.k_d)
-    mu = mu_for_cable_angle(model.mass_kg, g, P, sc.cables.angle_deg, sc.cables.lean) if n_c else 0.0
+    ca = cable_agents(sc, alone)
 
-    # per-row gains (rows = single-cable UAVs in attachment order)
-    Z = np.zeros((n_c, 6))
-    K = np.zeros((n_c, 6))
     uav_leaders = sc.agents.leader_kind == "uav"
-    if uav_leaders:
-        Z[lay.leader_rows], K[lay.leader_rows] = laws.leader_gains.zeta, laws.leader_gains.K
-    if n_f:
-        Z[lay.follower_rows], K[lay.follower_rows] = laws.follower_gains.zeta, laws.follower_gains.K
-    masses = np.full(n_c, sc.vehicles.mass_kg)
-    lengths = np.full(n_c, sc.cables.length_m)
+    Z, K, lengths = ca.zeta, ca.K, ca.cable_length_m
 
     # airborne start: payload at the origin with the scenario's twist, cables taut along the hover directions
     p = sc.payload
     q0 = np.array([1.0, 0.0, 0.0, 0.0])
     om0, v0 = np.array(p.initial_omega_rad_s), np.array(p.initial_velocity_m_s)
-    eta0 = hover_directions(model, laws, (Z, K), mu) if n_c else np.zeros((0, 3))
+    eta0 = hover_command(ca).reference.eta if n_c else np.zeros((0, 3))
     uav_pos = P + lengths[:, None] * eta0
     uav_vel = v0 + cross(om0, P)  # R = I: the points' velocity, cables not turning
     leader_state = winch.initial_state(v0) if winch is not None else None
@@ -142,7 +119,6 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -
     meas, q_prev = measure(0.0, x[:13], accel, None)
     est = obs.init_state(meas, initial_guesses(sc, meas.position_m, meas.nu)) if n_f else None
     ref_before, ref_after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
-    rows = np.arange(n_c)
     states = []
     wall0 = time.perf_counter()
     next_report = 0.1
@@ -166,32 +142,16 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -
             if n_f:
                 e_rows[lay.follower_rows] = obs.estimate6(est)
                 rate_rows[lay.follower_rows] = obs.control_inputs(est, meas).rate6
+            true_motion = None
             if centralized:
                 # Theorem 5-1.1 reads the full state: the true payload acceleration, and its rate from the
                 # last two steps (the jerk along the true closed loop, one control period late)
                 nu_ddot = (accel - accel_prev) / dt_c if k > 1 else np.zeros(6)
-                motion = DesiredMotion(np.tile(accel, (n_c, 1)), np.tile(nu_ddot, (n_c, 1)))
-            else:
-                motion = desired_motion(model, meas.sigma, meas.nu, e_rows, laws.zeta_sum, laws.k_sum)
-            fd = desired_force_derivatives(
-                model, R, meas.sigma, meas.nu, e_rows, rate_rows, Z, K, laws.n_agents, mu, motion, rows
+                true_motion = DesiredMotion(np.tile(accel, (n_c, 1)), np.tile(nu_ddot, (n_c, 1)))
+            cc = cable_commands(
+                ca, R, meas.sigma, meas.nu, meas.position_m, e_rows, rate_rows, st.uav_pos, st.uav_vel, true_motion
             )
-            cref = cable_reference(fd)
-            cab = cable_kinematics(R, meas.position_m, meas.velocity_m_s, meas.omega_rad_s, P, st.uav_pos, st.uav_vel)
-            F = uav_force(
-                cab,
-                cref,
-                fd.h,
-                masses,
-                lengths,
-                R,
-                meas.omega_rad_s,
-                motion.nu_dot[:, :3],
-                motion.nu_dot[:, 3:],
-                P,
-                gains,
-                g,
-            )
+            F, cab, cref = cc.force_N, cc.cable, cc.reference
             out["cable_err_deg"][k] = np.degrees(np.arccos(np.clip(np.sum(cab.eta * cref.eta, -1), -1.0, 1.0)))
             cable_force = tension[:, None] * cab.eta  # on the payload, world
             if uav_leaders:
@@ -264,27 +224,12 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -
 def hover_forces(sc: Scenario) -> tuple[Array, Array]:
     """Each single-cable UAV's hover force at the airborne equilibrium (N, world) and its
     position (m): F_i = lambda_i eta_i - m_i g e3 (5-2 at rest)."""
-    laws = build_laws(sc)
-    lay = agent_layout(sc)
-    model = payload_model(sc)
-    n = model.attachment_m.shape[0]
-    if not n:
+    ca = cable_agents(sc)
+    if not ca.rows.size:
         return np.zeros((0, 3)), np.zeros((0, 3))
-    Z = np.zeros((n, 6))
-    K = np.zeros((n, 6))
-    if sc.agents.leader_kind == "uav":
-        Z[lay.leader_rows], K[lay.leader_rows] = laws.leader_gains.zeta, laws.leader_gains.K
-    if sc.agents.n_followers:
-        Z[lay.follower_rows], K[lay.follower_rows] = laws.follower_gains.zeta, laws.follower_gains.K
-    mu = mu_for_cable_angle(model.mass_kg, model.gravity_m_s2, model.attachment_m, sc.cables.angle_deg, sc.cables.lean)
-    e = np.zeros((n, 6))
-    motion = desired_motion(model, np.zeros(3), np.zeros(6), e, laws.zeta_sum, laws.k_sum)
-    fd = desired_force_derivatives(
-        model, np.eye(3), np.zeros(3), np.zeros(6), e, e, Z, K, laws.n_agents, mu, motion, np.arange(n)
-    )
-    eta = fd.h / np.linalg.norm(fd.h, axis=-1, keepdims=True)
-    F = fd.h - sc.vehicles.mass_kg * model.gravity_m_s2 * E3
-    return F, model.attachment_m + sc.cables.length_m * eta
+    hc = hover_command(ca)
+    F = hc.desired.h - sc.vehicles.mass_kg * ca.model.gravity_m_s2 * E3
+    return F, ca.model.attachment_m + sc.cables.length_m * hc.reference.eta
 
 
 def feasibility(sc: Scenario) -> list[str]:

@@ -168,6 +168,30 @@ def build_laws(sc: Scenario, alone: bool = False) -> LawSet:
     )
 
 
+def cable_agents(sc: Scenario, alone: bool = False, rows=None):
+    """The single-cable UAV agents of a towing scenario (chapters 5-6) with their gains;
+    ``rows`` selects some of them (an agent process: its own row)."""
+    from agents.laws.towing import CableAgents, CableGains, mu_for_cable_angle
+
+    laws = build_laws(sc, alone)
+    lay = agent_layout(sc, alone)
+    model = payload_model(sc, alone)
+    n = model.attachment_m.shape[0]
+    Z, K = np.zeros((n, 6)), np.zeros((n, 6))
+    if sc.agents.leader_kind == "uav":
+        Z[lay.leader_rows], K[lay.leader_rows] = laws.leader_gains.zeta, laws.leader_gains.K
+    if lay.follower_rows.size:
+        Z[lay.follower_rows], K[lay.follower_rows] = laws.follower_gains.zeta, laws.follower_gains.K
+    c = sc.cables
+    mu = mu_for_cable_angle(model.mass_kg, model.gravity_m_s2, model.attachment_m, c.angle_deg, c.lean) if n else 0.0
+    rows = np.arange(n) if rows is None else np.atleast_1d(np.asarray(rows))
+    return CableAgents(
+        model=model, rows=rows, zeta=Z[rows], K=K[rows], n_agents=laws.n_agents, mu=mu, zeta_sum=laws.zeta_sum,
+        k_sum=laws.k_sum, uav_mass_kg=np.full(rows.size, sc.vehicles.mass_kg),
+        cable_length_m=np.full(rows.size, c.length_m), gains=CableGains(c.k_p, c.k_d),
+    )  # fmt: skip
+
+
 def check_observer_gain_constraint(sc: Scenario, obs: MrpVelocityObserver, leader: Gains, follower: Gains) -> None:
     """The constraint (4-5) of Prop 4-1.1, per follower i and diagonal entry:
 

@@ -396,6 +396,62 @@ def _uav_force_kernel(eta, w, eta_d, w_d, w_dot_d, h, m, l, R, omega_o, omega_do
         out[i] = tension + direction + cancel
 
 
+@dataclass(frozen=True)
+class CableAgents:
+    """UAV agents on single cables (rows of ``model.attachment_m``): the study computes all
+    of them at once, an agent process its own row.  zeta, K (n, 6) their wrench gains;
+    uav_mass_kg, cable_length_m (n,); ``n_agents`` shares the compensation (2-3)."""
+
+    model: PayloadModel
+    rows: Array
+    zeta: Array
+    K: Array
+    n_agents: int
+    mu: float
+    zeta_sum: Array
+    k_sum: Array
+    uav_mass_kg: Array
+    cable_length_m: Array
+    gains: CableGains
+
+
+class CableCommand(NamedTuple):
+    force_N: Array  # (n, 3) F_i of 5-8, world, gravity excluded
+    desired: ForceDerivatives
+    reference: CableReference
+    cable: CableKinematics
+
+
+def cable_commands(
+    ca: CableAgents,
+    R: Array,
+    sigma: Array,
+    nu: Array,
+    position_m: Array,
+    e_rows: Array,
+    rate_rows: Array,
+    uav_pos: Array,
+    uav_vel: Array,
+    true_motion: DesiredMotion | None = None,
+) -> CableCommand:
+    """One control step of the cable law for the agents ``ca.rows``: the desired attachment
+    force and its reference (Prop 5-2.1 along the desired motion, or Theorem 5-1.1 when
+    the true payload ``true_motion`` is given) and the UAV force (5-8).  e_rows, rate_rows
+    (n, 6): each agent's tracking error and fed-back twist; uav_pos, uav_vel (n, 3) world."""
+    motion = true_motion or desired_motion(ca.model, sigma, nu, e_rows, ca.zeta_sum, ca.k_sum)
+    fd = desired_force_derivatives(
+        ca.model, R, sigma, nu, e_rows, rate_rows, ca.zeta, ca.K, ca.n_agents, ca.mu, motion, ca.rows
+    )
+    ref = cable_reference(fd)
+    P = ca.model.attachment_m[ca.rows]
+    cab = cable_kinematics(R, position_m, nu[3:], nu[:3], P, uav_pos, uav_vel)
+    F = uav_force(
+        cab, ref, fd.h, ca.uav_mass_kg, ca.cable_length_m, R, nu[:3], motion.nu_dot[:, :3], motion.nu_dot[:, 3:], P,
+        ca.gains, ca.model.gravity_m_s2,
+    )  # fmt: skip
+    return CableCommand(F, fd, ref, cab)
+
+
 def cable_direction_error(eta: Array, eta_des: Array) -> Array:
     """e_cable = || hat(eta)^2 eta_des || (5-21), equal to sin of the angle between them."""
     return np.linalg.norm(cross(eta, cross(eta, eta_des)), axis=-1)
