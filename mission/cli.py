@@ -190,7 +190,12 @@ def cmd_sim(args) -> int:
     if key is None:
         log.warning("no --key: the payload stream is sent unsigned (agents will reject it)")
     opts = ServerOptions(
-        vehicle=sc.vehicles.model, autopilot=args.autopilot, key=key, out_dir=out, duration_s=args.duration
+        vehicle=sc.vehicles.model,
+        autopilot=args.autopilot,
+        key=key,
+        out_dir=out,
+        duration_s=args.duration,
+        ready_file=Path(args.ready_file) if args.ready_file else None,
     )
     server = SimServer(sc, opts)
     server.install_signal_handlers()
@@ -201,6 +206,50 @@ def cmd_sim(args) -> int:
         f"{stats['realtime_factor']:.3f}, step lag p99 {stats['step_lag_ms_p99']:.2f} ms, max "
         f"{stats['step_lag_ms_max']:.2f} ms; wrote {out}"
     )
+    return 0
+
+
+def cmd_agent(args) -> int:
+    import asyncio
+
+    from agents.agent import AgentOptions, run_agent
+    from towline.keys import load_key
+
+    sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides))
+    if not sc.towed or not 0 <= args.uav < sc.agents.n_agents:
+        raise ScenarioError(sc.source, "--uav", f"must be 0..{sc.agents.n_agents - 1} for a towing scenario")
+    port = int(args.payload_stream.rsplit(":", 1)[-1])
+    opts = AgentOptions(
+        uav=args.uav,
+        vehicle_url=args.vehicle,
+        stream_port=port,
+        key=load_key(args.key),
+        mission_start_s=args.mission_start,
+        mission_end_s=args.mission_end,
+        mission_file=Path(args.mission_file) if args.mission_file else None,
+        ready_file=Path(args.ready_file) if args.ready_file else None,
+        stats_path=Path(args.stats) if args.stats else None,
+    )
+    summary = asyncio.run(run_agent(sc, opts))
+    log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
+    return 0
+
+
+def cmd_run(args) -> int:
+    from mission.run import RunOptions, run
+
+    sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [])
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}"
+    opts = RunOptions(
+        scenario_arg=args.scenario,
+        overrides=list(args.overrides) + ([f"vehicles.model={args.vehicle}"] if args.vehicle else []),
+        out=out,
+        vehicle=sc.vehicles.model,
+        autopilot=args.autopilot,
+        duration_s=args.duration,
+    )
+    s = run(sc, opts)
+    _print_summary(s, out)
     return 0
 
 
@@ -249,7 +298,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", metavar="FILE", help="MAVLink signing key for the payload stream (towline keygen)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
+    p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("agent", help="one UAV agent: the process a companion computer runs")
+    p.add_argument("--scenario", required=True, metavar="SCENARIO")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--uav", type=int, required=True, metavar="N", help="this UAV's index (0-based)")
+    p.add_argument("--vehicle", metavar="URL", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+N)")
+    p.add_argument("--payload-stream", metavar="URL", default="udp://:14650", help="payload stream (udp://:PORT)")
+    p.add_argument("--key", required=True, metavar="FILE", help="the payload stream's signing key")
+    p.add_argument("--mission-start", type=float, default=3.0, metavar="S", help="mission start on the stream clock")
+    p.add_argument("--mission-end", type=float, metavar="S", help="mission end on the stream clock")
+    p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("run", help="the full SITL run: server, one agent process per UAV, logger; real time")
+    _scenario_args(p)
+    p.add_argument("--duration", type=float, metavar="S", help="mission seconds (scenario.duration_s)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-run-TIME)")
+    p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
+    p.add_argument("--autopilot", choices=("embedded",), default="embedded")
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")
     p.add_argument("file", metavar="FILE")

@@ -206,3 +206,10 @@ def disc_attachment_points(n: int, radius_m: float, cog_offset_m: Array, phase_s
     th = 2.0 * np.pi * np.arange(1, n + 1) / slots
     pts = np.stack([radius_m * np.cos(th), radius_m * np.sin(th), np.zeros(n)], axis=-1)
     return pts + np.asarray(cog_offset_m, dtype=float)
+
+
+def rim_points(n: int, radius_m: float, cog_offset_m: Array) -> Array:
+    """Chapter 5 layout: n points equally spaced on the rim, slot k at angle 2 pi k / n,
+    offset by the CoG offset b as in C-1; (n, 3) body frame from the CoG."""
+    th = 2.0 * np.pi * np.arange(n) / n
+    return np.stack([radius_m * np.cos(th), radius_m * np.sin(th), np.zeros(n)], axis=-1) + np.asarray(cog_offset_m)

@@ -23,7 +23,7 @@ from agents.laws.consensus import (
 )
 from agents.laws.wrench import Gains, ndi_wrench, pd_wrench
 from towline.attitude import axis_angle_to_dcm, axis_angle_to_mrp
-from towline.payload import PayloadModel, disc_attachment_points
+from towline.payload import PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 
 Array = NDArray[np.float64]
@@ -68,8 +68,7 @@ def agent_layout(sc: Scenario, alone: bool = False) -> AgentLayout:
     b = np.array(p.cog_offset_m)
     if a.leader_kind == "uav":
         n = a.n_agents
-        th = 2.0 * np.pi * np.arange(n) / n
-        pts = np.stack([p.radius_m * np.cos(th), p.radius_m * np.sin(th), np.zeros(n)], axis=-1) + b
+        pts = rim_points(n, p.radius_m, b)
         lead = np.array(a.leader_slots or default_leader_slots(n, a.n_leaders))
         if alone:
             return AgentLayout(pts[lead], np.arange(lead.size), np.arange(0))

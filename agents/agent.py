@@ -1,0 +1,351 @@
+"""The agent process: what runs aboard each UAV (``towline agent``).
+
+One process per UAV.  It talks to its own vehicle only (MAVSDK 4, asyncio, offboard
+acceleration setpoints), receives the signed payload-IMU broadcast, estimates the
+payload state, and every control period calls the same law functions as the study:
+its wrench share (2-3 leader / 4-1 follower), the follower observer (Prop 4-2.1 or
+2-3.1, its own discrete integrator), the cable law (Prop 5-2.1) and sends
+``a = F / m + g e3`` (DESIGN.md).  A follower receives its vehicle link and the payload
+stream, nothing else; no agent reads another's estimate.  It publishes its own
+estimate on the monitoring bus.
+
+Clock: the payload stream's ``time_usec`` is the simulation (or field) clock every
+agent shares; the mission starts at ``mission_start_s`` on it (observers start there,
+the leaders' reference step is ``reference.step_time_s`` after it).
+
+Phases: connect -> preflight (vehicle link, local position, payload stream present and
+correctly signed, scenario consistent) -> offboard (setpoints streamed first, then
+switched) -> mission -> hold at the end.  Failsafes: payload stream older than
+``stream_timeout_s`` -> hold; vehicle link lost -> clean exit.  Safety: the commanded
+acceleration is limited in magnitude and tilt, and a geofence around the start holds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import socket
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from agents.estimation import PayloadEstimator
+from agents.laws.setup import agent_layout, build_laws, cable_agents, initial_guesses, reference_at
+from agents.laws.towing import cable_commands
+from agents.payload_stream import PayloadStreamReceiver
+from towline.geo import ned_from_geodetic
+from towline.payload import E3
+from towline.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+ONBOARD_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+OFFBOARD_AFTER_SETPOINTS = 5  # streamed before switching to offboard (>= 2 Hz for PX4 by then)
+
+
+def vehicle_port(index: int, low_base: int = 14540, high_base: int = 14700) -> int:
+    """The API port of vehicle ``index`` (DESIGN.md): 14540+i up to i = 9, 14700+i after."""
+    return low_base + index if index <= 9 else high_base + index
+
+
+@dataclass
+class AgentOptions:
+    uav: int
+    vehicle_url: str | None = None  # default udpin://0.0.0.0:<vehicle_port(uav)>
+    stream_port: int = 14650
+    key: bytes | None = None
+    mission_start_s: float = 3.0
+    mission_end_s: float | None = None
+    stream_timeout_s: float = 0.5
+    max_accel_m_s2: float = 15.0
+    max_tilt_deg: float = 40.0
+    geofence_m: float = 30.0
+    monitor_dest: tuple[str, int] = ("127.255.255.255", 14651)
+    stats_path: Path | None = None
+    connect_timeout_s: float = 60.0
+    mission_file: Path | None = None  # written by towline run: {"mission_start_s", "mission_end_s"}
+    ready_file: Path | None = None  # touched once connected with a valid stream
+
+
+@dataclass
+class AgentStats:
+    setpoints: int = 0
+    setpoint_times: list = field(default_factory=list)
+    latencies_ms: list = field(default_factory=list)
+    holds: list = field(default_factory=list)
+    exit_reason: str = ""
+
+    def summary(self, rx_counters: dict) -> dict:
+        t = np.array(self.setpoint_times)
+        rates = 1.0 / np.diff(t) if t.size > 2 else np.array([0.0])
+        # the rate over 1 s windows: robust to a single late tick
+        windows = []
+        if t.size > 2:
+            for start in np.arange(t[0], t[-1] - 1.0, 1.0):
+                windows.append(np.sum((t >= start) & (t < start + 1.0)))
+        lat = np.array(self.latencies_ms) if self.latencies_ms else np.zeros(1)
+        return {
+            "setpoints": self.setpoints,
+            "setpoint_rate_hz_p50": float(np.median(windows)) if windows else float(np.median(rates)),
+            "setpoint_rate_hz_min": float(np.min(windows)) if windows else 0.0,
+            "loop_latency_ms_p50": float(np.percentile(lat, 50)),
+            "loop_latency_ms_p99": float(np.percentile(lat, 99)),
+            "payload_stream": rx_counters,
+            "holds": self.holds,
+            "exit_reason": self.exit_reason,
+        }
+
+
+class AgentLaw:
+    """The laws of one UAV row: a leader (its true error from the reference) or a
+    follower (its own observer), then the cable law. Pure apart from its own state."""
+
+    def __init__(self, sc: Scenario, uav: int):
+        self.sc = sc
+        lay = agent_layout(sc)
+        self.row = uav
+        self.is_leader = uav in set(lay.leader_rows.tolist())
+        laws = build_laws(sc)
+        self.laws = laws
+        self.ca = cable_agents(sc, rows=[uav])
+        self.observer = None
+        self.state = None
+        # references are relative to the start pose (DESIGN.md): airborne, the payload starts
+        # hanging at start_altitude_m above the shared origin
+        h = sc.scenario.start_altitude_m if sc.scenario.start == "airborne" else 0.0
+        self.ref_origin_m = np.array([0.0, 0.0, -h])
+        if not self.is_leader:
+            j = int(np.flatnonzero(lay.follower_rows == uav)[0])
+            self.follower_index = j
+            self.observer = _observer_row(laws.observer, j)
+
+    def start(self, meas) -> None:
+        """Observers start with the mission, initialised as the scenario says (C-1)."""
+        if self.observer is not None:
+            guess = initial_guesses(self.sc, meas.position_m, meas.nu)
+            j = self.follower_index
+            g = type(guess)(*(a[j : j + 1] for a in guess))
+            self.state = self.observer.init_state(meas, g)
+
+    def force(self, t_mission_s: float, meas, dt: float, uav_pos, uav_vel) -> tuple[np.ndarray, np.ndarray]:
+        """F (3,) world on the UAV body and the 6-vector estimate e (for the monitor)."""
+        if self.observer is not None:
+            self.state = self.observer.step(self.state, meas, dt)
+            e = self.observer.estimate6(self.state)
+            rate = self.observer.control_inputs(self.state, meas).rate6
+            rate = np.broadcast_to(rate, (1, 6))
+        else:
+            ref = reference_at(self.sc, t_mission_s)
+            e = np.concatenate([meas.sigma - ref.sigma, meas.position_m - (ref.r + self.ref_origin_m)])[None]
+            rate = meas.nu[None]
+        cc = cable_commands(
+            self.ca, meas.R, meas.sigma, meas.nu, meas.position_m, e, rate, uav_pos[None], uav_vel[None]
+        )
+        return cc.force_N[0], e[0]
+
+
+def _observer_row(obs, j: int):
+    """The observer of follower j alone (its gains' row): what its own process runs."""
+    kw = {}
+    for name, val in vars(obs).items():
+        if isinstance(val, np.ndarray) and val.ndim == 2:
+            kw[name] = val[j : j + 1]
+    return replace(obs, **kw)
+
+
+def limit_accel(a: np.ndarray, g: float, max_accel: float, max_tilt_deg: float) -> np.ndarray:
+    """Safety limits on the acceleration setpoint: the thrust direction ``a - g e3`` within
+    ``max_tilt_deg`` of straight up and the setpoint within ``max_accel`` of hover."""
+    thrust = a - g * E3
+    up = -thrust[2]
+    if up <= 0.1 * g:
+        thrust = np.array([thrust[0], thrust[1], -0.1 * g])
+        up = 0.1 * g
+    h = math.hypot(thrust[0], thrust[1])
+    hmax = up * math.tan(math.radians(max_tilt_deg))
+    if h > hmax:
+        thrust[:2] *= hmax / h
+    a = thrust + g * E3
+    d = a - g * E3 * 0.0
+    n = np.linalg.norm(d)
+    return a if n <= max_accel else a * (max_accel / n)
+
+
+class MonitorTx:
+    """This agent's estimate on the monitoring bus (DEBUG_VECT ``est_mrp``, ``est_pos``)."""
+
+    def __init__(self, sysid: int, dest):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+        self.sock.setblocking(False)
+        self.dest = dest
+        outer = self
+
+        class _W:
+            def write(self, data):
+                try:
+                    outer.sock.sendto(data, outer.dest)
+                except OSError:
+                    pass
+
+        self.mav = mavlink2.MAVLink(_W(), srcSystem=sysid, srcComponent=ONBOARD_COMPID)
+
+    def send(self, t_s: float, e: np.ndarray) -> None:
+        us = int(t_s * 1e6)
+        self.mav.debug_vect_send(b"est_mrp", us, float(e[0]), float(e[1]), float(e[2]))
+        self.mav.debug_vect_send(b"est_pos", us, float(e[3]), float(e[4]), float(e[5]))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    law = AgentLaw(sc, opts.uav)
+    g = sc.payload.gravity_m_s2
+    m = sc.vehicles.mass_kg
+    origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
+    dt = 1.0 / sc.rates.control_rate_hz
+    stats = AgentStats()
+    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port) if opts.key else None
+    if rx is None:
+        raise ValueError("an agent needs the payload stream's key (--key)")
+    est = PayloadEstimator(gravity_m_s2=g)
+    mon = MonitorTx(opts.uav + 1, opts.monitor_dest)
+    url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
+    own = {"pos": None, "vel": None, "home": None, "t": 0.0}
+    config = Configuration.create_with_component_type(ComponentType.ONBOARD_COMPUTER)
+    try:
+        async with Mavsdk(config) as mavsdk:
+            await mavsdk.add_any_connection(url)
+            system = await mavsdk.first_autopilot(timeout_s=opts.connect_timeout_s)
+            tel = TelemetryAsync(system)
+            off = OffboardAsync(system)
+
+            async def watch_home():
+                async for h in tel.subscribe_home():
+                    own["home"] = ned_from_geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m, origin)
+
+            async def watch_pv():
+                async for pv in tel.subscribe_position_velocity_ned():
+                    p, v = pv.position, pv.velocity
+                    own["pos"] = np.array([p.north_m, p.east_m, p.down_m])
+                    own["vel"] = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
+                    own["t"] = time.monotonic()
+
+            tasks = [asyncio.create_task(watch_home()), asyncio.create_task(watch_pv())]
+            try:
+                await _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m)
+            finally:
+                for tk in tasks:
+                    tk.cancel()
+                try:
+                    await asyncio.wait_for(off.stop(), 2.0)  # hold
+                except Exception:  # noqa: BLE001 - the vehicle may already be gone; exit anyway
+                    pass
+    except TimeoutError:
+        stats.exit_reason = "vehicle link: no autopilot within the connect timeout"
+    finally:
+        summary = stats.summary(dict(rx.counters))
+        rx.close()
+        mon.close()
+        if opts.stats_path is not None:
+            opts.stats_path.write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _read_mission(opts: AgentOptions) -> bool:
+    """Take the mission window from ``opts.mission_file`` once the launcher wrote it."""
+    if opts.mission_file is None:
+        return True
+    try:
+        d = json.loads(opts.mission_file.read_text())
+    except (OSError, ValueError):
+        return False
+    opts.mission_start_s = float(d["mission_start_s"])
+    opts.mission_end_s = float(d["mission_end_s"]) if d.get("mission_end_s") is not None else None
+    return True
+
+
+async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m) -> None:
+    mission_started = False
+    have_mission = _read_mission(opts)
+    ready = False
+    offboard = False
+    start_pos = None
+    next_tick = time.monotonic()
+    last_mon = 0.0
+    while True:
+        next_tick += dt
+        rx.poll()
+        imu, odom = rx.latest_imu, rx.latest_odometry
+        if imu is not None:
+            est.update_imu_derivative(imu.time_usec * 1e-6, np.asarray(imu.gyro_rad_s))
+        meas = est.measurement(odom, imu)
+        now = time.monotonic()
+        if own["pos"] is None or own["home"] is None:
+            await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
+            continue
+        if now - own["t"] > 2.0:
+            stats.exit_reason = "vehicle link lost"
+            return
+        uav_pos, uav_vel = own["home"] + own["pos"], own["vel"]
+        if start_pos is None:
+            start_pos = uav_pos.copy()
+        stream_ok = meas is not None and odom is not None and now - odom.arrival_s < opts.stream_timeout_s
+        t_sim = meas.t_s if meas is not None else None
+        if not stream_ok:
+            if offboard:
+                log.warning("uav %d: payload stream lost: hold", opts.uav)
+                stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
+                await off.stop()
+                offboard = False
+            await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
+            continue
+        if not ready and opts.ready_file is not None:
+            opts.ready_file.write_text(json.dumps({"t_sim_s": t_sim}))
+            ready = True
+        if not have_mission:
+            have_mission = _read_mission(opts)
+            if not have_mission:
+                await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
+                continue
+        t_mission = t_sim - opts.mission_start_s
+        if opts.mission_end_s is not None and t_sim >= opts.mission_end_s:
+            stats.exit_reason = "mission complete"
+            return
+        if np.linalg.norm(uav_pos - start_pos) > opts.geofence_m:
+            stats.exit_reason = "geofence"
+            stats.holds.append({"t_wall": now, "reason": "geofence"})
+            return
+        if t_mission >= 0.0 and not mission_started:
+            law.start(meas)
+            mission_started = True
+        if mission_started:
+            F, e = law.force(t_mission, meas, dt, uav_pos, uav_vel)
+        else:
+            # before the mission: hold where we are with the hover feed-forward of the cable
+            F, e = None, np.zeros(6)
+        if F is not None:
+            a = limit_accel(F / m + g * E3, g, opts.max_accel_m_s2, opts.max_tilt_deg)
+            if not np.all(np.isfinite(a)):
+                a = np.array([0.0, 0.0, 0.0])  # never send NaN: a zero acceleration setpoint is a hover
+            await off.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
+            stats.setpoints += 1
+            stats.setpoint_times.append(time.monotonic())
+            stats.latencies_ms.append((time.monotonic() - imu.arrival_s) * 1e3 if imu is not None else 0.0)
+            if not offboard and stats.setpoints >= OFFBOARD_AFTER_SETPOINTS:
+                await off.start()  # PX4's rule: the setpoint stream runs before the switch
+                offboard = True
+        if now - last_mon > 0.05:
+            mon.send(t_sim, e)
+            last_mon = now
+        await asyncio.sleep(max(0.0, next_tick - time.monotonic()))

@@ -1,0 +1,207 @@
+"""``towline run``: the full SITL system — one simulation server process, one agent
+process per UAV, and a logger — real time, then ``summary.json`` from the truth.
+
+Timeline: the server starts the vehicles airborne in hold (or landed) and streams; the
+agents connect to their own vehicle and the payload stream and report ready; once all
+are ready the launcher fixes the mission start on the shared (stream) clock, two
+seconds ahead, in ``mission.json``; every agent starts its observer and offboard
+control there; at the end of the mission the agents hand back to hold and exit, and the
+launcher stops the server.  Everything is torn down on success, failure or Ctrl-C:
+each child runs in its own process group and is terminated, then killed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from towline.keys import write_key
+from towline.scenario import Scenario, ScenarioError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunOptions:
+    scenario_arg: str
+    overrides: list[str]
+    out: Path
+    vehicle: str = "point"
+    autopilot: str = "embedded"
+    duration_s: float | None = None
+    ready_timeout_s: float = 90.0
+    lead_in_s: float = 2.0
+
+
+class MonitorLogger(threading.Thread):
+    """The logger: everything on the monitoring bus (the agents' published estimates, the
+    server's health) into memory, written to ``monitor.npz``."""
+
+    def __init__(self, port: int = 14651):
+        super().__init__(daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "SO_REUSEPORT"):
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        self.sock.bind(("", port))
+        self.sock.settimeout(0.2)
+        self.mav = mavlink2.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.rows: list[tuple[float, int, str, float, float, float]] = []
+        self.sim_time_s = 0.0
+        self._stop = threading.Event()
+
+    def run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - a malformed datagram is dropped, the logger keeps going
+                continue
+            for m in msgs:
+                if m.get_type() == "DEBUG_VECT":
+                    name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
+                    t = m.time_usec * 1e-6
+                    self.rows.append((t, m.get_srcSystem(), name.rstrip("\x00"), m.x, m.y, m.z))
+                    if m.get_srcSystem() == 250:
+                        self.sim_time_s = max(self.sim_time_s, t)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.join(timeout=2.0)
+        self.sock.close()
+
+    def save(self, path: Path) -> None:
+        if not self.rows:
+            return
+        t, sysid, name, x, y, z = zip(*self.rows, strict=True)
+        np.savez_compressed(
+            path, t_s=np.array(t), sysid=np.array(sysid), name=np.array(name), xyz=np.stack([x, y, z], -1)
+        )
+
+
+class Children:
+    """The run's processes: started in their own process groups, always torn down."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        fh = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        p = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+        self.procs[name] = p
+        return p
+
+    def terminate(self, grace_s: float = 5.0) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(timeout=2.0)
+
+
+def _wait_for(pred, timeout_s: float, what: str, children: Children) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        dead = [n for n, p in children.procs.items() if p.poll() is not None]
+        if dead:
+            raise RuntimeError(f"{', '.join(dead)} exited while waiting for {what} (see {children.log_dir})")
+        time.sleep(0.1)
+    raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+def run(sc: Scenario, opts: RunOptions) -> dict:
+    from mission.sitl_summary import sitl_summary
+
+    out = opts.out
+    for sub in ("logs", "agents"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    key_path = out / "payload.key"
+    if not key_path.exists():
+        write_key(key_path)
+    n = sc.agents.n_agents
+    if sc.free_flight or not sc.towed:
+        raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
+    duration = opts.duration_s if opts.duration_s is not None else sc.scenario.duration_s
+    sets = [a for o in opts.overrides for a in ("--set", o)]
+    py = [sys.executable, "-m", "mission.cli"]
+    children = Children(out / "logs")
+    logger = MonitorLogger()
+    logger.start()
+    mission_file = out / "mission.json"
+    t0 = time.monotonic()
+    try:
+        children.start(
+            "sim", py + ["sim", opts.scenario_arg, *sets, "--vehicle", opts.vehicle, "--key", str(key_path),
+                         "--out", str(out / "sim"), "--ready-file", str(out / "sim_ready")],
+        )  # fmt: skip
+        _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
+        for i in range(n):
+            children.start(
+                f"agent_{i:02d}",
+                py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
+                      "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
+                      "--stats", str(out / "agents" / f"uav_{i:02d}.json")],
+            )  # fmt: skip
+
+        def all_ready():
+            return all((out / "agents" / f"uav_{i:02d}.ready").exists() for i in range(n))
+
+        _wait_for(all_ready, opts.ready_timeout_s, f"{n} agents to connect", children)
+        start = logger.sim_time_s + opts.lead_in_s
+        mission = {"mission_start_s": start, "mission_end_s": start + duration}
+        tmp = mission_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(mission))
+        tmp.replace(mission_file)
+        log.info(
+            "%d agents ready after %.1f s; mission from t = %.1f s for %.1f s",
+            n,
+            time.monotonic() - t0,
+            start,
+            duration,
+        )
+        agents = [p for name, p in children.procs.items() if name.startswith("agent_")]
+        deadline = time.monotonic() + duration + opts.lead_in_s + 30.0
+        while any(p.poll() is None for p in agents) and time.monotonic() < deadline:
+            if children.procs["sim"].poll() is not None:
+                raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")
+            time.sleep(0.2)
+    finally:
+        children.terminate()
+        logger.stop()
+        logger.save(out / "monitor.npz")
+    summary = sitl_summary(sc, out, mission)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

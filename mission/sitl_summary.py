@@ -1,0 +1,112 @@
+"""summary.json of a SITL run (``towline run``), from the server's truth, the logger's
+record of the monitoring bus (the followers' published estimates) and each agent's
+statistics: the study's metrics (DESIGN.md keys, mode "sitl") plus ``sitl.*``.
+
+Times are on the mission clock (0 at the mission start the launcher fixed).  Quantities
+the truth does not carry are null: the leaders' feedback share (a commanded quantity
+inside each agent) and the cable direction error (its reference lives in the agent)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from agents.laws.setup import agent_layout, reference_at
+from mission.metrics import summarize
+from mission.study import StudyResult
+from towline.attitude import quat_to_dcm, quat_to_mrp
+from towline.measurement import continuous_quat
+from towline.scenario import Scenario
+
+
+def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
+    truth = np.load(out / "sim" / "truth.npz")
+    t_all = truth["t_s"]
+    start, end = mission["mission_start_s"], mission["mission_end_s"]
+    sel = (t_all >= start) & (t_all <= end + 1e-9)
+    t = t_all[sel] - start
+    x = truth["payload"][sel]
+    q = x[:, :4].copy()
+    prev = None
+    for k in range(q.shape[0]):
+        q[k] = continuous_quat(q[k], prev)
+        prev = q[k]
+    mrp = quat_to_mrp(q)
+    h = sc.scenario.start_altitude_m if sc.scenario.start == "airborne" else 0.0
+    origin = np.array([0.0, 0.0, -h])
+    ref = np.zeros((t.size, 6))
+    for k, tk in enumerate(t):
+        r = reference_at(sc, tk)
+        ref[k, :3], ref[k, 3:] = r.sigma, r.r + origin
+    state = x.copy()
+    state[:, :4] = q
+    lay = agent_layout(sc)
+    P = lay.attach_m  # towline.payload.rim_points, as the server lays them out
+    pos = truth["vehicle_pos"][sel]
+    R = quat_to_dcm(q)
+    pw = np.einsum("tij,nj->tni", R, P) + x[:, None, 4:7]
+    d = pos - pw
+    eta = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    cable_force = truth["tension"][sel][..., None] * eta  # on the payload, world
+    lr = lay.leader_rows
+    fl = cable_force[:, lr]
+    body = np.einsum("tji,tnj->tni", R, fl)  # R^T f
+    lw = np.concatenate([np.cross(P[lr][None], body), fl], axis=-1)
+    n_f = lay.follower_rows.size
+    est = np.full((t.size, n_f, 6), np.nan)
+    mon_path = out / "monitor.npz"
+    if mon_path.exists() and n_f:
+        mon = np.load(mon_path)
+        for j, row in enumerate(lay.follower_rows):
+            sysid = int(row) + 1
+            for part, name in ((slice(0, 3), "est_mrp"), (slice(3, 6), "est_pos")):
+                m = (mon["sysid"] == sysid) & (mon["name"] == name)
+                if m.sum() >= 2:
+                    tm = mon["t_s"][m] - start
+                    for c in range(3):
+                        est[:, j, part.start + c] = np.interp(t, tm, mon["xyz"][m][:, c], left=np.nan, right=np.nan)
+    e_l = np.concatenate([mrp - ref[:, :3], x[:, 4:7] - ref[:, 3:]], axis=-1)
+    res = StudyResult(
+        scenario=sc, alone=False, t_s=t, state=state, mrp=mrp, ref=ref, leader_wrench=lw,
+        leader_feedback=np.full_like(lw, np.nan), leader_error6=e_l,
+        estimates=np.nan_to_num(est, nan=0.0) if n_f else est, follower_command=cable_force[:, lay.follower_rows],
+        wall_s=0.0,
+        extra={"tension": truth["tension"][sel], "uav_pos": pos, "leader_uav_force": truth["force"][sel][:, lr]},
+    )  # fmt: skip
+    s = summarize(res)
+    s["mode"] = "sitl"
+    s["mission_start_s"] = start
+    s["cables"]["final_direction_error_deg"] = None
+    s["cables"]["direction_settling_time_s"] = None
+    sim_stats = json.loads((out / "sim" / "sim_stats.json").read_text())
+    agents = []
+    for i in range(sc.agents.n_agents):
+        p = out / "agents" / f"uav_{i:02d}.json"
+        agents.append(json.loads(p.read_text()) if p.exists() else None)
+    ok = [a for a in agents if a]
+    streams = [a["payload_stream"] for a in ok]
+
+    def total(key):
+        return int(sum(st.get(key, 0) for st in streams))
+
+    rejected_keys = ("unsigned", "bad_signature", "replayed", "malformed", "unexpected_source")
+    s["sitl"] = {
+        "agents_reporting": len(ok),
+        "setpoint_rate_hz_p50": float(np.median([a["setpoint_rate_hz_p50"] for a in ok])) if ok else None,
+        "setpoint_rate_hz_min": float(min(a["setpoint_rate_hz_min"] for a in ok)) if ok else None,
+        "payload_stream_rate_hz": sim_stats.get("imu_rate_hz"),
+        "payload_packets_dropped": total("dropped"),
+        "payload_packets_rejected": int(sum(total(k) for k in rejected_keys)),
+        "payload_packets_late": total("late"),
+        "agent_loop_latency_ms_p50": float(np.median([a["loop_latency_ms_p50"] for a in ok])) if ok else None,
+        "agent_loop_latency_ms_p99": float(max(a["loop_latency_ms_p99"] for a in ok)) if ok else None,
+        "step_lag_ms_p99": sim_stats.get("step_lag_ms_p99"),
+        "step_lag_ms_max": sim_stats.get("step_lag_ms_max"),
+        "realtime_factor": sim_stats.get("realtime_factor"),
+        "agent_exit_reasons": [a.get("exit_reason") if a else "no statistics" for a in agents],
+    }
+    s["timing"] = {"wall_s": sim_stats.get("wall_s"), "realtime_factor": sim_stats.get("realtime_factor")}
+    return s
+

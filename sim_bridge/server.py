@@ -1,0 +1,368 @@
+"""The real-time simulation server (``towline sim``): the truth of a SITL run.
+
+One process steps the physics at ``dt`` paced to the wall clock: the payload rigid body
+(A-30) with ground contact, every vehicle (point mass or JSBSim multirotor) behind its
+embedded PX4-compatible autopilot, elastic cables between them (taut/slack
+spring-dampers: the same ``sim_bridge.physics.towing`` cable law the studies test
+against the rigid model), the payload's IMU node broadcasting the signed payload
+stream, and the monitoring bus.  If it falls behind it runs slower than real time
+rather than taking bigger steps, and says so (real-time factor and step lag).  Every
+MAVLink datagram it sends or receives goes into the run's ``telemetry.tlog``; the truth
+is logged to ``truth.npz``; statistics to ``sim_stats.json``.  SIGINT/SIGTERM stop it
+cleanly with everything flushed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim_bridge.monitor_bus import MonitorPublisher
+from sim_bridge.physics import rigid_body, towing
+from sim_bridge.tlog import TlogWriter
+from sim_bridge.vehicles import IDLE, PointVehicle, VehicleCommand
+from towline.attitude import quat_to_mrp
+from towline.cables import hover_directions, static_tensions
+from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
+from towline.scenario import Scenario, ScenarioError
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+GROUND_STIFFNESS_N_M = 2e4  # per payload contact point
+GROUND_DAMPING_N_S_M = 600.0
+PAYLOAD_CONTACT_POINTS = 8
+
+
+@dataclass
+class ServerOptions:
+    """How to run: vehicle model, autopilot, signing key, output, ports (DESIGN.md defaults)."""
+
+    vehicle: str = "point"  # "point" | "jsbsim"
+    autopilot: str = "embedded"  # "embedded" (PX4 SITL: issue 6)
+    key: bytes | None = None
+    out_dir: Path | None = None
+    duration_s: float | None = None  # None: until SIGINT/SIGTERM
+    realtime: bool = True
+    payload_stream_dest: tuple[str, int] = ("127.255.255.255", 14650)
+    monitor_dest: tuple[str, int] = ("127.255.255.255", 14651)
+    gcs_port: int = 14550
+    offboard_local_base: int = 14580
+    offboard_remote_base: int = 14540
+    offboard_remote_high_base: int = 14700
+    gcs_local_base: int = 18570
+    autopilot_rate_hz: float = 250.0
+    truth_rate_hz: float = 100.0
+    stats_interval_s: float = 5.0
+    ready_file: Path | None = None  # touched when the loop runs (towline run waits for it)
+
+
+@dataclass
+class ServerStats:
+    steps: int = 0
+    sim_time_s: float = 0.0
+    wall_s: float = 0.0
+    lags_ms: list = field(default_factory=list)  # one array per stats interval
+    behind_since_s: float | None = None
+
+    def summary(self) -> dict:
+        lags = np.concatenate(self.lags_ms) if self.lags_ms else np.zeros(1)
+        return {
+            "steps": self.steps,
+            "sim_time_s": self.sim_time_s,
+            "wall_s": self.wall_s,
+            "realtime_factor": self.sim_time_s / self.wall_s if self.wall_s > 0 else None,
+            "step_lag_ms_p50": float(np.percentile(lags, 50)),
+            "step_lag_ms_p99": float(np.percentile(lags, 99)),
+            "step_lag_ms_max": float(lags.max()),
+        }
+
+
+def _vehicle_spacing(count: int) -> Array:
+    """Free flight: the vehicles side by side along east, 2 m apart, centred on the origin."""
+    east = 2.0 * (np.arange(count) - (count - 1) / 2.0)
+    return np.stack([np.zeros(count), east, np.zeros(count)], axis=-1)
+
+
+class SimServer:
+    """Build from a scenario; ``run()`` until the duration or a stop signal."""
+
+    def __init__(self, sc: Scenario, opts: ServerOptions):
+        if sc.agents.leader_kind == "winch" and sc.payload.present:
+            raise ScenarioError(sc.source, "agents.leader_kind", "the winch leader is not simulated in SITL yet: 'uav'")
+        if sc.payload.present and not sc.towed:
+            raise ScenarioError(
+                sc.source, "agents.leader_kind", "SITL needs vehicles: a towed scenario ('uav') or free flight"
+            )
+        self.sc, self.opts = sc, opts
+        self.dt = sc.rates.physics_dt_s
+        self.stats = ServerStats()
+        self._stop = threading.Event()
+        out = opts.out_dir
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+        self.tlog = TlogWriter(out / "telemetry.tlog") if out is not None else None
+        tap = self.tlog.write if self.tlog is not None else None
+        self._build_world()
+        self._build_autopilots(tap)
+        self.monitor = MonitorPublisher(opts.monitor_dest, tap=tap)
+        self.imu = None
+        if sc.payload.present:
+            from sim_bridge.payload_imu import PayloadImuNode
+
+            self.imu = PayloadImuNode(opts.key, dest=opts.payload_stream_dest, seed=sc.scenario.seed, tap=tap)
+        self._truth: dict[str, list] = {
+            k: [] for k in ("t_s", "payload", "vehicle_pos", "vehicle_quat", "tension", "force")
+        }
+
+    # --- construction -------------------------------------------------------------------
+
+    def _make_vehicle(self, position: Array, velocity: Array, yaw: float = 0.0):
+        v = self.sc.vehicles
+        if self.opts.vehicle == "jsbsim":
+            from sim_bridge.physics.jsbsim_vehicle import JsbsimVehicle
+
+            return JsbsimVehicle(
+                mass_kg=v.mass_kg, inertia_kgm2=v.inertia_kgm2, max_thrust_N=v.max_thrust_N,
+                max_tilt_rad=math.radians(v.max_tilt_deg), position_m=position, velocity_m_s=velocity, yaw_rad=yaw,
+                dt_s=self.dt, seed=self.sc.scenario.seed,
+            )  # fmt: skip
+        return PointVehicle(
+            mass_kg=v.mass_kg, max_thrust_N=v.max_thrust_N, max_tilt_rad=math.radians(v.max_tilt_deg),
+            position_m=position, velocity_m_s=velocity, yaw_rad=yaw, gravity_m_s2=self.sc.payload.gravity_m_s2,
+        )  # fmt: skip
+
+    def _build_world(self) -> None:
+        sc = self.sc
+        g = sc.payload.gravity_m_s2
+        airborne = sc.scenario.start == "airborne"
+        h = sc.scenario.start_altitude_m if airborne else 0.0
+        self.hover_force = []
+        if sc.free_flight:
+            self.spec = None
+            self.payload_x = None
+            starts = _vehicle_spacing(sc.vehicles.count) + np.array([0.0, 0.0, -h])
+            self.vehicles = [self._make_vehicle(p, np.zeros(3)) for p in starts]
+            self.hover_force = [np.array([0.0, 0.0, -sc.vehicles.mass_kg * g])] * len(starts)
+            return
+        p = sc.payload
+        # single-cable attachment points: every agent on the rim (chapter 5 layout)
+        n = sc.agents.n_agents
+        attach = rim_points(n, p.radius_m, np.array(p.cog_offset_m))
+        model = PayloadModel(p.mass_kg, np.diag(p.inertia_kgm2), attach, g)
+        c = sc.cables
+        self.spec = towing.TowingSpec(
+            payload=model, uav_mass_kg=np.full(n, sc.vehicles.mass_kg), cable_length_m=np.full(n, c.length_m),
+            cable_model="elastic", stiffness_N_m=c.stiffness_N_m, damping_N_s_m=c.damping_N_s_m,
+        )  # fmt: skip
+        self.model = model
+        ring = disc_attachment_points(PAYLOAD_CONTACT_POINTS - 1, p.radius_m, np.array(p.cog_offset_m))
+        self.contact_m = np.vstack([ring, np.array(p.cog_offset_m)[None] * 0.0])  # rim points and the CoG
+        x = np.zeros(rigid_body.STATE_SIZE)
+        x[0] = 1.0
+        x[4:7] = [0.0, 0.0, -h]
+        if airborne:
+            x[7:10] = p.initial_omega_rad_s
+            x[10:13] = p.initial_velocity_m_s
+        self.payload_x = x
+        self.ref_origin = x[4:7].copy()  # references are relative to the start pose (DESIGN.md)
+        if airborne:
+            eta = hover_directions(attach, c.angle_deg, c.lean)
+            lam, res = static_tensions(model, eta)
+            if res > 1e-6 * p.mass_kg * g:
+                log.warning("the hover cable directions cannot hold the payload exactly (residual %.3g N)", res)
+            stretch = lam / c.stiffness_N_m
+            pos = x[4:7] + attach + (c.length_m + stretch)[:, None] * eta
+            vel = np.tile(x[10:13], (n, 1)) + np.cross(x[7:10], attach)
+            self.hover_force = [lam[i] * eta[i] - sc.vehicles.mass_kg * g * E3 for i in range(n)]
+        else:
+            # landed beside their attachment points, cables slack
+            radial = attach - attach.mean(axis=0)
+            radial[:, 2] = 0.0
+            radial /= np.linalg.norm(radial, axis=-1, keepdims=True)
+            pos = attach + 0.6 * c.length_m * radial
+            pos[:, 2] = 0.0
+            vel = np.zeros((n, 3))
+            self.hover_force = [np.array([0.0, 0.0, -sc.vehicles.mass_kg * g])] * n
+        self.vehicles = [self._make_vehicle(pos[i], vel[i]) for i in range(n)]
+
+    def _build_autopilots(self, tap) -> None:
+        from sim_bridge.autopilot import EmbeddedAutopilot
+
+        o, sc = self.opts, self.sc
+        airborne = sc.scenario.start == "airborne"
+        self.autopilots = []
+        for i, veh in enumerate(self.vehicles):
+            st = veh.state()
+            ap = EmbeddedAutopilot(
+                index=i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
+                max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg),
+                origin=(sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m),
+                start_ned_m=st.position_m, offboard_local_base=o.offboard_local_base,
+                offboard_remote_base=o.offboard_remote_base, offboard_remote_high_base=o.offboard_remote_high_base,
+                gcs_local_base=o.gcs_local_base, gcs_port=o.gcs_port, tap=tap,
+            )  # fmt: skip
+            if airborne:
+                ap.start_airborne_hold(st, self.hover_force[i])
+            self.autopilots.append(ap)
+        self.commands: list[VehicleCommand] = [IDLE] * len(self.vehicles)
+
+    # --- stepping -----------------------------------------------------------------------
+
+    def _payload_step(self, f_pay: Array) -> None:
+        x = self.payload_x
+        R_pts = self.contact_m
+        from towline.attitude import quat_to_dcm
+
+        R = quat_to_dcm(x[:4])
+        pw = R_pts @ R.T + x[4:7]
+        vw = x[10:13] + np.cross(R @ x[7:10], R_pts @ R.T)
+        pen = pw[:, 2]
+        on = pen > 0.0
+        f_ground = np.zeros_like(pw)
+        if on.any():
+            fn = GROUND_STIFFNESS_N_M * pen[on] + GROUND_DAMPING_N_S_M * vw[on, 2]
+            f_ground[on, 2] = -np.maximum(fn, 0.0)
+            f_ground[on, :2] = -GROUND_DAMPING_N_S_M * vw[on, :2]
+        A = self.model.attachment_m.T @ f_pay + R_pts.T @ f_ground
+        f = f_pay.sum(axis=0) + f_ground.sum(axis=0)
+        self._accel = np.zeros(6)
+        self.payload_x = rigid_body.rk4_step(
+            x, np.zeros(3), f, A, self.model.inertia_kgm2, self._inertia_inv, self.model.mass_kg,
+            self.model.gravity_m_s2, self.dt, 1, self._accel,
+        )  # fmt: skip
+
+    def step(self, k: int) -> None:
+        t = k * self.dt
+        n_ap = max(1, int(round(1.0 / (self.dt * self.opts.autopilot_rate_hz))))
+        states = [v.state() for v in self.vehicles]
+        if k % n_ap == 0:
+            for i, ap in enumerate(self.autopilots):
+                ap.poll(t)
+                self.commands[i] = ap.update(t, states[i])
+        tension = None
+        if self.spec is not None:
+            x = self.payload_x
+            pos = np.array([s.position_m for s in states])
+            vel = np.array([s.velocity_m_s for s in states])
+            f_uav, f_pay, tension = towing.cable_forces_elastic(self.spec, x[:4], x[4:7], x[7:10], x[10:13], pos, vel)
+        else:
+            f_uav = np.zeros((len(self.vehicles), 3))
+        for i, v in enumerate(self.vehicles):
+            v.step(self.dt, self.commands[i], f_uav[i])
+        if self.spec is not None:
+            self._payload_step(f_pay)
+            x = self.payload_x
+            self.imu.update(
+                t + self.dt, x[:4], x[4:7], x[10:13], x[7:10],
+                np.concatenate([self._accel[3:]]) if self._accel is not None else np.zeros(3),
+            )  # fmt: skip
+        if k % n_ap == 0:
+            for i, ap in enumerate(self.autopilots):
+                ap.send_telemetry(t, states[i])
+        self._log(k, t, states, tension)
+
+    def _log(self, k: int, t: float, states, tension) -> None:
+        every = max(1, int(round(1.0 / (self.dt * self.opts.truth_rate_hz))))
+        if k % every:
+            return
+        T = self._truth
+        T["t_s"].append(t)
+        T["payload"].append(self.payload_x.copy() if self.payload_x is not None else np.zeros(13))
+        T["vehicle_pos"].append(np.array([s.position_m for s in states]))
+        T["vehicle_quat"].append(np.array([s.quat_wxyz for s in states]))
+        T["tension"].append(np.zeros(len(states)) if tension is None else tension.copy())
+        T["force"].append(np.array([c.force_N if c.motors_on else np.zeros(3) for c in self.commands]))
+        payload = None
+        if self.payload_x is not None:
+            x = self.payload_x
+            payload = {"pl_pos": x[4:7], "pl_mrp": quat_to_mrp(x[:4] if x[0] >= 0 else -x[:4])}
+        self.monitor.publish(t, payload, [s.position_m for s in states], self._health)
+
+    # --- the loop -----------------------------------------------------------------------
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        def handler(signum, _frame):
+            log.info("signal %d: stopping", signum)
+            self.stop()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def run(self) -> dict:
+        self._inertia_inv = np.linalg.inv(self.model.inertia_kgm2) if self.spec is not None else None
+        self._accel = np.zeros(6)
+        self._health = {"rtf": 1.0, "lag_ms": 0.0}
+        rigid_body.warm_up()
+        towing.warm_up()
+        end = self.opts.duration_s
+        dt = self.dt
+        chunk: list[float] = []
+        wall0 = time.perf_counter()
+        next_stats = self.opts.stats_interval_s
+        k = 0
+        behind_logged = False
+        if self.opts.ready_file is not None:
+            self.opts.ready_file.write_text("ready\n")
+        try:
+            while not self._stop.is_set() and (end is None or k * dt < end - 1e-12):
+                self.step(k)
+                k += 1
+                due = wall0 + k * dt
+                now = time.perf_counter()
+                lag = now - due
+                chunk.append(max(lag, 0.0) * 1e3)
+                if self.opts.realtime and lag < -2e-4:
+                    time.sleep(-lag)
+                elif self.opts.realtime and lag > 0.05 and not behind_logged:
+                    log.warning(
+                        "falling behind real time (lag %.0f ms): running slower rather than bigger steps", lag * 1e3
+                    )
+                    behind_logged = True
+                if k * dt >= next_stats:
+                    self.stats.lags_ms.append(np.array(chunk))
+                    chunk = []
+                    wall = time.perf_counter() - wall0
+                    self._health = {"rtf": k * dt / wall, "lag_ms": float(np.percentile(self.stats.lags_ms[-1], 99))}
+                    log.info(
+                        "sim t=%.1f s, real-time factor %.3f, step lag p99 %.2f ms",
+                        k * dt, self._health["rtf"], self._health["lag_ms"],
+                    )  # fmt: skip
+                    next_stats += self.opts.stats_interval_s
+        finally:
+            if chunk:
+                self.stats.lags_ms.append(np.array(chunk))
+            self.stats.steps = k
+            self.stats.sim_time_s = k * dt
+            self.stats.wall_s = time.perf_counter() - wall0
+            self.close()
+        return self.stats.summary()
+
+    def close(self) -> None:
+        for ap in getattr(self, "autopilots", []):
+            ap.close()
+        self.monitor.close()
+        if self.imu is not None:
+            self.imu.close()
+        out = self.opts.out_dir
+        if out is not None:
+            T = self._truth
+            if T["t_s"]:
+                np.savez_compressed(out / "truth.npz", **{k: np.array(v) for k, v in T.items()})
+            summary = self.stats.summary()
+            summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
+            (out / "sim_stats.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if self.tlog is not None:
+            self.tlog.close()
