@@ -339,10 +339,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s", stream=sys.stderr)
     try:
         return args.func(args)
-    except (ScenarioError, ValueError) as exc:
-        from towline.keys import KeyFileError
-
-        if not isinstance(exc, (ScenarioError, KeyFileError)):
+    except ScenarioError as exc:
+        print(f"towline: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        if type(exc).__name__ != "KeyFileError":  # towline.keys.KeyFileError: a bad key file, one line
             raise
         print(f"towline: error: {exc}", file=sys.stderr)
         return 2
