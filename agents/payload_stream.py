@@ -1,0 +1,364 @@
+"""The payload-stream receiver every agent (and the monitor) uses.
+
+Binds the payload node's broadcast port with SO_REUSEADDR (and SO_REUSEPORT where the OS
+has it), so several receivers on one host each get every datagram. :meth:`poll` drains the
+socket without blocking; every frame goes through the shared
+:class:`towline.mavlink_signing.SignatureVerifier` first (length, CRC, source, signature,
+replay) and only ACCEPTED frames are decoded by pymavlink. The newest HIGHRES_IMU and
+ODOMETRY are kept with their local arrival time (``time.monotonic()``).
+
+Nothing that arrives can raise: a malformed, unsigned, forged, replayed, late or
+non-finite frame is dropped and counted. NaN/inf in a field the loop would use is
+``malformed`` (no NaN may reach a setpoint); so is an ODOMETRY in frames other than
+LOCAL_NED / BODY_FRD or with a non-unit quaternion. The MAVLink convention "NaN in the
+first covariance element = unknown" is honoured: the covariance is then None.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import time
+from collections import deque
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink2
+
+from towline.attitude import quat_to_dcm
+from towline.mavlink_signing import FrameView, SignatureVerifier, Verdict, split_frames
+
+logger = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+PAYLOAD_STREAM_PORT = 14650
+COV21_DIAGONAL = (0, 6, 11, 15, 18, 20)  # diagonal of a 6x6 row-major upper triangle (MAVLink)
+_QUAT_NORM_TOL = 1e-3  # float32 rounding of a unit quaternion is ~1e-7; anything worse is not a rotation
+
+_REJECT_KEYS = ("unsigned", "bad_signature", "replayed", "malformed", "unexpected_source")
+
+
+def covariance21_to_matrix(cov21) -> Array:
+    """A MAVLink 21-element row-major upper triangle -> the symmetric (6, 6) matrix."""
+    c = np.asarray(cov21, dtype=float)
+    if c.shape != (21,):
+        raise ValueError("a MAVLink covariance has 21 elements")
+    M = np.zeros((6, 6))
+    M[np.triu_indices(6)] = c
+    return M + np.triu(M, 1).T
+
+
+def _ro(a) -> Array:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class ImuSample:
+    """One HIGHRES_IMU: body FRD, SI (MAVLink's gauss / hPa / degC where named).
+
+    time_usec         the node's sample time [us] (simulation clock)
+    arrival_s         local ``time.monotonic()`` when the datagram was read
+    accel_m_s2 (3,)   specific force (an upright body at rest reads [0, 0, -g])
+    gyro_rad_s (3,)   body rate
+    mag_gauss (3,)    magnetic field in body axes
+    """
+
+    time_usec: int
+    arrival_s: float
+    accel_m_s2: Array
+    gyro_rad_s: Array
+    mag_gauss: Array
+    abs_pressure_hPa: float
+    pressure_alt_m: float
+    temperature_degC: float
+    fields_updated: int
+    sysid: int
+    compid: int
+
+
+@dataclass(frozen=True, eq=False)
+class OdometrySample:
+    """One ODOMETRY: pose in LOCAL_NED (shared origin), twist in BODY_FRD.
+
+    position_m (3,)           NED
+    quat_wxyz (4,)            attitude, FRD -> NED (unit norm)
+    velocity_body_m_s (3,)    velocity in body axes (``R^T v_world``)
+    omega_rad_s (3,)          body rate
+    pose_covariance (21,) | None       upper triangle over (x, y, z, roll, pitch, yaw); None = unknown
+    velocity_covariance (21,) | None   over (vx, vy, vz, rollspeed, pitchspeed, yawspeed)
+    """
+
+    time_usec: int
+    arrival_s: float
+    position_m: Array
+    quat_wxyz: Array
+    velocity_body_m_s: Array
+    omega_rad_s: Array
+    pose_covariance: Array | None
+    velocity_covariance: Array | None
+    reset_counter: int
+    estimator_type: int
+    quality: int
+    sysid: int
+    compid: int
+
+    @cached_property
+    def R(self) -> Array:
+        """Body (FRD) -> world (NED) rotation matrix (3, 3)."""
+        return quat_to_dcm(self.quat_wxyz)
+
+    @property
+    def velocity_world_m_s(self) -> Array:
+        """Velocity in world NED axes (3,) = R v_body."""
+        return self.R @ self.velocity_body_m_s
+
+    @property
+    def position_variance_m2(self) -> Array | None:
+        """Diagonal (x, y, z) of the pose covariance [m^2] or None if unknown."""
+        c = self.pose_covariance
+        return None if c is None else c[list(COV21_DIAGONAL[:3])]
+
+    @property
+    def attitude_variance_rad2(self) -> Array | None:
+        c = self.pose_covariance
+        return None if c is None else c[list(COV21_DIAGONAL[3:])]
+
+    @property
+    def velocity_variance_m2_s2(self) -> Array | None:
+        c = self.velocity_covariance
+        return None if c is None else c[list(COV21_DIAGONAL[:3])]
+
+
+class _BadMessage(ValueError):
+    pass
+
+
+def _finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def _covariance(c) -> Array | None:
+    if len(c) != 21:
+        raise _BadMessage("covariance length")
+    if math.isnan(c[0]):
+        return None  # MAVLink: NaN in the first element = unknown
+    if not _finite(*c):
+        raise _BadMessage("non-finite covariance")
+    return _ro(c)
+
+
+class PayloadStreamReceiver:
+    """Receives, verifies and decodes the signed payload stream.
+
+    key            32-byte signing key
+    port           UDP port (14650)
+    bind_addr      "0.0.0.0" receives the 127.255.255.255 broadcast (a unicast address would not)
+    source         (sysid, compid) of the payload node, or None to accept any signed source
+    late_window_s  see SignatureVerifier
+    rate_window_s  sliding window of :meth:`rates_hz`
+    rcvbuf_bytes   requested SO_RCVBUF (the kernel may cap it)
+    """
+
+    def __init__(
+        self,
+        key: bytes,
+        port: int = PAYLOAD_STREAM_PORT,
+        bind_addr: str = "0.0.0.0",
+        source: tuple[int, int] | None = (100, 200),
+        late_window_s: float = 0.5,
+        *,
+        rate_window_s: float = 1.0,
+        rcvbuf_bytes: int = 1 << 20,
+    ) -> None:
+        self.verifier = SignatureVerifier(key, late_window_s, None if source is None else {tuple(source)})
+        self.source = None if source is None else tuple(source)
+        self.rate_window_s = float(rate_window_s)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+                except OSError:  # some kernels/containers refuse it; SO_REUSEADDR suffices for broadcast
+                    pass
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
+            except OSError:
+                pass
+            sock.bind((bind_addr, int(port)))
+            sock.setblocking(False)
+        except BaseException:
+            sock.close()
+            raise
+        self.sock = sock
+        self._mav = mavlink2.MAVLink(None)  # no signing state: frames reaching decode are verified already
+        self.latest_imu: ImuSample | None = None
+        self.latest_odometry: OdometrySample | None = None
+        self.latest_heartbeat_arrival_s: float | None = None
+        self.counters: dict[str, int] = {
+            "datagrams": 0, "accepted": 0, "late": 0, "unsigned": 0, "bad_signature": 0, "replayed": 0,
+            "malformed": 0, "unexpected_source": 0, "dropped": 0, "socket_errors": 0,
+            "HEARTBEAT": 0, "HIGHRES_IMU": 0, "ODOMETRY": 0,
+        }  # fmt: skip
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self._arrivals: dict[str, deque[float]] = {}
+        self._first_arrival: dict[str, float] = {}
+
+    # --- socket --------------------------------------------------------------------------
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> PayloadStreamReceiver:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def port(self) -> int:
+        """The bound UDP port (useful after binding port 0)."""
+        return self.sock.getsockname()[1]
+
+    @property
+    def rejected(self) -> int:
+        """unsigned + bad_signature + replayed + malformed + unexpected_source."""
+        return sum(self.counters[k] for k in _REJECT_KEYS)
+
+    # --- receiving -----------------------------------------------------------------------
+
+    def poll(self, max_datagrams: int = 1000) -> int:
+        """Drain up to ``max_datagrams`` datagrams without blocking; returns frames accepted."""
+        accepted = 0
+        recv = self.sock.recv
+        for _ in range(max_datagrams):
+            try:
+                data = recv(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:
+                self.counters["socket_errors"] += 1
+                logger.debug("payload stream recv failed: %s", e)
+                break
+            accepted += self.feed(data, time.monotonic())
+        return accepted
+
+    def feed(self, datagram: bytes, arrival_s: float) -> int:
+        """Handle one datagram's bytes (what :meth:`poll` does per datagram); returns frames accepted."""
+        c = self.counters
+        c["datagrams"] += 1
+        try:
+            items = split_frames(datagram, self.verifier.crc_extras)
+        except Exception:  # defensive: the parser is written not to raise
+            logger.exception("payload stream: frame parser failed")
+            c["malformed"] += 1
+            return 0
+        if not items:  # an empty datagram
+            c["malformed"] += 1
+            return 0
+        n = 0
+        for item in items:
+            try:
+                v = self.verifier.check_view(item)
+                if v is not Verdict.ACCEPTED:
+                    c[v.value] += 1
+                    continue
+                n += self._accept(item, arrival_s)
+            except Exception:  # defensive: nothing that arrives may stop the control loop
+                logger.exception("payload stream: unexpected error on a frame")
+                c["malformed"] += 1
+        return n
+
+    def _accept(self, f: FrameView, arrival_s: float) -> int:
+        c = self.counters
+        src = (f.sysid, f.compid)
+        last = self._last_seq.get(src)
+        if last is not None:
+            c["dropped"] += (f.seq - last - 1) & 0xFF
+        self._last_seq[src] = f.seq
+        try:
+            msg = self._mav.decode(bytearray(f.raw))
+            name = msg.get_type()
+            if name == "HIGHRES_IMU":
+                self.latest_imu = self._imu_sample(msg, f, arrival_s)
+            elif name == "ODOMETRY":
+                self.latest_odometry = self._odometry_sample(msg, f, arrival_s)
+            elif name == "HEARTBEAT":
+                self.latest_heartbeat_arrival_s = arrival_s
+        except Exception as e:  # pymavlink MAVError, struct errors, our own checks
+            c["malformed"] += 1
+            logger.debug("payload stream: dropped a genuine but unusable msgid %d: %s", f.msgid, e)
+            return 0
+        c["accepted"] += 1
+        c[name] = c.get(name, 0) + 1
+        dq = self._arrivals.get(name)
+        if dq is None:
+            dq = self._arrivals[name] = deque()
+            self._first_arrival[name] = arrival_s
+        dq.append(arrival_s)
+        horizon = arrival_s - self.rate_window_s
+        while dq and dq[0] < horizon:
+            dq.popleft()
+        return 1
+
+    @staticmethod
+    def _imu_sample(m, f: FrameView, arrival_s: float) -> ImuSample:
+        vals = (m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro, m.zgyro, m.xmag, m.ymag, m.zmag,
+                m.abs_pressure, m.diff_pressure, m.pressure_alt, m.temperature)  # fmt: skip
+        if not _finite(*vals):
+            raise _BadMessage("non-finite HIGHRES_IMU field")
+        return ImuSample(
+            int(m.time_usec), arrival_s, _ro(vals[0:3]), _ro(vals[3:6]), _ro(vals[6:9]),
+            float(m.abs_pressure), float(m.pressure_alt), float(m.temperature), int(m.fields_updated),
+            f.sysid, f.compid,
+        )  # fmt: skip
+
+    @staticmethod
+    def _odometry_sample(m, f: FrameView, arrival_s: float) -> OdometrySample:
+        if m.frame_id != mavlink2.MAV_FRAME_LOCAL_NED or m.child_frame_id != mavlink2.MAV_FRAME_BODY_FRD:
+            raise _BadMessage(f"unsupported ODOMETRY frames {m.frame_id}/{m.child_frame_id}")
+        vals = (m.x, m.y, m.z, *m.q, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed)
+        if len(vals) != 13 or not _finite(*vals):
+            raise _BadMessage("non-finite ODOMETRY field")
+        q = np.array(vals[3:7])
+        qn = float(np.linalg.norm(q))
+        if abs(qn - 1.0) > _QUAT_NORM_TOL:
+            raise _BadMessage(f"ODOMETRY quaternion norm {qn}")
+        return OdometrySample(
+            int(m.time_usec), arrival_s, _ro(vals[0:3]), _ro(q / qn), _ro(vals[7:10]), _ro(vals[10:13]),
+            _covariance(m.pose_covariance), _covariance(m.velocity_covariance),
+            int(m.reset_counter), int(m.estimator_type), int(m.quality), f.sysid, f.compid,
+        )  # fmt: skip
+
+    # --- statistics ----------------------------------------------------------------------
+
+    def rates_hz(self, now_s: float | None = None) -> dict[str, float]:
+        """Arrival rate [Hz] per message type over the last ``rate_window_s`` (local clock).
+
+        Counts arrivals in (now - window, now] over the window, or over the time since the
+        type's first arrival while that is shorter than the window.
+        """
+        now = time.monotonic() if now_s is None else now_s
+        out: dict[str, float] = {}
+        W = self.rate_window_s
+        for name, dq in self._arrivals.items():
+            horizon = now - W
+            while dq and dq[0] <= horizon:
+                dq.popleft()
+            span = min(W, now - self._first_arrival[name])
+            if span <= 0.0 or not dq:
+                out[name] = 0.0
+            elif span < W:
+                out[name] = (len(dq) - 1) / (dq[-1] - dq[0]) if len(dq) > 1 and dq[-1] > dq[0] else 0.0
+            else:
+                out[name] = len(dq) / W
+        return out
