@@ -1,0 +1,263 @@
+"""Helpers for the autopilot tests: free loopback ports, a raw pymavlink client, a lockstep
+simulation (fast, deterministic) and a real-time SITL runner thread (for MAVSDK).
+
+Everything talks real UDP on 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_bridge.autopilot import (
+    GCS_LOCAL_BASE,
+    OFFBOARD_LOCAL_BASE,
+    EmbeddedAutopilot,
+    offboard_remote_port,
+)
+from sim_bridge.vehicles import GRAVITY_M_S2, PointVehicle
+
+HOST = "127.0.0.1"
+MASS_KG = 1.5
+THRUST_TO_WEIGHT = 2.0
+MAX_TILT_DEG = 50.0
+
+
+# ----------------------------------------------------------------------------- ports
+def udp_port_free(port: int) -> bool:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind((HOST, port))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def free_udp_port() -> int:
+    """A port the kernel says is free now (tiny race until the caller binds it)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind((HOST, 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def find_free_instances(count: int = 1, start: int = 20, stop: int = 200) -> int:
+    """First instance index i such that i..i+count-1 have their local offboard, local GCS and
+    remote offboard ports free (standard Towline wiring)."""
+    for i in range(start, stop - count + 1):
+        ports = []
+        for k in range(i, i + count):
+            ports += [OFFBOARD_LOCAL_BASE + k, GCS_LOCAL_BASE + k, offboard_remote_port(k)]
+        if all(udp_port_free(p) for p in ports):
+            return i
+    raise RuntimeError("no free autopilot instance ports")
+
+
+def free_port_bases(count: int, start: int = 30000, stop: int = 60000, step: int = 40) -> dict[str, int]:
+    """Constructor port bases (``EmbeddedAutopilot`` kwargs) putting instances 0..count-1
+    (sysids 1..count) on free non-standard ports, so tests never touch 14540-14599/18570+."""
+    if not 0 < count <= 10:
+        raise ValueError("count must be 1..10")
+    for b in range(start, stop, step):
+        ports = [b + k for k in range(count)] + [b + 10 + k for k in range(count)] + [b + 20 + k for k in range(count)]
+        if all(udp_port_free(p) for p in ports):
+            return {"offboard_local_base": b, "offboard_remote_base": b + 10, "offboard_remote_base_high": b + 10,
+                    "gcs_local_base": b + 20}
+    raise RuntimeError("no free port block")
+
+
+# ----------------------------------------------------------------------------- client
+class MavClient:
+    """A pymavlink endpoint on its own UDP socket (sysid 245, compid 190 like a GCS/MAVSDK)."""
+
+    def __init__(self, bind_port: int = 0, dest: tuple[str, int] | None = None, sysid: int = 245,
+                 compid: int = 190) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        self.sock.bind((HOST, bind_port))
+        self.port = self.sock.getsockname()[1]
+        self.dest = dest
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.inbox: deque = deque(maxlen=20000)
+        self.senders: set[tuple[str, int]] = set()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, msg, dest: tuple[str, int] | None = None) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.sock.sendto(buf, dest or self.dest)
+
+    def send_raw(self, data: bytes, dest: tuple[str, int] | None = None) -> None:
+        self.sock.sendto(data, dest or self.dest)
+
+    def pump(self) -> int:
+        n = 0
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except BlockingIOError:
+                return n
+            self.senders.add(addr)
+            for m in self.mav.parse_buffer(data) or ():
+                if m.get_type() != "BAD_DATA":
+                    self.inbox.append(m)
+                    n += 1
+
+    def take(self, mtype: str, pred: Callable | None = None) -> list:
+        """Remove and return the inbox messages of a type (matching pred)."""
+        out, keep = [], deque(maxlen=self.inbox.maxlen)
+        for m in self.inbox:
+            (out if m.get_type() == mtype and (pred is None or pred(m)) else keep).append(m)
+        self.inbox = keep
+        return out
+
+    def command_long(self, target_sys: int, cmd: int, *params: float, target_comp: int = 1) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(mavlink.MAVLink_command_long_message(target_sys, target_comp, cmd, 0, *p))
+
+
+# ----------------------------------------------------------------------------- lockstep sim
+def make_vehicle(start_ned=(0.0, 0.0, 0.0), mass_kg: float = MASS_KG) -> PointVehicle:
+    return PointVehicle(mass_kg, THRUST_TO_WEIGHT * mass_kg * GRAVITY_M_S2, math.radians(MAX_TILT_DEG),
+                        np.array(start_ned, dtype=float))
+
+
+def make_autopilot(instance: int, vehicle: PointVehicle, **kw) -> EmbeddedAutopilot:
+    kw.setdefault("max_tilt_rad", vehicle.max_tilt_rad)
+    kw.setdefault("start_ned_m", vehicle.position_m.copy())
+    return EmbeddedAutopilot(instance, mass_kg=vehicle.mass_kg, max_thrust_N=vehicle.max_thrust_N, **kw)
+
+
+class LockstepSim:
+    """Autopilots + point vehicles stepped as fast as possible (sim time, no wall clock);
+    clients are drained every few steps so their socket buffers never overflow."""
+
+    def __init__(self, pairs: list[tuple[EmbeddedAutopilot, PointVehicle]], dt_s: float = 0.001) -> None:
+        self.pairs = pairs
+        self.dt = dt_s
+        self.t = 0.0
+        self.clients: list[MavClient] = []
+        self.last_cmd = [None] * len(pairs)
+
+    @property
+    def ap(self) -> EmbeddedAutopilot:
+        return self.pairs[0][0]
+
+    @property
+    def vehicle(self) -> PointVehicle:
+        return self.pairs[0][1]
+
+    def step(self) -> None:
+        for k, (ap, veh) in enumerate(self.pairs):
+            ap.poll(self.t)
+            cmd = ap.update(self.t, veh.state())
+            self.last_cmd[k] = cmd
+            veh.step(self.dt, cmd, np.zeros(3))
+        self.t += self.dt
+        for ap, veh in self.pairs:
+            ap.send_telemetry(self.t, veh.state())
+
+    def advance(self, seconds: float) -> None:
+        n = int(round(seconds / self.dt))
+        for i in range(n):
+            self.step()
+            if i % 5 == 4:
+                for c in self.clients:
+                    c.pump()
+        for c in self.clients:
+            c.pump()
+
+    def wait_for(self, client: MavClient, mtype: str, pred: Callable | None = None, timeout_s: float = 2.0):
+        """Advance until ``client`` has a message of the type (and pred); returns it (None on timeout)."""
+        t_end = self.t + timeout_s
+        while self.t < t_end:
+            got = client.take(mtype, pred)
+            if got:
+                return got[-1]
+            self.advance(0.005)
+        got = client.take(mtype, pred)
+        return got[-1] if got else None
+
+    def close(self) -> None:
+        for ap, _ in self.pairs:
+            ap.close()
+        for c in self.clients:
+            c.close()
+
+
+# ----------------------------------------------------------------------------- real-time runner
+class SitlRunner:
+    """A background thread stepping one PointVehicle (starting on the ground) and its
+    EmbeddedAutopilot in real time: physics at ``dt_s`` (1 kHz), paced to the wall clock,
+    polling and streaming every step; the autopilot runs its controller at its own rate."""
+
+    def __init__(self, instance: int, *, gcs_port: int, start_ned=(0.0, 0.0, 0.0), dt_s: float = 0.001,
+                 **autopilot_kw) -> None:
+        self.vehicle = make_vehicle(start_ned)
+        self.autopilot = make_autopilot(instance, self.vehicle, gcs_remote_port=gcs_port, **autopilot_kw)
+        self.dt = dt_s
+        self.t = 0.0
+        self.lock = threading.Lock()
+        self.max_lag_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"sitl-{instance}", daemon=True)
+        self._t0 = 0.0
+        # (sim t, nav_state, measured offboard-link setpoint rate Hz), every 0.25 s
+        self.history: list[tuple[float, str, float]] = []
+
+    def start(self) -> SitlRunner:
+        self._t0 = time.perf_counter()
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.autopilot.close()
+
+    def __enter__(self) -> SitlRunner:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def sim_time_of_wall(self, wall_perf_s: float) -> float:
+        """Sim time corresponding to a ``time.perf_counter()`` reading (sim time tracks the wall)."""
+        return wall_perf_s - self._t0
+
+    def snapshot(self):
+        with self.lock:
+            return self.t, self.vehicle.state(), self.autopilot.stats()
+
+    def _run(self) -> None:
+        ap, veh, dt = self.autopilot, self.vehicle, self.dt
+        zero = np.zeros(3)
+        next_sample = 0.0
+        while not self._stop.is_set():
+            now = time.perf_counter() - self._t0
+            steps = 0
+            while self.t + dt <= now and steps < 200:
+                with self.lock:
+                    ap.poll(self.t)
+                    veh.step(dt, ap.update(self.t, veh.state()), zero)
+                    self.t += dt
+                    ap.send_telemetry(self.t, veh.state())
+                    if self.t >= next_sample:
+                        next_sample += 0.25
+                        self.history.append((self.t, ap.nav_state, ap.setpoint_rate_hz("offboard")))
+                steps += 1
+            self.max_lag_s = max(self.max_lag_s, now - self.t)
+            time.sleep(0.0005)
