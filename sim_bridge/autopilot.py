@@ -295,6 +295,11 @@ def _quat_mul(a, b) -> Array:
     ])
 
 
+def _nan_to_zero(a: Array) -> Array:
+    """NaN -> 0 for a 3-vector (np.nan_to_num's generality costs ~10x more on this hot path)."""
+    return np.where(a == a, a, 0.0)
+
+
 def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -1057,6 +1062,14 @@ class EmbeddedAutopilot:
     def _start_land(self) -> None:
         self._enter_hold("AUTO_LAND")
 
+    def preload_hover(self, force_N) -> None:
+        """Airborne starts (a simulation convenience): preset the velocity loop's integrator
+        to the thrust force ``force_N`` (world, N) the vehicle needs to hold still under its
+        load, as PX4's integrator would have after hovering a while (MPC_USE_HTE = 0: the
+        hover-thrust estimator does not learn the load, the integrator carries it)."""
+        self._vel_int = np.asarray(force_N, dtype=float) / self.mass_kg + GRAVITY_M_S2 * _E3
+        self._vel_int[2] = min(max(self._vel_int[2], -GRAVITY_M_S2), GRAVITY_M_S2)
+
     # ------------------------------------------------------------------ control
     def update(self, t_s: float, state: VehicleState) -> VehicleCommand:
         """Run the flight modes and controllers (at ``control_rate_hz``); return the command."""
@@ -1214,7 +1227,7 @@ class EmbeddedAutopilot:
         # position -> velocity
         vel_sp_pos = (pos_sp - s.position_m) * np.array([P["MPC_XY_P"], P["MPC_XY_P"], P["MPC_Z_P"]])
         vel_sp = _add_if_not_nan(vel_ff, vel_sp_pos)
-        vp0 = np.nan_to_num(vel_sp_pos, nan=0.0)
+        vp0 = _nan_to_zero(vel_sp_pos)
         if np.all(np.isfinite(vel_sp[:2])):
             vel_sp[:2] = _constrain_xy(vp0[:2], vel_sp[:2] - vp0[:2], lim_h)
         if math.isfinite(vel_sp[2]):
@@ -1223,7 +1236,7 @@ class EmbeddedAutopilot:
         self._vel_int[2] = min(max(self._vel_int[2], -g), g)
         vel_err = vel_sp - s.velocity_m_s
         acc_sp = _add_if_not_nan(acc_ff, vel_err * kp + self._vel_int - s.accel_m_s2 * kd)
-        acc_sp = np.nan_to_num(acc_sp, nan=0.0)  # unreachable for validated setpoints
+        acc_sp = _nan_to_zero(acc_sp)  # unreachable for validated setpoints
         # acceleration -> thrust force, PX4 limits: min thrust, tilt, max thrust with vertical priority
         t_max = P["MPC_THR_MAX"] * self.max_thrust_N
         t_min = P["MPC_THR_MIN"] * self.max_thrust_N
@@ -1244,7 +1257,7 @@ class EmbeddedAutopilot:
         acc_xy = acc_sp[:2]
         acc_lim_xy = acc_prod_xy if float(acc_xy @ acc_xy) > float(acc_prod_xy @ acc_prod_xy) else acc_xy
         vel_err[:2] = vel_err[:2] - (2.0 / kp[0]) * (acc_xy - acc_lim_xy)
-        vel_err = np.nan_to_num(vel_err, nan=0.0)
+        vel_err = _nan_to_zero(vel_err)
         self._vel_int = self._vel_int + vel_err * ki * dt
         return f, vel_sp
 

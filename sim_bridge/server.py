@@ -14,6 +14,7 @@ cleanly with everything flushed.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -30,8 +31,8 @@ from sim_bridge.monitor_bus import MonitorPublisher
 from sim_bridge.physics import rigid_body, towing
 from sim_bridge.tlog import TlogWriter
 from sim_bridge.vehicles import IDLE, PointVehicle, VehicleCommand
-from towline.attitude import quat_to_mrp
-from towline.cables import hover_directions, static_tensions
+from towline.attitude import quat_to_dcm, quat_to_mrp
+from towline.cables import hover_attachment_forces, mu_for_cable_angle
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 
@@ -41,6 +42,7 @@ Array = NDArray[np.float64]
 GROUND_STIFFNESS_N_M = 2e4  # per payload contact point
 GROUND_DAMPING_N_S_M = 600.0
 PAYLOAD_CONTACT_POINTS = 8
+JSBSIM_DT_S = 0.001  # JSBSim's own step; a server step of 2 ms runs two of them
 
 
 @dataclass
@@ -131,10 +133,13 @@ class SimServer:
         if self.opts.vehicle == "jsbsim":
             from sim_bridge.physics.jsbsim_vehicle import JsbsimVehicle
 
+            sc = self.sc.scenario
             return JsbsimVehicle(
                 mass_kg=v.mass_kg, inertia_kgm2=v.inertia_kgm2, max_thrust_N=v.max_thrust_N,
-                max_tilt_rad=math.radians(v.max_tilt_deg), position_m=position, velocity_m_s=velocity, yaw_rad=yaw,
-                dt_s=self.dt, seed=self.sc.scenario.seed,
+                max_tilt_rad=math.radians(v.max_tilt_deg), position_m=position, yaw_rad=yaw,
+                dt_s=JSBSIM_DT_S if self.dt % JSBSIM_DT_S < 1e-12 else self.dt,
+                seed=sc.seed, origin_lat_deg=sc.origin_lat_deg, origin_lon_deg=sc.origin_lon_deg,
+                gravity_m_s2=self.sc.payload.gravity_m_s2,
             )  # fmt: skip
         return PointVehicle(
             mass_kg=v.mass_kg, max_thrust_N=v.max_thrust_N, max_tilt_rad=math.radians(v.max_tilt_deg),
@@ -166,20 +171,19 @@ class SimServer:
         )  # fmt: skip
         self.model = model
         ring = disc_attachment_points(PAYLOAD_CONTACT_POINTS - 1, p.radius_m, np.array(p.cog_offset_m))
-        self.contact_m = np.vstack([ring, np.array(p.cog_offset_m)[None] * 0.0])  # rim points and the CoG
+        self.contact_m = np.vstack([ring, np.zeros((1, 3))])  # rim points and the CoG
+        self._contact_reach_m = float(np.linalg.norm(self.contact_m, axis=-1).max()) + 0.01
         x = np.zeros(rigid_body.STATE_SIZE)
         x[0] = 1.0
         x[4:7] = [0.0, 0.0, -h]
-        if airborne:
-            x[7:10] = p.initial_omega_rad_s
-            x[10:13] = p.initial_velocity_m_s
+        # SITL starts at rest: the vehicles hold for seconds before the mission, so an initial
+        # payload twist (C-2) would have decayed by then; the studies apply it at t = 0
         self.payload_x = x
         self.ref_origin = x[4:7].copy()  # references are relative to the start pose (DESIGN.md)
         if airborne:
-            eta = hover_directions(attach, c.angle_deg, c.lean)
-            lam, res = static_tensions(model, eta)
-            if res > 1e-6 * p.mass_kg * g:
-                log.warning("the hover cable directions cannot hold the payload exactly (residual %.3g N)", res)
+            F = hover_attachment_forces(model, mu_for_cable_angle(p.mass_kg, g, attach, c.angle_deg, c.lean))
+            lam = np.linalg.norm(F, axis=-1)
+            eta = F / lam[:, None]
             stretch = lam / c.stiffness_N_m
             pos = x[4:7] + attach + (c.length_m + stretch)[:, None] * eta
             vel = np.tile(x[10:13], (n, 1)) + np.cross(x[7:10], attach)
@@ -204,15 +208,16 @@ class SimServer:
         for i, veh in enumerate(self.vehicles):
             st = veh.state()
             ap = EmbeddedAutopilot(
-                index=i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
-                max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg),
-                origin=(sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m),
-                start_ned_m=st.position_m, offboard_local_base=o.offboard_local_base,
-                offboard_remote_base=o.offboard_remote_base, offboard_remote_high_base=o.offboard_remote_high_base,
-                gcs_local_base=o.gcs_local_base, gcs_port=o.gcs_port, tap=tap,
+                i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
+                max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), origin_lat_deg=sc.scenario.origin_lat_deg,
+                origin_lon_deg=sc.scenario.origin_lon_deg, origin_alt_m=sc.scenario.origin_alt_m,
+                start_ned_m=st.position_m, tap=tap, offboard_local_base=o.offboard_local_base,
+                offboard_remote_base=o.offboard_remote_base, offboard_remote_base_high=o.offboard_remote_high_base,
+                gcs_local_base=o.gcs_local_base, gcs_remote_port=o.gcs_port,
+                control_rate_hz=o.autopilot_rate_hz, start_armed=airborne,
             )  # fmt: skip
             if airborne:
-                ap.start_airborne_hold(st, self.hover_force[i])
+                ap.preload_hover(self.hover_force[i])
             self.autopilots.append(ap)
         self.commands: list[VehicleCommand] = [IDLE] * len(self.vehicles)
 
@@ -221,20 +226,21 @@ class SimServer:
     def _payload_step(self, f_pay: Array) -> None:
         x = self.payload_x
         R_pts = self.contact_m
-        from towline.attitude import quat_to_dcm
-
-        R = quat_to_dcm(x[:4])
-        pw = R_pts @ R.T + x[4:7]
-        vw = x[10:13] + np.cross(R @ x[7:10], R_pts @ R.T)
-        pen = pw[:, 2]
-        on = pen > 0.0
-        f_ground = np.zeros_like(pw)
-        if on.any():
-            fn = GROUND_STIFFNESS_N_M * pen[on] + GROUND_DAMPING_N_S_M * vw[on, 2]
-            f_ground[on, 2] = -np.maximum(fn, 0.0)
-            f_ground[on, :2] = -GROUND_DAMPING_N_S_M * vw[on, :2]
-        A = self.model.attachment_m.T @ f_pay + R_pts.T @ f_ground
-        f = f_pay.sum(axis=0) + f_ground.sum(axis=0)
+        A = self.model.attachment_m.T @ f_pay
+        f = f_pay.sum(axis=0)
+        if x[6] > -self._contact_reach_m:  # near the ground: contact forces at the rim points and the CoG
+            R = quat_to_dcm(x[:4])
+            pw = R_pts @ R.T + x[4:7]
+            vw = x[10:13] + np.cross(R @ x[7:10], R_pts @ R.T)
+            pen = pw[:, 2]
+            on = pen > 0.0
+            if on.any():
+                f_ground = np.zeros_like(pw)
+                fn = GROUND_STIFFNESS_N_M * pen[on] + GROUND_DAMPING_N_S_M * vw[on, 2]
+                f_ground[on, 2] = -np.maximum(fn, 0.0)
+                f_ground[on, :2] = -GROUND_DAMPING_N_S_M * vw[on, :2]
+                A = A + R_pts.T @ f_ground
+                f = f + f_ground.sum(axis=0)
         self._accel = np.zeros(6)
         self.payload_x = rigid_body.rk4_step(
             x, np.zeros(3), f, A, self.model.inertia_kgm2, self._inertia_inv, self.model.mass_kg,
@@ -245,8 +251,9 @@ class SimServer:
         t = k * self.dt
         n_ap = max(1, int(round(1.0 / (self.dt * self.opts.autopilot_rate_hz))))
         states = [v.state() for v in self.vehicles]
-        if k % n_ap == 0:
-            for i, ap in enumerate(self.autopilots):
+        # the autopilots run at their own rate, staggered over the steps so no step carries all of them
+        for i, ap in enumerate(self.autopilots):
+            if (k + i) % n_ap == 0:
                 ap.poll(t)
                 self.commands[i] = ap.update(t, states[i])
         tension = None
@@ -266,8 +273,8 @@ class SimServer:
                 t + self.dt, x[:4], x[4:7], x[10:13], x[7:10],
                 np.concatenate([self._accel[3:]]) if self._accel is not None else np.zeros(3),
             )  # fmt: skip
-        if k % n_ap == 0:
-            for i, ap in enumerate(self.autopilots):
+        for i, ap in enumerate(self.autopilots):
+            if (k + i) % n_ap == 0:
                 ap.send_telemetry(t, states[i])
         self._log(k, t, states, tension)
 
@@ -310,9 +317,15 @@ class SimServer:
         end = self.opts.duration_s
         dt = self.dt
         chunk: list[float] = []
-        wall0 = time.perf_counter()
+        self.step(0)  # compiles every kernel on the path before the clock starts
+        k = 1
+        # real-time loop: no automatic cyclic-GC pauses (the step allocates no reference cycles);
+        # a young-generation collection runs at each statistics interval instead
+        gc.freeze()
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
+        wall0 = time.perf_counter() - dt
         next_stats = self.opts.stats_interval_s
-        k = 0
         behind_logged = False
         if self.opts.ready_file is not None:
             self.opts.ready_file.write_text("ready\n")
@@ -341,7 +354,10 @@ class SimServer:
                         k * dt, self._health["rtf"], self._health["lag_ms"],
                     )  # fmt: skip
                     next_stats += self.opts.stats_interval_s
+                    gc.collect(0)
         finally:
+            if gc_was_enabled:
+                gc.enable()
             if chunk:
                 self.stats.lags_ms.append(np.array(chunk))
             self.stats.steps = k

@@ -20,6 +20,7 @@ z = 0 (z > 0 is underground).  SI units.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,21 +61,25 @@ class VehicleCommand:
 
 
 IDLE = VehicleCommand(np.zeros(3), 0.0, False)
+_ZERO3 = np.zeros(3)
 
 
 def limit_force(force_N: Array, max_thrust_N: float, max_tilt_rad: float) -> Array:
     """Clip a thrust force to the vehicle's envelope: at most ``max_thrust_N``, at most
     ``max_tilt_rad`` from straight up (-e3), never pushing down."""
-    f = np.asarray(force_N, dtype=float)
-    up = -f[2]
-    horiz = np.hypot(f[0], f[1])
+    fx, fy, fz = float(force_N[0]), float(force_N[1]), float(force_N[2])
+    up = -fz
     if up <= 0.0:
         return np.zeros(3)
-    max_h = up * np.tan(max_tilt_rad)
+    horiz = math.hypot(fx, fy)
+    max_h = up * math.tan(max_tilt_rad)
     if horiz > max_h:
-        f = np.array([f[0] * max_h / horiz, f[1] * max_h / horiz, f[2]])
-    n = np.linalg.norm(f)
-    return f * (max_thrust_N / n) if n > max_thrust_N else f
+        fx, fy = fx * max_h / horiz, fy * max_h / horiz
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if n > max_thrust_N:
+        k = max_thrust_N / n
+        fx, fy, fz = fx * k, fy * k, fz * k
+    return np.array([fx, fy, fz])
 
 
 @dataclass
@@ -111,18 +116,22 @@ class PointVehicle:
         )  # fmt: skip
 
     def step(self, dt_s: float, cmd: VehicleCommand, external_force_N: Array) -> None:
-        thrust = limit_force(cmd.force_N, self.max_thrust_N, self.max_tilt_rad) if cmd.motors_on else np.zeros(3)
-        f = thrust + np.asarray(external_force_N, dtype=float)
-        f[2] += self.mass_kg * self.gravity_m_s2
-        z, vz = self.position_m[2], self.velocity_m_s[2]
-        on_ground = z >= 0.0
-        if on_ground:
-            f[2] -= self.ground_stiffness_N_m * z + self.ground_damping_N_s_m * vz
-            f[0] -= self.ground_damping_N_s_m * self.velocity_m_s[0]
-            f[1] -= self.ground_damping_N_s_m * self.velocity_m_s[1]
-        self._accel = f / self.mass_kg
-        self.velocity_m_s = self.velocity_m_s + dt_s * self._accel
-        self.position_m = self.position_m + dt_s * self.velocity_m_s
-        self._landed = on_ground and thrust[2] > -self.mass_kg * self.gravity_m_s2 and abs(self.velocity_m_s[2]) < 0.2
+        thrust = limit_force(cmd.force_N, self.max_thrust_N, self.max_tilt_rad) if cmd.motors_on else _ZERO3
+        ex, ey, ez = external_force_N[0], external_force_N[1], external_force_N[2]
+        m = self.mass_kg
+        fx, fy, fz = thrust[0] + ex, thrust[1] + ey, thrust[2] + ez + m * self.gravity_m_s2
+        p, v = self.position_m, self.velocity_m_s
+        on_ground = p[2] >= 0.0
+        if on_ground:  # plain floats: this runs for every vehicle at every physics step
+            c = self.ground_damping_N_s_m
+            fz -= self.ground_stiffness_N_m * p[2] + c * v[2]
+            fx -= c * v[0]
+            fy -= c * v[1]
+        ax, ay, az = fx / m, fy / m, fz / m
+        vx, vy, vz = v[0] + dt_s * ax, v[1] + dt_s * ay, v[2] + dt_s * az
+        self._accel = np.array([ax, ay, az])
+        self.velocity_m_s = np.array([vx, vy, vz])
+        self.position_m = np.array([p[0] + dt_s * vx, p[1] + dt_s * vy, p[2] + dt_s * vz])
+        self._landed = on_ground and thrust[2] > -m * self.gravity_m_s2 and abs(vz) < 0.2
         if cmd.motors_on:
             self.yaw_rad = float(cmd.yaw_rad)
