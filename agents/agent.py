@@ -222,7 +222,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     mon = MonitorTx(opts.uav + 1, opts.monitor_dest)
     url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
     own = {"pos": None, "vel": None, "home": None, "t": 0.0}
-    config = Configuration.create_with_component_type(ComponentType.ONBOARD_COMPUTER)
+    config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
     try:
         async with Mavsdk(config) as mavsdk:
             await mavsdk.add_any_connection(url)
@@ -323,6 +323,7 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
             stats.exit_reason = "mission complete"
             return
         if np.linalg.norm(uav_pos - start_pos) > opts.geofence_m:
+            log.warning("uav %d: geofence: at %s, started at %s", opts.uav, uav_pos.round(2), start_pos.round(2))
             stats.exit_reason = "geofence"
             stats.holds.append({"t_wall": now, "reason": "geofence"})
             return

@@ -61,10 +61,10 @@ class MonitorLogger(threading.Thread):
         self.mav.robust_parsing = True
         self.rows: list[tuple[float, int, str, float, float, float]] = []
         self.sim_time_s = 0.0
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def run(self) -> None:
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             try:
                 data = self.sock.recv(65536)
             except TimeoutError:
@@ -84,7 +84,7 @@ class MonitorLogger(threading.Thread):
                         self.sim_time_s = max(self.sim_time_s, t)
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
         self.join(timeout=2.0)
         self.sock.close()
 

@@ -32,6 +32,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from towline.attitude import cross
+from towline.cables import mu_for_cable_angle  # noqa: F401 - re-exported: the laws set mu from the angle
 from towline.payload import PayloadModel
 
 Array = NDArray[np.float64]
@@ -100,23 +101,6 @@ def radial_term(mu: float, R: Array, attach_m: Array) -> Array:
     ``p^c`` is relative to the centroid of the points the agents distribute over."""
     pc = attach_m - attach_m.mean(axis=0)
     return mu * pc @ R.T
-
-
-def mu_for_cable_angle(
-    payload_mass_kg: float, gravity_m_s2: float, attach_m: Array, angle_deg: float, lean: str
-) -> float:
-    """The radial gain of 5-5 that tilts the hover cables by ``angle_deg`` from the vertical.
-
-    In hover each point carries about ``m_o g / n`` vertically, the radial term adds
-    ``|mu| |p^c|`` horizontally, so ``tan(angle) = |mu| |p^c| n / (m_o g)``.  The thesis'
-    ``mu = -m_o g / n`` (5-4) gives 58 deg with |p^c| = 1.59 m, not the 45 deg it states
-    (erratum, DESIGN.md); the angle is therefore the setting, mu derived from it.
-    ``lean = "inward"`` (mu < 0, the thesis' sign) pulls the payload's points toward the
-    centre, so the UAVs sit inside the rim; ``"outward"`` (mu > 0) spreads them."""
-    n = attach_m.shape[0]
-    rad = float(np.mean(np.linalg.norm(attach_m - attach_m.mean(axis=0), axis=-1)))
-    mag = payload_mass_kg * gravity_m_s2 / n * np.tan(np.radians(angle_deg)) / rad
-    return -mag if lean == "inward" else mag
 
 
 class DesiredMotion(NamedTuple):

@@ -1,0 +1,76 @@
+"""End to end: `towline run` with real processes — the server, one agent per UAV (MAVSDK
+offboard over loopback UDP), the signed payload broadcast — three leaders and three
+followers on point vehicles, ~15 s of mission. Asserts convergence toward the
+reference, that every agent streamed setpoints, that no process is left behind, and
+that the tlog is readable by pymavlink."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+SCENARIO = "ch5_three_leaders_ten_followers"
+OVERRIDES = [
+    "agents.n_followers=3",
+    "cables.model=elastic",
+    "rates.control_rate_hz=100",
+    "vehicles.max_thrust_N=100",  # the thesis load (~25 N each) within PX4-like thrust limits (min 12 %)
+    "vehicles.max_tilt_deg=60",
+]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sitl") / "run"
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    proc = subprocess.run(
+        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "15", "--out", str(out)],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out
+
+
+def _children_alive(out: Path) -> list[str]:
+    """Any process still running with the run directory in its command line."""
+    alive = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if str(out) in cmd and "pytest" not in cmd:
+            alive.append(cmd)
+    return alive
+
+
+def test_sitl_run_converges_and_cleans_up(run_dir):
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["mode"] == "sitl"
+    # 15 s of mission after a 4 s step toward a 3.7 m / 60 deg reference: well inside the 5 % band
+    assert s["payload"]["final_position_error_m"] < 0.19
+    assert s["payload"]["final_attitude_error_deg"] < 5.0
+    sitl = s["sitl"]
+    assert sitl["agents_reporting"] == 6
+    assert sitl["setpoint_rate_hz_p50"] >= 90.0
+    assert sitl["payload_packets_rejected"] == 0
+    assert not _children_alive(run_dir)
+
+
+def test_tlog_is_readable(run_dir):
+    mlog = mavutil.mavlink_connection(str(run_dir / "sim" / "telemetry.tlog"))
+    types = set()
+    for _ in range(20000):
+        m = mlog.recv_match(blocking=False)
+        if m is None:
+            break
+        types.add(m.get_type())
+    assert {"HEARTBEAT", "HIGHRES_IMU", "ODOMETRY"} <= types
