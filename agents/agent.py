@@ -62,8 +62,8 @@ class AgentOptions:
     mission_start_s: float = 3.0
     mission_end_s: float | None = None
     stream_timeout_s: float = 0.5
-    max_accel_m_s2: float = 15.0
-    max_tilt_deg: float = 40.0
+    max_thrust_N: float | None = None  # default: the scenario's vehicles.max_thrust_N
+    max_tilt_deg: float | None = None  # default: the scenario's vehicles.max_tilt_deg
     geofence_m: float = 30.0
     monitor_dest: tuple[str, int] = ("127.255.255.255", 14651)
     stats_path: Path | None = None
@@ -158,22 +158,23 @@ def _observer_row(obs, j: int):
     return replace(obs, **kw)
 
 
-def limit_accel(a: np.ndarray, g: float, max_accel: float, max_tilt_deg: float) -> np.ndarray:
-    """Safety limits on the acceleration setpoint: the thrust direction ``a - g e3`` within
-    ``max_tilt_deg`` of straight up and the setpoint within ``max_accel`` of hover."""
+def limit_accel(a: np.ndarray, g: float, max_thrust_accel: float, max_tilt_deg: float) -> np.ndarray:
+    """Safety limits on the acceleration setpoint ``a`` (= F/m + g e3): the thrust part
+    ``a - g e3`` points within ``max_tilt_deg`` of straight up, has at least 10 % of g
+    upward, and at most ``max_thrust_accel`` (= max thrust / mass) in magnitude."""
     thrust = a - g * E3
     up = -thrust[2]
-    if up <= 0.1 * g:
+    if up < 0.1 * g:
         thrust = np.array([thrust[0], thrust[1], -0.1 * g])
         up = 0.1 * g
     h = math.hypot(thrust[0], thrust[1])
     hmax = up * math.tan(math.radians(max_tilt_deg))
     if h > hmax:
         thrust[:2] *= hmax / h
-    a = thrust + g * E3
-    d = a - g * E3 * 0.0
-    n = np.linalg.norm(d)
-    return a if n <= max_accel else a * (max_accel / n)
+    n = float(np.linalg.norm(thrust))
+    if n > max_thrust_accel:
+        thrust *= max_thrust_accel / n
+    return thrust + g * E3
 
 
 class MonitorTx:
@@ -276,6 +277,8 @@ def _read_mission(opts: AgentOptions) -> bool:
 
 
 async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m) -> None:
+    max_thrust = opts.max_thrust_N if opts.max_thrust_N is not None else sc.vehicles.max_thrust_N
+    max_tilt = opts.max_tilt_deg if opts.max_tilt_deg is not None else sc.vehicles.max_tilt_deg
     mission_started = False
     have_mission = _read_mission(opts)
     ready = False
@@ -285,6 +288,8 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
     last_mon = 0.0
     while True:
         next_tick += dt
+        if time.monotonic() - next_tick > dt:  # running late: skip ticks instead of bursting
+            next_tick = time.monotonic()
         rx.poll()
         imu, odom = rx.latest_imu, rx.latest_odometry
         if imu is not None:
@@ -336,7 +341,7 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
             # before the mission: hold where we are with the hover feed-forward of the cable
             F, e = None, np.zeros(6)
         if F is not None:
-            a = limit_accel(F / m + g * E3, g, opts.max_accel_m_s2, opts.max_tilt_deg)
+            a = limit_accel(F / m + g * E3, g, max_thrust / m, max_tilt)
             if not np.all(np.isfinite(a)):
                 a = np.array([0.0, 0.0, 0.0])  # never send NaN: a zero acceleration setpoint is a hover
             await off.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))

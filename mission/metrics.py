@@ -89,12 +89,12 @@ def leader_metrics(res: StudyResult) -> dict:
     fb_f_rms, _ = _rms_peak(fb[..., 3:])
     fb_t_rms, _ = _rms_peak(fb[..., :3])
     return {
-        "force_rms_N": f_rms,
-        "force_peak_N": f_peak,
-        "torque_rms_Nm": t_rms,
-        "torque_peak_Nm": t_peak,
-        "feedback_force_rms_N": fb_f_rms,
-        "feedback_torque_rms_Nm": fb_t_rms,
+        "force_rms_N": _f(f_rms),
+        "force_peak_N": _f(f_peak),
+        "torque_rms_Nm": _f(t_rms),
+        "torque_peak_Nm": _f(t_peak),
+        "feedback_force_rms_N": _f(fb_f_rms),
+        "feedback_torque_rms_Nm": _f(fb_t_rms),
         "uav_force_rms_N": None,  # UAV leaders only (chapters 5-6)
         "uav_force_peak_N": None,
     }
@@ -191,6 +191,13 @@ def consensus_metrics(res: StudyResult) -> dict:
     if est.shape[1] == 0:
         return {}
     t = res.t_s
+    ok = np.all(np.isfinite(est), axis=(1, 2))  # SITL: the followers' published estimates, where known
+    if not ok.all():
+        if not ok.any():
+            return {}
+        first = int(np.argmax(ok))
+        est, t = est[first:], t[first:]
+        res = StudyResult(**{**res.__dict__, "estimates": est, "t_s": t, "leader_error6": res.leader_error6[first:]})
     d = disagreement(est)
     out = _decay_stats(t, d, "disagreement_")
     out["time_to_1pct_disagreement_s"] = out.pop("disagreement_time_to_1pct_s")

@@ -31,6 +31,10 @@ from towline.keys import write_key
 from towline.scenario import Scenario, ScenarioError
 
 log = logging.getLogger(__name__)
+# On one machine the simulator is the truth and must keep real time; the agents (14 processes
+# on two cores for the largest scenario) yield to it: an agent that runs late sees a late stream
+# (and says so in its latency figures), a late simulator would falsify the physics.
+AGENT_NICE = 5
 
 
 @dataclass
@@ -104,10 +108,17 @@ class Children:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def start(self, name: str, argv: list[str], nice: int = 0) -> subprocess.Popen:
         fh = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        p = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+
+        def lower_priority() -> None:
+            if nice:
+                os.nice(nice)
+
+        p = subprocess.Popen(
+            argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env, preexec_fn=lower_priority
+        )
         self.procs[name] = p
         return p
 
@@ -174,6 +185,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
                 py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                       "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
                       "--stats", str(out / "agents" / f"uav_{i:02d}.json")],
+                nice=AGENT_NICE,
             )  # fmt: skip
 
         def all_ready():

@@ -26,6 +26,7 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     t_all = truth["t_s"]
     start, end = mission["mission_start_s"], mission["mission_end_s"]
     sel = (t_all >= start) & (t_all <= end + 1e-9)
+    # the estimates are logged from the agents' first published sample on: drop earlier rows
     t = t_all[sel] - start
     x = truth["payload"][sel]
     q = x[:, :4].copy()
@@ -66,12 +67,12 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
                 if m.sum() >= 2:
                     tm = mon["t_s"][m] - start
                     for c in range(3):
-                        est[:, j, part.start + c] = np.interp(t, tm, mon["xyz"][m][:, c], left=np.nan, right=np.nan)
+                        est[:, j, part.start + c] = np.interp(t, tm, mon["xyz"][m][:, c], left=np.nan)
     e_l = np.concatenate([mrp - ref[:, :3], x[:, 4:7] - ref[:, 3:]], axis=-1)
     res = StudyResult(
         scenario=sc, alone=False, t_s=t, state=state, mrp=mrp, ref=ref, leader_wrench=lw,
         leader_feedback=np.full_like(lw, np.nan), leader_error6=e_l,
-        estimates=np.nan_to_num(est, nan=0.0) if n_f else est, follower_command=cable_force[:, lay.follower_rows],
+        estimates=est, follower_command=cable_force[:, lay.follower_rows],
         wall_s=0.0,
         extra={"tension": truth["tension"][sel], "uav_pos": pos, "leader_uav_force": truth["force"][sel][:, lr]},
     )  # fmt: skip

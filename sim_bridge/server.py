@@ -42,6 +42,15 @@ Array = NDArray[np.float64]
 GROUND_STIFFNESS_N_M = 2e4  # per payload contact point
 GROUND_DAMPING_N_S_M = 600.0
 PAYLOAD_CONTACT_POINTS = 8
+# the offboard (agent) link: the agent's own position and velocity fast, the rest at low rates
+# (PX4's onboard profile streams ~200 messages/s that an agent would parse and drop)
+AGENT_LINK_RATES_HZ = {
+    "LOCAL_POSITION_NED": 50.0,
+    "ATTITUDE_QUATERNION": 10.0,
+    "ATTITUDE": 5.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "VFR_HUD": 1.0,
+}
 JSBSIM_DT_S = 0.001  # JSBSim's own step; a server step of 2 ms runs two of them
 
 
@@ -214,7 +223,8 @@ class SimServer:
                 start_ned_m=st.position_m, tap=tap, offboard_local_base=o.offboard_local_base,
                 offboard_remote_base=o.offboard_remote_base, offboard_remote_base_high=o.offboard_remote_high_base,
                 gcs_local_base=o.gcs_local_base, gcs_remote_port=o.gcs_port,
-                control_rate_hz=o.autopilot_rate_hz, start_armed=airborne,
+                control_rate_hz=o.autopilot_rate_hz, start_armed=airborne, offboard_rates_hz=AGENT_LINK_RATES_HZ,
+                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg},  # DESIGN: PX4's limits set to the vehicle's
             )  # fmt: skip
             if airborne:
                 ap.preload_hover(self.hover_force[i])

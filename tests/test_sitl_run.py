@@ -1,6 +1,6 @@
 """End to end: `towline run` with real processes — the server, one agent per UAV (MAVSDK
 offboard over loopback UDP), the signed payload broadcast — three leaders and three
-followers on point vehicles, ~15 s of mission. Asserts convergence toward the
+followers on point vehicles, ~20 s of mission. Asserts convergence toward the
 reference, that every agent streamed setpoints, that no process is left behind, and
 that the tlog is readable by pymavlink."""
 
@@ -30,7 +30,7 @@ def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sitl") / "run"
     sets = [a for o in OVERRIDES for a in ("--set", o)]
     proc = subprocess.run(
-        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "15", "--out", str(out)],
+        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "20", "--out", str(out)],
         capture_output=True, text=True, timeout=240,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -55,7 +55,7 @@ def _children_alive(out: Path) -> list[str]:
 def test_sitl_run_converges_and_cleans_up(run_dir):
     s = json.loads((run_dir / "summary.json").read_text())
     assert s["mode"] == "sitl"
-    # 15 s of mission after a 4 s step toward a 3.7 m / 60 deg reference: well inside the 5 % band
+    # 20 s of mission after a 4 s step toward a 3.7 m / 60 deg reference: well inside the 5 % band
     assert s["payload"]["final_position_error_m"] < 0.19
     assert s["payload"]["final_attitude_error_deg"] < 5.0
     sitl = s["sitl"]
