@@ -344,7 +344,10 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
             a = limit_accel(F / m + g * E3, g, max_thrust / m, max_tilt)
             if not np.all(np.isfinite(a)):
                 a = np.array([0.0, 0.0, 0.0])  # never send NaN: a zero acceleration setpoint is a hover
-            await off.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
+            # the binding's blocking call only queues one MAVLink message (~0.1 ms): made directly it
+            # saves the thread-pool round trip the async wrapper pays per setpoint (~a third of the
+            # agent's CPU at 100 Hz, which 13 agents on two cores cannot afford)
+            off._plugin.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
             stats.setpoints += 1
             stats.setpoint_times.append(time.monotonic())
             stats.latencies_ms.append((time.monotonic() - imu.arrival_s) * 1e3 if imu is not None else 0.0)
