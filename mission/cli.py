@@ -119,7 +119,18 @@ def _print_summary(s: dict, out: Path) -> None:
             f"{iw['max_attitude_deviation_deg']:.3g} deg after the step"
         )
     print(f"  timing: {tim['wall_s']:.2f} s wall, {tim['realtime_factor']:.1f}x real time")
-    print(f"  wrote {out}/summary.json and {out}/trace.npz (towline report {out})")
+    if s["mode"] == "sitl":
+        sitl = s["sitl"]
+        print(
+            f"  sitl: setpoints {g(sitl['setpoint_rate_hz_p50'], '.0f')} Hz p50"
+            f" (min {g(sitl['setpoint_rate_hz_min'], '.0f')}),"
+            f" stream packets rejected {sitl['payload_packets_rejected']}, dropped {sitl['payload_packets_dropped']},"
+            f" agent loop latency p50 {g(sitl['agent_loop_latency_ms_p50'], '.1f')} ms, server step lag p99"
+            f" {g(sitl['step_lag_ms_p99'], '.1f')} ms"
+        )
+        print(f"  wrote {out}/summary.json, {out}/sim/telemetry.tlog, {out}/sim/truth.npz and logs in {out}/logs")
+    else:
+        print(f"  wrote {out}/summary.json and {out}/trace.npz (towline report {out})")
 
 
 def cmd_gains(args) -> int:
