@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 
 ONBOARD_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 OFFBOARD_AFTER_SETPOINTS = 5  # streamed before switching to offboard (>= 2 Hz for PX4 by then)
+MAX_OBSERVER_STEP_S = 0.05  # longer gaps (a stalled agent) are capped; the stream-loss failsafe covers real stalls
 
 
 def vehicle_port(index: int, low_base: int = 14540, high_base: int = 14700) -> int:
@@ -115,6 +116,7 @@ class AgentLaw:
         self.ca = cable_agents(sc, rows=[uav])
         self.observer = None
         self.state = None
+        self._t_last = None
         # references are relative to the start pose (DESIGN.md): airborne, the payload starts
         # hanging at start_altitude_m above the shared origin
         h = sc.scenario.start_altitude_m if sc.scenario.start == "airborne" else 0.0
@@ -126,6 +128,7 @@ class AgentLaw:
 
     def start(self, meas) -> None:
         """Observers start with the mission, initialised as the scenario says (C-1)."""
+        self._t_last = meas.t_s
         if self.observer is not None:
             guess = initial_guesses(self.sc, meas.position_m, meas.nu)
             j = self.follower_index
@@ -133,9 +136,15 @@ class AgentLaw:
             self.state = self.observer.init_state(meas, g)
 
     def force(self, t_mission_s: float, meas, dt: float, uav_pos, uav_vel) -> tuple[np.ndarray, np.ndarray]:
-        """F (3,) world on the UAV body and the 6-vector estimate e (for the monitor)."""
+        """F (3,) world on the UAV body and the 6-vector estimate e (for the monitor).
+
+        The observer advances by the stream-clock time since its last step (not the nominal
+        period): a late or skipped tick must not make the estimate lose time."""
         if self.observer is not None:
-            self.state = self.observer.step(self.state, meas, dt)
+            elapsed = dt if self._t_last is None else meas.t_s - self._t_last
+            self._t_last = meas.t_s
+            if elapsed > 0.0:
+                self.state = self.observer.step(self.state, meas, min(elapsed, MAX_OBSERVER_STEP_S))
             e = self.observer.estimate6(self.state)
             rate = self.observer.control_inputs(self.state, meas).rate6
             rate = np.broadcast_to(rate, (1, 6))

@@ -16,6 +16,7 @@ import numpy as np
 from agents.laws.setup import agent_layout, reference_at
 from mission.metrics import summarize
 from mission.study import StudyResult
+from mission.trace import write_trace
 from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.measurement import continuous_quat
 from towline.scenario import Scenario
@@ -74,8 +75,13 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         leader_feedback=np.full_like(lw, np.nan), leader_error6=e_l,
         estimates=est, follower_command=cable_force[:, lay.follower_rows],
         wall_s=0.0,
-        extra={"tension": truth["tension"][sel], "uav_pos": pos, "leader_uav_force": truth["force"][sel][:, lr]},
+        extra={
+            "tension": truth["tension"][sel], "uav_pos": pos, "leader_uav_force": truth["force"][sel][:, lr],
+            "uav_force": truth["force"][sel], "cable_err_deg": np.full(truth["tension"][sel].shape, np.nan),
+            "attach_m": P,
+        },
     )  # fmt: skip
+    write_trace(out / "trace.npz", res, mode="sitl")  # towline report reads a run as it reads a study
     s = summarize(res)
     s["mode"] = "sitl"
     s["mission_start_s"] = start

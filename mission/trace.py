@@ -55,7 +55,7 @@ def _arrays(res: StudyResult, prefix: str) -> dict[str, np.ndarray]:
     }
 
 
-def write_trace(path: Path, res: StudyResult, bench: StudyResult | None = None) -> None:
+def write_trace(path: Path, res: StudyResult, bench: StudyResult | None = None, mode: str = "study") -> None:
     sc = res.scenario
     arrays = _arrays(res, "")
     if bench is not None:
@@ -68,7 +68,7 @@ def write_trace(path: Path, res: StudyResult, bench: StudyResult | None = None) 
         "step_time_s": sc.reference.step_time_s,
         "n_leaders": sc.agents.n_leaders,
         "n_followers": sc.agents.n_followers,
-        "mode": "study",
+        "mode": mode,
         "leader_kind": sc.agents.leader_kind,
         "cable_length_m": sc.cables.length_m,
     }
