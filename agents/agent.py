@@ -126,6 +126,20 @@ class AgentLaw:
             self.follower_index = j
             self.observer = _observer_row(laws.observer, j)
 
+    def warm_up(self) -> None:
+        """Run the laws once on a level payload at rest so every compiled kernel is built (or
+        loaded from numba's cache) before the vehicle is flown: a first compile takes seconds
+        and must not stall the control loop."""
+        from towline.measurement import PayloadMeasurement
+
+        z = np.zeros(3)
+        meas = PayloadMeasurement(0.0, z, np.eye(3), z, z, z, z, z)
+        start = self.ca.model.attachment_m[self.row] + np.array([0.0, 0.0, -1.0])
+        saved = (self.state, self._t_last)
+        self.start(meas)
+        self.force(0.0, meas, 0.01, start, z)
+        self.state, self._t_last = saved
+
     def start(self, meas) -> None:
         """Observers start with the mission, initialised as the scenario says (C-1)."""
         self._t_last = meas.t_s
@@ -220,6 +234,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     law = AgentLaw(sc, opts.uav)
+    law.warm_up()
     g = sc.payload.gravity_m_s2
     m = sc.vehicles.mass_kg
     origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
