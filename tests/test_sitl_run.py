@@ -19,6 +19,9 @@ SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = [
     "agents.n_followers=3",
     "cables.model=elastic",
+    # leaning outward: with inward-leaning cables the position-held hover before the mission is
+    # unstable in yaw (the payload turns over, then the laws recover it); outward it is not
+    "cables.lean=outward",
     "rates.control_rate_hz=100",
     "vehicles.max_thrust_N=100",  # the thesis load (~25 N each) within PX4-like thrust limits (min 12 %)
     "vehicles.max_tilt_deg=60",
@@ -57,7 +60,8 @@ def test_sitl_run_converges_and_cleans_up(run_dir):
     assert s["mode"] == "sitl"
     # 20 s of mission after a 4 s step toward a 3.7 m / 60 deg reference: well inside the 5 % band
     assert s["payload"]["final_position_error_m"] < 0.19
-    assert s["payload"]["final_attitude_error_deg"] < 5.0
+    assert s["payload"]["final_attitude_error_deg"] < 3.0
+    assert s["payload"]["settling_time_s"] is not None  # inside the 5 % / 3 deg band for good
     sitl = s["sitl"]
     assert sitl["agents_reporting"] == 6
     assert sitl["setpoint_rate_hz_p50"] >= 90.0
