@@ -33,8 +33,8 @@ MAVSDK or pymavlink script flies it unmodified:
   LOCAL_POSITION_NED and the LOCAL_NED setpoint frame have their origin at the vehicle's own
   start point (``start_ned_m``); GLOBAL_POSITION_INT, HOME_POSITION and GPS_GLOBAL_ORIGIN
   give the mapping to the shared origin.  Geodetic coordinates use a flat-earth (local
-  tangent plane, equirectangular) conversion about the shared origin with PX4's earth
-  radius 6371 km -- see ``ned_to_geodetic`` / ``geodetic_to_ned``; its error is far below
+  tangent plane, equirectangular) conversion about the shared origin, the project's one
+  mapping (``towline.geo``, also the agents') -- see ``ned_to_geodetic``; its error is far below
   the degE7 (1.1 cm) quantisation within a few km of the origin.
 
 Deviations from PX4, on purpose: a setpoint with a NaN/inf in a field its type_mask uses is
@@ -57,6 +57,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState, limit_force
+from towline.geo import geodetic_from_ned, ned_from_geodetic
 
 Array = np.ndarray
 Tap = Callable[[bytes], None]
@@ -71,7 +72,6 @@ GCS_LOCAL_BASE = 18570
 GCS_REMOTE_PORT = 14550
 PEER_TIMEOUT_S = 10.0  # an address that talked to a link keeps getting its traffic this long
 COMP_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
-EARTH_RADIUS_M = 6371000.0  # PX4 CONSTANTS_RADIUS_OF_EARTH
 
 
 def offboard_remote_port(
@@ -114,19 +114,15 @@ def decode_px4_custom_mode(custom_mode: int) -> tuple[int, int]:
 def ned_to_geodetic(
     origin_lat_deg: float, origin_lon_deg: float, origin_alt_m: float, ned_m
 ) -> tuple[float, float, float]:
-    """(lat_deg, lon_deg, alt_m AMSL) of a point ``ned_m`` metres from the origin (flat earth)."""
-    n, e, d = (float(v) for v in ned_m)
-    lat = origin_lat_deg + math.degrees(n / EARTH_RADIUS_M)
-    lon = origin_lon_deg + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(origin_lat_deg))))
-    return lat, lon, origin_alt_m - d
+    """(lat_deg, lon_deg, alt_m AMSL) of a point ``ned_m`` metres from the origin: the
+    project's one flat-earth mapping (``towline.geo``), which the agents invert."""
+    return geodetic_from_ned(ned_m, (origin_lat_deg, origin_lon_deg, origin_alt_m))
 
 
 def geodetic_to_ned(origin_lat_deg: float, origin_lon_deg: float, origin_alt_m: float,
                     lat_deg: float, lon_deg: float, alt_m: float) -> Array:
     """Inverse of ``ned_to_geodetic``."""
-    n = math.radians(lat_deg - origin_lat_deg) * EARTH_RADIUS_M
-    e = math.radians(lon_deg - origin_lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(origin_lat_deg))
-    return np.array([n, e, origin_alt_m - alt_m])
+    return ned_from_geodetic(lat_deg, lon_deg, alt_m, (origin_lat_deg, origin_lon_deg, origin_alt_m))
 
 
 # --------------------------------------------------------------------------------------

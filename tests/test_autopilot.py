@@ -549,7 +549,9 @@ def test_local_and_global_positions_agree_through_the_origin(make_sim):
     assert np.allclose([lpn.x, lpn.y, lpn.z], [3.0, 4.0, -4.0], atol=1e-5)  # relative to its own start
     assert np.allclose([lpn.vx, lpn.vy, lpn.vz], [1.0, 2.0, -0.5], atol=1e-6)
     gpi = client.take("GLOBAL_POSITION_INT")[-1]
-    m_per_deg_lat = 6371000.0 * math.pi / 180.0  # 111194.93 m (PX4's spherical earth)
+    # the project's one flat-earth mapping (towline.geo): WGS-84's equatorial radius, the same sphere the
+    # JSBSim vehicles fly on (PX4's own map projection uses 6371 km; 0.1 % apart, mm at these ranges)
+    m_per_deg_lat = 6378137.0 * math.pi / 180.0
     m_per_deg_lon = m_per_deg_lat * math.cos(math.radians(origin[0]))
     assert gpi.lat == round((origin[0] + 13.0 / m_per_deg_lat) * 1e7)  # shared-origin NED 13 m north
     assert gpi.lon == round((origin[1] - 1.0 / m_per_deg_lon) * 1e7)
