@@ -264,6 +264,13 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_monitor(args) -> int:
+    from mission.monitor import run_monitor
+
+    run_monitor(args.connect, None if args.no_bus else args.bus_port, args.duration)
+    return 0
+
+
 def cmd_report(args) -> int:
     from mission.report import make_report
 
@@ -338,6 +345,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", metavar="FILE")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
     p.set_defaults(func=cmd_keygen)
+
+    p = sub.add_parser("monitor", help="live terminal ground-station view of a run or of any PX4 fleet")
+    p.add_argument("--connect", metavar="URL", help="a MAVLink GCS connection, e.g. udpin:0.0.0.0:14550")
+    p.add_argument("--bus-port", type=int, default=14651, help="the monitoring bus port (default 14651)")
+    p.add_argument("--no-bus", action="store_true", help="do not listen to the monitoring bus")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds and print the last view")
+    p.set_defaults(func=cmd_monitor)
 
     p = sub.add_parser("report", help="thesis-style figures of a study or run directory into DIR/figures/")
     p.add_argument("dir", metavar="DIR")
