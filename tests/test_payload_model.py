@@ -321,8 +321,12 @@ def test_parameterized_coriolis_matches_the_thesis_form(s, q_dot):
     expected = -Ji.T @ (M @ Ji @ _j_dot(s, q_dot[:3]) + rho_tilde) @ Ji @ q_dot
     got = parameterized_coriolis(MODEL, s, q_dot)
     assert got.shape == (6,)
-    # |J^-1| <= 4 so nu <= 100 and the quadratic terms reach ~1e5: relative round-off 1e-15
-    scale = max(1.0, float(np.abs(expected).max()))
+    # round-off scales with the terms that cancel, not with the result (which can be ~0, e.g. at
+    # sigma = 0 where the gyroscopic terms of an axisymmetric body vanish): |rho| |J^-1 q_dot| and
+    # |M J^-1 J_dot| |J^-1 q_dot|^2 reach ~1e5; relative round-off ~1e-15 of that
+    terms = float(np.linalg.norm(rho) * np.linalg.norm(Ji @ q_dot))
+    terms += float(np.abs(M @ Ji @ _j_dot(s, q_dot[:3])).max() * np.linalg.norm(Ji @ q_dot))
+    scale = max(1.0, float(np.abs(expected).max()), terms * float(np.abs(Ji).max()))
     np.testing.assert_allclose(got, expected, atol=1e-13 * scale)
 
 
