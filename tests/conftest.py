@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import settings
 
 from agents.laws.consensus import leader_inputs
 from agents.laws.wrench import attachment_forces
 from towline.payload import accel_full, adjoint_transpose
+
+# Property tests draw the same examples on every run (CI must not pass or fail by luck);
+# run with --hypothesis-profile=explore to search new ones.
+settings.register_profile("towline", derandomize=True, deadline=None)
+settings.register_profile("explore", deadline=None)
+settings.load_profile("towline")
 
 
 def total_wrench(laws, model, meas, ref, follower_state) -> np.ndarray:
