@@ -79,6 +79,7 @@ class AgentStats:
     setpoint_times: list = field(default_factory=list)
     latencies_ms: list = field(default_factory=list)
     holds: list = field(default_factory=list)
+    stream_rates_hz: list = field(default_factory=list)  # HIGHRES_IMU arrival rate, sampled once a second
     exit_reason: str = ""
 
     def summary(self, rx_counters: dict) -> dict:
@@ -98,6 +99,7 @@ class AgentStats:
             "loop_latency_ms_p99": float(np.percentile(lat, 99)),
             "payload_stream": rx_counters,
             "holds": self.holds,
+            "payload_stream_rate_hz": float(np.median(self.stream_rates_hz)) if self.stream_rates_hz else None,
             "exit_reason": self.exit_reason,
         }
 
@@ -310,6 +312,7 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
     start_pos = None
     next_tick = time.monotonic()
     last_mon = 0.0
+    last_rate = time.monotonic()
     while True:
         next_tick += dt
         if time.monotonic() - next_tick > dt:  # running late: skip ticks instead of bursting
@@ -381,4 +384,7 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
         if now - last_mon > 0.05:
             mon.send(t_sim, e)
             last_mon = now
+        if mission_started and now - last_rate > 1.0:
+            stats.stream_rates_hz.append(rx.rates_hz(now).get("HIGHRES_IMU", 0.0))
+            last_rate = now
         await asyncio.sleep(max(0.0, next_tick - time.monotonic()))

@@ -103,7 +103,11 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         "agents_reporting": len(ok),
         "setpoint_rate_hz_p50": float(np.median([a["setpoint_rate_hz_p50"] for a in ok])) if ok else None,
         "setpoint_rate_hz_min": float(min(a["setpoint_rate_hz_min"] for a in ok)) if ok else None,
-        "payload_stream_rate_hz": sim_stats.get("imu_rate_hz"),
+        "payload_stream_rate_hz": (
+            float(np.median(rates))
+            if (rates := [a["payload_stream_rate_hz"] for a in ok if a.get("payload_stream_rate_hz")])
+            else None
+        ),  # HIGHRES_IMU as the agents' receivers measured it
         "payload_packets_dropped": total("dropped"),
         "payload_packets_rejected": int(sum(total(k) for k in rejected_keys)),
         "payload_packets_late": total("late"),
@@ -116,4 +120,3 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     }
     s["timing"] = {"wall_s": sim_stats.get("wall_s"), "realtime_factor": sim_stats.get("realtime_factor")}
     return s
-

@@ -66,6 +66,7 @@ def test_sitl_run_converges_and_cleans_up(run_dir):
     assert sitl["agents_reporting"] == 6
     assert sitl["setpoint_rate_hz_p50"] >= 90.0
     assert sitl["payload_packets_rejected"] == 0
+    assert sitl["payload_stream_rate_hz"] >= 240.0  # HIGHRES_IMU is sent at 250 Hz
     assert not _children_alive(run_dir)
 
 
