@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import nnls
 
 from towline.payload import E3, PayloadModel, generalized_inverse
 
@@ -40,32 +39,3 @@ def hover_attachment_forces(model: PayloadModel, mu: float) -> Array:
     w = np.concatenate([np.zeros(3), -model.mass_kg * model.gravity_m_s2 * E3])
     Jdag = generalized_inverse(np.eye(3), p)
     return mu * (p - p.mean(axis=0)) + np.einsum("nij,j->ni", Jdag, w)
-
-
-def hover_directions(attach_m: Array, angle_deg: float, lean: str) -> Array:
-    """Cable directions in hover (payload level): tilted ``angle_deg`` from straight up,
-    toward the centroid of the points (``lean = "inward"``, the thesis' mu < 0) or away
-    from it ("outward"). (n, 3) unit vectors, world NED at R_o = I."""
-    pc = attach_m - attach_m.mean(axis=0)
-    horiz = pc.copy()
-    horiz[:, 2] = 0.0
-    norm = np.linalg.norm(horiz, axis=-1, keepdims=True)
-    radial = np.where(norm > 1e-12, horiz / np.where(norm > 1e-12, norm, 1.0), 0.0)
-    sign = -1.0 if lean == "inward" else 1.0
-    a = np.radians(angle_deg)
-    return -np.cos(a) * E3 + sign * np.sin(a) * radial
-
-
-def static_tensions(model: PayloadModel, directions: Array) -> tuple[Array, float]:
-    """Non-negative cable tensions (N) holding the payload still at R_o = I along the given
-    directions: the least-squares solution of sum lambda_i eta_i = m g (-e3) and
-    sum p_i x lambda_i eta_i = 0 (5-3 at rest); returns the tensions and the residual norm
-    (zero when the directions admit an exact equilibrium)."""
-    p = model.attachment_m
-    A = np.vstack([np.cross(p, directions).T, directions.T])  # (6, n)
-    b = np.concatenate([np.zeros(3), -model.mass_kg * model.gravity_m_s2 * E3])
-    lam, res = nnls(A, b)
-    if res > 1e-9 * np.linalg.norm(b):  # the given directions cannot hold it: least squares on the magnitudes
-        lam = np.clip(np.linalg.lstsq(A, b, rcond=None)[0], 0.0, None)
-        res = float(np.linalg.norm(A @ lam - b))
-    return lam, float(res)

@@ -31,7 +31,6 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from towline.attitude import cross
 from towline.cables import mu_for_cable_angle  # noqa: F401 - re-exported: the laws set mu from the angle
 from towline.payload import PayloadModel
 
@@ -93,14 +92,6 @@ def _cable_kinematics_kernel(R, r_o, v_o, omega_o, attach, r_uav, v_uav, eta, et
         d_dot = v_uav[i] - (v_o + _cross(w_world, p_w))
         ed = (d_dot - e * (e[0] * d_dot[0] + e[1] * d_dot[1] + e[2] * d_dot[2])) / Li
         eta[i], eta_dot[i], omega[i], L[i] = e, ed, _cross(e, ed), Li
-
-
-def radial_term(mu: float, R: Array, attach_m: Array) -> Array:
-    """F_mu,i = mu R p_i^c (5-5): zero net wrench, sets the cables' lean in hover.
-
-    ``p^c`` is relative to the centroid of the points the agents distribute over."""
-    pc = attach_m - attach_m.mean(axis=0)
-    return mu * pc @ R.T
 
 
 class DesiredMotion(NamedTuple):
@@ -434,8 +425,3 @@ def cable_commands(
         ca.gains, ca.model.gravity_m_s2,
     )  # fmt: skip
     return CableCommand(F, fd, ref, cab)
-
-
-def cable_direction_error(eta: Array, eta_des: Array) -> Array:
-    """e_cable = || hat(eta)^2 eta_des || (5-21), equal to sin of the angle between them."""
-    return np.linalg.norm(cross(eta, cross(eta, eta_des)), axis=-1)

@@ -49,9 +49,6 @@ class Gains:
     zeta: Array
     K: Array
 
-    def rows(self, idx) -> Gains:
-        return Gains(self.zeta[idx], self.K[idx])
-
 
 @dataclass(frozen=True)
 class WrenchCommand:
