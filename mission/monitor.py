@@ -122,7 +122,8 @@ def render(state: MonitorState, now_s: float) -> str:
     return "\n".join(lines)
 
 
-def _bus_socket(port: int) -> socket.socket:
+def bus_socket(port: int) -> socket.socket:
+    """A non-blocking listener on the monitoring bus that shares the port with every other one."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     if hasattr(socket, "SO_REUSEPORT"):
@@ -134,7 +135,7 @@ def _bus_socket(port: int) -> socket.socket:
 
 def run_monitor(connect: str | None, bus_port: int | None, duration_s: float | None, refresh_s: float = 0.5) -> str:
     state = MonitorState()
-    bus = _bus_socket(bus_port) if bus_port else None
+    bus = bus_socket(bus_port) if bus_port else None
     parser = mavlink2.MAVLink(None)
     parser.robust_parsing = True
     gcs = mavutil.mavlink_connection(connect, source_system=255) if connect else None

@@ -16,7 +16,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mission.monitor import bus_socket
 from towline.keys import write_key
 from towline.scenario import Scenario, ScenarioError
 
@@ -55,11 +55,7 @@ class MonitorLogger(threading.Thread):
 
     def __init__(self, port: int = 14651):
         super().__init__(daemon=True)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        if hasattr(socket, "SO_REUSEPORT"):
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-        self.sock.bind(("", port))
+        self.sock = bus_socket(port)
         self.sock.settimeout(0.2)
         self.mav = mavlink2.MAVLink(None)
         self.mav.robust_parsing = True

@@ -63,6 +63,14 @@ class StudyResult:
     extra: dict = field(default_factory=dict, repr=False)  # towing series (mission.towing_study)
 
 
+def stack_states(states: list):
+    """Observer states recorded per step -> one state stacked over time (leading axis N),
+    for plain arrays and for tuple states (the geometric observer's (E, e_r))."""
+    if isinstance(states[0], tuple):
+        return type(states[0])(*(np.stack(parts) for parts in zip(*states, strict=True)))
+    return np.stack(states)
+
+
 def measure(t_s: float, x: Array, accel: Array | None, q_prev: Array | None) -> tuple[PayloadMeasurement, Array]:
     """Truth -> measurement; returns it with the sign-continuous quaternion used."""
     q = continuous_quat(x[rigid_body.Q], q_prev)
@@ -189,11 +197,7 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True) -> Study
             )
             next_report += 0.1
     if n_f:
-        if isinstance(est_state, tuple):
-            stacked = type(est_state)(*(np.stack(parts) for parts in zip(*states, strict=True)))
-        else:
-            stacked = np.stack(states)
-        out_est[:] = obs.estimate6(stacked)
+        out_est[:] = obs.estimate6(stack_states(states))
     wall = time.perf_counter() - wall0
     return StudyResult(
         scenario=sc,

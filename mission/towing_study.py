@@ -23,7 +23,7 @@ from agents.laws.consensus import Reference
 from agents.laws.setup import agent_layout, build_laws, cable_agents, initial_guesses, payload_model, reference_at
 from agents.laws.towing import CableAgents, DesiredMotion, cable_commands
 from agents.laws.winch import WinchLeaderLaw, build_winch_leader
-from mission.study import StudyResult, measure
+from mission.study import StudyResult, measure, stack_states
 from sim_bridge.physics import towing
 from towline.attitude import cross
 from towline.payload import E3
@@ -202,12 +202,7 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -
             )  # fmt: skip
             next_report += 0.1
     if n_f:
-        stacked = (
-            np.stack(states)
-            if not isinstance(est, tuple)
-            else type(est)(*(np.stack(s) for s in zip(*states, strict=True)))
-        )
-        out["est"][:] = obs.estimate6(stacked)
+        out["est"][:] = obs.estimate6(stack_states(states))
     wall = time.perf_counter() - wall0
     extra = {k: out[k] for k in ("uav_pos", "uav_force", "tension", "cable_err_deg", "leader_uav_force")}
     extra["attach_m"] = P

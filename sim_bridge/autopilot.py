@@ -57,6 +57,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState, limit_force
+from towline.attitude import quat_multiply, quat_to_dcm
 from towline.geo import geodetic_from_ned, ned_from_geodetic
 
 Array = np.ndarray
@@ -269,26 +270,6 @@ def _quat_to_euler(q) -> tuple[float, float, float]:
     pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     return roll, pitch, yaw
-
-
-def _quat_to_dcm(q) -> Array:
-    w, x, y, z = (float(v) for v in q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def _quat_mul(a, b) -> Array:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ])
 
 
 def _nan_to_zero(a: Array) -> Array:
@@ -1264,11 +1245,11 @@ class EmbeddedAutopilot:
         else:  # body rates: integrate the reference attitude
             q = self._att_q_int if self._att_q_int is not None else np.asarray(s.quat_wxyz, dtype=float)
             w = sp.rates if sp.rates is not None else np.zeros(3)
-            q = q + 0.5 * dt * _quat_mul(q, np.array([0.0, *w]))
+            q = q + 0.5 * dt * quat_multiply(q, np.array([0.0, *w]))
             q = q / np.linalg.norm(q)
             self._att_q_int = q
         thrust_n = sp.thrust * self.max_thrust_N
-        force = _quat_to_dcm(q) @ np.array([0.0, 0.0, -thrust_n])
+        force = quat_to_dcm(q) @ np.array([0.0, 0.0, -thrust_n])
         self._thrust_fraction = sp.thrust
         self._yaw_cmd = _quat_to_euler(q)[2]
         self._vel_int[:] = 0.0
