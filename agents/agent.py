@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 ONBOARD_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 OFFBOARD_AFTER_SETPOINTS = 5  # streamed before switching to offboard (>= 2 Hz for PX4 by then)
 MAX_OBSERVER_STEP_S = 0.05  # longer gaps (a stalled agent) are capped; the stream-loss failsafe covers real stalls
+CPU_PARTS = ("receive", "estimate", "laws", "setpoint", "monitor")  # the control loop's parts (AgentStats.cpu_s)
 
 
 def vehicle_port(index: int, low_base: int = 14540, high_base: int = 14700) -> int:
@@ -81,6 +82,25 @@ class AgentStats:
     holds: list = field(default_factory=list)
     stream_rates_hz: list = field(default_factory=list)  # HIGHRES_IMU arrival rate, sampled once a second
     exit_reason: str = ""
+    # CPU seconds of the control loop's parts (thread CPU time) and of the whole process, over the mission
+    cpu_s: dict = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
+    mission_cpu0: tuple | None = None  # (wall, process CPU) at the mission start
+    mission_cpu1: tuple | None = None  # ... at the last tick
+
+    def charge(self, part: str, t0: float) -> float:
+        """Add the thread CPU time since ``t0`` to ``part``; returns the new mark."""
+        t = time.thread_time()
+        self.cpu_s[part] += t - t0
+        return t
+
+    def cpu_summary(self) -> dict | None:
+        if self.mission_cpu0 is None or self.mission_cpu1 is None or self.mission_cpu1[0] <= self.mission_cpu0[0]:
+            return None
+        wall = self.mission_cpu1[0] - self.mission_cpu0[0]
+        return {
+            "process_percent": 100.0 * (self.mission_cpu1[1] - self.mission_cpu0[1]) / wall,
+            "loop_percent": {k: 100.0 * v / wall for k, v in self.cpu_s.items()},
+        }
 
     def summary(self, rx_counters: dict) -> dict:
         t = np.array(self.setpoint_times)
@@ -101,6 +121,7 @@ class AgentStats:
             "holds": self.holds,
             "payload_stream_rate_hz": float(np.median(self.stream_rates_hz)) if self.stream_rates_hz else None,
             "exit_reason": self.exit_reason,
+            "cpu": self.cpu_summary(),
         }
 
 
@@ -240,7 +261,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     g = sc.payload.gravity_m_s2
     m = sc.vehicles.mass_kg
     origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
-    dt = 1.0 / sc.rates.control_rate_hz
+    dt = 1.0 / sc.sitl.control_rate_hz
     stats = AgentStats()
     rx = PayloadStreamReceiver(opts.key, port=opts.stream_port) if opts.key else None
     if rx is None:
@@ -248,7 +269,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     est = PayloadEstimator(gravity_m_s2=g)
     mon = MonitorTx(opts.uav + 1, opts.monitor_dest)
     url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
-    own = {"pos": None, "vel": None, "home": None, "t": 0.0}
+    own = {"pv": None, "home": None}
     config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
     try:
         async with Mavsdk(config) as mavsdk:
@@ -257,23 +278,26 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
             tel = TelemetryAsync(system)
             off = OffboardAsync(system)
 
-            async def watch_home():
-                async for h in tel.subscribe_home():
-                    own["home"] = ned_from_geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m, origin)
+            # telemetry straight from MAVSDK's callback thread into ``own`` (plain assignments under the GIL):
+            # the async subscriptions would wake the event loop for every sample, ~60 times a second
+            def on_home(h, _ud=None):
+                own["home"] = ned_from_geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m, origin)
 
-            async def watch_pv():
-                async for pv in tel.subscribe_position_velocity_ned():
-                    p, v = pv.position, pv.velocity
-                    own["pos"] = np.array([p.north_m, p.east_m, p.down_m])
-                    own["vel"] = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
-                    own["t"] = time.monotonic()
+            def on_pv(pv, _ud=None):
+                p, v = pv.position, pv.velocity
+                # one assignment: the control loop never sees a position and a velocity of different samples
+                own["pv"] = (np.array([p.north_m, p.east_m, p.down_m]), np.array([v.north_m_s, v.east_m_s, v.down_m_s]),
+                             time.monotonic())  # fmt: skip
 
-            tasks = [asyncio.create_task(watch_home()), asyncio.create_task(watch_pv())]
+            subs = [
+                (tel._plugin.subscribe_home(on_home), tel._plugin.unsubscribe_home),
+                (tel._plugin.subscribe_position_velocity_ned(on_pv), tel._plugin.unsubscribe_position_velocity_ned),
+            ]
             try:
                 await _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m)
             finally:
-                for tk in tasks:
-                    tk.cancel()
+                for handle, unsubscribe in subs:
+                    unsubscribe(handle)
                 try:
                     await asyncio.wait_for(off.stop(), 2.0)  # hold
                 except Exception:  # noqa: BLE001 - the vehicle may already be gone; exit anyway
@@ -317,19 +341,23 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
         next_tick += dt
         if time.monotonic() - next_tick > dt:  # running late: skip ticks instead of bursting
             next_tick = time.monotonic()
+        c0 = time.thread_time()
         rx.poll()
+        c0 = stats.charge("receive", c0)
         imu, odom = rx.latest_imu, rx.latest_odometry
         if imu is not None:
             est.update_imu_derivative(imu.time_usec * 1e-6, np.asarray(imu.gyro_rad_s))
         meas = est.measurement(odom, imu)
+        c0 = stats.charge("estimate", c0)
         now = time.monotonic()
-        if own["pos"] is None or own["home"] is None:
+        pv = own["pv"]
+        if pv is None or own["home"] is None:
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
             continue
-        if now - own["t"] > 2.0:
+        if now - pv[2] > 2.0:
             stats.exit_reason = "vehicle link lost"
             return
-        uav_pos, uav_vel = own["home"] + own["pos"], own["vel"]
+        uav_pos, uav_vel = own["home"] + pv[0], pv[1]
         if start_pos is None:
             start_pos = uav_pos.copy()
         stream_ok = meas is not None and odom is not None and now - odom.arrival_s < opts.stream_timeout_s
@@ -363,7 +391,12 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
             law.start(meas)
             mission_started = True
         if mission_started:
+            if stats.mission_cpu0 is None:
+                stats.mission_cpu0 = (now, time.process_time())
+                stats.cpu_s = dict.fromkeys(CPU_PARTS, 0.0)
+            c0 = time.thread_time()
             F, e = law.force(t_mission, meas, dt, uav_pos, uav_vel)
+            c0 = stats.charge("laws", c0)
         else:
             # before the mission: hold where we are with the hover feed-forward of the cable
             F, e = None, np.zeros(6)
@@ -381,9 +414,14 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
             if not offboard and stats.setpoints >= OFFBOARD_AFTER_SETPOINTS:
                 await off.start()  # PX4's rule: the setpoint stream runs before the switch
                 offboard = True
+            c0 = stats.charge("setpoint", c0)
         if now - last_mon > 0.05:
+            c0 = time.thread_time()
             mon.send(t_sim, e)
             last_mon = now
+            stats.charge("monitor", c0)
+        if mission_started:
+            stats.mission_cpu1 = (time.monotonic(), time.process_time())
         if mission_started and now - last_rate > 1.0:
             stats.stream_rates_hz.append(rx.rates_hz(now).get("HIGHRES_IMU", 0.0))
             last_rate = now

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from towline.attitude import quat_to_dcm, quat_to_mrp, so3_exp
+from towline.attitude import quat_exp, quat_multiply, quat_to_dcm, quat_to_mrp
 from towline.measurement import PayloadMeasurement, continuous_quat
 from towline.payload import E3, GRAVITY_M_S2
 
@@ -70,14 +70,12 @@ class PayloadEstimator:
         if imu is not None:
             gyro = np.asarray(imu.gyro_rad_s, dtype=float)
             a = R_o @ np.asarray(imu.accel_m_s2, dtype=float) + self.gravity_m_s2 * E3
-            R = R_o @ so3_exp(gyro * dt)
+            q = quat_multiply(q_o, quat_exp(gyro * dt))  # R = R_o exp(hat(gyro) dt), in quaternions
             omega = gyro
         else:
             a = np.zeros(3)
-            R, omega = R_o, np.asarray(odom.omega_rad_s, dtype=float)
-        from towline.attitude import dcm_to_quat
-
-        q = continuous_quat(dcm_to_quat(R), self._q_prev)
+            q, omega = q_o, np.asarray(odom.omega_rad_s, dtype=float)
+        q = continuous_quat(q, self._q_prev)
         self._q_prev = q
         return PayloadMeasurement(
             t_s=t,

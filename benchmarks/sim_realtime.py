@@ -23,7 +23,7 @@ from towline.keys import generate_key
 
 
 def measure(name: str, vehicle: str, seconds: float, realtime: bool) -> dict:
-    sc = load_scenario(name, [f"vehicles.model={vehicle}"])
+    sc = load_scenario(name, [f"vehicles.model={vehicle}"], sitl=True)  # as towline sim loads it
     with tempfile.TemporaryDirectory() as d:
         srv = SimServer(
             sc,

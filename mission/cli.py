@@ -30,10 +30,10 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _load(args, extra: list[str] = ()):
+def _load(args, extra: list[str] = (), sitl: bool = False):
     from mission.catalog import load_scenario
 
-    return load_scenario(args.scenario, list(args.overrides) + list(extra))
+    return load_scenario(args.scenario, list(args.overrides) + list(extra), sitl)
 
 
 def cmd_study(args) -> int:
@@ -187,7 +187,7 @@ def cmd_sim(args) -> int:
     from towline.keys import load_key
 
     extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
-    sc = _load(args, extra)
+    sc = _load(args, extra, sitl=True)
     if sc.towed:
         from mission.towing_study import feasibility
 
@@ -226,7 +226,7 @@ def cmd_agent(args) -> int:
     from agents.agent import AgentOptions, run_agent
     from towline.keys import load_key
 
-    sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides))
+    sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides), sitl=True)
     if not sc.towed or not 0 <= args.uav < sc.agents.n_agents:
         raise ScenarioError(sc.source, "--uav", f"must be 0..{sc.agents.n_agents - 1} for a towing scenario")
     port = int(args.payload_stream.rsplit(":", 1)[-1])
@@ -249,7 +249,7 @@ def cmd_agent(args) -> int:
 def cmd_run(args) -> int:
     from mission.run import RunOptions, run
 
-    sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [])
+    sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [], sitl=True)
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}"
     opts = RunOptions(
         scenario_arg=args.scenario,

@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 # On one machine the simulator is the truth and must keep real time; the agents (14 processes
 # on two cores for the largest scenario) yield to it: an agent that runs late sees a late stream
 # (and says so in its latency figures), a late simulator would falsify the physics.
-AGENT_NICE = 5
+AGENT_NICE = 10
 
 
 @dataclass
@@ -112,8 +112,12 @@ class Children:
             if nice:
                 os.nice(nice)
 
+        # its own process group (torn down with killpg; a terminal's Ctrl-C reaches only the launcher,
+        # which tears down), but not its own session: with the kernel's autogroup scheduling (on by
+        # default) every session is a group that gets an equal share of the CPU whatever its nice
+        # value, so 13 agents in 13 sessions would starve the simulator to a fourteenth of the machine
         p = subprocess.Popen(
-            argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env, preexec_fn=lower_priority
+            argv, stdout=fh, stderr=subprocess.STDOUT, process_group=0, env=env, preexec_fn=lower_priority
         )
         self.procs[name] = p
         return p
@@ -155,6 +159,9 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     out = opts.out
     for sub in ("logs", "agents"):
         (out / sub).mkdir(parents=True, exist_ok=True)
+    # a reused --out: the readiness and mission files of an earlier run must not start this one
+    for stale in [out / "sim_ready", out / "mission.json", *(out / "agents").glob("uav_*.ready")]:
+        stale.unlink(missing_ok=True)
     key_path = out / "payload.key"
     if not key_path.exists():
         write_key(key_path)

@@ -54,9 +54,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState, limit_force
+from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState
 from towline.attitude import quat_multiply, quat_to_dcm
 from towline.geo import geodetic_from_ned, ned_from_geodetic
 
@@ -120,8 +121,9 @@ def ned_to_geodetic(
     return geodetic_from_ned(ned_m, (origin_lat_deg, origin_lon_deg, origin_alt_m))
 
 
-def geodetic_to_ned(origin_lat_deg: float, origin_lon_deg: float, origin_alt_m: float,
-                    lat_deg: float, lon_deg: float, alt_m: float) -> Array:
+def geodetic_to_ned(
+    origin_lat_deg: float, origin_lon_deg: float, origin_alt_m: float, lat_deg: float, lon_deg: float, alt_m: float
+) -> Array:
     """Inverse of ``ned_to_geodetic``."""
     return ned_from_geodetic(lat_deg, lon_deg, alt_m, (origin_lat_deg, origin_lon_deg, origin_alt_m))
 
@@ -130,6 +132,100 @@ def geodetic_to_ned(origin_lat_deg: float, origin_lon_deg: float, origin_alt_m: 
 # Parameters (PX4 names, types and defaults unless noted); every one is used below.
 # --------------------------------------------------------------------------------------
 _INT, _REAL = mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
+
+
+@njit(cache=True)
+def _pv_control_kernel(dt, pos, vel, acc_meas, pos_sp, vel_ff, acc_ff, lim_h, lim_up, lim_dn, gains, m, g, t_max,
+                       t_min, tilt, vel_int, out):  # fmt: skip
+    """Compiled ``EmbeddedAutopilot._position_velocity_control`` (PX4 PositionControl, see there): writes the
+    thrust force to ``out[0:3]`` and the limited velocity setpoint to ``out[3:6]``; updates ``vel_int`` in place.
+    ``gains``: MPC_XY_P, MPC_Z_P, MPC_{XY,Z}_VEL_P_ACC, MPC_{XY,Z}_VEL_I_ACC, MPC_{XY,Z}_VEL_D_ACC."""
+    pgain = (gains[0], gains[0], gains[1])
+    kp = (gains[2], gains[2], gains[3])
+    ki = (gains[4], gains[4], gains[5])
+    kd = (gains[6], gains[6], gains[7])
+    vel_sp = np.empty(3)
+    vp0 = np.empty(3)
+    for k in range(3):
+        vsp = (pos_sp[k] - pos[k]) * pgain[k]  # NaN where no position setpoint
+        a, b = vel_ff[k], vsp
+        vel_sp[k] = (a + b if b == b else a) if a == a else b  # addIfNotNan
+        vp0[k] = vsp if vsp == vsp else 0.0
+    if np.isfinite(vel_sp[0]) and np.isfinite(vel_sp[1]):  # ControlMath::constrainXY(v0, v1, vmax)
+        v0x, v0y = vp0[0], vp0[1]
+        v1x, v1y = vel_sp[0] - v0x, vel_sp[1] - v0y
+        sx, sy = v0x + v1x, v0y + v1y
+        if math.hypot(sx, sy) > lim_h:
+            n0 = math.hypot(v0x, v0y)
+            if n0 >= lim_h:
+                sx, sy = v0x / n0 * lim_h, v0y / n0 * lim_h
+            elif math.hypot(v1x - v0x, v1y - v0y) < 1e-3:
+                sx, sy = v0x / max(n0, 1e-9) * lim_h, v0y / max(n0, 1e-9) * lim_h
+            elif n0 < 1e-3:
+                n1 = max(math.hypot(v1x, v1y), 1e-9)
+                sx, sy = v1x / n1 * lim_h, v1y / n1 * lim_h
+            else:
+                n1 = math.hypot(v1x, v1y)
+                ux, uy = v1x / n1, v1y / n1
+                mm = ux * v0x + uy * v0y
+                c = v0x * v0x + v0y * v0y - lim_h * lim_h
+                r = -mm + math.sqrt(max(mm * mm - c, 0.0))
+                sx, sy = v0x + ux * r, v0y + uy * r
+        vel_sp[0], vel_sp[1] = sx, sy
+    if np.isfinite(vel_sp[2]):
+        vel_sp[2] = min(max(vel_sp[2], -lim_up), lim_dn)
+    vel_int[2] = min(max(vel_int[2], -g), g)
+    vel_err = np.empty(3)
+    acc_sp = np.empty(3)
+    for k in range(3):
+        vel_err[k] = vel_sp[k] - vel[k]
+        add = vel_err[k] * kp[k] + vel_int[k] - acc_meas[k] * kd[k]
+        a = acc_ff[k]
+        v = (a + add if add == add else a) if a == a else add
+        acc_sp[k] = v if v == v else 0.0
+    f = np.empty(3)
+    for k in range(3):
+        f[k] = m * acc_sp[k]
+    f[2] -= m * g
+    f[2] = min(f[2], -t_min)
+    f[2] = max(f[2], -t_max)
+    h_max = min(abs(f[2]) * math.tan(tilt), math.sqrt(max(t_max * t_max - f[2] * f[2], 0.0)))
+    hn = math.hypot(f[0], f[1])
+    if hn > h_max:
+        f[0] *= h_max / hn
+        f[1] *= h_max / hn
+    # limit_force (sim_bridge.vehicles)
+    up = -f[2]
+    if up <= 0.0:
+        f[0] = f[1] = f[2] = 0.0
+    else:
+        horiz = math.hypot(f[0], f[1])
+        max_h = up * math.tan(tilt)
+        if horiz > max_h:
+            f[0] *= max_h / horiz
+            f[1] *= max_h / horiz
+        n = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        if n > t_max:
+            for k in range(3):
+                f[k] *= t_max / n
+    at_min = f[2] >= -t_min * 1.0001
+    at_max = f[2] <= -t_max * 0.9999
+    if np.isfinite(vel_err[2]) and ((at_min and vel_err[2] >= 0.0) or (at_max and vel_err[2] <= 0.0)):
+        vel_err[2] = 0.0
+    apx, apy = f[0] / m, f[1] / m
+    ax, ay = acc_sp[0], acc_sp[1]
+    if ax * ax + ay * ay > apx * apx + apy * apy:
+        lx, ly = apx, apy
+    else:
+        lx, ly = ax, ay
+    vel_err[0] -= (2.0 / kp[0]) * (ax - lx)
+    vel_err[1] -= (2.0 / kp[0]) * (ay - ly)
+    for k in range(3):
+        e = vel_err[k] if vel_err[k] == vel_err[k] else 0.0
+        vel_int[k] += e * ki[k] * dt
+    for k in range(3):
+        out[k] = f[k]
+        out[3 + k] = vel_sp[k]
 
 
 @dataclass(frozen=True)
@@ -143,31 +239,31 @@ class ParamSpec:
 
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("COM_DISARM_LAND", _REAL, 2.0, -1.0, 20.0),      # s landed before auto-disarm (<= 0 off)
-    ParamSpec("COM_DISARM_PRFLT", _REAL, 10.0, -1.0, 60.0),    # s armed without takeoff before disarm
-    ParamSpec("COM_OBL_RC_ACT", _INT, 5, 0, 7),                # offboard loss action; PX4 default 0 (Position)
-    ParamSpec("COM_OF_LOSS_T", _REAL, 1.0, 0.0, 60.0),         # s without setpoint -> offboard lost
-    ParamSpec("LNDMC_TRIG_TIME", _REAL, 1.0, 0.1, 10.0),       # s of ground contact -> landed
+    ParamSpec("COM_DISARM_LAND", _REAL, 2.0, -1.0, 20.0),  # s landed before auto-disarm (<= 0 off)
+    ParamSpec("COM_DISARM_PRFLT", _REAL, 10.0, -1.0, 60.0),  # s armed without takeoff before disarm
+    ParamSpec("COM_OBL_RC_ACT", _INT, 5, 0, 7),  # offboard loss action; PX4 default 0 (Position)
+    ParamSpec("COM_OF_LOSS_T", _REAL, 1.0, 0.0, 60.0),  # s without setpoint -> offboard lost
+    ParamSpec("LNDMC_TRIG_TIME", _REAL, 1.0, 0.1, 10.0),  # s of ground contact -> landed
     ParamSpec("MAV_COMP_ID", _INT, COMP_ID, 1, 255, True),
-    ParamSpec("MAV_SYS_ID", _INT, 1, 1, 255, True),            # set per instance
-    ParamSpec("MC_YAWRATE_MAX", _REAL, 200.0, 0.0, 1800.0),    # deg/s, offboard yaw slew
-    ParamSpec("MIS_TAKEOFF_ALT", _REAL, 2.5, 0.0, 1000.0),     # m above home
-    ParamSpec("MPC_ACC_DOWN_MAX", _REAL, 3.0, 0.5, 15.0),      # auto modes, m/s^2
-    ParamSpec("MPC_ACC_HOR", _REAL, 3.0, 0.5, 15.0),           # auto modes, m/s^2 (also braking distance)
-    ParamSpec("MPC_ACC_UP_MAX", _REAL, 4.0, 0.5, 15.0),        # auto modes, m/s^2
-    ParamSpec("MPC_LAND_SPEED", _REAL, 0.7, 0.1, 5.0),         # m/s
-    ParamSpec("MPC_THR_MAX", _REAL, 1.0, 0.0, 1.0),            # fraction of max thrust
-    ParamSpec("MPC_THR_MIN", _REAL, 0.12, 0.0, 0.5),           # fraction of max thrust (airborne)
-    ParamSpec("MPC_TILTMAX_AIR", _REAL, 45.0, 1.0, 89.0),      # deg
-    ParamSpec("MPC_TKO_SPEED", _REAL, 1.5, 0.1, 5.0),          # m/s
-    ParamSpec("MPC_USE_HTE", _INT, 0, 0, 1, True),             # PX4 default 1; Towline needs 0 (see reference)
-    ParamSpec("MPC_XY_CRUISE", _REAL, 5.0, 0.5, 20.0),         # auto modes, m/s
+    ParamSpec("MAV_SYS_ID", _INT, 1, 1, 255, True),  # set per instance
+    ParamSpec("MC_YAWRATE_MAX", _REAL, 200.0, 0.0, 1800.0),  # deg/s, offboard yaw slew
+    ParamSpec("MIS_TAKEOFF_ALT", _REAL, 2.5, 0.0, 1000.0),  # m above home
+    ParamSpec("MPC_ACC_DOWN_MAX", _REAL, 3.0, 0.5, 15.0),  # auto modes, m/s^2
+    ParamSpec("MPC_ACC_HOR", _REAL, 3.0, 0.5, 15.0),  # auto modes, m/s^2 (also braking distance)
+    ParamSpec("MPC_ACC_UP_MAX", _REAL, 4.0, 0.5, 15.0),  # auto modes, m/s^2
+    ParamSpec("MPC_LAND_SPEED", _REAL, 0.7, 0.1, 5.0),  # m/s
+    ParamSpec("MPC_THR_MAX", _REAL, 1.0, 0.0, 1.0),  # fraction of max thrust
+    ParamSpec("MPC_THR_MIN", _REAL, 0.12, 0.0, 0.5),  # fraction of max thrust (airborne)
+    ParamSpec("MPC_TILTMAX_AIR", _REAL, 45.0, 1.0, 89.0),  # deg
+    ParamSpec("MPC_TKO_SPEED", _REAL, 1.5, 0.1, 5.0),  # m/s
+    ParamSpec("MPC_USE_HTE", _INT, 0, 0, 1, True),  # PX4 default 1; Towline needs 0 (see reference)
+    ParamSpec("MPC_XY_CRUISE", _REAL, 5.0, 0.5, 20.0),  # auto modes, m/s
     ParamSpec("MPC_XY_P", _REAL, 0.95, 0.0, 5.0),
     ParamSpec("MPC_XY_VEL_D_ACC", _REAL, 0.2, 0.0, 2.0),
     ParamSpec("MPC_XY_VEL_I_ACC", _REAL, 0.4, 0.0, 60.0),
     ParamSpec("MPC_XY_VEL_MAX", _REAL, 12.0, 0.0, 20.0),
     ParamSpec("MPC_XY_VEL_P_ACC", _REAL, 1.8, 0.1, 5.0),
-    ParamSpec("MPC_YAWRAUTO_MAX", _REAL, 45.0, 0.0, 360.0),    # deg/s, auto modes yaw slew
+    ParamSpec("MPC_YAWRAUTO_MAX", _REAL, 45.0, 0.0, 360.0),  # deg/s, auto modes yaw slew
     ParamSpec("MPC_Z_P", _REAL, 1.0, 0.0, 5.0),
     ParamSpec("MPC_Z_VEL_D_ACC", _REAL, 0.0, 0.0, 2.0),
     ParamSpec("MPC_Z_VEL_I_ACC", _REAL, 2.0, 0.0, 3.0),
@@ -176,7 +272,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_Z_VEL_P_ACC", _REAL, 4.0, 2.0, 15.0),
     ParamSpec("MPC_Z_V_AUTO_DN", _REAL, 1.5, 0.5, 4.0),
     ParamSpec("MPC_Z_V_AUTO_UP", _REAL, 3.0, 0.5, 8.0),
-    ParamSpec("NAV_MC_ALT_RAD", _REAL, 0.8, 0.05, 10.0),       # m, takeoff altitude reached
+    ParamSpec("NAV_MC_ALT_RAD", _REAL, 0.8, 0.05, 10.0),  # m, takeoff altitude reached
 )
 _PARAM_INDEX = {p.name: i for i, p in enumerate(PARAM_SPECS)}
 
@@ -215,38 +311,71 @@ STREAM_IDS: dict[str, int] = {
 }
 _STREAM_NAMES = {v: k for k, v in STREAM_IDS.items()}
 ONBOARD_RATES_HZ: dict[str, float] = {
-    "HEARTBEAT": 1.0, "SYS_STATUS": 5.0, "EXTENDED_SYS_STATE": 5.0, "LOCAL_POSITION_NED": 30.0,
-    "ATTITUDE_QUATERNION": 50.0, "ATTITUDE": 50.0, "GLOBAL_POSITION_INT": 50.0, "GPS_RAW_INT": 5.0,
-    "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 1.0, "BATTERY_STATUS": 0.5, "VFR_HUD": 10.0,
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "ATTITUDE": 50.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "GPS_RAW_INT": 5.0,
+    "HOME_POSITION": 0.5,
+    "GPS_GLOBAL_ORIGIN": 1.0,
+    "BATTERY_STATUS": 0.5,
+    "VFR_HUD": 10.0,
 }
 NORMAL_RATES_HZ: dict[str, float] = {
-    "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "LOCAL_POSITION_NED": 1.0,
-    "ATTITUDE_QUATERNION": 10.0, "ATTITUDE": 15.0, "GLOBAL_POSITION_INT": 5.0, "GPS_RAW_INT": 1.0,
-    "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 1.0, "BATTERY_STATUS": 0.5, "VFR_HUD": 4.0,
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 1.0,
+    "LOCAL_POSITION_NED": 1.0,
+    "ATTITUDE_QUATERNION": 10.0,
+    "ATTITUDE": 15.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "GPS_RAW_INT": 1.0,
+    "HOME_POSITION": 0.5,
+    "GPS_GLOBAL_ORIGIN": 1.0,
+    "BATTERY_STATUS": 0.5,
+    "VFR_HUD": 4.0,
 }
 # messages REQUEST_MESSAGE can ask for, on top of the streams
 _REQUESTABLE = set(STREAM_IDS.values()) | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
-_STATELESS = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
-              mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
-              mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
+_STATELESS = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
+    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+}
 
 # SYS_STATUS sensor bits PX4 reports for a healthy quadrotor with GNSS (MAVSDK's health needs
 # GYRO, ACCEL, MAG and GPS present+healthy; PREARM_CHECK healthy = armable).
 _SENSORS = (
-    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
     | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | mavlink.MAV_SYS_STATUS_SENSOR_GPS
-    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_AHRS
+    | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
 )
 _PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 
 CAPABILITIES = (
-    mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | mavlink.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
 )
 FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV  # "1.16.0 dev"
@@ -272,37 +401,12 @@ def _quat_to_euler(q) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def _nan_to_zero(a: Array) -> Array:
-    """NaN -> 0 for a 3-vector (np.nan_to_num's generality costs ~10x more on this hot path)."""
-    return np.where(a == a, a, 0.0)
+def _finite3(v) -> bool:
+    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
 def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _add_if_not_nan(sp: Array, add: Array) -> Array:
-    """PX4 ControlMath::addIfNotNanVector3f: sp+add where both finite, add where sp is NaN."""
-    fs, fa = np.isfinite(sp), np.isfinite(add)
-    return np.where(fs, np.where(fa, sp + add, sp), add)
-
-
-def _constrain_xy(v0: Array, v1: Array, vmax: float) -> Array:
-    """PX4 ControlMath::constrainXY: limit |v0 + v1| to vmax, keeping v0 (the position part) first."""
-    s = v0 + v1
-    if np.hypot(*s) <= vmax:
-        return s
-    n0 = float(np.hypot(*v0))
-    if n0 >= vmax:
-        return v0 / n0 * vmax
-    if float(np.hypot(*(v1 - v0))) < 1e-3:
-        return v0 / max(n0, 1e-9) * vmax
-    if n0 < 1e-3:
-        return v1 / max(float(np.hypot(*v1)), 1e-9) * vmax
-    u1 = v1 / float(np.hypot(*v1))
-    m = float(u1 @ v0)
-    c = float(v0 @ v0) - vmax * vmax
-    return v0 + u1 * (-m + math.sqrt(max(m * m - c, 0.0)))
 
 
 @dataclass(frozen=True)
@@ -324,8 +428,9 @@ class _Setpoint:
 class _Link:
     """One UDP MAVLink link: socket, parser/packer (own sequence numbers), peers, stream schedule."""
 
-    def __init__(self, name: str, bind: tuple[str, int], dest: tuple[str, int], sysid: int,
-                 rates_hz: Mapping[str, float]) -> None:
+    def __init__(
+        self, name: str, bind: tuple[str, int], dest: tuple[str, int], sysid: int, rates_hz: Mapping[str, float]
+    ) -> None:
         self.name = name
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -416,6 +521,9 @@ class EmbeddedAutopilot:
         self.control_dt_s = 1.0 / float(control_rate_hz)
 
         self._params = {p.name: float(p.default) for p in PARAM_SPECS}
+        self._params_version = 0  # bumped by set_param: compiled controllers re-read their gains
+        self._pv_gains: Array | None = None
+        self._pv_params_version = -1
         self._params["MAV_SYS_ID"] = float(self.sysid)
         for k, v in (params or {}).items():
             if k not in self._params:
@@ -466,8 +574,9 @@ class EmbeddedAutopilot:
             self.armed, self._took_off, self._landed = True, True, False
 
         # counters
-        self.rejected: dict[str, int] = {k: 0 for k in ("malformed", "nonfinite", "force", "frame", "incomplete",
-                                                       "unsupported")}
+        self.rejected: dict[str, int] = {
+            k: 0 for k in ("malformed", "nonfinite", "force", "frame", "incomplete", "unsupported")
+        }
         self.commands: dict[int, int] = {}
         self.command_results: dict[int, int] = {}
         self.messages_received = 0
@@ -500,6 +609,7 @@ class EmbeddedAutopilot:
         if spec.read_only or not math.isfinite(v) or not spec.lo <= v <= spec.hi:
             return False
         self._params[name] = float(round(v)) if spec.type == _INT else v
+        self._params_version += 1
         return True
 
     @property
@@ -522,8 +632,11 @@ class EmbeddedAutopilot:
         if self.nav_state == "OFFBOARD":
             b |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED  # attitude control on, no auto/manual
         else:  # PX4 auto modes: flag_control_auto_enabled
-            b |= (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-                  | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
+            b |= (
+                mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+                | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+                | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+            )
         return b
 
     def setpoint_rate_hz(self, link: str = "offboard", window_s: float = 1.0) -> float:
@@ -909,36 +1022,53 @@ class EmbeddedAutopilot:
         if frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
             self.rejected["frame"] += 1
             return
-        used = [(m.x, TM_X), (m.y, TM_Y), (m.z, TM_Z), (m.vx, TM_VX), (m.vy, TM_VY), (m.vz, TM_VZ),
-                (m.afx, TM_AX), (m.afy, TM_AY), (m.afz, TM_AZ), (m.yaw, TM_YAW), (m.yaw_rate, TM_YAW_RATE)]
+        used = [
+            (m.x, TM_X),
+            (m.y, TM_Y),
+            (m.z, TM_Z),
+            (m.vx, TM_VX),
+            (m.vy, TM_VY),
+            (m.vz, TM_VZ),
+            (m.afx, TM_AX),
+            (m.afy, TM_AY),
+            (m.afz, TM_AZ),
+            (m.yaw, TM_YAW),
+            (m.yaw_rate, TM_YAW_RATE),
+        ]
         if any(not (tm & bit) and not math.isfinite(v) for v, bit in used):
             self.rejected["nonfinite"] += 1
             return
 
-        def pick(vals, bits):
-            return np.array([math.nan if tm & b else float(v) for v, b in zip(vals, bits, strict=True)])
-
-        pos = pick((m.x, m.y, m.z), (TM_X, TM_Y, TM_Z))
-        vel = pick((m.vx, m.vy, m.vz), (TM_VX, TM_VY, TM_VZ))
-        acc = pick((m.afx, m.afy, m.afz), (TM_AX, TM_AY, TM_AZ))
+        # scalar Python, not numpy: the server handles ~100 of these per vehicle and second
+        nan = math.nan
+        pos = (nan if tm & TM_X else m.x, nan if tm & TM_Y else m.y, nan if tm & TM_Z else m.z)
+        vel = (nan if tm & TM_VX else m.vx, nan if tm & TM_VY else m.vy, nan if tm & TM_VZ else m.vz)
+        acc = (nan if tm & TM_AX else m.afx, nan if tm & TM_AY else m.afy, nan if tm & TM_AZ else m.afz)
         if frame == mavlink.MAV_FRAME_BODY_NED:  # PX4: no position; vel/acc rotated by yaw, all axes or none
             yaw = self._current_yaw()
             c, s = math.cos(yaw), math.sin(yaw)
-            pos = _NAN3.copy()
-            vel = np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]]) if np.all(
-                np.isfinite(vel)) else _NAN3.copy()
-            acc = np.array([c * acc[0] - s * acc[1], s * acc[0] + c * acc[1], acc[2]]) if np.all(
-                np.isfinite(acc)) else _NAN3.copy()
-        if np.any(np.isfinite(acc)) and tm & TM_FORCE:
+            pos = (nan, nan, nan)
+            vel = (c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]) if _finite3(vel) else (nan, nan, nan)
+            acc = (c * acc[0] - s * acc[1], s * acc[0] + c * acc[1], acc[2]) if _finite3(acc) else (nan, nan, nan)
+        fp, fv, fa = [tuple(math.isfinite(x) for x in v) for v in (pos, vel, acc)]
+        if any(fa) and tm & TM_FORCE:
             self.rejected["force"] += 1  # PX4: "SET_POSITION_TARGET_LOCAL_NED force not supported"
             return
-        fp, fv, fa = np.isfinite(pos), np.isfinite(vel), np.isfinite(acc)
-        if not np.all(fp | fv | fa) or fp[0] != fp[1] or fv[0] != fv[1] or fa[0] != fa[1]:
+        axes_set = all(a or b or c for a, b, c in zip(fp, fv, fa, strict=True))
+        if not axes_set or fp[0] != fp[1] or fv[0] != fv[1] or fa[0] != fa[1]:
             self.rejected["incomplete"] += 1
             return
+        pos = np.array(pos, dtype=float)
+        vel = np.array(vel, dtype=float)
+        acc = np.array(acc, dtype=float)
         sp = _Setpoint(
-            self._t, "local", pos + self.start_ned_m, vel, acc,
-            math.nan if tm & TM_YAW else _wrap_pi(float(m.yaw)), math.nan if tm & TM_YAW_RATE else float(m.yaw_rate),
+            self._t,
+            "local",
+            pos + self.start_ned_m,
+            vel,
+            acc,
+            math.nan if tm & TM_YAW else _wrap_pi(float(m.yaw)),
+            math.nan if tm & TM_YAW_RATE else float(m.yaw_rate),
         )
         self._accept_setpoint(link, sp)
 
@@ -962,9 +1092,16 @@ class EmbeddedAutopilot:
                 return
             q = q / n
         else:
-            rates = np.array([0.0 if tm & b else float(v) for v, b in
-                              zip((m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate),
-                                  (ATT_ROLL_RATE, ATT_PITCH_RATE, ATT_YAW_RATE), strict=True)])
+            rates = np.array(
+                [
+                    0.0 if tm & b else float(v)
+                    for v, b in zip(
+                        (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate),
+                        (ATT_ROLL_RATE, ATT_PITCH_RATE, ATT_YAW_RATE),
+                        strict=True,
+                    )
+                ]
+            )
         sp = _Setpoint(self._t, "attitude", q=q, rates=rates, thrust=min(max(float(m.thrust), 0.0), 1.0))
         self._accept_setpoint(link, sp)
 
@@ -1105,8 +1242,11 @@ class EmbeddedAutopilot:
         if not self.landed:
             self._took_off = True
         # takeoff complete -> loiter at the takeoff point
-        if self.nav_state == "AUTO_TAKEOFF" and self._took_off and abs(s.position_m[2] - self._takeoff_z) < P[
-                "NAV_MC_ALT_RAD"]:
+        if (
+            self.nav_state == "AUTO_TAKEOFF"
+            and self._took_off
+            and abs(s.position_m[2] - self._takeoff_z) < P["NAV_MC_ALT_RAD"]
+        ):
             self._set_nav("AUTO_LOITER")  # keep the hold point (the takeoff target)
         # auto-disarm: COM_DISARM_LAND after landing, COM_DISARM_PRFLT if it never took off
         if self.landed:
@@ -1191,52 +1331,40 @@ class EmbeddedAutopilot:
     def _tilt_limit(self) -> float:
         return min(math.radians(self._params["MPC_TILTMAX_AIR"]), self.max_tilt_rad)
 
-    def _position_velocity_control(self, dt: float, s: VehicleState, pos_sp: Array, vel_ff: Array, acc_ff: Array,
-                                   lim_h: float, lim_up: float, lim_dn: float) -> tuple[Array, Array]:
-        """PX4 PositionControl::_positionControl / _velocityControl / _accelerationControl, in force.
+    def _position_velocity_control(
+        self,
+        dt: float,
+        s: VehicleState,
+        pos_sp: Array,
+        vel_ff: Array,
+        acc_ff: Array,
+        lim_h: float,
+        lim_up: float,
+        lim_dn: float,
+    ) -> tuple[Array, Array]:
+        """PX4 PositionControl::_positionControl / _velocityControl / _accelerationControl, in force: position
+        error -> velocity setpoint (P, feed-forward added where finite, constrainXY with the position part first,
+        vertical limits) -> acceleration (PID on velocity, the D term on the measured acceleration) -> thrust
+        force (PX4 limits: min thrust, tilt, max thrust with vertical priority; ``limit_force``), with PX4's
+        anti-windup (vertical clamp at saturation, horizontal tracking ARW).  Compiled
+        (``_pv_control_kernel``): 13 vehicles at 250 Hz cost the server a sixth of a core in numpy.
 
         Returns the thrust force and the (limited) velocity setpoint."""
         P = self._params
-        g, m = GRAVITY_M_S2, self.mass_kg
-        kp = np.array([P["MPC_XY_VEL_P_ACC"], P["MPC_XY_VEL_P_ACC"], P["MPC_Z_VEL_P_ACC"]])
-        ki = np.array([P["MPC_XY_VEL_I_ACC"], P["MPC_XY_VEL_I_ACC"], P["MPC_Z_VEL_I_ACC"]])
-        kd = np.array([P["MPC_XY_VEL_D_ACC"], P["MPC_XY_VEL_D_ACC"], P["MPC_Z_VEL_D_ACC"]])
-        # position -> velocity
-        vel_sp_pos = (pos_sp - s.position_m) * np.array([P["MPC_XY_P"], P["MPC_XY_P"], P["MPC_Z_P"]])
-        vel_sp = _add_if_not_nan(vel_ff, vel_sp_pos)
-        vp0 = _nan_to_zero(vel_sp_pos)
-        if np.all(np.isfinite(vel_sp[:2])):
-            vel_sp[:2] = _constrain_xy(vp0[:2], vel_sp[:2] - vp0[:2], lim_h)
-        if math.isfinite(vel_sp[2]):
-            vel_sp[2] = min(max(vel_sp[2], -lim_up), lim_dn)
-        # velocity -> acceleration
-        self._vel_int[2] = min(max(self._vel_int[2], -g), g)
-        vel_err = vel_sp - s.velocity_m_s
-        acc_sp = _add_if_not_nan(acc_ff, vel_err * kp + self._vel_int - s.accel_m_s2 * kd)
-        acc_sp = _nan_to_zero(acc_sp)  # unreachable for validated setpoints
-        # acceleration -> thrust force, PX4 limits: min thrust, tilt, max thrust with vertical priority
-        t_max = P["MPC_THR_MAX"] * self.max_thrust_N
-        t_min = P["MPC_THR_MIN"] * self.max_thrust_N
-        f = m * (acc_sp - g * _E3)
-        f[2] = min(f[2], -t_min)
-        f[2] = max(f[2], -t_max)
-        h_max = min(abs(f[2]) * math.tan(self._tilt_limit()), math.sqrt(max(t_max * t_max - f[2] * f[2], 0.0)))
-        hn = float(np.hypot(f[0], f[1]))
-        if hn > h_max:
-            f[:2] *= h_max / hn
-        f = limit_force(f, t_max, self._tilt_limit())
-        # anti-windup (PX4): vertical clamp at saturation, horizontal tracking ARW
-        at_min = f[2] >= -t_min * 1.0001
-        at_max = f[2] <= -t_max * 0.9999
-        if math.isfinite(vel_err[2]) and ((at_min and vel_err[2] >= 0.0) or (at_max and vel_err[2] <= 0.0)):
-            vel_err[2] = 0.0
-        acc_prod_xy = f[:2] / m
-        acc_xy = acc_sp[:2]
-        acc_lim_xy = acc_prod_xy if float(acc_xy @ acc_xy) > float(acc_prod_xy @ acc_prod_xy) else acc_xy
-        vel_err[:2] = vel_err[:2] - (2.0 / kp[0]) * (acc_xy - acc_lim_xy)
-        vel_err = _nan_to_zero(vel_err)
-        self._vel_int = self._vel_int + vel_err * ki * dt
-        return f, vel_sp
+        gains = self._pv_gains
+        if gains is None or self._pv_params_version != self._params_version:
+            gains = self._pv_gains = np.array([
+                P["MPC_XY_P"], P["MPC_Z_P"], P["MPC_XY_VEL_P_ACC"], P["MPC_Z_VEL_P_ACC"], P["MPC_XY_VEL_I_ACC"],
+                P["MPC_Z_VEL_I_ACC"], P["MPC_XY_VEL_D_ACC"], P["MPC_Z_VEL_D_ACC"]])  # fmt: skip
+            self._pv_params_version = self._params_version
+        out = np.empty(6)
+        _pv_control_kernel(
+            dt, s.position_m, s.velocity_m_s, s.accel_m_s2, np.asarray(pos_sp, dtype=float),
+            np.asarray(vel_ff, dtype=float), np.asarray(acc_ff, dtype=float), lim_h, lim_up, lim_dn, gains,
+            self.mass_kg, GRAVITY_M_S2, P["MPC_THR_MAX"] * self.max_thrust_N, P["MPC_THR_MIN"] * self.max_thrust_N,
+            self._tilt_limit(), self._vel_int, out,
+        )  # fmt: skip
+        return out[0:3], out[3:6]
 
     def _attitude_command(self, dt: float, s: VehicleState, sp: _Setpoint) -> VehicleCommand:
         if sp.q is not None:
@@ -1334,8 +1462,15 @@ class EmbeddedAutopilot:
             return max(-32767, min(32767, int(round(x * 100.0))))
 
         return mavlink.MAVLink_global_position_int_message(
-            self._time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
-            int(round((self.home_ned_m[2] - s.position_m[2]) * 1000.0)), cms(v[0]), cms(v[1]), cms(v[2]), hdg,
+            self._time_boot_ms(),
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000.0)),
+            int(round((self.home_ned_m[2] - s.position_m[2]) * 1000.0)),
+            cms(v[0]),
+            cms(v[1]),
+            cms(v[2]),
+            hdg,
         )
 
     def _msg_gps_raw_int(self):
@@ -1345,8 +1480,16 @@ class EmbeddedAutopilot:
         gs = float(np.hypot(v[0], v[1]))
         cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100.0)) % 36000 if gs > 0.2 else 65535
         return mavlink.MAVLink_gps_raw_int_message(
-            int(self._t * 1e6), mavlink.GPS_FIX_TYPE_RTK_FIXED, int(round(lat * 1e7)), int(round(lon * 1e7)),
-            int(round(alt * 1000.0)), 50, 80, min(int(round(gs * 100.0)), 65534), cog, 16,
+            int(self._t * 1e6),
+            mavlink.GPS_FIX_TYPE_RTK_FIXED,
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000.0)),
+            50,
+            80,
+            min(int(round(gs * 100.0)), 65534),
+            cog,
+            16,
         )
 
     def _msg_home_position(self):
@@ -1354,8 +1497,15 @@ class EmbeddedAutopilot:
         h = self.home_ned_m - self.start_ned_m
         c, sn = math.cos(self.home_yaw_rad / 2.0), math.sin(self.home_yaw_rad / 2.0)
         return mavlink.MAVLink_home_position_message(
-            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)), *map(float, h),
-            [c, 0.0, 0.0, sn], 0.0, 0.0, 0.0, int(self._t * 1e6),
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000.0)),
+            *map(float, h),
+            [c, 0.0, 0.0, sn],
+            0.0,
+            0.0,
+            0.0,
+            int(self._t * 1e6),
         )
 
     def _msg_gps_global_origin(self):
@@ -1381,7 +1531,16 @@ class EmbeddedAutopilot:
 
     def _msg_autopilot_version(self):
         return mavlink.MAVLink_autopilot_version_message(
-            CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, list(b"towline\0"), [0] * 8, [0] * 8, 0, 0,
+            CAPABILITIES,
+            FLIGHT_SW_VERSION,
+            0,
+            0,
+            0,
+            list(b"towline\0"),
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
             0x70_0000_0000 + self.sysid,
         )
 

@@ -71,7 +71,7 @@ class ServerOptions:
     offboard_remote_base: int = 14540
     offboard_remote_high_base: int = 14700
     gcs_local_base: int = 18570
-    autopilot_rate_hz: float = 250.0
+    autopilot_rate_hz: float = 100.0  # PX4 runs its position controller at the estimator rate (EKF2: 100 Hz)
     truth_rate_hz: float = 100.0
     stats_interval_s: float = 5.0
     ready_file: Path | None = None  # touched when the loop runs (towline run waits for it)

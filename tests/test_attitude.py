@@ -32,6 +32,7 @@ from towline.attitude import (
     mrp_shadow,
     mrp_to_dcm,
     mrp_to_quat,
+    quat_exp,
     quat_multiply,
     quat_to_dcm,
     quat_to_mrp,
@@ -414,3 +415,23 @@ def test_so3_exp_continuity_across_switch():
     above = so3_exp(1e-6 * (1 + 1e-12) * e)
     # the inputs differ by 2e-18 rad, so the outputs may differ by that plus round-off (~1e-16)
     np.testing.assert_allclose(below, above, rtol=0, atol=1e-15)
+
+
+@given(vec3)
+@SETTINGS
+def test_quat_exp_is_the_quaternion_of_rodrigues(phi):
+    """The agents propagate the payload's attitude with quat_exp; it must be so3_exp's rotation
+    (Rodrigues, tested against scipy above) for rotation vectors of any length, incl. tiny ones."""
+    for v in (phi, phi * 1e-6):
+        q = quat_exp(v)
+        assert abs(np.linalg.norm(q) - 1.0) < TOL
+        assert np.abs(quat_to_dcm(q) - so3_exp(v)).max() < 1e-10
+
+
+@given(st.tuples(finite, finite, finite, finite), st.tuples(finite, finite, finite, finite))
+@SETTINGS
+def test_quat_multiply_single_pair_matches_the_batch_form(p, q):
+    p, q = np.array(p), np.array(q)
+    # the same four sums of four products, in plain floats and in numpy: they differ by rounding only
+    # (entries up to 10, products up to 100: a few ulps of 400 is ~1e-13)
+    assert np.abs(quat_multiply(p, q) - quat_multiply(p[None], q[None])[0]).max() < 1e-12

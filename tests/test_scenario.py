@@ -97,6 +97,10 @@ BAD_INPUTS = [
         overrides=("rates.physics_dt_s=0.001", "rates.control_rate_hz=300")),
     Bad("control-faster-than-physics", "rates.control_rate_hz", ("integer multiple",),
         overrides=("rates.physics_dt_s=0.01", "rates.control_rate_hz=1000")),
+    Bad("sitl-set-not-strings", "sitl.set", ("expected a list of strings",), scenario="FILE",
+        file_text="[sitl]\nset = [1, 2]\n"),
+    Bad("sitl-rate-not-multiple", "sitl.control_rate_hz", ("integer multiple", "SITL control rate", "300 Hz"),
+        overrides=("rates.physics_dt_s=0.001", "sitl.control_rate_hz=300")),
     Bad("two-force-followers", "agents.n_followers", ("at least 3",), scenario="ch2_underactuated",
         overrides=("agents.n_followers=2",)),
     Bad("gain-shares-wrong-length", "agents.gain_shares", ("needs 11 entries", "got 2"),
@@ -265,3 +269,24 @@ def test_int_for_float_key_and_integers_stay_integers():
     sc = load_scenario("ch2_full_actuation", ["law.k_sum=3", "agents.n_followers=4"])
     assert sc.law.k_sum == 3.0 and isinstance(sc.law.k_sum, float)
     assert sc.agents.n_followers == 4 and isinstance(sc.agents.n_followers, int)
+
+
+def test_sitl_overrides_apply_only_when_flown_and_before_the_command_line():
+    """A scenario's own [sitl] set makes the thesis setup flyable in towline run/sim/agent; the study
+    keeps the thesis values; --set still wins over both."""
+    study = load_scenario("ch5_three_leaders_ten_followers")
+    flown = load_scenario("ch5_three_leaders_ten_followers", sitl=True)
+    mine = load_scenario("ch5_three_leaders_ten_followers", ["cables.lean=inward"], sitl=True)
+    assert (study.cables.lean, study.vehicles.max_thrust_N, study.rates.physics_dt_s) == ("inward", 30.0, 0.001)
+    assert (flown.cables.lean, flown.vehicles.max_thrust_N, flown.rates.physics_dt_s) == ("outward", 100.0, 0.002)
+    assert flown.sitl.control_rate_hz == 100.0
+    assert mine.cables.lean == "inward" and mine.vehicles.max_thrust_N == 100.0
+
+
+def test_sitl_set_naming_a_bad_key_names_the_file(tmp_path: Path):
+    path = tmp_path / "s.toml"
+    path.write_text('[sitl]\nset = ["payload.mass=3"]\n', encoding="utf-8")
+    load_scenario(str(path))  # not flown: the [sitl] overrides are not applied
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(str(path), sitl=True)
+    assert "payload.mass" in str(exc.value) and "unknown key" in str(exc.value)

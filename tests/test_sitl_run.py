@@ -18,13 +18,8 @@ from pymavlink import mavutil
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = [
     "agents.n_followers=3",
-    "cables.model=elastic",
-    # leaning outward: with inward-leaning cables the position-held hover before the mission is
-    # unstable in yaw (the payload turns over, then the laws recover it); outward it is not
-    "cables.lean=outward",
-    "rates.control_rate_hz=100",
-    "vehicles.max_thrust_N=100",  # the thesis load (~25 N each) within PX4-like thrust limits (min 12 %)
-    "vehicles.max_tilt_deg=60",
+    # the rest of what makes the thesis setup flyable comes from the scenario's own [sitl] section
+    # (outward lean, PX4-like thrust and tilt limits, 100 Hz agents)
 ]
 
 

@@ -12,6 +12,8 @@ so the same code serves one payload or many agents.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -218,6 +220,17 @@ def dcm_to_mrp(R: Mat3) -> Vec3:
 
 def quat_multiply(p: Quat, q: Quat) -> Quat:
     """Hamilton product ``p * q`` (so ``R(p*q) = R(p) R(q)``)."""
+    if np.ndim(p) == 1 and np.ndim(q) == 1:  # one pair: plain floats (the agents' per-tick path)
+        pw, px, py, pz = (float(v) for v in p)
+        qw, qx, qy, qz = (float(v) for v in q)
+        return np.array(
+            [
+                pw * qw - px * qx - py * qy - pz * qz,
+                pw * qx + px * qw + py * qz - pz * qy,
+                pw * qy - px * qz + py * qw + pz * qx,
+                pw * qz + px * qy - py * qx + pz * qw,
+            ]
+        )
     pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
     qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.stack(
@@ -276,6 +289,15 @@ def rotation_angle_rad(R: Mat3) -> NDArray[np.float64]:
 def attitude_error_deg(R_des: Mat3, R: Mat3) -> NDArray[np.float64]:
     """The report metric (DESIGN.md): angle of ``R_des^T R`` in degrees."""
     return np.degrees(rotation_angle_rad(np.swapaxes(R_des, -1, -2) @ R))
+
+
+def quat_exp(phi: Vec3) -> Quat:
+    """The unit quaternion of the rotation vector ``phi`` (one (3,) vector): ``R(quat_exp(phi)) == so3_exp(phi)``."""
+    x, y, z = (float(v) for v in phi)
+    th = math.sqrt(x * x + y * y + z * z)
+    # sin(th/2)/th, with its series below 1e-4 rad (error < th^4 / 1920 relative)
+    k = 0.5 - th * th / 48.0 if th < 1e-4 else math.sin(0.5 * th) / th
+    return np.array([math.cos(0.5 * th), k * x, k * y, k * z])
 
 
 def so3_exp(phi: Vec3) -> Mat3:

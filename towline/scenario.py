@@ -31,7 +31,7 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class _Spec:
-    kind: str  # "float" "int" "str" "bool" "vec3" "floats"
+    kind: str  # "float" "int" "str" "bool" "vec3" "floats" "ints" "strs"
     default: Any
     check: Callable[[Any], str | None] | None = None  # returns a problem or None
     allowed: str = ""  # human text for the error message
@@ -146,6 +146,12 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "physics_dt_s": _f(0.001, 1e-5, 0.1),
         "control_rate_hz": _f(1000.0, 1.0, 1e5),
         "trace_rate_hz": _f(100.0, 1.0, 1e5),
+    },
+    # what changes when the scenario flies in SITL (towline run / sim / agent): the agents' real-time
+    # control rate (DESIGN.md: 100 Hz in SITL) and overrides that make a thesis setup flyable
+    "sitl": {
+        "control_rate_hz": _f(100.0, 1.0, 1e4),
+        "set": _Spec("strs", [], None, 'a list of "SECTION.KEY=VALUE" overrides, e.g. ["cables.lean=\'outward\'"]'),
     },
     # chapters 5-6: UAVs on cables
     "vehicles": {
@@ -275,6 +281,12 @@ class RatesSpec:
 
 
 @dataclass(frozen=True)
+class SitlSpec:
+    control_rate_hz: float
+    set: tuple[str, ...]
+
+
+@dataclass(frozen=True)
 class VehiclesSpec:
     model: str
     count: int
@@ -329,6 +341,7 @@ class Scenario:
     vehicles: VehiclesSpec
     cables: CablesSpec
     winch_leader: WinchLeaderSpec
+    sitl: SitlSpec
     raw: dict = field(repr=False, compare=False, default_factory=dict)
 
     @property
@@ -357,6 +370,7 @@ _SECTION_TYPES = {
     "vehicles": VehiclesSpec,
     "cables": CablesSpec,
     "winch_leader": WinchLeaderSpec,
+    "sitl": SitlSpec,
 }
 
 
@@ -393,8 +407,11 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, parsed
 
 
-def load(path: Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    """Read, override and validate one scenario file (see ``resolve`` for shipped names)."""
+def load(path: Path, overrides: list[str] | tuple[str, ...] = (), sitl: bool = False) -> Scenario:
+    """Read, override and validate one scenario file (see ``resolve`` for shipped names).
+
+    ``sitl``: the scenario flies in SITL (``towline run``/``sim``/``agent``): its own ``sitl.set``
+    overrides apply first, then ``overrides`` (the command line's ``--set``)."""
     path = Path(path)
     source = str(path)
     try:
@@ -404,14 +421,21 @@ def load(path: Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
         raise ScenarioError(source, "file", f"not valid TOML ({exc})") from None
     except OSError as exc:
         raise ScenarioError(source, "file", f"cannot be read ({exc.strerror})") from None
-    for text in overrides:
+    own: tuple[str, ...] = ()
+    if sitl:
+        section = data.get("sitl", {})
+        if isinstance(section, dict) and "set" in section:
+            own = _coerce(source, "sitl.set", _SCHEMA["sitl"]["set"], section["set"])
+    for where, text in [(source, t) for t in own] + [("--set", t) for t in overrides]:
         key, value = parse_override(text)
         parts = key.split(".")
         if len(parts) != 2:
-            raise ScenarioError("--set", key, "keys are SECTION.KEY, sections: " + ", ".join(_SCHEMA))
+            raise ScenarioError(where, key, "keys are SECTION.KEY, sections: " + ", ".join(_SCHEMA))
+        if parts[0] == "sitl" and where != "--set":
+            raise ScenarioError(where, "sitl.set", "cannot override the sitl section itself")
         data.setdefault(parts[0], {})
         if not isinstance(data[parts[0]], dict):
-            raise ScenarioError("--set", key, f"{parts[0]} is not a section")
+            raise ScenarioError(where, key, f"{parts[0]} is not a section")
         data[parts[0]][parts[1]] = value
     return from_dict(data, source, default_name=path.stem)
 
@@ -439,6 +463,10 @@ def _coerce(source: str, key: str, spec: _Spec, value: Any) -> Any:
         if not isinstance(value, bool):
             raise bad(f"expected true or false, got {value!r}")
         return value
+    elif spec.kind == "strs":
+        if not isinstance(value, list) or any(not isinstance(v, str) for v in value):
+            raise bad(f"expected a list of strings, got {value!r}")
+        value = tuple(value)
     elif spec.kind == "ints":
         if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
             raise bad(f"expected a list of integers, got {value!r}")
@@ -475,7 +503,7 @@ def from_dict(data: dict, source: str = "<scenario>", default_name: str = "scena
             values[key] = _coerce(source, f"{section}.{key}", spec, given[key]) if key in given else spec.default
             if spec.kind in ("vec3", "floats") and key not in given:
                 values[key] = tuple(float(v) for v in spec.default)
-            if spec.kind == "ints" and key not in given:
+            if spec.kind in ("ints", "strs") and key not in given:
                 values[key] = tuple(spec.default)
         built[section] = _SECTION_TYPES[section](**values)
     if not built["scenario"].name:
@@ -495,6 +523,14 @@ def _cross_checks(sc: Scenario) -> None:
             "rates.control_rate_hz",
             f"the physics rate ({1.0 / r.physics_dt_s:g} Hz) must be an integer multiple of the control rate "
             f"({r.control_rate_hz:g} Hz)",
+        )
+    ratio = 1.0 / (r.physics_dt_s * sc.sitl.control_rate_hz)
+    if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+        raise ScenarioError(
+            src,
+            "sitl.control_rate_hz",
+            f"the physics rate ({1.0 / r.physics_dt_s:g} Hz) must be an integer multiple of the SITL control rate "
+            f"({sc.sitl.control_rate_hz:g} Hz)",
         )
     a = sc.agents
     if a.follower_actuation == "force" and 0 < a.n_followers < 3 and a.leader_kind != "uav":

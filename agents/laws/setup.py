@@ -69,10 +69,10 @@ def agent_layout(sc: Scenario, alone: bool = False) -> AgentLayout:
     if a.leader_kind == "uav":
         n = a.n_agents
         pts = rim_points(n, p.radius_m, b)
-        lead = np.array(a.leader_slots or default_leader_slots(n, a.n_leaders))
+        lead = np.array(a.leader_slots or default_leader_slots(n, a.n_leaders), dtype=int)
         if alone:
             return AgentLayout(pts[lead], np.arange(lead.size), np.arange(0))
-        foll = np.array([k for k in range(n) if k not in set(lead.tolist())])
+        foll = np.array([k for k in range(n) if k not in set(lead.tolist())], dtype=int)
         return AgentLayout(pts, lead, foll)
     if alone:
         return AgentLayout(np.zeros((0, 3)), np.arange(0), np.arange(0))
