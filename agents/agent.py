@@ -184,7 +184,7 @@ class AgentLaw:
                 self.state = self.observer.step(self.state, meas, min(elapsed, MAX_OBSERVER_STEP_S))
             e = self.observer.estimate6(self.state)
             rate = self.observer.control_inputs(self.state, meas).rate6
-            rate = np.broadcast_to(rate, (1, 6))
+            rate = rate.reshape(1, 6)
         else:
             ref = reference_at(self.sc, t_mission_s)
             e = np.concatenate([meas.sigma - ref.sigma, meas.position_m - (ref.r + self.ref_origin_m)])[None]

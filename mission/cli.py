@@ -258,7 +258,10 @@ def cmd_run(args) -> int:
         vehicle=sc.vehicles.model,
         autopilot=args.autopilot,
         duration_s=args.duration,
+        ready_timeout_s=args.ready_timeout,
     )
+    if not opts.ready_timeout_s > 0:
+        raise ScenarioError("--ready-timeout", "ready-timeout", f"must be > 0 s, got {opts.ready_timeout_s}")
     s = run(sc, opts)
     _print_summary(s, out)
     return 0
@@ -339,6 +342,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-run-TIME)")
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
     p.add_argument("--autopilot", choices=("embedded",), default="embedded")
+    p.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=90.0,
+        metavar="S",
+        help="seconds to wait for the server and for every agent to be ready (default 90)",
+    )
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")

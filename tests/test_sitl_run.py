@@ -74,3 +74,28 @@ def test_tlog_is_readable(run_dir):
             break
         types.add(m.get_type())
     assert {"HEARTBEAT", "HIGHRES_IMU", "ODOMETRY"} <= types
+
+
+def test_study_and_run_agree(run_dir):
+    """DESIGN.md: a study and a SITL run of the same scenario at the same control rate are comparable.
+    The study here flies what the run flew: the scenario's [sitl] overrides, the agents' 100 Hz, the
+    server's elastic cables, and no initial payload twist (SITL starts at rest: the vehicles hold for
+    seconds before the mission, an initial twist would have decayed)."""
+    from mission.catalog import load_scenario
+    from mission.metrics import summarize
+    from mission.study import run_study
+
+    run = json.loads((run_dir / "summary.json").read_text())
+    sc = load_scenario(SCENARIO, OVERRIDES + [
+        "cables.model=elastic", "rates.control_rate_hz=100", "payload.initial_omega_rad_s=[0,0,0]",
+        "payload.initial_velocity_m_s=[0,0,0]", f"scenario.duration_s={run['duration_s']}",
+    ], sitl=True)  # fmt: skip
+    study = summarize(run_study(sc, progress=False))
+    # settling "within about a second" (the issue): the run adds 2 cm RTK-grade pose noise, the agents'
+    # 2-3 ms loop latency and the autopilot's 100 Hz position controller between the law and the force
+    assert abs(run["payload"]["settling_time_s"] - study["payload"]["settling_time_s"]) < 1.0
+    # both end on the reference: the study to round-off, the run within its sensor noise (a few cm and
+    # a fraction of a degree), so their final states agree to that noise
+    assert study["payload"]["final_position_error_m"] < 1e-3
+    assert abs(run["payload"]["final_position_error_m"] - study["payload"]["final_position_error_m"]) < 0.1
+    assert abs(run["payload"]["final_attitude_error_deg"] - study["payload"]["final_attitude_error_deg"]) < 2.0

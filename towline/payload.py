@@ -55,6 +55,11 @@ class PayloadModel:
         return np.concatenate([np.zeros(3), -self.mass_kg * self.gravity_m_s2 * E3])
 
     @cached_property
+    def attachment_from_centroid_m(self) -> Array:
+        """The attachment points relative to their centroid, body (n, 3), constant (the p^c of 5-5)."""
+        return self.attachment_m - self.attachment_m.mean(axis=0)
+
+    @cached_property
     def distribution_body(self) -> Array:
         """The generalized inverse (2-25) in body coordinates, (n, 3, 6), constant.
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from agents.laws.wrench import ControlInputs
@@ -67,6 +68,57 @@ def _rk4_held(f, x: Array, dt: float) -> Array:
     k3 = f(x + 0.5 * dt * k2)
     k4 = f(x + dt * k3)
     return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+@njit(cache=True)
+def _mrp_velocity_rk4(x, Xi, nu, g_nu, g_e, k_sum, zeta_sum, e_nu, e_e, dt):
+    """RK4 over ``dt`` of Props 4-1.1/4-2.1 for each row of ``x`` (n, 12) = [nu_hat, e_hat], the measurement
+    (``Xi`` (3, 3) = Xi(sigma), ``nu`` (6,)) held.  With it held the law is linear, x_dot = A x + c:
+
+        nu_hat_dot = -(zeta_sum + Gamma_nu) nu_hat - K_sum J^T e_hat + (Gamma_nu + eps_nu) nu
+        e_hat_dot  =  J (1 + Gamma_e) nu_hat + J (eps_e - Gamma_e) nu        (Gamma_e commutes with J, 2-6)
+
+    with J = diag(Xi, I).  Gains (n, 6) per row, ``k_sum``/``zeta_sum`` (6,)."""
+    n = x.shape[0]
+    out = np.empty_like(x)
+    c = np.empty(12)
+    a_nu = np.empty(6)
+    b_e = np.empty(6)
+    y = np.empty(12)
+    acc = np.empty(12)
+    k = np.empty(12)
+    w = np.empty(6)
+    for i in range(n):
+        for j in range(6):
+            a_nu[j] = -(zeta_sum[j] + g_nu[i, j])
+            b_e[j] = 1.0 + g_e[i, j]
+            c[j] = (g_nu[i, j] + e_nu[i, j]) * nu[j]
+            w[j] = (e_e[i, j] - g_e[i, j]) * nu[j]
+        for r in range(3):  # c[6:] = J w
+            c[6 + r] = Xi[r, 0] * w[0] + Xi[r, 1] * w[1] + Xi[r, 2] * w[2]
+            c[9 + r] = w[3 + r]
+        for j in range(12):
+            y[j] = x[i, j]
+            acc[j] = 0.0
+        for stage in range(4):
+            # k = A y + c
+            for r in range(3):  # J^T e_hat: Xi^T on the attitude block
+                jt = Xi[0, r] * y[6] + Xi[1, r] * y[7] + Xi[2, r] * y[8]
+                k[r] = a_nu[r] * y[r] - k_sum[r] * jt + c[r]
+                k[3 + r] = a_nu[3 + r] * y[3 + r] - k_sum[3 + r] * y[9 + r] + c[3 + r]
+            for r in range(3):
+                k[6 + r] = (Xi[r, 0] * b_e[0] * y[0] + Xi[r, 1] * b_e[1] * y[1] + Xi[r, 2] * b_e[2] * y[2]) + c[6 + r]
+                k[9 + r] = b_e[3 + r] * y[3 + r] + c[9 + r]
+            wgt = 1.0 if stage == 0 or stage == 3 else 2.0
+            for j in range(12):
+                acc[j] += wgt * k[j]
+            h = 0.5 * dt if stage < 2 else dt
+            if stage < 3:
+                for j in range(12):
+                    y[j] = x[i, j] + h * k[j]
+        for j in range(12):
+            out[i, j] = x[i, j] + dt / 6.0 * acc[j]
+    return out
 
 
 # --- chapter 2: MRPs, acceleration measurements -----------------------------------
@@ -207,42 +259,25 @@ class MrpVelocityObserver:
         e_hat_dot = j_apply(meas.Xi, nu_hat + self.gamma_e * d_nu + self.epsilon_e * nu)
         return np.concatenate([nu_hat_dot, e_hat_dot], axis=-1)
 
-    def linear_form(self, meas: PayloadMeasurement) -> tuple[Array, Array]:
-        """With the measurement held, ``rate(x) = A x + c``: A (n, 12, 12) — or (12, 12)
-        when every follower has the same gains (Prop 4-2.1) — and c (n, 12):
-
-        A = [[-(zeta_sum + Gamma_nu), -K_sum J^T], [J (1 + Gamma_e), 0]],
-        c = [(Gamma_nu + eps_nu) nu; J (eps_e - Gamma_e) nu]  (Gamma_e commutes with J, 2-6)."""
-        g_nu, g_e = np.atleast_2d(self.gamma_nu), np.atleast_2d(self.gamma_e)
-        same = bool(np.all(g_nu == g_nu[0]) and np.all(g_e == g_e[0]))
-        rows = 1 if same else g_nu.shape[0]
-        J = np.eye(6)
-        J[:3, :3] = meas.Xi
-        A = np.zeros((rows, 12, 12))
-        idx = np.arange(6)
-        A[:, idx, idx] = -(self.zeta_sum + g_nu[:rows])
-        A[:, :6, 6:] = -self.k_sum[:, None] * J.T
-        A[:, 6:, :6] = J * (1.0 + g_e[:rows])[:, None, :]
-        nu = meas.nu
-        c = np.concatenate([(g_nu + self.epsilon_nu) * nu, ((self.epsilon_e - g_e) * nu) @ J.T], axis=-1)
-        return (A[0] if same else A), c
+    def _kernel_gains(self, n: int) -> tuple:
+        """The gains as the kernel takes them, (n, 6) contiguous rows, built once per n (the dataclass is
+        frozen: the cache lives in the instance dict)."""
+        cache = self.__dict__.setdefault("_kernel_cache", {})
+        if n not in cache:
+            rows = [np.ascontiguousarray(np.broadcast_to(np.asarray(g, dtype=float), (n, 6)))
+                    for g in (self.gamma_nu, self.gamma_e)]  # fmt: skip
+            eps = [np.ascontiguousarray(np.broadcast_to(np.asarray(g, dtype=float), (n, 6)))
+                   for g in (self.epsilon_nu, self.epsilon_e)]  # fmt: skip
+            cache[n] = (rows[0], rows[1], np.asarray(self.k_sum, dtype=float), np.asarray(self.zeta_sum, dtype=float),
+                        eps[0], eps[1])  # fmt: skip
+        return cache[n]
 
     def step(self, x: Array, meas: PayloadMeasurement, dt: float) -> Array:
-        """Classical RK4 over the held measurement, evaluated through the linear form
-        (a test checks it equals RK4 on ``rate``): a few matrix products instead of
-        four evaluations of the law."""
-        A, c = self.linear_form(meas)
-        if A.ndim == 2:
-
-            def f(y):
-                return y @ A.T + c
-
-        else:
-
-            def f(y):
-                return np.einsum("nij,nj->ni", A, y) + c
-
-        return _rk4_held(f, x, dt)
+        """Classical RK4 over the held measurement (a test checks it equals RK4 on ``rate``), compiled:
+        ``_mrp_velocity_rk4`` (one follower's step is a few hundred flops; numpy glue cost ~50 us)."""
+        xs = np.ascontiguousarray(np.atleast_2d(x), dtype=float)
+        out = _mrp_velocity_rk4(xs, meas.Xi, meas.nu, *self._kernel_gains(xs.shape[0]), float(dt))
+        return out.reshape(np.shape(x))
 
     def control_inputs(self, x: Array, meas: PayloadMeasurement) -> ControlInputs:
         return ControlInputs(jt_apply(meas.Xi, x[..., 6:]), x[..., :6])

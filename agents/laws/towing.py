@@ -287,10 +287,11 @@ def desired_force_derivatives(
     """
     n = e.shape[0]
     h, h_d, h_dd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-    pc = model.attachment_m[attach_idx] - model.attachment_m.mean(axis=0)
+    pc = model.attachment_from_centroid_m[attach_idx]
+    rate6 = rate6 if np.shape(rate6) == e.shape else np.broadcast_to(rate6, e.shape)
     _force_derivatives_kernel(
         np.ascontiguousarray(R, dtype=float), np.asarray(sigma, float), np.asarray(nu, float),
-        np.ascontiguousarray(e, dtype=float), np.ascontiguousarray(np.broadcast_to(rate6, e.shape), dtype=float),
+        np.ascontiguousarray(e, dtype=float), np.ascontiguousarray(rate6, dtype=float),
         np.ascontiguousarray(zeta, dtype=float), np.ascontiguousarray(K, dtype=float),
         np.ascontiguousarray(motion.nu_dot, dtype=float), np.ascontiguousarray(motion.nu_ddot, dtype=float),
         np.ascontiguousarray(model.distribution_body[attach_idx]), np.ascontiguousarray(pc), model.inertia_kgm2,
