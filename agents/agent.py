@@ -71,6 +71,8 @@ class AgentOptions:
     stats_path: Path | None = None
     connect_timeout_s: float = 60.0
     mission_file: Path | None = None  # written by towline run: {"mission_start_s", "mission_end_s"}
+    command_key: bytes | None = None  # leaders: the GCS command link's key (towline.commands); None: no link
+    command_port: int = 14652
     ready_file: Path | None = None  # touched once connected with a valid stream
 
 
@@ -82,6 +84,8 @@ class AgentStats:
     holds: list = field(default_factory=list)
     stream_rates_hz: list = field(default_factory=list)  # HIGHRES_IMU arrival rate, sampled once a second
     exit_reason: str = ""
+    reference_changes: list = field(default_factory=list)  # accepted live changes (stream clock)
+    command_link: dict | None = None  # the command receiver's counters (leaders with a link)
     # CPU seconds of the control loop's parts (thread CPU time) and of the whole process, over the mission
     cpu_s: dict = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
     mission_cpu0: tuple | None = None  # (wall, process CPU) at the mission start
@@ -121,6 +125,8 @@ class AgentStats:
             "holds": self.holds,
             "payload_stream_rate_hz": float(np.median(self.stream_rates_hz)) if self.stream_rates_hz else None,
             "exit_reason": self.exit_reason,
+            "reference_changes": self.reference_changes,
+            "command_link": self.command_link,
             "cpu": self.cpu_summary(),
         }
 
@@ -140,6 +146,7 @@ class AgentLaw:
         self.observer = None
         self.state = None
         self._t_last = None
+        self.reference_changes: list = []  # leaders: live changes from the GCS, on the mission clock
         # references are relative to the start pose (DESIGN.md): airborne, the payload starts
         # hanging at start_altitude_m above the shared origin
         h = sc.scenario.start_altitude_m if sc.scenario.start == "airborne" else 0.0
@@ -186,7 +193,7 @@ class AgentLaw:
             rate = self.observer.control_inputs(self.state, meas).rate6
             rate = rate.reshape(1, 6)
         else:
-            ref = reference_at(self.sc, t_mission_s)
+            ref = reference_at(self.sc, t_mission_s, self.reference_changes)
             e = np.concatenate([meas.sigma - ref.sigma, meas.position_m - (ref.r + self.ref_origin_m)])[None]
             rate = meas.nu[None]
         cc = cable_commands(
@@ -268,6 +275,11 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
         raise ValueError("an agent needs the payload stream's key (--key)")
     est = PayloadEstimator(gravity_m_s2=g)
     mon = MonitorTx(opts.uav + 1, opts.monitor_dest)
+    cmd = None
+    if law.is_leader and opts.command_key is not None:  # followers never bind the command port
+        from agents.command_link import CommandReceiver
+
+        cmd = CommandReceiver(opts.command_key, opts.uav + 1, opts.command_port, opts.geofence_m)
     url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
     own = {"pv": None, "home": None}
     config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
@@ -294,7 +306,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
                 (tel._plugin.subscribe_position_velocity_ned(on_pv), tel._plugin.unsubscribe_position_velocity_ned),
             ]
             try:
-                await _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m)
+                await _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m, cmd)
             finally:
                 for handle, unsubscribe in subs:
                     unsubscribe(handle)
@@ -305,6 +317,9 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     except TimeoutError:
         stats.exit_reason = "vehicle link: no autopilot within the connect timeout"
     finally:
+        if cmd is not None:
+            stats.command_link = dict(cmd.counters)
+            cmd.close()
         summary = stats.summary(dict(rx.counters))
         rx.close()
         mon.close()
@@ -326,7 +341,7 @@ def _read_mission(opts: AgentOptions) -> bool:
     return True
 
 
-async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m) -> None:
+async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m, cmd=None) -> None:
     max_thrust = opts.max_thrust_N if opts.max_thrust_N is not None else sc.vehicles.max_thrust_N
     max_tilt = opts.max_tilt_deg if opts.max_tilt_deg is not None else sc.vehicles.max_tilt_deg
     mission_started = False
@@ -379,6 +394,10 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
                 await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
                 continue
         t_mission = t_sim - opts.mission_start_s
+        if cmd is not None:
+            for change in cmd.poll(t_sim):  # activation on the stream clock -> the laws' mission clock
+                stats.reference_changes.append(change.as_json())
+                law.reference_changes.append(replace(change, t_activate_s=change.t_activate_s - opts.mission_start_s))
         if opts.mission_end_s is not None and t_sim >= opts.mission_end_s:
             stats.exit_reason = "mission complete"
             return

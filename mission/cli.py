@@ -240,6 +240,8 @@ def cmd_agent(args) -> int:
         mission_file=Path(args.mission_file) if args.mission_file else None,
         ready_file=Path(args.ready_file) if args.ready_file else None,
         stats_path=Path(args.stats) if args.stats else None,
+        command_key=load_key(args.command_key) if args.command_key else None,
+        command_port=args.command_port,
     )
     summary = asyncio.run(run_agent(sc, opts))
     log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
@@ -265,6 +267,52 @@ def cmd_run(args) -> int:
     s = run(sc, opts)
     _print_summary(s, out)
     return 0
+
+
+def _host_port(text: str, what: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ScenarioError(what, what.lstrip("-"), f"expected HOST:PORT, e.g. 127.255.255.255:14652, got {text!r}")
+    return host, int(port)
+
+
+def cmd_reference(args) -> int:
+    import math
+
+    from mission.gcs import send_reference_change, stream_time_from_bus
+    from towline.commands import DENY_REASONS, reference_change_from_params
+    from towline.keys import load_key
+
+    try:
+        position = [float(x) for x in args.position.split(",")]
+    except ValueError:
+        position = []
+    if len(position) != 3 or not all(math.isfinite(v) for v in position):
+        raise ScenarioError("--position", "position", f"expected three finite numbers N,E,D, got {args.position!r}")
+    if not -180.0 <= args.angle_deg <= 180.0:
+        raise ScenarioError("--angle-deg", "angle-deg", f"must be in -180..180, got {args.angle_deg}")
+    axis = _axis(args.axis)
+    n = math.sqrt(sum(a * a for a in axis))
+    rv = [a / n * math.radians(args.angle_deg) for a in axis]
+    dest = _host_port(args.dest, "--dest")
+    key = load_key(args.key)
+    try:
+        t_act = args.at if args.at is not None else stream_time_from_bus(args.bus_port) + args.in_s
+    except TimeoutError as exc:
+        raise ScenarioError("--in", "in", f"{exc}: give the activation time with --at instead") from None
+    change = reference_change_from_params([*position, *rv, t_act], geofence_m=1e9)
+    if isinstance(change, int):
+        raise ScenarioError("reference", "reference", DENY_REASONS[change])
+    answers = send_reference_change(key, change, dest, expect=args.expect)
+    print(f"reference change for t = {t_act:.3f} s (stream clock): position {position} m, "
+          f"{args.angle_deg:g} deg about {axis}")  # fmt: skip
+    for sysid, (result, reason) in sorted(answers.items()):
+        print(f"  uav {sysid - 1}: {'accepted' if result == 0 else 'refused: ' + reason}")
+    if not answers:
+        print("  no leader answered (are they running with --command-key, on this network?)")
+    refused = [s for s, (r, _) in answers.items() if r != 0]
+    missing = args.expect is not None and len(answers) < args.expect
+    return 1 if refused or missing or not answers else 0
 
 
 def cmd_monitor(args) -> int:
@@ -334,7 +382,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
+    p.add_argument(
+        "--command-key",
+        metavar="FILE",
+        help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
+    )
+    p.add_argument("--command-port", type=int, default=14652, metavar="PORT", help="the command link's UDP port")
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("reference", help="change the leaders' reference live: one signed command to all leaders")
+    p.add_argument("--key", required=True, metavar="FILE", help="the GCS command link's signing key (gcs.key of a run)")
+    p.add_argument("--position", required=True, metavar="N,E,D", help="new payload position, m, from the start pose")
+    p.add_argument("--axis", default="0,0,1", metavar="X,Y,Z", help="rotation axis of the new attitude (NED)")
+    p.add_argument("--angle-deg", type=float, default=0.0, metavar="A", help="rotation angle, -180..180 deg")
+    when = p.add_mutually_exclusive_group(required=True)
+    when.add_argument("--at", type=float, metavar="T", help="activation time on the shared stream clock, s")
+    when.add_argument(
+        "--in",
+        dest="in_s",
+        type=float,
+        metavar="S",
+        help="activate S seconds from now (the clock read from the monitoring bus)",
+    )
+    p.add_argument("--dest", default="127.255.255.255:14652", metavar="HOST:PORT", help="where the leaders listen")
+    p.add_argument("--bus-port", type=int, default=14651, help="the monitoring bus port (for --in)")
+    p.add_argument("--expect", type=int, metavar="N", help="wait for N leaders' answers (default: 2 s)")
+    p.set_defaults(func=cmd_reference)
 
     p = sub.add_parser("run", help="the full SITL run: server, one agent process per UAV, logger; real time")
     _scenario_args(p)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from agents.laws.setup import agent_layout
 from mission.monitor import bus_socket
 from towline.keys import write_key
 from towline.scenario import Scenario, ScenarioError
@@ -165,6 +166,9 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     key_path = out / "payload.key"
     if not key_path.exists():
         write_key(key_path)
+    gcs_key_path = out / "gcs.key"  # the GCS -> leaders command link (towline reference --key)
+    if not gcs_key_path.exists():
+        write_key(gcs_key_path)
     n = sc.agents.n_agents
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
@@ -182,12 +186,14 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
                          "--out", str(out / "sim"), "--ready-file", str(out / "sim_ready")],
         )  # fmt: skip
         _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
+        leaders = set(agent_layout(sc).leader_rows.tolist())
         for i in range(n):
+            command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never
             children.start(
                 f"agent_{i:02d}",
                 py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                       "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
-                      "--stats", str(out / "agents" / f"uav_{i:02d}.json")],
+                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command],
                 nice=AGENT_NICE,
             )  # fmt: skip
 

@@ -18,6 +18,7 @@ from mission.metrics import summarize
 from mission.study import StudyResult
 from mission.trace import write_trace
 from towline.attitude import quat_to_dcm, quat_to_mrp
+from towline.commands import ReferenceChange
 from towline.measurement import continuous_quat
 from towline.scenario import Scenario
 
@@ -38,13 +39,14 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     mrp = quat_to_mrp(q)
     h = sc.scenario.start_altitude_m if sc.scenario.start == "airborne" else 0.0
     origin = np.array([0.0, 0.0, -h])
+    lay = agent_layout(sc)
+    changes, leaders_agree = _reference_changes(out, lay.leader_rows, start)
     ref = np.zeros((t.size, 6))
     for k, tk in enumerate(t):
-        r = reference_at(sc, tk)
+        r = reference_at(sc, tk, changes)
         ref[k, :3], ref[k, 3:] = r.sigma, r.r + origin
     state = x.copy()
     state[:, :4] = q
-    lay = agent_layout(sc)
     P = lay.attach_m  # towline.payload.rim_points, as the server lays them out
     pos = truth["vehicle_pos"][sel]
     R = quat_to_dcm(q)
@@ -119,4 +121,25 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         "agent_exit_reasons": [a.get("exit_reason") if a else "no statistics" for a in agents],
     }
     s["timing"] = {"wall_s": sim_stats.get("wall_s"), "realtime_factor": sim_stats.get("realtime_factor")}
+    # live GCS changes (towline reference): the metrics above are against the reference the leaders flew
+    s["reference_changes"] = [c.as_json() for c in changes]
+    s["reference_changes_leaders_agree"] = leaders_agree
     return s
+
+
+def _reference_changes(out: Path, leader_rows, mission_start_s: float) -> tuple[list[ReferenceChange], bool]:
+    """The live reference changes the leaders accepted (on the mission clock), and whether every leader
+    accepted the same ones (one broadcast command to all: they should)."""
+    seen = []
+    for row in leader_rows:
+        p = out / "agents" / f"uav_{int(row):02d}.json"
+        if p.exists():
+            seen.append(json.loads(p.read_text()).get("reference_changes") or [])
+    if not seen:
+        return [], True
+    agree = all(x == seen[0] for x in seen)
+    changes = [
+        ReferenceChange(c["t_activate_s"] - mission_start_s, tuple(c["position_m"]), tuple(c["rotation_vector_rad"]))
+        for c in seen[0]
+    ]
+    return changes, agree

@@ -43,7 +43,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from towline.attitude import quat_multiply, quat_to_dcm
-from towline.mavlink_signing import TIMESTAMP_MAX, unix_to_signing_timestamp
+from towline.mavlink_signing import TIMESTAMP_MAX, signing_mavlink, unix_to_signing_timestamp
 
 logger = logging.getLogger(__name__)
 
@@ -208,11 +208,7 @@ class PayloadImuNode:
         self._imu = _Schedule(imu_rate_hz, max_backlog_s)
         self._odom = _Schedule(odom_rate_hz, max_backlog_s)
         self._hb = _Schedule(heartbeat_rate_hz, max_backlog_s)
-        self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        if key is not None:
-            self._mav.signing.secret_key = bytes(key)
-            self._mav.signing.sign_outgoing = True
-            self._mav.signing.link_id = link_id
+        self._mav = signing_mavlink(key, sysid, compid, link_id)  # the timestamps: _signing_timestamp
         base = time.time() if timestamp_base_unix_s is None else float(timestamp_base_unix_s)
         self._ts_base = unix_to_signing_timestamp(base)
         self._ts_last = -1

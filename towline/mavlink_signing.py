@@ -249,6 +249,21 @@ def sign(
     return bytes(body) + compute_signature(key, body)
 
 
+def signing_mavlink(key: bytes | None, sysid: int, compid: int, link_id: int = 0,
+                    timestamp: int | None = None) -> _common.MAVLink:  # fmt: skip
+    """A pymavlink MAVLink 2 encoder whose outgoing frames pymavlink signs with ``key`` (what
+    ``mavutil``'s ``setup_signing`` does on a connection), or an unsigned one for ``key=None``.
+    ``timestamp``: the first signing timestamp (default: now); pymavlink advances it per frame and a
+    sender may set ``mav.signing.timestamp`` itself (it must increase per stream)."""
+    mav = _common.MAVLink(None, srcSystem=int(sysid), srcComponent=int(compid))
+    if key is not None:
+        mav.signing.secret_key = bytes(key)
+        mav.signing.sign_outgoing = True
+        mav.signing.link_id = int(link_id)
+        mav.signing.timestamp = unix_to_signing_timestamp(time.time()) if timestamp is None else int(timestamp)
+    return mav
+
+
 class Verdict(enum.Enum):
     """What a receiver does with a frame. Only ACCEPTED frames may be decoded and used."""
 

@@ -212,8 +212,15 @@ def check_observer_gain_constraint(sc: Scenario, obs: MrpVelocityObserver, leade
         )
 
 
-def reference_at(sc: Scenario, t_s: float) -> Reference:
-    """The leader's reference: the origin until the step, then the scenario's step (C-1)."""
+def reference_at(sc: Scenario, t_s: float, changes=()) -> Reference:
+    """The leader's reference: the origin until the step, then the scenario's step (C-1), then the
+    live changes from the GCS (``towline.commands.ReferenceChange`` with ``t_activate_s`` on the
+    same mission clock as ``t_s``): the latest one activated by ``t_s`` wins."""
+    live = [c for c in changes if c.t_activate_s <= t_s]
+    if live:
+        c = max(live, key=lambda c: c.t_activate_s)
+        sigma, R = c.sigma_R()
+        return Reference(sigma, R, np.array(c.position_m))
     if t_s < sc.reference.step_time_s:
         return Reference(np.zeros(3), np.eye(3), np.zeros(3))
     ref = sc.reference
