@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -27,12 +28,64 @@ OVERRIDES = [
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sitl") / "run"
     sets = [a for o in OVERRIDES for a in ("--set", o)]
-    proc = subprocess.run(
+    proc = subprocess.Popen(
         [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "20", "--out", str(out)],
-        capture_output=True, text=True, timeout=240,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    sockets = {}
+    try:
+        deadline = time.monotonic() + 150
+        while not (out / "mission.json").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(3.0)  # into the mission: every agent has its links open and has sent setpoints
+        for pid, uav in _agent_pids(out).items():
+            sockets[uav] = _udp_sockets(pid)
+        log, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, log[-3000:]
+    (out / "agent_sockets.json").write_text(json.dumps({str(k): sorted(v) for k, v in sockets.items()}))
     return out
+
+
+def _agent_pids(out: Path) -> dict[int, int]:
+    """pid -> UAV index of the run's agent processes."""
+    pids = {}
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv]
+        if "agent" in args and "--uav" in args and any(str(out) in a for a in args):
+            pids[int(pid)] = int(args[args.index("--uav") + 1])
+    return pids
+
+
+def _udp_sockets(pid: int) -> set[tuple[str, int, str, int]]:
+    """The process's UDP sockets as (local ip, local port, remote ip, remote port), from /proc."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+
+    def addr(hexaddr: str) -> tuple[str, int]:
+        ip, port = hexaddr.split(":")
+        return ".".join(str(int(ip[i : i + 2], 16)) for i in (6, 4, 2, 0)), int(port, 16)
+
+    found = set()
+    for line in Path(f"/proc/{pid}/net/udp").read_text().splitlines()[1:]:
+        f = line.split()
+        if f[9] in inodes:
+            found.add((*addr(f[1]), *addr(f[2])))
+    return found
 
 
 def _children_alive(out: Path) -> list[str]:
@@ -99,3 +152,26 @@ def test_study_and_run_agree(run_dir):
     assert study["payload"]["final_position_error_m"] < 1e-3
     assert abs(run["payload"]["final_position_error_m"] - study["payload"]["final_position_error_m"]) < 0.1
     assert abs(run["payload"]["final_attitude_error_deg"] - study["payload"]["final_attitude_error_deg"]) < 2.0
+
+
+def test_a_follower_listens_to_its_vehicle_and_the_payload_stream_only(run_dir):
+    """What each agent process has open during the mission, read from /proc: a follower's bound ports are
+    its own vehicle's API port and the payload stream's; it sends to the monitoring bus but never binds
+    it (DESIGN: no agent listens to it), and it has no command link; the leaders have one (14652)."""
+    raw = json.loads((run_dir / "agent_sockets.json").read_text())
+    sockets = {int(k): {tuple(x) for x in v} for k, v in raw.items()}
+    assert sorted(sockets) == list(range(6))
+    from agents.laws.setup import agent_layout
+    from mission.catalog import load_scenario
+
+    lay = agent_layout(load_scenario(SCENARIO, OVERRIDES, sitl=True))
+    leaders = set(lay.leader_rows.tolist())
+    for uav, socks in sockets.items():
+        # the well-known ports, not the ephemeral ones senders get (Linux: 32768 and up)
+        bound = {port for ip, port, rip, rport in socks if port < 32768}
+        expected = {14540 + uav, 14650} | ({14652} if uav in leaders else set())
+        assert bound == expected, (uav, socks)
+        assert 14651 not in bound
+        # its only connected peer, if any, is its own vehicle's offboard port
+        peers = {rport for ip, port, rip, rport in socks if rport}
+        assert peers <= {14580 + uav}, (uav, peers)
