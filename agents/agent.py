@@ -26,7 +26,9 @@ import asyncio
 import json
 import logging
 import math
+import signal
 import socket
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -263,6 +265,10 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
+    task = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):  # stop the mission loop cleanly: hold, stats, exit
+        loop.add_signal_handler(sig, task.cancel)
     law = AgentLaw(sc, opts.uav)
     law.warm_up()
     g = sc.payload.gravity_m_s2
@@ -310,12 +316,11 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
             finally:
                 for handle, unsubscribe in subs:
                     unsubscribe(handle)
-                try:
-                    await asyncio.wait_for(off.stop(), 2.0)  # hold
-                except Exception:  # noqa: BLE001 - the vehicle may already be gone; exit anyway
-                    pass
+                _hold_quietly(off, 2.0)
     except TimeoutError:
         stats.exit_reason = "vehicle link: no autopilot within the connect timeout"
+    except asyncio.CancelledError:  # SIGTERM/SIGINT (the launcher's teardown): the statistics still get written
+        stats.exit_reason = stats.exit_reason or "terminated"
     finally:
         if cmd is not None:
             stats.command_link = dict(cmd.counters)
@@ -326,6 +331,22 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
         if opts.stats_path is not None:
             opts.stats_path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _hold_quietly(off, timeout_s: float) -> None:
+    """Hand the vehicle back to hold at exit, waiting at most ``timeout_s``: on a daemon thread, because
+    MAVSDK's blocking stop retries for a vehicle that is gone, and asyncio's default executor would hold
+    the process's exit until it gives up."""
+
+    def stop() -> None:
+        try:
+            off._plugin.stop()
+        except Exception:  # noqa: BLE001 - the vehicle may already be gone; exit anyway
+            pass
+
+    t = threading.Thread(target=stop, name="offboard-stop", daemon=True)
+    t.start()
+    t.join(timeout_s)
 
 
 def _read_mission(opts: AgentOptions) -> bool:
