@@ -59,7 +59,7 @@ class ServerOptions:
     """How to run: vehicle model, autopilot, signing key, output, ports (DESIGN.md defaults)."""
 
     vehicle: str = "point"  # "point" | "jsbsim"
-    autopilot: str = "embedded"  # "embedded" (PX4 SITL: issue 6)
+    autopilot: str = "embedded"  # "embedded" | "px4" (the server as PX4's HIL simulator: sim_bridge.px4_hil)
     key: bytes | None = None
     out_dir: Path | None = None
     duration_s: float | None = None  # None: until SIGINT/SIGTERM
@@ -75,6 +75,12 @@ class ServerOptions:
     truth_rate_hz: float = 100.0
     stats_interval_s: float = 5.0
     ready_file: Path | None = None  # touched when the loop runs (towline run waits for it)
+    # --- PX4 mode (autopilot "px4") ---
+    hil_port_base: int = 4560  # PX4 instance i connects to 127.0.0.1:hil_port_base+i (PX4 fixes 4560)
+    hil_sensor_rate_hz: float = 250.0  # HIL_SENSOR rate (PX4 sets IMU_INTEG_RATE 250); a multiple of 1/dt
+    lockstep_timeout_s: float = 1.0  # wall seconds to wait for a HIL_ACTUATOR_CONTROLS before holding the last
+    hil_noise: object | None = None  # sim_bridge.px4_hil.HilNoise; None: its defaults
+    mag_year: float | None = None  # decimal year of the WMM field; None: today
 
 
 @dataclass
@@ -116,6 +122,11 @@ class SimServer:
             )
         self.sc, self.opts = sc, opts
         self.dt = sc.rates.physics_dt_s
+        self.px4 = opts.autopilot == "px4"
+        if opts.autopilot not in ("embedded", "px4"):
+            raise ValueError(f"ServerOptions.autopilot must be 'embedded' or 'px4', got {opts.autopilot!r}")
+        if self.px4:
+            self._check_px4_mode()
         self.stats = ServerStats()
         self._stop = threading.Event()
         out = opts.out_dir
@@ -124,7 +135,10 @@ class SimServer:
         self.tlog = TlogWriter(out / "telemetry.tlog") if out is not None else None
         tap = self.tlog.write if self.tlog is not None else None
         self._build_world()
-        self._build_autopilots(tap)
+        if self.px4:
+            self._build_hil_links(tap)
+        else:
+            self._build_autopilots(tap)
         self.monitor = MonitorPublisher(opts.monitor_dest, tap=tap)
         self.imu = None
         if sc.payload.present:
@@ -148,7 +162,7 @@ class SimServer:
                 max_tilt_rad=math.radians(v.max_tilt_deg), position_m=position, yaw_rad=yaw,
                 dt_s=JSBSIM_DT_S if self.dt % JSBSIM_DT_S < 1e-12 else self.dt,
                 seed=sc.seed, origin_lat_deg=sc.origin_lat_deg, origin_lon_deg=sc.origin_lon_deg,
-                gravity_m_s2=self.sc.payload.gravity_m_s2,
+                gravity_m_s2=self.sc.payload.gravity_m_s2, **self._px4_airframe(),
             )  # fmt: skip
         return PointVehicle(
             mass_kg=v.mass_kg, max_thrust_N=v.max_thrust_N, max_tilt_rad=math.radians(v.max_tilt_deg),
@@ -231,6 +245,84 @@ class SimServer:
             self.autopilots.append(ap)
         self.commands: list[VehicleCommand] = [IDLE] * len(self.vehicles)
 
+    # --- PX4 mode (issue 6): the server as PX4's simulator; sim_bridge.px4_hil has the protocol ------------
+
+    def _check_px4_mode(self) -> None:
+        sc, o = self.sc, self.opts
+        if o.vehicle != "jsbsim":
+            raise ScenarioError(sc.source, "vehicles.model", "PX4 flies rotors: 'jsbsim' (--vehicle jsbsim)")
+        if sc.scenario.start != "ground":
+            raise ScenarioError(sc.source, "scenario.start", "PX4 boots disarmed on the ground: 'ground'")
+        steps = 1.0 / (o.hil_sensor_rate_hz * self.dt)
+        if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+            raise ScenarioError(
+                sc.source, "rates.physics_dt_s",
+                f"the HIL sensor period 1/{o.hil_sensor_rate_hz:g} s must be a multiple of the step {self.dt:g} s",
+            )  # fmt: skip
+        self._hil_every = int(round(steps))
+
+    def _px4_airframe(self) -> dict:
+        """PX4 mode: the vehicle carries PX4's none_iris rotor geometry and moment ratio (PX4 mixes with them)."""
+        if not self.px4:
+            return {}
+        from sim_bridge.px4_hil import PX4_IRIS_ROTOR_KM_M, PX4_IRIS_ROTOR_XY_M
+
+        return {"rotor_positions_m": PX4_IRIS_ROTOR_XY_M, "rotor_km_m": PX4_IRIS_ROTOR_KM_M}
+
+    def _build_hil_links(self, tap) -> None:
+        from sim_bridge.px4_hil import Px4HilLink
+        from towline.geo import geodetic_from_ned
+        from towline.geomagnetic import earth_field_ned_gauss
+
+        o, s = self.opts, self.sc.scenario
+        origin = (s.origin_lat_deg, s.origin_lon_deg, s.origin_alt_m)
+        self.autopilots = []
+        self.hil_links = []
+        try:
+            for i, veh in enumerate(self.vehicles):
+                lat, lon, alt = geodetic_from_ned(veh.state().position_m, origin)
+                field_ned = earth_field_ned_gauss(lat, lon, alt, o.mag_year)
+                self.hil_links.append(Px4HilLink(
+                    i, o.hil_port_base + i, origin, field_ned, noise=o.hil_noise, seed=s.seed,
+                    gravity_m_s2=self.sc.payload.gravity_m_s2, tap=tap,
+                ))  # fmt: skip
+        except OSError:
+            for lk in self.hil_links:
+                lk.close()
+            raise
+        self.commands = [IDLE] * len(self.vehicles)
+        last = o.hil_port_base + len(self.vehicles) - 1
+        log.info("PX4 HIL: listening on TCP 127.0.0.1:%d..%d", o.hil_port_base, last)
+
+    def _step_px4(self, k: int) -> None:
+        """Lockstep: HIL_SENSOR at t, wait for every PX4's HIL_ACTUATOR_CONTROLS, then step t -> t + dt."""
+        from sim_bridge.px4_hil import wait_for_actuators
+
+        t = k * self.dt
+        states = [v.state() for v in self.vehicles]
+        links = self.hil_links
+        for lk in links:
+            lk.poll()
+        if k > 0 and k % self._hil_every == 0:  # PX4's clock is the sensor time: > 0, strictly increasing
+            for lk, st in zip(links, states, strict=True):
+                lk.send_sensors(t, st)
+            wait_for_actuators(links, self.opts.lockstep_timeout_s)
+        tension = None
+        if self.spec is not None:
+            x = self.payload_x
+            pos = np.array([s.position_m for s in states])
+            vel = np.array([s.velocity_m_s for s in states])
+            f_uav, f_pay, tension = towing.cable_forces_elastic(self.spec, x[:4], x[4:7], x[7:10], x[10:13], pos, vel)
+        else:
+            f_uav = np.zeros((len(self.vehicles), 3))
+        for i, v in enumerate(self.vehicles):
+            v.step_rotors(self.dt, links[i].controls, f_uav[i])
+        if self.spec is not None:
+            self._payload_step(f_pay)
+            x = self.payload_x
+            self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], self._accel[3:])
+        self._log(k, t, states, tension)
+
     # --- stepping -----------------------------------------------------------------------
 
     def _payload_step(self, f_pay: Array) -> None:
@@ -258,6 +350,9 @@ class SimServer:
         )  # fmt: skip
 
     def step(self, k: int) -> None:
+        if self.px4:
+            self._step_px4(k)
+            return
         t = k * self.dt
         n_ap = max(1, int(round(1.0 / (self.dt * self.opts.autopilot_rate_hz))))
         states = [v.state() for v in self.vehicles]
@@ -329,6 +424,12 @@ class SimServer:
         chunk: list[float] = []
         self.step(0)  # compiles every kernel on the path before the clock starts
         k = 1
+        if self.px4:  # the clock holds at 0 until every PX4 is connected (they all start from the same time)
+            from sim_bridge.px4_hil import wait_for_connections
+
+            if not wait_for_connections(self.hil_links, self._stop.is_set):
+                self.close()
+                return self.stats.summary()
         # real-time loop: no automatic cyclic-GC pauses (the step allocates no reference cycles);
         # a young-generation collection runs at each statistics interval instead
         gc.freeze()
@@ -379,6 +480,8 @@ class SimServer:
     def close(self) -> None:
         for ap in getattr(self, "autopilots", []):
             ap.close()
+        for lk in getattr(self, "hil_links", []):
+            lk.close()
         self.monitor.close()
         if self.imu is not None:
             self.imu.close()
@@ -389,6 +492,8 @@ class SimServer:
                 np.savez_compressed(out / "truth.npz", **{k: np.array(v) for k, v in T.items()})
             summary = self.stats.summary()
             summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
+            if self.px4:
+                summary["px4_hil"] = [dict(lk.counters) for lk in self.hil_links]
             (out / "sim_stats.json").write_text(json.dumps(summary, indent=2) + "\n")
         if self.tlog is not None:
             self.tlog.close()

@@ -401,7 +401,10 @@ class JsbsimVehicle:
     probability-of-exceedance index 1..7 that matters above 1000 ft.  The turbulence is frozen-field (Dryden time
     constants L/V): it needs airspeed, i.e. a mean wind or motion.  ``seed`` seeds JSBSim's random generators.
     ``drag_N_s_m``: linear drag against the air velocity, isotropic (0 = none).
-    ``rotor_km_m``: rotor drag torque / thrust.  ``origin_lat_deg/lon_deg``: the scenario origin (``position_m``
+    ``rotor_km_m``: rotor drag torque / thrust.  ``rotor_positions_m``: (4, 2) body FRD (x, y) of the rotors in
+    PX4 order (default: the symmetric X of ``arm_length_m``); a PX4 airframe's ``CA_ROTOR<i>_PX/PY`` where PX4 mixes
+    (``step_rotors``) -- our own mixer in ``step`` assumes the symmetric X.
+    ``origin_lat_deg/lon_deg``: the scenario origin (``position_m``
     is relative to it).  ``gravity_m_s2``: the planet's surface gravity.
     """
 
@@ -428,6 +431,7 @@ class JsbsimVehicle:
         drag_N_s_m: float = _DEFAULT_DRAG,
         gravity_m_s2: float = GRAVITY_M_S2,
         gains: InnerLoopGains | None = None,
+        rotor_positions_m=None,
     ) -> None:
         inertia = tuple(float(v) for v in inertia_kgm2)
         checks = {
@@ -489,10 +493,17 @@ class JsbsimVehicle:
         node = fdm.get_property_manager().get_node
         # model parameters that live in properties
         a = self.arm_length_m / math.sqrt(2.0)
+        if rotor_positions_m is None:
+            xy = np.stack([ROTOR_X * a, ROTOR_Y * a], axis=-1)
+        else:
+            xy = np.asarray(rotor_positions_m, dtype=float)
+            if xy.shape != (4, 2) or not np.all(np.isfinite(xy)):
+                raise ValueError("JsbsimVehicle: rotor_positions_m must be four body (x, y) pairs in metres")
+        self.rotor_positions_m = xy.copy()
         for i in range(4):
             base = f"external_reactions/rotor{i}/"
-            node(base + "location-x-in").set_double_value(-ROTOR_X[i] * a / 0.0254)  # structural x is aft
-            node(base + "location-y-in").set_double_value(ROTOR_Y[i] * a / 0.0254)
+            node(base + "location-x-in").set_double_value(-xy[i, 0] / 0.0254)  # structural x is aft
+            node(base + "location-y-in").set_double_value(xy[i, 1] / 0.0254)
             node(base + "location-z-in").set_double_value(0.0)
         node("towline/rotor-km-ft").set_double_value(self.rotor_km_m / FT)
         node("towline/drag-lbf_per_fps").set_double_value(drag_N_s_m * FT / LBF)

@@ -1,0 +1,464 @@
+"""Conformance of the server's PX4 HIL link (``towline sim --autopilot px4``) with what PX4 expects.
+
+PX4 is not installed here, so the tests play PX4: ``Px4LikeClient`` is written from the public protocol
+(MAVLink common.xml and PX4 v1.16's ``SimulatorMavlink.cpp``), not from the server's code, and imports
+no constant of ours: it connects to the link's TCP port as PX4 does, sends the HEARTBEAT and the
+SET_MESSAGE_INTERVAL request for HIL_STATE_QUATERNION at 200 Hz that PX4 sends, and answers every
+HIL_SENSOR with a HIL_ACTUATOR_CONTROLS (lockstep flag set, armed) as PX4's simulator module does.
+
+Expected values come from PX4's source, typed in here:
+* ``10016_none_iris`` (ROMFS/px4fmu_common/init.d-posix/airframes): CA_ROTOR0..3 PX/PY/KM -> ``PX4_ROTORS``.
+* ``geo_magnetic_tables.hpp`` (src/lib/world_magnetic_model; WMM-2020 tables generated for 2023.9315): the four
+  grid corners around the default home (52.0 N, 4.37 E) -> ``PX4_MAG_CORNERS``, interpolated exactly as
+  ``geo_mag_declination.cpp`` ``get_table_data`` does.
+* ``SimulatorMavlink.cpp``: the HIL_SENSOR field groups PX4 reads (accel 0b111, gyro 0b111000, mag 0b111000000,
+  baro 0b1101000000000), HIL_STATE_QUATERNION requested with interval 5000 us, ``id`` 0 sets PX4's clock.
+
+Ports: the links listen on a high base (45600+) found free at run time, never PX4's 4560+ nor the SITL
+UDP ports; the server's monitor bus and payload stream go to free high loopback ports too.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from mission.catalog import load_scenario
+from sim_bridge.server import ServerOptions, SimServer
+from towline.attitude import quat_to_dcm
+
+HOST = "127.0.0.1"
+G = 9.81
+
+# --- PX4's numbers (see the module docstring) -----------------------------------------------------------------
+# (PX, PY, KM) of rotors 0..3 = motors 1..4 = HIL_ACTUATOR_CONTROLS.controls[0..3]
+PX4_ROTORS = ((0.1515, 0.245, 0.05), (-0.1515, -0.1875, 0.05), (0.1515, -0.245, -0.05), (-0.1515, 0.1875, -0.05))
+# geo_magnetic_tables.hpp rows LAT 50 and 60, columns LON 0 and 10: declination and inclination in 1e-4 rad,
+# strength in 1e-4 gauss (the table's "milli-Gauss * 10")
+PX4_MAG_CORNERS = {
+    "declination": {(50, 0): 168, (50, 10): 670, (60, 0): 6, (60, 10): 754},
+    "inclination": {(50, 0): 11387, (50, 10): 11494, (60, 0): 12678, (60, 10): 12728},
+    "strength": {(50, 0): 4861, (50, 10): 4913, (60, 0): 5119, (60, 10): 5147},
+}
+PX4_TABLE_YEAR = 2023.9315
+PX4_ACCEL, PX4_GYRO, PX4_MAG, PX4_BARO = 0b111, 0b111000, 0b111000000, 0b1101000000000
+PX4_DIFF_PRESSURE = 0b10000000000
+
+
+def px4_table_lookup(table: dict, lat: float, lon: float) -> float:
+    """PX4 get_table_data: bilinear between the 10-degree grid corners SW, SE, NE, NW."""
+    lat0, lon0 = math.floor(lat / 10) * 10, math.floor(lon / 10) * 10
+    sw, se = table[(lat0, lon0)], table[(lat0, lon0 + 10)]
+    nw, ne = table[(lat0 + 10, lon0)], table[(lat0 + 10, lon0 + 10)]
+    ls, lo = (lat - lat0) / 10, (lon - lon0) / 10
+    lo_row, hi_row = lo * (se - sw) + sw, lo * (ne - nw) + nw
+    return ls * (hi_row - lo_row) + lo_row
+
+
+# --- ports, scenario, server ----------------------------------------------------------------------------------
+
+
+def free_tcp_base(count: int, start: int = 45600, stop: int = 48000) -> int:
+    for base in range(start, stop, 16):
+        socks = []
+        try:
+            for k in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind((HOST, base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free TCP port block")
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind((HOST, 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def scenario(count: int = 1):
+    return load_scenario("free_flight", [f"vehicles.count={count}", "vehicles.model=jsbsim"])
+
+
+class ServerThread:
+    """The real server, real time, in a thread; stopped and joined at exit."""
+
+    def __init__(self, tmp_path: Path, count: int = 1, lockstep_timeout_s: float = 5.0):
+        self.sc = scenario(count)
+        self.base = free_tcp_base(count)
+        opts = ServerOptions(
+            vehicle="jsbsim", autopilot="px4", out_dir=tmp_path / "sim", hil_port_base=self.base,
+            lockstep_timeout_s=lockstep_timeout_s, monitor_dest=(HOST, free_udp_port()),
+            payload_stream_dest=(HOST, free_udp_port()), mag_year=PX4_TABLE_YEAR, stats_interval_s=1.0,
+        )  # fmt: skip
+        self.server = SimServer(self.sc, opts)
+        self.result: dict | None = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        try:
+            self.result = self.server.run()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the test thread
+            self.error = exc
+
+    def port(self, i: int) -> int:
+        return self.base + i
+
+    def stop(self) -> dict:
+        self.server.stop()
+        self.thread.join(timeout=10.0)
+        assert not self.thread.is_alive(), "the server did not stop"
+        if self.error is not None:
+            raise self.error
+        return self.result
+
+
+@pytest.fixture
+def make_server(tmp_path):
+    made = []
+
+    def make(**kw) -> ServerThread:
+        s = ServerThread(tmp_path, **kw)
+        made.append(s)
+        return s
+
+    yield make
+    for s in made:
+        if s.thread.is_alive():
+            s.server.stop()
+            s.thread.join(timeout=10.0)
+
+
+# --- the PX4-like client --------------------------------------------------------------------------------------
+
+
+class Px4LikeClient:
+    """PX4's simulator_mavlink end, from the protocol: TCP client, MAVLink 2, sysid ``instance + 1``, compid 1."""
+
+    def __init__(self, port: int, instance: int = 0, timeout_s: float = 10.0):
+        deadline = time.monotonic() + timeout_s
+        while True:  # PX4 retries the connect until the simulator listens
+            try:
+                self.sock = socket.create_connection((HOST, port), timeout=1.0)
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.mav = mavlink2.MAVLink(None, srcSystem=instance + 1, srcComponent=1)
+        self.mav.robust_parsing = True
+        self.pending: list = []
+        self.received: list = []  # (wall time, message)
+        self.last_state = None
+        self.last_gps = None
+
+    def send(self, msg) -> None:
+        self.sock.sendall(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def hello(self) -> None:
+        """What PX4 sends first: one HEARTBEAT (autopilot PX4), then the HIL_STATE_QUATERNION interval request."""
+        self.send(self.mav.heartbeat_encode(0, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 0))
+        hsq = mavlink2.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+        interval = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+        self.send(self.mav.command_long_encode(0, 0, interval, 0, hsq, 5000, 0, 0, 0, 0, 0))
+
+    def _fill(self, timeout_s: float) -> bool:
+        r, _, _ = select.select([self.sock], [], [], max(timeout_s, 0.0))
+        if not r:
+            return False
+        data = self.sock.recv(65536)
+        if not data:
+            raise ConnectionError("the simulator closed the link")
+        now = time.monotonic()
+        for m in self.mav.parse_buffer(data) or []:
+            if m.get_type() == "BAD_DATA":
+                continue
+            self.received.append((now, m))
+            if m.get_type() == "HIL_STATE_QUATERNION":
+                self.last_state = m
+            elif m.get_type() == "HIL_GPS":
+                self.last_gps = m
+            self.pending.append(m)
+        return True
+
+    def next_sensor(self, timeout_s: float = 30.0):  # the first one waits for the server to warm up
+        """The next HIL_SENSOR, having read every message that came with it."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for j, m in enumerate(self.pending):
+                if m.get_type() == "HIL_SENSOR":
+                    del self.pending[: j + 1]
+                    while self._fill(0.0):  # whatever was sent with it (GPS, ground truth)
+                        pass
+                    return m
+            self.pending.clear()
+            if not self._fill(deadline - time.monotonic()):
+                raise TimeoutError("no HIL_SENSOR")
+
+    def drain(self, quiet_s: float = 0.3):
+        """Read until the simulator has been silent for ``quiet_s``; the last HIL_SENSOR of it all."""
+        while self._fill(quiet_s):
+            pass
+        sensors = [m for m in self.pending if m.get_type() == "HIL_SENSOR"]
+        self.pending.clear()
+        return sensors[-1]
+
+    def actuate(self, time_usec: int, motors, armed: bool = True, lockstep: bool = True) -> None:
+        controls = [0.0] * 16
+        controls[: len(motors)] = [float(u) for u in motors]
+        mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        self.send(self.mav.hil_actuator_controls_encode(time_usec, controls, mode, 1 if lockstep else 0))
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def of_type(self, name: str) -> list:
+        return [m for _, m in self.received if m.get_type() == name]
+
+
+def hover_fraction(sc) -> float:
+    """Motor output that holds the weight if thrust is linear in the output (PX4's THR_MDL_FAC = 0)."""
+    return sc.vehicles.mass_kg * G / sc.vehicles.max_thrust_N
+
+
+# --- the tests ------------------------------------------------------------------------------------------------
+
+
+def test_protocol_rates_groups_and_clock(make_server):
+    """Field groups, rates on PX4's clock, monotonic time, the interval request answered, real-time pacing."""
+    srv = make_server()
+    c = Px4LikeClient(srv.port(0))
+    c.hello()
+    u0 = hover_fraction(srv.sc) * 0.5  # stays on the ground
+    sensors, walls = [], []
+    for _ in range(500):  # 2 s of PX4 time
+        s = c.next_sensor()
+        sensors.append(s)
+        walls.append(time.monotonic())
+        c.actuate(s.time_usec, [u0] * 4)
+    stats = srv.stop()
+    c.close()
+
+    acks = c.of_type("COMMAND_ACK")
+    assert any(
+        a.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL and a.result == mavlink2.MAV_RESULT_ACCEPTED for a in acks
+    )
+    t = np.array([s.time_usec for s in sensors], dtype=np.int64)
+    assert t[0] > 0  # PX4 treats timestamp 0 as "never"
+    assert np.all(np.diff(t) == 4000)  # 250 Hz on the simulation clock, strictly monotonic
+    assert all(s.id == 0 for s in sensors)
+    groups = (PX4_ACCEL, PX4_GYRO, PX4_MAG, PX4_BARO, PX4_DIFF_PRESSURE)
+    for s in sensors:
+        f = s.fields_updated
+        assert f & PX4_ACCEL == PX4_ACCEL and f & PX4_GYRO == PX4_GYRO  # the IMU in every message
+        for grp in groups:
+            assert f & grp in (0, grp), f"partial group {grp:b} in {f:b}"  # PX4 ignores a partial group
+        assert f & ~(PX4_ACCEL | PX4_GYRO | PX4_MAG | PX4_BARO) == 0  # nothing else (no airspeed sensor)
+    span_s = (t[-1] - t[0]) * 1e-6
+    n_mag = sum(1 for s in sensors if s.fields_updated & PX4_MAG)
+    n_baro = sum(1 for s in sensors if s.fields_updated & PX4_BARO)
+    assert n_mag / span_s >= 100.0 and n_baro / span_s >= 40.0
+    gps = c.of_type("HIL_GPS")
+    state = c.of_type("HIL_STATE_QUATERNION")
+    assert len(gps) / span_s >= 9.5  # >= 10 Hz (one fix may fall outside the window)
+    assert 190.0 <= len(state) / span_s <= 210.0  # the 200 Hz PX4 asked for, on a 4 ms sensor grid
+    ts = np.array([m.time_usec for m in state])
+    assert np.all(np.diff(ts) > 0)
+    assert all(g.fix_type >= 3 and g.satellites_visible >= 6 and g.eph <= 300 and g.epv <= 500 for g in gps)
+    # paced to the wall clock: lockstep with a prompt client runs at real time, never faster
+    wall = walls[-1] - walls[0]
+    assert 0.85 <= span_s / wall <= 1.05, (span_s, wall)
+    assert stats["realtime_factor"] <= 1.05
+
+
+def test_sensors_at_rest_match_px4_expectations(make_server):
+    """On the ground, level: specific force, gyro, WMM field vs PX4's own table at the GPS home, baro vs GPS."""
+    srv = make_server()
+    c = Px4LikeClient(srv.port(0))
+    c.hello()
+    acc, gyro, mag_ned, baro_alt, gps_alt = [], [], [], [], []
+    for _ in range(400):
+        s = c.next_sensor()
+        c.actuate(s.time_usec, [0.0] * 4, armed=False)
+        if c.last_state is None or c.last_gps is None:
+            continue
+        q = np.array(c.last_state.attitude_quaternion, dtype=float)
+        R = quat_to_dcm(q)  # body FRD -> NED (MAVLink: "from NED to FRD" frame rotation)
+        acc.append(R @ np.array([s.xacc, s.yacc, s.zacc]))
+        gyro.append([s.xgyro, s.ygyro, s.zgyro])
+        if s.fields_updated & PX4_MAG == PX4_MAG:
+            mag_ned.append(R @ np.array([s.xmag, s.ymag, s.zmag]))
+        if s.fields_updated & PX4_BARO == PX4_BARO:
+            baro_alt.append(s.pressure_alt)
+            # ISA: abs_pressure (hPa) and the reported pressure altitude describe the same height
+            p_isa = 1013.25 * (1.0 - 0.0065 * s.pressure_alt / 288.15) ** 5.255877
+            assert s.abs_pressure == pytest.approx(p_isa, rel=1e-4)
+            assert 0.0 < s.temperature < 30.0
+        gps_alt.append(c.last_gps.alt * 1e-3)
+    srv.stop()
+    c.close()
+    # a vehicle at rest reads minus gravity along down: the specific force (noise ~0.03 m/s^2 averages out)
+    np.testing.assert_allclose(np.mean(acc, axis=0), [0.0, 0.0, -G], atol=0.05)
+    np.testing.assert_allclose(np.mean(gyro, axis=0), 0.0, atol=2e-3)
+    # the field at home against PX4's table lookup at the GPS position PX4 itself would use
+    lat, lon = c.last_gps.lat * 1e-7, c.last_gps.lon * 1e-7
+    assert (lat, lon) == pytest.approx((52.0, 4.37), abs=1e-4)  # free_flight's origin, one vehicle
+    b = np.mean(mag_ned, axis=0)
+    decl = math.degrees(math.atan2(b[1], b[0]))
+    incl = math.degrees(math.atan2(b[2], math.hypot(b[0], b[1])))
+    strength = float(np.linalg.norm(b))
+    px4 = {k: px4_table_lookup(v, lat, lon) for k, v in PX4_MAG_CORNERS.items()}
+    # Tolerances: PX4's 10-degree bilinear table differs from the WMM between its nodes (here ~0.1 deg of
+    # declination, ~0.2 deg of inclination, ~0.1 % of strength); PX4's own checks allow 20 deg of inclination
+    # (EKF2_MAG_CHK_INC) and 0.2 G of strength (EKF2_MAG_CHK_STR), and a declination error becomes a heading error
+    # of the same size, so 0.3 deg / 0.5 deg / 1 % keep both the checks and the heading honest.
+    assert decl == pytest.approx(math.degrees(px4["declination"] * 1e-4), abs=0.3)
+    assert incl == pytest.approx(math.degrees(px4["inclination"] * 1e-4), abs=0.5)
+    assert strength == pytest.approx(px4["strength"] * 1e-4, rel=0.01)
+    # barometer and GNSS agree on the height (EKF2 fuses both); GPS noise is cm-level
+    assert np.mean(baro_alt) == pytest.approx(np.mean(gps_alt), abs=0.3)
+
+
+def test_lockstep_waits_for_every_vehicle(make_server):
+    """With two PX4s in lockstep the shared physics waits while either one has not answered."""
+    srv = make_server(count=2)
+    a, b = Px4LikeClient(srv.port(0), 0), Px4LikeClient(srv.port(1), 1)
+    for c in (a, b):
+        c.hello()
+    # PX4 boots on sensors before it publishes outputs: the server must not wait for a silent client yet
+    sa = [a.next_sensor() for _ in range(25)]
+    sb = [b.next_sensor() for _ in range(25)]
+    assert [s.time_usec for s in sa] == [s.time_usec for s in sb]  # one clock for all vehicles
+    # the first lockstep replies; then the server waits for replies to its newest sensor: drain the backlog
+    a.actuate(sa[-1].time_usec, [0.0] * 4, armed=False)
+    b.actuate(sb[-1].time_usec, [0.0] * 4, armed=False)
+    time.sleep(0.3)
+    last_a, last_b = a.drain(), b.drain()
+    assert last_a.time_usec == last_b.time_usec
+    for _ in range(10):
+        a.actuate(last_a.time_usec, [0.0] * 4, armed=False)
+        b.actuate(last_b.time_usec, [0.0] * 4, armed=False)
+        s_a, s_b = a.next_sensor(), b.next_sensor()
+        assert s_a.time_usec == s_b.time_usec == last_a.time_usec + 4000
+        last_a, last_b = s_a, s_b
+    a.actuate(last_a.time_usec, [0.0] * 4, armed=False)
+    b.actuate(last_b.time_usec, [0.0] * 4, armed=False)
+    s_a, s_b = a.next_sensor(), b.next_sensor()
+    a.actuate(s_a.time_usec, [0.0] * 4, armed=False)  # b holds back
+    with pytest.raises(TimeoutError):
+        a.next_sensor(timeout_s=0.5)  # the clock stands still for a too
+    b.actuate(s_b.time_usec, [0.0] * 4, armed=False)
+    s2 = a.next_sensor(timeout_s=2.0)
+    assert s2.time_usec == s_a.time_usec + 4000  # exactly one step later: nothing was skipped
+    stats = srv.stop()
+    a.close()
+    b.close()
+    assert stats["sim_time_s"] > 0
+
+
+def test_hover_holds_altitude_and_motor_geometry_is_px4s(make_server):
+    """Climb with a simple altitude loop, hold at the hover output open loop, then pulse each motor and
+    recover PX4's CA_ROTOR positions and moment ratios from the body's angular response."""
+    srv = make_server()
+    sc = srv.sc
+    m, tmax = sc.vehicles.mass_kg, sc.vehicles.max_thrust_N
+    J = np.array(sc.vehicles.inertia_kgm2)
+    u_h = hover_fraction(sc)
+    c = Px4LikeClient(srv.port(0))
+    c.hello()
+
+    def step(motors):
+        s = c.next_sensor()
+        c.actuate(s.time_usec, motors)
+        return s
+
+    while c.last_state is None:
+        step([0.0] * 4)
+    alt0 = c.last_state.alt * 1e-3
+    for _ in range(int(4.0 / 0.004)):  # climb to 1.5 m: a = 4 (e) - 4 (v), thrust linear in the output
+        st = c.last_state
+        e = 1.5 - (st.alt * 1e-3 - alt0)
+        a_up = 4.0 * e - 4.0 * (-st.vz * 1e-2)
+        step([min(max(m * (G + a_up) / tmax, 0.0), 1.0)] * 4)
+    st = c.last_state
+    assert st.alt * 1e-3 - alt0 == pytest.approx(1.5, abs=0.05)
+    # open loop at the hover output: the rotors carry exactly the weight
+    h_start, t_start = st.alt * 1e-3, st.time_usec
+    for _ in range(250):
+        step([u_h] * 4)
+    st = c.last_state
+    dt_s = (st.time_usec - t_start) * 1e-6
+    assert dt_s > 0.9
+    assert abs(st.alt * 1e-3 - h_start) < 0.03 and abs(st.vz) <= 3  # cm/s
+    # motor pulses: +delta on motor i for N sensor periods, then the same impulse back to stop the rotation
+    delta, n_pulse = 0.05, 20
+    impulse_Ns = delta * tmax / 4.0 * n_pulse * 0.004  # linear thrust; the motor lag keeps the integral
+
+    def rates():
+        s = c.last_state
+        return np.array([s.rollspeed, s.pitchspeed, s.yawspeed], dtype=float)
+
+    for i, (px, py, km) in enumerate(PX4_ROTORS):
+        for _ in range(25):
+            step([u_h] * 4)
+        w0 = rates()
+        pulse = [u_h] * 4
+        pulse[i] += delta
+        for _ in range(n_pulse):
+            step(pulse)
+        for _ in range(40):  # 160 ms: the motor lag has settled (tau ~ 20 ms)
+            step([u_h] * 4)
+        dw = rates() - w0
+        torque_per_N = J * dw / impulse_Ns  # body torque per newton of rotor i's thrust
+        # thrust along body -z at (px, py, 0): torque (-py, px, 0) T; drag torque +km T about body z (PX4 sign)
+        np.testing.assert_allclose(torque_per_N, [-py, px, km], rtol=0.06, atol=0.004, err_msg=f"rotor {i}")
+        back = [u_h] * 4
+        back[i] -= delta
+        for _ in range(n_pulse):
+            step(back)
+    srv.stop()
+    c.close()
+
+
+def test_bad_packets_and_disconnects_do_not_stop_the_server(make_server):
+    srv = make_server(lockstep_timeout_s=0.2)
+    c = Px4LikeClient(srv.port(0))
+    c.hello()
+    s = c.next_sensor()
+    c.actuate(s.time_usec, [0.0] * 4, armed=False)
+    good = c.mav.hil_actuator_controls_encode(s.time_usec, [0.0] * 16, 1, 1).pack(c.mav)
+    c.sock.sendall(b"\x00\xffgarbage\xfd\x10" + good[:-2] + bytes([good[-2] ^ 0xFF, good[-1]]))  # junk, bad CRC
+    s = c.next_sensor()
+    c.actuate(s.time_usec, [0.0] * 4, armed=False)
+    c.next_sensor()  # still served
+    c.close()  # PX4 dies
+    time.sleep(0.3)
+    c2 = Px4LikeClient(srv.port(0))  # ... and a new instance connects
+    c2.hello()
+    s = c2.next_sensor()
+    c2.actuate(s.time_usec, [0.0] * 4, armed=False)
+    assert c2.next_sensor().time_usec > s.time_usec
+    srv.stop()
+    c2.close()
+    counters = srv.server.hil_links[0].counters
+    assert counters["bad_packets"] >= 1
+    assert counters["disconnects"] == 1 and counters["connects"] == 2
