@@ -16,6 +16,7 @@ from pathlib import Path
 from towline.scenario import ScenarioError
 
 log = logging.getLogger("towline")
+PX4_DEFAULTS = ("scenario.start=ground",)  # with --autopilot px4, before the user's --set (which win)
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -187,6 +188,9 @@ def cmd_sim(args) -> int:
     from towline.keys import load_key
 
     extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
+    if args.autopilot == "px4":  # PX4 boots disarmed on the ground and flies rotors (6-DoF vehicles)
+        args.overrides = [*PX4_DEFAULTS, *args.overrides]
+        extra = extra or ["vehicles.model=jsbsim"]
     sc = _load(args, extra)
     if sc.towed:
         from mission.towing_study import feasibility
@@ -249,15 +253,26 @@ def cmd_agent(args) -> int:
 def cmd_run(args) -> int:
     from mission.run import RunOptions, run
 
-    sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [])
+    build = None
+    vehicle = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
+    if args.autopilot == "px4":
+        from mission.px4_sitl import check_build
+
+        build = check_build(args.px4, any_version=args.px4_any_version)  # before anything starts
+        args.overrides = [*PX4_DEFAULTS, *args.overrides]
+        vehicle = vehicle or ["vehicles.model=jsbsim"]
+    elif args.px4 is not None:
+        log.warning("--px4 is only used with --autopilot px4")
+    sc = _load(args, vehicle)
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}"
     opts = RunOptions(
         scenario_arg=args.scenario,
-        overrides=list(args.overrides) + ([f"vehicles.model={args.vehicle}"] if args.vehicle else []),
+        overrides=list(args.overrides) + vehicle,
         out=out,
         vehicle=sc.vehicles.model,
         autopilot=args.autopilot,
         duration_s=args.duration,
+        px4_build=build,
     )
     s = run(sc, opts)
     _print_summary(s, out)
@@ -312,7 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="the real-time simulation server alone (bring your own agents or MAVLink client)")
     _scenario_args(p)
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
-    p.add_argument("--autopilot", choices=("embedded",), default="embedded", help="PX4-compatible embedded autopilot")
+    p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
+                   help="embedded: PX4-compatible autopilot inside; px4: be PX4's simulator (TCP 4560+i)")  # fmt: skip
     p.add_argument("--key", metavar="FILE", help="MAVLink signing key for the payload stream (towline keygen)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
@@ -338,7 +354,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="mission seconds (scenario.duration_s)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-run-TIME)")
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
-    p.add_argument("--autopilot", choices=("embedded",), default="embedded")
+    p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
+                   help="embedded autopilot, or one PX4 SITL instance per vehicle (needs --px4)")  # fmt: skip
+    p.add_argument("--px4", metavar="PX4_BUILD_DIR", help="PX4 SITL build, e.g. PX4-Autopilot/build/px4_sitl_default")
+    p.add_argument("--px4-any-version", action="store_true", help="run a PX4 build other than v1.16")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")
@@ -378,6 +397,11 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # the reader (e.g. `| head`) went away: not an error of ours
         sys.stderr.close()
         return 0
+    except RuntimeError as exc:
+        if type(exc).__name__ != "Px4SetupError":  # mission.px4_sitl: a PX4 instance refused the setup, one line
+            raise
+        print(f"towline: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ class RunOptions:
     duration_s: float | None = None
     ready_timeout_s: float = 90.0
     lead_in_s: float = 2.0
+    px4_build: object | None = None  # mission.px4_sitl.Px4Build with autopilot "px4"
 
 
 class MonitorLogger(threading.Thread):
@@ -104,9 +105,9 @@ class Children:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, argv: list[str], nice: int = 0) -> subprocess.Popen:
+    def start(self, name: str, argv: list[str], nice: int = 0, env: dict | None = None) -> subprocess.Popen:
         fh = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
 
         def lower_priority() -> None:
             if nice:
@@ -149,6 +150,30 @@ def _wait_for(pred, timeout_s: float, what: str, children: Children) -> None:
     raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
+# --- PX4 mode (issue 6): one PX4 SITL instance per vehicle (mission.px4_sitl) -----------------------------
+
+
+def _start_px4(sc: Scenario, opts: RunOptions, children: Children, n: int) -> None:
+    from mission.px4_sitl import instance_command, instance_env, prepare_instances
+
+    rc = prepare_instances(opts.out, n)
+    env = instance_env(rc)
+    for i in range(n):
+        children.start(f"px4_{i:02d}", instance_command(opts.px4_build, opts.out, i), env=env)
+    log.info("started %d PX4 instance(s) from %s", n, opts.px4_build.root)
+
+
+def _configure_px4(sc: Scenario, n: int) -> None:
+    """The mission's parameters on every instance, over its offboard port before the agent binds it."""
+    from agents.agent import vehicle_port
+    from mission.px4_sitl import mission_params, set_parameters
+
+    params = mission_params(sc)
+    for i in range(n):
+        set_parameters(vehicle_port(i), i + 1, params)
+        log.info("PX4 instance %d (sysid %d): %d parameters set", i, i + 1, len(params))
+
+
 def run(sc: Scenario, opts: RunOptions) -> dict:
     from mission.sitl_summary import sitl_summary
 
@@ -172,9 +197,14 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     try:
         children.start(
             "sim", py + ["sim", opts.scenario_arg, *sets, "--vehicle", opts.vehicle, "--key", str(key_path),
-                         "--out", str(out / "sim"), "--ready-file", str(out / "sim_ready")],
+                         "--autopilot", opts.autopilot, "--out", str(out / "sim"),
+                         "--ready-file", str(out / "sim_ready")],
         )  # fmt: skip
+        if opts.autopilot == "px4":  # PX4 per vehicle: they connect to the server, whose clock then starts
+            _start_px4(sc, opts, children, n)
         _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
+        if opts.autopilot == "px4":
+            _configure_px4(sc, n)
         for i in range(n):
             children.start(
                 f"agent_{i:02d}",

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import select
 import socket
+import struct
 import threading
 import time
 from pathlib import Path
@@ -462,3 +463,199 @@ def test_bad_packets_and_disconnects_do_not_stop_the_server(make_server):
     counters = srv.server.hil_links[0].counters
     assert counters["bad_packets"] >= 1
     assert counters["disconnects"] == 1 and counters["connects"] == 2
+
+
+# --- towline run --autopilot px4: the build check, the instances' start-up, the parameters ---------------------
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def fake_build(root: Path, tag: str | None = "v1.16.0", airframe: bool = True) -> Path:
+    """The files of a PX4 SITL build directory that Towline looks at (no real PX4 here)."""
+    (root / "bin").mkdir(parents=True)
+    px4 = root / "bin" / "px4"
+    px4.write_text("#!/bin/sh\nexit 0\n")
+    px4.chmod(0o755)
+    posix = root / "etc" / "init.d-posix"
+    (posix / "airframes").mkdir(parents=True)
+    (posix / "rcS").write_text("#!/bin/sh\n")
+    if airframe:
+        (posix / "airframes" / "10016_none_iris").write_text("#!/bin/sh\n")
+    if tag is not None:
+        (root / "src" / "lib" / "version").mkdir(parents=True)
+        (root / "src" / "lib" / "version" / "build_git_version.h").write_text(
+            f'#define PX4_GIT_VERSION_STR "0123abcd"\n#define PX4_GIT_TAG_STR "{tag}"\n'
+        )
+    return root
+
+
+def _cli(args: list[str], cwd: Path):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "mission.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=60, env=env)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "case, expect",
+    [
+        ("no-option", "--px4: PX4_BUILD_DIR: required"),
+        ("missing-dir", "no such directory"),
+        ("no-binary", "no executable bin/px4"),
+        ("no-airframe", "none_iris airframe"),
+        ("wrong-version", "PX4 v1.14.3: Towline's PX4 mode needs v1.16.x"),
+    ],
+)
+def test_run_px4_refuses_a_missing_or_wrong_build(case, expect, tmp_path):
+    build = tmp_path / "build"
+    if case == "no-binary":
+        build.mkdir()
+    elif case == "no-airframe":
+        fake_build(build, airframe=False)
+    elif case == "wrong-version":
+        fake_build(build, tag="v1.14.3")
+    args = ["run", "ch5_three_leaders_6dof", "--autopilot", "px4", "--out", str(tmp_path / "out")]
+    if case != "no-option":
+        args += ["--px4", str(build)]
+    proc = _cli(args, tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("towline: error: ") and expect in lines[0], proc.stderr
+    assert not (tmp_path / "out").exists()  # nothing started
+
+
+def test_build_check_accepts_v1_16(tmp_path):
+    from mission.px4_sitl import check_build, instance_command
+
+    b = check_build(fake_build(tmp_path / "build", tag="v1.16.1"))
+    assert b.version == "v1.16.1" and b.binary.name == "px4"
+    cmd = instance_command(b, tmp_path / "out", 3)
+    assert cmd == [str(b.binary), "-d", "-i", "3", "-w", str(tmp_path / "out" / "px4" / "3"), str(b.etc)]
+
+
+def test_rc_wrapper_gives_high_instances_their_own_offboard_port(tmp_path):
+    """PX4's rcS runs `. px4-rc.mavlink` with etc/init.d-posix appended to PATH: our wrapper, first on PATH, runs
+    PX4's own script and adds a link to 14700+i for instances above 9 (DESIGN.md's port plan)."""
+    import os
+    import subprocess
+
+    from mission.px4_sitl import instance_env, prepare_instances
+
+    work = tmp_path / "work"
+    (work / "etc" / "init.d-posix").mkdir(parents=True)
+    calls = tmp_path / "calls.txt"
+    # stand-ins: PX4's own px4-rc.mavlink and its `mavlink` command, recording what they were asked
+    (work / "etc" / "init.d-posix" / "px4-rc.mavlink").write_text(f'echo "stock $px4_instance" >> {calls}\n')
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    (bindir / "mavlink").write_text(f'#!/bin/sh\necho "mavlink $*" >> {calls}\n')
+    (bindir / "mavlink").chmod(0o755)
+    rc = prepare_instances(tmp_path / "out", 1)
+    env = instance_env(rc, {"PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"})
+    assert env["PX4_SIM_MODEL"] == "none_iris"
+    for inst in (3, 12):
+        script = f'px4_instance={inst}; PATH="$PATH:etc/init.d-posix"; . px4-rc.mavlink'  # as rcS does
+        subprocess.run(["/bin/sh", "-c", script], cwd=work, env=env, check=True, timeout=10)
+    lines = calls.read_text().splitlines()
+    assert lines[0] == "stock 3"
+    assert lines[1] == "stock 12"
+    assert lines[2] == "mavlink start -x -u 14892 -r 4000000 -f -m onboard -o 14712"
+    assert len(lines) == 3
+
+
+class FakePx4Params(threading.Thread):
+    """PX4's parameter protocol from the MAVLink spec, bytewise (PX4's encoding): heartbeats to the client's port,
+    PARAM_SET answered by PARAM_VALUE; drops the first PARAM_SET of ``drop_first`` and clamps ``clamp``."""
+
+    def __init__(self, client_port: int, sysid: int, drop_first: str, clamp: dict):
+        super().__init__(daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((HOST, 0))
+        self.sock.settimeout(0.05)
+        self.dest = (HOST, client_port)
+        self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.parser = mavlink2.MAVLink(None)
+        self.values: dict[str, bytes] = {}
+        self.drop_first, self.clamp, self.sets = drop_first, clamp, []
+        self.halt = threading.Event()
+
+    def tx(self, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.dest)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def run(self) -> None:
+        last_hb = 0.0
+        while not self.halt.is_set():
+            if time.monotonic() - last_hb > 0.2:
+                self.tx(self.mav.heartbeat_encode(2, 12, 0, 0, 0))
+                last_hb = time.monotonic()
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            for m in self.parser.parse_buffer(data) or []:
+                if m.get_type() != "PARAM_SET" or m.target_system != self.mav.srcSystem:
+                    continue
+                name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+                self.sets.append(name)
+                if name == self.drop_first and self.sets.count(name) == 1:
+                    continue  # lost on the way
+                raw = struct.pack("<f", m.param_value)
+                if name in self.clamp:
+                    raw = struct.pack("<f", self.clamp[name])
+                self.values[name] = raw
+                value = struct.unpack("<f", raw)[0]
+                self.tx(self.mav.param_value_encode(name.encode(), value, m.param_type, 1, 0))
+
+
+def test_parameters_are_set_and_confirmed(tmp_path):
+    from mission.px4_sitl import INT32, REAL32, Px4SetupError, mission_params, set_parameters
+
+    sc = load_scenario("ch5_three_leaders_6dof", ["scenario.start=ground"])
+    params = mission_params(sc)
+    assert params["MPC_USE_HTE"] == (0, INT32)
+    assert params["MPC_THR_HOVER"][0] == pytest.approx(1.0 * 9.81 / 30.0)  # m g / max thrust: linear rotors
+    assert params["MPC_TILTMAX_AIR"] == (45.0, REAL32)
+    port = free_udp_port()
+    fake = FakePx4Params(port, sysid=3, drop_first="COM_OBL_RC_ACT", clamp={})
+    fake.start()
+    try:
+        got = set_parameters(port, 3, params, heartbeat_timeout_s=10.0, reply_timeout_s=0.3)
+    finally:
+        fake.halt.set()
+        fake.join(2.0)
+    assert got == {k: pytest.approx(v) for k, (v, _) in params.items()}
+    assert fake.sets.count("COM_OBL_RC_ACT") == 2  # retried after the lost one
+    # integers travel bytewise (PX4's MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE): 5 is the int32 5, not 5.0f
+    assert struct.unpack("<i", fake.values["COM_OBL_RC_ACT"])[0] == 5
+    assert struct.unpack("<f", fake.values["MPC_TILTMAX_AIR"])[0] == 45.0
+    # a parameter PX4 clamps is an error naming it
+    port = free_udp_port()
+    fake = FakePx4Params(port, sysid=1, drop_first="", clamp={"MPC_TILTMAX_AIR": 35.0})
+    fake.start()
+    try:
+        with pytest.raises(Px4SetupError, match="MPC_TILTMAX_AIR stays 35"):
+            set_parameters(port, 1, params, heartbeat_timeout_s=10.0, tries=2, reply_timeout_s=0.3)
+    finally:
+        fake.halt.set()
+        fake.join(2.0)
+
+
+@pytest.mark.parametrize(
+    "extra, expect",
+    [
+        (["--vehicle", "point"], "vehicles.model: PX4 flies rotors"),
+        (["--set", "scenario.start=airborne"], "scenario.start: PX4 boots disarmed on the ground"),
+    ],
+)
+def test_sim_px4_refuses_what_px4_cannot_fly(extra, expect, tmp_path):
+    # refused while building the server, before any socket is opened
+    proc = _cli(["sim", "free_flight", "--autopilot", "px4", "--out", str(tmp_path / "out"), *extra], tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("towline: error: ")]
+    assert len(errors) == 1 and expect in errors[0] and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.splitlines()[-1] == errors[0]  # (after the no---key warning)

@@ -1,0 +1,219 @@
+"""PX4 SITL instances for ``towline run --autopilot px4``: the build check, the instances, their parameters.
+
+A run with PX4 (docs/px4-sitl.md) starts the simulation server as PX4's simulator (``towline sim --autopilot
+px4``: TCP 4560+i), then one PX4 per vehicle::
+
+    PX4_SIM_MODEL=none_iris  PATH=<out>/px4/rc:$PATH  <build>/bin/px4 -d -i <i> -w <out>/px4/<i> <build>/etc
+
+``-i i`` makes it sysid i+1 on the offboard port 14540+i (PX4's ``px4-rc.mavlink``; instances above 9 all send
+to 14549 there).  Parameters cannot move those ports, the start-up script does: PX4's ``rcS`` sources
+``px4-rc.mavlink`` through ``PATH`` ("user defined mavlink streams for instances can be in PATH"), so the
+wrapper in ``<out>/px4/rc`` runs PX4's own script and, for instances above 9, starts one more onboard link
+to Towline's 14700+i (DESIGN.md; the agents' ``vehicle_port``).  Once the server's clock runs (every PX4
+connected), ``set_parameters`` writes what the towing mission needs over MAVLink (PARAM_SET, confirmed by
+the PARAM_VALUE echo, PX4's bytewise encoding of integers) on the vehicle's offboard port, before the agent
+binds it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import re
+import struct
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from towline.scenario import Scenario, ScenarioError
+
+log = logging.getLogger(__name__)
+
+SUPPORTED_VERSION = (1, 16)
+SIM_MODEL = "none_iris"  # airframe 10016: an external simulator on TCP 4560+i, PX4's quad-x
+HIGH_INSTANCE_LOCAL_BASE = 14880  # local UDP port of the extra offboard link of instances above 9 (14890+)
+INT32, REAL32 = mavlink2.MAV_PARAM_TYPE_INT32, mavlink2.MAV_PARAM_TYPE_REAL32
+
+RC_MAVLINK = """#!/bin/sh
+# Towline: sourced by PX4's rcS through PATH instead of etc/init.d-posix/px4-rc.mavlink.
+# PX4's own links first; PX4 sends the offboard link of every instance above 9 to 14549, which
+# separate agent processes cannot share, so those instances get one more onboard link to 14700+i.
+. "${{R}}etc/init.d-posix/px4-rc.mavlink"
+if [ "$px4_instance" -gt 9 ]; then
+\tmavlink start -x -u $(({local_base}+px4_instance)) -r 4000000 -f -m onboard -o $(({remote_base}+px4_instance))
+fi
+"""
+
+
+class Px4SetupError(RuntimeError):
+    """A PX4 instance did not come up or refused a parameter (one line, for the CLI)."""
+
+
+@dataclass(frozen=True)
+class Px4Build:
+    root: Path
+    binary: Path
+    etc: Path
+    version: str | None  # e.g. "v1.16.0", None when the build does not say
+
+
+def check_build(build_dir: str | os.PathLike | None, any_version: bool = False) -> Px4Build:
+    """The PX4 SITL build at ``build_dir`` (e.g. ``PX4-Autopilot/build/px4_sitl_default``), or a ScenarioError
+    naming what is missing: no directory, no ``bin/px4``, no ``none_iris`` airframe, or a version other
+    than v1.16 (``any_version`` accepts it with a warning)."""
+    if build_dir is None:
+        raise ScenarioError("--px4", "PX4_BUILD_DIR", "required with --autopilot px4: a PX4 SITL build directory "
+                            "such as PX4-Autopilot/build/px4_sitl_default (make px4_sitl_default)")  # fmt: skip
+    root = Path(build_dir).expanduser().resolve()
+    if not root.is_dir():
+        raise ScenarioError("--px4", str(root), "no such directory (expected a PX4 SITL build directory)")
+    binary = root / "bin" / "px4"
+    if not (binary.is_file() and os.access(binary, os.X_OK)):
+        raise ScenarioError("--px4", str(root), "no executable bin/px4: not a PX4 SITL build (make px4_sitl_default)")
+    etc = root / "etc"
+    airframes = etc / "init.d-posix" / "airframes"
+    if not (etc / "init.d-posix" / "rcS").is_file() or not any(airframes.glob(f"*_{SIM_MODEL}")):
+        raise ScenarioError("--px4", str(root), f"no etc/init.d-posix with the {SIM_MODEL} airframe: not a SITL build")
+    version = build_version(root)
+    want = "v{}.{}".format(*SUPPORTED_VERSION)
+    if version is None:
+        log.warning("PX4 build %s does not say its version (no src/lib/version/build_git_version.h); "
+                    "Towline is checked against %s", root, want)  # fmt: skip
+    else:
+        m = re.match(r"v?(\d+)\.(\d+)", version)
+        if m is None or (int(m[1]), int(m[2])) != SUPPORTED_VERSION:
+            if not any_version:
+                raise ScenarioError("--px4", str(root), f"PX4 {version}: Towline's PX4 mode needs {want}.x "
+                                    "(--px4-any-version tries it anyway)")  # fmt: skip
+            log.warning("PX4 %s is not %s.x: trying anyway (--px4-any-version)", version, want)
+    return Px4Build(root, binary, etc, version)
+
+
+def build_version(root: Path) -> str | None:
+    """PX4_GIT_TAG_STR of the build's generated version header."""
+    header = root / "src" / "lib" / "version" / "build_git_version.h"
+    try:
+        m = re.search(r'#define\s+PX4_GIT_TAG_STR\s+"([^"]+)"', header.read_text(errors="replace"))
+    except OSError:
+        return None
+    return m[1] if m else None
+
+
+def prepare_instances(out: Path, count: int, remote_high_base: int = 14700) -> Path:
+    """Instance work directories ``out/px4/<i>`` and the rc directory to put first on PX4's PATH."""
+    rc = out / "px4" / "rc"
+    rc.mkdir(parents=True, exist_ok=True)
+    script = rc / "px4-rc.mavlink"
+    script.write_text(RC_MAVLINK.format(local_base=HIGH_INSTANCE_LOCAL_BASE, remote_base=remote_high_base))
+    script.chmod(0o755)
+    for i in range(count):
+        (out / "px4" / str(i)).mkdir(parents=True, exist_ok=True)
+    return rc
+
+
+def instance_command(build: Px4Build, out: Path, i: int) -> list[str]:
+    return [str(build.binary), "-d", "-i", str(i), "-w", str(out / "px4" / str(i)), str(build.etc)]
+
+
+def instance_env(rc_dir: Path, base: dict | None = None) -> dict:
+    env = dict(os.environ if base is None else base)
+    env["PX4_SIM_MODEL"] = SIM_MODEL
+    env["PATH"] = f"{rc_dir}{os.pathsep}{env.get('PATH', '')}"
+    env.pop("PX4_SIM_HOSTNAME", None)  # the simulator is this machine's server: 127.0.0.1 (px4-rc.simulator)
+    env.pop("PX4_SIM_HOST_ADDR", None)
+    return env
+
+
+def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
+    """What a towing mission needs set on every PX4 (names, values, ranges as in PX4 v1.16's parameter files)."""
+    v = sc.vehicles
+    hover = v.mass_kg * sc.payload.gravity_m_s2 / v.max_thrust_N
+    return {
+        # the hover-thrust estimator would learn the cable load and the force PX4 applies would no longer be the
+        # force the agent asked for: off, with the vehicle's own hover output (thrust linear in the output,
+        # THR_MDL_FAC 0, as the simulated rotors are)
+        "MPC_USE_HTE": (0, INT32),
+        "MPC_THR_HOVER": (min(max(hover, 0.1), 0.8), REAL32),
+        "MPC_TILTMAX_AIR": (float(v.max_tilt_deg), REAL32),
+        "MPC_THR_MAX": (1.0, REAL32),
+        # offboard: 1 s without setpoints -> Hold (DESIGN.md, the embedded autopilot's behaviour)
+        "COM_OF_LOSS_T": (1.0, REAL32),
+        "COM_OBL_RC_ACT": (5, INT32),
+        # SITL has no RC and no GCS; the agents arm and take off on their own schedule
+        "COM_RC_IN_MODE": (4, INT32),
+        "COM_RCL_EXCEPT": (4, INT32),  # bit 2: offboard ignores manual-control loss
+        "NAV_DLL_ACT": (0, INT32),
+        "COM_DISARM_PRFLT": (-1.0, REAL32),
+        "COM_DISARM_LAND": (-1.0, REAL32),  # a vehicle on slack cables beside the payload is not "landed for good"
+        # the simulated GNSS is RTK grade (sim_bridge.px4_hil.HilNoise): let EKF2 trust it accordingly
+        "EKF2_GPS_P_NOISE": (0.1, REAL32),
+    }
+
+
+def _wire(value: float, ptype: int) -> float:
+    """PX4 encodes parameters bytewise: an INT32 travels as the float with the same four bytes."""
+    if ptype == INT32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def _unwire(value: float, ptype: int) -> float:
+    if ptype == INT32:
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(value)
+
+
+def set_parameters(
+    port: int,
+    sysid: int,
+    params: dict[str, tuple[float, int]],
+    *,
+    host: str = "127.0.0.1",
+    heartbeat_timeout_s: float = 120.0,
+    tries: int = 5,
+    reply_timeout_s: float = 1.0,
+) -> dict[str, float]:
+    """Listen on ``host:port`` (the vehicle's offboard port, PX4 sends there), wait for ``sysid``'s HEARTBEAT,
+    then PARAM_SET each parameter until PX4 echoes it in PARAM_VALUE with the value asked for.  Returns the
+    confirmed values; raises Px4SetupError naming the instance and parameter otherwise."""
+    conn = mavutil.mavlink_connection(f"udpin:{host}:{port}", source_system=255, source_component=190,
+                                      dialect="common")  # fmt: skip
+    try:
+        deadline = time.monotonic() + heartbeat_timeout_s
+        while True:
+            hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=max(0.1, deadline - time.monotonic()))
+            if hb is not None and hb.get_srcSystem() == sysid and hb.get_srcComponent() == 1:
+                break
+            if time.monotonic() > deadline:
+                raise Px4SetupError(f"PX4 sysid {sysid}: no HEARTBEAT on UDP {port} within {heartbeat_timeout_s:g} s")
+        done: dict[str, float] = {}
+        for name, (value, ptype) in params.items():
+            done[name] = _set_one(conn, sysid, name, value, ptype, tries, reply_timeout_s)
+        return done
+    finally:
+        conn.close()
+
+
+def _set_one(conn, sysid: int, name: str, value: float, ptype: int, tries: int, reply_timeout_s: float) -> float:
+    got = None
+    for _ in range(tries):
+        conn.mav.param_set_send(sysid, 1, name.encode(), _wire(value, ptype), ptype)
+        deadline = time.monotonic() + reply_timeout_s
+        while time.monotonic() < deadline:
+            m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=max(0.01, deadline - time.monotonic()))
+            if m is None or m.get_srcSystem() != sysid:
+                continue
+            pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
+            if pid.rstrip("\x00") != name:
+                continue
+            got = _unwire(m.param_value, m.param_type)
+            if math.isclose(got, float(value), rel_tol=1e-6, abs_tol=1e-6):
+                return got
+            break  # echoed, but another value: PX4 clamped or refused it; ask again, then give up
+    if got is None:
+        raise Px4SetupError(f"PX4 sysid {sysid}: no PARAM_VALUE for {name} after {tries} tries")
+    raise Px4SetupError(f"PX4 sysid {sysid}: {name} stays {got:g}, asked for {value:g} (out of PX4's range?)")
