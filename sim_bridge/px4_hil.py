@@ -212,13 +212,16 @@ class Px4HilLink:
         self.counters["connects"] += 1
         log.info("PX4 instance %d connected on port %d from %s:%d", self.index, self.port, *addr[:2])
 
-    def _drop(self, why: str) -> None:
+    def _close_connection(self) -> None:
         if self._sock is not None:
             try:
                 self._sock.close()
             except OSError:
                 pass
         self._sock = None
+
+    def _drop(self, why: str) -> None:
+        self._close_connection()
         self.lockstep = self.awaiting = self.armed = False
         self.controls[:] = 0.0  # PX4 gone: its motors stop
         self.counters["disconnects"] += 1
@@ -399,12 +402,7 @@ class Px4HilLink:
                         "last controls held", self.index, c)  # fmt: skip
 
     def close(self) -> None:
-        if self._sock is not None:
-            try:
-                self._sock.close()
-            except OSError:
-                pass
-            self._sock = None
+        self._close_connection()
         self._listener.close()
 
 

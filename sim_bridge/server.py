@@ -307,20 +307,10 @@ class SimServer:
             for lk, st in zip(links, states, strict=True):
                 lk.send_sensors(t, st)
             wait_for_actuators(links, self.opts.lockstep_timeout_s)
-        tension = None
-        if self.spec is not None:
-            x = self.payload_x
-            pos = np.array([s.position_m for s in states])
-            vel = np.array([s.velocity_m_s for s in states])
-            f_uav, f_pay, tension = towing.cable_forces_elastic(self.spec, x[:4], x[4:7], x[7:10], x[10:13], pos, vel)
-        else:
-            f_uav = np.zeros((len(self.vehicles), 3))
+        f_uav, f_pay, tension = self._cable_forces(states)
         for i, v in enumerate(self.vehicles):
             v.step_rotors(self.dt, links[i].controls, f_uav[i])
-        if self.spec is not None:
-            self._payload_step(f_pay)
-            x = self.payload_x
-            self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], self._accel[3:])
+        self._payload_and_imu(t, f_pay)
         self._log(k, t, states, tension)
 
     # --- stepping -----------------------------------------------------------------------
@@ -349,6 +339,22 @@ class SimServer:
             self.model.gravity_m_s2, self.dt, 1, self._accel,
         )  # fmt: skip
 
+    def _cable_forces(self, states):
+        """(forces on the UAVs (n, 3), on the payload's attachment points (n, 3) or None, tensions or None)."""
+        if self.spec is None:
+            return np.zeros((len(self.vehicles), 3)), None, None
+        x = self.payload_x
+        pos = np.array([s.position_m for s in states])
+        vel = np.array([s.velocity_m_s for s in states])
+        return towing.cable_forces_elastic(self.spec, x[:4], x[4:7], x[7:10], x[10:13], pos, vel)
+
+    def _payload_and_imu(self, t: float, f_pay) -> None:
+        if self.spec is None:
+            return
+        self._payload_step(f_pay)
+        x = self.payload_x
+        self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], self._accel[3:])
+
     def step(self, k: int) -> None:
         if self.px4:
             self._step_px4(k)
@@ -361,23 +367,10 @@ class SimServer:
             if (k + i) % n_ap == 0:
                 ap.poll(t)
                 self.commands[i] = ap.update(t, states[i])
-        tension = None
-        if self.spec is not None:
-            x = self.payload_x
-            pos = np.array([s.position_m for s in states])
-            vel = np.array([s.velocity_m_s for s in states])
-            f_uav, f_pay, tension = towing.cable_forces_elastic(self.spec, x[:4], x[4:7], x[7:10], x[10:13], pos, vel)
-        else:
-            f_uav = np.zeros((len(self.vehicles), 3))
+        f_uav, f_pay, tension = self._cable_forces(states)
         for i, v in enumerate(self.vehicles):
             v.step(self.dt, self.commands[i], f_uav[i])
-        if self.spec is not None:
-            self._payload_step(f_pay)
-            x = self.payload_x
-            self.imu.update(
-                t + self.dt, x[:4], x[4:7], x[10:13], x[7:10],
-                np.concatenate([self._accel[3:]]) if self._accel is not None else np.zeros(3),
-            )  # fmt: skip
+        self._payload_and_imu(t, f_pay)
         for i, ap in enumerate(self.autopilots):
             if (k + i) % n_ap == 0:
                 ap.send_telemetry(t, states[i])

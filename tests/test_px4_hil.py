@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
+from sitl_helpers import free_udp_port
 
 from mission.catalog import load_scenario
 from sim_bridge.server import ServerOptions, SimServer
@@ -82,14 +83,6 @@ def free_tcp_base(count: int, start: int = 45600, stop: int = 48000) -> int:
             for s in socks:
                 s.close()
     raise RuntimeError("no free TCP port block")
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind((HOST, 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def scenario(count: int = 1):
