@@ -39,8 +39,9 @@ from towline.scenario import Scenario, ScenarioError
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
-GROUND_STIFFNESS_N_M = 2e4  # per payload contact point
-GROUND_DAMPING_N_S_M = 600.0
+GROUND_STIFFNESS_N_M = 2e4  # per payload contact point, for the C-1 payload (10 kg); scaled with the payload mass:
+GROUND_DAMPING_N_S_M = 600.0  # the contact's eigenvalues then stay those of C-1, inside RK4's stability at dt = 2 ms
+GROUND_CONTACT_MASS_KG = 10.0  # (unscaled, a 2 kg payload's damping pole -2400 1/s diverges at 2 ms steps)
 PAYLOAD_CONTACT_POINTS = 8
 # the offboard (agent) link: the agent's own position and velocity fast, the rest at low rates
 # (PX4's onboard profile streams ~200 messages/s that an agent would parse and drop)
@@ -328,9 +329,10 @@ class SimServer:
             on = pen > 0.0
             if on.any():
                 f_ground = np.zeros_like(pw)
-                fn = GROUND_STIFFNESS_N_M * pen[on] + GROUND_DAMPING_N_S_M * vw[on, 2]
+                scale = self.model.mass_kg / GROUND_CONTACT_MASS_KG
+                fn = scale * (GROUND_STIFFNESS_N_M * pen[on] + GROUND_DAMPING_N_S_M * vw[on, 2])
                 f_ground[on, 2] = -np.maximum(fn, 0.0)
-                f_ground[on, :2] = -GROUND_DAMPING_N_S_M * vw[on, :2]
+                f_ground[on, :2] = -scale * GROUND_DAMPING_N_S_M * vw[on, :2]
                 A = A + R_pts.T @ f_ground
                 f = f + f_ground.sum(axis=0)
         self._accel = np.zeros(6)

@@ -92,8 +92,9 @@ def scenario(count: int = 1):
 class ServerThread:
     """The real server, real time, in a thread; stopped and joined at exit."""
 
-    def __init__(self, tmp_path: Path, count: int = 1, lockstep_timeout_s: float = 5.0):
-        self.sc = scenario(count)
+    def __init__(self, tmp_path: Path, count: int = 1, lockstep_timeout_s: float = 5.0, sc=None):
+        self.sc = sc if sc is not None else scenario(count)
+        count = self.sc.agents.n_agents if self.sc.payload.present else count
         self.base = free_tcp_base(count)
         opts = ServerOptions(
             vehicle="jsbsim", autopilot="px4", out_dir=tmp_path / "sim", hil_port_base=self.base,
@@ -431,6 +432,34 @@ def test_hover_holds_altitude_and_motor_geometry_is_px4s(make_server):
             step(back)
     srv.stop()
     c.close()
+
+
+def test_towing_scenario_rests_on_the_ground_until_px4_flies(make_server):
+    """The flyable towing scenario as PX4 runs it: landed vehicles, a light (2 kg) payload resting on the ground
+    at the 2 ms physics step, every PX4 disarmed. Nothing may move: the payload's ground contact has to stay
+    stable for this payload too (its contact forces scale with its mass)."""
+    sc = load_scenario("ch5_three_leaders_6dof", ["scenario.start=ground"])
+    srv = make_server(sc=sc)
+    n = sc.agents.n_agents
+    clients = [Px4LikeClient(srv.port(i), i) for i in range(n)]
+    for c in clients:
+        c.hello()
+    for _ in range(int(4.0 / 0.004)):  # 4 s of PX4 time
+        for c in clients:
+            s = c.next_sensor()
+            c.actuate(s.time_usec, [0.0] * 4, armed=False)
+    srv.stop()
+    for c in clients:
+        c.close()
+    truth = srv.server._truth
+    settled = np.array(truth["t_s"]) >= 0.5  # after the first contact (it starts touching, at z = 0)
+    x = np.array(truth["payload"])[settled]
+    assert np.all(np.isfinite(x))
+    assert np.abs(x[:, 4:7]).max() < 0.01  # the CoG stays where it rests (m)
+    assert np.abs(x[:, 10:13]).max() < 0.01 and np.abs(x[:, 7:10]).max() < 0.01  # at rest
+    assert np.array(truth["tension"])[settled].max() == 0.0  # the cables stay slack
+    v = np.array(truth["vehicle_pos"])[settled]
+    assert np.abs(v - v[0]).max() < 0.01  # and the vehicles stay landed
 
 
 def test_bad_packets_and_disconnects_do_not_stop_the_server(make_server):
