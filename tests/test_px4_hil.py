@@ -283,6 +283,17 @@ def test_protocol_rates_groups_and_clock(make_server):
     wall = walls[-1] - walls[0]
     assert 0.85 <= span_s / wall <= 1.05, (span_s, wall)
     assert stats["realtime_factor"] <= 1.05
+    # every HIL frame, both ways, is in the run's tlog (pymavlink reads it as MAVProxy's)
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(srv.server.opts.out_dir / "telemetry.tlog"), dialect="common")
+    seen: dict[str, int] = {}
+    while (m := log.recv_match()) is not None:
+        seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+    log.close()
+    assert seen.get("HIL_SENSOR", 0) >= 500 and seen.get("HIL_ACTUATOR_CONTROLS", 0) == 500
+    assert seen.get("HIL_GPS", 0) >= 20 and seen.get("HIL_STATE_QUATERNION", 0) >= 380
+    assert seen.get("COMMAND_LONG") == 1 and seen.get("COMMAND_ACK") == 1 and seen.get("HEARTBEAT", 0) >= 1
 
 
 def test_sensors_at_rest_match_px4_expectations(make_server):
