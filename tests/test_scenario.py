@@ -278,9 +278,9 @@ def test_sitl_overrides_apply_only_when_flown_and_before_the_command_line():
     flown = load_scenario("ch5_three_leaders_ten_followers", sitl=True)
     mine = load_scenario("ch5_three_leaders_ten_followers", ["cables.lean=inward"], sitl=True)
     assert (study.cables.lean, study.vehicles.max_thrust_N, study.rates.physics_dt_s) == ("inward", 30.0, 0.001)
-    assert (flown.cables.lean, flown.vehicles.max_thrust_N, flown.rates.physics_dt_s) == ("outward", 100.0, 0.002)
+    assert (flown.cables.lean, flown.vehicles.max_thrust_N, flown.rates.physics_dt_s) == ("outward", 50.0, 0.002)
     assert flown.sitl.control_rate_hz == 100.0
-    assert mine.cables.lean == "inward" and mine.vehicles.max_thrust_N == 100.0
+    assert mine.cables.lean == "inward" and mine.vehicles.max_thrust_N == 50.0
 
 
 def test_sitl_set_naming_a_bad_key_names_the_file(tmp_path: Path):
