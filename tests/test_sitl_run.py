@@ -175,3 +175,24 @@ def test_a_follower_listens_to_its_vehicle_and_the_payload_stream_only(run_dir):
         # its only connected peer, if any, is its own vehicle's offboard port
         peers = {rport for ip, port, rip, rport in socks if rport}
         assert peers <= {14580 + uav}, (uav, peers)
+
+
+def test_jsbsim_vehicles_fly_the_cable_law(tmp_path):
+    """6-DoF multirotors (JSBSim, the embedded autopilot's PX4-like inner loops) between the agents' force
+    and the cables: three leader processes bring the 2 kg payload of ch5_three_leaders_6dof to the
+    reference with the cable loop retuned to 5 rad/s (the scenario file says why; measured 4.7 cm /
+    0.6 deg after 16 s, the thesis' 10 rad/s drops the payload)."""
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mission.cli", "run", "ch5_three_leaders_6dof", "--vehicle", "jsbsim",
+         "--duration", "16", "--out", str(out)],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sitl"]["setpoint_rate_hz_p50"] >= 95.0
+    # twice the measured final error: the run has sensor noise and real-time jitter
+    assert s["payload"]["final_position_error_m"] < 0.1
+    assert s["payload"]["final_attitude_error_deg"] < 2.0
+    assert s["payload"]["settling_time_s"] is not None
+    assert not _children_alive(out)
