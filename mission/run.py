@@ -250,9 +250,12 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
                 raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")
             time.sleep(0.2)
     finally:
+        # how each agent ended before the teardown: 0, an error code, or -N killed by signal N
+        codes = {name: p.poll() for name, p in children.procs.items() if name.startswith("agent_")}
         children.terminate()
         logger.stop()
         logger.save(out / "monitor.npz")
+        (out / "agents" / "exit_codes.json").write_text(json.dumps(codes, indent=2) + "\n")
     summary = sitl_summary(sc, out, mission)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

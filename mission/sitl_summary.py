@@ -120,6 +120,17 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         "realtime_factor": sim_stats.get("realtime_factor"),
         "agent_exit_reasons": [a.get("exit_reason") if a else "no statistics" for a in agents],
     }
+    # agents that died (killed, crashed) and the vehicles' failsafes: what a fault did to the fleet
+    codes_path = out / "agents" / "exit_codes.json"
+    codes = json.loads(codes_path.read_text()) if codes_path.exists() else {}
+    s["sitl"]["agents_failed"] = sorted(
+        int(name.split("_")[1]) for name, c in codes.items() if c is not None and c != 0
+    )
+    s["sitl"]["agent_exit_codes"] = [codes.get(f"agent_{i:02d}") for i in range(sc.agents.n_agents)]
+    aps = sim_stats.get("autopilots") or []
+    s["sitl"]["vehicle_failsafes"] = {
+        str(i): ap["mode_changes"] for i, ap in enumerate(aps) if ap.get("offboard_loss_events")
+    }
     s["timing"] = {"wall_s": sim_stats.get("wall_s"), "realtime_factor": sim_stats.get("realtime_factor")}
     # live GCS changes (towline reference): the metrics above are against the reference the leaders flew
     s["reference_changes"] = [c.as_json() for c in changes]

@@ -489,6 +489,8 @@ class SimServer:
             summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
             if self.px4:
                 summary["px4_hil"] = [dict(lk.counters) for lk in self.hil_links]
+            else:  # each vehicle's autopilot: modes flown, failsafes, what it rejected
+                summary["autopilots"] = [ap.stats() for ap in self.autopilots]
             (out / "sim_stats.json").write_text(json.dumps(summary, indent=2) + "\n")
         if self.tlog is not None:
             self.tlog.close()

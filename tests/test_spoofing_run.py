@@ -1,0 +1,58 @@
+"""Attack on the payload stream during a SITL run (issue 7): a rogue process floods the broadcast port
+with unsigned, wrong-key future-timestamped and replayed HIGHRES_IMU/ODOMETRY claiming a wild payload
+motion, plus random bytes, at 3,000 datagrams/s.  The run must fly as without it, and count them."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from spoofer import flood
+
+SCENARIO = "ch5_three_leaders_ten_followers"
+OVERRIDES = ["agents.n_followers=3"]  # the clean run of tests/test_sitl_run.py, under attack
+
+
+def test_a_spoofing_flood_changes_nothing_and_is_counted(tmp_path: Path):
+    out = tmp_path / "run"
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "20", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    sent = {}
+    try:
+        deadline = time.monotonic() + 150
+        while not (out / "mission.json").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, "the run did not start its mission"
+            time.sleep(0.2)
+        # from just before the mission start to its end (the start is 2 s after mission.json appears)
+        attacker = threading.Thread(
+            target=lambda: sent.update(flood(3000.0, 21.0, ("127.255.255.255", 14650), listen_port=14650)),
+            daemon=True,
+        )
+        attacker.start()
+        log, _ = proc.communicate(timeout=240)
+        attacker.join(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, log[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    sitl = s["sitl"]
+    # as the clean run (tests/test_sitl_run.py): inside the 5 % / 3 deg band for good
+    assert s["payload"]["final_position_error_m"] < 0.19
+    assert s["payload"]["final_attitude_error_deg"] < 3.0
+    assert s["payload"]["settling_time_s"] is not None
+    assert sitl["setpoint_rate_hz_p50"] >= 90.0
+    # the forged future timestamps did not lock the genuine stream out: its full rate was accepted
+    assert sitl["payload_stream_rate_hz"] >= 240.0
+    # every agent receives every forged datagram (broadcast); each is dropped and counted at least once
+    # (a random datagram can hold several malformed pieces); 5 % slack for datagrams the kernel dropped
+    # from a full socket buffer while an agent was descheduled
+    assert sent["total"] > 50_000
+    assert sitl["payload_packets_rejected"] >= 0.95 * 6 * sent["total"]
