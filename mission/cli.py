@@ -211,7 +211,11 @@ def cmd_sim(args) -> int:
         out_dir=out,
         duration_s=args.duration,
         ready_file=Path(args.ready_file) if args.ready_file else None,
+        stream_outages=tuple(_outage(x) for x in args.stream_outage),
+        mission_file=Path(args.mission_file) if args.mission_file else None,
     )
+    if opts.stream_outages and opts.mission_file is None:
+        raise ScenarioError("--stream-outage", "stream-outage", "needs --mission-file (towline run passes it)")
     server = SimServer(sc, opts)
     server.install_signal_handlers()
     log.info("%s: serving %d vehicle(s); Ctrl-C stops", sc.name, len(server.vehicles))
@@ -276,12 +280,24 @@ def cmd_run(args) -> int:
         duration_s=args.duration,
         ready_timeout_s=args.ready_timeout,
         px4_build=build,
+        stream_outages=[_outage(x) for x in args.stream_outage],
     )
     if not opts.ready_timeout_s > 0:
         raise ScenarioError("--ready-timeout", "ready-timeout", f"must be > 0 s, got {opts.ready_timeout_s}")
     s = run(sc, opts)
     _print_summary(s, out)
     return 0
+
+
+def _outage(text: str) -> tuple[float, float]:
+    """``T:D`` -> (T, D), mission seconds."""
+    try:
+        a, d = (float(v) for v in text.split(":"))
+    except ValueError:
+        a = d = float("nan")
+    if not (a >= 0.0 and d > 0.0):
+        raise ScenarioError("--stream-outage", "stream-outage", f"expected T:D with T >= 0 and D > 0 s, got {text!r}")
+    return a, d
 
 
 def _host_port(text: str, what: str) -> tuple[str, int]:
@@ -384,6 +400,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
+                   help="fault injection: stop the payload stream at mission time T for D seconds (repeatable; "
+                        "needs --mission-file)")  # fmt: skip
+    p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("agent", help="one UAV agent: the process a companion computer runs")
@@ -434,6 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="embedded autopilot, or one PX4 SITL instance per vehicle (needs --px4)")  # fmt: skip
     p.add_argument("--px4", metavar="PX4_BUILD_DIR", help="PX4 SITL build, e.g. PX4-Autopilot/build/px4_sitl_default")
     p.add_argument("--px4-any-version", action="store_true", help="run a PX4 build other than v1.16")
+    p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
+                   help="fault injection: stop the payload stream at mission time T for D seconds (repeatable)")
     p.add_argument(
         "--ready-timeout",
         type=float,

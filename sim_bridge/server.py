@@ -76,6 +76,10 @@ class ServerOptions:
     truth_rate_hz: float = 100.0
     stats_interval_s: float = 5.0
     ready_file: Path | None = None  # touched when the loop runs (towline run waits for it)
+    # fault injection: payload-stream outages (start, duration) in seconds of the mission clock, whose
+    # start the server reads from ``mission_file`` (written by towline run) once it appears
+    stream_outages: tuple[tuple[float, float], ...] = ()
+    mission_file: Path | None = None
     # --- PX4 mode (autopilot "px4") ---
     hil_port_base: int = 4560  # PX4 instance i connects to 127.0.0.1:hil_port_base+i (PX4 fixes 4560)
     hil_sensor_rate_hz: float = 250.0  # HIL_SENSOR rate (PX4 sets IMU_INTEG_RATE 250); a multiple of 1/dt
@@ -130,6 +134,9 @@ class SimServer:
             self._check_px4_mode()
         self.stats = ServerStats()
         self._stop = threading.Event()
+        self._outage_windows: list[tuple[float, float]] | None = None
+        self._outage_next_check = 0.0
+        self._in_outage = False
         out = opts.out_dir
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
@@ -355,7 +362,30 @@ class SimServer:
             return
         self._payload_step(f_pay)
         x = self.payload_x
+        if self._stream_out(t + self.dt):
+            return
         self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], self._accel[3:])
+
+    def _stream_out(self, t: float) -> bool:
+        """Inside an injected payload-stream outage (``ServerOptions.stream_outages``)?"""
+        o = self.opts
+        if not o.stream_outages:
+            return False
+        if self._outage_windows is None:
+            if o.mission_file is None or t < self._outage_next_check:
+                return False
+            self._outage_next_check = t + 0.5
+            try:
+                start = float(json.loads(o.mission_file.read_text())["mission_start_s"])
+            except (OSError, ValueError, KeyError):
+                return False
+            self._outage_windows = [(start + a, start + a + d) for a, d in o.stream_outages]
+            log.info("payload stream outages (sim clock): %s", self._outage_windows)
+        out = any(a <= t < b for a, b in self._outage_windows)
+        if out != self._in_outage:
+            self._in_outage = out
+            log.warning("payload stream %s at t = %.2f s (fault injection)", "stopped" if out else "resumed", t)
+        return out
 
     def step(self, k: int) -> None:
         if self.px4:

@@ -69,3 +69,32 @@ def test_a_follower_killed_mid_mission(tmp_path: Path):
     assert s["payload"]["final_position_error_m"] < 0.5
     assert s["payload"]["final_attitude_error_deg"] < 15.0
     assert all(s["sitl"]["agent_exit_reasons"][i] == "mission complete" for i in range(6) if i != victim)
+
+
+def test_the_payload_stream_stops_for_two_seconds_and_resumes(tmp_path: Path):
+    """The server stops the payload stream at mission t = 10 s for 2 s (fault injection): every agent
+    notices within its stream timeout (0.5 s) and hands its vehicle to hold; when the stream resumes
+    they take offboard again and the payload still reaches the reference."""
+    out = tmp_path / "run"
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    proc = subprocess.run(
+        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "22", "--out", str(out),
+         "--stream-outage", "10:2"],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    for i in range(6):
+        a = json.loads((out / "agents" / f"uav_{i:02d}.json").read_text())
+        assert [h["reason"] for h in a["holds"]] == ["payload stream lost"], (i, a["holds"])
+        assert a["exit_reason"] == "mission complete"
+    start = s["mission_start_s"]
+    sim = json.loads((out / "sim" / "sim_stats.json").read_text())
+    for ap in sim["autopilots"]:
+        modes = [(t - start, m) for t, m in ap["mode_changes"]]
+        held = [t for t, m in modes if m == "AUTO_LOITER" and 10.0 < t < 12.0]
+        back = [t for t, m in modes if m == "OFFBOARD" and t > 12.0]
+        assert held and back, modes  # hold inside the outage, offboard again after it
+    # 10 s after the outage: inside the settling band again (the clean run ends at ~5 cm / 1 deg)
+    assert s["payload"]["final_position_error_m"] < 0.19
+    assert s["payload"]["final_attitude_error_deg"] < 3.0
