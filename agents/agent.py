@@ -37,7 +37,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from agents.estimation import PayloadEstimator
-from agents.laws.setup import agent_layout, build_laws, cable_agents, initial_guesses, reference_at
+from agents.laws.setup import agent_layout, believed, build_laws, cable_agents, initial_guesses, reference_at
 from agents.laws.towing import cable_commands
 from agents.payload_stream import PayloadStreamReceiver
 from towline.geo import ned_from_geodetic
@@ -138,6 +138,7 @@ class AgentLaw:
     follower (its own observer), then the cable law. Pure apart from its own state."""
 
     def __init__(self, sc: Scenario, uav: int):
+        sc = believed(sc)  # the payload as this agent's model has it (scenario model_error; the truth otherwise)
         self.sc = sc
         lay = agent_layout(sc)
         self.row = uav

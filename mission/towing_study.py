@@ -20,7 +20,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.laws.consensus import Reference
-from agents.laws.setup import agent_layout, build_laws, cable_agents, initial_guesses, payload_model, reference_at
+from agents.laws.setup import (
+    agent_layout,
+    believed,
+    build_laws,
+    cable_agents,
+    initial_guesses,
+    payload_model,
+    reference_at,
+)
 from agents.laws.towing import CableAgents, DesiredMotion, cable_commands
 from agents.laws.winch import WinchLeaderLaw, build_winch_leader
 from mission.study import StudyResult, measure, stack_states
@@ -61,7 +69,7 @@ def hover_command(ca: CableAgents):
 
 
 def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -> StudyResult:
-    laws = build_laws(sc, alone)
+    laws = build_laws(believed(sc), alone)  # the agents' model (model_error); the physics below: the truth
     lay = agent_layout(sc, alone)
     model = payload_model(sc, alone)
     winch = build_winch_leader(sc, alone) if sc.agents.leader_kind == "winch" else None
@@ -76,7 +84,7 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -
     dt_c = dt * n_sub
     n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
     centralized = sc.cables.law == "centralized"
-    ca = cable_agents(sc, alone)
+    ca = cable_agents(believed(sc), alone)
 
     uav_leaders = sc.agents.leader_kind == "uav"
     Z, K, lengths = ca.zeta, ca.K, ca.cable_length_m

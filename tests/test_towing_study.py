@@ -105,3 +105,23 @@ def test_ch6_converges_to_the_ikp_configuration(name, extra):
     assert s["payload"]["final_attitude_error_deg"] < 0.05
     assert s["cables"]["winch_final_length_error_m"] < 1e-4
     assert s["cables"]["winch_min_tension_N"] > 0.0
+
+
+def test_a_wrong_payload_model_acts_on_the_laws_only():
+    """[model_error]: the laws run on the believed payload, the physics on the truth.  Inertia off by
+    20 % is tolerated (the attitude loop's feedback absorbs it); a mass 20 % too high makes every agent
+    compensate more weight than there is, and a payload at rest looks error-free to the followers, so it
+    settles ABOVE the reference (NED: negative z error) by roughly dW / (m K_l) (benchmarks/model_error.py)."""
+    base = ["scenario.duration_s=20"]
+    inertia = summarize(run_study(load_scenario("ch5_three_leaders", [*base, "model_error.inertia_scale=1.2"]),
+                                  progress=False))  # fmt: skip
+    assert inertia["payload"]["settling_time_s"] is not None
+    res = run_study(load_scenario("ch5_three_leaders", [*base, "model_error.mass_scale=1.2"]), progress=False)
+    err = res.state[-1, 4:7] - res.ref[-1, 3:]
+    sc = load_scenario("ch5_three_leaders")
+    dW = 0.2 * sc.payload.mass_kg * sc.payload.gravity_m_s2
+    k = sc.law.k_sum  # three leaders, no followers: the leaders hold all of K_sum
+    predicted = dW / (1.2 * sc.payload.mass_kg * k)
+    assert err[2] < 0.0
+    # the cable geometry and the attitude coupling move it from the one-axis estimate: within a factor 2
+    assert 0.5 * predicted < abs(err[2]) < 2.0 * predicted, (err, predicted)

@@ -147,6 +147,13 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "control_rate_hz": _f(1000.0, 1.0, 1e5),
         "trace_rate_hz": _f(100.0, 1.0, 1e5),
     },
+    # how the agents' payload model differs from the true payload (robustness studies): the laws use
+    # mass * mass_scale, inertia * inertia_scale and the CoG at cog_offset_m + cog_error_m; the physics the truth
+    "model_error": {
+        "mass_scale": _f(1.0, 0.1, 10.0),
+        "inertia_scale": _f(1.0, 0.1, 10.0),
+        "cog_error_m": _v3([0.0, 0.0, 0.0]),
+    },
     # what changes when the scenario flies in SITL (towline run / sim / agent): the agents' real-time
     # control rate (DESIGN.md: 100 Hz in SITL) and overrides that make a thesis setup flyable
     "sitl": {
@@ -281,6 +288,13 @@ class RatesSpec:
 
 
 @dataclass(frozen=True)
+class ModelErrorSpec:
+    mass_scale: float
+    inertia_scale: float
+    cog_error_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
 class SitlSpec:
     control_rate_hz: float
     set: tuple[str, ...]
@@ -341,6 +355,7 @@ class Scenario:
     vehicles: VehiclesSpec
     cables: CablesSpec
     winch_leader: WinchLeaderSpec
+    model_error: ModelErrorSpec
     sitl: SitlSpec
     raw: dict = field(repr=False, compare=False, default_factory=dict)
 
@@ -370,6 +385,7 @@ _SECTION_TYPES = {
     "vehicles": VehiclesSpec,
     "cables": CablesSpec,
     "winch_leader": WinchLeaderSpec,
+    "model_error": ModelErrorSpec,
     "sitl": SitlSpec,
 }
 

@@ -8,7 +8,7 @@ SITL runs exactly what it runs in the study.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,6 +57,24 @@ class AgentLayout:
 def default_leader_slots(n_agents: int, n_leaders: int) -> tuple[int, ...]:
     """Leaders spread evenly over the rim (section 5-4: three leaders ~120 deg apart)."""
     return tuple(int(round(j * n_agents / n_leaders)) % n_agents for j in range(n_leaders))
+
+
+def believed(sc: Scenario) -> Scenario:
+    """The scenario as the agents believe it: the payload with ``model_error`` applied (mass and inertia
+    scaled, the CoG moved by ``cog_error_m``), so that the laws run on a wrong model while the physics
+    runs the truth.  The scenario itself when there is no model error."""
+    me = sc.model_error
+    if me.mass_scale == 1.0 and me.inertia_scale == 1.0 and not any(me.cog_error_m):
+        return sc
+    p = sc.payload
+    payload = replace(
+        p,
+        mass_kg=p.mass_kg * me.mass_scale,
+        inertia_kgm2=tuple(v * me.inertia_scale for v in p.inertia_kgm2),
+        cog_offset_m=tuple(a + b for a, b in zip(p.cog_offset_m, me.cog_error_m, strict=True)),
+    )
+    return replace(sc, payload=payload, model_error=replace(me, mass_scale=1.0, inertia_scale=1.0,
+                                                              cog_error_m=(0.0, 0.0, 0.0)))  # fmt: skip
 
 
 def agent_layout(sc: Scenario, alone: bool = False) -> AgentLayout:
