@@ -123,5 +123,6 @@ def test_a_wrong_payload_model_acts_on_the_laws_only():
     k = sc.law.k_sum  # three leaders, no followers: the leaders hold all of K_sum
     predicted = dW / (1.2 * sc.payload.mass_kg * k)
     assert err[2] < 0.0
-    # the cable geometry and the attitude coupling move it from the one-axis estimate: within a factor 2
-    assert 0.5 * predicted < abs(err[2]) < 2.0 * predicted, (err, predicted)
+    # the one-axis estimate ignores the cable geometry and the attitude coupling (measured 4 % apart: 0.674
+    # vs 0.646 m); 15 % would still catch a wrong gain share or a model error reaching the physics
+    assert 0.85 * predicted < abs(err[2]) < 1.15 * predicted, (err, predicted)
