@@ -37,14 +37,13 @@ class Leader:
     def __init__(self, key: bytes, sysid: int, now_s: float = 10.0):
         self.rx = CommandReceiver(key, sysid, port=0, geofence_m=30.0, bind_addr="127.0.0.1")
         self.now_s = now_s
-        self.got: list[ReferenceChange] = []
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._loop, daemon=True)
         self._t.start()
 
     def _loop(self):
         while not self._stop.is_set():
-            self.got += self.rx.poll(self.now_s)
+            self.rx.poll(self.now_s)  # what it accepts: self.rx.accepted
             time.sleep(0.002)
 
     def close(self):
@@ -69,8 +68,9 @@ def test_a_signed_change_is_accepted_acked_and_read_back(key):
         change = ReferenceChange(12.5, (3.0, -2.0, 0.5), (0.0, 0.0, 0.5))
         answers = send_reference_change(key, change, ("127.0.0.1", leader.rx.port), expect=1)
         assert answers == {3: (mavlink2.MAV_RESULT_ACCEPTED, "")}
-        assert len(leader.got) == 1
-        got = leader.got[0]
+        # recorded before it acked (the poll that returns it may still be running in the thread)
+        assert len(leader.rx.accepted) == 1
+        got = leader.rx.accepted[0]
         assert got.t_activate_s == 12.5
         np.testing.assert_allclose(got.position_m, change.position_m, rtol=F32)
         np.testing.assert_allclose(got.rotation_vector_rad, change.rotation_vector_rad, rtol=F32)
@@ -96,7 +96,7 @@ def test_wrong_key_unsigned_and_replayed_commands_are_dropped_and_counted(key):
         time.sleep(0.3)
         c = leader.rx.counters
         assert (c["bad_signature"], c["unsigned"], c["replayed"], c["accepted"]) == (1, 1, 1, 1)
-        assert len(leader.got) == 1
+        assert len(leader.rx.accepted) == 1
         s.close()
     finally:
         leader.close()
@@ -140,7 +140,7 @@ def test_bad_changes_are_denied_with_the_reason(key, params, reason):
 
         assert ack.get_type() == "COMMAND_ACK" and ack.result == mavlink2.MAV_RESULT_DENIED
         assert reason in DENY_REASONS[ack.result_param2]
-        assert leader.got == [] and leader.rx.counters["denied"] == 1
+        assert leader.rx.accepted == [] and leader.rx.counters["denied"] == 1
         sock.close()
     finally:
         leader.close()
