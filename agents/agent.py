@@ -66,6 +66,7 @@ class AgentOptions:
     mission_start_s: float = 3.0
     mission_end_s: float | None = None
     stream_timeout_s: float = 0.5
+    stream_resume_s: float = 0.3  # after a stream loss: healthy this long before leaving hold
     max_thrust_N: float | None = None  # default: the scenario's vehicles.max_thrust_N
     max_tilt_deg: float | None = None  # default: the scenario's vehicles.max_tilt_deg
     geofence_m: float = 30.0
@@ -367,6 +368,8 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
     max_thrust = opts.max_thrust_N if opts.max_thrust_N is not None else sc.vehicles.max_thrust_N
     max_tilt = opts.max_tilt_deg if opts.max_tilt_deg is not None else sc.vehicles.max_tilt_deg
     mission_started = False
+    held_for_stream = False
+    stream_ok_since = None
     have_mission = _read_mission(opts)
     ready = False
     offboard = False
@@ -400,13 +403,23 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
         stream_ok = meas is not None and odom is not None and now - odom.arrival_s < opts.stream_timeout_s
         t_sim = meas.t_s if meas is not None else None
         if not stream_ok:
+            stream_ok_since = None
             if offboard:
                 log.warning("uav %d: payload stream lost: hold", opts.uav)
                 stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
                 await off.stop()
                 offboard = False
+                held_for_stream = True
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
             continue
+        if stream_ok_since is None:
+            stream_ok_since = now
+        if held_for_stream and now - stream_ok_since < opts.stream_resume_s:
+            # a returning stream must be healthy for a while before the vehicle leaves hold: its first
+            # samples may pair a fresh IMU with a stale pose, and a flapping stream must not flap the vehicle
+            await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
+            continue
+        held_for_stream = False
         if not ready and opts.ready_file is not None:
             opts.ready_file.write_text(json.dumps({"t_sim_s": t_sim}))
             ready = True
