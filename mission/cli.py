@@ -213,6 +213,7 @@ def cmd_sim(args) -> int:
         ready_file=Path(args.ready_file) if args.ready_file else None,
         stream_outages=tuple(_outage(x) for x in args.stream_outage),
         mission_file=Path(args.mission_file) if args.mission_file else None,
+        sensor_noise=not args.no_sensor_noise,
     )
     if opts.stream_outages and opts.mission_file is None:
         raise ScenarioError("--stream-outage", "stream-outage", "needs --mission-file (towline run passes it)")
@@ -281,6 +282,7 @@ def cmd_run(args) -> int:
         ready_timeout_s=args.ready_timeout,
         px4_build=build,
         stream_outages=[_outage(x) for x in args.stream_outage],
+        sensor_noise=not args.no_sensor_noise,
     )
     if not opts.ready_timeout_s > 0:
         raise ScenarioError("--ready-timeout", "ready-timeout", f"must be > 0 s, got {opts.ready_timeout_s}")
@@ -404,6 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fault injection: stop the payload stream at mission time T for D seconds (repeatable; "
                         "needs --mission-file)")  # fmt: skip
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--no-sensor-noise", action="store_true",
+                   help="the payload IMU reports the truth: no noise, bias or latency (experiments)")  # fmt: skip
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("agent", help="one UAV agent: the process a companion computer runs")
@@ -456,6 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--px4-any-version", action="store_true", help="run a PX4 build other than v1.16")
     p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
                    help="fault injection: stop the payload stream at mission time T for D seconds (repeatable)")
+    p.add_argument("--no-sensor-noise", action="store_true", help="the payload IMU reports the truth (experiments)")
     p.add_argument(
         "--ready-timeout",
         type=float,

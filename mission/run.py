@@ -49,6 +49,7 @@ class RunOptions:
     ready_timeout_s: float = 90.0
     lead_in_s: float = 2.0
     stream_outages: list = field(default_factory=list)  # [(mission T, D)]: towline sim --stream-outage
+    sensor_noise: bool = True
     px4_build: object | None = None  # mission.px4_sitl.Px4Build with autopilot "px4"
 
 
@@ -211,7 +212,8 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
             "sim", py + ["sim", opts.scenario_arg, *sets, "--vehicle", opts.vehicle, "--key", str(key_path),
                          "--autopilot", opts.autopilot, "--out", str(out / "sim"),
                          "--ready-file", str(out / "sim_ready"), "--mission-file", str(mission_file),
-                         *[a for t, d in opts.stream_outages for a in ("--stream-outage", f"{t}:{d}")]],
+                         *[a for t, d in opts.stream_outages for a in ("--stream-outage", f"{t}:{d}")],
+                         *([] if opts.sensor_noise else ["--no-sensor-noise"])],
         )  # fmt: skip
         if opts.autopilot == "px4":  # PX4 per vehicle: they connect to the server, whose clock then starts
             _start_px4(sc, opts, children, n)

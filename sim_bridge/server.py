@@ -79,6 +79,7 @@ class ServerOptions:
     # fault injection: payload-stream outages (start, duration) in seconds of the mission clock, whose
     # start the server reads from ``mission_file`` (written by towline run) once it appears
     stream_outages: tuple[tuple[float, float], ...] = ()
+    sensor_noise: bool = True  # False: the payload IMU node reports the truth (no noise, bias or latency)
     mission_file: Path | None = None
     # --- PX4 mode (autopilot "px4") ---
     hil_port_base: int = 4560  # PX4 instance i connects to 127.0.0.1:hil_port_base+i (PX4 fixes 4560)
@@ -150,9 +151,11 @@ class SimServer:
         self.monitor = MonitorPublisher(opts.monitor_dest, tap=tap)
         self.imu = None
         if sc.payload.present:
-            from sim_bridge.payload_imu import PayloadImuNode
+            from sim_bridge.payload_imu import ImuNoise, PayloadImuNode
 
-            self.imu = PayloadImuNode(opts.key, dest=opts.payload_stream_dest, seed=sc.scenario.seed, tap=tap)
+            noise = ImuNoise() if opts.sensor_noise else ImuNoise.none()
+            self.imu = PayloadImuNode(opts.key, dest=opts.payload_stream_dest, noise=noise, seed=sc.scenario.seed,
+                                      tap=tap)  # fmt: skip
         self._truth: dict[str, list] = {
             k: [] for k in ("t_s", "payload", "vehicle_pos", "vehicle_quat", "tension", "force")
         }

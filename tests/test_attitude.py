@@ -33,6 +33,7 @@ from towline.attitude import (
     mrp_to_dcm,
     mrp_to_quat,
     quat_exp,
+    quat_log,
     quat_multiply,
     quat_to_dcm,
     quat_to_mrp,
@@ -435,3 +436,18 @@ def test_quat_multiply_single_pair_matches_the_batch_form(p, q):
     # the same four sums of four products, in plain floats and in numpy: they differ by rounding only
     # (entries up to 10, products up to 100: a few ulps of 400 is ~1e-13)
     assert np.abs(quat_multiply(p, q) - quat_multiply(p[None], q[None])[0]).max() < 1e-12
+
+
+@given(axes, st.floats(min_value=0.0, max_value=math.pi, allow_nan=False))
+@SETTINGS
+def test_quat_log_inverts_quat_exp(e, th):
+    """Rotation vectors up to 180 deg come back (the short way round; at exactly pi either sign is the
+    same rotation); tiny ones through the series."""
+    for angle in (th, th * 1e-9):
+        phi = e * angle
+        back = quat_log(quat_exp(phi))
+        if angle < math.pi - 1e-9:
+            np.testing.assert_allclose(back, phi, atol=1e-9)
+        else:
+            np.testing.assert_allclose(quat_to_dcm(quat_exp(back)), quat_to_dcm(quat_exp(phi)), atol=1e-9)
+        np.testing.assert_allclose(quat_log(-quat_exp(phi)), back, atol=1e-9)  # q and -q: one rotation

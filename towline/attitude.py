@@ -300,6 +300,17 @@ def quat_exp(phi: Vec3) -> Quat:
     return np.array([math.cos(0.5 * th), k * x, k * y, k * z])
 
 
+def quat_log(q: Quat) -> Vec3:
+    """The rotation vector (axis * angle, angle in [0, pi]) of one unit quaternion: ``quat_exp``'s inverse."""
+    w, x, y, z = (float(v) for v in q)
+    if w < 0.0:  # the short way round
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    # angle / sin(angle / 2) with angle = 2 atan2(s, w); its series 2 / w (1 + s^2/(3 w^2)) for tiny s
+    k = 2.0 / w * (1.0 + s * s / (3.0 * w * w)) if s < 1e-8 else 2.0 * math.atan2(s, w) / s
+    return np.array([k * x, k * y, k * z])
+
+
 def so3_exp(phi: Vec3) -> Mat3:
     """Matrix exponential of ``hat(phi)`` (Rodrigues), accurate for small ``|phi|``."""
     phi = np.asarray(phi, dtype=float)
