@@ -73,10 +73,12 @@ class AgentOptions:
     monitor_dest: tuple[str, int] = ("127.255.255.255", 14651)
     stats_path: Path | None = None
     connect_timeout_s: float = 60.0
-    mission_file: Path | None = None  # written by towline run: {"mission_start_s", "mission_end_s"}
+    mission_file: Path | None = None  # by towline run: {"mission_start_s", "mission_end_s"[, "lift_start_s"]}
+    lift_start_s: float | None = None  # ground start: the lift schedule's start on the stream clock
     command_key: bytes | None = None  # leaders: the GCS command link's key (towline.commands); None: no link
     command_port: int = 14652
-    ready_file: Path | None = None  # touched once connected with a valid stream
+    ready_file: Path | None = None  # touched once connected with a valid stream (ground: preflight passed)
+    preflight_timeout_s: float = 20.0  # ground start: wall seconds for the vehicle and the payload stream
 
 
 @dataclass
@@ -93,6 +95,7 @@ class AgentStats:
     cpu_s: dict = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
     mission_cpu0: tuple | None = None  # (wall, process CPU) at the mission start
     mission_cpu1: tuple | None = None  # ... at the last tick
+    ground: dict | None = None  # ground start: preflight, arming and the lift (agents.ground)
 
     def charge(self, part: str, t0: float) -> float:
         """Add the thread CPU time since ``t0`` to ``part``; returns the new mark."""
@@ -131,6 +134,7 @@ class AgentStats:
             "reference_changes": self.reference_changes,
             "command_link": self.command_link,
             "cpu": self.cpu_summary(),
+            "ground": self.ground,
         }
 
 
@@ -152,9 +156,9 @@ class AgentLaw:
         self._t_last = None
         self.reference_changes: list = []  # leaders: live changes from the GCS, on the mission clock
         # references are relative to the start pose (DESIGN.md): airborne, the payload starts
-        # hanging at start_altitude_m above the shared origin
-        h = sc.scenario.start_altitude_m if sc.scenario.start == "airborne" else 0.0
-        self.ref_origin_m = np.array([0.0, 0.0, -h])
+        # hanging at start_altitude_m above the shared origin; a ground start's lift-off hover pose is
+        # start_altitude_m above where the payload lay (set by the ground start from the payload stream)
+        self.ref_origin_m = np.array([0.0, 0.0, -sc.scenario.start_altitude_m])
         if not self.is_leader:
             j = int(np.flatnonzero(lay.follower_rows == uav)[0])
             self.follower_index = j
@@ -264,6 +268,7 @@ class MonitorTx:
 
 async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
@@ -289,7 +294,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
 
         cmd = CommandReceiver(opts.command_key, opts.uav + 1, opts.command_port, opts.geofence_m)
     url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
-    own = {"pv": None, "home": None}
+    own = {"pv": None, "home": None, "armed": None, "in_air": None, "heading_deg": None}
     config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
     try:
         async with Mavsdk(config) as mavsdk:
@@ -309,12 +314,30 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
                 own["pv"] = (np.array([p.north_m, p.east_m, p.down_m]), np.array([v.north_m_s, v.east_m_s, v.down_m_s]),
                              time.monotonic())  # fmt: skip
 
+            def on_value(key, attr=None):
+                def cb(value, _ud=None):
+                    own[key] = getattr(value, attr) if attr else value
+
+                return cb
+
+            T = tel._plugin
             subs = [
-                (tel._plugin.subscribe_home(on_home), tel._plugin.unsubscribe_home),
-                (tel._plugin.subscribe_position_velocity_ned(on_pv), tel._plugin.unsubscribe_position_velocity_ned),
+                (T.subscribe_home(on_home), T.unsubscribe_home),
+                (T.subscribe_position_velocity_ned(on_pv), T.unsubscribe_position_velocity_ned),
+                (T.subscribe_armed(on_value("armed")), T.unsubscribe_armed),
+                (T.subscribe_in_air(on_value("in_air")), T.unsubscribe_in_air),
+                (T.subscribe_heading(on_value("heading_deg", "heading_deg")), T.unsubscribe_heading),
             ]
             try:
-                await _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m, cmd)
+                ground = sc.scenario.start == "ground"
+                if ground:
+                    from agents.ground import ground_start
+
+                    lifted = await ground_start(sc, opts, law, rx, own, off, ActionAsync(system), stats, dt)
+                if not ground or lifted:  # a failed ground start has said why in exit_reason: hold and exit
+                    await _mission_loop(
+                        sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m, cmd, in_offboard=ground
+                    )
             finally:
                 for handle, unsubscribe in subs:
                     unsubscribe(handle)
@@ -364,15 +387,19 @@ def _read_mission(opts: AgentOptions) -> bool:
     return True
 
 
-async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m, cmd=None) -> None:
+async def _mission_loop(
+    sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m, cmd=None, in_offboard=False
+) -> None:
+    """The mission (and, airborne, the wait for it in hold). ``in_offboard``: after a ground start, already
+    flying offboard at the hover formation and ready (the lift flew up to the mission start)."""
     max_thrust = opts.max_thrust_N if opts.max_thrust_N is not None else sc.vehicles.max_thrust_N
     max_tilt = opts.max_tilt_deg if opts.max_tilt_deg is not None else sc.vehicles.max_tilt_deg
     mission_started = False
     held_for_stream = False
     stream_ok_since = None
     have_mission = _read_mission(opts)
-    ready = False
-    offboard = False
+    ready = in_offboard
+    offboard = in_offboard
     start_pos = None
     next_tick = time.monotonic()
     last_mon = 0.0

@@ -213,6 +213,7 @@ def cmd_sim(args) -> int:
         ready_file=Path(args.ready_file) if args.ready_file else None,
         stream_outages=tuple(_outage(x) for x in args.stream_outage),
         mission_file=Path(args.mission_file) if args.mission_file else None,
+        **_port_plan(args.ports),
     )
     if opts.stream_outages and opts.mission_file is None:
         raise ScenarioError("--stream-outage", "stream-outage", "needs --mission-file (towline run passes it)")
@@ -226,6 +227,14 @@ def cmd_sim(args) -> int:
         f"{stats['step_lag_ms_max']:.2f} ms; wrote {out}"
     )
     return 0
+
+
+def _port_plan(text: str | None) -> dict:
+    """``--ports`` (towline run with a moved port plan, mission.run.RunPorts): ServerOptions fields as JSON."""
+    if not text:
+        return {}
+    plan = json.loads(text)
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in plan.items()}
 
 
 def cmd_agent(args) -> int:
@@ -250,6 +259,7 @@ def cmd_agent(args) -> int:
         stats_path=Path(args.stats) if args.stats else None,
         command_key=load_key(args.command_key) if args.command_key else None,
         command_port=args.command_port,
+        monitor_dest=("127.255.255.255", args.monitor_port),
     )
     summary = asyncio.run(run_agent(sc, opts))
     log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
@@ -404,6 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fault injection: stop the payload stream at mission time T for D seconds (repeatable; "
                         "needs --mission-file)")  # fmt: skip
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--ports", metavar="JSON", help=argparse.SUPPRESS)  # mission.run.RunPorts
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("agent", help="one UAV agent: the process a companion computer runs")
@@ -424,6 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
     )
     p.add_argument("--command-port", type=int, default=14652, metavar="PORT", help="the command link's UDP port")
+    p.add_argument("--monitor-port", type=int, default=14651, metavar="PORT", help="the monitoring bus's UDP port")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("reference", help="change the leaders' reference live: one signed command to all leaders")

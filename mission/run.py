@@ -38,6 +38,38 @@ log = logging.getLogger(__name__)
 AGENT_NICE = 10
 
 
+@dataclass(frozen=True)
+class RunPorts:
+    """Every UDP port of a run (loopback).  The defaults are DESIGN.md's; tests move the whole plan to
+    free ports so a run never touches the standard SITL ports."""
+
+    payload_stream: int = 14650
+    monitor: int = 14651
+    command: int = 14652
+    gcs: int = 14550
+    offboard_local_base: int = 14580
+    offboard_remote_base: int = 14540
+    offboard_remote_high_base: int = 14700
+    gcs_local_base: int = 18570
+
+    def server_options(self) -> dict:
+        """``ServerOptions`` fields (``towline sim --ports``)."""
+        return {
+            "payload_stream_dest": ("127.255.255.255", self.payload_stream),
+            "monitor_dest": ("127.255.255.255", self.monitor),
+            "gcs_port": self.gcs, "offboard_local_base": self.offboard_local_base,
+            "offboard_remote_base": self.offboard_remote_base,
+            "offboard_remote_high_base": self.offboard_remote_high_base, "gcs_local_base": self.gcs_local_base,
+        }  # fmt: skip
+
+    def agent_args(self, uav: int) -> list[str]:
+        from agents.agent import vehicle_port
+
+        port = vehicle_port(uav, self.offboard_remote_base, self.offboard_remote_high_base)
+        return ["--vehicle", f"udpin://0.0.0.0:{port}", "--payload-stream", f"udp://:{self.payload_stream}",
+                "--command-port", str(self.command), "--monitor-port", str(self.monitor)]  # fmt: skip
+
+
 @dataclass
 class RunOptions:
     scenario_arg: str
@@ -50,6 +82,7 @@ class RunOptions:
     lead_in_s: float = 2.0
     stream_outages: list = field(default_factory=list)  # [(mission T, D)]: towline sim --stream-outage
     px4_build: object | None = None  # mission.px4_sitl.Px4Build with autopilot "px4"
+    ports: RunPorts | None = None  # None: the standard ports (DESIGN.md)
 
 
 class MonitorLogger(threading.Thread):
@@ -180,6 +213,22 @@ def _configure_px4(sc: Scenario, n: int) -> None:
         log.info("PX4 instance %d (sysid %d): %d parameters set", i, i + 1, len(params))
 
 
+def mission_window(sc: Scenario, now_s: float, lead_in_s: float, duration_s: float) -> dict:
+    """``mission.json`` on the stream clock, from ``now_s`` (all agents ready).  Airborne: the mission
+    (observers, laws) starts ``lead_in_s`` ahead.  Ground: the agents arm ``agents.ground.ARM_LEAD_S``
+    before the lift schedule starts at ``lift_start_s`` (that much further ahead), and the mission starts
+    when the lift is complete (``agents.liftoff.lift_duration_s``: airborne, cables taut, settled)."""
+    if sc.scenario.start == "ground":
+        from agents.ground import ARM_LEAD_S
+        from agents.liftoff import lift_duration_s
+
+        lift = now_s + lead_in_s + ARM_LEAD_S
+        start = lift + lift_duration_s(sc)
+        return {"lift_start_s": lift, "mission_start_s": start, "mission_end_s": start + duration_s}
+    start = now_s + lead_in_s
+    return {"mission_start_s": start, "mission_end_s": start + duration_s}
+
+
 def run(sc: Scenario, opts: RunOptions) -> dict:
     from mission.sitl_summary import sitl_summary
 
@@ -202,7 +251,9 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     sets = [a for o in opts.overrides for a in ("--set", o)]
     py = [sys.executable, "-m", "mission.cli"]
     children = Children(out / "logs")
-    logger = MonitorLogger()
+    ports = opts.ports
+    port_args = ["--ports", json.dumps(ports.server_options())] if ports is not None else []
+    logger = MonitorLogger(ports.monitor if ports is not None else 14651)
     logger.start()
     mission_file = out / "mission.json"
     t0 = time.monotonic()
@@ -210,7 +261,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
         children.start(
             "sim", py + ["sim", opts.scenario_arg, *sets, "--vehicle", opts.vehicle, "--key", str(key_path),
                          "--autopilot", opts.autopilot, "--out", str(out / "sim"),
-                         "--ready-file", str(out / "sim_ready"), "--mission-file", str(mission_file),
+                         "--ready-file", str(out / "sim_ready"), "--mission-file", str(mission_file), *port_args,
                          *[a for t, d in opts.stream_outages for a in ("--stream-outage", f"{t}:{d}")]],
         )  # fmt: skip
         if opts.autopilot == "px4":  # PX4 per vehicle: they connect to the server, whose clock then starts
@@ -221,6 +272,8 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
         leaders = set(agent_layout(sc).leader_rows.tolist())
         for i in range(n):
             command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never
+            if ports is not None:
+                command += ports.agent_args(i)
             children.start(
                 f"agent_{i:02d}",
                 py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
@@ -233,8 +286,8 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
             return all((out / "agents" / f"uav_{i:02d}.ready").exists() for i in range(n))
 
         _wait_for(all_ready, opts.ready_timeout_s, f"{n} agents to connect", children)
-        start = logger.sim_time_s + opts.lead_in_s
-        mission = {"mission_start_s": start, "mission_end_s": start + duration}
+        mission = mission_window(sc, logger.sim_time_s, opts.lead_in_s, duration)
+        start = mission["mission_start_s"]
         tmp = mission_file.with_suffix(".tmp")
         tmp.write_text(json.dumps(mission))
         tmp.replace(mission_file)
@@ -246,7 +299,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
             duration,
         )
         agents = [p for name, p in children.procs.items() if name.startswith("agent_")]
-        deadline = time.monotonic() + duration + opts.lead_in_s + 30.0
+        deadline = time.monotonic() + (start - logger.sim_time_s) + duration + 30.0
         while any(p.poll() is None for p in agents) and time.monotonic() < deadline:
             if children.procs["sim"].poll() is not None:
                 raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")

@@ -37,8 +37,12 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         q[k] = continuous_quat(q[k], prev)
         prev = q[k]
     mrp = quat_to_mrp(q)
-    h = sc.scenario.start_altitude_m if sc.scenario.start == "airborne" else 0.0
-    origin = np.array([0.0, 0.0, -h])
+    # references are relative to the start pose (airborne: the payload hanging at start_altitude_m) or to the
+    # lift-off hover pose (ground: start_altitude_m above where the payload lay when the lift started)
+    origin = np.array([0.0, 0.0, -sc.scenario.start_altitude_m])
+    if mission.get("lift_start_s") is not None:
+        k0 = min(int(np.searchsorted(t_all, mission["lift_start_s"])), t_all.size - 1)
+        origin = truth["payload"][k0, 4:7] + origin
     lay = agent_layout(sc)
     changes, leaders_agree = _reference_changes(out, lay.leader_rows, start)
     ref = np.zeros((t.size, 6))
@@ -87,6 +91,8 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     s = summarize(res)
     s["mode"] = "sitl"
     s["mission_start_s"] = start
+    if mission.get("lift_start_s") is not None:
+        s["ground_start"] = ground_start_summary(sc, truth, mission, origin)
     s["cables"]["final_direction_error_deg"] = None
     s["cables"]["direction_settling_time_s"] = None
     sim_stats = json.loads((out / "sim" / "sim_stats.json").read_text())
@@ -154,3 +160,25 @@ def _reference_changes(out: Path, leader_rows, mission_start_s: float) -> tuple[
         for c in seen[0]
     ]
     return changes, agree
+
+
+def ground_start_summary(sc: Scenario, truth, mission: dict, hover_m) -> dict:
+    """The lift of a ground start, from the truth: when the payload left the ground, how close it came to the
+    lift-off hover pose by the mission start, the vehicles' altitudes and the cable tensions then."""
+    t = truth["t_s"]
+    lift, start = mission["lift_start_s"], mission["mission_start_s"]
+    z = truth["payload"][:, 6]
+    z0 = z[min(int(np.searchsorted(t, lift)), t.size - 1)]
+    off = np.flatnonzero((t >= lift) & (z < z0 - 0.05))  # 5 cm up: off the ground
+    k = min(int(np.searchsorted(t, start)), t.size - 1)
+    q = truth["payload"][k, :4]
+    R = quat_to_dcm(q if q[0] >= 0 else -q)
+    return {
+        "lift_start_s": lift,
+        "liftoff_s": float(t[off[0]] - lift) if off.size else None,
+        "hover_position_error_m": float(np.linalg.norm(truth["payload"][k, 4:7] - hover_m)),
+        "hover_tilt_deg": float(np.degrees(np.arccos(np.clip(R[2, 2], -1.0, 1.0)))),
+        "hover_yaw_deg": float(np.degrees(np.arctan2(R[1, 0], R[0, 0]))),
+        "min_vehicle_altitude_m": float(-truth["vehicle_pos"][k, :, 2].max()),
+        "min_tension_N": float(truth["tension"][k].min()),
+    }

@@ -1,0 +1,209 @@
+"""The ground start's lift: from vehicles landed beside a payload on the ground to the hover formation
+at ``scenario.start_altitude_m`` -- a pure planner (time -> position setpoint of one UAV), no I/O.
+
+Every agent plans only its own vehicle, from what it knows: the scenario (its attachment point, the
+cable, the hover formation of the scenario's cable angle and lean), the payload's pose on the ground
+(from the payload stream) and its own start position.  No agent talks to another: they stay in step
+because every plan has the same phase times, a function of the scenario alone, counted from the same
+lift start on the shared stream clock (``mission.json``'s ``lift_start_s``).
+
+Phases (``LIFT_PHASES``), each a smooth move (zero velocity and acceleration at both ends):
+
+1. ``takeoff``   climb straight up from where the vehicle stands, cable slack;
+2. ``approach``  to 90 % of the cable length along its hover direction ``eta`` (still slack: both ends
+                 of the move lie inside the ball of radius 0.9 l about the attachment point, so the
+                 whole straight move does);
+3. ``taut``      out along ``eta`` to the cable's length: taut, no load yet;
+4. ``tension``   hold the taut point (plus the hover stretch ``lambda / k``) while the feed-forward
+                 acceleration ramps from 0 to the cable's hover force ``lambda eta / m``: the cables
+                 take the payload's weight and the ground lets go of it;
+5. ``climb``     the whole formation rises by ``start_altitude_m`` (velocity ramps up and down with
+                 cosine steps, at most ``CLIMB_SPEED_M_S``), feed-forward kept;
+6. ``settle``    hold the hover formation while the swing dies out.
+
+The hover formation is the airborne start's (``towline.cables.hover_attachment_forces``: the forces the
+laws ask for at the agreed equilibrium), so the laws take over at the pose an airborne start begins in.
+The setpoint is what a PX4 user sends in offboard: position with velocity and acceleration fed forward
+(MAVSDK ``set_position_velocity_acceleration_ned``)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from towline.cables import hover_attachment_forces, mu_for_cable_angle
+from towline.payload import E3, PayloadModel, rim_points
+from towline.scenario import Scenario
+
+Array = NDArray[np.float64]
+
+CLIMB_SPEED_M_S = 0.5  # the formation's climb rate (the earlier trial climbed at 0.4 m/s)
+CLIMB_RAMP_S = 2.0  # the climb's cosine acceleration and deceleration ramps
+SLACK_FRACTION = 0.9  # the approach ends at this fraction of the cable length (slack)
+PHASE_S = {"takeoff": 3.0, "approach": 3.0, "taut": 2.0, "tension": 3.0, "settle": 4.0}
+LIFT_PHASES = ("takeoff", "approach", "taut", "tension", "climb", "settle")
+
+
+def _yaw_matrix(yaw_rad: float) -> Array:
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _smooth(u: float) -> tuple[float, float, float]:
+    """Quintic smoothstep s(u) on [0, 1] with ds/du and d2s/du2 (zero velocity and acceleration at the ends)."""
+    u = min(max(u, 0.0), 1.0)
+    s = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+    ds = 30.0 * u * u * (1.0 - u) ** 2
+    dds = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
+    return s, ds, dds
+
+
+def _climb_speed(height_m: float) -> float:
+    """The cruise speed: ``CLIMB_SPEED_M_S``, or less for a climb too short to reach it."""
+    return min(CLIMB_SPEED_M_S, height_m / CLIMB_RAMP_S)
+
+
+def climb_duration_s(height_m: float) -> float:
+    return height_m / _climb_speed(height_m) + CLIMB_RAMP_S
+
+
+def _climb_profile(t: float, height_m: float) -> tuple[float, float, float]:
+    """Distance, speed and acceleration of the climb ``t`` seconds into it: the speed ramps up over
+    ``CLIMB_RAMP_S`` with a raised cosine (covering v r / 2), cruises, and ramps down the same way."""
+    v, r = _climb_speed(height_m), CLIMB_RAMP_S
+    total = climb_duration_s(height_m)
+    t = min(max(t, 0.0), total)
+    w = math.pi / r
+    if t < r:
+        return v / 2.0 * (t - math.sin(w * t) / w), v / 2.0 * (1.0 - math.cos(w * t)), v / 2.0 * w * math.sin(w * t)
+    if t < total - r:
+        return v * r / 2.0 + v * (t - r), v, 0.0
+    u = t - (total - r)
+    d = height_m - v * r / 2.0 + v / 2.0 * (u + math.sin(w * u) / w)
+    return d, v / 2.0 * (1.0 + math.cos(w * u)), -v / 2.0 * w * math.sin(w * u)
+
+
+def phase_times(sc: Scenario) -> dict[str, tuple[float, float]]:
+    """(start, end) of every phase, seconds from the lift start; the same for every UAV of the scenario."""
+    out, t = {}, 0.0
+    for name in LIFT_PHASES:
+        d = climb_duration_s(sc.scenario.start_altitude_m) if name == "climb" else PHASE_S[name]
+        out[name] = (t, t + d)
+        t += d
+    return out
+
+
+def lift_duration_s(sc: Scenario) -> float:
+    """From the lift start to the mission start (the lift complete: airborne, cables taut, settled)."""
+    return phase_times(sc)["settle"][1]
+
+
+@dataclass(frozen=True)
+class LiftSetpoint:
+    phase: str
+    position_m: Array  # shared NED
+    velocity_m_s: Array  # feed-forward
+    accel_m_s2: Array  # feed-forward, the cable's hover force / m included once tensioned
+
+
+@dataclass(frozen=True)
+class HoverFormation:
+    """The lift's geometry for a payload lying at ``ground_position_m`` with yaw ``ground_yaw_rad``: per cable
+    (n rows) the attachment point on the ground (world), the hover direction ``eta`` and tension, and the hover
+    pose's payload position (the lift-off hover pose references are relative to)."""
+
+    attach_ground_m: Array
+    eta: Array
+    tension_N: Array
+    stretch_m: Array
+    hover_position_m: Array
+    cable_length_m: float
+
+    def taut_point(self, row: int, height_m: float = 0.0, loaded: bool = True) -> Array:
+        length = self.cable_length_m + (self.stretch_m[row] if loaded else 0.0)
+        return self.attach_ground_m[row] - height_m * E3 + length * self.eta[row]
+
+
+def hover_formation(sc: Scenario, ground_position_m=(0.0, 0.0, 0.0), ground_yaw_rad: float = 0.0) -> HoverFormation:
+    p, c = sc.payload, sc.cables
+    n = sc.agents.n_agents
+    attach = rim_points(n, p.radius_m, np.array(p.cog_offset_m))  # as the server lays them (chapter 5)
+    model = PayloadModel(p.mass_kg, np.diag(p.inertia_kgm2), attach, p.gravity_m_s2)
+    F = hover_attachment_forces(model, mu_for_cable_angle(p.mass_kg, p.gravity_m_s2, attach, c.angle_deg, c.lean))
+    Rz = _yaw_matrix(ground_yaw_rad)
+    lam = np.linalg.norm(F, axis=-1)
+    eta = (F / lam[:, None]) @ Rz.T
+    pos = np.asarray(ground_position_m, dtype=float)
+    stiffness = c.stiffness_N_m if c.model == "elastic" else math.inf
+    return HoverFormation(
+        attach_ground_m=pos + attach @ Rz.T, eta=eta, tension_N=lam, stretch_m=lam / stiffness,
+        hover_position_m=pos - sc.scenario.start_altitude_m * E3, cable_length_m=c.length_m,
+    )  # fmt: skip
+
+
+class LiftPlanner:
+    """The lift of UAV ``row``: ``setpoint(t)`` for ``t`` seconds since the lift start (clamped to the plan).
+
+    ``start_m``: where the vehicle stands (shared NED); it must be within ``SLACK_FRACTION`` of the cable
+    length from its attachment point (``ValueError`` otherwise: the cable would be taut on the ground, or
+    the scenario does not describe what stands there)."""
+
+    def __init__(self, sc: Scenario, row: int, start_m, formation: HoverFormation | None = None):
+        self.sc = sc
+        self.row = row
+        self.f = formation if formation is not None else hover_formation(sc)
+        self.mass_kg = sc.vehicles.mass_kg
+        self.height_m = sc.scenario.start_altitude_m
+        self.times = phase_times(sc)
+        self.duration_s = lift_duration_s(sc)
+        self.start_m = np.asarray(start_m, dtype=float)
+        a = self.f.attach_ground_m[row]
+        reach = SLACK_FRACTION * self.f.cable_length_m
+        d = self.start_m - a
+        rho = math.hypot(d[0], d[1])
+        if float(np.linalg.norm(d)) >= reach:
+            raise ValueError(
+                f"UAV {row} stands {np.linalg.norm(d):.2f} m from its attachment point: the lift needs less than "
+                f"{reach:.2f} m ({SLACK_FRACTION:.0%} of the {self.f.cable_length_m:g} m cable)"
+            )
+        self.slack_m = a + reach * self.f.eta[row]  # the approach's end
+        # the takeoff's height above the attachment point: the approach's, or lower where the vertical line
+        # above the start leaves the ball of radius `reach` about the attachment point (slack all the way)
+        top = min(a[2] - self.slack_m[2], math.sqrt(reach * reach - rho * rho))
+        top = max(top, a[2] - self.start_m[2])  # never down
+        self.takeoff_m = np.array([self.start_m[0], self.start_m[1], a[2] - top])
+        self.taut_m = self.f.taut_point(row, loaded=False)
+        self.loaded_m = self.f.taut_point(row, loaded=True)
+        self.ff_m_s2 = self.f.tension_N[row] * self.f.eta[row] / self.mass_kg
+
+    def _move(self, t: float, phase: str, p0: Array, p1: Array) -> tuple[Array, Array, Array]:
+        t0, t1 = self.times[phase]
+        s, ds, dds = _smooth((t - t0) / (t1 - t0))
+        d = p1 - p0
+        T = t1 - t0
+        return p0 + s * d, ds / T * d, dds / (T * T) * d
+
+    def setpoint(self, t: float) -> LiftSetpoint:
+        tm = self.times
+        z3 = np.zeros(3)
+        if t < tm["takeoff"][1]:
+            p, v, a = self._move(t, "takeoff", self.start_m, self.takeoff_m)
+            return LiftSetpoint("takeoff", p, v, a)
+        if t < tm["approach"][1]:
+            p, v, a = self._move(t, "approach", self.takeoff_m, self.slack_m)
+            return LiftSetpoint("approach", p, v, a)
+        if t < tm["taut"][1]:
+            p, v, a = self._move(t, "taut", self.slack_m, self.taut_m)
+            return LiftSetpoint("taut", p, v, a)
+        if t < tm["tension"][1]:
+            t0, t1 = tm["tension"]
+            s, _, _ = _smooth((t - t0) / (t1 - t0))
+            p = self.taut_m + s * (self.loaded_m - self.taut_m)
+            return LiftSetpoint("tension", p, z3, s * self.ff_m_s2)
+        if t < tm["climb"][1]:
+            d, v, a = _climb_profile(t - tm["climb"][0], self.height_m)
+            return LiftSetpoint("climb", self.loaded_m - d * E3, -v * E3, self.ff_m_s2 - a * E3)
+        return LiftSetpoint("settle", self.loaded_m - self.height_m * E3, z3, self.ff_m_s2.copy())
