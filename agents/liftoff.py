@@ -137,9 +137,8 @@ def hover_formation(sc: Scenario, ground_position_m=(0.0, 0.0, 0.0), ground_yaw_
     lam = np.linalg.norm(F, axis=-1)
     eta = (F / lam[:, None]) @ Rz.T
     pos = np.asarray(ground_position_m, dtype=float)
-    stiffness = c.stiffness_N_m if c.model == "elastic" else math.inf
-    return HoverFormation(
-        attach_ground_m=pos + attach @ Rz.T, eta=eta, tension_N=lam, stretch_m=lam / stiffness,
+    return HoverFormation(  # the stretch of the cables flown: elastic in SITL whatever the study's model
+        attach_ground_m=pos + attach @ Rz.T, eta=eta, tension_N=lam, stretch_m=lam / c.stiffness_N_m,
         hover_position_m=pos - sc.scenario.start_altitude_m * E3, cable_length_m=c.length_m,
     )  # fmt: skip
 
