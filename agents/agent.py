@@ -13,9 +13,13 @@ Clock: the payload stream's ``time_usec`` is the simulation (or field) clock eve
 agent shares; the mission starts at ``mission_start_s`` on it (observers start there,
 the leaders' reference step is ``reference.step_time_s`` after it).
 
-Phases: connect -> preflight (vehicle link, local position, payload stream present and
-correctly signed, scenario consistent) -> offboard (setpoints streamed first, then
-switched) -> mission -> hold at the end.  Failsafes: payload stream older than
+Phases: connect -> airborne start: offboard (setpoints streamed first, then switched) ->
+mission -> hold at the end; ground start (``agents.ground``): preflight (vehicle link and
+local position, landed and disarmed; payload stream present and correctly signed; payload
+at rest on the ground; this vehicle within reach of its cable) -> setpoints, offboard, arm
+-> the lift of ``agents.liftoff`` (take off, tension, climb to the hover formation) ->
+mission (observers start: all airborne, cables taut) -> hold.  A failed check exits
+cleanly with ``exit_reason`` saying which.  Failsafes: payload stream older than
 ``stream_timeout_s`` -> hold; vehicle link lost -> clean exit.  Safety: the commanded
 acceleration is limited in magnitude and tilt, and a geofence around the start holds.
 """
@@ -384,6 +388,8 @@ def _read_mission(opts: AgentOptions) -> bool:
         return False
     opts.mission_start_s = float(d["mission_start_s"])
     opts.mission_end_s = float(d["mission_end_s"]) if d.get("mission_end_s") is not None else None
+    if d.get("lift_start_s") is not None:  # ground starts
+        opts.lift_start_s = float(d["lift_start_s"])
     return True
 
 

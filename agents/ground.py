@@ -104,20 +104,10 @@ async def _preflight(opts, rx, own, dt) -> dict | str:
 
 
 def _read_lift_start(opts) -> bool:
-    if opts.lift_start_s is not None:
-        return True
-    if opts.mission_file is None:
-        return False
-    try:
-        d = json.loads(opts.mission_file.read_text())
-    except (OSError, ValueError):
-        return False
-    if d.get("lift_start_s") is None:
-        return False
-    opts.lift_start_s = float(d["lift_start_s"])
-    opts.mission_start_s = float(d["mission_start_s"])
-    opts.mission_end_s = float(d["mission_end_s"]) if d.get("mission_end_s") is not None else None
-    return True
+    """The lift's start, from ``opts`` or (once the launcher wrote it) ``opts.mission_file``."""
+    from agents.agent import _read_mission
+
+    return opts.lift_start_s is not None or (_read_mission(opts) and opts.lift_start_s is not None)
 
 
 async def ground_start(sc, opts, law, rx, own, off, action, stats, dt) -> bool:

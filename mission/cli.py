@@ -261,6 +261,11 @@ def cmd_agent(args) -> int:
         command_port=args.command_port,
         monitor_dest=("127.255.255.255", args.monitor_port),
     )
+    if args.lift_start is not None:  # a ground start without towline run's mission file
+        from agents.liftoff import lift_duration_s
+
+        opts.lift_start_s = args.lift_start
+        opts.mission_start_s = args.lift_start + lift_duration_s(sc)
     summary = asyncio.run(run_agent(sc, opts))
     log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
     return 0
@@ -426,6 +431,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", required=True, metavar="FILE", help="the payload stream's signing key")
     p.add_argument("--mission-start", type=float, default=3.0, metavar="S", help="mission start on the stream clock")
     p.add_argument("--mission-end", type=float, metavar="S", help="mission end on the stream clock")
+    p.add_argument("--lift-start", type=float, metavar="S",
+                   help="ground start: the lift's start on the stream clock (the mission follows it)")  # fmt: skip
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
