@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from agents.liftoff import LiftPlanner, hover_formation
+from agents.liftoff import GROUND_CLEARANCE_M, LiftPlanner, hover_formation, reference_clearance_m
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +122,11 @@ async def ground_start(sc, opts, law, rx, own, off, action, stats, dt) -> bool:
         plan = LiftPlanner(sc, uav, found["start_m"], formation)
     except ValueError as e:  # the scenario does not describe what stands there
         return _fail(stats, uav, f"preflight: scenario inconsistent: {e}")
+    clearance = reference_clearance_m(sc)
+    if law.is_leader and clearance < GROUND_CLEARANCE_M:  # followers do not know the reference
+        return _fail(stats, uav, f"preflight: scenario inconsistent: the reference takes the payload's rim to "
+                                 f"{clearance:.2f} m above the ground (hover at {sc.scenario.start_altitude_m:g} m); "
+                                 f"raise scenario.start_altitude_m")  # fmt: skip
     law.ref_origin_m = formation.hover_position_m.copy()  # references: relative to the lift-off hover pose
     stats.ground = {
         "payload_ground_m": found["payload_ground_m"].tolist(),
@@ -148,7 +153,11 @@ async def ground_start(sc, opts, law, rx, own, off, action, stats, dt) -> bool:
         if not _read_lift_start(opts) or odom is None:
             next_tick = await _tick(next_tick, dt)
             continue
-        t = odom.time_usec * 1e-6 - opts.lift_start_s  # on the stream clock, from the lift start
+        if streaming and now - odom.arrival_s > opts.stream_timeout_s:  # the lift's clock stopped: hold, exit
+            return _fail(stats, uav, "payload stream lost during the lift: hold")
+        imu = rx.latest_imu  # the stream clock at its finest (HIGHRES_IMU, 250 Hz)
+        t_us = max(odom.time_usec, imu.time_usec) if imu is not None else odom.time_usec
+        t = t_us * 1e-6 - opts.lift_start_s  # from the lift start
         if t < -ARM_LEAD_S:
             next_tick = await _tick(next_tick, dt)
             continue

@@ -45,6 +45,7 @@ CLIMB_RAMP_S = 2.0  # the climb's cosine acceleration and deceleration ramps
 SLACK_FRACTION = 0.9  # the approach ends at this fraction of the cable length (slack)
 PHASE_S = {"takeoff": 3.0, "approach": 3.0, "taut": 2.0, "tension": 3.0, "settle": 4.0}
 LIFT_PHASES = ("takeoff", "approach", "taut", "tension", "climb", "settle")
+GROUND_CLEARANCE_M = 0.5  # the reference must keep the payload's rim this high above the ground
 
 
 def _yaw_matrix(yaw_rad: float) -> Array:
@@ -206,3 +207,16 @@ class LiftPlanner:
             d, v, a = _climb_profile(t - tm["climb"][0], self.height_m)
             return LiftSetpoint("climb", self.loaded_m - d * E3, -v * E3, self.ff_m_s2 - a * E3)
         return LiftSetpoint("settle", self.loaded_m - self.height_m * E3, z3, self.ff_m_s2.copy())
+
+
+def reference_clearance_m(sc: Scenario) -> float:
+    """How high above the ground the scenario's reference (after its step; relative to the lift-off hover pose,
+    ``start_altitude_m`` up) leaves the lowest point of the payload's rim: a disc of ``payload.radius_m`` about
+    the point ``cog_offset_m`` from the CoG, turned by the reference attitude.  Negative: underground."""
+    from agents.laws.setup import reference_at
+
+    p = sc.payload
+    ref = reference_at(sc, sc.reference.step_time_s)
+    R = ref.R
+    centre_z = -sc.scenario.start_altitude_m + ref.r[2] + float(R[2] @ np.asarray(p.cog_offset_m))
+    return -(centre_z + p.radius_m * math.hypot(R[2, 0], R[2, 1]))

@@ -25,6 +25,8 @@ from mission.catalog import load_scenario
 from mission.run import RunOptions, RunPorts, run
 from sim_bridge.payload_imu import PayloadImuNode
 
+ARM = 400  # MAV_CMD_COMPONENT_ARM_DISARM
+
 
 def _free_ports() -> RunPorts:
     b = free_port_bases(3)
@@ -55,6 +57,11 @@ def test_ground_start_lifts_the_payload_and_flies_the_mission(name, vehicle, tmp
     assert [a["exit_reason"] for a in agents] == ["mission complete"] * 3
     assert all(a["ground"]["armed"] for a in agents)
     mission = json.loads((out / "mission.json").read_text())
+    # what the autopilots saw: one arm command each, accepted, offboard before the lift, no setpoint rejected
+    for ap in json.loads((out / "sim" / "sim_stats.json").read_text())["autopilots"]:
+        assert ap["commands"].get(str(ARM)) == 1 and set(ap["command_results"]) == {"0"}  # MAV_RESULT_ACCEPTED
+        assert ap["mode_changes"][0][1] == "OFFBOARD" and ap["mode_changes"][0][0] < mission["lift_start_s"]
+        assert sum(ap["rejected"].values()) == 0 and ap["armed"]
     times = phase_times(sc)
     assert mission["mission_start_s"] == pytest.approx(mission["lift_start_s"] + times["settle"][1])
     truth = np.load(out / "sim" / "truth.npz")

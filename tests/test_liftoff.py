@@ -9,7 +9,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.liftoff import LIFT_PHASES, LiftPlanner, hover_formation, lift_duration_s, phase_times
+from agents.liftoff import (
+    LIFT_PHASES,
+    LiftPlanner,
+    hover_formation,
+    lift_duration_s,
+    phase_times,
+    reference_clearance_m,
+)
 from mission.catalog import load_scenario
 
 SCENARIOS = [
@@ -131,3 +138,18 @@ def test_the_formation_follows_the_payload_where_it_lies():
     np.testing.assert_allclose(f1.attach_ground_m, f0.attach_ground_m @ Rz.T + [3.0, -2.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(f1.eta, f0.eta @ Rz.T, atol=1e-12)
     np.testing.assert_allclose(f1.hover_position_m, [3.0, -2.0, -sc.scenario.start_altitude_m])
+
+
+@pytest.mark.parametrize(("altitude", "expect_above"), [(5.0, True), (2.0, False)])
+def test_reference_clearance_against_the_rim_sampled(altitude, expect_above):
+    """The lowest rim point at the reference pose, against the rim sampled at 3600 points (a 2 m hover put the
+    payload on the ground in a run: its reference goes 1 m down and tilts the 1.59 m disc by ~60 deg)."""
+    from agents.laws.setup import reference_at
+    from towline.payload import rim_points
+
+    sc = load_scenario("ch5_three_leaders_6dof", ["scenario.start=ground", f"scenario.start_altitude_m={altitude}"])
+    ref = reference_at(sc, 1e3)
+    rim = rim_points(3600, sc.payload.radius_m, np.array(sc.payload.cog_offset_m)) @ ref.R.T
+    lowest = altitude - ref.r[2] - rim[:, 2].max()
+    assert reference_clearance_m(sc) == pytest.approx(lowest, abs=1e-5)
+    assert (lowest > 0.5) == expect_above
