@@ -36,6 +36,9 @@ TAUT_FRACTION = 0.95  # ... and this vehicle's cable longer than this fraction o
 # ends at 0.9: slack); both averaged over the settle phase's last CHECK_WINDOW_S (one sample of the stream's
 # pose is off by centimetres: 2 cm of position noise, and the attitude's across the 1.6 m lever to the rim)
 CHECK_WINDOW_S = 1.0
+# the lift runs on the stream's clock: while the stream is silent its plan pauses (the vehicle holds its last
+# setpoint; every agent's clock stops alike), and after this long the agent gives up (hold, exit)
+LIFT_STREAM_LOSS_S = 5.0
 
 
 def _fail(stats, uav: int, reason: str) -> bool:
@@ -153,8 +156,8 @@ async def ground_start(sc, opts, law, rx, own, off, action, stats, dt) -> bool:
         if not _read_lift_start(opts) or odom is None:
             next_tick = await _tick(next_tick, dt)
             continue
-        if streaming and now - odom.arrival_s > opts.stream_timeout_s:  # the lift's clock stopped: hold, exit
-            return _fail(stats, uav, "payload stream lost during the lift: hold")
+        if streaming and now - odom.arrival_s > LIFT_STREAM_LOSS_S:
+            return _fail(stats, uav, f"payload stream lost for {LIFT_STREAM_LOSS_S:g} s during the lift: hold")
         imu = rx.latest_imu  # the stream clock at its finest (HIGHRES_IMU, 250 Hz)
         t_us = max(odom.time_usec, imu.time_usec) if imu is not None else odom.time_usec
         t = t_us * 1e-6 - opts.lift_start_s  # from the lift start

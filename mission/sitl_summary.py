@@ -29,6 +29,10 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     start, end = mission["mission_start_s"], mission["mission_end_s"]
     sel = (t_all >= start) & (t_all <= end + 1e-9)
     # the estimates are logged from the agents' first published sample on: drop earlier rows
+    if not sel.any():
+        reasons = [json.loads(f.read_text()).get("exit_reason") for f in sorted((out / "agents").glob("uav_*.json"))]
+        raise RuntimeError(f"no mission flown: the run ended at t = {t_all[-1]:.1f} s, before the mission start "
+                           f"{start:.1f} s (agents: {reasons})")  # fmt: skip
     t = t_all[sel] - start
     x = truth["payload"][sel]
     q = x[:, :4].copy()
