@@ -93,6 +93,13 @@ def _print_summary(s: dict, out: Path) -> None:
         f"  leader: force RMS {g(lead['force_rms_N'], '.3f')} N (feedback {g(lead['feedback_force_rms_N'], '.3f')} N), "
         f"torque RMS {g(lead['torque_rms_Nm'], '.3f')} N m"
     )
+    gs = s.get("ground_start")
+    if gs:
+        print(
+            f"  ground start: off the ground {g(gs['liftoff_s'], '.1f')} s into the lift; at the mission start "
+            f"{g(gs['hover_position_error_m'], '.3f')} m from the hover pose, tilt {g(gs['hover_tilt_deg'], '.2f')} "
+            f"deg, yaw {g(gs['hover_yaw_deg'], '.2f')} deg, cables >= {g(gs['min_tension_N'], '.1f')} N"
+        )
     if "amplification" in s:
         a = s["amplification"]
         print(
