@@ -141,7 +141,8 @@ async def ground_start(sc, opts, law, rx, own, off, action, stats, dt) -> bool:
     if opts.ready_file is not None:
         opts.ready_file.write_text(json.dumps({"preflight": "passed"}))
     home = own["home"].copy()  # shared NED of the vehicle's LOCAL_NED origin (as the mission loop converts)
-    yaw_deg = float(own.get("heading_deg") or math.nan)  # keep the heading it stands with
+    heading = own.get("heading_deg")
+    yaw_deg = float(heading) if heading is not None else math.nan  # keep the heading it stands with
     if not math.isfinite(yaw_deg):
         log.warning("uav %d: no heading from the vehicle: the lift holds north", uav)
         yaw_deg = 0.0
