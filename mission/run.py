@@ -28,6 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from agents.laws.setup import agent_layout
 from mission.monitor import bus_socket
+from sim_bridge.server import check_simulable
 from towline.keys import write_key
 from towline.scenario import Scenario, ScenarioError
 
@@ -248,6 +249,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     n = sc.agents.n_agents
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
+    check_simulable(sc)  # before any process starts
     duration = opts.duration_s if opts.duration_s is not None else sc.scenario.duration_s
     sets = [a for o in opts.overrides for a in ("--set", o)]
     py = [sys.executable, "-m", "mission.cli"]

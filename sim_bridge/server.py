@@ -116,16 +116,20 @@ def _vehicle_spacing(count: int) -> Array:
     return np.stack([np.zeros(count), east, np.zeros(count)], axis=-1)
 
 
+def check_simulable(sc: Scenario) -> None:
+    """What the server can simulate (a towing scenario with UAV leaders, or free flight); one clear
+    ScenarioError otherwise — ``towline run`` asks before it starts anything."""
+    if sc.agents.leader_kind == "winch" and sc.payload.present:
+        raise ScenarioError(sc.source, "agents.leader_kind", "the winch leader is not simulated in SITL yet: 'uav'")
+    if sc.payload.present and not sc.towed:
+        raise ScenarioError(sc.source, "agents.leader_kind", "SITL needs vehicles: a towed scenario ('uav') or free flight")
+
+
 class SimServer:
     """Build from a scenario; ``run()`` until the duration or a stop signal."""
 
     def __init__(self, sc: Scenario, opts: ServerOptions):
-        if sc.agents.leader_kind == "winch" and sc.payload.present:
-            raise ScenarioError(sc.source, "agents.leader_kind", "the winch leader is not simulated in SITL yet: 'uav'")
-        if sc.payload.present and not sc.towed:
-            raise ScenarioError(
-                sc.source, "agents.leader_kind", "SITL needs vehicles: a towed scenario ('uav') or free flight"
-            )
+        check_simulable(sc)
         self.sc, self.opts = sc, opts
         self.dt = sc.rates.physics_dt_s
         self.px4 = opts.autopilot == "px4"
