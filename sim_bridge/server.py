@@ -122,7 +122,9 @@ def check_simulable(sc: Scenario) -> None:
     if sc.agents.leader_kind == "winch" and sc.payload.present:
         raise ScenarioError(sc.source, "agents.leader_kind", "the winch leader is not simulated in SITL yet: 'uav'")
     if sc.payload.present and not sc.towed:
-        raise ScenarioError(sc.source, "agents.leader_kind", "SITL needs vehicles: a towed scenario ('uav') or free flight")
+        raise ScenarioError(
+            sc.source, "agents.leader_kind", "SITL needs vehicles: a towed scenario ('uav') or free flight"
+        )
 
 
 class SimServer:
