@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
 from towline.attitude import quat_to_dcm
+from towline.faults import FaultInjector
 from towline.mavlink_signing import FrameView, SignatureVerifier, Verdict, split_frames
 
 logger = logging.getLogger(__name__)
@@ -163,6 +164,10 @@ class PayloadStreamReceiver:
     late_window_s  see SignatureVerifier
     rate_window_s  sliding window of :meth:`rates_hz`
     rcvbuf_bytes   requested SO_RCVBUF (the kernel may cap it)
+    fault          optional network-fault layer (``towline.faults``, ``--fault``): every datagram
+                   goes through it before :meth:`feed` handles it, and a delayed one is handled
+                   when it is due, with its release time as its arrival time (what the network
+                   would have delivered). Its counts appear as ``fault_dropped`` / ``fault_delayed``.
     """
 
     def __init__(
@@ -175,6 +180,7 @@ class PayloadStreamReceiver:
         *,
         rate_window_s: float = 1.0,
         rcvbuf_bytes: int = 1 << 20,
+        fault: FaultInjector | None = None,
     ) -> None:
         self.verifier = SignatureVerifier(key, late_window_s, None if source is None else {tuple(source)})
         self.source = None if source is None else tuple(source)
@@ -209,6 +215,11 @@ class PayloadStreamReceiver:
         self._last_seq: dict[tuple[int, int], int] = {}
         self._arrivals: dict[str, deque[float]] = {}
         self._first_arrival: dict[str, float] = {}
+        # --- issue 7: the fault layer sits in front of feed(); the plain path is untouched ---
+        self.fault = fault
+        if fault is not None:
+            self.counters.update(fault_dropped=0, fault_delayed=0)
+            self.feed = self._feed_through_fault  # type: ignore[method-assign]
 
     # --- socket --------------------------------------------------------------------------
 
@@ -238,7 +249,7 @@ class PayloadStreamReceiver:
 
     def poll(self, max_datagrams: int = 1000) -> int:
         """Drain up to ``max_datagrams`` datagrams without blocking; returns frames accepted."""
-        accepted = 0
+        accepted = 0 if self.fault is None else self._release_due(time.monotonic())
         recv = self.sock.recv
         for _ in range(max_datagrams):
             try:
@@ -276,6 +287,19 @@ class PayloadStreamReceiver:
             except Exception:  # defensive: nothing that arrives may stop the control loop
                 logger.exception("payload stream: unexpected error on a frame")
                 c["malformed"] += 1
+        return n
+
+    def _feed_through_fault(self, datagram: bytes, arrival_s: float) -> int:
+        """:meth:`feed` behind the fault layer: offer the datagram, handle whatever is due now."""
+        self.fault.offer(datagram, arrival_s)
+        return self._release_due(arrival_s)
+
+    def _release_due(self, now_s: float) -> int:
+        n = 0
+        for t_arrival, datagram in self.fault.release(now_s):
+            n += PayloadStreamReceiver.feed(self, datagram, t_arrival)
+        self.counters["fault_dropped"] = self.fault.counters["dropped"]
+        self.counters["fault_delayed"] = self.fault.counters["delayed"]
         return n
 
     def _accept(self, f: FrameView, arrival_s: float) -> int:
