@@ -38,6 +38,7 @@ from agents.estimation import PayloadEstimator
 from agents.laws.setup import agent_layout, build_laws, cable_agents, initial_guesses, reference_at
 from agents.laws.towing import cable_commands
 from agents.payload_stream import PayloadStreamReceiver
+from towline.faults import FaultInjector, FaultSpec, stream_seed
 from towline.geo import ned_from_geodetic
 from towline.payload import E3
 from towline.scenario import Scenario
@@ -71,6 +72,7 @@ class AgentOptions:
     connect_timeout_s: float = 60.0
     mission_file: Path | None = None  # written by towline run: {"mission_start_s", "mission_end_s"}
     ready_file: Path | None = None  # touched once connected with a valid stream
+    payload_fault: FaultSpec | None = None  # issue 7: --fault, network faults on the received payload stream
 
 
 @dataclass
@@ -242,7 +244,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
     dt = 1.0 / sc.rates.control_rate_hz
     stats = AgentStats()
-    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port) if opts.key else None
+    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port, fault=_fault(opts, sc)) if opts.key else None
     if rx is None:
         raise ValueError("an agent needs the payload stream's key (--key)")
     est = PayloadEstimator(gravity_m_s2=g)
@@ -287,6 +289,12 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
         if opts.stats_path is not None:
             opts.stats_path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _fault(opts: AgentOptions, sc: Scenario) -> FaultInjector | None:
+    """This agent's own fault layer (issue 7), seeded from the scenario seed and its UAV index."""
+    f = opts.payload_fault
+    return FaultInjector(f, stream_seed(f, sc.scenario.seed, opts.uav)) if f is not None and f.active else None
 
 
 def _read_mission(opts: AgentOptions) -> bool:

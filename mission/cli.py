@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -16,6 +17,123 @@ from pathlib import Path
 from towline.scenario import ScenarioError
 
 log = logging.getLogger("towline")
+
+
+# --- argument checks (issue 7): one line naming the argument and what is allowed, exit 2 -------
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its error as one line (the CLI contract): ``towline: error: PROG: MESSAGE``."""
+
+    def error(self, message: str):
+        self.exit(2, f"towline: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _positive(what: str):
+    def check(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError:
+            x = math.nan
+        if not (math.isfinite(x) and x > 0.0):
+            raise argparse.ArgumentTypeError(f"expected {what} > 0, got {text!r}")
+        return x
+
+    return check
+
+
+_seconds = _positive("a number of seconds")
+
+
+def _port(text: str) -> int:
+    try:
+        p = int(text)
+    except ValueError:
+        p = -1
+    if not 1 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a UDP port 1..65535, got {text!r}")
+    return p
+
+
+def _finite(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return x
+
+
+_MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")
+_PYMAVLINK_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
+
+
+def _host_port(option: str, url: str, rest: str, allowed: str) -> None:
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or _port_or_none(port) is None:
+        raise ScenarioError(option, "url", f"{url!r} needs HOST:PORT with a port 1..65535; allowed: {allowed}")
+
+
+def _port_or_none(text: str) -> int | None:
+    try:
+        p = int(text)
+    except ValueError:
+        return None
+    return p if 1 <= p <= 65535 else None
+
+
+def check_vehicle_url(url: str) -> str:
+    """A MAVSDK connection URL: ``udpin://HOST:PORT``, ``udpout://``, ``tcpin://``, ``tcpout://``
+    or ``serial://DEVICE[:BAUD]``."""
+    allowed = "udpin://0.0.0.0:14540, udpout://HOST:PORT, tcpin://, tcpout://, serial:///dev/ttyUSB0:921600"
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in _MAVSDK_SCHEMES:
+        raise ScenarioError("--vehicle", "url", f"{url!r}: scheme must be one of {', '.join(_MAVSDK_SCHEMES)} "
+                                                f"(e.g. {allowed})")  # fmt: skip
+    if scheme == "serial":
+        if not rest:
+            raise ScenarioError("--vehicle", "url", f"{url!r}: serial:// needs a device, e.g. serial:///dev/ttyUSB0")
+    else:
+        _host_port("--vehicle", url, rest, allowed)
+    return url
+
+
+def check_connect_url(url: str) -> str:
+    """A pymavlink connection string: ``udpin:HOST:PORT`` (``udpout``, ``udp``, ``udpbcast``,
+    ``tcp``, ``tcpin``) or a serial device path."""
+    allowed = "udpin:0.0.0.0:14550, udpout:HOST:PORT, tcp:HOST:PORT, or a serial device such as /dev/ttyUSB0"
+    if url.startswith("/") or url.upper().startswith("COM"):
+        if not Path(url.split(",")[0]).exists() and not url.upper().startswith("COM"):
+            raise ScenarioError("--connect", "url", f"{url!r}: no such serial device; allowed: {allowed}")
+        return url
+    scheme, sep, rest = url.partition(":")
+    if not sep or scheme not in _PYMAVLINK_SCHEMES:
+        raise ScenarioError("--connect", "url", f"{url!r}: expected one of {allowed}")
+    _host_port("--connect", url, rest, allowed)
+    return url
+
+
+def payload_stream_port(url: str) -> int:
+    """``udp://:PORT`` (or ``udp://HOST:PORT``; receivers bind every address) -> PORT."""
+    scheme, sep, rest = url.partition("://")
+    port = _port_or_none(rest.rpartition(":")[2]) if sep and scheme == "udp" and ":" in rest else None
+    if port is None:
+        raise ScenarioError("--payload-stream", "url", f"{url!r}: expected udp://:PORT with a port 1..65535 "
+                                                       "(default udp://:14650)")  # fmt: skip
+    return port
+
+
+def _faults(texts: list[str], allowed_streams: tuple[str, ...], where: str):
+    """Parse --fault arguments; a stream this command does not apply is an error naming who does."""
+    from towline.faults import parse_fault_specs
+
+    specs = parse_fault_specs(texts)
+    for name in specs:
+        if name not in allowed_streams:
+            raise ScenarioError("--fault", "stream", f"{name!r} faults are not applied by {where}; "
+                                                     f"allowed here: {', '.join(allowed_streams)}")  # fmt: skip
+    return specs
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -36,6 +154,21 @@ def _load(args, extra: list[str] = ()):
     return load_scenario(args.scenario, list(args.overrides) + list(extra))
 
 
+def _feasibility(sc) -> list[str]:
+    """What a real vehicle could not do in a towing scenario: logged for point masses (the
+    thesis' setups, DESIGN.md), refused for 6-DoF vehicles."""
+    if not sc.towed:
+        return []
+    from mission.towing_study import feasibility
+
+    issues = feasibility(sc)
+    if sc.vehicles.model != "point" and issues:
+        raise ScenarioError(sc.source, "vehicles", issues[0])
+    for line in issues:
+        log.warning("feasibility: %s", line)
+    return issues
+
+
 def cmd_study(args) -> int:
     from mission.metrics import summarize
     from mission.study import run_study
@@ -49,21 +182,15 @@ def cmd_study(args) -> int:
     sc = _load(args, extra)
     if sc.free_flight:
         raise ScenarioError(sc.source, "payload.present", "a study needs a payload; fly free_flight with towline sim")
+    issues = _feasibility(sc)
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     ideal = None
-    issues: list[str] = []
-    if sc.towed:
-        from mission.towing_study import feasibility, ideal_wrench_scenario
-
-        issues = feasibility(sc)
-        for line in issues:  # point masses: reported, not refused (DESIGN.md)
-            log.warning("feasibility: %s", line)
-        if sc.vehicles.model != "point" and issues:
-            raise ScenarioError(sc.source, "vehicles", issues[0])
     res = run_study(sc, progress=not args.quiet)
     bench = run_study(sc, alone=True, progress=not args.quiet) if args.benchmark else None
     if sc.towed:
+        from mission.towing_study import ideal_wrench_scenario
+
         ideal = run_study(ideal_wrench_scenario(sc), progress=False)
     summary = summarize(res, bench, ideal)
     if sc.towed:
@@ -175,9 +302,14 @@ def cmd_ikp(args) -> int:
 
 
 def cmd_keygen(args) -> int:
-    from towline.keys import write_key
+    from towline.keys import KeyFileError, write_key
 
-    write_key(args.file, overwrite=args.force)
+    try:
+        write_key(args.file, overwrite=args.force)
+    except KeyFileError as exc:
+        if "already exists" in exc.problem:
+            raise KeyFileError(exc.path, "already exists (refusing to overwrite a key; --force does)") from None
+        raise
     print(f"wrote a MAVLink signing key (64 hex characters) to {args.file}")
     return 0
 
@@ -188,16 +320,11 @@ def cmd_sim(args) -> int:
 
     extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
     sc = _load(args, extra)
-    if sc.towed:
-        from mission.towing_study import feasibility
-
-        issues = feasibility(sc)
-        for line in issues:
-            log.warning("feasibility: %s", line)
-        if sc.vehicles.model != "point" and issues:
-            raise ScenarioError(sc.source, "vehicles", issues[0])
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}"
+    # every user input is checked before anything is printed or started
+    faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)")
     key = load_key(args.key) if args.key else None
+    _feasibility(sc)
+    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}"
     if key is None:
         log.warning("no --key: the payload stream is sent unsigned (agents will reject it)")
     opts = ServerOptions(
@@ -207,6 +334,7 @@ def cmd_sim(args) -> int:
         out_dir=out,
         duration_s=args.duration,
         ready_file=Path(args.ready_file) if args.ready_file else None,
+        vehicle_fault=faults.get("vehicle"),
     )
     server = SimServer(sc, opts)
     server.install_signal_handlers()
@@ -227,9 +355,15 @@ def cmd_agent(args) -> int:
     from towline.keys import load_key
 
     sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides))
-    if not sc.towed or not 0 <= args.uav < sc.agents.n_agents:
-        raise ScenarioError(sc.source, "--uav", f"must be 0..{sc.agents.n_agents - 1} for a towing scenario")
-    port = int(args.payload_stream.rsplit(":", 1)[-1])
+    if not sc.towed:
+        raise ScenarioError(sc.source, "agents.leader_kind", "an agent flies a towing scenario ('uav' leaders)")
+    if not 0 <= args.uav < sc.agents.n_agents:
+        raise ScenarioError(sc.source, "--uav", f"got {args.uav}; must be 0..{sc.agents.n_agents - 1} "
+                                                f"({sc.agents.n_agents} UAVs in {sc.name})")  # fmt: skip
+    port = payload_stream_port(args.payload_stream)
+    if args.vehicle is not None:
+        check_vehicle_url(args.vehicle)
+    faults = _faults(args.fault, ("payload",), "an agent (vehicle: faults are applied by the server)")
     opts = AgentOptions(
         uav=args.uav,
         vehicle_url=args.vehicle,
@@ -240,6 +374,7 @@ def cmd_agent(args) -> int:
         mission_file=Path(args.mission_file) if args.mission_file else None,
         ready_file=Path(args.ready_file) if args.ready_file else None,
         stats_path=Path(args.stats) if args.stats else None,
+        payload_fault=faults.get("payload"),
     )
     summary = asyncio.run(run_agent(sc, opts))
     log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
@@ -250,6 +385,10 @@ def cmd_run(args) -> int:
     from mission.run import RunOptions, run
 
     sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [])
+    faults = _faults(args.fault, ("payload", "vehicle"), "towline run")
+    if sc.free_flight or not sc.towed:
+        raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
+    _feasibility(sc)
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}"
     opts = RunOptions(
         scenario_arg=args.scenario,
@@ -258,8 +397,13 @@ def cmd_run(args) -> int:
         vehicle=sc.vehicles.model,
         autopilot=args.autopilot,
         duration_s=args.duration,
+        faults=[f.text() for f in faults.values()],
     )
-    s = run(sc, opts)
+    try:
+        s = run(sc, opts)
+    except (RuntimeError, TimeoutError) as exc:  # a child failed or never came up: its log says why
+        print(f"towline: error: run failed: {exc}", file=sys.stderr)
+        return 1
     _print_summary(s, out)
     return 0
 
@@ -267,6 +411,8 @@ def cmd_run(args) -> int:
 def cmd_monitor(args) -> int:
     from mission.monitor import run_monitor
 
+    if args.connect is not None:
+        check_connect_url(args.connect)
     run_monitor(args.connect, None if args.no_bus else args.bus_port, args.duration)
     return 0
 
@@ -281,13 +427,13 @@ def cmd_report(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="towline", description="Cooperative aerial towing: studies, SITL runs, reports")
+    ap = _Parser(prog="towline", description="Cooperative aerial towing: studies, SITL runs, reports")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("study", help="in-process lockstep study of a scenario, as fast as possible")
     _scenario_args(p)
-    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (scenario.duration_s)")
+    p.add_argument("--duration", type=_seconds, metavar="S", help="simulated seconds (scenario.duration_s)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-study-TIME)")
     p.add_argument("--seed", type=int, metavar="N", help="seed of the followers' initial estimates")
     p.add_argument("--benchmark", action="store_true", help="also run the leader alone with the full gains")
@@ -300,10 +446,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_gains)
 
     p = sub.add_parser("ikp", help="solve the inverse kinematics problem of the chapter 6 leader (Prop 6-2.1)")
-    p.add_argument("--angle-deg", type=float, required=True, help="desired payload rotation angle")
+    p.add_argument("--angle-deg", type=_finite, required=True, help="desired payload rotation angle")
     p.add_argument("--axis", required=True, metavar="X,Y,Z", help="rotation axis, e.g. 3,2,1")
-    p.add_argument("--dz", type=float, metavar="M", help="vertical distance leader -> payload (default 1.5 m)")
-    p.add_argument("--mass-kg", type=float, default=10.0, help="payload mass for the 6-2-5 geometry (default 10)")
+    p.add_argument("--dz", type=_finite, metavar="M", help="vertical distance leader -> payload (default 1.5 m)")
+    p.add_argument("--mass-kg", type=_positive("a mass in kg"), default=10.0,
+                   help="payload mass for the 6-2-5 geometry (default 10)")
     p.add_argument("--scenario", metavar="SCENARIO", help="take geometry and mass from a chapter 6 scenario")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", action="store_true")
@@ -314,9 +461,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
     p.add_argument("--autopilot", choices=("embedded",), default="embedded", help="PX4-compatible embedded autopilot")
     p.add_argument("--key", metavar="FILE", help="MAVLink signing key for the payload stream (towline keygen)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
+    p.add_argument("--duration", type=_seconds, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--fault", action="append", default=[], metavar="vehicle:SPEC",
+                   help="network faults on what each vehicle's offboard link receives, e.g. "
+                        "vehicle:drop=0.05,delay_ms=20,jitter_ms=5")  # fmt: skip
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("agent", help="one UAV agent: the process a companion computer runs")
@@ -326,19 +476,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", metavar="URL", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+N)")
     p.add_argument("--payload-stream", metavar="URL", default="udp://:14650", help="payload stream (udp://:PORT)")
     p.add_argument("--key", required=True, metavar="FILE", help="the payload stream's signing key")
-    p.add_argument("--mission-start", type=float, default=3.0, metavar="S", help="mission start on the stream clock")
-    p.add_argument("--mission-end", type=float, metavar="S", help="mission end on the stream clock")
+    p.add_argument("--mission-start", type=_finite, default=3.0, metavar="S", help="mission start on the stream clock")
+    p.add_argument("--mission-end", type=_finite, metavar="S", help="mission end on the stream clock")
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="network faults on the received payload stream, e.g. drop=0.05,delay_ms=20,jitter_ms=5 "
+                        "(keys drop, delay_ms, jitter_ms, seed)")  # fmt: skip
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("run", help="the full SITL run: server, one agent process per UAV, logger; real time")
     _scenario_args(p)
-    p.add_argument("--duration", type=float, metavar="S", help="mission seconds (scenario.duration_s)")
+    p.add_argument("--duration", type=_seconds, metavar="S", help="mission seconds (scenario.duration_s)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-run-TIME)")
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
     p.add_argument("--autopilot", choices=("embedded",), default="embedded")
+    p.add_argument("--fault", action="append", default=[], metavar="[STREAM:]SPEC",
+                   help="network faults, e.g. drop=0.05,delay_ms=20,jitter_ms=5 on every agent's payload stream "
+                        "(payload:, the default) or vehicle:SPEC on the agent->vehicle links; repeatable")  # fmt: skip
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")
@@ -348,9 +504,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("monitor", help="live terminal ground-station view of a run or of any PX4 fleet")
     p.add_argument("--connect", metavar="URL", help="a MAVLink GCS connection, e.g. udpin:0.0.0.0:14550")
-    p.add_argument("--bus-port", type=int, default=14651, help="the monitoring bus port (default 14651)")
+    p.add_argument("--bus-port", type=_port, default=14651, help="the monitoring bus port (default 14651)")
     p.add_argument("--no-bus", action="store_true", help="do not listen to the monitoring bus")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds and print the last view")
+    p.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds and print the last view")
     p.set_defaults(func=cmd_monitor)
 
     p = sub.add_parser("report", help="thesis-style figures of a study or run directory into DIR/figures/")

@@ -49,6 +49,7 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from mission.trace import read_trace  # noqa: E402
 from towline.attitude import quat_to_dcm  # noqa: E402
+from towline.scenario import ScenarioError  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +124,11 @@ def _load(directory: Path) -> tuple[dict, _Run, _Run | None, dict]:
     trace = directory / "trace.npz"
     if not trace.is_file():
         raise _not_found(trace)
-    meta, arrays = read_trace(trace)
+    try:
+        meta, arrays = read_trace(trace)
+    except Exception as exc:  # noqa: BLE001 - a damaged or foreign file is the user's input: one clear line
+        raise ScenarioError(str(trace), "trace", f"not a readable towline trace ({type(exc).__name__}: {exc}); "
+                                                 "expected the trace.npz a towline study or run writes") from None
     summary: dict = {}
     sp = directory / "summary.json"
     if sp.is_file():

@@ -20,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,7 @@ class RunOptions:
     duration_s: float | None = None
     ready_timeout_s: float = 90.0
     lead_in_s: float = 2.0
+    faults: list[str] = field(default_factory=list)  # --fault specs (towline.faults text), per stream
 
 
 class MonitorLogger(threading.Thread):
@@ -163,6 +164,8 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     duration = opts.duration_s if opts.duration_s is not None else sc.scenario.duration_s
     sets = [a for o in opts.overrides for a in ("--set", o)]
+    agent_faults = [a for f in opts.faults if f.startswith("payload:") for a in ("--fault", f)]
+    sim_faults = [a for f in opts.faults if f.startswith("vehicle:") for a in ("--fault", f)]
     py = [sys.executable, "-m", "mission.cli"]
     children = Children(out / "logs")
     logger = MonitorLogger()
@@ -172,7 +175,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     try:
         children.start(
             "sim", py + ["sim", opts.scenario_arg, *sets, "--vehicle", opts.vehicle, "--key", str(key_path),
-                         "--out", str(out / "sim"), "--ready-file", str(out / "sim_ready")],
+                         "--out", str(out / "sim"), "--ready-file", str(out / "sim_ready"), *sim_faults],
         )  # fmt: skip
         _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
         for i in range(n):
@@ -180,7 +183,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
                 f"agent_{i:02d}",
                 py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                       "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
-                      "--stats", str(out / "agents" / f"uav_{i:02d}.json")],
+                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *agent_faults],
                 nice=AGENT_NICE,
             )  # fmt: skip
 

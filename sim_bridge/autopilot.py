@@ -46,6 +46,7 @@ see mode changes within milliseconds; forced arming (param2 = 21196) skips the c
 
 from __future__ import annotations
 
+import logging
 import math
 import socket
 import struct
@@ -58,10 +59,12 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState, limit_force
 from towline.attitude import quat_multiply, quat_to_dcm
+from towline.faults import FaultInjector
 from towline.geo import geodetic_from_ned, ned_from_geodetic
 
 Array = np.ndarray
 Tap = Callable[[bytes], None]
+log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------------------
 # Wiring
@@ -305,6 +308,12 @@ def _constrain_xy(v0: Array, v1: Array, vmax: float) -> Array:
     return v0 + u1 * (-m + math.sqrt(max(m * m - c, 0.0)))
 
 
+def _reset_parser(mav) -> None:
+    """Forget a pymavlink parser's partial frame (a datagram holds whole frames)."""
+    mav.buf, mav.buf_index = bytearray(), 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+
 @dataclass(frozen=True)
 class _Setpoint:
     """One accepted offboard setpoint, in the shared world frame."""
@@ -346,6 +355,7 @@ class _Link:
         self.setpoint_times: deque[float] = deque()
         self.setpoints = 0
         self.received = 0
+        self.fault: FaultInjector | None = None  # inbound network faults (towline.faults), on the sim clock
 
     def set_rate(self, stream: str, hz: float) -> None:
         self.interval_s[stream] = 1.0 / hz if hz > 0 else 0.0
@@ -372,7 +382,9 @@ class EmbeddedAutopilot:
     are overridable (``gcs_remote_port`` for tests, so 14550 stays free for a real GCS);
     ``offboard_rates_hz`` / ``gcs_rates_hz`` override entries of ``ONBOARD_RATES_HZ`` /
     ``NORMAL_RATES_HZ``; ``params`` overrides parameter defaults; ``start_armed`` starts armed
-    and holding the start point (for airborne starts).
+    and holding the start point (for airborne starts); ``offboard_fault`` puts a network-fault
+    layer (``towline.faults``) on what the offboard link receives: datagrams are dropped or
+    handled later on the simulation clock (the tap still sees them when they reach the socket).
     """
 
     def __init__(
@@ -398,6 +410,7 @@ class EmbeddedAutopilot:
         params: Mapping[str, float] | None = None,
         control_rate_hz: float = 250.0,
         start_armed: bool = False,
+        offboard_fault: FaultInjector | None = None,
     ) -> None:
         if not 0 <= instance <= 253:
             raise ValueError("instance must be in 0..253 (sysid 1..254)")
@@ -439,6 +452,7 @@ class EmbeddedAutopilot:
             self.offboard_link.sock.close()
             raise
         self.links = (self.offboard_link, self.gcs_link)
+        self.offboard_link.fault = offboard_fault
 
         # vehicle / flight state
         self._t = 0.0
@@ -471,6 +485,7 @@ class EmbeddedAutopilot:
         self.commands: dict[int, int] = {}
         self.command_results: dict[int, int] = {}
         self.messages_received = 0
+        self.handler_errors = 0
         self.datagrams_sent = 0
         self.send_errors = 0
         self.offboard_loss_events = 0
@@ -541,6 +556,7 @@ class EmbeddedAutopilot:
             "setpoints_accepted": {lk.name: lk.setpoints for lk in self.links},
             "messages_received": {lk.name: lk.received for lk in self.links},
             "rejected": dict(self.rejected),
+            "handler_errors": self.handler_errors,
             "commands": dict(self.commands),
             "command_results": dict(self.command_results),
             "datagrams_sent": self.datagrams_sent,
@@ -600,16 +616,39 @@ class EmbeddedAutopilot:
                 if self.tap is not None:
                     self.tap(data)
                 link.peers[addr] = self._t
-                for msg in link.mav.parse_buffer(data) or ():
-                    self._handle(link, msg)
-                if link.mav.buf_len():  # a datagram holds whole messages: drop a truncated tail
-                    self.rejected["malformed"] += 1
-                    link.mav.buf, link.mav.buf_index = bytearray(), 0
-                    link.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                if link.fault is None:
+                    self.feed(link, data)
+                else:
+                    link.fault.offer(data, self._t)
+            if link.fault is not None:
+                for _, data in link.fault.release(self._t):
+                    self.feed(link, data)
         if self._status_dirty:
             self._status_dirty = False
             self._send_all(self._msg_heartbeat)
         return n
+
+    def feed(self, link: _Link, data: bytes) -> None:
+        """Handle one received datagram on ``link`` (what :meth:`poll` does per datagram, at the
+        autopilot's current time): every message in it is handled, anything else is counted in
+        ``rejected`` (``malformed`` / ``unsupported``) and dropped; nothing that arrives raises.
+        A handler that fails on a message is a bug of ours: counted in ``handler_errors``, logged."""
+        mav = link.mav
+        try:
+            msgs = mav.parse_buffer(data) or ()
+        except Exception:  # noqa: BLE001 - robust parsing still raises on some damage; drop the datagram
+            self.rejected["malformed"] += 1
+            _reset_parser(mav)
+            return
+        for msg in msgs:
+            try:
+                self._handle(link, msg)
+            except Exception:  # noqa: BLE001 - nothing that arrives may stop the simulation
+                self.handler_errors += 1
+                log.exception("autopilot %d: handling %s failed", self.sysid, msg.get_type())
+        if mav.buf_len():  # a datagram holds whole messages: drop a truncated tail
+            self.rejected["malformed"] += 1
+            _reset_parser(mav)
 
     # ------------------------------------------------------------------ dispatch
     def _handle(self, link: _Link, msg) -> None:

@@ -33,6 +33,7 @@ from sim_bridge.tlog import TlogWriter
 from sim_bridge.vehicles import IDLE, PointVehicle, VehicleCommand
 from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.cables import hover_attachment_forces, mu_for_cable_angle
+from towline.faults import FaultInjector, FaultSpec, stream_seed
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 
@@ -75,6 +76,7 @@ class ServerOptions:
     truth_rate_hz: float = 100.0
     stats_interval_s: float = 5.0
     ready_file: Path | None = None  # touched when the loop runs (towline run waits for it)
+    vehicle_fault: FaultSpec | None = None  # issue 7: faults on what each autopilot's offboard link receives
 
 
 @dataclass
@@ -214,8 +216,10 @@ class SimServer:
         o, sc = self.opts, self.sc
         airborne = sc.scenario.start == "airborne"
         self.autopilots = []
+        vf = o.vehicle_fault if o.vehicle_fault is not None and o.vehicle_fault.active else None
         for i, veh in enumerate(self.vehicles):
             st = veh.state()
+            fault = FaultInjector(vf, stream_seed(vf, sc.scenario.seed, i)) if vf is not None else None
             ap = EmbeddedAutopilot(
                 i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
                 max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), origin_lat_deg=sc.scenario.origin_lat_deg,
@@ -225,6 +229,7 @@ class SimServer:
                 gcs_local_base=o.gcs_local_base, gcs_remote_port=o.gcs_port,
                 control_rate_hz=o.autopilot_rate_hz, start_armed=airborne, offboard_rates_hz=AGENT_LINK_RATES_HZ,
                 params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg},  # DESIGN: PX4's limits set to the vehicle's
+                offboard_fault=fault,
             )  # fmt: skip
             if airborne:
                 ap.preload_hover(self.hover_force[i])
@@ -389,6 +394,11 @@ class SimServer:
                 np.savez_compressed(out / "truth.npz", **{k: np.array(v) for k, v in T.items()})
             summary = self.stats.summary()
             summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
+            summary["autopilots"] = [
+                {"rejected": dict(ap.rejected), "handler_errors": ap.handler_errors,
+                 "offboard_fault": dict(ap.offboard_link.fault.counters) if ap.offboard_link.fault else None}
+                for ap in getattr(self, "autopilots", [])
+            ]  # fmt: skip
             (out / "sim_stats.json").write_text(json.dumps(summary, indent=2) + "\n")
         if self.tlog is not None:
             self.tlog.close()
