@@ -9,8 +9,9 @@ ODOMETRY are kept with their local arrival time (``time.monotonic()``).
 
 Nothing that arrives can raise: a malformed, unsigned, forged, replayed, late or
 non-finite frame is dropped and counted. NaN/inf in a field the loop would use is
-``malformed`` (no NaN may reach a setpoint); so is an ODOMETRY in frames other than
-LOCAL_NED / BODY_FRD or with a non-unit quaternion. The MAVLink convention "NaN in the
+``malformed`` (no NaN may reach a setpoint), as is a value beyond the physical bounds
+``MAX_*`` below; so is an ODOMETRY in frames other than LOCAL_NED / BODY_FRD or with a
+non-unit quaternion. The MAVLink convention "NaN in the
 first covariance element = unknown" is honoured: the covariance is then None.
 """
 
@@ -39,6 +40,13 @@ Array = NDArray[np.float64]
 PAYLOAD_STREAM_PORT = 14650
 COV21_DIAGONAL = (0, 6, 11, 15, 18, 20)  # diagonal of a 6x6 row-major upper triangle (MAVLink)
 _QUAT_NORM_TOL = 1e-3  # float32 rounding of a unit quaternion is ~1e-7; anything worse is not a rotation
+# Bounds [SI] on the fields the loop uses (issue 7): far beyond any sensor's range (MEMS accelerometers
+# saturate at 16-32 g, gyros near 35 rad/s) and any towing flight, so only damage or nonsense from a
+# key holder trips them; a finite but absurd float32 (up to 3.4e38) would overflow downstream.
+MAX_ACCEL_M_S2 = 2000.0
+MAX_RATE_RAD_S = 100.0
+MAX_POSITION_M = 1e6  # from the shared origin
+MAX_SPEED_M_S = 1e3
 
 _REJECT_KEYS = ("unsigned", "bad_signature", "replayed", "malformed", "unexpected_source")
 
@@ -340,6 +348,8 @@ class PayloadStreamReceiver:
                 m.abs_pressure, m.diff_pressure, m.pressure_alt, m.temperature)  # fmt: skip
         if not _finite(*vals):
             raise _BadMessage("non-finite HIGHRES_IMU field")
+        if max(map(abs, vals[0:3])) > MAX_ACCEL_M_S2 or max(map(abs, vals[3:6])) > MAX_RATE_RAD_S:
+            raise _BadMessage("HIGHRES_IMU accel/gyro out of range")
         return ImuSample(
             int(m.time_usec), arrival_s, _ro(vals[0:3]), _ro(vals[3:6]), _ro(vals[6:9]),
             float(m.abs_pressure), float(m.pressure_alt), float(m.temperature), int(m.fields_updated),
@@ -353,6 +363,9 @@ class PayloadStreamReceiver:
         vals = (m.x, m.y, m.z, *m.q, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed)
         if len(vals) != 13 or not _finite(*vals):
             raise _BadMessage("non-finite ODOMETRY field")
+        if (max(map(abs, vals[0:3])) > MAX_POSITION_M or max(map(abs, vals[7:10])) > MAX_SPEED_M_S
+                or max(map(abs, vals[10:13])) > MAX_RATE_RAD_S):  # fmt: skip
+            raise _BadMessage("ODOMETRY position/velocity/rate out of range")
         q = np.array(vals[3:7])
         qn = float(np.linalg.norm(q))
         if abs(qn - 1.0) > _QUAT_NORM_TOL:

@@ -11,10 +11,17 @@ Two sources, both optional:
 
 The view is recomputed from the latest samples twice a second.  ``MonitorState.feed`` is
 pure bookkeeping on decoded messages; rendering is a plain function of it.
+
+Both sources are unsigned (MAVSDK cannot sign; the bus is informational), so what arrives is
+checked, not trusted: a datagram that is not whole MAVLink frames is ``bad_datagrams``; a value
+that is not finite is ``nonfinite``; an estimate not from an agent (compid 191 and a vehicle
+sysid) or server data not from the server (sysid 250, compid 1) is ``unexpected_source``.  Each
+is dropped and counted once, and nothing that arrives raises.
 """
 
 from __future__ import annotations
 
+import math
 import socket
 import sys
 import time
@@ -26,12 +33,23 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sim_bridge.autopilot import decode_px4_custom_mode
 from towline.attitude import mrp_to_dcm, rotation_angle_rad
+from towline.mavlink_signing import decode_datagram
 
 PX4_MODES = {
     (1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (4, 1): "READY", (4, 2): "TAKEOFF", (4, 3): "HOLD",
     (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND", (6, 0): "OFFBOARD",
 }  # fmt: skip
 SERVER_SYSID = 250
+AGENT_COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191: what the agents publish as (agents.agent)
+
+
+def _finite(*xs) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def _name(msg) -> str:
+    raw = msg.name if isinstance(msg.name, str) else msg.name.decode(errors="replace")
+    return raw.rstrip("\x00")
 
 
 @dataclass
@@ -51,13 +69,31 @@ class MonitorState:
     health: dict[str, float] = field(default_factory=dict)
     estimates: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
     bad_datagrams: int = 0
+    nonfinite: int = 0
+    unexpected_source: int = 0
 
     def vehicle(self, sysid: int) -> VehicleView:
         return self.vehicles.setdefault(sysid, VehicleView(sysid))
 
+    def feed_datagram(self, parser, data: bytes, now_s: float) -> int:
+        """Decode one datagram (``parser``: a pymavlink MAVLink with robust_parsing) and feed every
+        message in it; a datagram with anything else in it counts once in ``bad_datagrams``.
+        Returns the number of messages fed."""
+        msgs, problems = decode_datagram(parser, data)
+        if problems:
+            self.bad_datagrams += 1
+        for m in msgs:
+            self.feed(m, now_s)
+        return len(msgs)
+
     def feed(self, msg, now_s: float) -> None:
         t = msg.get_type()
         src = msg.get_srcSystem()
+        if t in ("DEBUG_VECT", "LOCAL_POSITION_NED", "NAMED_VALUE_FLOAT"):
+            vals = (msg.value,) if t == "NAMED_VALUE_FLOAT" else (msg.x, msg.y, msg.z)
+            if not _finite(*vals):
+                self.nonfinite += 1
+                return
         if t == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID and msg.get_srcComponent() == 1:
             v = self.vehicle(src)
             main, sub = decode_px4_custom_mode(msg.custom_mode)
@@ -70,18 +106,25 @@ class MonitorState:
             if v.position_m is None:  # the bus' shared-frame position wins when present
                 v.position_m = np.array([msg.x, msg.y, msg.z])
         elif t == "DEBUG_VECT":
-            name = (msg.name if isinstance(msg.name, str) else msg.name.decode(errors="replace")).rstrip("\x00")
+            name = _name(msg)
             vec = np.array([msg.x, msg.y, msg.z])
-            if src == SERVER_SYSID:
-                if name.startswith("v") and name.endswith("_pos"):
-                    self.vehicle(int(name[1:3]) + 1).position_m = vec
-                else:
+            comp = msg.get_srcComponent()
+            if src == SERVER_SYSID and comp == 1:
+                if name in ("pl_pos", "pl_mrp", "ref_pos", "ref_mrp"):
                     self.payload[name] = vec
-            else:
+                elif len(name) == 7 and name[0] == "v" and name[1:3].isdigit() and name[3:] == "_pos":
+                    self.vehicle(int(name[1:3]) + 1).position_m = vec  # v{i:02d}_pos (sim_bridge.monitor_bus)
+                else:
+                    self.unexpected_source += 1
+            elif comp == AGENT_COMPID and 1 <= src < SERVER_SYSID and name in ("est_mrp", "est_pos"):
                 self.estimates.setdefault(src, {})[name] = vec
-        elif t == "NAMED_VALUE_FLOAT" and src == SERVER_SYSID:
-            name = (msg.name if isinstance(msg.name, str) else msg.name.decode(errors="replace")).rstrip("\x00")
-            self.health[name] = float(msg.value)
+            else:
+                self.unexpected_source += 1
+        elif t == "NAMED_VALUE_FLOAT":
+            if src == SERVER_SYSID and msg.get_srcComponent() == 1:
+                self.health[_name(msg)] = float(msg.value)
+            else:
+                self.unexpected_source += 1
 
     def disagreement(self) -> float | None:
         """max_i || e_i - mean_j e_j || over the agents that published both parts (the
@@ -117,8 +160,10 @@ def render(state: MonitorState, now_s: float) -> str:
         pos = v.position_m if v.position_m is not None else np.full(3, np.nan)
         lines.append(f"{sysid:5d} {v.mode:>9s} {('yes' if v.armed else 'no'):>5s} {link:>6s} "
                      f"{pos[0]:8.2f} {pos[1]:8.2f} {pos[2]:8.2f}")  # fmt: skip
-    if state.bad_datagrams:
-        lines.append(f"malformed datagrams dropped: {state.bad_datagrams}")
+    dropped = {"malformed datagrams": state.bad_datagrams, "non-finite values": state.nonfinite,
+               "from unexpected sources": state.unexpected_source}  # fmt: skip
+    if any(dropped.values()):
+        lines.append("dropped: " + ", ".join(f"{n} {what}" for what, n in dropped.items() if n))
     return "\n".join(lines)
 
 
@@ -154,11 +199,7 @@ def run_monitor(connect: str | None, bus_port: int | None, duration_s: float | N
                     except BlockingIOError:
                         break
                     got = True
-                    try:
-                        for m in parser.parse_buffer(data) or []:
-                            state.feed(m, now)
-                    except Exception:  # noqa: BLE001 - a malformed datagram is dropped and counted
-                        state.bad_datagrams += 1
+                    state.feed_datagram(parser, data, now)
             if gcs is not None:
                 while (m := gcs.recv_match(blocking=False)) is not None:
                     got = True

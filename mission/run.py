@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -26,8 +27,9 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mission.monitor import bus_socket
+from mission.monitor import AGENT_COMPID, SERVER_SYSID, bus_socket
 from towline.keys import write_key
+from towline.mavlink_signing import decode_datagram
 from towline.scenario import Scenario, ScenarioError
 
 log = logging.getLogger(__name__)
@@ -50,19 +52,80 @@ class RunOptions:
     faults: list[str] = field(default_factory=list)  # --fault specs (towline.faults text), per stream
 
 
+class BusRecorder:
+    """What the logger keeps of the monitoring bus: the agents' published estimates and the
+    server's clock and health (DEBUG_VECT rows ``(t_s, sysid, name, x, y, z)``), in memory.
+
+    The bus is unsigned (DESIGN.md: informational), so each datagram is checked, not trusted;
+    a drop is counted once in ``counters``: ``malformed`` (not whole MAVLink frames), ``nonfinite``
+    (NaN/inf in a row or its time), ``unexpected_source`` (not the server, sysid 250 / compid 1,
+    nor an agent, compid 191), ``implausible_time`` (a server clock that runs ahead of the wall
+    clock: the launcher fixes the mission start from it, so a forged far-future time would
+    postpone the mission without end).
+    """
+
+    MAX_CLOCK_RATE = 2.0  # server seconds per wall second accepted (it runs at <= 1x real time)
+    CLOCK_SLACK_S = 1.0
+
+    def __init__(self) -> None:
+        self.mav = mavlink2.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.rows: list[tuple[float, int, str, float, float, float]] = []
+        self.sim_time_s = 0.0
+        self._clock_wall_s: float | None = None
+        self.counters = {"datagrams": 0, "rows": 0, "malformed": 0, "nonfinite": 0, "unexpected_source": 0,
+                         "implausible_time": 0}  # fmt: skip
+
+    def handle(self, data: bytes, wall_s: float) -> None:
+        """One datagram read at ``wall_s`` (``time.monotonic()``)."""
+        c = self.counters
+        c["datagrams"] += 1
+        msgs, problems = decode_datagram(self.mav, data)
+        c["malformed"] += len(problems)
+        for m in msgs:
+            if m.get_type() != "DEBUG_VECT":
+                continue
+            src, comp = m.get_srcSystem(), m.get_srcComponent()
+            server = src == SERVER_SYSID and comp == 1
+            if not (server or comp == AGENT_COMPID):
+                c["unexpected_source"] += 1
+                continue
+            t = m.time_usec * 1e-6
+            if not all(math.isfinite(v) for v in (m.x, m.y, m.z)):
+                c["nonfinite"] += 1
+                continue
+            if server:
+                if self._clock_wall_s is None:
+                    self._clock_wall_s = wall_s
+                ahead = t - self.sim_time_s
+                if ahead > self.MAX_CLOCK_RATE * (wall_s - self._clock_wall_s) + self.CLOCK_SLACK_S:
+                    c["implausible_time"] += 1
+                    continue
+                if ahead > 0.0:
+                    self.sim_time_s, self._clock_wall_s = t, wall_s
+            name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
+            self.rows.append((t, src, name.rstrip("\x00"), m.x, m.y, m.z))
+            c["rows"] += 1
+
+
 class MonitorLogger(threading.Thread):
     """The logger: everything on the monitoring bus (the agents' published estimates, the
-    server's health) into memory, written to ``monitor.npz``."""
+    server's health) into memory (a :class:`BusRecorder`), written to ``monitor.npz``."""
 
     def __init__(self, port: int = 14651):
         super().__init__(daemon=True)
         self.sock = bus_socket(port)
         self.sock.settimeout(0.2)
-        self.mav = mavlink2.MAVLink(None)
-        self.mav.robust_parsing = True
-        self.rows: list[tuple[float, int, str, float, float, float]] = []
-        self.sim_time_s = 0.0
+        self.recorder = BusRecorder()
         self._halt = threading.Event()
+
+    @property
+    def rows(self) -> list:
+        return self.recorder.rows
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.recorder.sim_time_s
 
     def run(self) -> None:
         while not self._halt.is_set():
@@ -72,17 +135,7 @@ class MonitorLogger(threading.Thread):
                 continue
             except OSError:
                 return
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001 - a malformed datagram is dropped, the logger keeps going
-                continue
-            for m in msgs:
-                if m.get_type() == "DEBUG_VECT":
-                    name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
-                    t = m.time_usec * 1e-6
-                    self.rows.append((t, m.get_srcSystem(), name.rstrip("\x00"), m.x, m.y, m.z))
-                    if m.get_srcSystem() == 250:
-                        self.sim_time_s = max(self.sim_time_s, t)
+            self.recorder.handle(data, time.monotonic())
 
     def stop(self) -> None:
         self._halt.set()

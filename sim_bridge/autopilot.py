@@ -61,6 +61,7 @@ from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState
 from towline.attitude import quat_multiply, quat_to_dcm
 from towline.faults import FaultInjector
 from towline.geo import geodetic_from_ned, ned_from_geodetic
+from towline.mavlink_signing import decode_datagram
 
 Array = np.ndarray
 Tap = Callable[[bytes], None]
@@ -280,6 +281,15 @@ def _nan_to_zero(a: Array) -> Array:
     return np.where(a == a, a, 0.0)
 
 
+MAX_ALT_M = 1e5  # |altitude| a command may ask for: HOME_POSITION / GLOBAL_POSITION_INT carry mm in int32
+
+
+def _geodetic_ok(lat_deg: float, lon_deg: float, alt_m: float) -> bool:
+    """A commanded position the telemetry can carry back (degE7 and mm in int32): finite, on the globe."""
+    return (math.isfinite(lat_deg) and math.isfinite(lon_deg) and math.isfinite(alt_m) and abs(lat_deg) <= 90.0
+            and abs(lon_deg) <= 180.0 and abs(alt_m) <= MAX_ALT_M)  # fmt: skip
+
+
 def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -306,12 +316,6 @@ def _constrain_xy(v0: Array, v1: Array, vmax: float) -> Array:
     m = float(u1 @ v0)
     c = float(v0 @ v0) - vmax * vmax
     return v0 + u1 * (-m + math.sqrt(max(m * m - c, 0.0)))
-
-
-def _reset_parser(mav) -> None:
-    """Forget a pymavlink parser's partial frame (a datagram holds whole frames)."""
-    mav.buf, mav.buf_index = bytearray(), 0
-    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
 
 
 @dataclass(frozen=True)
@@ -630,35 +634,23 @@ class EmbeddedAutopilot:
 
     def feed(self, link: _Link, data: bytes) -> None:
         """Handle one received datagram on ``link`` (what :meth:`poll` does per datagram, at the
-        autopilot's current time): every message in it is handled, anything else is counted in
-        ``rejected`` (``malformed`` / ``unsupported``) and dropped; nothing that arrives raises.
-        A handler that fails on a message is a bug of ours: counted in ``handler_errors``, logged."""
-        mav = link.mav
-        try:
-            msgs = mav.parse_buffer(data) or ()
-        except Exception:  # noqa: BLE001 - robust parsing still raises on some damage; drop the datagram
-            self.rejected["malformed"] += 1
-            _reset_parser(mav)
-            return
+        autopilot's current time): every message in it is handled; anything else (bad bytes, CRC,
+        an unfinished frame, an unknown message id) is one count in ``rejected`` (``malformed`` /
+        ``unsupported``) and dropped; nothing that arrives raises. A handler that fails on a
+        message is a bug of ours: counted in ``handler_errors`` and logged, never fatal."""
+        msgs, problems = decode_datagram(link.mav, data)
+        for reason in problems:
+            self.rejected["unsupported" if "unknown MAVLink message ID" in reason else "malformed"] += 1
         for msg in msgs:
             try:
                 self._handle(link, msg)
             except Exception:  # noqa: BLE001 - nothing that arrives may stop the simulation
                 self.handler_errors += 1
                 log.exception("autopilot %d: handling %s failed", self.sysid, msg.get_type())
-        if mav.buf_len():  # a datagram holds whole messages: drop a truncated tail
-            self.rejected["malformed"] += 1
-            _reset_parser(mav)
 
     # ------------------------------------------------------------------ dispatch
     def _handle(self, link: _Link, msg) -> None:
         mtype = msg.get_type()
-        if mtype == "BAD_DATA":
-            if "unknown MAVLink message ID" in str(getattr(msg, "reason", "")):
-                self.rejected["unsupported"] += 1
-            else:
-                self.rejected["malformed"] += 1
-            return
         link.received += 1
         self.messages_received += 1
         handler = self._handlers.get(mtype)
@@ -802,6 +794,8 @@ class EmbeddedAutopilot:
         return mavlink.MAV_RESULT_UNSUPPORTED
 
     def _cmd_takeoff(self, link, p, frame) -> int:
+        if math.isfinite(p[6]) and abs(p[6]) > MAX_ALT_M:
+            return mavlink.MAV_RESULT_DENIED
         self._start_takeoff(p[6], frame)
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -818,6 +812,9 @@ class EmbeddedAutopilot:
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         self._enter_hold()
         lat, lon, alt = p[4], p[5], p[6]
+        # NaN keeps the current value (MAVLink); a finite value must be one the telemetry can carry back
+        if not _geodetic_ok(*(0.0 if math.isnan(x) else x for x in (lat, lon, alt))):
+            return mavlink.MAV_RESULT_DENIED
         if math.isfinite(lat) and math.isfinite(lon) and (lat != 0.0 or lon != 0.0):
             ned = geodetic_to_ned(*self.origin, lat, lon, self.origin[2])
             self._hold_ned[:2] = ned[:2]
@@ -835,7 +832,7 @@ class EmbeddedAutopilot:
             self.home_ned_m = s.position_m.copy()
         else:
             lat, lon, alt = p[4], p[5], p[6]
-            if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
+            if not _geodetic_ok(lat, lon, alt):
                 return mavlink.MAV_RESULT_DENIED
             ned = geodetic_to_ned(*self.origin, lat, lon, self.origin[2])
             self.home_ned_m = np.array([ned[0], ned[1], self._alt_to_z(alt, frame)])

@@ -14,8 +14,8 @@ from mission.monitor import MonitorState, render
 from sim_bridge.autopilot import px4_custom_mode
 
 
-def _decode(sysid: int, build) -> object:
-    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+def _decode(sysid: int, build, compid: int = 1) -> object:
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
     raw = build(mav).pack(mav)
     return mavlink2.MAVLink(None).parse_buffer(raw)[0]
 
@@ -26,10 +26,10 @@ def test_state_from_messages():
     st.feed(_decode(2, lambda m: m.heartbeat_encode(2, 12, 1, px4_custom_mode(4, 3), 3)), 10.0)
     st.feed(_decode(250, lambda m: m.debug_vect_encode(b"v00_pos", 0, 1.0, 2.0, -5.0)), 10.0)
     st.feed(_decode(250, lambda m: m.named_value_float_encode(0, b"rtf", 0.99)), 10.0)
-    # two agents' estimates: disagreement = max distance to their mean
+    # two agents' estimates (agents publish as compid 191): disagreement = max distance to their mean
     for sysid, e in ((4, [0.1, 0, 0, 1, 0, 0]), (5, [-0.1, 0, 0, -1, 0, 0])):
-        st.feed(_decode(sysid, lambda m, e=e: m.debug_vect_encode(b"est_mrp", 0, *e[:3])), 10.0)
-        st.feed(_decode(sysid, lambda m, e=e: m.debug_vect_encode(b"est_pos", 0, *e[3:])), 10.0)
+        st.feed(_decode(sysid, lambda m, e=e: m.debug_vect_encode(b"est_mrp", 0, *e[:3]), 191), 10.0)
+        st.feed(_decode(sysid, lambda m, e=e: m.debug_vect_encode(b"est_pos", 0, *e[3:]), 191), 10.0)
     assert st.vehicles[1].mode == "OFFBOARD" and st.vehicles[1].armed
     assert st.vehicles[2].mode == "HOLD" and not st.vehicles[2].armed
     np.testing.assert_allclose(st.vehicles[1].position_m, [1.0, 2.0, -5.0])

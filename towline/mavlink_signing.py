@@ -413,3 +413,39 @@ class SignatureVerifier:
         order = st.order
         while order and (order[0][0] < horizon or len(order) > self.recent_capacity):
             st.recent.discard(order.popleft())
+
+
+def decode_datagram(mav, data: bytes) -> tuple[list, list[str]]:
+    """Decode one datagram with a pymavlink parser (``mav``, ``robust_parsing`` on) for the
+    UNSIGNED links (the vehicle links, the monitoring bus): ``(messages, problems)``.
+
+    A datagram holds whole frames: whatever pymavlink reports as BAD_DATA, raises on, hands on
+    as ``UNKNOWN_<id>`` (a message id the dialect lacks: its CRC cannot be checked, so it may
+    be a damaged known one) or leaves as an unfinished frame at the end is one ``problems``
+    entry each (its reason text), as is an empty datagram, and the parser is reset so that
+    nothing carries over into the next datagram.
+    Never raises on any bytes.
+    """
+    problems: list[str] = []
+    try:
+        parsed = mav.parse_buffer(data) or []
+        raised = False
+    except Exception as e:  # noqa: BLE001 - robust parsing still raises on some damage
+        parsed, raised = [], True
+        problems.append(f"parser error: {type(e).__name__}: {e}")
+    if not data:
+        problems.append("empty datagram")
+    msgs = []
+    for m in parsed:
+        mtype = m.get_type()
+        if mtype == "BAD_DATA":
+            problems.append(str(getattr(m, "reason", "bad data")))
+        elif mtype.startswith("UNKNOWN_"):  # pymavlink hands these on without any CRC check (no CRC_EXTRA)
+            problems.append(f"unknown MAVLink message ID {mtype[8:]}")
+        else:
+            msgs.append(m)
+    if mav.buf_len() and not raised:  # (after a raise the datagram is already counted once)
+        problems.append("truncated frame at the end of the datagram")
+    mav.buf, mav.buf_index = bytearray(), 0  # a datagram holds whole frames: nothing carries over
+    mav.expected_length = _common.HEADER_LEN_V1 + 2
+    return msgs, problems
