@@ -154,6 +154,16 @@ def _load(args, extra: list[str] = ()):
     return load_scenario(args.scenario, list(args.overrides) + list(extra))
 
 
+def _check_out(out: Path) -> Path:
+    """--out must be (or be creatable as) a directory: say so before anything is printed or started."""
+    p = out
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        raise ScenarioError(str(out), "--out", f"{p} is not a directory; give a directory to write into")
+    return out
+
+
 def _feasibility(sc) -> list[str]:
     """What a real vehicle could not do in a towing scenario: logged for point masses (the
     thesis' setups, DESIGN.md), refused for 6-DoF vehicles."""
@@ -170,10 +180,6 @@ def _feasibility(sc) -> list[str]:
 
 
 def cmd_study(args) -> int:
-    from mission.metrics import summarize
-    from mission.study import run_study
-    from mission.trace import write_trace
-
     extra = []
     if args.duration is not None:
         extra.append(f"scenario.duration_s={args.duration}")
@@ -182,9 +188,13 @@ def cmd_study(args) -> int:
     sc = _load(args, extra)
     if sc.free_flight:
         raise ScenarioError(sc.source, "payload.present", "a study needs a payload; fly free_flight with towline sim")
+    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}")
     issues = _feasibility(sc)
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
+    from mission.metrics import summarize  # the heavy modules only once every input is known good
+    from mission.study import run_study
+    from mission.trace import write_trace
+
     ideal = None
     res = run_study(sc, progress=not args.quiet)
     bench = run_study(sc, alone=True, progress=not args.quiet) if args.benchmark else None
@@ -315,7 +325,6 @@ def cmd_keygen(args) -> int:
 
 
 def cmd_sim(args) -> int:
-    from sim_bridge.server import ServerOptions, SimServer
     from towline.keys import load_key
 
     extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
@@ -323,10 +332,12 @@ def cmd_sim(args) -> int:
     # every user input is checked before anything is printed or started
     faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)")
     key = load_key(args.key) if args.key else None
+    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}"
     if key is None:
         log.warning("no --key: the payload stream is sent unsigned (agents will reject it)")
+    from sim_bridge.server import ServerOptions, SimServer
+
     opts = ServerOptions(
         vehicle=sc.vehicles.model,
         autopilot=args.autopilot,
@@ -349,9 +360,6 @@ def cmd_sim(args) -> int:
 
 
 def cmd_agent(args) -> int:
-    import asyncio
-
-    from agents.agent import AgentOptions, run_agent
     from towline.keys import load_key
 
     sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides))
@@ -364,11 +372,16 @@ def cmd_agent(args) -> int:
     if args.vehicle is not None:
         check_vehicle_url(args.vehicle)
     faults = _faults(args.fault, ("payload",), "an agent (vehicle: faults are applied by the server)")
+    key = load_key(args.key)
+    import asyncio
+
+    from agents.agent import AgentOptions, run_agent
+
     opts = AgentOptions(
         uav=args.uav,
         vehicle_url=args.vehicle,
         stream_port=port,
-        key=load_key(args.key),
+        key=key,
         mission_start_s=args.mission_start,
         mission_end_s=args.mission_end,
         mission_file=Path(args.mission_file) if args.mission_file else None,
@@ -382,14 +395,14 @@ def cmd_agent(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from mission.run import RunOptions, run
-
     sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [])
     faults = _faults(args.fault, ("payload", "vehicle"), "towline run")
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
+    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}"
+    from mission.run import RunOptions, run
+
     opts = RunOptions(
         scenario_arg=args.scenario,
         overrides=list(args.overrides) + ([f"vehicles.model={args.vehicle}"] if args.vehicle else []),
@@ -409,10 +422,10 @@ def cmd_run(args) -> int:
 
 
 def cmd_monitor(args) -> int:
-    from mission.monitor import run_monitor
-
     if args.connect is not None:
         check_connect_url(args.connect)
+    from mission.monitor import run_monitor
+
     run_monitor(args.connect, None if args.no_bus else args.bus_port, args.duration)
     return 0
 

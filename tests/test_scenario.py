@@ -265,3 +265,196 @@ def test_int_for_float_key_and_integers_stay_integers():
     sc = load_scenario("ch2_full_actuation", ["law.k_sum=3", "agents.n_followers=4"])
     assert sc.law.k_sum == 3.0 and isinstance(sc.law.k_sum, float)
     assert sc.agents.n_followers == 4 and isinstance(sc.agents.n_followers, int)
+
+
+# --- the table of bad command-line arguments (issue 7) --------------------------------------
+#
+# One row per bad argument of every subcommand, through the real CLI as a subprocess: exit code
+# 2, exactly one line on stderr that names what was wrong and what is allowed, no traceback,
+# nothing on stdout, nothing started. Placeholders: {missing} a path that does not exist,
+# {badkey} a key file with bad content, {key} a good key file, {file} a regular file, {empty}
+# an empty directory, {badtrace} a directory whose trace.npz is not a trace. As a safety net,
+# the rows that could start something if a check were missing point their outputs under a
+# regular file ({file}/out: no directory can be made there) and agents at unused loopback
+# ports, so a row that wrongly passes fails without touching the standard SITL ports.
+
+_SAFE_AGENT = ("--payload-stream", "udp://:47999")
+_SAFE_OUT = ("--out", "{file}/out")
+
+
+@dataclass(frozen=True)
+class BadArg:
+    id: str
+    argv: tuple[str, ...]
+    snippets: tuple[str, ...]  # the one stderr line must contain each of these
+
+
+BAD_ARGS = [
+    # study
+    BadArg("study-duration-negative", ("study", "ch2_full_actuation", "--duration", "-1", *_SAFE_OUT),
+           ("--duration", "> 0", "'-1'")),
+    BadArg("study-duration-nan", ("study", "ch2_full_actuation", "--duration", "nan", *_SAFE_OUT),
+           ("--duration", "> 0")),
+    BadArg("study-seed-not-int", ("study", "ch2_full_actuation", "--seed", "x", *_SAFE_OUT), ("--seed", "int")),
+    BadArg("study-unknown-scenario", ("study", "no_such", *_SAFE_OUT), ("no_such", "not a shipped scenario",
+                                                                        "ch2_full_actuation")),
+    BadArg("study-free-flight", ("study", "free_flight", *_SAFE_OUT), ("payload.present", "towline sim")),
+    BadArg("study-infeasible-6dof", ("study", "ch5_three_leaders_6dof", "--set", "payload.mass_kg=30", "--out",
+                                     "{empty}/study"),
+           ("vehicles", "max_thrust_N")),
+    BadArg("study-unknown-option", ("study", "ch2_full_actuation", "--frobnicate"),
+           ("unrecognized arguments: --frobnicate", "--help")),
+    # run
+    BadArg("run-duration-zero", ("run", "ch5_three_leaders", "--duration", "0", *_SAFE_OUT), ("--duration", "> 0")),
+    BadArg("run-duration-text", ("run", "ch5_three_leaders", "--duration", "long", *_SAFE_OUT),
+           ("--duration", "'long'")),
+    BadArg("run-unknown-scenario", ("run", "no_such", *_SAFE_OUT), ("no_such", "not a shipped scenario")),
+    BadArg("run-not-towing", ("run", "ch2_full_actuation", *_SAFE_OUT), ("agents.leader_kind", "'uav'")),
+    BadArg("run-bad-set", ("run", "ch5_three_leaders", "--set", "payload.mass_kg=-2", *_SAFE_OUT),
+           ("payload.mass_kg", "> 0")),
+    BadArg("run-vehicle-choice", ("run", "ch5_three_leaders", "--vehicle", "rocket", *_SAFE_OUT),
+           ("--vehicle", "'rocket'", "point", "jsbsim")),
+    BadArg("run-fault-drop-range", ("run", "ch5_three_leaders", "--fault", "drop=1.5", *_SAFE_OUT),
+           ("--fault", "drop", "0..1")),
+    BadArg("run-fault-unknown-key", ("run", "ch5_three_leaders", "--fault", "loss=0.1", *_SAFE_OUT),
+           ("--fault", "loss", "drop, delay_ms, jitter_ms")),
+    BadArg("run-fault-delay-negative", ("run", "ch5_three_leaders", "--fault", "delay_ms=-3", *_SAFE_OUT),
+           ("delay_ms", ">= 0")),
+    BadArg("run-fault-stream", ("run", "ch5_three_leaders", "--fault", "radio:drop=0.1", *_SAFE_OUT),
+           ("stream", "'radio'", "payload, vehicle")),
+    BadArg("run-fault-no-equals", ("run", "ch5_three_leaders", "--fault", "drop", *_SAFE_OUT), ("KEY=VALUE",)),
+    BadArg("run-out-under-a-file", ("run", "ch5_three_leaders", "--out", "{file}/run"),
+           ("{file}/run", "--out", "not a directory")),
+    BadArg("study-out-is-a-file", ("study", "ch2_full_actuation", "--out", "{file}"), ("{file}", "not a directory")),
+    # sim
+    BadArg("sim-missing-key", ("sim", "ch5_three_leaders", "--key", "{missing}", *_SAFE_OUT), ("{missing}",
+                                                                                               "no such file")),
+    BadArg("sim-bad-key", ("sim", "ch5_three_leaders", "--key", "{badkey}", *_SAFE_OUT),
+           ("{badkey}", "64 hex characters")),
+    BadArg("sim-key-is-a-directory", ("sim", "ch5_three_leaders", "--key", "{empty}", *_SAFE_OUT),
+           ("{empty}", "is a directory")),
+    BadArg("sim-duration", ("sim", "free_flight", "--duration", "-3", *_SAFE_OUT), ("--duration", "> 0")),
+    BadArg("sim-payload-fault", ("sim", "ch5_three_leaders", "--key", "{key}", "--fault", "drop=0.1", *_SAFE_OUT),
+           ("--fault", "'payload'", "each agent", "vehicle")),
+    BadArg("sim-autopilot-choice", ("sim", "free_flight", "--autopilot", "ardupilot", *_SAFE_OUT),
+           ("--autopilot", "'ardupilot'", "embedded")),
+    # agent
+    BadArg("agent-uav-out-of-range", ("agent", "--scenario", "ch5_three_leaders", "--uav", "3", "--key", "{key}",
+                                      *_SAFE_AGENT), ("--uav", "got 3", "0..2")),
+    BadArg("agent-uav-negative", ("agent", "--scenario", "ch5_three_leaders", "--uav", "-1", "--key", "{key}",
+                                  *_SAFE_AGENT), ("--uav", "0..2")),
+    BadArg("agent-uav-not-int", ("agent", "--scenario", "ch5_three_leaders", "--uav", "one", "--key", "{key}"),
+           ("--uav", "'one'")),
+    BadArg("agent-missing-key-file", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{missing}",
+                                      *_SAFE_AGENT), ("{missing}", "no such file")),
+    BadArg("agent-bad-key-file", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{badkey}",
+                                  *_SAFE_AGENT), ("{badkey}", "64 hex characters")),
+    BadArg("agent-no-key", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0"), ("--key", "required")),
+    BadArg("agent-vehicle-url-scheme", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{key}",
+                                        "--vehicle", "http://127.0.0.1:47998", *_SAFE_AGENT),
+           ("--vehicle", "'http://127.0.0.1:47998'", "udpin", "serial")),
+    BadArg("agent-vehicle-url-port", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{key}",
+                                      "--vehicle", "udpin://0.0.0.0:99999", *_SAFE_AGENT),
+           ("--vehicle", "1..65535")),
+    BadArg("agent-payload-stream-url", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{key}",
+                                        "--payload-stream", "udp://:port"), ("--payload-stream", "udp://:PORT")),
+    BadArg("agent-fault-spec", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{key}",
+                                "--fault", "jitter_ms=abc", *_SAFE_AGENT), ("--fault", "jitter_ms", "not a number")),
+    BadArg("agent-vehicle-fault", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{key}",
+                                   "--fault", "vehicle:drop=0.1", *_SAFE_AGENT), ("--fault", "'vehicle'", "payload")),
+    BadArg("agent-not-towing", ("agent", "--scenario", "free_flight", "--uav", "0", "--key", "{key}", *_SAFE_AGENT),
+           ("agents.leader_kind", "towing")),
+    BadArg("agent-unknown-scenario", ("agent", "--scenario", "no_such", "--uav", "0", "--key", "{key}", *_SAFE_AGENT),
+           ("no_such", "not a shipped scenario")),
+    BadArg("agent-mission-start-nan", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{key}",
+                                       "--mission-start", "nan", *_SAFE_AGENT), ("--mission-start", "finite")),
+    # monitor
+    BadArg("monitor-connect-garbage", ("monitor", "--connect", "foo", "--no-bus", "--duration", "0.1"),
+           ("--connect", "'foo'", "udpin:0.0.0.0:14550")),
+    BadArg("monitor-connect-port", ("monitor", "--connect", "udpin:127.0.0.1:0", "--no-bus", "--duration", "0.1"),
+           ("--connect", "1..65535")),
+    BadArg("monitor-connect-no-device", ("monitor", "--connect", "{missing}", "--no-bus", "--duration", "0.1"),
+           ("--connect", "no such serial device")),
+    BadArg("monitor-bus-port", ("monitor", "--bus-port", "70000", "--duration", "0.1"), ("--bus-port", "1..65535")),
+    BadArg("monitor-duration", ("monitor", "--duration", "-1", "--no-bus"), ("--duration", "> 0")),
+    # report
+    BadArg("report-no-directory", ("report", "{missing}"), ("{missing}", "no trace.npz")),
+    BadArg("report-no-trace", ("report", "{empty}"), ("{empty}", "no trace.npz", "towline study")),
+    BadArg("report-bad-trace", ("report", "{badtrace}"), ("trace.npz", "not a readable towline trace")),
+    # gains
+    BadArg("gains-unknown-scenario", ("gains", "no_such"), ("no_such", "not a shipped scenario")),
+    BadArg("gains-bad-set", ("gains", "ch2_full_actuation", "--set", "law.k_sum=-1"), ("law.k_sum", "out of range")),
+    # ikp
+    BadArg("ikp-angle-nan", ("ikp", "--angle-deg", "nan", "--axis", "1,0,0"), ("--angle-deg", "finite")),
+    BadArg("ikp-axis-zero", ("ikp", "--angle-deg", "30", "--axis", "0,0,0"), ("--axis", "not all zero")),
+    BadArg("ikp-axis-two", ("ikp", "--angle-deg", "30", "--axis", "1,2"), ("--axis", "three")),
+    BadArg("ikp-mass-negative", ("ikp", "--angle-deg", "30", "--axis", "1,0,0", "--mass-kg", "-1"),
+           ("--mass-kg", "> 0")),
+    BadArg("ikp-dz-negative", ("ikp", "--angle-deg", "30", "--axis", "1,0,0", "--dz", "-1"), ("dz", "> 0")),
+    BadArg("ikp-missing-angle", ("ikp", "--axis", "1,0,0"), ("--angle-deg", "required")),
+    # keygen
+    BadArg("keygen-exists", ("keygen", "{key}"), ("{key}", "already exists", "--force")),
+    BadArg("keygen-no-directory", ("keygen", "{missing}/k.key"), ("{missing}/k.key", "no such directory")),
+    BadArg("keygen-is-directory", ("keygen", "{empty}", "--force"), ("{empty}", "is a directory")),
+    # no subcommand at all
+    BadArg("no-command", (), ("COMMAND", "required")),
+    BadArg("unknown-command", ("fly",), ("'fly'", "study")),
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def cli_places(tmp_path_factory) -> dict[str, str]:
+    from towline.keys import write_key
+
+    d = tmp_path_factory.mktemp("cli")
+    places = {"missing": d / "does_not_exist", "badkey": d / "bad.key", "key": d / "good.key", "file": d / "a_file",
+              "empty": d / "empty", "badtrace": d / "badtrace"}  # fmt: skip
+    places["badkey"].write_text("not a key\n")
+    write_key(places["key"])
+    places["file"].write_text("x\n")
+    places["empty"].mkdir()
+    places["badtrace"].mkdir()
+    (places["badtrace"] / "trace.npz").write_bytes(b"PK\x03\x04 this is not a zip archive")
+    return {k: str(v) for k, v in places.items()}
+
+
+@pytest.fixture(scope="module")
+def cli_results(cli_places, tmp_path_factory):
+    """Every row, run as a real process, a few at a time (each one only starts Python and fails)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cwd = tmp_path_factory.mktemp("cwd")
+
+    def one(case: BadArg):
+        argv = [a.format(**cli_places) for a in case.argv]
+        return subprocess.run([sys.executable, "-m", "mission.cli", *argv], cwd=cwd, capture_output=True, text=True,
+                              timeout=60, env=_env())  # fmt: skip
+
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        procs = dict(zip((c.id for c in BAD_ARGS), pool.map(one, BAD_ARGS), strict=True))
+    return procs, cwd
+
+
+@pytest.mark.parametrize("case", BAD_ARGS, ids=lambda c: c.id)
+def test_bad_cli_argument(case: BadArg, cli_results, cli_places):
+    procs, cwd = cli_results
+    proc = procs[case.id]
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1, proc.stderr
+    line = lines[0]
+    assert line.startswith("towline: error: "), line
+    for s in case.snippets:
+        s = s.format(**cli_places)
+        assert s in line, f"{s!r} not in {line!r}"
+    assert proc.stdout == ""
+    assert not list(cwd.iterdir()) and not list(Path(cli_places["empty"]).iterdir())  # nothing written
+
+
+def test_the_table_covers_every_subcommand():
+    from mission.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+    covered = {c.argv[0] for c in BAD_ARGS if c.argv}
+    assert set(sub.choices) <= covered, set(sub.choices) - covered
