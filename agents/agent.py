@@ -282,6 +282,9 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
                     pass
     except TimeoutError:
         stats.exit_reason = "vehicle link: no autopilot within the connect timeout"
+    except asyncio.CancelledError:  # issue 7: SIGTERM/SIGINT (towline.cli cancels the task); stats still written
+        stats.exit_reason = "stopped by a signal"
+        raise
     finally:
         summary = stats.summary(dict(rx.counters))
         rx.close()

@@ -389,7 +389,19 @@ def cmd_agent(args) -> int:
         stats_path=Path(args.stats) if args.stats else None,
         payload_fault=faults.get("payload"),
     )
-    summary = asyncio.run(run_agent(sc, opts))
+    async def main() -> dict:
+        # SIGTERM (towline run's teardown, systemd, ...) ends the agent like Ctrl-C: the task is
+        # cancelled, the vehicle is handed back to hold and the statistics are written
+        import signal
+
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, asyncio.current_task().cancel)
+        return await run_agent(sc, opts)
+
+    try:
+        summary = asyncio.run(main())
+    except (asyncio.CancelledError, KeyboardInterrupt):
+        log.info("uav %d: stopped by a signal", args.uav)
+        return 0
     log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
     return 0
 
@@ -412,13 +424,23 @@ def cmd_run(args) -> int:
         duration_s=args.duration,
         faults=[f.text() for f in faults.values()],
     )
+    from mission.run import RunInterrupted
+
     try:
         s = run(sc, opts)
+    except RunInterrupted as exc:  # SIGINT / SIGTERM: torn down, partial summary written
+        print(f"towline: {exc}: run stopped after {_fmt_s(exc.summary.get('interrupted_at_s'))} of mission; "
+              f"partial summary in {out / 'summary.json'}", file=sys.stderr)  # fmt: skip
+        return 128 + exc.signum
     except (RuntimeError, TimeoutError) as exc:  # a child failed or never came up: its log says why
-        print(f"towline: error: run failed: {exc}", file=sys.stderr)
+        print(f"towline: error: run failed: {exc} (partial summary in {out / 'summary.json'})", file=sys.stderr)
         return 1
     _print_summary(s, out)
     return 0
+
+
+def _fmt_s(x) -> str:
+    return "n/a" if x is None else f"{x:.1f} s"
 
 
 def cmd_monitor(args) -> int:

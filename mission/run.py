@@ -8,6 +8,15 @@ seconds ahead, in ``mission.json``; every agent starts its observer and offboard
 control there; at the end of the mission the agents hand back to hold and exit, and the
 launcher stops the server.  Everything is torn down on success, failure or Ctrl-C:
 each child runs in its own process group and is terminated, then killed.
+
+Interruptions (issue 7): SIGTERM is handled like Ctrl-C (SIGINT).  Either one stops the run
+where it is: the children are terminated (the server flushes ``truth.npz``, ``sim_stats.json``
+and the tlog on its own SIGTERM, each agent writes its statistics), and ``summary.json`` is
+still written from whatever was recorded, marked ``"partial": true`` with ``interrupted_by``
+(the signal's name) and ``interrupted_at_s`` (mission time of the last truth sample; null
+before the mission started).  A run that fails (a child exits early, a timeout) writes its
+partial summary too, with ``failed`` saying why, before the error is raised.  A complete
+run's summary says ``"partial": false``.
 """
 
 from __future__ import annotations
@@ -166,10 +175,16 @@ class Children:
             if nice:
                 os.nice(nice)
 
-        p = subprocess.Popen(
-            argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env, preexec_fn=lower_priority
-        )
-        self.procs[name] = p
+        # no signal handler may run between the fork and the bookkeeping: a child started but not
+        # recorded would never be torn down
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            p = subprocess.Popen(
+                argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env, preexec_fn=lower_priority
+            )
+            self.procs[name] = p
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         return p
 
     def terminate(self, grace_s: float = 5.0) -> None:
@@ -203,7 +218,70 @@ def _wait_for(pred, timeout_s: float, what: str, children: Children) -> None:
     raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
+class RunInterrupted(Exception):
+    """SIGINT or SIGTERM arrived during a run (``signum``)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _interrupt(signum, _frame) -> None:
+    raise RunInterrupted(signum)
+
+
+def _during_teardown(signum, _frame) -> None:
+    log.warning("%s during the teardown: finishing it first (no process is left behind)", signal.Signals(signum).name)
+
+
+def _set_handlers(handler) -> dict:
+    if threading.current_thread() is not threading.main_thread():
+        return {}  # signals are delivered to the main thread only: nothing to install elsewhere
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _partial_summary(sc: Scenario, out: Path, mission: dict | None, interrupted_by: str | None,
+                     failed: str | None) -> dict:  # fmt: skip
+    """summary.json of a run that did not finish: the metrics over what was recorded, if anything."""
+    from mission.sitl_summary import sitl_summary
+
+    s: dict = {}
+    if mission is not None and (out / "sim" / "truth.npz").exists():
+        try:
+            s = sitl_summary(sc, out, mission)
+        except Exception as exc:  # noqa: BLE001 - too little recorded for the metrics: say so, keep the rest
+            log.warning("partial summary without metrics: %s: %s", type(exc).__name__, exc)
+            s = {"metrics_error": f"{type(exc).__name__}: {exc}"}
+    s.setdefault("scenario", sc.name)
+    s.setdefault("mode", "sitl")
+    s["partial"] = True
+    s["interrupted_by"] = interrupted_by
+    if failed is not None:
+        s["failed"] = failed
+    t_last = None
+    if mission is not None and (out / "sim" / "truth.npz").exists():
+        try:
+            t = np.load(out / "sim" / "truth.npz")["t_s"]
+            t_last = float(t[-1]) - mission["mission_start_s"] if t.size else None
+        except Exception as exc:  # noqa: BLE001 - a truncated truth file: the time stays unknown
+            log.warning("%s: unreadable: %s", out / "sim" / "truth.npz", exc)
+    s["interrupted_at_s"] = t_last if t_last is None or t_last >= 0.0 else None  # before the mission: null
+    return s
+
+
 def run(sc: Scenario, opts: RunOptions) -> dict:
+    """Run the SITL system; returns the summary (also written to ``out/summary.json``). On SIGINT
+    or SIGTERM the run stops, a partial summary is written and :class:`RunInterrupted` is raised
+    with the summary as ``exc.summary``."""
+    previous = _set_handlers(_interrupt)
+    try:
+        return _run(sc, opts)
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def _run(sc: Scenario, opts: RunOptions) -> dict:
     from mission.sitl_summary import sitl_summary
 
     out = opts.out
@@ -224,6 +302,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     logger = MonitorLogger()
     logger.start()
     mission_file = out / "mission.json"
+    mission: dict | None = None
     t0 = time.monotonic()
     try:
         children.start(
@@ -262,10 +341,38 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
             if children.procs["sim"].poll() is not None:
                 raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")
             time.sleep(0.2)
-    finally:
-        children.terminate()
-        logger.stop()
-        logger.save(out / "monitor.npz")
+    except (RunInterrupted, RuntimeError, TimeoutError) as exc:
+        _set_handlers(_during_teardown)
+        interrupted = exc if isinstance(exc, RunInterrupted) else None
+        if interrupted is not None:
+            log.warning("%s: stopping the run; writing a partial summary", interrupted)
+        _teardown(children, logger, out)
+        summary = _partial_summary(sc, out, mission, str(interrupted) if interrupted else None,
+                                   None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
+        summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
+        _write_summary(out, summary)
+        exc.summary = summary
+        raise
+    except BaseException:
+        _set_handlers(_during_teardown)
+        _teardown(children, logger, out)
+        raise
+    _set_handlers(_during_teardown)
+    _teardown(children, logger, out)
     summary = sitl_summary(sc, out, mission)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    summary["partial"] = False
+    summary["sitl"]["monitor_bus"] = dict(logger.recorder.counters)
+    _write_summary(out, summary)
     return summary
+
+
+def _teardown(children: Children, logger: MonitorLogger, out: Path) -> None:
+    children.terminate()
+    logger.stop()
+    logger.save(out / "monitor.npz")
+
+
+def _write_summary(out: Path, summary: dict) -> None:
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.replace(out / "summary.json")  # a reader never sees half a file

@@ -22,6 +22,14 @@ from towline.measurement import continuous_quat
 from towline.scenario import Scenario
 
 
+def _read_json(path: Path) -> dict | None:
+    """A statistics file, or None if it is missing or unreadable (a process killed while writing)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     truth = np.load(out / "sim" / "truth.npz")
     t_all = truth["t_s"]
@@ -87,11 +95,8 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     s["mission_start_s"] = start
     s["cables"]["final_direction_error_deg"] = None
     s["cables"]["direction_settling_time_s"] = None
-    sim_stats = json.loads((out / "sim" / "sim_stats.json").read_text())
-    agents = []
-    for i in range(sc.agents.n_agents):
-        p = out / "agents" / f"uav_{i:02d}.json"
-        agents.append(json.loads(p.read_text()) if p.exists() else None)
+    sim_stats = _read_json(out / "sim" / "sim_stats.json") or {}  # a killed server wrote none
+    agents = [_read_json(out / "agents" / f"uav_{i:02d}.json") for i in range(sc.agents.n_agents)]
     ok = [a for a in agents if a]
     streams = [a["payload_stream"] for a in ok]
 

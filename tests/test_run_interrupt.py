@@ -1,0 +1,105 @@
+"""Nothing lost (issue 7): `towline run` as a real process, interrupted — SIGTERM in the middle
+of the mission, SIGINT before it starts — still writes summary.json (``partial: true``, the
+signal, the mission time reached), the server's truth and statistics and every agent's
+statistics, and leaves no process behind.
+
+Uses the standard SITL ports (14540+, 14650, 14651, 18570+) like test_sitl_run.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCENARIO = "ch5_three_leaders"
+OVERRIDES = [  # the flyable settings of test_sitl_run.py, three leaders only
+    "cables.model=elastic",
+    "cables.lean=outward",
+    "rates.control_rate_hz=100",
+    "vehicles.max_thrust_N=100",
+    "vehicles.max_tilt_deg=60",
+]
+
+
+def _alive(out: Path) -> list[str]:
+    """Every process whose command line names the run directory (the launcher's children)."""
+    alive = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if str(out) in cmd and "pytest" not in cmd:
+            alive.append(f"{pid}: {cmd}")
+    return alive
+
+
+def _start(out: Path) -> subprocess.Popen:
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    return subprocess.Popen(
+        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "20", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def _wait(pred, timeout_s: float, proc: subprocess.Popen, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while not pred():
+        assert proc.poll() is None, f"towline run exited while waiting for {what}: {proc.communicate()}"
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.1)
+
+
+@pytest.mark.parametrize("sig, when", [(signal.SIGTERM, "mid-mission"), (signal.SIGINT, "before the mission")])
+def test_interrupted_run_writes_a_partial_summary_and_leaves_nothing(tmp_path, sig, when):
+    out = tmp_path / "run"
+    proc = _start(out)
+    try:
+        if when == "mid-mission":
+            _wait(lambda: (out / "mission.json").exists(), 120, proc, "the mission to be scheduled")
+            mission = json.loads((out / "mission.json").read_text())
+            time.sleep(8.0)  # lead-in (2 s) + ~6 s of mission
+        else:
+            _wait(lambda: (out / "sim_ready").exists(), 120, proc, "the server")
+            mission = None
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 128 + sig, (proc.returncode, stderr[-3000:])
+    assert "Traceback" not in stderr, stderr[-3000:]
+    assert not _alive(out), _alive(out)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["partial"] is True and s["interrupted_by"] == signal.Signals(sig).name and s["mode"] == "sitl"
+    assert s["scenario"] == SCENARIO
+    # the server stopped on its own SIGTERM handler: truth and statistics flushed
+    truth = np.load(out / "sim" / "truth.npz")
+    assert truth["t_s"].size > 100
+    assert json.loads((out / "sim" / "sim_stats.json").read_text())["sim_time_s"] > 1.0
+    assert (out / "sim" / "telemetry.tlog").stat().st_size > 0
+    if mission is None:
+        assert s["interrupted_at_s"] is None  # never reached the mission
+    else:
+        # ~6 s of the 20 s mission flown; the metrics cover what was flown
+        assert 2.0 < s["interrupted_at_s"] < 15.0, s["interrupted_at_s"]
+        assert s["duration_s"] == pytest.approx(s["interrupted_at_s"], abs=0.05)
+        assert s["payload"]["final_position_error_m"] is not None
+        stats = [json.loads((out / "agents" / f"uav_{i:02d}.json").read_text()) for i in range(3)]
+        assert all(a["exit_reason"] == "stopped by a signal" for a in stats), [a["exit_reason"] for a in stats]
+        assert all(a["setpoints"] > 100 for a in stats)
+        assert s["sitl"]["agents_reporting"] == 3
+    # every child's log is there and ends cleanly (no traceback from the teardown)
+    for log in (out / "logs").glob("*.log"):
+        assert "Traceback" not in log.read_text(errors="replace"), log
