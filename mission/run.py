@@ -37,6 +37,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission.monitor import AGENT_COMPID, SERVER_SYSID, bus_socket
+from sim_bridge.server import load_truth
 from towline.keys import write_key
 from towline.mavlink_signing import decode_datagram
 from towline.scenario import Scenario, ScenarioError
@@ -187,7 +188,7 @@ class Children:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         return p
 
-    def terminate(self, grace_s: float = 5.0) -> None:
+    def terminate(self, grace_s: float = 15.0) -> None:  # the server's final truth.npz of a long run takes seconds
         for p in self.procs.values():
             if p.poll() is None:
                 try:
@@ -246,7 +247,7 @@ def _partial_summary(sc: Scenario, out: Path, mission: dict | None, interrupted_
     from mission.sitl_summary import sitl_summary
 
     s: dict = {}
-    if mission is not None and (out / "sim" / "truth.npz").exists():
+    if mission is not None:
         try:
             s = sitl_summary(sc, out, mission)
         except Exception as exc:  # noqa: BLE001 - too little recorded for the metrics: say so, keep the rest
@@ -259,12 +260,12 @@ def _partial_summary(sc: Scenario, out: Path, mission: dict | None, interrupted_
     if failed is not None:
         s["failed"] = failed
     t_last = None
-    if mission is not None and (out / "sim" / "truth.npz").exists():
+    if mission is not None:
         try:
-            t = np.load(out / "sim" / "truth.npz")["t_s"]
+            t = load_truth(out / "sim")["t_s"]
             t_last = float(t[-1]) - mission["mission_start_s"] if t.size else None
-        except Exception as exc:  # noqa: BLE001 - a truncated truth file: the time stays unknown
-            log.warning("%s: unreadable: %s", out / "sim" / "truth.npz", exc)
+        except Exception as exc:  # noqa: BLE001 - nothing recorded, or a damaged file: the time stays unknown
+            log.warning("%s: no truth to read: %s", out / "sim", exc)
     s["interrupted_at_s"] = t_last if t_last is None or t_last >= 0.0 else None  # before the mission: null
     return s
 

@@ -17,6 +17,7 @@ from agents.laws.setup import agent_layout, reference_at
 from mission.metrics import summarize
 from mission.study import StudyResult
 from mission.trace import write_trace
+from sim_bridge.server import load_truth
 from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.measurement import continuous_quat
 from towline.scenario import Scenario
@@ -31,7 +32,7 @@ def _read_json(path: Path) -> dict | None:
 
 
 def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
-    truth = np.load(out / "sim" / "truth.npz")
+    truth = load_truth(out / "sim")
     t_all = truth["t_s"]
     start, end = mission["mission_start_s"], mission["mission_end_s"]
     sel = (t_all >= start) & (t_all <= end + 1e-9)

@@ -10,6 +10,12 @@ rather than taking bigger steps, and says so (real-time factor and step lag).  E
 MAVLink datagram it sends or receives goes into the run's ``telemetry.tlog``; the truth
 is logged to ``truth.npz``; statistics to ``sim_stats.json``.  SIGINT/SIGTERM stop it
 cleanly with everything flushed.
+
+Nothing lost (issue 7): the truth is also flushed as it goes, one uncompressed chunk
+``truth.d/NNNNN.npz`` of the rows since the last one at every statistics interval (written by
+a background thread, off the real-time loop); at the end ``truth.npz`` is written whole (to a
+temporary name, then renamed) and the chunks removed. A server killed before that leaves the
+chunks, and :func:`load_truth` reads either.
 """
 
 from __future__ import annotations
@@ -18,9 +24,11 @@ import gc
 import json
 import logging
 import math
+import shutil
 import signal
 import threading
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -106,6 +114,30 @@ def _vehicle_spacing(count: int) -> Array:
     return np.stack([np.zeros(count), east, np.zeros(count)], axis=-1)
 
 
+TRUTH_KEYS = ("t_s", "payload", "vehicle_pos", "vehicle_quat", "tension", "force")
+
+
+def load_truth(sim_dir: Path) -> dict[str, np.ndarray]:
+    """The server's truth log from ``sim_dir``: ``truth.npz``, or (a server killed before it
+    wrote that) its flushed chunks ``truth.d/*.npz`` concatenated. Raises FileNotFoundError if
+    neither is there."""
+    sim_dir = Path(sim_dir)
+    whole = sim_dir / "truth.npz"
+    if whole.exists():
+        with np.load(whole) as z:
+            return {k: z[k] for k in z.files}
+    parts = []
+    for f in sorted((sim_dir / "truth.d").glob("[0-9]*[0-9].npz")):  # not the *.tmp.npz of a write cut short
+        try:
+            with np.load(f) as z:
+                parts.append({k: z[k] for k in z.files})
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:  # damaged: skip it, keep the rest
+            log.warning("%s: unreadable truth chunk (%s): skipped", f, e)
+    if not parts:
+        raise FileNotFoundError(2, "no truth recorded (neither truth.npz nor truth.d/)", str(whole))
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
 class SimServer:
     """Build from a scenario; ``run()`` until the duration or a stop signal."""
 
@@ -133,9 +165,10 @@ class SimServer:
             from sim_bridge.payload_imu import PayloadImuNode
 
             self.imu = PayloadImuNode(opts.key, dest=opts.payload_stream_dest, seed=sc.scenario.seed, tap=tap)
-        self._truth: dict[str, list] = {
-            k: [] for k in ("t_s", "payload", "vehicle_pos", "vehicle_quat", "tension", "force")
-        }
+        self._truth: dict[str, list] = {k: [] for k in TRUTH_KEYS}
+        self._truth_flushed = 0  # rows already in truth.d/
+        self._truth_chunks = 0
+        self._flusher: threading.Thread | None = None
 
     # --- construction -------------------------------------------------------------------
 
@@ -369,6 +402,7 @@ class SimServer:
                         k * dt, self._health["rtf"], self._health["lag_ms"],
                     )  # fmt: skip
                     next_stats += self.opts.stats_interval_s
+                    self._flush_truth_chunk()
                     gc.collect(0)
         finally:
             if gc_was_enabled:
@@ -381,6 +415,33 @@ class SimServer:
             self.close()
         return self.stats.summary()
 
+    def _flush_truth_chunk(self) -> None:
+        """Hand the truth rows since the last chunk to a writer thread (a previous write still
+        running is waited for: never two at once)."""
+        out = self.opts.out_dir
+        T = self._truth
+        n = len(T["t_s"])
+        if out is None or n == self._truth_flushed:
+            return
+        rows = {k: v[self._truth_flushed : n] for k, v in T.items()}  # list slices: cheap, the loop goes on
+        self._truth_flushed = n
+        path = out / "truth.d" / f"{self._truth_chunks:05d}.npz"
+        self._truth_chunks += 1
+        if self._flusher is not None:
+            self._flusher.join()
+
+        def write() -> None:
+            try:
+                path.parent.mkdir(exist_ok=True)
+                tmp = path.with_suffix(".tmp.npz")
+                np.savez(tmp, **{k: np.array(v) for k, v in rows.items()})
+                tmp.replace(path)
+            except OSError as e:
+                log.warning("truth chunk %s not written: %s", path, e)
+
+        self._flusher = threading.Thread(target=write, name="truth-flush", daemon=True)
+        self._flusher.start()
+
     def close(self) -> None:
         for ap in getattr(self, "autopilots", []):
             ap.close()
@@ -390,8 +451,16 @@ class SimServer:
         out = self.opts.out_dir
         if out is not None:
             T = self._truth
+            if self._flusher is not None:
+                self._flusher.join()
             if T["t_s"]:
-                np.savez_compressed(out / "truth.npz", **{k: np.array(v) for k, v in T.items()})
+                self._flush_truth_chunk()  # the tail first: cheap, so a kill during the big write loses nothing
+                if self._flusher is not None:
+                    self._flusher.join()
+                tmp = out / "truth.tmp.npz"
+                np.savez_compressed(tmp, **{k: np.array(v) for k, v in T.items()})
+                tmp.replace(out / "truth.npz")
+                shutil.rmtree(out / "truth.d", ignore_errors=True)
             summary = self.stats.summary()
             summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
             summary["autopilots"] = [

@@ -143,3 +143,45 @@ def test_receiver_delay_shifts_arrival_time():
         assert rx._release_due(1.0299) == 0
         assert rx._release_due(1.031) == 1
         assert rx.latest_imu.arrival_s == pytest.approx(1.030)
+
+
+def test_vehicle_link_fault_drops_and_delays_on_the_simulation_clock():
+    # The server-side fault layer (--fault vehicle:...): what the autopilot's offboard link
+    # receives is dropped or handled later on the simulation clock. Private loopback ports.
+    import socket
+    import time
+
+    from pymavlink.dialects.v20 import common as mavlink2
+    from sitl_helpers import free_port_bases, make_autopilot, make_vehicle
+
+    from sim_bridge.autopilot import MASK_VELOCITY
+
+    def setpoint():
+        return mavlink2.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, MASK_VELOCITY, 0, 0, 0, 1.0, 0, 0,
+                                                                      0, 0, 0, 0, 0)  # fmt: skip
+
+    client = mavlink2.MAVLink(None, 245, 190)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for spec, expect in ((FaultSpec("vehicle", drop=1.0), "dropped"), (FaultSpec("vehicle", delay_ms=100.0), "late")):
+        bases = free_port_bases(1, start=47400)
+        fault = FaultInjector(spec, seed=1)
+        ap = make_autopilot(0, make_vehicle((0.0, 0.0, -3.0)), start_armed=True, offboard_fault=fault,
+                            gcs_remote_port=bases["gcs_local_base"] + 5, **bases)  # fmt: skip
+        try:
+            dest = ("127.0.0.1", bases["offboard_local_base"])
+            for _ in range(10):
+                tx.sendto(setpoint().pack(client), dest)
+            time.sleep(0.05)  # loopback delivery
+            ap.poll(1.0)
+            assert fault.counters["offered"] == 10
+            if expect == "dropped":
+                assert fault.counters["dropped"] == 10 and ap.offboard_link.setpoints == 0
+            else:
+                assert ap.offboard_link.setpoints == 0 and fault.pending == 10  # held back ...
+                ap.poll(1.0999)
+                assert ap.offboard_link.setpoints == 0
+                ap.poll(1.1001)  # ... until 100 ms of simulation time have passed
+                assert ap.offboard_link.setpoints == 10 and ap.last_setpoint_t == pytest.approx(1.1001)
+        finally:
+            ap.close()
+    tx.close()
