@@ -485,7 +485,7 @@ class EmbeddedAutopilot:
 
         # counters
         self.rejected: dict[str, int] = {k: 0 for k in ("malformed", "nonfinite", "force", "frame", "incomplete",
-                                                       "unsupported")}
+                                                       "unsupported", "other_target")}
         self.commands: dict[int, int] = {}
         self.command_results: dict[int, int] = {}
         self.messages_received = 0
@@ -658,7 +658,10 @@ class EmbeddedAutopilot:
             handler(self, link, msg)
 
     def _for_us(self, target_system: int, target_component: int) -> bool:
-        return target_system in (0, self.sysid) and target_component in (0, COMP_ID)
+        if target_system in (0, self.sysid) and target_component in (0, COMP_ID):
+            return True
+        self.rejected["other_target"] += 1  # not ours (another vehicle's on a shared link): ignored, counted
+        return False
 
     # ------------------------------------------------------------------ commands
     def _on_command_long(self, link: _Link, m) -> None:

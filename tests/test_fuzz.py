@@ -407,6 +407,25 @@ def test_autopilot_inbound_never_raises_and_never_commands_nan(autopilot, datagr
         assert all(math.isfinite(v) for v in ap.params.values())
 
 
+@settings(max_examples=200, suppress_health_check=SLOW_OK)
+@given(st.integers(0, 255), st.integers(0, 255), st.sampled_from(["local", "attitude", "command", "param"]))
+def test_autopilot_counts_and_ignores_other_targets(autopilot, tsys, tcomp, kind):
+    ap, veh, _ = autopilot
+    if tsys in (0, ap.sysid) and tcomp in (0, 1):
+        tsys = ap.sysid + 1  # make it someone else's
+    msg = {
+        "local": lambda: mavlink2.MAVLink_set_position_target_local_ned_message(0, tsys, tcomp, 1, MASK_VELOCITY, 0, 0,
+                                                                                0, 5.0, 0, 0, 0, 0, 0, 0, 0),
+        "attitude": lambda: mavlink2.MAVLink_set_attitude_target_message(0, tsys, tcomp, 7, [1, 0, 0, 0], 0, 0, 0, 1.0),
+        "command": lambda: mavlink2.MAVLink_command_long_message(tsys, tcomp, 400, 0, 0, 21196, 0, 0, 0, 0, 0),
+        "param": lambda: mavlink2.MAVLink_param_set_message(tsys, tcomp, b"MPC_XY_P", 4.0, 9),
+    }[kind]()  # fmt: skip
+    before = (ap.rejected["other_target"], ap.last_setpoint_t, ap.armed, ap.param("MPC_XY_P"), ap.datagrams_sent)
+    ap.feed(ap.offboard_link, _pack(msg))
+    after = (ap.rejected["other_target"], ap.last_setpoint_t, ap.armed, ap.param("MPC_XY_P"), ap.datagrams_sent)
+    assert after == (before[0] + 1, *before[1:])  # counted once, nothing changed, nothing answered
+
+
 def test_autopilot_bit_flips_never_reach_a_handler(autopilot):
     # Exhaustive over every bit of one setpoint frame: MAVLink's CRC must catch every flip (a
     # damaged setpoint is never handled), and each damaged datagram is counted.
