@@ -7,11 +7,13 @@ Everything talks real UDP on 127.0.0.1 only.
 from __future__ import annotations
 
 import math
+import os
 import socket
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -28,6 +30,22 @@ HOST = "127.0.0.1"
 MASS_KG = 1.5
 THRUST_TO_WEIGHT = 2.0
 MAX_TILT_DEG = 50.0
+
+
+# ----------------------------------------------------------------------------- processes
+def processes_naming(path: Path) -> list[str]:
+    """Every process (but pytest) whose command line names ``path``: a run's children left behind."""
+    alive = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if str(path) in cmd and "pytest" not in cmd:
+            alive.append(f"{pid}: {cmd}")
+    return alive
 
 
 # ----------------------------------------------------------------------------- ports

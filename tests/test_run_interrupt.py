@@ -9,7 +9,6 @@ Uses the standard SITL ports (14540+, 14650, 14651, 18570+) like test_sitl_run.p
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sitl_helpers import processes_naming
 
 SCENARIO = "ch5_three_leaders"
 OVERRIDES = [  # the flyable settings of test_sitl_run.py, three leaders only
@@ -27,21 +27,6 @@ OVERRIDES = [  # the flyable settings of test_sitl_run.py, three leaders only
     "vehicles.max_thrust_N=100",
     "vehicles.max_tilt_deg=60",
 ]
-
-
-def _alive(out: Path) -> list[str]:
-    """Every process whose command line names the run directory (the launcher's children)."""
-    alive = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if str(out) in cmd and "pytest" not in cmd:
-            alive.append(f"{pid}: {cmd}")
-    return alive
 
 
 def _start(out: Path) -> subprocess.Popen:
@@ -80,7 +65,7 @@ def test_interrupted_run_writes_a_partial_summary_and_leaves_nothing(tmp_path, s
             proc.wait()
     assert proc.returncode == 128 + sig, (proc.returncode, stderr[-3000:])
     assert "Traceback" not in stderr, stderr[-3000:]
-    assert not _alive(out), _alive(out)
+    assert not processes_naming(out), processes_naming(out)
     s = json.loads((out / "summary.json").read_text())
     assert s["partial"] is True and s["interrupted_by"] == signal.Signals(sig).name and s["mode"] == "sitl"
     assert s["scenario"] == SCENARIO

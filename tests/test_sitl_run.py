@@ -7,13 +7,12 @@ that the tlog is readable by pymavlink."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
+from sitl_helpers import processes_naming
 
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = [
@@ -40,21 +39,6 @@ def run_dir(tmp_path_factory):
     return out
 
 
-def _children_alive(out: Path) -> list[str]:
-    """Any process still running with the run directory in its command line."""
-    alive = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if str(out) in cmd and "pytest" not in cmd:
-            alive.append(cmd)
-    return alive
-
-
 def test_sitl_run_converges_and_cleans_up(run_dir):
     s = json.loads((run_dir / "summary.json").read_text())
     assert s["mode"] == "sitl"
@@ -67,7 +51,7 @@ def test_sitl_run_converges_and_cleans_up(run_dir):
     assert sitl["setpoint_rate_hz_p50"] >= 90.0
     assert sitl["payload_packets_rejected"] == 0
     assert sitl["payload_stream_rate_hz"] >= 240.0  # HIGHRES_IMU is sent at 250 Hz
-    assert not _children_alive(run_dir)
+    assert not processes_naming(run_dir)
 
 
 def test_tlog_is_readable(run_dir):
