@@ -569,6 +569,9 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # the reader (e.g. `| head`) went away: not an error of ours
         sys.stderr.close()
         return 0
+    except KeyboardInterrupt:  # Ctrl-C outside a run's own handling: no traceback
+        print("towline: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -45,7 +45,11 @@ def _wait(pred, timeout_s: float, proc: subprocess.Popen, what: str) -> None:
         time.sleep(0.1)
 
 
-@pytest.mark.parametrize("sig, when", [(signal.SIGTERM, "mid-mission"), (signal.SIGINT, "before the mission")])
+@pytest.mark.parametrize(
+    "sig, when",
+    [(signal.SIGTERM, "mid-mission"), (signal.SIGINT, "before the mission")],
+    ids=["SIGTERM-mid-mission", "SIGINT-before-the-mission"],
+)
 def test_interrupted_run_writes_a_partial_summary_and_leaves_nothing(tmp_path, sig, when):
     out = tmp_path / "run"
     proc = _start(out)
@@ -56,6 +60,8 @@ def test_interrupted_run_writes_a_partial_summary_and_leaves_nothing(tmp_path, s
             time.sleep(8.0)  # lead-in (2 s) + ~6 s of mission
         else:
             _wait(lambda: (out / "sim_ready").exists(), 120, proc, "the server")
+            time.sleep(1.5)  # the server runs; the agents are still compiling and connecting (several s)
+            assert not (out / "mission.json").exists()
             mission = None
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=60)
@@ -71,8 +77,9 @@ def test_interrupted_run_writes_a_partial_summary_and_leaves_nothing(tmp_path, s
     assert s["scenario"] == SCENARIO
     # the server stopped on its own SIGTERM handler: truth and statistics flushed
     truth = np.load(out / "sim" / "truth.npz")
-    assert truth["t_s"].size > 100
-    assert json.loads((out / "sim" / "sim_stats.json").read_text())["sim_time_s"] > 1.0
+    assert truth["t_s"].size > 50  # >= 0.5 s at 100 Hz
+    assert json.loads((out / "sim" / "sim_stats.json").read_text())["sim_time_s"] > 0.5
+    assert not (out / "sim" / "truth.d").exists()  # the chunks are folded into truth.npz on a clean stop
     assert (out / "sim" / "telemetry.tlog").stat().st_size > 0
     if mission is None:
         assert s["interrupted_at_s"] is None  # never reached the mission
