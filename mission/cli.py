@@ -46,11 +46,8 @@ _seconds = _positive("a number of seconds")
 
 
 def _port(text: str) -> int:
-    try:
-        p = int(text)
-    except ValueError:
-        p = -1
-    if not 1 <= p <= 65535:
+    p = _port_or_none(text)
+    if p is None:
         raise argparse.ArgumentTypeError(f"expected a UDP port 1..65535, got {text!r}")
     return p
 
@@ -103,8 +100,10 @@ def check_connect_url(url: str) -> str:
     """A pymavlink connection string: ``udpin:HOST:PORT`` (``udpout``, ``udp``, ``udpbcast``,
     ``tcp``, ``tcpin``) or a serial device path."""
     allowed = "udpin:0.0.0.0:14550, udpout:HOST:PORT, tcp:HOST:PORT, or a serial device such as /dev/ttyUSB0"
-    if url.startswith("/") or url.upper().startswith("COM"):
-        if not Path(url.split(",")[0]).exists() and not url.upper().startswith("COM"):
+    if url.upper().startswith("COM"):  # a Windows serial port: nothing to check here
+        return url
+    if url.startswith("/"):  # a serial device, optionally DEVICE,BAUD
+        if not Path(url.split(",")[0]).exists():
             raise ScenarioError("--connect", "url", f"{url!r}: no such serial device; allowed: {allowed}")
         return url
     scheme, sep, rest = url.partition(":")
