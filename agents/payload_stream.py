@@ -257,7 +257,7 @@ class PayloadStreamReceiver:
 
     def poll(self, max_datagrams: int = 1000) -> int:
         """Drain up to ``max_datagrams`` datagrams without blocking; returns frames accepted."""
-        accepted = 0 if self.fault is None else self._release_due(time.monotonic())
+        accepted = 0 if self.fault is None else self.release_due(time.monotonic())
         recv = self.sock.recv
         for _ in range(max_datagrams):
             try:
@@ -300,9 +300,11 @@ class PayloadStreamReceiver:
     def _feed_through_fault(self, datagram: bytes, arrival_s: float) -> int:
         """:meth:`feed` behind the fault layer: offer the datagram, handle whatever is due now."""
         self.fault.offer(datagram, arrival_s)
-        return self._release_due(arrival_s)
+        return self.release_due(arrival_s)
 
-    def _release_due(self, now_s: float) -> int:
+    def release_due(self, now_s: float) -> int:
+        """Handle the datagrams the fault layer holds that are due by ``now_s`` (:meth:`poll` calls it
+        on the wall clock; a caller feeding on another clock, e.g. a lockstep simulation, calls it)."""
         n = 0
         for t_arrival, datagram in self.fault.release(now_s):
             n += PayloadStreamReceiver.feed(self, datagram, t_arrival)

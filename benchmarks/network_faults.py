@@ -1,7 +1,7 @@
 """Network faults against consensus and tracking (issue 7): one real ``towline run`` per cell.
 
-    python benchmarks/network_faults.py [--quick] [--scenario ch5_three_leaders] [--duration 20]
-                                        [--jitter-frac 0.25] [--vehicle-link] [--out runs/faults]
+    python benchmarks/network_faults.py [--quick] [--in-process] [--scenario ch5_three_leaders]
+                                        [--duration 20] [--jitter-frac 0.25] [--vehicle-link] [--out DIR]
 
 Cells: drop P in {0, 5, 20} % x delay D in {0, 20, 50} ms on every agent's payload stream
 (``--fault drop=P,delay_ms=D,jitter_ms=J`` with J = jitter-frac x D, so a delayed stream is
@@ -17,6 +17,15 @@ and what the agents did (holds and exit reasons): ``tracks`` (settled), ``degrad
 The default ``--set`` overrides are the flyable settings of tests/test_sitl_run.py (elastic
 cables leaning outward, 100 Hz control, PX4-like thrust and tilt limits); ``--set`` replaces
 them. Uses the standard SITL ports: run it on an otherwise idle machine, one run at a time.
+
+``--in-process`` measures the same cells on the lockstep path instead, in this process on
+private loopback ports (safe next to other runs; ~10x faster than real time): the real
+server (``SimServer``, stepped unpaced), the real receivers with the real fault layer on the
+simulation clock, and each agent's own law / estimator / safety-limit code at the control
+rate, its setpoints fed to its autopilot through the autopilot's MAVLink parser. What it
+leaves out: MAVSDK and the process boundaries, the vehicle's own telemetry (the agents read
+their vehicle's state directly) and every wall-clock effect (CPU contention, scheduling). The
+summary is the same ``sitl_summary`` a real run writes.
 """
 
 from __future__ import annotations
@@ -55,13 +64,19 @@ def run_cell(args, drop: float, delay_ms: float, out: Path) -> dict:
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.duration + 240)
     wall = time.monotonic() - t0
-    row = {"drop": drop, "delay_ms": delay_ms, "jitter_ms": jitter, "wall_s": wall, "rc": proc.returncode,
-           "command": " ".join(cmd[1:])}  # fmt: skip
     summary_path = out / "summary.json"
     if not summary_path.exists():
-        row["verdict"] = f"no summary (exit {proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}"
-        return row
-    s = json.loads(summary_path.read_text())
+        return {"drop": drop, "delay_ms": delay_ms, "jitter_ms": jitter, "wall_s": wall, "rc": proc.returncode,
+                "command": " ".join(cmd[1:]),
+                "verdict": f"no summary (exit {proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}"}  # fmt: skip
+    return _row_from(out, drop, delay_ms, jitter, wall, proc.returncode, " ".join(cmd[1:]),
+                     json.loads(summary_path.read_text()))  # fmt: skip
+
+
+def _row_from(out: Path, drop: float, delay_ms: float, jitter: float, wall: float, rc: int, command: str,
+              s: dict) -> dict:  # fmt: skip
+    """One table row from a run directory's summary and agent statistics."""
+    row = {"drop": drop, "delay_ms": delay_ms, "jitter_ms": jitter, "wall_s": wall, "rc": rc, "command": command}
     sitl, pay, cons = s.get("sitl", {}), s.get("payload", {}), s.get("consensus") or {}
     agents = []
     for p in sorted((out / "agents").glob("uav_*.json")):
@@ -97,23 +112,174 @@ def run_cell(args, drop: float, delay_ms: float, out: Path) -> dict:
     return row
 
 
+def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
+    """One cell on the lockstep path (see the module docstring); writes the run directory layout."""
+    import numpy as np
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from agents.agent import OFFBOARD_AFTER_SETPOINTS, AgentLaw, AgentStats, limit_accel
+    from agents.estimation import PayloadEstimator
+    from agents.payload_stream import PayloadStreamReceiver
+    from mission.catalog import load_scenario
+    from mission.sitl_summary import sitl_summary
+    from sim_bridge.server import ServerOptions, SimServer
+    from towline.faults import FaultInjector, FaultSpec, stream_seed
+    from towline.keys import generate_key
+    from towline.payload import E3
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from sitl_helpers import free_port_bases, free_udp_port
+
+    jitter = args.jitter_frac * delay_ms
+    sc = load_scenario(args.scenario, args.set or FLYABLE)
+    spec = FaultSpec("payload", drop, delay_ms, jitter)
+    vspec = FaultSpec("vehicle", drop, delay_ms, jitter) if args.vehicle_link else None
+    key = generate_key()
+    b = free_port_bases(sc.agents.n_agents, start=47600)
+    mission_start = 3.0
+    mission = {"mission_start_s": mission_start, "mission_end_s": mission_start + args.duration}
+    srv = SimServer(sc, ServerOptions(
+        key=key, out_dir=out / "sim", duration_s=None, realtime=False,
+        payload_stream_dest=("127.0.0.1", free_udp_port()), monitor_dest=("127.0.0.1", free_udp_port()),
+        gcs_port=free_udp_port(), offboard_local_base=b["offboard_local_base"],
+        offboard_remote_base=b["offboard_remote_base"], offboard_remote_high_base=b["offboard_remote_base_high"],
+        gcs_local_base=b["gcs_local_base"], vehicle_fault=vspec,
+    ))  # fmt: skip
+    n = sc.agents.n_agents
+    g, m = sc.payload.gravity_m_s2, sc.vehicles.mass_kg
+    agents = []
+    for i in range(n):
+        law = AgentLaw(sc, i)
+        law.warm_up()
+        fault = FaultInjector(spec, stream_seed(spec, sc.scenario.seed, i)) if spec.active else None
+        agents.append({
+            "law": law, "est": PayloadEstimator(gravity_m_s2=g), "stats": AgentStats(), "offboard": False,
+            "rx": PayloadStreamReceiver(key, port=0, bind_addr="127.0.0.1", fault=fault), "started": False,
+            "mav": mavlink2.MAVLink(None, srcSystem=i + 1, srcComponent=191), "last_rate": 0.0, "last_mon": -1.0,
+        })  # fmt: skip
+    clock = {"t": 0.0}
+    tlog_tap = srv.imu.tap
+
+    def tap(datagram: bytes) -> None:  # the broadcast: every receiver gets every datagram at "now"
+        if tlog_tap is not None:
+            tlog_tap(datagram)
+        for a in agents:
+            a["rx"].feed(datagram, clock["t"])
+
+    srv.imu.tap = tap
+    rows = []
+    dt = srv.dt
+    ctrl_every = max(1, int(round(1.0 / (dt * sc.rates.control_rate_hz))))
+    t_end = mission["mission_end_s"]
+    srv.prepare()
+    k = 0
+    wall0 = time.perf_counter()
+    try:
+        while k * dt <= t_end + 1e-9:
+            clock["t"] = t = k * dt
+            srv.step(k)
+            if k % ctrl_every == 0:
+                for i, a in enumerate(agents):
+                    _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, OFFBOARD_AFTER_SETPOINTS,
+                                np, mavlink2)  # fmt: skip
+            k += 1
+    finally:
+        srv.stats.steps, srv.stats.sim_time_s = k, k * dt
+        srv.stats.wall_s = time.perf_counter() - wall0
+        srv.stats.lags_ms = [np.zeros(1)]
+        srv.close()
+        for i, a in enumerate(agents):
+            a["stats"].exit_reason = a["stats"].exit_reason or "mission complete"
+            (out / "agents").mkdir(parents=True, exist_ok=True)
+            summary = a["stats"].summary(dict(a["rx"].counters))
+            (out / "agents" / f"uav_{i:02d}.json").write_text(json.dumps(summary, indent=2) + "\n")
+            a["rx"].close()
+    if rows:
+        t_, sysid, name, x, y, z = zip(*rows, strict=True)
+        np.savez_compressed(out / "monitor.npz", t_s=np.array(t_), sysid=np.array(sysid), name=np.array(name),
+                            xyz=np.stack([x, y, z], -1))  # fmt: skip
+    s = sitl_summary(sc, out, mission)
+    s["partial"] = False
+    s["path"] = "in-process lockstep"
+    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    return _row_from(out, drop, delay_ms, jitter, time.perf_counter() - wall0, 0, "in-process", s)
+
+
+def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard_after, np, mavlink2) -> None:
+    """One control tick of agent i, as agents.agent._mission_loop does it, on the simulation clock."""
+    rx, est, law, stats = a["rx"], a["est"], a["law"], a["stats"]
+    ap = srv.autopilots[i]
+    if rx.fault is not None:
+        rx.release_due(t)  # the fault layer on the simulation clock
+    imu, odom = rx.latest_imu, rx.latest_odometry
+    if imu is not None:
+        est.update_imu_derivative(imu.time_usec * 1e-6, np.asarray(imu.gyro_rad_s))
+    meas = est.measurement(odom, imu)
+    stream_ok = meas is not None and odom is not None and t - odom.arrival_s < 0.5
+
+    def send(msg) -> None:
+        ap.feed(ap.offboard_link, msg.pack(a["mav"]))
+        a["mav"].seq = (a["mav"].seq + 1) % 256
+
+    if not stream_ok:
+        if a["offboard"]:
+            stats.holds.append({"t_sim": t, "reason": "payload stream lost"})
+            send(mavlink2.MAVLink_command_long_message(i + 1, 1, 176, 0, 129, 4, 3, 0, 0, 0, 0))  # hold
+            a["offboard"] = False
+        return
+    t_mission = meas.t_s - mission["mission_start_s"]
+    if t_mission < 0.0:
+        return
+    if not a["started"]:
+        law.start(meas)
+        a["started"] = True
+    st = srv.vehicles[i].state()
+    F, e = law.force(t_mission, meas, 1.0 / sc.rates.control_rate_hz, st.position_m, st.velocity_m_s)
+    acc = limit_accel(F / m + g * E3, g, sc.vehicles.max_thrust_N / m, sc.vehicles.max_tilt_deg)
+    if not np.all(np.isfinite(acc)):
+        acc = np.zeros(3)
+    send(mavlink2.MAVLink_set_position_target_local_ned_message(0, i + 1, 1, 1, 3135, 0, 0, 0, 0, 0, 0,
+                                                                *map(float, acc), 0, 0))  # fmt: skip
+    stats.setpoints += 1
+    stats.setpoint_times.append(t)
+    stats.latencies_ms.append((t - imu.arrival_s) * 1e3 if imu is not None else 0.0)
+    if not a["offboard"] and stats.setpoints >= offboard_after:
+        send(mavlink2.MAVLink_command_long_message(i + 1, 1, 176, 0, 129, 6, 0, 0, 0, 0, 0))
+        a["offboard"] = True
+    if t - a["last_mon"] >= 0.05 - 1e-9:  # the agent publishes its estimate at 20 Hz
+        a["last_mon"] = t
+        rows.append((t, i + 1, "est_mrp", *map(float, e[:3])))
+        rows.append((t, i + 1, "est_pos", *map(float, e[3:])))
+    if t - a["last_rate"] >= 1.0:
+        stats.stream_rates_hz.append(rx.rates_hz(t).get("HIGHRES_IMU", 0.0))
+        a["last_rate"] = t
+
+
 def _g(x, fmt: str) -> str:
-    return "n/a" if x is None else format(x, fmt)
+    width = "".join(c for c in fmt.split(".")[0] if c.isdigit())
+    return format("n/a", f">{width}") if x is None else format(x, fmt)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the four corner cells, 12 s each")
+    ap.add_argument("--in-process", action="store_true", help="the lockstep path in this process (private ports)")
     ap.add_argument("--scenario", default="ch5_three_leaders")
     ap.add_argument("--duration", type=float, default=None, help="mission seconds per cell (default 20, quick 12)")
     ap.add_argument("--jitter-frac", type=float, default=0.25, help="jitter_ms = this x delay_ms (default 0.25)")
     ap.add_argument("--vehicle-link", action="store_true", help="also fault the agent->vehicle links")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario overrides (replace the defaults)")
+    ap.add_argument("--drops", help="comma-separated drop probabilities instead of 0,0.05,0.2 (to look further)")
+    ap.add_argument("--delays-ms", help="comma-separated delays [ms] instead of 0,20,50")
     ap.add_argument("--out", default=f"runs/network-faults-{time.strftime('%Y%m%d-%H%M%S')}")
     args = ap.parse_args()
     if args.duration is None:
         args.duration = 12.0 if args.quick else 20.0
     drops, delays = (DROPS[::2], DELAYS_MS[::2]) if args.quick else (DROPS, DELAYS_MS)
+    if args.drops:
+        drops = tuple(float(x) for x in args.drops.split(","))
+    if args.delays_ms:
+        delays = tuple(float(x) for x in args.delays_ms.split(","))
     cells = [(p, d) for p in drops for d in delays]
     root = Path(args.out)
     rows = []
@@ -121,14 +287,15 @@ def main() -> None:
         out = root / f"drop{p * 100:g}_delay{d:g}"
         print(f"[{k}/{len(cells)}] drop {p * 100:g} %, delay {d:g} ms (+ jitter {args.jitter_frac * d:g} ms) -> {out}",
               flush=True)  # fmt: skip
-        row = run_cell(args, p, d, out)
+        row = (run_cell_in_process if args.in_process else run_cell)(args, p, d, out)
         rows.append(row)
         print(f"        {row['verdict']}; settling {_g(row.get('settling_s'), '.2f')} s, position error "
               f"{_g(row.get('pos_err_m'), '.3f')} m, {row['wall_s']:.0f} s wall", flush=True)  # fmt: skip
     root.mkdir(parents=True, exist_ok=True)
     (root / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     print()
-    print(f"{args.scenario}, {args.duration:g} s per cell, jitter = {args.jitter_frac:g} x delay"
+    print(f"{args.scenario}, {args.duration:g} s per cell, jitter = {args.jitter_frac:g} x delay, "
+          + ("in-process lockstep path" if args.in_process else "towline run")
           + (", vehicle links faulted too" if args.vehicle_link else ""))  # fmt: skip
     print(f"{'drop %':>6s} {'delay ms':>8s} {'settle s':>8s} {'pos err m':>9s} {'att err deg':>11s} "
           f"{'consensus s':>11s} {'late':>6s} {'rejected':>8s} {'fault-dropped':>13s}  agents")  # fmt: skip

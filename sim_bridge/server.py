@@ -356,12 +356,16 @@ class SimServer:
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
 
-    def run(self) -> dict:
+    def prepare(self) -> None:
+        """What :meth:`run` does before its first step (for callers that step the server themselves)."""
         self._inertia_inv = np.linalg.inv(self.model.inertia_kgm2) if self.spec is not None else None
         self._accel = np.zeros(6)
         self._health = {"rtf": 1.0, "lag_ms": 0.0}
         rigid_body.warm_up()
         towing.warm_up()
+
+    def run(self) -> dict:
+        self.prepare()
         end = self.opts.duration_s
         dt = self.dt
         chunk: list[float] = []

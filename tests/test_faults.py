@@ -120,7 +120,7 @@ def test_receiver_counts_reordered_genuine_frames_as_late_not_rejected():
             t = k * 0.004
             sig.ts += 400  # 4 ms of signing clock per frame
             rx.feed(sig(imu_msg(time_usec=int(t * 1e6)), ts=sig.ts), t)
-        rx._release_due(math.inf)  # what the next polls would release
+        rx.release_due(math.inf)  # what the next polls would release
         c = rx.counters
         assert c["fault_dropped"] == fault.counters["dropped"] > 0
         assert rx.rejected == 0
@@ -140,8 +140,8 @@ def test_receiver_delay_shifts_arrival_time():
     with PayloadStreamReceiver(KEY, port=0, bind_addr="127.0.0.1", fault=fault) as rx:
         assert rx.feed(sig(imu_msg()), 1.0) == 0  # held back
         assert rx.latest_imu is None and fault.pending == 1
-        assert rx._release_due(1.0299) == 0
-        assert rx._release_due(1.031) == 1
+        assert rx.release_due(1.0299) == 0
+        assert rx.release_due(1.031) == 1
         assert rx.latest_imu.arrival_s == pytest.approx(1.030)
 
 

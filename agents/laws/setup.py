@@ -72,7 +72,7 @@ def agent_layout(sc: Scenario, alone: bool = False) -> AgentLayout:
         lead = np.array(a.leader_slots or default_leader_slots(n, a.n_leaders))
         if alone:
             return AgentLayout(pts[lead], np.arange(lead.size), np.arange(0))
-        foll = np.array([k for k in range(n) if k not in set(lead.tolist())])
+        foll = np.array([k for k in range(n) if k not in set(lead.tolist())], dtype=int)  # int even when empty
         return AgentLayout(pts, lead, foll)
     if alone:
         return AgentLayout(np.zeros((0, 3)), np.arange(0), np.arange(0))
