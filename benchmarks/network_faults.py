@@ -14,9 +14,9 @@ and what the agents did (holds and exit reasons): ``tracks`` (settled), ``degrad
 (never inside the settling band but bounded), ``held`` (an agent held on a lost stream) or
 ``diverged`` (final position error above 1 m or attitude error above 30 deg).
 
-The default ``--set`` overrides are the flyable settings of tests/test_sitl_run.py (elastic
-cables leaning outward, 100 Hz control, PX4-like thrust and tilt limits); ``--set`` replaces
-them. Uses the standard SITL ports: run it on an otherwise idle machine, one run at a time.
+The scenario flies with its own ``[sitl]`` settings (what makes the thesis setup flyable);
+``--set`` adds overrides. Uses the standard SITL ports: run it on an otherwise idle machine,
+one run at a time.
 
 ``--in-process`` measures the same cells on the lockstep path instead, in this process on
 private loopback ports (safe next to other runs; ~10x faster than real time): the real
@@ -37,13 +37,6 @@ import sys
 import time
 from pathlib import Path
 
-FLYABLE = [
-    "cables.model=elastic",
-    "cables.lean=outward",
-    "rates.control_rate_hz=100",
-    "vehicles.max_thrust_N=100",
-    "vehicles.max_tilt_deg=60",
-]
 DROPS = (0.0, 0.05, 0.20)
 DELAYS_MS = (0.0, 20.0, 50.0)
 DIVERGED_POSITION_M = 1.0
@@ -58,7 +51,7 @@ def run_cell(args, drop: float, delay_ms: float, out: Path) -> dict:
     jitter = args.jitter_frac * delay_ms
     spec = fault_spec(drop, delay_ms, jitter)
     faults = ["--fault", spec] + (["--fault", "vehicle:" + spec] if args.vehicle_link else [])
-    sets = [a for o in (args.set or FLYABLE) for a in ("--set", o)]
+    sets = [a for o in (args.set or []) for a in ("--set", o)]
     cmd = [sys.executable, "-m", "mission.cli", "run", args.scenario, *sets, "--duration", str(args.duration),
            "--out", str(out), *faults]  # fmt: skip
     t0 = time.monotonic()
@@ -131,7 +124,7 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
     from sitl_helpers import free_port_bases, free_udp_port
 
     jitter = args.jitter_frac * delay_ms
-    sc = load_scenario(args.scenario, args.set or FLYABLE)
+    sc = load_scenario(args.scenario, args.set or [], sitl=True)
     spec = FaultSpec("payload", drop, delay_ms, jitter)
     vspec = FaultSpec("vehicle", drop, delay_ms, jitter) if args.vehicle_link else None
     key = generate_key()
@@ -169,7 +162,7 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
     srv.imu.tap = tap
     rows = []
     dt = srv.dt
-    ctrl_every = max(1, int(round(1.0 / (dt * sc.rates.control_rate_hz))))
+    ctrl_every = max(1, int(round(1.0 / (dt * sc.sitl.control_rate_hz))))
     t_end = mission["mission_end_s"]
     srv.prepare()
     k = 0
@@ -234,7 +227,7 @@ def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard
         law.start(meas)
         a["started"] = True
     st = srv.vehicles[i].state()
-    F, e = law.force(t_mission, meas, 1.0 / sc.rates.control_rate_hz, st.position_m, st.velocity_m_s)
+    F, e = law.force(t_mission, meas, 1.0 / sc.sitl.control_rate_hz, st.position_m, st.velocity_m_s)
     acc = limit_accel(F / m + g * E3, g, sc.vehicles.max_thrust_N / m, sc.vehicles.max_tilt_deg)
     if not np.all(np.isfinite(acc)):
         acc = np.zeros(3)
@@ -268,7 +261,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=None, help="mission seconds per cell (default 20, quick 12)")
     ap.add_argument("--jitter-frac", type=float, default=0.25, help="jitter_ms = this x delay_ms (default 0.25)")
     ap.add_argument("--vehicle-link", action="store_true", help="also fault the agent->vehicle links")
-    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario overrides (replace the defaults)")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario overrides (after its [sitl] ones)")
     ap.add_argument("--drops", help="comma-separated drop probabilities instead of 0,0.05,0.2 (to look further)")
     ap.add_argument("--delays-ms", help="comma-separated delays [ms] instead of 0,20,50")
     ap.add_argument("--out", default=f"runs/network-faults-{time.strftime('%Y%m%d-%H%M%S')}")

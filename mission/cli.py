@@ -52,6 +52,16 @@ def _port(text: str) -> int:
     return p
 
 
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return n
+
+
 def _finite(text: str) -> float:
     try:
         x = float(text)
@@ -66,7 +76,7 @@ _MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")
 _PYMAVLINK_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
 
 
-def _host_port(option: str, url: str, rest: str, allowed: str) -> None:
+def _check_host_port(option: str, url: str, rest: str, allowed: str) -> None:
     host, sep, port = rest.rpartition(":")
     if not sep or not host or _port_or_none(port) is None:
         raise ScenarioError(option, "url", f"{url!r} needs HOST:PORT with a port 1..65535; allowed: {allowed}")
@@ -92,7 +102,7 @@ def check_vehicle_url(url: str) -> str:
         if not rest:
             raise ScenarioError("--vehicle", "url", f"{url!r}: serial:// needs a device, e.g. serial:///dev/ttyUSB0")
     else:
-        _host_port("--vehicle", url, rest, allowed)
+        _check_host_port("--vehicle", url, rest, allowed)
     return url
 
 
@@ -109,7 +119,7 @@ def check_connect_url(url: str) -> str:
     scheme, sep, rest = url.partition(":")
     if not sep or scheme not in _PYMAVLINK_SCHEMES:
         raise ScenarioError("--connect", "url", f"{url!r}: expected one of {allowed}")
-    _host_port("--connect", url, rest, allowed)
+    _check_host_port("--connect", url, rest, allowed)
     return url
 
 
@@ -147,10 +157,10 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _load(args, extra: list[str] = ()):
+def _load(args, extra: list[str] = (), sitl: bool = False):
     from mission.catalog import load_scenario
 
-    return load_scenario(args.scenario, list(args.overrides) + list(extra))
+    return load_scenario(args.scenario, list(args.overrides) + list(extra), sitl)
 
 
 def _check_out(out: Path) -> Path:
@@ -327,7 +337,7 @@ def cmd_sim(args) -> int:
     from towline.keys import load_key
 
     extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
-    sc = _load(args, extra)
+    sc = _load(args, extra, sitl=True)
     # every user input is checked before anything is printed or started
     faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)")
     key = load_key(args.key) if args.key else None
@@ -361,7 +371,7 @@ def cmd_sim(args) -> int:
 def cmd_agent(args) -> int:
     from towline.keys import load_key
 
-    sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides))
+    sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides), sitl=True)
     if not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "an agent flies a towing scenario ('uav' leaders)")
     if not 0 <= args.uav < sc.agents.n_agents:
@@ -372,6 +382,7 @@ def cmd_agent(args) -> int:
         check_vehicle_url(args.vehicle)
     faults = _faults(args.fault, ("payload",), "an agent (vehicle: faults are applied by the server)")
     key = load_key(args.key)
+    command_key = load_key(args.command_key) if args.command_key else None
     import asyncio
 
     from agents.agent import AgentOptions, run_agent
@@ -386,6 +397,8 @@ def cmd_agent(args) -> int:
         mission_file=Path(args.mission_file) if args.mission_file else None,
         ready_file=Path(args.ready_file) if args.ready_file else None,
         stats_path=Path(args.stats) if args.stats else None,
+        command_key=command_key,
+        command_port=args.command_port,
         payload_fault=faults.get("payload"),
     )
     async def main() -> dict:
@@ -406,7 +419,7 @@ def cmd_agent(args) -> int:
 
 
 def cmd_run(args) -> int:
-    sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [])
+    sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [], sitl=True)
     faults = _faults(args.fault, ("payload", "vehicle"), "towline run")
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
@@ -421,6 +434,7 @@ def cmd_run(args) -> int:
         vehicle=sc.vehicles.model,
         autopilot=args.autopilot,
         duration_s=args.duration,
+        ready_timeout_s=args.ready_timeout,
         faults=[f.text() for f in faults.values()],
     )
     from mission.run import RunInterrupted
@@ -440,6 +454,52 @@ def cmd_run(args) -> int:
 
 def _fmt_s(x) -> str:
     return "n/a" if x is None else f"{x:.1f} s"
+
+
+def _host_port(text: str, what: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ScenarioError(what, what.lstrip("-"), f"expected HOST:PORT, e.g. 127.255.255.255:14652, got {text!r}")
+    return host, int(port)
+
+
+def cmd_reference(args) -> int:
+    import math
+
+    from mission.gcs import send_reference_change, stream_time_from_bus
+    from towline.commands import DENY_REASONS, reference_change_from_params
+    from towline.keys import load_key
+
+    try:
+        position = [float(x) for x in args.position.split(",")]
+    except ValueError:
+        position = []
+    if len(position) != 3 or not all(math.isfinite(v) for v in position):
+        raise ScenarioError("--position", "position", f"expected three finite numbers N,E,D, got {args.position!r}")
+    if not -180.0 <= args.angle_deg <= 180.0:
+        raise ScenarioError("--angle-deg", "angle-deg", f"must be in -180..180, got {args.angle_deg}")
+    axis = _axis(args.axis)
+    n = math.sqrt(sum(a * a for a in axis))
+    rv = [a / n * math.radians(args.angle_deg) for a in axis]
+    dest = _host_port(args.dest, "--dest")
+    key = load_key(args.key)
+    try:
+        t_act = args.at if args.at is not None else stream_time_from_bus(args.bus_port) + args.in_s
+    except TimeoutError as exc:
+        raise ScenarioError("--in", "in", f"{exc}: give the activation time with --at instead") from None
+    change = reference_change_from_params([*position, *rv, t_act], geofence_m=1e9)
+    if isinstance(change, int):
+        raise ScenarioError("reference", "reference", DENY_REASONS[change])
+    answers = send_reference_change(key, change, dest, expect=args.expect)
+    print(f"reference change for t = {t_act:.3f} s (stream clock): position {position} m, "
+          f"{args.angle_deg:g} deg about {axis}")  # fmt: skip
+    for sysid, (result, reason) in sorted(answers.items()):
+        print(f"  uav {sysid - 1}: {'accepted' if result == 0 else 'refused: ' + reason}")
+    if not answers:
+        print("  no leader answered (are they running with --command-key, on this network?)")
+    refused = [s for s, (r, _) in answers.items() if r != 0]
+    missing = args.expect is not None and len(answers) < args.expect
+    return 1 if refused or missing or not answers else 0
 
 
 def cmd_monitor(args) -> int:
@@ -515,10 +575,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
+    p.add_argument(
+        "--command-key",
+        metavar="FILE",
+        help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
+    )
+    p.add_argument("--command-port", type=_port, default=14652, metavar="PORT", help="the command link's UDP port")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="network faults on the received payload stream, e.g. drop=0.05,delay_ms=20,jitter_ms=5 "
                         "(keys drop, delay_ms, jitter_ms, seed)")  # fmt: skip
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("reference", help="change the leaders' reference live: one signed command to all leaders")
+    p.add_argument("--key", required=True, metavar="FILE", help="the GCS command link's signing key (gcs.key of a run)")
+    p.add_argument("--position", required=True, metavar="N,E,D", help="new payload position, m, from the start pose")
+    p.add_argument("--axis", default="0,0,1", metavar="X,Y,Z", help="rotation axis of the new attitude (NED)")
+    p.add_argument("--angle-deg", type=_finite, default=0.0, metavar="A", help="rotation angle, -180..180 deg")
+    when = p.add_mutually_exclusive_group(required=True)
+    when.add_argument("--at", type=_finite, metavar="T", help="activation time on the shared stream clock, s")
+    when.add_argument(
+        "--in",
+        dest="in_s",
+        type=_seconds,
+        metavar="S",
+        help="activate S seconds from now (the clock read from the monitoring bus)",
+    )
+    p.add_argument("--dest", default="127.255.255.255:14652", metavar="HOST:PORT", help="where the leaders listen")
+    p.add_argument("--bus-port", type=_port, default=14651, help="the monitoring bus port (for --in)")
+    p.add_argument("--expect", type=_count, metavar="N", help="wait for N leaders' answers (default: 2 s)")
+    p.set_defaults(func=cmd_reference)
 
     p = sub.add_parser("run", help="the full SITL run: server, one agent process per UAV, logger; real time")
     _scenario_args(p)
@@ -526,6 +611,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-run-TIME)")
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
     p.add_argument("--autopilot", choices=("embedded",), default="embedded")
+    p.add_argument(
+        "--ready-timeout",
+        type=_seconds,
+        default=90.0,
+        metavar="S",
+        help="seconds to wait for the server and for every agent to be ready (default 90)",
+    )
     p.add_argument("--fault", action="append", default=[], metavar="[STREAM:]SPEC",
                    help="network faults, e.g. drop=0.05,delay_ms=20,jitter_ms=5 on every agent's payload stream "
                         "(payload:, the default) or vehicle:SPEC on the agent->vehicle links; repeatable")  # fmt: skip

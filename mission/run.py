@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from agents.laws.setup import agent_layout
 from mission.monitor import AGENT_COMPID, SERVER_SYSID, bus_socket
 from sim_bridge.server import load_truth
 from towline.keys import write_key
@@ -46,7 +47,7 @@ log = logging.getLogger(__name__)
 # On one machine the simulator is the truth and must keep real time; the agents (14 processes
 # on two cores for the largest scenario) yield to it: an agent that runs late sees a late stream
 # (and says so in its latency figures), a late simulator would falsify the physics.
-AGENT_NICE = 5
+AGENT_NICE = 10
 
 
 @dataclass
@@ -176,12 +177,16 @@ class Children:
             if nice:
                 os.nice(nice)
 
-        # no signal handler may run between the fork and the bookkeeping: a child started but not
-        # recorded would never be torn down
+        # its own process group (torn down with killpg; a terminal's Ctrl-C reaches only the launcher,
+        # which tears down), but not its own session: with the kernel's autogroup scheduling (on by
+        # default) every session is a group that gets an equal share of the CPU whatever its nice
+        # value, so 13 agents in 13 sessions would starve the simulator to a fourteenth of the machine.
+        # No signal handler may run between the fork and the bookkeeping (issue 7): a child started
+        # but not recorded would never be torn down.
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         try:
             p = subprocess.Popen(
-                argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env, preexec_fn=lower_priority
+                argv, stdout=fh, stderr=subprocess.STDOUT, process_group=0, env=env, preexec_fn=lower_priority
             )
             self.procs[name] = p
         finally:
@@ -288,9 +293,15 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
     out = opts.out
     for sub in ("logs", "agents"):
         (out / sub).mkdir(parents=True, exist_ok=True)
+    # a reused --out: the readiness and mission files of an earlier run must not start this one
+    for stale in [out / "sim_ready", out / "mission.json", *(out / "agents").glob("uav_*.ready")]:
+        stale.unlink(missing_ok=True)
     key_path = out / "payload.key"
     if not key_path.exists():
         write_key(key_path)
+    gcs_key_path = out / "gcs.key"  # the GCS -> leaders command link (towline reference --key)
+    if not gcs_key_path.exists():
+        write_key(gcs_key_path)
     n = sc.agents.n_agents
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
@@ -311,12 +322,14 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
                          "--out", str(out / "sim"), "--ready-file", str(out / "sim_ready"), *sim_faults],
         )  # fmt: skip
         _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
+        leaders = set(agent_layout(sc).leader_rows.tolist())
         for i in range(n):
+            command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never
             children.start(
                 f"agent_{i:02d}",
                 py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                       "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
-                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *agent_faults],
+                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults],
                 nice=AGENT_NICE,
             )  # fmt: skip
 

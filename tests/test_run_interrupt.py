@@ -20,19 +20,11 @@ import pytest
 from sitl_helpers import processes_naming
 
 SCENARIO = "ch5_three_leaders"
-OVERRIDES = [  # the flyable settings of test_sitl_run.py, three leaders only
-    "cables.model=elastic",
-    "cables.lean=outward",
-    "rates.control_rate_hz=100",
-    "vehicles.max_thrust_N=100",
-    "vehicles.max_tilt_deg=60",
-]
 
 
 def _start(out: Path) -> subprocess.Popen:
-    sets = [a for o in OVERRIDES for a in ("--set", o)]
-    return subprocess.Popen(
-        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "20", "--out", str(out)],
+    return subprocess.Popen(  # flown with the scenario's own [sitl] settings
+        [sys.executable, "-m", "mission.cli", "run", SCENARIO, "--duration", "20", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 

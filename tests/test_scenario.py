@@ -97,6 +97,10 @@ BAD_INPUTS = [
         overrides=("rates.physics_dt_s=0.001", "rates.control_rate_hz=300")),
     Bad("control-faster-than-physics", "rates.control_rate_hz", ("integer multiple",),
         overrides=("rates.physics_dt_s=0.01", "rates.control_rate_hz=1000")),
+    Bad("sitl-set-not-strings", "sitl.set", ("expected a list of strings",), scenario="FILE",
+        file_text="[sitl]\nset = [1, 2]\n"),
+    Bad("sitl-rate-not-multiple", "sitl.control_rate_hz", ("integer multiple", "SITL control rate", "300 Hz"),
+        overrides=("rates.physics_dt_s=0.001", "sitl.control_rate_hz=300")),
     Bad("two-force-followers", "agents.n_followers", ("at least 3",), scenario="ch2_underactuated",
         overrides=("agents.n_followers=2",)),
     Bad("gain-shares-wrong-length", "agents.gain_shares", ("needs 11 entries", "got 2"),
@@ -396,6 +400,37 @@ BAD_ARGS = [
     BadArg("keygen-exists", ("keygen", "{key}"), ("{key}", "already exists", "--force")),
     BadArg("keygen-no-directory", ("keygen", "{missing}/k.key"), ("{missing}/k.key", "no such directory")),
     BadArg("keygen-is-directory", ("keygen", "{empty}", "--force"), ("{empty}", "is a directory")),
+    # reference (every row also names a missing key file: a row that wrongly passed would fail there,
+    # before anything is sent)
+    BadArg("reference-position-two", ("reference", "--key", "{missing}", "--position", "1,2", "--at", "10"),
+           ("--position", "three finite numbers")),
+    BadArg("reference-position-nan", ("reference", "--key", "{missing}", "--position", "1,nan,0", "--at", "10"),
+           ("--position", "finite")),
+    BadArg("reference-angle-range", ("reference", "--key", "{missing}", "--position", "1,0,0", "--angle-deg", "200",
+                                     "--at", "10"), ("--angle-deg", "-180..180")),
+    BadArg("reference-angle-nan", ("reference", "--key", "{missing}", "--position", "1,0,0", "--angle-deg", "nan",
+                                   "--at", "10"), ("--angle-deg", "finite")),
+    BadArg("reference-axis-zero", ("reference", "--key", "{missing}", "--position", "1,0,0", "--angle-deg", "30",
+                                   "--axis", "0,0,0", "--at", "10"), ("--axis", "not all zero")),
+    BadArg("reference-dest", ("reference", "--key", "{missing}", "--position", "1,0,0", "--dest", "nohost",
+                              "--at", "10"), ("--dest", "HOST:PORT")),
+    BadArg("reference-missing-key", ("reference", "--key", "{missing}", "--position", "1,0,0", "--at", "10"),
+           ("{missing}", "no such file")),
+    BadArg("reference-bad-key", ("reference", "--key", "{badkey}", "--position", "1,0,0", "--at", "10"),
+           ("{badkey}", "64 hex characters")),
+    BadArg("reference-no-time", ("reference", "--key", "{missing}", "--position", "1,0,0"), ("--at", "--in")),
+    BadArg("reference-in-negative", ("reference", "--key", "{missing}", "--position", "1,0,0", "--in", "-2"),
+           ("--in", "> 0")),
+    BadArg("reference-expect-zero", ("reference", "--key", "{missing}", "--position", "1,0,0", "--at", "10",
+                                     "--expect", "0"), ("--expect", ">= 1")),
+    BadArg("reference-bus-port", ("reference", "--key", "{missing}", "--position", "1,0,0", "--in", "2",
+                                  "--bus-port", "0"), ("--bus-port", "1..65535")),
+    BadArg("agent-command-port", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{key}",
+                                  "--command-port", "70000", *_SAFE_AGENT), ("--command-port", "1..65535")),
+    BadArg("agent-bad-command-key", ("agent", "--scenario", "ch5_three_leaders", "--uav", "0", "--key", "{key}",
+                                     "--command-key", "{badkey}", *_SAFE_AGENT), ("{badkey}", "64 hex characters")),
+    BadArg("run-ready-timeout", ("run", "ch5_three_leaders", "--ready-timeout", "0", *_SAFE_OUT),
+           ("--ready-timeout", "> 0")),
     # no subcommand at all
     BadArg("no-command", (), ("COMMAND", "required")),
     BadArg("unknown-command", ("fly",), ("'fly'", "study")),
@@ -458,3 +493,24 @@ def test_the_table_covers_every_subcommand():
     sub = next(a for a in build_parser()._actions if isinstance(a, __import__("argparse")._SubParsersAction))
     covered = {c.argv[0] for c in BAD_ARGS if c.argv}
     assert set(sub.choices) <= covered, set(sub.choices) - covered
+
+
+def test_sitl_overrides_apply_only_when_flown_and_before_the_command_line():
+    """A scenario's own [sitl] set makes the thesis setup flyable in towline run/sim/agent; the study
+    keeps the thesis values; --set still wins over both."""
+    study = load_scenario("ch5_three_leaders_ten_followers")
+    flown = load_scenario("ch5_three_leaders_ten_followers", sitl=True)
+    mine = load_scenario("ch5_three_leaders_ten_followers", ["cables.lean=inward"], sitl=True)
+    assert (study.cables.lean, study.vehicles.max_thrust_N, study.rates.physics_dt_s) == ("inward", 30.0, 0.001)
+    assert (flown.cables.lean, flown.vehicles.max_thrust_N, flown.rates.physics_dt_s) == ("outward", 100.0, 0.002)
+    assert flown.sitl.control_rate_hz == 100.0
+    assert mine.cables.lean == "inward" and mine.vehicles.max_thrust_N == 100.0
+
+
+def test_sitl_set_naming_a_bad_key_names_the_file(tmp_path: Path):
+    path = tmp_path / "s.toml"
+    path.write_text('[sitl]\nset = ["payload.mass=3"]\n', encoding="utf-8")
+    load_scenario(str(path))  # not flown: the [sitl] overrides are not applied
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(str(path), sitl=True)
+    assert "payload.mass" in str(exc.value) and "unknown key" in str(exc.value)

@@ -69,10 +69,10 @@ def agent_layout(sc: Scenario, alone: bool = False) -> AgentLayout:
     if a.leader_kind == "uav":
         n = a.n_agents
         pts = rim_points(n, p.radius_m, b)
-        lead = np.array(a.leader_slots or default_leader_slots(n, a.n_leaders))
+        lead = np.array(a.leader_slots or default_leader_slots(n, a.n_leaders), dtype=int)
         if alone:
             return AgentLayout(pts[lead], np.arange(lead.size), np.arange(0))
-        foll = np.array([k for k in range(n) if k not in set(lead.tolist())], dtype=int)  # int even when empty
+        foll = np.array([k for k in range(n) if k not in set(lead.tolist())], dtype=int)
         return AgentLayout(pts, lead, foll)
     if alone:
         return AgentLayout(np.zeros((0, 3)), np.arange(0), np.arange(0))
@@ -212,8 +212,15 @@ def check_observer_gain_constraint(sc: Scenario, obs: MrpVelocityObserver, leade
         )
 
 
-def reference_at(sc: Scenario, t_s: float) -> Reference:
-    """The leader's reference: the origin until the step, then the scenario's step (C-1)."""
+def reference_at(sc: Scenario, t_s: float, changes=()) -> Reference:
+    """The leader's reference: the origin until the step, then the scenario's step (C-1), then the
+    live changes from the GCS (``towline.commands.ReferenceChange`` with ``t_activate_s`` on the
+    same mission clock as ``t_s``): the latest one activated by ``t_s`` wins."""
+    live = [c for c in changes if c.t_activate_s <= t_s]
+    if live:
+        c = max(live, key=lambda c: c.t_activate_s)
+        sigma, R = c.sigma_R()
+        return Reference(sigma, R, np.array(c.position_m))
     if t_s < sc.reference.step_time_s:
         return Reference(np.zeros(3), np.eye(3), np.zeros(3))
     ref = sc.reference
