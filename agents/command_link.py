@@ -86,6 +86,8 @@ class CommandReceiver:
             except OSError:
                 break
             self.counters["datagrams"] += 1
+            if not data:  # issue 7: an empty datagram is one malformed item, as on the payload stream
+                self.counters["malformed"] += 1
             for item in split_frames(data, self.verifier.crc_extras):
                 verdict = self.verifier.check_view(item)
                 if verdict is not Verdict.ACCEPTED:

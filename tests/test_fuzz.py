@@ -5,6 +5,7 @@ bound on 127.0.0.1 where a constructor needs one):
 
 * the agents' payload-stream receiver (``PayloadStreamReceiver.feed``) and its verifier,
 * the embedded autopilot's inbound handling (``EmbeddedAutopilot.feed`` + ``update``),
+* a leader's GCS command link (``CommandReceiver.poll``, through loopback),
 * the monitor's bookkeeping (``MonitorState.feed_datagram``),
 * the run's logger (``BusRecorder.handle``).
 
@@ -439,6 +440,66 @@ def test_autopilot_bit_flips_never_reach_a_handler(autopilot):
         ap.feed(ap.offboard_link, bytes(d))
         assert ap.messages_received == handled, bit
         assert sum(ap.rejected.values()) > rejected, bit
+
+
+# ============================================================================= leaders: the GCS command link
+
+
+@pytest.fixture(scope="module")
+def command_rx():
+    import socket
+
+    from agents.command_link import CommandReceiver
+
+    rx = CommandReceiver(KEY, sysid=1, port=0, geofence_m=30.0, bind_addr="127.0.0.1")
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    yield rx, tx
+    assert rx.counters["accepted"] > 0 and rx.counters["denied"] > 0  # both outcomes were exercised
+    tx.close()
+    rx.close()
+
+
+_GCS = Signer(KEY, sysid=255, compid=190)
+
+
+def _command_datagram():
+    flyable = st.tuples(*[st.floats(-20, 20, width=32)] * 3, *[st.floats(-1.75, 1.75, width=32)] * 3,
+                        st.floats(0, 1e4, width=32))  # fmt: skip
+    params = st.one_of(st.tuples(*[f32] * 7), flyable)
+    cmd_ids = st.sampled_from([31010, 31010, 31010, 400, 176, 0])
+    targets = st.tuples(st.sampled_from([0, 0, 1, 2, 255]), st.sampled_from([191, 191, 0, 1, 200]))
+    genuine = st.builds(lambda c, t, p: _GCS(mavlink2.MAVLink_command_long_message(*t, c, 0, *p)), cmd_ids, targets,
+                        params)  # fmt: skip
+    forged = st.builds(lambda p, dt: _GCS(mavlink2.MAVLink_command_long_message(0, 191, 31010, 0, *p),
+                                          ts=_GCS.ts + dt, key=WRONG_KEY), params, st.integers(-10**6, 2**46))
+    unsigned = st.builds(lambda p: mavlink2.MAVLink_command_long_message(0, 191, 31010, 0, *p).pack(
+        mavlink2.MAVLink(None, 255, 190)), params)  # fmt: skip
+    damaged = st.tuples(genuine, st.integers(0, 10**4)).map(
+        lambda a: a[0][: a[1] % len(a[0])] + bytes([a[0][a[1] % len(a[0])] ^ 0x10]) + a[0][a[1] % len(a[0]) + 1:])
+    return st.one_of(genuine, genuine, forged, unsigned, damaged, st.binary(max_size=120))
+
+
+@settings(max_examples=300, suppress_health_check=SLOW_OK)
+@given(st.lists(_command_datagram(), min_size=1, max_size=4))
+def test_leader_command_link_survives_anything_and_counts_every_frame(command_rx, datagrams):
+    import select
+
+    rx, tx = command_rx
+    keys = [k for k in rx.counters if k != "datagrams"]
+    before = sum(rx.counters[k] for k in keys)
+    n_items = 0
+    got = []
+    for d in datagrams:
+        tx.sendto(d, ("127.0.0.1", rx.port))
+        select.select([rx.sock], [], [], 1.0)
+        got += rx.poll(0.0)
+        n_items += _frames_in(d)
+    assert sum(rx.counters[k] for k in keys) - before == n_items  # each frame counted exactly once
+    for c in got:  # whatever is accepted is a change the leaders can fly
+        vals = (*c.position_m, *c.rotation_vector_rad, c.t_activate_s)
+        assert all(math.isfinite(v) for v in vals), c
+        assert float(np.linalg.norm(c.position_m)) <= 30.0 and c.angle_rad <= math.pi + 1e-6 and c.t_activate_s >= 0
 
 
 # ============================================================================= monitor and logger
