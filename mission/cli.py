@@ -29,47 +29,29 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"towline: error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def _positive(what: str):
-    def check(text: str) -> float:
+def _arg(parse, ok, expected: str):
+    """An argparse type: ``parse(text)`` that must satisfy ``ok``, else "expected EXPECTED, got 'TEXT'"."""
+
+    def check(text: str):
         try:
-            x = float(text)
+            x = parse(text)
         except ValueError:
-            x = math.nan
-        if not (math.isfinite(x) and x > 0.0):
-            raise argparse.ArgumentTypeError(f"expected {what} > 0, got {text!r}")
+            x = None
+        if x is None or not ok(x):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
         return x
 
     return check
 
 
+def _positive(what: str):
+    return _arg(float, lambda x: math.isfinite(x) and x > 0.0, f"{what} > 0")
+
+
 _seconds = _positive("a number of seconds")
-
-
-def _port(text: str) -> int:
-    p = _port_or_none(text)
-    if p is None:
-        raise argparse.ArgumentTypeError(f"expected a UDP port 1..65535, got {text!r}")
-    return p
-
-
-def _count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
-    return n
-
-
-def _finite(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not math.isfinite(x):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return x
+_finite = _arg(float, math.isfinite, "a finite number")
+_count = _arg(int, lambda n: n >= 1, "a whole number >= 1")
+_port = _arg(int, lambda n: 1 <= n <= 65535, "a UDP port 1..65535")
 
 
 _MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")
