@@ -1,0 +1,146 @@
+"""Nothing lost (issue 7), without the standard SITL ports: the server flushes its truth as it
+goes and ``load_truth`` reads the chunks of a killed server exactly as the final ``truth.npz``
+of one that stopped cleanly; the partial summary of an interrupted run is computed from what
+was recorded; the launcher's children keep their logs when they crash and are all gone after
+the teardown, a child that ignores SIGTERM included. The server runs in this process, not
+paced, on private loopback ports. (The real `towline run` interrupted by a signal is
+tests/test_run_interrupt.py, on the standard ports.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sitl_helpers import free_port_bases, free_udp_port, processes_naming
+
+from mission.catalog import load_scenario
+from mission.run import Children, _partial_summary
+from sim_bridge.server import TRUTH_KEYS, ServerOptions, SimServer, load_truth
+from towline.keys import generate_key
+
+
+def _server(out, duration_s):
+    sc = load_scenario("ch5_three_leaders", ["cables.model=elastic", "cables.lean=outward"])
+    b = free_port_bases(3, start=47200)
+    opts = ServerOptions(
+        key=generate_key(), out_dir=out, duration_s=duration_s, realtime=False, stats_interval_s=0.5,
+        payload_stream_dest=("127.0.0.1", free_udp_port()), monitor_dest=("127.0.0.1", free_udp_port()),
+        gcs_port=free_udp_port(), offboard_local_base=b["offboard_local_base"],
+        offboard_remote_base=b["offboard_remote_base"], offboard_remote_high_base=b["offboard_remote_base_high"],
+        gcs_local_base=b["gcs_local_base"],
+    )  # fmt: skip
+    return SimServer(sc, opts)
+
+
+def test_truth_chunks_while_running_equal_the_final_truth(tmp_path):
+    srv = _server(tmp_path / "sim", 2.0)
+    chunks_seen = []
+    flush = srv._flush_truth_chunk
+
+    def spy():
+        flush()
+        chunks_seen.append(srv._truth_flushed)
+
+    srv._flush_truth_chunk = spy
+    srv.run()
+    assert len(chunks_seen) >= 3 and chunks_seen == sorted(chunks_seen)  # flushed during the run, in order
+    assert (tmp_path / "sim" / "truth.npz").exists() and not (tmp_path / "sim" / "truth.d").exists()
+    whole = load_truth(tmp_path / "sim")
+    assert set(whole) == set(TRUTH_KEYS) and whole["t_s"].size == pytest.approx(200, abs=2)  # 2 s at 100 Hz
+
+
+def test_a_killed_server_leaves_chunks_that_load_truth_reads(tmp_path):
+    # the server is "killed" after the loop: close() never runs, only the chunks flushed so far exist
+    srv = _server(tmp_path / "sim", 2.0)
+    srv.close = lambda: None  # what SIGKILL does to the final write
+    srv.run()
+    srv._flusher.join()
+    sim = tmp_path / "sim"
+    assert not (sim / "truth.npz").exists() and list((sim / "truth.d").glob("*.npz"))
+    got = load_truth(sim)
+    T = srv._truth
+    n = got["t_s"].size
+    assert 0.5 * len(T["t_s"]) <= n <= len(T["t_s"])  # everything up to the last statistics interval
+    for k in TRUTH_KEYS:
+        np.testing.assert_array_equal(got[k], np.array(T[k][:n]))
+    (sim / "truth.d" / "99999.npz").write_bytes(b"PK\x03\x04 half a chunk")  # the one being written at the kill
+    assert load_truth(sim)["t_s"].size == n
+    for ap in srv.autopilots:
+        ap.close()
+    srv.monitor.close()
+    srv.imu.close()
+    srv.tlog.close()
+
+
+def test_no_truth_at_all_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no truth recorded"):
+        load_truth(tmp_path)
+
+
+@pytest.mark.parametrize("killed", [False, True], ids=["server-stopped", "server-killed"])
+def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
+    # 6 s of simulation, a mission scheduled from 3 s to 23 s: interrupted 3 s into it
+    out = tmp_path / "run"
+    srv = _server(out / "sim", 6.0)
+    if killed:
+        srv.close = lambda: None  # only the flushed chunks remain
+    srv.run()
+    if killed:
+        srv._flusher.join()
+    sc = srv.sc
+    mission = {"mission_start_s": 3.0, "mission_end_s": 23.0}
+    s = _partial_summary(sc, out, mission, "SIGTERM", None)
+    assert s["partial"] is True and s["interrupted_by"] == "SIGTERM" and s["mode"] == "sitl"
+    t_last = float(load_truth(out / "sim")["t_s"][-1])
+    assert s["interrupted_at_s"] == pytest.approx(t_last - 3.0)
+    assert 1.5 <= s["interrupted_at_s"] <= 3.0  # killed: up to the last statistics interval (0.5 s)
+    assert s["duration_s"] == pytest.approx(s["interrupted_at_s"], abs=1e-6)  # the metrics cover what was flown
+    assert s["payload"]["final_position_error_m"] is not None
+    assert s["sitl"]["agents_reporting"] == 0  # no agent statistics: said, not a crash
+    json.dumps(s)  # writable as summary.json
+    if not killed:
+        for ap in srv.autopilots:
+            assert ap.handler_errors == 0
+
+
+def test_partial_summary_before_the_mission_and_without_any_truth(tmp_path):
+    sc = load_scenario("ch5_three_leaders")
+    s = _partial_summary(sc, tmp_path, None, "SIGINT", None)
+    assert s == {"scenario": "ch5_three_leaders", "mode": "sitl", "partial": True, "interrupted_by": "SIGINT",
+                 "interrupted_at_s": None}  # fmt: skip
+    s = _partial_summary(sc, tmp_path, {"mission_start_s": 3.0, "mission_end_s": 9.0}, None, "RuntimeError: boom")
+    assert s["partial"] is True and s["failed"] == "RuntimeError: boom" and "metrics_error" in s
+    assert s["interrupted_at_s"] is None
+
+
+def test_children_logs_survive_a_crash_and_nothing_is_left_behind(tmp_path):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    kids = Children(logs)
+    marker = Path(f"/towline-nothing-lost-{os.getpid()}")  # on each child's command line (tmp_path says pytest)
+    crash = "import sys; print('line 1', flush=True); print('to stderr', file=sys.stderr); raise RuntimeError('boom')"
+    # a stubborn child: ignores SIGTERM and starts a grandchild in its process group
+    stubborn = ("import signal, subprocess, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                f"subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)', {str(marker)!r}]); "
+                "print('ready', flush=True); time.sleep(60)")  # fmt: skip
+    kids.start("crasher", [sys.executable, "-c", crash, str(marker)])
+    kids.start("stubborn", [sys.executable, "-c", stubborn, str(marker)])
+    deadline = time.monotonic() + 30
+    while "ready" not in (logs / "stubborn.log").read_text() or kids.procs["crasher"].poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert len(processes_naming(marker)) == 2  # the stubborn child and its grandchild
+    t0 = time.monotonic()
+    kids.terminate(grace_s=1.0)
+    assert time.monotonic() - t0 < 10.0
+    assert not processes_naming(marker)  # SIGKILL to the whole group after the grace period
+    text = (logs / "crasher.log").read_text()
+    assert "line 1" in text and "to stderr" in text and "RuntimeError: boom" in text and "Traceback" in text
+    assert kids.procs["crasher"].returncode == 1 and kids.procs["stubborn"].returncode == -signal.SIGKILL
+    assert os.getpgid(os.getpid()) != kids.procs["stubborn"].pid  # the children had process groups of their own
