@@ -541,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--fault", action="append", default=[], metavar="vehicle:SPEC",
-                   help="network faults on what each vehicle's offboard link receives, e.g. "
+                   help="network faults on each vehicle's offboard link (both directions), e.g. "
                         "vehicle:drop=0.05,delay_ms=20,jitter_ms=5")  # fmt: skip
     p.set_defaults(func=cmd_sim)
 
@@ -602,7 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--fault", action="append", default=[], metavar="[STREAM:]SPEC",
                    help="network faults, e.g. drop=0.05,delay_ms=20,jitter_ms=5 on every agent's payload stream "
-                        "(payload:, the default) or vehicle:SPEC on the agent->vehicle links; repeatable")  # fmt: skip
+                        "(payload:, the default) or vehicle:SPEC on the agent<->vehicle links; repeatable")  # fmt: skip
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")

@@ -465,6 +465,7 @@ class _Link:
         self.setpoints = 0
         self.received = 0
         self.fault: FaultInjector | None = None  # inbound network faults (towline.faults), on the sim clock
+        self.fault_out: FaultInjector | None = None  # outbound network faults
 
     def set_rate(self, stream: str, hz: float) -> None:
         self.interval_s[stream] = 1.0 / hz if hz > 0 else 0.0
@@ -491,9 +492,10 @@ class EmbeddedAutopilot:
     are overridable (``gcs_remote_port`` for tests, so 14550 stays free for a real GCS);
     ``offboard_rates_hz`` / ``gcs_rates_hz`` override entries of ``ONBOARD_RATES_HZ`` /
     ``NORMAL_RATES_HZ``; ``params`` overrides parameter defaults; ``start_armed`` starts armed
-    and holding the start point (for airborne starts); ``offboard_fault`` puts a network-fault
-    layer (``towline.faults``) on what the offboard link receives: datagrams are dropped or
-    handled later on the simulation clock (the tap still sees them when they reach the socket).
+    and holding the start point (for airborne starts); ``offboard_fault`` / ``offboard_fault_out``
+    put a network-fault layer (``towline.faults``) on what the offboard link receives / sends:
+    datagrams are dropped, or handled / sent later on the simulation clock (the tap sees a received
+    one when it reaches the socket, a sent one when it leaves).
     """
 
     def __init__(
@@ -520,6 +522,7 @@ class EmbeddedAutopilot:
         control_rate_hz: float = 250.0,
         start_armed: bool = False,
         offboard_fault: FaultInjector | None = None,
+        offboard_fault_out: FaultInjector | None = None,
     ) -> None:
         if not 0 <= instance <= 253:
             raise ValueError("instance must be in 0..253 (sysid 1..254)")
@@ -565,6 +568,7 @@ class EmbeddedAutopilot:
             raise
         self.links = (self.offboard_link, self.gcs_link)
         self.offboard_link.fault = offboard_fault
+        self.offboard_link.fault_out = offboard_fault_out
 
         # vehicle / flight state
         self._t = 0.0
@@ -698,6 +702,18 @@ class EmbeddedAutopilot:
     def _send(self, link: _Link, msg) -> None:
         buf = msg.pack(link.mav)
         link.mav.seq = (link.mav.seq + 1) % 256
+        if link.fault_out is not None:  # network faults on what this link sends: out when released
+            link.fault_out.offer(buf, self._t)
+            return
+        self._transmit(link, buf)
+
+    def _release_out(self) -> None:
+        for link in self.links:
+            if link.fault_out is not None:
+                for _, buf in link.fault_out.release(self._t):
+                    self._transmit(link, buf)
+
+    def _transmit(self, link: _Link, buf: bytes) -> None:
         for dest in link.destinations(self._t):
             try:
                 link.sock.sendto(buf, dest)
@@ -1439,6 +1455,7 @@ class EmbeddedAutopilot:
                 link.next_due[name] = nd if nd > self._t else self._t + iv
                 self._send(link, self._build(STREAM_IDS[name]))
                 n += 1
+        self._release_out()
         return n
 
     def _build(self, msg_id: int):

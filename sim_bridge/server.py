@@ -84,7 +84,7 @@ class ServerOptions:
     truth_rate_hz: float = 100.0
     stats_interval_s: float = 5.0
     ready_file: Path | None = None  # touched when the loop runs (towline run waits for it)
-    vehicle_fault: FaultSpec | None = None  # issue 7: faults on what each autopilot's offboard link receives
+    vehicle_fault: FaultSpec | None = None  # issue 7: faults on each autopilot's offboard link, both directions
 
 
 @dataclass
@@ -253,6 +253,7 @@ class SimServer:
         for i, veh in enumerate(self.vehicles):
             st = veh.state()
             fault = FaultInjector(vf, stream_seed(vf, sc.scenario.seed, i)) if vf is not None else None
+            fault_out = FaultInjector(vf, stream_seed(vf, sc.scenario.seed, 1000 + i)) if vf is not None else None
             ap = EmbeddedAutopilot(
                 i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
                 max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), origin_lat_deg=sc.scenario.origin_lat_deg,
@@ -262,7 +263,7 @@ class SimServer:
                 gcs_local_base=o.gcs_local_base, gcs_remote_port=o.gcs_port,
                 control_rate_hz=o.autopilot_rate_hz, start_armed=airborne, offboard_rates_hz=AGENT_LINK_RATES_HZ,
                 params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg},  # DESIGN: PX4's limits set to the vehicle's
-                offboard_fault=fault,
+                offboard_fault=fault, offboard_fault_out=fault_out,
             )  # fmt: skip
             if airborne:
                 ap.preload_hover(self.hover_force[i])
@@ -469,7 +470,9 @@ class SimServer:
             summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
             summary["autopilots"] = [
                 {"rejected": dict(ap.rejected), "handler_errors": ap.handler_errors,
-                 "offboard_fault": dict(ap.offboard_link.fault.counters) if ap.offboard_link.fault else None}
+                 **{f"offboard_{name}": dict(f.counters) for name, f in (("fault", ap.offboard_link.fault),
+                                                                         ("fault_out", ap.offboard_link.fault_out))
+                    if f is not None}}
                 for ap in getattr(self, "autopilots", [])
             ]  # fmt: skip
             (out / "sim_stats.json").write_text(json.dumps(summary, indent=2) + "\n")

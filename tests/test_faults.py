@@ -8,6 +8,7 @@ No sockets are needed to exercise the model; the receiver tests bind 127.0.0.1 p
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 from frames import KEY, Signer, imu_msg
@@ -185,3 +186,48 @@ def test_vehicle_link_fault_drops_and_delays_on_the_simulation_clock():
         finally:
             ap.close()
     tx.close()
+
+
+def test_vehicle_link_fault_on_what_the_vehicle_sends():
+    # the other direction of --fault vehicle:...: telemetry (and acks) leave late, or not at all
+    import socket
+
+    from sitl_helpers import free_port_bases, make_autopilot, make_vehicle
+
+    for spec, expect in ((FaultSpec("vehicle", drop=1.0), "dropped"), (FaultSpec("vehicle", delay_ms=100.0), "late")):
+        bases = free_port_bases(1, start=47500)
+        out = FaultInjector(spec, seed=2)
+        veh = make_vehicle((0.0, 0.0, -3.0))
+        ap = make_autopilot(0, veh, start_armed=True, offboard_fault_out=out,
+                            gcs_remote_port=bases["gcs_local_base"] + 5, **bases)  # fmt: skip
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", bases["offboard_remote_base"]))
+        rx.setblocking(False)
+
+        def received(sock=rx) -> int:
+            n = 0
+            time.sleep(0.05)  # loopback delivery
+            while True:
+                try:
+                    sock.recv(65535)
+                    n += 1
+                except BlockingIOError:
+                    return n
+
+        try:
+            ap.update(1.0, veh.state())
+            ap.send_telemetry(1.0, veh.state())
+            n0 = out.counters["offered"]  # what the offboard link sent at t = 1 s (the GCS link is not faulted)
+            assert n0 > 0
+            assert received() == 0  # nothing left at once
+            if expect == "dropped":
+                ap.send_telemetry(5.0, veh.state())
+                assert received() == 0 and out.counters["dropped"] == out.counters["offered"] > n0
+            else:
+                ap.send_telemetry(1.0999, veh.state())
+                assert received() == 0
+                ap.send_telemetry(1.1001, veh.state())  # 100 ms of simulation time later
+                assert received() == n0
+        finally:
+            rx.close()
+            ap.close()
