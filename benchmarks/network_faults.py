@@ -210,15 +210,29 @@ def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard
     meas = est.measurement(odom, imu)
     stream_ok = meas is not None and odom is not None and t - odom.arrival_s < 0.5
 
-    def send(msg) -> None:
-        ap.feed(ap.offboard_link, msg.pack(a["mav"]))
+    def send(msg) -> None:  # what reaching the autopilot's socket means: its fault layer first (poll releases)
+        data = msg.pack(a["mav"])
         a["mav"].seq = (a["mav"].seq + 1) % 256
+        link = ap.offboard_link
+        if link.fault is not None:
+            link.fault.offer(data, t)
+        else:
+            ap.feed(link, data)
 
+    def set_mode(offboard: bool) -> None:  # DO_SET_MODE: OFFBOARD, or hold (what MAVSDK's start/stop send)
+        send(mavlink2.MAVLink_command_long_message(i + 1, 1, 176, 0, 129, *((6, 0) if offboard else (4, 3)), 0, 0,
+                                                   0, 0))  # fmt: skip
+        a["mode_sent_t"] = t
+
+    # MAVSDK resends a command that got no ACK (0.5 s apart): here, until the vehicle is in the mode
+    want = "OFFBOARD" if a["offboard"] else "AUTO_LOITER"
+    if a.get("mode_sent_t") is not None and ap.nav_state != want and t - a["mode_sent_t"] >= 0.5:
+        set_mode(a["offboard"])
     if not stream_ok:
         if a["offboard"]:
             stats.holds.append({"t_sim": t, "reason": "payload stream lost"})
-            send(mavlink2.MAVLink_command_long_message(i + 1, 1, 176, 0, 129, 4, 3, 0, 0, 0, 0))  # hold
             a["offboard"] = False
+            set_mode(False)
         return
     t_mission = meas.t_s - mission["mission_start_s"]
     if t_mission < 0.0:
@@ -237,8 +251,8 @@ def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard
     stats.setpoint_times.append(t)
     stats.latencies_ms.append((t - imu.arrival_s) * 1e3 if imu is not None else 0.0)
     if not a["offboard"] and stats.setpoints >= offboard_after:
-        send(mavlink2.MAVLink_command_long_message(i + 1, 1, 176, 0, 129, 6, 0, 0, 0, 0, 0))
         a["offboard"] = True
+        set_mode(True)
     if t - a["last_mon"] >= 0.05 - 1e-9:  # the agent publishes its estimate at 20 Hz
         a["last_mon"] = t
         rows.append((t, i + 1, "est_mrp", *map(float, e[:3])))
