@@ -17,6 +17,7 @@ from pathlib import Path
 from towline.scenario import ScenarioError
 
 log = logging.getLogger("towline")
+PX4_DEFAULTS = ("scenario.start=ground",)  # with --autopilot px4, before the user's --set (which win)
 
 
 # --- argument checks (issue 7): one line naming the argument and what is allowed, exit 2 -------
@@ -319,6 +320,9 @@ def cmd_sim(args) -> int:
     from towline.keys import load_key
 
     extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
+    if args.autopilot == "px4":  # PX4 boots disarmed on the ground and flies rotors (6-DoF vehicles)
+        args.overrides = [*PX4_DEFAULTS, *args.overrides]
+        extra = extra or ["vehicles.model=jsbsim"]
     sc = _load(args, extra, sitl=True)
     # every user input is checked before anything is printed or started
     faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)")
@@ -383,25 +387,23 @@ def cmd_agent(args) -> int:
         command_port=args.command_port,
         payload_fault=faults.get("payload"),
     )
-    async def main() -> dict:
-        # SIGTERM (towline run's teardown, systemd, ...) ends the agent like Ctrl-C: the task is
-        # cancelled, the vehicle is handed back to hold and the statistics are written
-        import signal
-
-        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, asyncio.current_task().cancel)
-        return await run_agent(sc, opts)
-
-    try:
-        summary = asyncio.run(main())
-    except (asyncio.CancelledError, KeyboardInterrupt):
-        log.info("uav %d: stopped by a signal", args.uav)
-        return 0
+    summary = asyncio.run(run_agent(sc, opts))  # SIGTERM/SIGINT: run_agent holds, writes its statistics, returns
     log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
     return 0
 
 
 def cmd_run(args) -> int:
-    sc = _load(args, [f"vehicles.model={args.vehicle}"] if args.vehicle else [], sitl=True)
+    build = None
+    vehicle = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
+    if args.autopilot == "px4":
+        from mission.px4_sitl import check_build
+
+        build = check_build(args.px4, any_version=args.px4_any_version)  # before anything starts
+        args.overrides = [*PX4_DEFAULTS, *args.overrides]
+        vehicle = vehicle or ["vehicles.model=jsbsim"]
+    elif args.px4 is not None:
+        log.warning("--px4 is only used with --autopilot px4")
+    sc = _load(args, vehicle, sitl=True)
     faults = _faults(args.fault, ("payload", "vehicle"), "towline run")
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
@@ -411,12 +413,13 @@ def cmd_run(args) -> int:
 
     opts = RunOptions(
         scenario_arg=args.scenario,
-        overrides=list(args.overrides) + ([f"vehicles.model={args.vehicle}"] if args.vehicle else []),
+        overrides=list(args.overrides) + vehicle,
         out=out,
         vehicle=sc.vehicles.model,
         autopilot=args.autopilot,
         duration_s=args.duration,
         ready_timeout_s=args.ready_timeout,
+        px4_build=build,
         faults=[f.text() for f in faults.values()],
     )
     from mission.run import RunInterrupted
@@ -535,7 +538,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="the real-time simulation server alone (bring your own agents or MAVLink client)")
     _scenario_args(p)
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
-    p.add_argument("--autopilot", choices=("embedded",), default="embedded", help="PX4-compatible embedded autopilot")
+    p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
+                   help="embedded: PX4-compatible autopilot inside; px4: be PX4's simulator (TCP 4560+i)")  # fmt: skip
     p.add_argument("--key", metavar="FILE", help="MAVLink signing key for the payload stream (towline keygen)")
     p.add_argument("--duration", type=_seconds, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
@@ -592,7 +596,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_seconds, metavar="S", help="mission seconds (scenario.duration_s)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-run-TIME)")
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
-    p.add_argument("--autopilot", choices=("embedded",), default="embedded")
+    p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
+                   help="embedded autopilot, or one PX4 SITL instance per vehicle (needs --px4)")  # fmt: skip
+    p.add_argument("--px4", metavar="PX4_BUILD_DIR", help="PX4 SITL build, e.g. PX4-Autopilot/build/px4_sitl_default")
+    p.add_argument("--px4-any-version", action="store_true", help="run a PX4 build other than v1.16")
     p.add_argument(
         "--ready-timeout",
         type=_seconds,
@@ -642,6 +649,11 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # the reader (e.g. `| head`) went away: not an error of ours
         sys.stderr.close()
         return 0
+    except RuntimeError as exc:
+        if type(exc).__name__ != "Px4SetupError":  # mission.px4_sitl: a PX4 instance refused the setup, one line
+            raise
+        print(f"towline: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:  # Ctrl-C outside a run's own handling: no traceback
         print("towline: interrupted", file=sys.stderr)
         return 130

@@ -81,7 +81,7 @@ def test_interrupted_run_writes_a_partial_summary_and_leaves_nothing(tmp_path, s
         assert s["duration_s"] == pytest.approx(s["interrupted_at_s"], abs=0.05)
         assert s["payload"]["final_position_error_m"] is not None
         stats = [json.loads((out / "agents" / f"uav_{i:02d}.json").read_text()) for i in range(3)]
-        assert all(a["exit_reason"] == "stopped by a signal" for a in stats), [a["exit_reason"] for a in stats]
+        assert all(a["exit_reason"] == "terminated" for a in stats), [a["exit_reason"] for a in stats]
         assert all(a["setpoints"] > 100 for a in stats)
         assert s["sitl"]["agents_reporting"] == 3
     # every child's log is there and ends cleanly (no traceback from the teardown)
