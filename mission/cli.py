@@ -116,11 +116,14 @@ def payload_stream_port(url: str) -> int:
     return port
 
 
-def _faults(texts: list[str], allowed_streams: tuple[str, ...], where: str):
+def _faults(texts: list[str], allowed_streams: tuple[str, ...], where: str, autopilot: str = "embedded"):
     """Parse --fault arguments; a stream this command does not apply is an error naming who does."""
     from towline.faults import parse_fault_specs
 
     specs = parse_fault_specs(texts)
+    if autopilot != "embedded" and "vehicle" in specs:
+        raise ScenarioError("--fault", "stream", "vehicle: faults act on the embedded autopilot's links; "
+                                                 "with --autopilot px4 use payload: faults")  # fmt: skip
     for name in specs:
         if name not in allowed_streams:
             raise ScenarioError("--fault", "stream", f"{name!r} faults are not applied by {where}; "
@@ -325,7 +328,8 @@ def cmd_sim(args) -> int:
         extra = extra or ["vehicles.model=jsbsim"]
     sc = _load(args, extra, sitl=True)
     # every user input is checked before anything is printed or started
-    faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)")
+    faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)",
+                     args.autopilot)
     key = load_key(args.key) if args.key else None
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
@@ -404,7 +408,7 @@ def cmd_run(args) -> int:
     elif args.px4 is not None:
         log.warning("--px4 is only used with --autopilot px4")
     sc = _load(args, vehicle, sitl=True)
-    faults = _faults(args.fault, ("payload", "vehicle"), "towline run")
+    faults = _faults(args.fault, ("payload", "vehicle"), "towline run", args.autopilot)
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -431,6 +431,8 @@ BAD_ARGS = [
                                      "--command-key", "{badkey}", *_SAFE_AGENT), ("{badkey}", "64 hex characters")),
     BadArg("run-ready-timeout", ("run", "ch5_three_leaders", "--ready-timeout", "0", *_SAFE_OUT),
            ("--ready-timeout", "> 0")),
+    BadArg("sim-px4-vehicle-fault", ("sim", "ch5_three_leaders", "--autopilot", "px4", "--fault", "vehicle:drop=0.1",
+                                     *_SAFE_OUT), ("--fault", "embedded autopilot", "payload:")),
     BadArg("run-px4-without-build", ("run", "ch5_three_leaders", "--autopilot", "px4", *_SAFE_OUT),
            ("--px4", "required with --autopilot px4")),
     BadArg("run-px4-missing-build", ("run", "ch5_three_leaders", "--autopilot", "px4", "--px4", "{missing}",
