@@ -5,14 +5,16 @@
 
 Cells: drop P in {0, 5, 20} % x delay D in {0, 20, 50} ms on every agent's payload stream
 (``--fault drop=P,delay_ms=D,jitter_ms=J`` with J = jitter-frac x D, so a delayed stream is
-also reordered); ``--vehicle-link`` puts the same fault on the agent->vehicle links as well.
-``--quick`` runs the four corner cells for 12 s. Each cell is run sequentially and prints
-one progress line; the final table has, per cell: settling time after the step, the final
-position and attitude errors, the followers' time to 1 % disagreement (n/a without
-followers), what reached the agents (frames late / rejected, datagrams the fault dropped),
-and what the agents did (holds and exit reasons): ``tracks`` (settled), ``degraded``
-(never inside the settling band but bounded), ``held`` (an agent held on a lost stream) or
-``diverged`` (final position error above 1 m or attitude error above 30 deg).
+also reordered); ``--vehicle-link`` puts the same fault on the agent<->vehicle links as well;
+``--drops`` / ``--delays-ms`` replace the grid (to find where it breaks). ``--quick`` runs the
+four corner cells for 12 s. Each cell is run sequentially and prints one progress line; the
+final table has, per cell: settling time after the step, the final position and attitude
+errors, the followers' time to 1 % disagreement (n/a without followers or if never), that of
+its attitude part alone and the disagreement at the end, what reached the agents (frames late
+/ rejected, datagrams the fault dropped), and what the agents did (holds and exit reasons):
+``tracks`` (settled), ``degraded`` (never inside the settling band but bounded), ``held`` (an
+agent held on a lost stream) or ``diverged`` (final position error above 1 m or attitude
+error above 30 deg).
 
 The scenario flies with its own ``[sitl]`` settings (what makes the thesis setup flyable);
 ``--set`` adds overrides. Uses the standard SITL ports: run it on an otherwise idle machine,
@@ -84,6 +86,8 @@ def _row_from(out: Path, drop: float, delay_ms: float, jitter: float, wall: floa
         pos_err_m=pay.get("final_position_error_m"),
         att_err_deg=pay.get("final_attitude_error_deg"),
         consensus_s=cons.get("time_to_1pct_disagreement_s"),
+        consensus_att_s=cons.get("disagreement_attitude_time_to_1pct_s"),
+        disagreement_final=cons.get("disagreement_final"),
         late=sitl.get("payload_packets_late"),
         rejected=sitl.get("payload_packets_rejected"),
         fault_dropped=fault_dropped,
@@ -305,11 +309,13 @@ def main() -> None:
           + ("in-process lockstep path" if args.in_process else "towline run")
           + (", vehicle links faulted too" if args.vehicle_link else ""))  # fmt: skip
     print(f"{'drop %':>6s} {'delay ms':>8s} {'settle s':>8s} {'pos err m':>9s} {'att err deg':>11s} "
-          f"{'consensus s':>11s} {'late':>6s} {'rejected':>8s} {'fault-dropped':>13s}  agents")  # fmt: skip
+          f"{'consensus s':>11s} {'(attitude)':>10s} {'disagr end':>10s} {'late':>6s} {'rejected':>8s} "
+          f"{'fault-dropped':>13s}  agents")  # fmt: skip
     for r in rows:
         print(f"{r['drop'] * 100:6g} {r['delay_ms']:8g} {_g(r.get('settling_s'), '8.2f')} "
               f"{_g(r.get('pos_err_m'), '9.3f')} {_g(r.get('att_err_deg'), '11.2f')} "
-              f"{_g(r.get('consensus_s'), '11.2f')} {_g(r.get('late'), '6d')} {_g(r.get('rejected'), '8d')} "
+              f"{_g(r.get('consensus_s'), '11.2f')} {_g(r.get('consensus_att_s'), '10.2f')} "
+              f"{_g(r.get('disagreement_final'), '10.4f')} {_g(r.get('late'), '6d')} {_g(r.get('rejected'), '8d')} "
               f"{_g(r.get('fault_dropped'), '13d')}  {r['verdict']}")  # fmt: skip
     broken = [r for r in rows if r["verdict"] not in ("tracks",)]
     if broken:
