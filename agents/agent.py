@@ -335,6 +335,20 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     return summary
 
 
+async def _switch(call, what: str, uav: int) -> bool:
+    """``off.start()`` / ``off.stop()`` that a lossy or refusing vehicle link cannot crash (issue 7):
+    MAVSDK raises when its retries go unanswered or the vehicle refuses; the caller tries again."""
+    from mavsdk.exceptions import MavsdkError
+
+    try:
+        await call()
+    except MavsdkError as e:
+        log.warning("uav %d: offboard %s failed (%s); trying again", uav, what, e)
+        await asyncio.sleep(0.5)  # no setpoint is due meanwhile: not in offboard yet, or no stream to act on
+        return False
+    return True
+
+
 def _fault(opts: AgentOptions, sc: Scenario) -> FaultInjector | None:
     """This agent's own fault layer (issue 7), seeded from the scenario seed and its UAV index."""
     f = opts.payload_fault
@@ -409,9 +423,9 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
         if not stream_ok:
             if offboard:
                 log.warning("uav %d: payload stream lost: hold", opts.uav)
-                stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
-                await off.stop()
-                offboard = False
+                if await _switch(off.stop, "stop (hold)", opts.uav):  # else: again next tick
+                    stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
+                    offboard = False
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
             continue
         if not ready and opts.ready_file is not None:
@@ -460,8 +474,7 @@ async def _mission_loop(sc, opts, law, rx, est, mon, own, off, AccelerationNed, 
             stats.setpoint_times.append(time.monotonic())
             stats.latencies_ms.append((time.monotonic() - imu.arrival_s) * 1e3 if imu is not None else 0.0)
             if not offboard and stats.setpoints >= OFFBOARD_AFTER_SETPOINTS:
-                await off.start()  # PX4's rule: the setpoint stream runs before the switch
-                offboard = True
+                offboard = await _switch(off.start, "start", opts.uav)  # PX4's rule: setpoints before the switch
             c0 = stats.charge("setpoint", c0)
         if now - last_mon > 0.05:
             c0 = time.thread_time()

@@ -231,3 +231,28 @@ def test_vehicle_link_fault_on_what_the_vehicle_sends():
         finally:
             rx.close()
             ap.close()
+
+
+def test_an_unanswered_or_refused_offboard_switch_does_not_stop_the_agent():
+    # Under --fault vehicle:... MAVSDK's retries of DO_SET_MODE can all go unanswered; it then raises
+    # OffboardError (TIMEOUT), as it does when the vehicle refuses. The agent tries again instead of dying.
+    import asyncio
+
+    from mavsdk.asyncio.plugins.offboard import OffboardError, OffboardResult
+
+    from agents.agent import _switch
+
+    calls = []
+
+    async def flaky():
+        calls.append(1)
+        if len(calls) < 3:
+            raise OffboardError(OffboardResult.TIMEOUT, "start()")
+
+    async def attempt_until_switched():
+        results = []
+        while not results or not results[-1]:
+            results.append(await _switch(flaky, "start", 0))
+        return results
+
+    assert asyncio.run(attempt_until_switched()) == [False, False, True] and len(calls) == 3
