@@ -330,6 +330,7 @@ def cmd_sim(args) -> int:
     # every user input is checked before anything is printed or started
     faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)",
                      args.autopilot)
+    outages = tuple(_outage(x) for x in args.stream_outage)
     key = load_key(args.key) if args.key else None
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
@@ -345,7 +346,11 @@ def cmd_sim(args) -> int:
         duration_s=args.duration,
         ready_file=Path(args.ready_file) if args.ready_file else None,
         vehicle_fault=faults.get("vehicle"),
+        stream_outages=outages,
+        mission_file=Path(args.mission_file) if args.mission_file else None,
     )
+    if opts.stream_outages and opts.mission_file is None:
+        raise ScenarioError("--stream-outage", "stream-outage", "needs --mission-file (towline run passes it)")
     server = SimServer(sc, opts)
     server.install_signal_handlers()
     log.info("%s: serving %d vehicle(s); Ctrl-C stops", sc.name, len(server.vehicles))
@@ -409,6 +414,7 @@ def cmd_run(args) -> int:
         log.warning("--px4 is only used with --autopilot px4")
     sc = _load(args, vehicle, sitl=True)
     faults = _faults(args.fault, ("payload", "vehicle"), "towline run", args.autopilot)
+    outages = [_outage(x) for x in args.stream_outage]
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -425,6 +431,7 @@ def cmd_run(args) -> int:
         ready_timeout_s=args.ready_timeout,
         px4_build=build,
         faults=[f.text() for f in faults.values()],
+        stream_outages=outages,
     )
     from mission.run import RunInterrupted
 
@@ -443,6 +450,17 @@ def cmd_run(args) -> int:
 
 def _fmt_s(x) -> str:
     return "n/a" if x is None else f"{x:.1f} s"
+
+
+def _outage(text: str) -> tuple[float, float]:
+    """``T:D`` -> (T, D), mission seconds."""
+    try:
+        a, d = (float(v) for v in text.split(":"))
+    except ValueError:
+        a = d = float("nan")
+    if not (a >= 0.0 and d > 0.0):
+        raise ScenarioError("--stream-outage", "stream-outage", f"expected T:D with T >= 0 and D > 0 s, got {text!r}")
+    return a, d
 
 
 def _host_port(text: str, what: str) -> tuple[str, int]:
@@ -551,6 +569,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], metavar="vehicle:SPEC",
                    help="network faults on each vehicle's offboard link (both directions), e.g. "
                         "vehicle:drop=0.05,delay_ms=20,jitter_ms=5")  # fmt: skip
+    p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
+                   help="fault injection: stop the payload stream at mission time T for D seconds (repeatable; "
+                        "needs --mission-file)")  # fmt: skip
+    p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("agent", help="one UAV agent: the process a companion computer runs")
@@ -604,6 +626,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="embedded autopilot, or one PX4 SITL instance per vehicle (needs --px4)")  # fmt: skip
     p.add_argument("--px4", metavar="PX4_BUILD_DIR", help="PX4 SITL build, e.g. PX4-Autopilot/build/px4_sitl_default")
     p.add_argument("--px4-any-version", action="store_true", help="run a PX4 build other than v1.16")
+    p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
+                   help="fault injection: stop the payload stream at mission time T for D seconds (repeatable)")
     p.add_argument(
         "--ready-timeout",
         type=_seconds,

@@ -60,6 +60,7 @@ class RunOptions:
     duration_s: float | None = None
     ready_timeout_s: float = 90.0
     lead_in_s: float = 2.0
+    stream_outages: list = field(default_factory=list)  # [(mission T, D)]: towline sim --stream-outage
     px4_build: object | None = None  # mission.px4_sitl.Px4Build with autopilot "px4"
     faults: list[str] = field(default_factory=list)  # --fault specs (towline.faults text), per stream
 
@@ -345,7 +346,8 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         children.start(
             "sim", py + ["sim", opts.scenario_arg, *sets, "--vehicle", opts.vehicle, "--key", str(key_path),
                          "--autopilot", opts.autopilot, "--out", str(out / "sim"),
-                         "--ready-file", str(out / "sim_ready"), *sim_faults],
+                         "--ready-file", str(out / "sim_ready"), "--mission-file", str(mission_file),
+                         *[a for t, d in opts.stream_outages for a in ("--stream-outage", f"{t}:{d}")], *sim_faults],
         )  # fmt: skip
         if opts.autopilot == "px4":  # PX4 per vehicle: they connect to the server, whose clock then starts
             _start_px4(sc, opts, children, n)
@@ -411,9 +413,12 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
 
 
 def _teardown(children: Children, logger: MonitorLogger, out: Path) -> None:
+    # how each agent ended before the teardown: 0, an error code, or -N killed by signal N
+    codes = {name: p.poll() for name, p in children.procs.items() if name.startswith("agent_")}
     children.terminate()
     logger.stop()
     logger.save(out / "monitor.npz")
+    (out / "agents" / "exit_codes.json").write_text(json.dumps(codes, indent=2) + "\n")
 
 
 def _write_summary(out: Path, summary: dict) -> None:
