@@ -224,6 +224,13 @@ def _print_summary(s: dict, out: Path) -> None:
         f"  leader: force RMS {g(lead['force_rms_N'], '.3f')} N (feedback {g(lead['feedback_force_rms_N'], '.3f')} N), "
         f"torque RMS {g(lead['torque_rms_Nm'], '.3f')} N m"
     )
+    gs = s.get("ground_start")
+    if gs:
+        print(
+            f"  ground start: off the ground {g(gs['liftoff_s'], '.1f')} s into the lift; at the mission start "
+            f"{g(gs['hover_position_error_m'], '.3f')} m from the hover pose, tilt {g(gs['hover_tilt_deg'], '.2f')} "
+            f"deg, yaw {g(gs['hover_yaw_deg'], '.2f')} deg, cables >= {g(gs['min_tension_N'], '.1f')} N"
+        )
     if "amplification" in s:
         a = s["amplification"]
         print(
@@ -348,6 +355,8 @@ def cmd_sim(args) -> int:
         vehicle_fault=faults.get("vehicle"),
         stream_outages=outages,
         mission_file=Path(args.mission_file) if args.mission_file else None,
+        sensor_noise=not args.no_sensor_noise,
+        **_port_plan(args.ports),
     )
     if opts.stream_outages and opts.mission_file is None:
         raise ScenarioError("--stream-outage", "stream-outage", "needs --mission-file (towline run passes it)")
@@ -361,6 +370,14 @@ def cmd_sim(args) -> int:
         f"{stats['step_lag_ms_max']:.2f} ms; wrote {out}"
     )
     return 0
+
+
+def _port_plan(text: str | None) -> dict:
+    """``--ports`` (towline run with a moved port plan, mission.run.RunPorts): ServerOptions fields as JSON."""
+    if not text:
+        return {}
+    plan = json.loads(text)
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in plan.items()}
 
 
 def cmd_agent(args) -> int:
@@ -395,7 +412,13 @@ def cmd_agent(args) -> int:
         command_key=command_key,
         command_port=args.command_port,
         payload_fault=faults.get("payload"),
+        monitor_dest=("127.255.255.255", args.monitor_port),
     )
+    if args.lift_start is not None:  # a ground start without towline run's mission file
+        from agents.liftoff import lift_duration_s
+
+        opts.lift_start_s = args.lift_start
+        opts.mission_start_s = args.lift_start + lift_duration_s(sc)
     summary = asyncio.run(run_agent(sc, opts))  # SIGTERM/SIGINT: run_agent holds, writes its statistics, returns
     log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
     return 0
@@ -432,6 +455,7 @@ def cmd_run(args) -> int:
         px4_build=build,
         faults=[f.text() for f in faults.values()],
         stream_outages=outages,
+        sensor_noise=not args.no_sensor_noise,
     )
     from mission.run import RunInterrupted
 
@@ -573,6 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fault injection: stop the payload stream at mission time T for D seconds (repeatable; "
                         "needs --mission-file)")  # fmt: skip
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--no-sensor-noise", action="store_true",
+                   help="the payload IMU reports the truth: no noise, bias or latency (experiments)")  # fmt: skip
+    p.add_argument("--ports", metavar="JSON", help=argparse.SUPPRESS)  # mission.run.RunPorts
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("agent", help="one UAV agent: the process a companion computer runs")
@@ -584,6 +611,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", required=True, metavar="FILE", help="the payload stream's signing key")
     p.add_argument("--mission-start", type=_finite, default=3.0, metavar="S", help="mission start on the stream clock")
     p.add_argument("--mission-end", type=_finite, metavar="S", help="mission end on the stream clock")
+    p.add_argument("--lift-start", type=_finite, metavar="S",
+                   help="ground start: the lift's start on the stream clock (the mission follows it)")  # fmt: skip
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
@@ -593,6 +622,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
     )
     p.add_argument("--command-port", type=_port, default=14652, metavar="PORT", help="the command link's UDP port")
+    p.add_argument("--monitor-port", type=_port, default=14651, metavar="PORT", help="the monitoring bus's UDP port")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="network faults on the received payload stream, e.g. drop=0.05,delay_ms=20,jitter_ms=5 "
                         "(keys drop, delay_ms, jitter_ms, seed)")  # fmt: skip
@@ -628,6 +658,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--px4-any-version", action="store_true", help="run a PX4 build other than v1.16")
     p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
                    help="fault injection: stop the payload stream at mission time T for D seconds (repeatable)")
+    p.add_argument("--no-sensor-noise", action="store_true", help="the payload IMU reports the truth (experiments)")
     p.add_argument(
         "--ready-timeout",
         type=_seconds,
