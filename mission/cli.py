@@ -438,6 +438,7 @@ def cmd_run(args) -> int:
     sc = _load(args, vehicle, sitl=True)
     faults = _faults(args.fault, ("payload", "vehicle"), "towline run", args.autopilot)
     outages = [_outage(x) for x in args.stream_outage]
+    ports = _run_ports(args.ports)
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -456,6 +457,7 @@ def cmd_run(args) -> int:
         faults=[f.text() for f in faults.values()],
         stream_outages=outages,
         sensor_noise=not args.no_sensor_noise,
+        ports=ports,
     )
     from mission.run import RunInterrupted
 
@@ -470,6 +472,27 @@ def cmd_run(args) -> int:
         return 1
     _print_summary(s, out)
     return 0
+
+
+def _run_ports(text: str | None):
+    """``towline run --ports JSON``: the run's whole port plan moved (``mission.run.RunPorts`` fields), so a
+    test or a second run on one machine never touches the standard SITL ports."""
+    if text is None:
+        return None
+    from dataclasses import fields
+
+    from mission.run import RunPorts
+
+    names = [f.name for f in fields(RunPorts)]
+    try:
+        d = json.loads(text)
+        bad = [k for k in d if k not in names or not isinstance(d[k], int) or not 0 < d[k] < 65536]
+    except (ValueError, TypeError, AttributeError):
+        bad = ["(not a JSON object)"]
+    if bad:
+        raise ScenarioError("--ports", "ports", f"bad {', '.join(map(str, bad))}; expected a JSON object of ports "
+                                                f"1..65535 with keys from {', '.join(names)}")  # fmt: skip
+    return RunPorts(**d)
 
 
 def _fmt_s(x) -> str:
@@ -669,6 +692,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], metavar="[STREAM:]SPEC",
                    help="network faults, e.g. drop=0.05,delay_ms=20,jitter_ms=5 on every agent's payload stream "
                         "(payload:, the default) or vehicle:SPEC on the agent<->vehicle links; repeatable")  # fmt: skip
+    p.add_argument("--ports", metavar="JSON", help=argparse.SUPPRESS)  # mission.run.RunPorts: the port plan moved
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")

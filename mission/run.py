@@ -209,7 +209,10 @@ class Children:
         fh = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
         env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
 
-        def lower_priority() -> None:
+        def lower_priority() -> None:  # in the child, before exec
+            # the parent blocks SIGINT/SIGTERM around the fork (below) and a child inherits the mask:
+            # unblock them, or the child could never be stopped cleanly
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
             if nice:
                 os.nice(nice)
 

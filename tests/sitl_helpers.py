@@ -33,17 +33,31 @@ MAX_TILT_DEG = 50.0
 
 
 # ----------------------------------------------------------------------------- processes
+def _ancestors() -> set[int]:
+    """This process and its parents (the test runner itself)."""
+    pids, pid = set(), os.getpid()
+    while pid > 1 and pid not in pids:
+        pids.add(pid)
+        try:
+            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            break
+    return pids
+
+
 def processes_naming(path: Path) -> list[str]:
-    """Every process (but pytest) whose command line names ``path``: a run's children left behind."""
+    """Every process (but this test process and its parents) whose command line names ``path``: a run's
+    children left behind. (Not "every process but those naming pytest": a tmp_path names pytest too.)"""
+    mine = _ancestors()
     alive = []
     for pid in os.listdir("/proc"):
-        if not pid.isdigit():
+        if not pid.isdigit() or int(pid) in mine:
             continue
         try:
             cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
-        if str(path) in cmd and "pytest" not in cmd:
+        if str(path) in cmd:
             alive.append(f"{pid}: {cmd}")
     return alive
 

@@ -123,19 +123,24 @@ def test_children_logs_survive_a_crash_and_nothing_is_left_behind(tmp_path):
     logs = tmp_path / "logs"
     logs.mkdir()
     kids = Children(logs)
-    marker = Path(f"/towline-nothing-lost-{os.getpid()}")  # on each child's command line (tmp_path says pytest)
+    marker = Path(f"/towline-nothing-lost-{os.getpid()}")  # on each child's command line
     crash = "import sys; print('line 1', flush=True); print('to stderr', file=sys.stderr); raise RuntimeError('boom')"
     # a stubborn child: ignores SIGTERM and starts a grandchild in its process group
     stubborn = ("import signal, subprocess, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
                 f"subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)', {str(marker)!r}]); "
                 "print('ready', flush=True); time.sleep(60)")  # fmt: skip
+    # a well-behaved child: stops on SIGTERM and says so (the launcher's teardown must reach it)
+    polite = ("import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: (print('got SIGTERM', flush=True), "
+              "sys.exit(0))); print('ready', flush=True); time.sleep(60)")  # fmt: skip
     kids.start("crasher", [sys.executable, "-c", crash, str(marker)])
     kids.start("stubborn", [sys.executable, "-c", stubborn, str(marker)])
+    kids.start("polite", [sys.executable, "-c", polite, str(marker)])
     deadline = time.monotonic() + 30
-    while "ready" not in (logs / "stubborn.log").read_text() or kids.procs["crasher"].poll() is None:
+    while ("ready" not in (logs / "stubborn.log").read_text() or "ready" not in (logs / "polite.log").read_text()
+           or kids.procs["crasher"].poll() is None):  # fmt: skip
         assert time.monotonic() < deadline
         time.sleep(0.05)
-    assert len(processes_naming(marker)) == 2  # the stubborn child and its grandchild
+    assert len(processes_naming(marker)) == 3  # the stubborn child, its grandchild and the polite one
     t0 = time.monotonic()
     kids.terminate(grace_s=1.0)
     assert time.monotonic() - t0 < 10.0
@@ -143,4 +148,6 @@ def test_children_logs_survive_a_crash_and_nothing_is_left_behind(tmp_path):
     text = (logs / "crasher.log").read_text()
     assert "line 1" in text and "to stderr" in text and "RuntimeError: boom" in text and "Traceback" in text
     assert kids.procs["crasher"].returncode == 1 and kids.procs["stubborn"].returncode == -signal.SIGKILL
+    # SIGTERM reached the polite child (not blocked: the launcher blocks it only around its own fork)
+    assert "got SIGTERM" in (logs / "polite.log").read_text() and kids.procs["polite"].returncode == 0
     assert os.getpgid(os.getpid()) != kids.procs["stubborn"].pid  # the children had process groups of their own

@@ -3,7 +3,8 @@ of the mission, SIGINT before it starts — still writes summary.json (``partial
 signal, the mission time reached), the server's truth and statistics and every agent's
 statistics, and leaves no process behind.
 
-Uses the standard SITL ports (14540+, 14650, 14651, 18570+) like test_sitl_run.py.
+The run's whole port plan is moved to free loopback ports (``towline run --ports``), so the test
+never touches the standard SITL ports and can run beside a real mission.
 """
 
 from __future__ import annotations
@@ -17,14 +18,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sitl_helpers import processes_naming
+from sitl_helpers import free_port_bases, free_udp_port, processes_naming
 
 SCENARIO = "ch5_three_leaders"
 
 
+def _free_ports() -> str:
+    b = free_port_bases(3, start=47700)
+    return json.dumps({
+        "payload_stream": free_udp_port(), "monitor": free_udp_port(), "command": free_udp_port(),
+        "gcs": free_udp_port(), "offboard_local_base": b["offboard_local_base"],
+        "offboard_remote_base": b["offboard_remote_base"], "offboard_remote_high_base": b["offboard_remote_base_high"],
+        "gcs_local_base": b["gcs_local_base"],
+    })  # fmt: skip
+
+
 def _start(out: Path) -> subprocess.Popen:
     return subprocess.Popen(  # flown with the scenario's own [sitl] settings
-        [sys.executable, "-m", "mission.cli", "run", SCENARIO, "--duration", "20", "--out", str(out)],
+        [sys.executable, "-m", "mission.cli", "run", SCENARIO, "--duration", "20", "--out", str(out),
+         "--ports", _free_ports()],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 
