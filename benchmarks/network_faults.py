@@ -17,8 +17,9 @@ agent held on a lost stream) or ``diverged`` (final position error above 1 m or 
 error above 30 deg).
 
 The scenario flies with its own ``[sitl]`` settings (what makes the thesis setup flyable);
-``--set`` adds overrides. Uses the standard SITL ports: run it on an otherwise idle machine,
-one run at a time.
+``--set`` adds overrides. Each cell's run gets a free loopback port plan (``towline run --ports``,
+up to 10 vehicles; ``--standard-ports`` for DESIGN.md's); it runs in real time, so give it an
+otherwise idle machine.
 
 ``--in-process`` measures the same cells on the lockstep path instead, in this process on
 private loopback ports (safe next to other runs; ~10x faster than real time): the real
@@ -55,7 +56,7 @@ def run_cell(args, drop: float, delay_ms: float, out: Path) -> dict:
     faults = ["--fault", spec] + (["--fault", "vehicle:" + spec] if args.vehicle_link else [])
     sets = [a for o in (args.set or []) for a in ("--set", o)]
     cmd = [sys.executable, "-m", "mission.cli", "run", args.scenario, *sets, "--duration", str(args.duration),
-           "--out", str(out), *faults]  # fmt: skip
+           "--out", str(out), *faults, *([] if args.standard_ports else ["--ports", _free_ports()])]  # fmt: skip
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.duration + 240)
     wall = time.monotonic() - t0
@@ -66,6 +67,20 @@ def run_cell(args, drop: float, delay_ms: float, out: Path) -> dict:
                 "verdict": f"no summary (exit {proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}"}  # fmt: skip
     return _row_from(out, drop, delay_ms, jitter, wall, proc.returncode, " ".join(cmd[1:]),
                      json.loads(summary_path.read_text()))  # fmt: skip
+
+
+def _free_ports() -> str:
+    """A RunPorts plan on free loopback ports (``towline run --ports``): the cell never touches the standard ports."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from sitl_helpers import free_port_bases, free_udp_port
+
+    b = free_port_bases(10, start=48000)
+    return json.dumps({
+        "payload_stream": free_udp_port(), "monitor": free_udp_port(), "command": free_udp_port(),
+        "gcs": free_udp_port(), "offboard_local_base": b["offboard_local_base"],
+        "offboard_remote_base": b["offboard_remote_base"], "offboard_remote_high_base": b["offboard_remote_base_high"],
+        "gcs_local_base": b["gcs_local_base"],
+    })  # fmt: skip
 
 
 def _row_from(out: Path, drop: float, delay_ms: float, jitter: float, wall: float, rc: int, command: str,
@@ -275,6 +290,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the four corner cells, 12 s each")
     ap.add_argument("--in-process", action="store_true", help="the lockstep path in this process (private ports)")
+    ap.add_argument("--standard-ports", action="store_true",
+                    help="towline run on the standard SITL ports (default: a free loopback port plan per cell)")
     ap.add_argument("--scenario", default="ch5_three_leaders")
     ap.add_argument("--duration", type=float, default=None, help="mission seconds per cell (default 20, quick 12)")
     ap.add_argument("--jitter-frac", type=float, default=0.25, help="jitter_ms = this x delay_ms (default 0.25)")
