@@ -12,9 +12,10 @@ bound on 127.0.0.1 where a constructor needs one):
 What every test asserts: no exception escapes; every frame (receiver) or datagram (others) is
 counted exactly once (the counters add up to what was sent); no non-finite number reaches a
 payload sample, a VehicleCommand or an agent's acceleration setpoint. Hypothesis runs the
-derandomised profile of conftest.py; the number of examples is stated on each test (about
-2,700 generated cases plus ~1,500 exhaustive ones: every truncation length and every bit of a
-frame). The whole file takes ~20 s on a loaded 2-core machine.
+derandomised profile of conftest.py; the number of examples is stated on each test (3,360
+generated examples, most of them several datagrams, plus ~1,650 exhaustive cases: every
+truncation length of two genuine frames and every bit of a signed frame and of a setpoint).
+The whole file takes 6-40 s on a loaded 2-core machine.
 """
 
 from __future__ import annotations
