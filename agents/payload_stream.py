@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import socket
+import struct
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -49,6 +50,10 @@ MAX_POSITION_M = 1e6  # from the shared origin
 MAX_SPEED_M_S = 1e3
 
 _REJECT_KEYS = ("unsigned", "bad_signature", "replayed", "malformed", "unexpected_source")
+# Linux SO_TIMESTAMP / SCM_TIMESTAMP (struct timeval): the kernel's receive time of a datagram (Python has no
+# name for them). Used only behind the fault layer: datagrams read in one burst keep their real spacing.
+_SO_TIMESTAMP = 29
+_TIMEVAL = struct.Struct("@ll")
 
 
 def covariance21_to_matrix(cov21) -> Array:
@@ -225,9 +230,15 @@ class PayloadStreamReceiver:
         self._first_arrival: dict[str, float] = {}
         # --- issue 7: the fault layer sits in front of feed(); the plain path is untouched ---
         self.fault = fault
+        self._kernel_time = False
         if fault is not None:
             self.counters.update(fault_dropped=0, fault_delayed=0)
             self.feed = self._feed_through_fault  # type: ignore[method-assign]
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
+                self._kernel_time = True
+            except OSError:  # not Linux: the read time stands in for the arrival time
+                pass
 
     # --- socket --------------------------------------------------------------------------
 
@@ -257,7 +268,9 @@ class PayloadStreamReceiver:
 
     def poll(self, max_datagrams: int = 1000) -> int:
         """Drain up to ``max_datagrams`` datagrams without blocking; returns frames accepted."""
-        accepted = 0 if self.fault is None else self.release_due(time.monotonic())
+        if self.fault is not None:
+            return self._poll_faulty(max_datagrams)
+        accepted = 0
         recv = self.sock.recv
         for _ in range(max_datagrams):
             try:
@@ -296,6 +309,31 @@ class PayloadStreamReceiver:
                 logger.exception("payload stream: unexpected error on a frame")
                 c["malformed"] += 1
         return n
+
+    def _poll_faulty(self, max_datagrams: int) -> int:
+        """:meth:`poll` behind the fault layer. The arrival time offered is the kernel's receive time of
+        the datagram (SO_TIMESTAMP), not the time it was read: a loop that polls at 100 Hz reads two or
+        three stream datagrams at once (hundreds after a stall), and jitter applied to one read time
+        would reorder datagrams that really arrived far apart (and count genuine ones as replayed)."""
+        accepted = self.release_due(time.monotonic())
+        sock = self.sock
+        for _ in range(max_datagrams):
+            try:
+                data, anc, _, _ = sock.recvmsg(65535, 64)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:
+                self.counters["socket_errors"] += 1
+                logger.debug("payload stream recv failed: %s", e)
+                break
+            now = time.monotonic()
+            arrival = now
+            for level, kind, raw in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(raw) >= _TIMEVAL.size:
+                    sec, usec = _TIMEVAL.unpack_from(raw)
+                    arrival = min(now, now - (time.time() - (sec + usec * 1e-6)))  # wall -> monotonic clock
+            accepted += self.feed(data, arrival)
+        return accepted
 
     def _feed_through_fault(self, datagram: bytes, arrival_s: float) -> int:
         """:meth:`feed` behind the fault layer: offer the datagram, handle whatever is due now."""

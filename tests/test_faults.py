@@ -256,3 +256,35 @@ def test_an_unanswered_or_refused_offboard_switch_does_not_stop_the_agent():
         return results
 
     assert asyncio.run(attempt_until_switched()) == [False, False, True] and len(calls) == 3
+
+
+def test_a_burst_read_at_once_keeps_its_real_spacing_behind_the_fault_layer():
+    # Why: an agent polls at 100 Hz, so it reads several stream datagrams at once (hundreds after a
+    # stall). The fault layer must delay and jitter each from its real (kernel) arrival time: with a
+    # read-time arrival, 5 ms of jitter shuffled a 0.6 s burst and counted genuine frames as replayed.
+    import select
+    import socket
+
+    sig = Signer(KEY)
+    fault = FaultInjector(FaultSpec(delay_ms=20.0, jitter_ms=5.0), seed=4)
+    with PayloadStreamReceiver(KEY, port=0, bind_addr="127.0.0.1", fault=fault) as rx:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        frames = []
+        for _ in range(150):  # 0.6 s of 250 Hz stream, 4 ms apart in signing time and on the wire
+            sig.ts += 400
+            frames.append(sig(imu_msg(), ts=sig.ts))
+        t0 = time.monotonic()
+        for k, f in enumerate(frames):
+            while time.monotonic() < t0 + 0.004 * k:
+                pass
+            tx.sendto(f, ("127.0.0.1", rx.port))
+        tx.close()
+        time.sleep(0.1)  # the receiver "stalled": everything is read in one burst below
+        select.select([rx], [], [], 1.0)
+        rx.poll()
+        time.sleep(0.05)
+        rx.poll()
+        c = rx.counters
+        assert c["datagrams"] == 150 and rx.rejected == 0  # nothing genuine counted as an attack
+        assert c["accepted"] + c["late"] == 150
+        assert c["late"] <= 0.25 * 150  # only neighbours (4 ms apart) swap under 5 ms of jitter
