@@ -72,15 +72,9 @@ def run_cell(args, drop: float, delay_ms: float, out: Path) -> dict:
 def _free_ports() -> str:
     """A RunPorts plan on free loopback ports (``towline run --ports``): the cell never touches the standard ports."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from sitl_helpers import free_port_bases, free_udp_port
+    from sitl_helpers import free_run_ports
 
-    b = free_port_bases(10, start=48000)
-    return json.dumps({
-        "payload_stream": free_udp_port(), "monitor": free_udp_port(), "command": free_udp_port(),
-        "gcs": free_udp_port(), "offboard_local_base": b["offboard_local_base"],
-        "offboard_remote_base": b["offboard_remote_base"], "offboard_remote_high_base": b["offboard_remote_base_high"],
-        "gcs_local_base": b["gcs_local_base"],
-    })  # fmt: skip
+    return json.dumps(free_run_ports(10))
 
 
 def _row_from(out: Path, drop: float, delay_ms: float, jitter: float, wall: float, rc: int, command: str,

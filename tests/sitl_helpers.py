@@ -108,6 +108,18 @@ def free_port_bases(count: int, start: int = 30000, stop: int = 60000, step: int
     raise RuntimeError("no free port block")
 
 
+def free_run_ports(count: int = 3) -> dict[str, int]:
+    """A whole run's port plan on free loopback ports (``mission.run.RunPorts`` fields, ``towline run
+    --ports``) for up to ``count`` vehicles (at most 10)."""
+    b = free_port_bases(count)
+    return {
+        "payload_stream": free_udp_port(), "monitor": free_udp_port(), "command": free_udp_port(),
+        "gcs": free_udp_port(), "offboard_local_base": b["offboard_local_base"],
+        "offboard_remote_base": b["offboard_remote_base"], "offboard_remote_high_base": b["offboard_remote_base_high"],
+        "gcs_local_base": b["gcs_local_base"],
+    }  # fmt: skip
+
+
 # ----------------------------------------------------------------------------- client
 class MavClient:
     """A pymavlink endpoint on its own UDP socket (sysid 245, compid 190 like a GCS/MAVSDK)."""

@@ -18,25 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sitl_helpers import free_port_bases, free_udp_port, processes_naming
+from sitl_helpers import free_run_ports, processes_naming
 
 SCENARIO = "ch5_three_leaders"
-
-
-def _free_ports() -> str:
-    b = free_port_bases(3, start=47700)
-    return json.dumps({
-        "payload_stream": free_udp_port(), "monitor": free_udp_port(), "command": free_udp_port(),
-        "gcs": free_udp_port(), "offboard_local_base": b["offboard_local_base"],
-        "offboard_remote_base": b["offboard_remote_base"], "offboard_remote_high_base": b["offboard_remote_base_high"],
-        "gcs_local_base": b["gcs_local_base"],
-    })  # fmt: skip
 
 
 def _start(out: Path) -> subprocess.Popen:
     return subprocess.Popen(  # flown with the scenario's own [sitl] settings
         [sys.executable, "-m", "mission.cli", "run", SCENARIO, "--duration", "20", "--out", str(out),
-         "--ports", _free_ports()],
+         "--ports", json.dumps(free_run_ports())],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 
