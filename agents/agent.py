@@ -44,6 +44,7 @@ from agents.estimation import PayloadEstimator
 from agents.laws.setup import agent_layout, believed, build_laws, cable_agents, initial_guesses, reference_at
 from agents.laws.towing import cable_commands
 from agents.payload_stream import PayloadStreamReceiver
+from towline.faults import FaultInjector, FaultSpec, stream_seed
 from towline.geo import ned_from_geodetic
 from towline.payload import E3
 from towline.scenario import Scenario
@@ -83,6 +84,7 @@ class AgentOptions:
     command_port: int = 14652
     ready_file: Path | None = None  # touched once connected with a valid stream (ground: preflight passed)
     preflight_timeout_s: float = 20.0  # ground start: wall seconds for the vehicle and the payload stream
+    payload_fault: FaultSpec | None = None  # issue 7: --fault, network faults on the received payload stream
 
 
 @dataclass
@@ -287,7 +289,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
     dt = 1.0 / sc.sitl.control_rate_hz
     stats = AgentStats()
-    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port) if opts.key else None
+    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port, fault=_fault(opts, sc)) if opts.key else None
     if rx is None:
         raise ValueError("an agent needs the payload stream's key (--key)")
     est = PayloadEstimator(gravity_m_s2=g)
@@ -360,6 +362,26 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
         if opts.stats_path is not None:
             opts.stats_path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+async def _switch(call, what: str, uav: int) -> bool:
+    """``off.start()`` / ``off.stop()`` that a lossy or refusing vehicle link cannot crash (issue 7):
+    MAVSDK raises when its retries go unanswered or the vehicle refuses; the caller tries again."""
+    from mavsdk.exceptions import MavsdkError
+
+    try:
+        await call()
+    except MavsdkError as e:
+        log.warning("uav %d: offboard %s failed (%s); trying again", uav, what, e)
+        await asyncio.sleep(0.5)  # no setpoint is due meanwhile: not in offboard yet, or no stream to act on
+        return False
+    return True
+
+
+def _fault(opts: AgentOptions, sc: Scenario) -> FaultInjector | None:
+    """This agent's own fault layer (issue 7), seeded from the scenario seed and its UAV index."""
+    f = opts.payload_fault
+    return FaultInjector(f, stream_seed(f, sc.scenario.seed, opts.uav)) if f is not None and f.active else None
 
 
 def _hold_quietly(off, timeout_s: float) -> None:
@@ -439,10 +461,10 @@ async def _mission_loop(
             stream_ok_since = None
             if offboard:
                 log.warning("uav %d: payload stream lost: hold", opts.uav)
-                stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
-                await off.stop()
-                offboard = False
-                held_for_stream = True
+                if await _switch(off.stop, "stop (hold)", opts.uav):  # else: again next tick
+                    stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
+                    offboard = False
+                    held_for_stream = True
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
             continue
         if stream_ok_since is None:
@@ -499,8 +521,7 @@ async def _mission_loop(
             stats.setpoint_times.append(time.monotonic())
             stats.latencies_ms.append((time.monotonic() - imu.arrival_s) * 1e3 if imu is not None else 0.0)
             if not offboard and stats.setpoints >= OFFBOARD_AFTER_SETPOINTS:
-                await off.start()  # PX4's rule: the setpoint stream runs before the switch
-                offboard = True
+                offboard = await _switch(off.start, "start", opts.uav)  # PX4's rule: setpoints before the switch
             c0 = stats.charge("setpoint", c0)
         if now - last_mon > 0.05:
             c0 = time.thread_time()

@@ -9,8 +9,9 @@ ODOMETRY are kept with their local arrival time (``time.monotonic()``).
 
 Nothing that arrives can raise: a malformed, unsigned, forged, replayed, late or
 non-finite frame is dropped and counted. NaN/inf in a field the loop would use is
-``malformed`` (no NaN may reach a setpoint); so is an ODOMETRY in frames other than
-LOCAL_NED / BODY_FRD or with a non-unit quaternion. The MAVLink convention "NaN in the
+``malformed`` (no NaN may reach a setpoint), as is a value beyond the physical bounds
+``MAX_*`` below; so is an ODOMETRY in frames other than LOCAL_NED / BODY_FRD or with a
+non-unit quaternion. The MAVLink convention "NaN in the
 first covariance element = unknown" is honoured: the covariance is then None.
 """
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import socket
+import struct
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -29,6 +31,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
 from towline.attitude import quat_to_dcm
+from towline.faults import FaultInjector
 from towline.mavlink_signing import FrameView, SignatureVerifier, Verdict, split_frames
 
 logger = logging.getLogger(__name__)
@@ -38,8 +41,19 @@ Array = NDArray[np.float64]
 PAYLOAD_STREAM_PORT = 14650
 COV21_DIAGONAL = (0, 6, 11, 15, 18, 20)  # diagonal of a 6x6 row-major upper triangle (MAVLink)
 _QUAT_NORM_TOL = 1e-3  # float32 rounding of a unit quaternion is ~1e-7; anything worse is not a rotation
+# Bounds [SI] on the fields the loop uses (issue 7): far beyond any sensor's range (MEMS accelerometers
+# saturate at 16-32 g, gyros near 35 rad/s) and any towing flight, so only damage or nonsense from a
+# key holder trips them; a finite but absurd float32 (up to 3.4e38) would overflow downstream.
+MAX_ACCEL_M_S2 = 2000.0
+MAX_RATE_RAD_S = 100.0
+MAX_POSITION_M = 1e6  # from the shared origin
+MAX_SPEED_M_S = 1e3
 
 _REJECT_KEYS = ("unsigned", "bad_signature", "replayed", "malformed", "unexpected_source")
+# Linux SO_TIMESTAMP / SCM_TIMESTAMP (struct timeval): the kernel's receive time of a datagram (Python has no
+# name for them). Used only behind the fault layer: datagrams read in one burst keep their real spacing.
+_SO_TIMESTAMP = 29
+_TIMEVAL = struct.Struct("@ll")
 
 
 def covariance21_to_matrix(cov21) -> Array:
@@ -163,6 +177,10 @@ class PayloadStreamReceiver:
     late_window_s  see SignatureVerifier
     rate_window_s  sliding window of :meth:`rates_hz`
     rcvbuf_bytes   requested SO_RCVBUF (the kernel may cap it)
+    fault          optional network-fault layer (``towline.faults``, ``--fault``): every datagram
+                   goes through it before :meth:`feed` handles it, and a delayed one is handled
+                   when it is due, with its release time as its arrival time (what the network
+                   would have delivered). Its counts appear as ``fault_dropped`` / ``fault_delayed``.
     """
 
     def __init__(
@@ -175,6 +193,7 @@ class PayloadStreamReceiver:
         *,
         rate_window_s: float = 1.0,
         rcvbuf_bytes: int = 1 << 20,
+        fault: FaultInjector | None = None,
     ) -> None:
         self.verifier = SignatureVerifier(key, late_window_s, None if source is None else {tuple(source)})
         self.source = None if source is None else tuple(source)
@@ -209,6 +228,17 @@ class PayloadStreamReceiver:
         self._last_seq: dict[tuple[int, int], int] = {}
         self._arrivals: dict[str, deque[float]] = {}
         self._first_arrival: dict[str, float] = {}
+        # --- issue 7: the fault layer sits in front of feed(); the plain path is untouched ---
+        self.fault = fault
+        self._kernel_time = False
+        if fault is not None:
+            self.counters.update(fault_dropped=0, fault_delayed=0)
+            self.feed = self._feed_through_fault  # type: ignore[method-assign]
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
+                self._kernel_time = True
+            except OSError:  # not Linux: the read time stands in for the arrival time
+                pass
 
     # --- socket --------------------------------------------------------------------------
 
@@ -238,6 +268,8 @@ class PayloadStreamReceiver:
 
     def poll(self, max_datagrams: int = 1000) -> int:
         """Drain up to ``max_datagrams`` datagrams without blocking; returns frames accepted."""
+        if self.fault is not None:
+            return self._poll_faulty(max_datagrams)
         accepted = 0
         recv = self.sock.recv
         for _ in range(max_datagrams):
@@ -278,6 +310,46 @@ class PayloadStreamReceiver:
                 c["malformed"] += 1
         return n
 
+    def _poll_faulty(self, max_datagrams: int) -> int:
+        """:meth:`poll` behind the fault layer. The arrival time offered is the kernel's receive time of
+        the datagram (SO_TIMESTAMP), not the time it was read: a loop that polls at 100 Hz reads two or
+        three stream datagrams at once (hundreds after a stall), and jitter applied to one read time
+        would reorder datagrams that really arrived far apart (and count genuine ones as replayed)."""
+        accepted = self.release_due(time.monotonic())
+        sock = self.sock
+        for _ in range(max_datagrams):
+            try:
+                data, anc, _, _ = sock.recvmsg(65535, 64)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:
+                self.counters["socket_errors"] += 1
+                logger.debug("payload stream recv failed: %s", e)
+                break
+            now = time.monotonic()
+            arrival = now
+            for level, kind, raw in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(raw) >= _TIMEVAL.size:
+                    sec, usec = _TIMEVAL.unpack_from(raw)
+                    arrival = min(now, now - (time.time() - (sec + usec * 1e-6)))  # wall -> monotonic clock
+            accepted += self.feed(data, arrival)
+        return accepted
+
+    def _feed_through_fault(self, datagram: bytes, arrival_s: float) -> int:
+        """:meth:`feed` behind the fault layer: offer the datagram, handle whatever is due now."""
+        self.fault.offer(datagram, arrival_s)
+        return self.release_due(arrival_s)
+
+    def release_due(self, now_s: float) -> int:
+        """Handle the datagrams the fault layer holds that are due by ``now_s`` (:meth:`poll` calls it
+        on the wall clock; a caller feeding on another clock, e.g. a lockstep simulation, calls it)."""
+        n = 0
+        for t_arrival, datagram in self.fault.release(now_s):
+            n += PayloadStreamReceiver.feed(self, datagram, t_arrival)
+        self.counters["fault_dropped"] = self.fault.counters["dropped"]
+        self.counters["fault_delayed"] = self.fault.counters["delayed"]
+        return n
+
     def _accept(self, f: FrameView, arrival_s: float) -> int:
         c = self.counters
         src = (f.sysid, f.compid)
@@ -316,6 +388,8 @@ class PayloadStreamReceiver:
                 m.abs_pressure, m.diff_pressure, m.pressure_alt, m.temperature)  # fmt: skip
         if not _finite(*vals):
             raise _BadMessage("non-finite HIGHRES_IMU field")
+        if max(map(abs, vals[0:3])) > MAX_ACCEL_M_S2 or max(map(abs, vals[3:6])) > MAX_RATE_RAD_S:
+            raise _BadMessage("HIGHRES_IMU accel/gyro out of range")
         return ImuSample(
             int(m.time_usec), arrival_s, _ro(vals[0:3]), _ro(vals[3:6]), _ro(vals[6:9]),
             float(m.abs_pressure), float(m.pressure_alt), float(m.temperature), int(m.fields_updated),
@@ -329,6 +403,9 @@ class PayloadStreamReceiver:
         vals = (m.x, m.y, m.z, *m.q, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed)
         if len(vals) != 13 or not _finite(*vals):
             raise _BadMessage("non-finite ODOMETRY field")
+        if (max(map(abs, vals[0:3])) > MAX_POSITION_M or max(map(abs, vals[7:10])) > MAX_SPEED_M_S
+                or max(map(abs, vals[10:13])) > MAX_RATE_RAD_S):  # fmt: skip
+            raise _BadMessage("ODOMETRY position/velocity/rate out of range")
         q = np.array(vals[3:7])
         qn = float(np.linalg.norm(q))
         if abs(qn - 1.0) > _QUAT_NORM_TOL:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -17,6 +18,117 @@ from towline.scenario import ScenarioError
 
 log = logging.getLogger("towline")
 PX4_DEFAULTS = ("scenario.start=ground",)  # with --autopilot px4, before the user's --set (which win)
+
+
+# --- argument checks (issue 7): one line naming the argument and what is allowed, exit 2 -------
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its error as one line (the CLI contract): ``towline: error: PROG: MESSAGE``."""
+
+    def error(self, message: str):
+        self.exit(2, f"towline: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _arg(parse, ok, expected: str):
+    """An argparse type: ``parse(text)`` that must satisfy ``ok``, else "expected EXPECTED, got 'TEXT'"."""
+
+    def check(text: str):
+        try:
+            x = parse(text)
+        except ValueError:
+            x = None
+        if x is None or not ok(x):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return x
+
+    return check
+
+
+def _positive(what: str):
+    return _arg(float, lambda x: math.isfinite(x) and x > 0.0, f"{what} > 0")
+
+
+_seconds = _positive("a number of seconds")
+_finite = _arg(float, math.isfinite, "a finite number")
+_count = _arg(int, lambda n: n >= 1, "a whole number >= 1")
+_port = _arg(int, lambda n: 1 <= n <= 65535, "a UDP port 1..65535")
+
+
+_MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")
+_PYMAVLINK_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
+
+
+def _check_host_port(option: str, url: str, rest: str, allowed: str) -> None:
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or _port_or_none(port) is None:
+        raise ScenarioError(option, "url", f"{url!r} needs HOST:PORT with a port 1..65535; allowed: {allowed}")
+
+
+def _port_or_none(text: str) -> int | None:
+    try:
+        p = int(text)
+    except ValueError:
+        return None
+    return p if 1 <= p <= 65535 else None
+
+
+def check_vehicle_url(url: str) -> str:
+    """A MAVSDK connection URL: ``udpin://HOST:PORT``, ``udpout://``, ``tcpin://``, ``tcpout://``
+    or ``serial://DEVICE[:BAUD]``."""
+    allowed = "udpin://0.0.0.0:14540, udpout://HOST:PORT, tcpin://, tcpout://, serial:///dev/ttyUSB0:921600"
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme not in _MAVSDK_SCHEMES:
+        raise ScenarioError("--vehicle", "url", f"{url!r}: scheme must be one of {', '.join(_MAVSDK_SCHEMES)} "
+                                                f"(e.g. {allowed})")  # fmt: skip
+    if scheme == "serial":
+        if not rest:
+            raise ScenarioError("--vehicle", "url", f"{url!r}: serial:// needs a device, e.g. serial:///dev/ttyUSB0")
+    else:
+        _check_host_port("--vehicle", url, rest, allowed)
+    return url
+
+
+def check_connect_url(url: str) -> str:
+    """A pymavlink connection string: ``udpin:HOST:PORT`` (``udpout``, ``udp``, ``udpbcast``,
+    ``tcp``, ``tcpin``) or a serial device path."""
+    allowed = "udpin:0.0.0.0:14550, udpout:HOST:PORT, tcp:HOST:PORT, or a serial device such as /dev/ttyUSB0"
+    if url.upper().startswith("COM"):  # a Windows serial port: nothing to check here
+        return url
+    if url.startswith("/"):  # a serial device, optionally DEVICE,BAUD
+        if not Path(url.split(",")[0]).exists():
+            raise ScenarioError("--connect", "url", f"{url!r}: no such serial device; allowed: {allowed}")
+        return url
+    scheme, sep, rest = url.partition(":")
+    if not sep or scheme not in _PYMAVLINK_SCHEMES:
+        raise ScenarioError("--connect", "url", f"{url!r}: expected one of {allowed}")
+    _check_host_port("--connect", url, rest, allowed)
+    return url
+
+
+def payload_stream_port(url: str) -> int:
+    """``udp://:PORT`` (or ``udp://HOST:PORT``; receivers bind every address) -> PORT."""
+    scheme, sep, rest = url.partition("://")
+    port = _port_or_none(rest.rpartition(":")[2]) if sep and scheme == "udp" and ":" in rest else None
+    if port is None:
+        raise ScenarioError("--payload-stream", "url", f"{url!r}: expected udp://:PORT with a port 1..65535 "
+                                                       "(default udp://:14650)")  # fmt: skip
+    return port
+
+
+def _faults(texts: list[str], allowed_streams: tuple[str, ...], where: str, autopilot: str = "embedded"):
+    """Parse --fault arguments; a stream this command does not apply is an error naming who does."""
+    from towline.faults import parse_fault_specs
+
+    specs = parse_fault_specs(texts)
+    if autopilot != "embedded" and "vehicle" in specs:
+        raise ScenarioError("--fault", "stream", "vehicle: faults act on the embedded autopilot's links; "
+                                                 "with --autopilot px4 use payload: faults")  # fmt: skip
+    for name in specs:
+        if name not in allowed_streams:
+            raise ScenarioError("--fault", "stream", f"{name!r} faults are not applied by {where}; "
+                                                     f"allowed here: {', '.join(allowed_streams)}")  # fmt: skip
+    return specs
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -37,11 +149,32 @@ def _load(args, extra: list[str] = (), sitl: bool = False):
     return load_scenario(args.scenario, list(args.overrides) + list(extra), sitl)
 
 
-def cmd_study(args) -> int:
-    from mission.metrics import summarize
-    from mission.study import run_study
-    from mission.trace import write_trace
+def _check_out(out: Path) -> Path:
+    """--out must be (or be creatable as) a directory: say so before anything is printed or started."""
+    p = out
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        raise ScenarioError(str(out), "--out", f"{p} is not a directory; give a directory to write into")
+    return out
 
+
+def _feasibility(sc) -> list[str]:
+    """What a real vehicle could not do in a towing scenario: logged for point masses (the
+    thesis' setups, DESIGN.md), refused for 6-DoF vehicles."""
+    if not sc.towed:
+        return []
+    from mission.towing_study import feasibility
+
+    issues = feasibility(sc)
+    if sc.vehicles.model != "point" and issues:
+        raise ScenarioError(sc.source, "vehicles", issues[0])
+    for line in issues:
+        log.warning("feasibility: %s", line)
+    return issues
+
+
+def cmd_study(args) -> int:
     extra = []
     if args.duration is not None:
         extra.append(f"scenario.duration_s={args.duration}")
@@ -50,21 +183,19 @@ def cmd_study(args) -> int:
     sc = _load(args, extra)
     if sc.free_flight:
         raise ScenarioError(sc.source, "payload.present", "a study needs a payload; fly free_flight with towline sim")
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}")
+    issues = _feasibility(sc)
     out.mkdir(parents=True, exist_ok=True)
-    ideal = None
-    issues: list[str] = []
-    if sc.towed:
-        from mission.towing_study import feasibility, ideal_wrench_scenario
+    from mission.metrics import summarize  # the heavy modules only once every input is known good
+    from mission.study import run_study
+    from mission.trace import write_trace
 
-        issues = feasibility(sc)
-        for line in issues:  # point masses: reported, not refused (DESIGN.md)
-            log.warning("feasibility: %s", line)
-        if sc.vehicles.model != "point" and issues:
-            raise ScenarioError(sc.source, "vehicles", issues[0])
+    ideal = None
     res = run_study(sc, progress=not args.quiet)
     bench = run_study(sc, alone=True, progress=not args.quiet) if args.benchmark else None
     if sc.towed:
+        from mission.towing_study import ideal_wrench_scenario
+
         ideal = run_study(ideal_wrench_scenario(sc), progress=False)
     summary = summarize(res, bench, ideal)
     if sc.towed:
@@ -183,15 +314,19 @@ def cmd_ikp(args) -> int:
 
 
 def cmd_keygen(args) -> int:
-    from towline.keys import write_key
+    from towline.keys import KeyFileError, write_key
 
-    write_key(args.file, overwrite=args.force)
+    try:
+        write_key(args.file, overwrite=args.force)
+    except KeyFileError as exc:
+        if "already exists" in exc.problem:
+            raise KeyFileError(exc.path, "already exists (refusing to overwrite a key; --force does)") from None
+        raise
     print(f"wrote a MAVLink signing key (64 hex characters) to {args.file}")
     return 0
 
 
 def cmd_sim(args) -> int:
-    from sim_bridge.server import ServerOptions, SimServer
     from towline.keys import load_key
 
     extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
@@ -199,18 +334,17 @@ def cmd_sim(args) -> int:
         args.overrides = [*PX4_DEFAULTS, *args.overrides]
         extra = extra or ["vehicles.model=jsbsim"]
     sc = _load(args, extra, sitl=True)
-    if sc.towed:
-        from mission.towing_study import feasibility
-
-        issues = feasibility(sc)
-        for line in issues:
-            log.warning("feasibility: %s", line)
-        if sc.vehicles.model != "point" and issues:
-            raise ScenarioError(sc.source, "vehicles", issues[0])
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}"
+    # every user input is checked before anything is printed or started
+    faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)",
+                     args.autopilot)
+    outages = tuple(_outage(x) for x in args.stream_outage)
     key = load_key(args.key) if args.key else None
+    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}")
+    _feasibility(sc)
     if key is None:
         log.warning("no --key: the payload stream is sent unsigned (agents will reject it)")
+    from sim_bridge.server import ServerOptions, SimServer
+
     opts = ServerOptions(
         vehicle=sc.vehicles.model,
         autopilot=args.autopilot,
@@ -218,7 +352,8 @@ def cmd_sim(args) -> int:
         out_dir=out,
         duration_s=args.duration,
         ready_file=Path(args.ready_file) if args.ready_file else None,
-        stream_outages=tuple(_outage(x) for x in args.stream_outage),
+        vehicle_fault=faults.get("vehicle"),
+        stream_outages=outages,
         mission_file=Path(args.mission_file) if args.mission_file else None,
         sensor_noise=not args.no_sensor_noise,
         **_port_plan(args.ports),
@@ -246,27 +381,37 @@ def _port_plan(text: str | None) -> dict:
 
 
 def cmd_agent(args) -> int:
-    import asyncio
-
-    from agents.agent import AgentOptions, run_agent
     from towline.keys import load_key
 
     sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides), sitl=True)
-    if not sc.towed or not 0 <= args.uav < sc.agents.n_agents:
-        raise ScenarioError(sc.source, "--uav", f"must be 0..{sc.agents.n_agents - 1} for a towing scenario")
-    port = int(args.payload_stream.rsplit(":", 1)[-1])
+    if not sc.towed:
+        raise ScenarioError(sc.source, "agents.leader_kind", "an agent flies a towing scenario ('uav' leaders)")
+    if not 0 <= args.uav < sc.agents.n_agents:
+        raise ScenarioError(sc.source, "--uav", f"got {args.uav}; must be 0..{sc.agents.n_agents - 1} "
+                                                f"({sc.agents.n_agents} UAVs in {sc.name})")  # fmt: skip
+    port = payload_stream_port(args.payload_stream)
+    if args.vehicle is not None:
+        check_vehicle_url(args.vehicle)
+    faults = _faults(args.fault, ("payload",), "an agent (vehicle: faults are applied by the server)")
+    key = load_key(args.key)
+    command_key = load_key(args.command_key) if args.command_key else None
+    import asyncio
+
+    from agents.agent import AgentOptions, run_agent
+
     opts = AgentOptions(
         uav=args.uav,
         vehicle_url=args.vehicle,
         stream_port=port,
-        key=load_key(args.key),
+        key=key,
         mission_start_s=args.mission_start,
         mission_end_s=args.mission_end,
         mission_file=Path(args.mission_file) if args.mission_file else None,
         ready_file=Path(args.ready_file) if args.ready_file else None,
         stats_path=Path(args.stats) if args.stats else None,
-        command_key=load_key(args.command_key) if args.command_key else None,
+        command_key=command_key,
         command_port=args.command_port,
+        payload_fault=faults.get("payload"),
         monitor_dest=("127.255.255.255", args.monitor_port),
     )
     if args.lift_start is not None:  # a ground start without towline run's mission file
@@ -274,14 +419,12 @@ def cmd_agent(args) -> int:
 
         opts.lift_start_s = args.lift_start
         opts.mission_start_s = args.lift_start + lift_duration_s(sc)
-    summary = asyncio.run(run_agent(sc, opts))
+    summary = asyncio.run(run_agent(sc, opts))  # SIGTERM/SIGINT: run_agent holds, writes its statistics, returns
     log.info("uav %d: %s", args.uav, summary.get("exit_reason"))
     return 0
 
 
 def cmd_run(args) -> int:
-    from mission.run import RunOptions, run
-
     build = None
     vehicle = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
     if args.autopilot == "px4":
@@ -293,7 +436,15 @@ def cmd_run(args) -> int:
     elif args.px4 is not None:
         log.warning("--px4 is only used with --autopilot px4")
     sc = _load(args, vehicle, sitl=True)
-    out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}"
+    faults = _faults(args.fault, ("payload", "vehicle"), "towline run", args.autopilot)
+    outages = [_outage(x) for x in args.stream_outage]
+    ports = _run_ports(args.ports)
+    if sc.free_flight or not sc.towed:
+        raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
+    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
+    _feasibility(sc)
+    from mission.run import RunOptions, run
+
     opts = RunOptions(
         scenario_arg=args.scenario,
         overrides=list(args.overrides) + vehicle,
@@ -303,14 +454,49 @@ def cmd_run(args) -> int:
         duration_s=args.duration,
         ready_timeout_s=args.ready_timeout,
         px4_build=build,
-        stream_outages=[_outage(x) for x in args.stream_outage],
+        faults=[f.text() for f in faults.values()],
+        stream_outages=outages,
         sensor_noise=not args.no_sensor_noise,
+        ports=ports,
     )
-    if not opts.ready_timeout_s > 0:
-        raise ScenarioError("--ready-timeout", "ready-timeout", f"must be > 0 s, got {opts.ready_timeout_s}")
-    s = run(sc, opts)
+    from mission.run import RunInterrupted
+
+    try:
+        s = run(sc, opts)
+    except RunInterrupted as exc:  # SIGINT / SIGTERM: torn down, partial summary written
+        print(f"towline: {exc}: run stopped after {_fmt_s(exc.summary.get('interrupted_at_s'))} of mission; "
+              f"partial summary in {out / 'summary.json'}", file=sys.stderr)  # fmt: skip
+        return 128 + exc.signum
+    except (RuntimeError, TimeoutError) as exc:  # a child failed or never came up: its log says why
+        print(f"towline: error: run failed: {exc} (partial summary in {out / 'summary.json'})", file=sys.stderr)
+        return 1
     _print_summary(s, out)
     return 0
+
+
+def _run_ports(text: str | None):
+    """``towline run --ports JSON``: the run's whole port plan moved (``mission.run.RunPorts`` fields), so a
+    test or a second run on one machine never touches the standard SITL ports."""
+    if text is None:
+        return None
+    from dataclasses import fields
+
+    from mission.run import RunPorts
+
+    names = [f.name for f in fields(RunPorts)]
+    try:
+        d = json.loads(text)
+        bad = [k for k in d if k not in names or not isinstance(d[k], int) or not 0 < d[k] < 65536]
+    except (ValueError, TypeError, AttributeError):
+        bad = ["(not a JSON object)"]
+    if bad:
+        raise ScenarioError("--ports", "ports", f"bad {', '.join(map(str, bad))}; expected a JSON object of ports "
+                                                f"1..65535 with keys from {', '.join(names)}")  # fmt: skip
+    return RunPorts(**d)
+
+
+def _fmt_s(x) -> str:
+    return "n/a" if x is None else f"{x:.1f} s"
 
 
 def _outage(text: str) -> tuple[float, float]:
@@ -371,6 +557,8 @@ def cmd_reference(args) -> int:
 
 
 def cmd_monitor(args) -> int:
+    if args.connect is not None:
+        check_connect_url(args.connect)
     from mission.monitor import run_monitor
 
     run_monitor(args.connect, None if args.no_bus else args.bus_port, args.duration)
@@ -387,13 +575,13 @@ def cmd_report(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="towline", description="Cooperative aerial towing: studies, SITL runs, reports")
+    ap = _Parser(prog="towline", description="Cooperative aerial towing: studies, SITL runs, reports")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("study", help="in-process lockstep study of a scenario, as fast as possible")
     _scenario_args(p)
-    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (scenario.duration_s)")
+    p.add_argument("--duration", type=_seconds, metavar="S", help="simulated seconds (scenario.duration_s)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-study-TIME)")
     p.add_argument("--seed", type=int, metavar="N", help="seed of the followers' initial estimates")
     p.add_argument("--benchmark", action="store_true", help="also run the leader alone with the full gains")
@@ -406,10 +594,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_gains)
 
     p = sub.add_parser("ikp", help="solve the inverse kinematics problem of the chapter 6 leader (Prop 6-2.1)")
-    p.add_argument("--angle-deg", type=float, required=True, help="desired payload rotation angle")
+    p.add_argument("--angle-deg", type=_finite, required=True, help="desired payload rotation angle")
     p.add_argument("--axis", required=True, metavar="X,Y,Z", help="rotation axis, e.g. 3,2,1")
-    p.add_argument("--dz", type=float, metavar="M", help="vertical distance leader -> payload (default 1.5 m)")
-    p.add_argument("--mass-kg", type=float, default=10.0, help="payload mass for the 6-2-5 geometry (default 10)")
+    p.add_argument("--dz", type=_finite, metavar="M", help="vertical distance leader -> payload (default 1.5 m)")
+    p.add_argument("--mass-kg", type=_positive("a mass in kg"), default=10.0,
+                   help="payload mass for the 6-2-5 geometry (default 10)")
     p.add_argument("--scenario", metavar="SCENARIO", help="take geometry and mass from a chapter 6 scenario")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", action="store_true")
@@ -421,9 +610,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
                    help="embedded: PX4-compatible autopilot inside; px4: be PX4's simulator (TCP 4560+i)")  # fmt: skip
     p.add_argument("--key", metavar="FILE", help="MAVLink signing key for the payload stream (towline keygen)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
+    p.add_argument("--duration", type=_seconds, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--fault", action="append", default=[], metavar="vehicle:SPEC",
+                   help="network faults on each vehicle's offboard link (both directions), e.g. "
+                        "vehicle:drop=0.05,delay_ms=20,jitter_ms=5")  # fmt: skip
     p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
                    help="fault injection: stop the payload stream at mission time T for D seconds (repeatable; "
                         "needs --mission-file)")  # fmt: skip
@@ -440,9 +632,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", metavar="URL", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+N)")
     p.add_argument("--payload-stream", metavar="URL", default="udp://:14650", help="payload stream (udp://:PORT)")
     p.add_argument("--key", required=True, metavar="FILE", help="the payload stream's signing key")
-    p.add_argument("--mission-start", type=float, default=3.0, metavar="S", help="mission start on the stream clock")
-    p.add_argument("--mission-end", type=float, metavar="S", help="mission end on the stream clock")
-    p.add_argument("--lift-start", type=float, metavar="S",
+    p.add_argument("--mission-start", type=_finite, default=3.0, metavar="S", help="mission start on the stream clock")
+    p.add_argument("--mission-end", type=_finite, metavar="S", help="mission end on the stream clock")
+    p.add_argument("--lift-start", type=_finite, metavar="S",
                    help="ground start: the lift's start on the stream clock (the mission follows it)")  # fmt: skip
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
@@ -452,32 +644,35 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
     )
-    p.add_argument("--command-port", type=int, default=14652, metavar="PORT", help="the command link's UDP port")
-    p.add_argument("--monitor-port", type=int, default=14651, metavar="PORT", help="the monitoring bus's UDP port")
+    p.add_argument("--command-port", type=_port, default=14652, metavar="PORT", help="the command link's UDP port")
+    p.add_argument("--monitor-port", type=_port, default=14651, metavar="PORT", help="the monitoring bus's UDP port")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="network faults on the received payload stream, e.g. drop=0.05,delay_ms=20,jitter_ms=5 "
+                        "(keys drop, delay_ms, jitter_ms, seed)")  # fmt: skip
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("reference", help="change the leaders' reference live: one signed command to all leaders")
     p.add_argument("--key", required=True, metavar="FILE", help="the GCS command link's signing key (gcs.key of a run)")
     p.add_argument("--position", required=True, metavar="N,E,D", help="new payload position, m, from the start pose")
     p.add_argument("--axis", default="0,0,1", metavar="X,Y,Z", help="rotation axis of the new attitude (NED)")
-    p.add_argument("--angle-deg", type=float, default=0.0, metavar="A", help="rotation angle, -180..180 deg")
+    p.add_argument("--angle-deg", type=_finite, default=0.0, metavar="A", help="rotation angle, -180..180 deg")
     when = p.add_mutually_exclusive_group(required=True)
-    when.add_argument("--at", type=float, metavar="T", help="activation time on the shared stream clock, s")
+    when.add_argument("--at", type=_finite, metavar="T", help="activation time on the shared stream clock, s")
     when.add_argument(
         "--in",
         dest="in_s",
-        type=float,
+        type=_seconds,
         metavar="S",
         help="activate S seconds from now (the clock read from the monitoring bus)",
     )
     p.add_argument("--dest", default="127.255.255.255:14652", metavar="HOST:PORT", help="where the leaders listen")
-    p.add_argument("--bus-port", type=int, default=14651, help="the monitoring bus port (for --in)")
-    p.add_argument("--expect", type=int, metavar="N", help="wait for N leaders' answers (default: 2 s)")
+    p.add_argument("--bus-port", type=_port, default=14651, help="the monitoring bus port (for --in)")
+    p.add_argument("--expect", type=_count, metavar="N", help="wait for N leaders' answers (default: 2 s)")
     p.set_defaults(func=cmd_reference)
 
     p = sub.add_parser("run", help="the full SITL run: server, one agent process per UAV, logger; real time")
     _scenario_args(p)
-    p.add_argument("--duration", type=float, metavar="S", help="mission seconds (scenario.duration_s)")
+    p.add_argument("--duration", type=_seconds, metavar="S", help="mission seconds (scenario.duration_s)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-run-TIME)")
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
     p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
@@ -489,11 +684,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-sensor-noise", action="store_true", help="the payload IMU reports the truth (experiments)")
     p.add_argument(
         "--ready-timeout",
-        type=float,
+        type=_seconds,
         default=90.0,
         metavar="S",
         help="seconds to wait for the server and for every agent to be ready (default 90)",
     )
+    p.add_argument("--fault", action="append", default=[], metavar="[STREAM:]SPEC",
+                   help="network faults, e.g. drop=0.05,delay_ms=20,jitter_ms=5 on every agent's payload stream "
+                        "(payload:, the default) or vehicle:SPEC on the agent<->vehicle links; repeatable")  # fmt: skip
+    p.add_argument("--ports", metavar="JSON", help=argparse.SUPPRESS)  # mission.run.RunPorts: the port plan moved
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")
@@ -503,9 +702,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("monitor", help="live terminal ground-station view of a run or of any PX4 fleet")
     p.add_argument("--connect", metavar="URL", help="a MAVLink GCS connection, e.g. udpin:0.0.0.0:14550")
-    p.add_argument("--bus-port", type=int, default=14651, help="the monitoring bus port (default 14651)")
+    p.add_argument("--bus-port", type=_port, default=14651, help="the monitoring bus port (default 14651)")
     p.add_argument("--no-bus", action="store_true", help="do not listen to the monitoring bus")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds and print the last view")
+    p.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds and print the last view")
     p.set_defaults(func=cmd_monitor)
 
     p = sub.add_parser("report", help="thesis-style figures of a study or run directory into DIR/figures/")
@@ -538,6 +737,9 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"towline: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C outside a run's own handling: no traceback
+        print("towline: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

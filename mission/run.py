@@ -8,12 +8,22 @@ seconds ahead, in ``mission.json``; every agent starts its observer and offboard
 control there; at the end of the mission the agents hand back to hold and exit, and the
 launcher stops the server.  Everything is torn down on success, failure or Ctrl-C:
 each child runs in its own process group and is terminated, then killed.
+
+Interruptions (issue 7): SIGTERM is handled like Ctrl-C (SIGINT).  Either one stops the run
+where it is: the children are terminated (the server flushes ``truth.npz``, ``sim_stats.json``
+and the tlog on its own SIGTERM, each agent writes its statistics), and ``summary.json`` is
+still written from whatever was recorded, marked ``"partial": true`` with ``interrupted_by``
+(the signal's name) and ``interrupted_at_s`` (mission time of the last truth sample; null
+before the mission started).  A run that fails (a child exits early, a timeout) writes its
+partial summary too, with ``failed`` saying why, before the error is raised.  A complete
+run's summary says ``"partial": false``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -27,9 +37,10 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from agents.laws.setup import agent_layout
-from mission.monitor import bus_socket
-from sim_bridge.server import check_simulable
+from mission.monitor import AGENT_COMPID, SERVER_SYSID, bus_socket
+from sim_bridge.server import check_simulable, load_truth
 from towline.keys import write_key
+from towline.mavlink_signing import decode_datagram
 from towline.scenario import Scenario, ScenarioError
 
 log = logging.getLogger(__name__)
@@ -85,21 +96,83 @@ class RunOptions:
     sensor_noise: bool = True
     px4_build: object | None = None  # mission.px4_sitl.Px4Build with autopilot "px4"
     ports: RunPorts | None = None  # None: the standard ports (DESIGN.md)
+    faults: list[str] = field(default_factory=list)  # --fault specs (towline.faults text), per stream
+
+
+class BusRecorder:
+    """What the logger keeps of the monitoring bus: the agents' published estimates and the
+    server's clock and health (DEBUG_VECT rows ``(t_s, sysid, name, x, y, z)``), in memory.
+
+    The bus is unsigned (DESIGN.md: informational), so each datagram is checked, not trusted;
+    a drop is counted once in ``counters``: ``malformed`` (not whole MAVLink frames), ``nonfinite``
+    (NaN/inf in a row or its time), ``unexpected_source`` (not the server, sysid 250 / compid 1,
+    nor an agent, compid 191), ``implausible_time`` (a server clock that runs ahead of the wall
+    clock: the launcher fixes the mission start from it, so a forged far-future time would
+    postpone the mission without end).
+    """
+
+    MAX_CLOCK_RATE = 2.0  # server seconds per wall second accepted (it runs at <= 1x real time)
+    CLOCK_SLACK_S = 1.0
+
+    def __init__(self) -> None:
+        self.mav = mavlink2.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.rows: list[tuple[float, int, str, float, float, float]] = []
+        self.sim_time_s = 0.0
+        self._clock_wall_s: float | None = None
+        self.counters = {"datagrams": 0, "rows": 0, "malformed": 0, "nonfinite": 0, "unexpected_source": 0,
+                         "implausible_time": 0}  # fmt: skip
+
+    def handle(self, data: bytes, wall_s: float) -> None:
+        """One datagram read at ``wall_s`` (``time.monotonic()``)."""
+        c = self.counters
+        c["datagrams"] += 1
+        msgs, problems = decode_datagram(self.mav, data)
+        c["malformed"] += len(problems)
+        for m in msgs:
+            if m.get_type() != "DEBUG_VECT":
+                continue
+            src, comp = m.get_srcSystem(), m.get_srcComponent()
+            server = src == SERVER_SYSID and comp == 1
+            if not (server or comp == AGENT_COMPID):
+                c["unexpected_source"] += 1
+                continue
+            t = m.time_usec * 1e-6
+            if not all(math.isfinite(v) for v in (m.x, m.y, m.z)):
+                c["nonfinite"] += 1
+                continue
+            if server:
+                if self._clock_wall_s is None:
+                    self._clock_wall_s = wall_s
+                ahead = t - self.sim_time_s
+                if ahead > self.MAX_CLOCK_RATE * (wall_s - self._clock_wall_s) + self.CLOCK_SLACK_S:
+                    c["implausible_time"] += 1
+                    continue
+                if ahead > 0.0:
+                    self.sim_time_s, self._clock_wall_s = t, wall_s
+            name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
+            self.rows.append((t, src, name.rstrip("\x00"), m.x, m.y, m.z))
+            c["rows"] += 1
 
 
 class MonitorLogger(threading.Thread):
     """The logger: everything on the monitoring bus (the agents' published estimates, the
-    server's health) into memory, written to ``monitor.npz``."""
+    server's health) into memory (a :class:`BusRecorder`), written to ``monitor.npz``."""
 
     def __init__(self, port: int = 14651):
         super().__init__(daemon=True)
         self.sock = bus_socket(port)
         self.sock.settimeout(0.2)
-        self.mav = mavlink2.MAVLink(None)
-        self.mav.robust_parsing = True
-        self.rows: list[tuple[float, int, str, float, float, float]] = []
-        self.sim_time_s = 0.0
+        self.recorder = BusRecorder()
         self._halt = threading.Event()
+
+    @property
+    def rows(self) -> list:
+        return self.recorder.rows
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.recorder.sim_time_s
 
     def run(self) -> None:
         while not self._halt.is_set():
@@ -109,17 +182,7 @@ class MonitorLogger(threading.Thread):
                 continue
             except OSError:
                 return
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001 - a malformed datagram is dropped, the logger keeps going
-                continue
-            for m in msgs:
-                if m.get_type() == "DEBUG_VECT":
-                    name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
-                    t = m.time_usec * 1e-6
-                    self.rows.append((t, m.get_srcSystem(), name.rstrip("\x00"), m.x, m.y, m.z))
-                    if m.get_srcSystem() == 250:
-                        self.sim_time_s = max(self.sim_time_s, t)
+            self.recorder.handle(data, time.monotonic())
 
     def stop(self) -> None:
         self._halt.set()
@@ -146,21 +209,30 @@ class Children:
         fh = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
         env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
 
-        def lower_priority() -> None:
+        def lower_priority() -> None:  # in the child, before exec
+            # the parent blocks SIGINT/SIGTERM around the fork (below) and a child inherits the mask:
+            # unblock them, or the child could never be stopped cleanly
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
             if nice:
                 os.nice(nice)
 
         # its own process group (torn down with killpg; a terminal's Ctrl-C reaches only the launcher,
         # which tears down), but not its own session: with the kernel's autogroup scheduling (on by
         # default) every session is a group that gets an equal share of the CPU whatever its nice
-        # value, so 13 agents in 13 sessions would starve the simulator to a fourteenth of the machine
-        p = subprocess.Popen(
-            argv, stdout=fh, stderr=subprocess.STDOUT, process_group=0, env=env, preexec_fn=lower_priority
-        )
-        self.procs[name] = p
+        # value, so 13 agents in 13 sessions would starve the simulator to a fourteenth of the machine.
+        # No signal handler may run between the fork and the bookkeeping (issue 7): a child started
+        # but not recorded would never be torn down.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            p = subprocess.Popen(
+                argv, stdout=fh, stderr=subprocess.STDOUT, process_group=0, env=env, preexec_fn=lower_priority
+            )
+            self.procs[name] = p
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         return p
 
-    def terminate(self, grace_s: float = 5.0) -> None:
+    def terminate(self, grace_s: float = 15.0) -> None:  # the server's final truth.npz of a long run takes seconds
         for p in self.procs.values():
             if p.poll() is None:
                 try:
@@ -189,6 +261,57 @@ def _wait_for(pred, timeout_s: float, what: str, children: Children) -> None:
             raise RuntimeError(f"{', '.join(dead)} exited while waiting for {what} (see {children.log_dir})")
         time.sleep(0.1)
     raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+class RunInterrupted(Exception):
+    """SIGINT or SIGTERM arrived during a run (``signum``)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _interrupt(signum, _frame) -> None:
+    raise RunInterrupted(signum)
+
+
+def _during_teardown(signum, _frame) -> None:
+    log.warning("%s during the teardown: finishing it first (no process is left behind)", signal.Signals(signum).name)
+
+
+def _set_handlers(handler) -> dict:
+    if threading.current_thread() is not threading.main_thread():
+        return {}  # signals are delivered to the main thread only: nothing to install elsewhere
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _partial_summary(sc: Scenario, out: Path, mission: dict | None, interrupted_by: str | None,
+                     failed: str | None) -> dict:  # fmt: skip
+    """summary.json of a run that did not finish: the metrics over what was recorded, if anything."""
+    from mission.sitl_summary import sitl_summary
+
+    s: dict = {}
+    if mission is not None:
+        try:
+            s = sitl_summary(sc, out, mission)
+        except Exception as exc:  # noqa: BLE001 - too little recorded for the metrics: say so, keep the rest
+            log.warning("partial summary without metrics: %s: %s", type(exc).__name__, exc)
+            s = {"metrics_error": f"{type(exc).__name__}: {exc}"}
+    s.setdefault("scenario", sc.name)
+    s.setdefault("mode", "sitl")
+    s["partial"] = True
+    s["interrupted_by"] = interrupted_by
+    if failed is not None:
+        s["failed"] = failed
+    t_last = None
+    if mission is not None:
+        try:
+            t = load_truth(out / "sim")["t_s"]
+            t_last = float(t[-1]) - mission["mission_start_s"] if t.size else None
+        except Exception as exc:  # noqa: BLE001 - nothing recorded, or a damaged file: the time stays unknown
+            log.warning("%s: no truth to read: %s", out / "sim", exc)
+    s["interrupted_at_s"] = t_last if t_last is None or t_last >= 0.0 else None  # before the mission: null
+    return s
 
 
 # --- PX4 mode (issue 6): one PX4 SITL instance per vehicle (mission.px4_sitl) -----------------------------
@@ -232,6 +355,18 @@ def mission_window(sc: Scenario, now_s: float, lead_in_s: float, duration_s: flo
 
 
 def run(sc: Scenario, opts: RunOptions) -> dict:
+    """Run the SITL system; returns the summary (also written to ``out/summary.json``). On SIGINT
+    or SIGTERM the run stops, a partial summary is written and :class:`RunInterrupted` is raised
+    with the summary as ``exc.summary``."""
+    previous = _set_handlers(_interrupt)
+    try:
+        return _run(sc, opts)
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def _run(sc: Scenario, opts: RunOptions) -> dict:
     from mission.sitl_summary import sitl_summary
 
     out = opts.out
@@ -252,6 +387,8 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     check_simulable(sc)  # before any process starts
     duration = opts.duration_s if opts.duration_s is not None else sc.scenario.duration_s
     sets = [a for o in opts.overrides for a in ("--set", o)]
+    agent_faults = [a for f in opts.faults if f.startswith("payload:") for a in ("--fault", f)]
+    sim_faults = [a for f in opts.faults if f.startswith("vehicle:") for a in ("--fault", f)]
     py = [sys.executable, "-m", "mission.cli"]
     children = Children(out / "logs")
     ports = opts.ports
@@ -259,6 +396,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     logger = MonitorLogger(ports.monitor if ports is not None else 14651)
     logger.start()
     mission_file = out / "mission.json"
+    mission: dict | None = None
     t0 = time.monotonic()
     try:
         children.start(
@@ -266,7 +404,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
                          "--autopilot", opts.autopilot, "--out", str(out / "sim"),
                          "--ready-file", str(out / "sim_ready"), "--mission-file", str(mission_file), *port_args,
                          *[a for t, d in opts.stream_outages for a in ("--stream-outage", f"{t}:{d}")],
-                         *([] if opts.sensor_noise else ["--no-sensor-noise"])],
+                         *([] if opts.sensor_noise else ["--no-sensor-noise"]), *sim_faults],
         )  # fmt: skip
         if opts.autopilot == "px4":  # PX4 per vehicle: they connect to the server, whose clock then starts
             _start_px4(sc, opts, children, n)
@@ -282,7 +420,7 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
                 f"agent_{i:02d}",
                 py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                       "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
-                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command],
+                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults],
                 nice=AGENT_NICE,
             )  # fmt: skip
 
@@ -308,13 +446,41 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
             if children.procs["sim"].poll() is not None:
                 raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")
             time.sleep(0.2)
-    finally:
-        # how each agent ended before the teardown: 0, an error code, or -N killed by signal N
-        codes = {name: p.poll() for name, p in children.procs.items() if name.startswith("agent_")}
-        children.terminate()
-        logger.stop()
-        logger.save(out / "monitor.npz")
-        (out / "agents" / "exit_codes.json").write_text(json.dumps(codes, indent=2) + "\n")
+    except (RunInterrupted, RuntimeError, TimeoutError) as exc:
+        _set_handlers(_during_teardown)
+        interrupted = exc if isinstance(exc, RunInterrupted) else None
+        if interrupted is not None:
+            log.warning("%s: stopping the run; writing a partial summary", interrupted)
+        _teardown(children, logger, out)
+        summary = _partial_summary(sc, out, mission, str(interrupted) if interrupted else None,
+                                   None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
+        summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
+        _write_summary(out, summary)
+        exc.summary = summary
+        raise
+    except BaseException:
+        _set_handlers(_during_teardown)
+        _teardown(children, logger, out)
+        raise
+    _set_handlers(_during_teardown)
+    _teardown(children, logger, out)
     summary = sitl_summary(sc, out, mission)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    summary["partial"] = False
+    summary["sitl"]["monitor_bus"] = dict(logger.recorder.counters)
+    _write_summary(out, summary)
     return summary
+
+
+def _teardown(children: Children, logger: MonitorLogger, out: Path) -> None:
+    # how each agent ended before the teardown: 0, an error code, or -N killed by signal N
+    codes = {name: p.poll() for name, p in children.procs.items() if name.startswith("agent_")}
+    children.terminate()
+    logger.stop()
+    logger.save(out / "monitor.npz")
+    (out / "agents" / "exit_codes.json").write_text(json.dumps(codes, indent=2) + "\n")
+
+
+def _write_summary(out: Path, summary: dict) -> None:
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.replace(out / "summary.json")  # a reader never sees half a file

@@ -17,14 +17,23 @@ from agents.laws.setup import agent_layout, reference_at
 from mission.metrics import summarize
 from mission.study import StudyResult
 from mission.trace import write_trace
+from sim_bridge.server import load_truth
 from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.commands import ReferenceChange
 from towline.measurement import continuous_quat
 from towline.scenario import Scenario
 
 
+def _read_json(path: Path) -> dict | None:
+    """A statistics file, or None if it is missing or unreadable (a process killed while writing)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
-    truth = np.load(out / "sim" / "truth.npz")
+    truth = load_truth(out / "sim")
     t_all = truth["t_s"]
     start, end = mission["mission_start_s"], mission["mission_end_s"]
     sel = (t_all >= start) & (t_all <= end + 1e-9)
@@ -99,11 +108,8 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         s["ground_start"] = ground_start_summary(sc, truth, mission, origin)
     s["cables"]["final_direction_error_deg"] = None
     s["cables"]["direction_settling_time_s"] = None
-    sim_stats = json.loads((out / "sim" / "sim_stats.json").read_text())
-    agents = []
-    for i in range(sc.agents.n_agents):
-        p = out / "agents" / f"uav_{i:02d}.json"
-        agents.append(json.loads(p.read_text()) if p.exists() else None)
+    sim_stats = _read_json(out / "sim" / "sim_stats.json") or {}  # a killed server wrote none
+    agents = [_read_json(out / "agents" / f"uav_{i:02d}.json") for i in range(sc.agents.n_agents)]
     ok = [a for a in agents if a]
     streams = [a["payload_stream"] for a in ok]
 
@@ -153,9 +159,9 @@ def _reference_changes(out: Path, leader_rows, mission_start_s: float) -> tuple[
     accepted the same ones (one broadcast command to all: they should)."""
     seen = []
     for row in leader_rows:
-        p = out / "agents" / f"uav_{int(row):02d}.json"
-        if p.exists():
-            seen.append(json.loads(p.read_text()).get("reference_changes") or [])
+        stats = _read_json(out / "agents" / f"uav_{int(row):02d}.json")
+        if stats is not None:
+            seen.append(stats.get("reference_changes") or [])
     if not seen:
         return [], True
     agree = all(x == seen[0] for x in seen)

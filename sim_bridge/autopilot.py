@@ -46,6 +46,7 @@ see mode changes within milliseconds; forced arming (param2 = 21196) skips the c
 
 from __future__ import annotations
 
+import logging
 import math
 import socket
 import struct
@@ -59,10 +60,13 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState
 from towline.attitude import quat_multiply, quat_to_dcm
+from towline.faults import FaultInjector
 from towline.geo import geodetic_from_ned, ned_from_geodetic
+from towline.mavlink_signing import decode_datagram
 
 Array = np.ndarray
 Tap = Callable[[bytes], None]
+log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------------------
 # Wiring
@@ -405,6 +409,15 @@ def _finite3(v) -> bool:
     return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
+MAX_ALT_M = 1e5  # |altitude| a command may ask for: HOME_POSITION / GLOBAL_POSITION_INT carry mm in int32
+
+
+def _geodetic_ok(lat_deg: float, lon_deg: float, alt_m: float) -> bool:
+    """A commanded position the telemetry can carry back (degE7 and mm in int32): finite, on the globe."""
+    return (math.isfinite(lat_deg) and math.isfinite(lon_deg) and math.isfinite(alt_m) and abs(lat_deg) <= 90.0
+            and abs(lon_deg) <= 180.0 and abs(alt_m) <= MAX_ALT_M)  # fmt: skip
+
+
 def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -451,6 +464,8 @@ class _Link:
         self.setpoint_times: deque[float] = deque()
         self.setpoints = 0
         self.received = 0
+        self.fault: FaultInjector | None = None  # inbound network faults (towline.faults), on the sim clock
+        self.fault_out: FaultInjector | None = None  # outbound network faults
 
     def set_rate(self, stream: str, hz: float) -> None:
         self.interval_s[stream] = 1.0 / hz if hz > 0 else 0.0
@@ -477,7 +492,10 @@ class EmbeddedAutopilot:
     are overridable (``gcs_remote_port`` for tests, so 14550 stays free for a real GCS);
     ``offboard_rates_hz`` / ``gcs_rates_hz`` override entries of ``ONBOARD_RATES_HZ`` /
     ``NORMAL_RATES_HZ``; ``params`` overrides parameter defaults; ``start_armed`` starts armed
-    and holding the start point (for airborne starts).
+    and holding the start point (for airborne starts); ``offboard_fault`` / ``offboard_fault_out``
+    put a network-fault layer (``towline.faults``) on what the offboard link receives / sends:
+    datagrams are dropped, or handled / sent later on the simulation clock (the tap sees a received
+    one when it reaches the socket, a sent one when it leaves).
     """
 
     def __init__(
@@ -503,6 +521,8 @@ class EmbeddedAutopilot:
         params: Mapping[str, float] | None = None,
         control_rate_hz: float = 250.0,
         start_armed: bool = False,
+        offboard_fault: FaultInjector | None = None,
+        offboard_fault_out: FaultInjector | None = None,
     ) -> None:
         if not 0 <= instance <= 253:
             raise ValueError("instance must be in 0..253 (sysid 1..254)")
@@ -547,6 +567,8 @@ class EmbeddedAutopilot:
             self.offboard_link.sock.close()
             raise
         self.links = (self.offboard_link, self.gcs_link)
+        self.offboard_link.fault = offboard_fault
+        self.offboard_link.fault_out = offboard_fault_out
 
         # vehicle / flight state
         self._t = 0.0
@@ -575,11 +597,12 @@ class EmbeddedAutopilot:
 
         # counters
         self.rejected: dict[str, int] = {
-            k: 0 for k in ("malformed", "nonfinite", "force", "frame", "incomplete", "unsupported")
+            k: 0 for k in ("malformed", "nonfinite", "force", "frame", "incomplete", "unsupported", "other_target")
         }
         self.commands: dict[int, int] = {}
         self.command_results: dict[int, int] = {}
         self.messages_received = 0
+        self.handler_errors = 0
         self.datagrams_sent = 0
         self.send_errors = 0
         self.offboard_loss_events = 0
@@ -654,6 +677,7 @@ class EmbeddedAutopilot:
             "setpoints_accepted": {lk.name: lk.setpoints for lk in self.links},
             "messages_received": {lk.name: lk.received for lk in self.links},
             "rejected": dict(self.rejected),
+            "handler_errors": self.handler_errors,
             "commands": dict(self.commands),
             "command_results": dict(self.command_results),
             "datagrams_sent": self.datagrams_sent,
@@ -678,6 +702,18 @@ class EmbeddedAutopilot:
     def _send(self, link: _Link, msg) -> None:
         buf = msg.pack(link.mav)
         link.mav.seq = (link.mav.seq + 1) % 256
+        if link.fault_out is not None:  # network faults on what this link sends: out when released
+            link.fault_out.offer(buf, self._t)
+            return
+        self._transmit(link, buf)
+
+    def _release_out(self) -> None:
+        for link in self.links:
+            if link.fault_out is not None:
+                for _, buf in link.fault_out.release(self._t):
+                    self._transmit(link, buf)
+
+    def _transmit(self, link: _Link, buf: bytes) -> None:
         for dest in link.destinations(self._t):
             try:
                 link.sock.sendto(buf, dest)
@@ -713,26 +749,37 @@ class EmbeddedAutopilot:
                 if self.tap is not None:
                     self.tap(data)
                 link.peers[addr] = self._t
-                for msg in link.mav.parse_buffer(data) or ():
-                    self._handle(link, msg)
-                if link.mav.buf_len():  # a datagram holds whole messages: drop a truncated tail
-                    self.rejected["malformed"] += 1
-                    link.mav.buf, link.mav.buf_index = bytearray(), 0
-                    link.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                if link.fault is None:
+                    self.feed(link, data)
+                else:
+                    link.fault.offer(data, self._t)
+            if link.fault is not None:
+                for _, data in link.fault.release(self._t):
+                    self.feed(link, data)
         if self._status_dirty:
             self._status_dirty = False
             self._send_all(self._msg_heartbeat)
         return n
 
+    def feed(self, link: _Link, data: bytes) -> None:
+        """Handle one received datagram on ``link`` (what :meth:`poll` does per datagram, at the
+        autopilot's current time): every message in it is handled; anything else (bad bytes, CRC,
+        an unfinished frame, an unknown message id) is one count in ``rejected`` (``malformed`` /
+        ``unsupported``) and dropped; nothing that arrives raises. A handler that fails on a
+        message is a bug of ours: counted in ``handler_errors`` and logged, never fatal."""
+        msgs, problems = decode_datagram(link.mav, data)
+        for reason in problems:
+            self.rejected["unsupported" if "unknown MAVLink message ID" in reason else "malformed"] += 1
+        for msg in msgs:
+            try:
+                self._handle(link, msg)
+            except Exception:  # noqa: BLE001 - nothing that arrives may stop the simulation
+                self.handler_errors += 1
+                log.exception("autopilot %d: handling %s failed", self.sysid, msg.get_type())
+
     # ------------------------------------------------------------------ dispatch
     def _handle(self, link: _Link, msg) -> None:
         mtype = msg.get_type()
-        if mtype == "BAD_DATA":
-            if "unknown MAVLink message ID" in str(getattr(msg, "reason", "")):
-                self.rejected["unsupported"] += 1
-            else:
-                self.rejected["malformed"] += 1
-            return
         link.received += 1
         self.messages_received += 1
         handler = self._handlers.get(mtype)
@@ -740,7 +787,10 @@ class EmbeddedAutopilot:
             handler(self, link, msg)
 
     def _for_us(self, target_system: int, target_component: int) -> bool:
-        return target_system in (0, self.sysid) and target_component in (0, COMP_ID)
+        if target_system in (0, self.sysid) and target_component in (0, COMP_ID):
+            return True
+        self.rejected["other_target"] += 1  # not ours (another vehicle's on a shared link): ignored, counted
+        return False
 
     # ------------------------------------------------------------------ commands
     def _on_command_long(self, link: _Link, m) -> None:
@@ -876,6 +926,8 @@ class EmbeddedAutopilot:
         return mavlink.MAV_RESULT_UNSUPPORTED
 
     def _cmd_takeoff(self, link, p, frame) -> int:
+        if math.isfinite(p[6]) and abs(p[6]) > MAX_ALT_M:
+            return mavlink.MAV_RESULT_DENIED
         self._start_takeoff(p[6], frame)
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -890,8 +942,11 @@ class EmbeddedAutopilot:
         s = self._state
         if s is None:
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-        self._enter_hold()
         lat, lon, alt = p[4], p[5], p[6]
+        # NaN keeps the current value (MAVLink); a finite value must be one the telemetry can carry back
+        if not _geodetic_ok(*(0.0 if math.isnan(x) else x for x in (lat, lon, alt))):
+            return mavlink.MAV_RESULT_DENIED
+        self._enter_hold()
         if math.isfinite(lat) and math.isfinite(lon) and (lat != 0.0 or lon != 0.0):
             ned = geodetic_to_ned(*self.origin, lat, lon, self.origin[2])
             self._hold_ned[:2] = ned[:2]
@@ -909,7 +964,7 @@ class EmbeddedAutopilot:
             self.home_ned_m = s.position_m.copy()
         else:
             lat, lon, alt = p[4], p[5], p[6]
-            if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(alt)):
+            if not _geodetic_ok(lat, lon, alt):
                 return mavlink.MAV_RESULT_DENIED
             ned = geodetic_to_ned(*self.origin, lat, lon, self.origin[2])
             self.home_ned_m = np.array([ned[0], ned[1], self._alt_to_z(alt, frame)])
@@ -1400,6 +1455,7 @@ class EmbeddedAutopilot:
                 link.next_due[name] = nd if nd > self._t else self._t + iv
                 self._send(link, self._build(STREAM_IDS[name]))
                 n += 1
+        self._release_out()
         return n
 
     def _build(self, msg_id: int):

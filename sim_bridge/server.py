@@ -10,6 +10,12 @@ rather than taking bigger steps, and says so (real-time factor and step lag).  E
 MAVLink datagram it sends or receives goes into the run's ``telemetry.tlog``; the truth
 is logged to ``truth.npz``; statistics to ``sim_stats.json``.  SIGINT/SIGTERM stop it
 cleanly with everything flushed.
+
+Nothing lost (issue 7): the truth is also flushed as it goes, one uncompressed chunk
+``truth.d/NNNNN.npz`` of the rows since the last one at every statistics interval (written by
+a background thread, off the real-time loop); at the end ``truth.npz`` is written whole (to a
+temporary name, then renamed) and the chunks removed. A server killed before that leaves the
+chunks, and :func:`load_truth` reads either.
 """
 
 from __future__ import annotations
@@ -18,9 +24,11 @@ import gc
 import json
 import logging
 import math
+import shutil
 import signal
 import threading
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +41,7 @@ from sim_bridge.tlog import TlogWriter
 from sim_bridge.vehicles import IDLE, PointVehicle, VehicleCommand
 from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.cables import hover_attachment_forces, mu_for_cable_angle
+from towline.faults import FaultInjector, FaultSpec, stream_seed
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 
@@ -87,6 +96,7 @@ class ServerOptions:
     lockstep_timeout_s: float = 1.0  # wall seconds to wait for a HIL_ACTUATOR_CONTROLS before holding the last
     hil_noise: object | None = None  # sim_bridge.px4_hil.HilNoise; None: its defaults
     mag_year: float | None = None  # decimal year of the WMM field; None: today
+    vehicle_fault: FaultSpec | None = None  # issue 7: faults on each autopilot's offboard link, both directions
 
 
 @dataclass
@@ -127,6 +137,30 @@ def check_simulable(sc: Scenario) -> None:
         )
 
 
+TRUTH_KEYS = ("t_s", "payload", "vehicle_pos", "vehicle_quat", "tension", "force")
+
+
+def load_truth(sim_dir: Path) -> dict[str, np.ndarray]:
+    """The server's truth log from ``sim_dir``: ``truth.npz``, or (a server killed before it
+    wrote that) its flushed chunks ``truth.d/*.npz`` concatenated. Raises FileNotFoundError if
+    neither is there."""
+    sim_dir = Path(sim_dir)
+    whole = sim_dir / "truth.npz"
+    if whole.exists():
+        with np.load(whole) as z:
+            return {k: z[k] for k in z.files}
+    parts = []
+    for f in sorted((sim_dir / "truth.d").glob("[0-9]*[0-9].npz")):  # not the *.tmp.npz of a write cut short
+        try:
+            with np.load(f) as z:
+                parts.append({k: z[k] for k in z.files})
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:  # damaged: skip it, keep the rest
+            log.warning("%s: unreadable truth chunk (%s): skipped", f, e)
+    if not parts:
+        raise FileNotFoundError(2, "no truth recorded (neither truth.npz nor truth.d/)", str(whole))
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
 class SimServer:
     """Build from a scenario; ``run()`` until the duration or a stop signal."""
 
@@ -162,9 +196,10 @@ class SimServer:
             noise = ImuNoise() if opts.sensor_noise else ImuNoise.none()
             self.imu = PayloadImuNode(opts.key, dest=opts.payload_stream_dest, noise=noise, seed=sc.scenario.seed,
                                       tap=tap)  # fmt: skip
-        self._truth: dict[str, list] = {
-            k: [] for k in ("t_s", "payload", "vehicle_pos", "vehicle_quat", "tension", "force")
-        }
+        self._truth: dict[str, list] = {k: [] for k in TRUTH_KEYS}
+        self._truth_flushed = 0  # rows already in truth.d/
+        self._truth_chunks = 0
+        self._flusher: threading.Thread | None = None
 
     # --- construction -------------------------------------------------------------------
 
@@ -245,8 +280,11 @@ class SimServer:
         o, sc = self.opts, self.sc
         airborne = sc.scenario.start == "airborne"
         self.autopilots = []
+        vf = o.vehicle_fault if o.vehicle_fault is not None and o.vehicle_fault.active else None
         for i, veh in enumerate(self.vehicles):
             st = veh.state()
+            fault = FaultInjector(vf, stream_seed(vf, sc.scenario.seed, i)) if vf is not None else None
+            fault_out = FaultInjector(vf, stream_seed(vf, sc.scenario.seed, 1000 + i)) if vf is not None else None
             ap = EmbeddedAutopilot(
                 i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
                 max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), origin_lat_deg=sc.scenario.origin_lat_deg,
@@ -256,6 +294,7 @@ class SimServer:
                 gcs_local_base=o.gcs_local_base, gcs_remote_port=o.gcs_port,
                 control_rate_hz=o.autopilot_rate_hz, start_armed=airborne, offboard_rates_hz=AGENT_LINK_RATES_HZ,
                 params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg},  # DESIGN: PX4's limits set to the vehicle's
+                offboard_fault=fault, offboard_fault_out=fault_out,
             )  # fmt: skip
             if airborne:
                 ap.preload_hover(self.hover_force[i])
@@ -447,12 +486,16 @@ class SimServer:
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
 
-    def run(self) -> dict:
+    def prepare(self) -> None:
+        """What :meth:`run` does before its first step (for callers that step the server themselves)."""
         self._inertia_inv = np.linalg.inv(self.model.inertia_kgm2) if self.spec is not None else None
         self._accel = np.zeros(6)
         self._health = {"rtf": 1.0, "lag_ms": 0.0}
         rigid_body.warm_up()
         towing.warm_up()
+
+    def run(self) -> dict:
+        self.prepare()
         end = self.opts.duration_s
         dt = self.dt
         chunk: list[float] = []
@@ -499,6 +542,7 @@ class SimServer:
                         k * dt, self._health["rtf"], self._health["lag_ms"],
                     )  # fmt: skip
                     next_stats += self.opts.stats_interval_s
+                    self._flush_truth_chunk()
                     gc.collect(0)
         finally:
             if gc_was_enabled:
@@ -511,6 +555,33 @@ class SimServer:
             self.close()
         return self.stats.summary()
 
+    def _flush_truth_chunk(self) -> None:
+        """Hand the truth rows since the last chunk to a writer thread (a previous write still
+        running is waited for: never two at once)."""
+        out = self.opts.out_dir
+        T = self._truth
+        n = len(T["t_s"])
+        if out is None or n == self._truth_flushed:
+            return
+        rows = {k: v[self._truth_flushed : n] for k, v in T.items()}  # list slices: cheap, the loop goes on
+        self._truth_flushed = n
+        path = out / "truth.d" / f"{self._truth_chunks:05d}.npz"
+        self._truth_chunks += 1
+        if self._flusher is not None:
+            self._flusher.join()
+
+        def write() -> None:
+            try:
+                path.parent.mkdir(exist_ok=True)
+                tmp = path.with_suffix(".tmp.npz")
+                np.savez(tmp, **{k: np.array(v) for k, v in rows.items()})
+                tmp.replace(path)
+            except OSError as e:
+                log.warning("truth chunk %s not written: %s", path, e)
+
+        self._flusher = threading.Thread(target=write, name="truth-flush", daemon=True)
+        self._flusher.start()
+
     def close(self) -> None:
         for ap in getattr(self, "autopilots", []):
             ap.close()
@@ -522,10 +593,25 @@ class SimServer:
         out = self.opts.out_dir
         if out is not None:
             T = self._truth
+            if self._flusher is not None:
+                self._flusher.join()
             if T["t_s"]:
-                np.savez_compressed(out / "truth.npz", **{k: np.array(v) for k, v in T.items()})
+                self._flush_truth_chunk()  # the tail first: cheap, so a kill during the big write loses nothing
+                if self._flusher is not None:
+                    self._flusher.join()
+                tmp = out / "truth.tmp.npz"
+                np.savez_compressed(tmp, **{k: np.array(v) for k, v in T.items()})
+                tmp.replace(out / "truth.npz")
+                shutil.rmtree(out / "truth.d", ignore_errors=True)
             summary = self.stats.summary()
             summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
+            summary["autopilots"] = [
+                {"rejected": dict(ap.rejected), "handler_errors": ap.handler_errors,
+                 **{f"offboard_{name}": dict(f.counters) for name, f in (("fault", ap.offboard_link.fault),
+                                                                         ("fault_out", ap.offboard_link.fault_out))
+                    if f is not None}}
+                for ap in getattr(self, "autopilots", [])
+            ]  # fmt: skip
             if self.px4:
                 summary["px4_hil"] = [dict(lk.counters) for lk in self.hil_links]
             else:  # each vehicle's autopilot: modes flown, failsafes, what it rejected

@@ -7,11 +7,13 @@ Everything talks real UDP on 127.0.0.1 only.
 from __future__ import annotations
 
 import math
+import os
 import socket
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -28,6 +30,36 @@ HOST = "127.0.0.1"
 MASS_KG = 1.5
 THRUST_TO_WEIGHT = 2.0
 MAX_TILT_DEG = 50.0
+
+
+# ----------------------------------------------------------------------------- processes
+def _ancestors() -> set[int]:
+    """This process and its parents (the test runner itself)."""
+    pids, pid = set(), os.getpid()
+    while pid > 1 and pid not in pids:
+        pids.add(pid)
+        try:
+            pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            break
+    return pids
+
+
+def processes_naming(path: Path) -> list[str]:
+    """Every process (but this test process and its parents) whose command line names ``path``: a run's
+    children left behind. (Not "every process but those naming pytest": a tmp_path names pytest too.)"""
+    mine = _ancestors()
+    alive = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) in mine:
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if str(path) in cmd:
+            alive.append(f"{pid}: {cmd}")
+    return alive
 
 
 # ----------------------------------------------------------------------------- ports
@@ -74,6 +106,18 @@ def free_port_bases(count: int, start: int = 30000, stop: int = 60000, step: int
             return {"offboard_local_base": b, "offboard_remote_base": b + 10, "offboard_remote_base_high": b + 10,
                     "gcs_local_base": b + 20}
     raise RuntimeError("no free port block")
+
+
+def free_run_ports(count: int = 3) -> dict[str, int]:
+    """A whole run's port plan on free loopback ports (``mission.run.RunPorts`` fields, ``towline run
+    --ports``) for up to ``count`` vehicles (at most 10)."""
+    b = free_port_bases(count)
+    return {
+        "payload_stream": free_udp_port(), "monitor": free_udp_port(), "command": free_udp_port(),
+        "gcs": free_udp_port(), "offboard_local_base": b["offboard_local_base"],
+        "offboard_remote_base": b["offboard_remote_base"], "offboard_remote_high_base": b["offboard_remote_base_high"],
+        "gcs_local_base": b["gcs_local_base"],
+    }  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- client
