@@ -176,7 +176,6 @@ class SimServer:
         self.stats = ServerStats()
         self._stop = threading.Event()
         self._outage_windows: list[tuple[float, float]] | None = None
-        self._outage_next_check = 0.0
         self._in_outage = False
         out = opts.out_dir
         if out is not None:
@@ -415,25 +414,27 @@ class SimServer:
         self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], self._accel[3:])
 
     def _stream_out(self, t: float) -> bool:
-        """Inside an injected payload-stream outage (``ServerOptions.stream_outages``)?"""
-        o = self.opts
-        if not o.stream_outages:
+        """Inside an injected payload-stream outage (``ServerOptions.stream_outages``, placed on the sim
+        clock by ``_place_outages`` once the mission file is there)?"""
+        if not self._outage_windows:
             return False
-        if self._outage_windows is None:
-            if o.mission_file is None or t < self._outage_next_check:
-                return False
-            self._outage_next_check = t + 0.5
-            try:
-                start = float(json.loads(o.mission_file.read_text())["mission_start_s"])
-            except (OSError, ValueError, KeyError):
-                return False
-            self._outage_windows = [(start + a, start + a + d) for a, d in o.stream_outages]
-            log.info("payload stream outages (sim clock): %s", self._outage_windows)
         out = any(a <= t < b for a, b in self._outage_windows)
         if out != self._in_outage:
             self._in_outage = out
             log.warning("payload stream %s at t = %.2f s (fault injection)", "stopped" if out else "resumed", t)
         return out
+
+    def _place_outages(self) -> bool:
+        """Read the mission start from ``ServerOptions.mission_file`` and put the outages on the sim clock;
+        False while the file is not there yet.  Called from the run loop, outside the physics step."""
+        o = self.opts
+        try:
+            start = float(json.loads(o.mission_file.read_text())["mission_start_s"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return False
+        self._outage_windows = [(start + a, start + a + d) for a, d in o.stream_outages]
+        log.info("payload stream outages (sim clock): %s", self._outage_windows)
+        return True
 
     def step(self, k: int) -> None:
         if self.px4:
@@ -514,6 +515,8 @@ class SimServer:
         gc.disable()
         wall0 = time.perf_counter() - dt
         next_stats = self.opts.stats_interval_s
+        # injected stream outages wait for the mission file (towline run writes it): looked for twice a second
+        next_outage_check = 0.0 if self.opts.stream_outages and self.opts.mission_file is not None else None
         behind_logged = False
         if self.opts.ready_file is not None:
             self.opts.ready_file.write_text("ready\n")
@@ -532,6 +535,8 @@ class SimServer:
                         "falling behind real time (lag %.0f ms): running slower rather than bigger steps", lag * 1e3
                     )
                     behind_logged = True
+                if next_outage_check is not None and k * dt >= next_outage_check:
+                    next_outage_check = None if self._place_outages() else next_outage_check + 0.5
                 if k * dt >= next_stats:
                     self.stats.lags_ms.append(np.array(chunk))
                     chunk = []
