@@ -11,11 +11,11 @@ command port, so it cannot receive the reference even by accident.
 from __future__ import annotations
 
 import logging
-import socket
 import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from agents.payload_stream import broadcast_receiver_socket
 from towline.commands import (
     COMMAND_PORT,
     DENY_REASONS,
@@ -47,20 +47,7 @@ class CommandReceiver:
                  bind_addr: str = "0.0.0.0") -> None:  # fmt: skip
         self.verifier = SignatureVerifier(key)
         self.geofence_m = float(geofence_m)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            if hasattr(socket, "SO_REUSEPORT"):
-                try:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-                except OSError:
-                    pass
-            sock.bind((bind_addr, int(port)))
-            sock.setblocking(False)
-        except BaseException:
-            sock.close()
-            raise
-        self.sock = sock
+        self.sock = broadcast_receiver_socket(port, bind_addr)
         self._rx = mavlink2.MAVLink(None)
         self._tx = signing_mavlink(key, sysid, 191)
         self.sysid = int(sysid)

@@ -167,6 +167,31 @@ def _covariance(c) -> Array | None:
     return _ro(c)
 
 
+def broadcast_receiver_socket(port: int, bind_addr: str = "0.0.0.0", rcvbuf_bytes: int | None = None) -> socket.socket:
+    """A non-blocking UDP socket bound to ``port`` with SO_REUSEADDR (and SO_REUSEPORT where the kernel
+    allows), so that every receiver on the machine gets every broadcast datagram; ``rcvbuf_bytes``:
+    the SO_RCVBUF asked for (the kernel may cap it)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "SO_REUSEPORT"):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            except OSError:  # some kernels/containers refuse it; SO_REUSEADDR suffices for broadcast
+                pass
+        if rcvbuf_bytes is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
+            except OSError:
+                pass
+        sock.bind((bind_addr, int(port)))
+        sock.setblocking(False)
+    except BaseException:
+        sock.close()
+        raise
+    return sock
+
+
 class PayloadStreamReceiver:
     """Receives, verifies and decodes the signed payload stream.
 
@@ -198,24 +223,7 @@ class PayloadStreamReceiver:
         self.verifier = SignatureVerifier(key, late_window_s, None if source is None else {tuple(source)})
         self.source = None if source is None else tuple(source)
         self.rate_window_s = float(rate_window_s)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            if hasattr(socket, "SO_REUSEPORT"):
-                try:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-                except OSError:  # some kernels/containers refuse it; SO_REUSEADDR suffices for broadcast
-                    pass
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
-            except OSError:
-                pass
-            sock.bind((bind_addr, int(port)))
-            sock.setblocking(False)
-        except BaseException:
-            sock.close()
-            raise
-        self.sock = sock
+        self.sock = broadcast_receiver_socket(port, bind_addr, rcvbuf_bytes)
         self._mav = mavlink2.MAVLink(None)  # no signing state: frames reaching decode are verified already
         self.latest_imu: ImuSample | None = None
         self.latest_odometry: OdometrySample | None = None
