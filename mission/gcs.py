@@ -1,8 +1,9 @@
 """The ground station's end of the command link (``towline reference``): one signed reference change
 to every leader, and their signed COMMAND_ACKs back (``towline.commands``).
 
-The command is signed with pymavlink (``setup_signing``); the answers are checked with Towline's own
-``SignatureVerifier`` (pymavlink's receive side has the future-timestamp lockout bug).
+The command is signed by pymavlink (``towline.mavlink_signing.signing_mavlink``); the answers are
+checked with Towline's own ``SignatureVerifier`` (pymavlink's receive side has the future-timestamp
+lockout bug).
 """
 
 from __future__ import annotations
@@ -13,19 +14,20 @@ import time
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission.monitor import bus_socket
+from mission.run import BusRecorder
 from towline.commands import DENY_REASONS, ONBOARD_COMPID, REFERENCE_COMMAND, ReferenceChange
 from towline.mavlink_signing import SignatureVerifier, Verdict, signing_mavlink, split_frames
 
 GCS_SYSID = 255  # QGroundControl's default system id
-SIM_SYSID = 250  # the simulation server on the monitoring bus (its DEBUG_VECT carry the stream clock)
 
 
 def stream_time_from_bus(port: int = 14651, timeout_s: float = 5.0) -> float:
-    """The current shared (stream) clock, read from the server's messages on the monitoring bus."""
+    """The current shared (stream) clock, read from the server's messages on the monitoring bus through
+    the run logger's checks (``mission.run.BusRecorder``: the server's ids, finite values, a plausible
+    clock — the bus is unsigned)."""
     sock = bus_socket(port)
     sock.settimeout(0.2)
-    mav = mavlink2.MAVLink(None)
-    mav.robust_parsing = True
+    rec = BusRecorder()
     deadline = time.monotonic() + timeout_s
     try:
         while time.monotonic() < deadline:
@@ -33,9 +35,9 @@ def stream_time_from_bus(port: int = 14651, timeout_s: float = 5.0) -> float:
                 data = sock.recv(65536)
             except TimeoutError:
                 continue
-            for m in mav.parse_buffer(data) or []:
-                if m.get_type() == "DEBUG_VECT" and m.get_srcSystem() == SIM_SYSID:
-                    return m.time_usec * 1e-6
+            rec.handle(data, time.monotonic())
+            if rec.sim_time_s > 0.0:
+                return rec.sim_time_s
     finally:
         sock.close()
     raise TimeoutError(f"no simulation clock on the monitoring bus (port {port}) within {timeout_s:g} s")

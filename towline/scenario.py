@@ -532,22 +532,14 @@ def from_dict(data: dict, source: str = "<scenario>", default_name: str = "scena
 def _cross_checks(sc: Scenario) -> None:
     src = sc.source
     r = sc.rates
-    ratio = 1.0 / (r.physics_dt_s * r.control_rate_hz)
-    if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
-        raise ScenarioError(
-            src,
-            "rates.control_rate_hz",
-            f"the physics rate ({1.0 / r.physics_dt_s:g} Hz) must be an integer multiple of the control rate "
-            f"({r.control_rate_hz:g} Hz)",
-        )
-    ratio = 1.0 / (r.physics_dt_s * sc.sitl.control_rate_hz)
-    if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
-        raise ScenarioError(
-            src,
-            "sitl.control_rate_hz",
-            f"the physics rate ({1.0 / r.physics_dt_s:g} Hz) must be an integer multiple of the SITL control rate "
-            f"({sc.sitl.control_rate_hz:g} Hz)",
-        )
+    for key, rate, what in (("rates.control_rate_hz", r.control_rate_hz, "control rate"),
+                            ("sitl.control_rate_hz", sc.sitl.control_rate_hz, "SITL control rate")):  # fmt: skip
+        ratio = 1.0 / (r.physics_dt_s * rate)
+        if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+            raise ScenarioError(
+                src, key, f"the physics rate ({1.0 / r.physics_dt_s:g} Hz) must be an integer multiple of the {what} "
+                f"({rate:g} Hz)",
+            )  # fmt: skip
     a = sc.agents
     if a.follower_actuation == "force" and 0 < a.n_followers < 3 and a.leader_kind != "uav":
         raise ScenarioError(
