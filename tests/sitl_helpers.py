@@ -62,6 +62,46 @@ def processes_naming(path: Path) -> list[str]:
     return alive
 
 
+def start_run(scenario: str, overrides: list[str], duration_s: float, out: Path, *extra: str):
+    """``towline run SCENARIO --set ... --duration D --out OUT EXTRA...`` as a real child process
+    (standard ports), its output captured."""
+    import subprocess
+    import sys
+
+    sets = [a for o in overrides for a in ("--set", o)]
+    return subprocess.Popen(
+        [sys.executable, "-m", "mission.cli", "run", scenario, *sets, "--duration", str(duration_s),
+         "--out", str(out), *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+
+
+def wait_for_mission(proc, out: Path, timeout_s: float = 150.0) -> dict:
+    """The run's mission.json once the launcher has written it (the run is still going)."""
+    import json
+
+    deadline = time.monotonic() + timeout_s
+    while not (out / "mission.json").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, "the run did not start its mission"
+        time.sleep(0.2)
+    return json.loads((out / "mission.json").read_text())
+
+
+def agent_pids(out: Path) -> dict[int, int]:
+    """UAV index -> pid of the agent processes of the run writing into ``out``."""
+    pids = {}
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            args = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if "agent" in args and "--uav" in args and any(str(out) in a for a in args):
+            pids[int(args[args.index("--uav") + 1])] = int(pid)
+    return pids
+
+
 # ----------------------------------------------------------------------------- ports
 def udp_port_free(port: int) -> bool:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

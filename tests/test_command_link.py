@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
+from sitl_helpers import start_run, wait_for_mission
 
 from agents.command_link import CommandReceiver
 from agents.laws.setup import reference_at
@@ -161,16 +162,9 @@ def test_reference_at_takes_the_latest_activated_change():
 def test_live_change_in_a_sitl_run(tmp_path: Path):
     """Three leader processes get one `towline reference` and switch together; the payload goes there."""
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mission.cli", "run", "ch5_three_leaders", "--duration", "18", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+    proc = start_run("ch5_three_leaders", [], 18, out)
     try:
-        deadline = time.monotonic() + 120
-        while not (out / "mission.json").exists():
-            assert proc.poll() is None and time.monotonic() < deadline, "the run did not start its mission"
-            time.sleep(0.2)
-        start = json.loads((out / "mission.json").read_text())["mission_start_s"]
+        start = wait_for_mission(proc, out, timeout_s=120)["mission_start_s"]
         # step at 4 s to 3.7 m / 60 deg; at 9 s a smaller, different pose
         ref = subprocess.run(
             [sys.executable, "-m", "mission.cli", "reference", "--key", str(out / "gcs.key"), "--position", "1,1,0",

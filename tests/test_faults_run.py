@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from sitl_helpers import agent_pids, start_run, wait_for_mission
+
 from agents.laws.setup import agent_layout
 from mission.catalog import load_scenario
 from mission.gcs import stream_time_from_bus
@@ -20,39 +22,16 @@ SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = ["agents.n_followers=3"]
 
 
-def _agent_pid(out: Path, uav: int) -> int:
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            args = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
-        except OSError:
-            continue
-        if "agent" in args and "--uav" in args and args[args.index("--uav") + 1] == str(uav) and any(
-            str(out) in a for a in args
-        ):
-            return int(pid)
-    raise LookupError(f"no agent process for uav {uav}")
-
-
 def test_a_follower_killed_mid_mission(tmp_path: Path):
     sc = load_scenario(SCENARIO, OVERRIDES, sitl=True)
     victim = int(agent_layout(sc).follower_rows[0])
     out = tmp_path / "run"
-    sets = [a for o in OVERRIDES for a in ("--set", o)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "24", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+    proc = start_run(SCENARIO, OVERRIDES, 24, out)
     try:
-        deadline = time.monotonic() + 150
-        while not (out / "mission.json").exists():
-            assert proc.poll() is None and time.monotonic() < deadline, "the run did not start its mission"
-            time.sleep(0.2)
-        start = json.loads((out / "mission.json").read_text())["mission_start_s"]
+        start = wait_for_mission(proc, out)["mission_start_s"]
         now = stream_time_from_bus()
         time.sleep(max(0.0, start + 12.0 - now))  # t = 12 s of the mission (the step was at 4 s)
-        os.kill(_agent_pid(out, victim), signal.SIGKILL)
+        os.kill(agent_pids(out)[victim], signal.SIGKILL)
         log, _ = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
-from sitl_helpers import processes_naming
+from sitl_helpers import agent_pids, processes_naming, start_run, wait_for_mission
 
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = [
@@ -28,18 +28,12 @@ OVERRIDES = [
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sitl") / "run"
-    sets = [a for o in OVERRIDES for a in ("--set", o)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "20", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+    proc = start_run(SCENARIO, OVERRIDES, 20, out)
     sockets = {}
     try:
-        deadline = time.monotonic() + 150
-        while not (out / "mission.json").exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
+        wait_for_mission(proc, out)
         time.sleep(3.0)  # into the mission: every agent has its links open and has sent setpoints
-        for pid, uav in _agent_pids(out).items():
+        for uav, pid in agent_pids(out).items():
             sockets[uav] = _udp_sockets(pid)
         log, _ = proc.communicate(timeout=240)
     finally:
@@ -48,22 +42,6 @@ def run_dir(tmp_path_factory):
     assert proc.returncode == 0, log[-3000:]
     (out / "agent_sockets.json").write_text(json.dumps({str(k): sorted(v) for k, v in sockets.items()}))
     return out
-
-
-def _agent_pids(out: Path) -> dict[int, int]:
-    """pid -> UAV index of the run's agent processes."""
-    pids = {}
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        args = [a.decode(errors="replace") for a in argv]
-        if "agent" in args and "--uav" in args and any(str(out) in a for a in args):
-            pids[int(pid)] = int(args[args.index("--uav") + 1])
-    return pids
 
 
 def _udp_sockets(pid: int) -> set[tuple[str, int, str, int]]:

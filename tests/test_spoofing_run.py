@@ -5,12 +5,10 @@ motion, plus random bytes, at 3,000 datagrams/s.  The run must fly as without it
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import threading
-import time
 from pathlib import Path
 
+from sitl_helpers import start_run, wait_for_mission
 from spoofer import flood
 
 SCENARIO = "ch5_three_leaders_ten_followers"
@@ -19,17 +17,10 @@ OVERRIDES = ["agents.n_followers=3"]  # the clean run of tests/test_sitl_run.py,
 
 def test_a_spoofing_flood_changes_nothing_and_is_counted(tmp_path: Path):
     out = tmp_path / "run"
-    sets = [a for o in OVERRIDES for a in ("--set", o)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mission.cli", "run", SCENARIO, *sets, "--duration", "20", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+    proc = start_run(SCENARIO, OVERRIDES, 20, out)
     sent = {}
     try:
-        deadline = time.monotonic() + 150
-        while not (out / "mission.json").exists():
-            assert proc.poll() is None and time.monotonic() < deadline, "the run did not start its mission"
-            time.sleep(0.2)
+        wait_for_mission(proc, out)
         # from just before the mission start to its end (the start is 2 s after mission.json appears)
         attacker = threading.Thread(
             target=lambda: sent.update(flood(3000.0, 21.0, ("127.255.255.255", 14650), listen_port=14650)),
