@@ -27,7 +27,7 @@ def stream_time_from_bus(port: int = 14651, timeout_s: float = 5.0) -> float:
     clock — the bus is unsigned)."""
     sock = bus_socket(port)
     sock.settimeout(0.2)
-    rec = BusRecorder()
+    rec = BusRecorder(late_join=True)
     deadline = time.monotonic() + timeout_s
     try:
         while time.monotonic() < deadline:

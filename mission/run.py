@@ -109,12 +109,19 @@ class BusRecorder:
     nor an agent, compid 191), ``implausible_time`` (a server clock that runs ahead of the wall
     clock: the launcher fixes the mission start from it, so a forged far-future time would
     postpone the mission without end).
+
+    ``late_join``: a reader that joins a running server (``towline reference --in``) cannot start its
+    clock at zero; it takes the server's first reading as a candidate and accepts the clock once a
+    second reading agrees with it (not behind, not ahead faster than ``MAX_CLOCK_RATE``), so one
+    forged datagram cannot set it.
     """
 
     MAX_CLOCK_RATE = 2.0  # server seconds per wall second accepted (it runs at <= 1x real time)
     CLOCK_SLACK_S = 1.0
 
-    def __init__(self) -> None:
+    def __init__(self, late_join: bool = False) -> None:
+        self.late_join = late_join
+        self._candidate: tuple[float, float] | None = None  # late join: (server time, wall) to be confirmed
         self.mav = mavlink2.MAVLink(None)
         self.mav.robust_parsing = True
         self.rows: list[tuple[float, int, str, float, float, float]] = []
@@ -141,6 +148,14 @@ class BusRecorder:
             if not all(math.isfinite(v) for v in (m.x, m.y, m.z)):
                 c["nonfinite"] += 1
                 continue
+            if server and self.late_join and self._clock_wall_s is None:
+                cand, self._candidate = self._candidate, (t, wall_s)
+                if cand is None:
+                    continue
+                if not 0.0 <= t - cand[0] <= self.MAX_CLOCK_RATE * (wall_s - cand[1]) + self.CLOCK_SLACK_S:
+                    c["implausible_time"] += 1
+                    continue
+                self.sim_time_s, self._clock_wall_s = t, wall_s
             if server:
                 if self._clock_wall_s is None:
                     self._clock_wall_s = wall_s

@@ -584,6 +584,26 @@ def test_logger_ignores_a_forged_far_future_server_clock():
     assert rec.sim_time_s == pytest.approx(0.55)
 
 
+def test_a_late_reader_takes_the_running_clock_after_two_readings_agree():
+    # Why: `towline reference --in` joins a run whose clock is long past zero (it read the clock fine at
+    # mission t = 8 s and timed out at 26 s, when the zero-start check had to wait ~13 s of wall time);
+    # a lone forged reading must not set it, and two readings that disagree start the check again.
+    rec = BusRecorder(late_join=True)
+
+    def clock(t_s, wall_s):
+        rec.handle(_bus(250, 1, lambda m: m.debug_vect_encode(b"pl_pos", int(t_s * 1e6), 0, 0, 0)), wall_s)
+
+    clock(1e9, 0.0)  # forged: a candidate only
+    assert rec.sim_time_s == 0.0
+    clock(40.0, 0.05)  # genuine, behind the candidate: rejected, and now itself the candidate
+    assert rec.sim_time_s == 0.0 and rec.counters["implausible_time"] == 1
+    clock(40.05, 0.1)  # agrees with the candidate (0.05 s in 0.05 s of wall time)
+    assert rec.sim_time_s == pytest.approx(40.05)
+    clock(41.0, 0.15)  # from here the ordinary check: 0.95 s ahead in 0.05 s is within the 1 s slack
+    clock(1e9, 0.2)
+    assert rec.sim_time_s == pytest.approx(41.0) and rec.counters["implausible_time"] == 2
+
+
 def test_float_fields_carry_any_float32():
     # the strategies above draw float32: what pack() can carry (a float64 beyond it raises in
     # pymavlink before anything is sent, so it cannot reach a receiver)
