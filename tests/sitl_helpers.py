@@ -76,6 +76,22 @@ def start_run(scenario: str, overrides: list[str], duration_s: float, out: Path,
     )  # fmt: skip
 
 
+def stop_run(proc, timeout_s: float = 60.0) -> None:
+    """End a ``towline run`` child a test is done with (or gave up on): SIGTERM, as Ctrl-C, so the launcher
+    tears its own children down (a SIGKILL would leave its server and agents running on the standard
+    ports, breaking every later test); SIGKILL only if it does not stop."""
+    import subprocess
+
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+
+
 def wait_for_mission(proc, out: Path, timeout_s: float = 150.0) -> dict:
     """The run's mission.json once the launcher has written it (the run is still going)."""
     import json

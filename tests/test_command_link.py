@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
-from sitl_helpers import start_run, wait_for_mission
+from sitl_helpers import start_run, stop_run, wait_for_mission
 
 from agents.command_link import CommandReceiver
 from agents.laws.setup import reference_at
@@ -175,8 +175,7 @@ def test_live_change_in_a_sitl_run(tmp_path: Path):
         assert ref.stdout.count("accepted") == 3
         log, _ = proc.communicate(timeout=180)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        stop_run(proc)
     assert proc.returncode == 0, log[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert len(s["reference_changes"]) == 1 and s["reference_changes_leaders_agree"]

@@ -8,7 +8,7 @@ import json
 import threading
 from pathlib import Path
 
-from sitl_helpers import start_run, wait_for_mission
+from sitl_helpers import start_run, stop_run, wait_for_mission
 from spoofer import flood
 
 SCENARIO = "ch5_three_leaders_ten_followers"
@@ -30,8 +30,7 @@ def test_a_spoofing_flood_changes_nothing_and_is_counted(tmp_path: Path):
         log, _ = proc.communicate(timeout=240)
         attacker.join(30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        stop_run(proc)
     assert proc.returncode == 0, log[-3000:]
     s = json.loads((out / "summary.json").read_text())
     sitl = s["sitl"]
