@@ -43,6 +43,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from agents.estimation import PayloadEstimator
 from agents.laws.setup import agent_layout, believed, build_laws, cable_agents, initial_guesses, reference_at
 from agents.laws.towing import cable_commands
+from agents.liveness import LivenessDetector, leader_tone, liveness_plan
 from agents.payload_stream import PayloadStreamReceiver
 from towline.faults import FaultInjector, FaultSpec, stream_seed
 from towline.geo import ned_from_geodetic
@@ -102,6 +103,8 @@ class AgentStats:
     mission_cpu0: tuple | None = None  # (wall, process CPU) at the mission start
     mission_cpu1: tuple | None = None  # ... at the last tick
     ground: dict | None = None  # ground start: preflight, arming and the lift (agents.ground)
+    liveness: dict | None = None  # leaders: the tone they send (agents.liveness)
+    watch: object | None = None  # followers: their LivenessDetector (its statistics: what they heard)
 
     def charge(self, part: str, t0: float) -> float:
         """Add the thread CPU time since ``t0`` to ``part``; returns the new mark."""
@@ -141,6 +144,7 @@ class AgentStats:
             "command_link": self.command_link,
             "cpu": self.cpu_summary(),
             "ground": self.ground,
+            "liveness": self.watch.stats() if self.watch is not None else self.liveness,
         }
 
 
@@ -400,6 +404,37 @@ def _hold_quietly(off, timeout_s: float) -> None:
     t.join(timeout_s)
 
 
+# the leader-loss hold's position loop: PX4's defaults as a cascade (MPC_XY_P, MPC_Z_P; MPC_XY/Z_VEL_P_ACC)
+HOLD_POS_P = np.array([0.95, 0.95, 1.0])
+HOLD_VEL_P = np.array([1.8, 1.8, 4.0])
+
+
+def _loaded_hold(law: AgentLaw, meas, uav_pos, m: float, g: float) -> tuple[np.ndarray, np.ndarray]:
+    """A follower's hold after a leader loss: where to stay (``uav_pos``, shared NED) and the acceleration
+    its own cable law commands for the payload at rest where it is now with no error (Prop 5-2.1 with
+    e = 0, nu = 0: its share of the gravity compensation at the current attitude, 2-25, through its
+    cable), the feed-forward of ``hold_accel``."""
+    z6 = np.zeros((1, 6))
+    cc = cable_commands(law.ca, meas.R, meas.sigma, np.zeros(6), meas.position_m, z6, z6, uav_pos[None],
+                        np.zeros((1, 3)))  # fmt: skip
+    a_ff = cc.force_N[0] / m + g * E3
+    if not np.all(np.isfinite(a_ff)):
+        a_ff = np.zeros(3)  # a zero acceleration setpoint: the autopilot's hover
+    return np.asarray(uav_pos, dtype=float).copy(), a_ff
+
+
+def hold_accel(hold: tuple[np.ndarray, np.ndarray], uav_pos, uav_vel) -> np.ndarray:
+    """The acceleration setpoint holding ``hold = (position, feed-forward)``: the feed-forward plus PX4's
+    position/velocity cascade on the offset. Through the same acceleration setpoints as the mission, so
+    the vehicle stays in offboard and its autopilot's velocity integrator (frozen in acceleration-only
+    offboard since before the mission, as PX4's: it still holds the pre-mission hold's share of the cable
+    load) is not engaged on top of the feed-forward — measured, a position setpoint with the feed-forward
+    doubled the follower's thrust and lifted the payload 0.9 m; PX4's own hold (no feed-forward) let it
+    sink 0.8 m."""
+    p_h, a_ff = hold
+    return a_ff + HOLD_VEL_P * (HOLD_POS_P * (p_h - uav_pos) - uav_vel)
+
+
 def _read_mission(opts: AgentOptions) -> bool:
     """Take the mission window from ``opts.mission_file`` once the launcher wrote it."""
     if opts.mission_file is None:
@@ -426,6 +461,15 @@ async def _mission_loop(
     held_for_stream = False
     stream_ok_since = None
     have_mission = _read_mission(opts)
+    # issue 7: leaders send their pilot tone, followers watch every leader's (agents.liveness)
+    plan = liveness_plan(sc)
+    tone_k = plan.leader_rows.index(law.row) if plan.enabled and law.is_leader else None
+    watch = stats.watch = LivenessDetector(plan) if plan.enabled and not law.is_leader else None
+    if tone_k is not None:
+        stats.liveness = {"tone_hz": plan.frequencies_hz[tone_k], "tone_force_N": plan.tone_force_N}
+    attach = law.ca.model.attachment_m[law.row]
+    leader_lost = None
+    hold_sp = None  # after a leader loss: (position shared NED, acceleration feed-forward)
     ready = in_offboard
     offboard = in_offboard
     start_pos = None
@@ -459,6 +503,8 @@ async def _mission_loop(
         t_sim = meas.t_s if meas is not None else None
         if not stream_ok:
             stream_ok_since = None
+            if watch is not None:
+                watch.reset()  # the leaders hold too (their tones stop): judge afresh once flying again
             if offboard:
                 log.warning("uav %d: payload stream lost: hold", opts.uav)
                 if await _switch(off.stop, "stop (hold)", opts.uav):  # else: again next tick
@@ -489,7 +535,7 @@ async def _mission_loop(
                 stats.reference_changes.append(change.as_json())
                 law.reference_changes.append(replace(change, t_activate_s=change.t_activate_s - opts.mission_start_s))
         if opts.mission_end_s is not None and t_sim >= opts.mission_end_s:
-            stats.exit_reason = "mission complete"
+            stats.exit_reason = "mission complete" if leader_lost is None else f"leader lost: uav {leader_lost}"
             return
         if np.linalg.norm(uav_pos - start_pos) > opts.geofence_m:
             log.warning("uav %d: geofence: at %s, started at %s", opts.uav, uav_pos.round(2), start_pos.round(2))
@@ -499,12 +545,32 @@ async def _mission_loop(
         if t_mission >= 0.0 and not mission_started:
             law.start(meas)
             mission_started = True
+        if watch is not None and mission_started and leader_lost is None and offboard:
+            watch.update(meas.t_s, meas.accel_m_s2)
+            k = watch.check(meas.t_s)
+            if k is not None:
+                leader_lost = plan.leader_rows[k]
+                log.warning("uav %d: leader uav %d's tone is gone: hold", opts.uav, leader_lost)
+                stats.holds.append({"t_wall": now, "reason": "leader lost", "leader_uav": leader_lost})
+                hold_sp = _loaded_hold(law, meas, uav_pos, m, g)
+        if leader_lost is not None:
+            # a leader no longer flies: this follower stops amplifying what it cannot interpret and holds where
+            # it is, still carrying its cable's share of the payload's weight (hold_accel)
+            a = limit_accel(hold_accel(hold_sp, uav_pos, uav_vel), g, max_thrust / m, max_tilt)
+            off._plugin.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
+            stats.setpoints += 1
+            if not offboard:  # back from a stream-loss hold: offboard again once setpoints flow
+                offboard = await _switch(off.start, "start", opts.uav)
+            await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
+            continue
         if mission_started:
             if stats.mission_cpu0 is None:
                 stats.mission_cpu0 = (now, time.process_time())
                 stats.cpu_s = dict.fromkeys(CPU_PARTS, 0.0)
             c0 = time.thread_time()
             F, e = law.force(t_mission, meas, dt, uav_pos, uav_vel)
+            if tone_k is not None:
+                F = F + leader_tone(plan, tone_k, now, uav_pos - (meas.position_m + meas.R @ attach))
             c0 = stats.charge("laws", c0)
         else:
             # before the mission: hold where we are with the hover feed-forward of the cable

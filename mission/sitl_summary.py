@@ -147,6 +147,16 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     s["sitl"]["vehicle_failsafes"] = {
         str(i): ap["mode_changes"] for i, ap in enumerate(aps) if ap.get("offboard_loss_events")
     }
+    # leader liveness (agents.liveness): which follower declared which leader lost, and the weakest any
+    # follower heard a tone relative to its detection threshold (the false-alarm margin of the run)
+    heard = {i: a["liveness"] for i, a in enumerate(agents) if a and (a.get("liveness") or {}).get("frequencies_hz")}
+    s["sitl"]["leader_lost"] = {
+        str(i): lv["lost_leader_uav"] for i, lv in heard.items() if lv["lost_leader_uav"] is not None
+    }
+    margins = [
+        min(lv["amplitude_min_m_s2"]) / lv["threshold_m_s2"] for lv in heard.values() if lv["amplitude_min_m_s2"]
+    ]
+    s["sitl"]["liveness_margin_min"] = float(min(margins)) if margins else None
     s["timing"] = {"wall_s": sim_stats.get("wall_s"), "realtime_factor": sim_stats.get("realtime_factor")}
     # live GCS changes (towline reference): the metrics above are against the reference the leaders flew
     s["reference_changes"] = [c.as_json() for c in changes]

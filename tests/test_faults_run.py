@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from sitl_helpers import agent_pids, start_run, wait_for_mission
+from sitl_helpers import agent_pids, start_run, stop_run, wait_for_mission
 
 from agents.laws.setup import agent_layout
 from mission.catalog import load_scenario
@@ -34,8 +34,7 @@ def test_a_follower_killed_mid_mission(tmp_path: Path):
         os.kill(agent_pids(out)[victim], signal.SIGKILL)
         log, _ = proc.communicate(timeout=240)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        stop_run(proc)
     assert proc.returncode == 0, log[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["sitl"]["agents_failed"] == [victim]
@@ -48,6 +47,51 @@ def test_a_follower_killed_mid_mission(tmp_path: Path):
     assert s["payload"]["final_position_error_m"] < 0.5
     assert s["payload"]["final_attitude_error_deg"] < 15.0
     assert all(s["sitl"]["agent_exit_reasons"][i] == "mission complete" for i in range(6) if i != victim)
+
+
+def test_a_leader_killed_mid_mission_brings_the_followers_to_hold(tmp_path: Path):
+    """kill -9 of a leader's agent at mission t = 12 s. Nobody can tell the followers; its pilot tone
+    (agents.liveness) stops with it, and every follower, hearing that tone fall silent, hands its vehicle
+    to hold within the window (2 s) + lost_after_s (1 s) + a margin; the other leaders keep theirs and fly
+    on; the payload stays bounded (every vehicle but two leaders now holds position)."""
+    sc = load_scenario(SCENARIO, OVERRIDES, sitl=True)
+    lay = agent_layout(sc)
+    victim = int(lay.leader_rows[1])
+    out = tmp_path / "run"
+    proc = start_run(SCENARIO, OVERRIDES, 22, out)
+    try:
+        start = wait_for_mission(proc, out)["mission_start_s"]
+        now = stream_time_from_bus()
+        time.sleep(max(0.0, start + 12.0 - now))
+        t_kill = stream_time_from_bus()
+        os.kill(agent_pids(out)[victim], signal.SIGKILL)
+        log, _ = proc.communicate(timeout=240)
+    finally:
+        stop_run(proc)
+    assert proc.returncode == 0, log[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sitl"]["agents_failed"] == [victim]
+    for uav in lay.follower_rows.tolist():
+        a = json.loads((out / "agents" / f"uav_{uav:02d}.json").read_text())
+        lv = a["liveness"]
+        assert lv["lost_leader_uav"] == victim, (uav, lv)
+        # the silence must fill ~60 % of the 2 s Hann window before the tone reads below 30 %, then last
+        # lost_after_s (1 s); the payload's swing after the kill adds broadband motion at the tone for a while:
+        # measured 2.4-3.9 s after the kill; 5 s bounds it with a margin
+        assert t_kill < lv["lost_at_s"] < t_kill + 5.0, (uav, lv["lost_at_s"] - t_kill)
+        assert [h["reason"] for h in a["holds"]] == ["leader lost"], a["holds"]
+        assert a["exit_reason"] == f"leader lost: uav {victim}"
+    for uav in lay.leader_rows.tolist():
+        if uav != victim:
+            a = json.loads((out / "agents" / f"uav_{uav:02d}.json").read_text())
+            assert a["exit_reason"] == "mission complete" and a["holds"] == [], a
+    assert s["sitl"]["leader_lost"] == {str(u): victim for u in lay.follower_rows.tolist()}
+    # bounded and at rest: the payload hangs from the followers holding position (their cable's static share
+    # fed forward), the dead leader's anchor and the two live leaders; measured 0.44 m / 11 deg off the
+    # reference at the mission end (without the trigger: 0.33 m / 28 deg; with PX4's own hold instead of
+    # the loaded one: 0.83 m / 28 deg, the payload sank while the autopilots' integrators caught up)
+    assert s["payload"]["final_position_error_m"] < 0.8
+    assert s["payload"]["final_attitude_error_deg"] < 25.0
 
 
 def test_the_payload_stream_stops_for_two_seconds_and_resumes(tmp_path: Path):

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
-from sitl_helpers import agent_pids, processes_naming, start_run, wait_for_mission
+from sitl_helpers import agent_pids, processes_naming, start_run, stop_run, wait_for_mission
 
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = [
@@ -37,8 +37,7 @@ def run_dir(tmp_path_factory):
             sockets[uav] = _udp_sockets(pid)
         log, _ = proc.communicate(timeout=240)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        stop_run(proc)
     assert proc.returncode == 0, log[-3000:]
     (out / "agent_sockets.json").write_text(json.dumps({str(k): sorted(v) for k, v in sockets.items()}))
     return out
@@ -80,6 +79,21 @@ def test_sitl_run_converges_and_cleans_up(run_dir):
     assert sitl["payload_packets_rejected"] == 0
     assert sitl["payload_stream_rate_hz"] >= 240.0  # HIGHRES_IMU is sent at 250 Hz
     assert not processes_naming(run_dir)
+
+
+def test_followers_hear_every_leader_tone(run_dir):
+    """The clean run is the leader-liveness detector's false-alarm check (agents.liveness): through the
+    reference step and the convergence every follower reads every leader's pilot tone above the detection
+    threshold, so nobody holds; and a live tone reads at least the conservative expectation's order."""
+    for uav in (1, 3, 5):  # the followers (leaders at 0, 2, 4: default_leader_slots(6, 3))
+        a = json.loads((run_dir / "agents" / f"uav_{uav:02d}.json").read_text())
+        lv = a["liveness"]
+        assert lv["lost_leader_uav"] is None and a["holds"] == [], (uav, lv, a["holds"])
+        assert lv["evaluations"] > 100  # judged all mission long (10 a second after the first 2 s window)
+        # margin over the threshold (0.3 x expected) that the run keeps at its weakest: measured 2.3-3.6x
+        assert min(lv["amplitude_min_m_s2"]) > 1.5 * lv["threshold_m_s2"], lv
+        # the median of a live tone is near its expectation A / (m_o + n m_uav), between it and A / (m_o + m_uav)
+        assert all(0.7 * lv["expected_m_s2"] < m < 2.0 * lv["expected_m_s2"] for m in lv["amplitude_median_m_s2"]), lv
 
 
 def test_tlog_is_readable(run_dir):

@@ -160,6 +160,16 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "control_rate_hz": _f(100.0, 1.0, 1e4),
         "set": _Spec("strs", [], None, 'a list of "SECTION.KEY=VALUE" overrides, e.g. ["cables.lean=\'outward\'"]'),
     },
+    # Towline extension (issue 7), not in the thesis: UAV leaders add a pilot tone to their cable force so
+    # the followers can tell from the payload's motion alone that every leader still flies (agents.liveness)
+    "liveness": {
+        "tone_force_N": _f(2.0, 0.0, 1e3),  # 0: off
+        "tone_base_hz": _f(4.0, 0.5, 100.0),
+        "tone_spacing_hz": _f(1.0, 0.1, 100.0),
+        "window_s": _f(2.0, 0.2, 60.0),
+        "detect_fraction": _f(0.3, 0.0, 1.0, lo_open=True),
+        "lost_after_s": _f(1.0, 0.0, 60.0),
+    },
     # chapters 5-6: UAVs on cables
     "vehicles": {
         "model": _s("point", "point", "jsbsim"),
@@ -301,6 +311,16 @@ class SitlSpec:
 
 
 @dataclass(frozen=True)
+class LivenessSpec:
+    tone_force_N: float
+    tone_base_hz: float
+    tone_spacing_hz: float
+    window_s: float
+    detect_fraction: float
+    lost_after_s: float
+
+
+@dataclass(frozen=True)
 class VehiclesSpec:
     model: str
     count: int
@@ -357,6 +377,7 @@ class Scenario:
     winch_leader: WinchLeaderSpec
     model_error: ModelErrorSpec
     sitl: SitlSpec
+    liveness: LivenessSpec
     raw: dict = field(repr=False, compare=False, default_factory=dict)
 
     @property
@@ -387,6 +408,7 @@ _SECTION_TYPES = {
     "winch_leader": WinchLeaderSpec,
     "model_error": ModelErrorSpec,
     "sitl": SitlSpec,
+    "liveness": LivenessSpec,
 }
 
 
@@ -596,6 +618,19 @@ def _cross_checks(sc: Scenario) -> None:
             raise ScenarioError(src, "agents.follower_actuation", "UAV followers pull on cables: 'force'")
         if a.gain_shares:
             raise ScenarioError(src, "agents.gain_shares", "towing scenarios split the gains evenly (C-2-1)")
+    lv = sc.liveness
+    if a.leader_kind == "uav" and lv.tone_force_N > 0.0:
+        top = lv.tone_base_hz + (a.n_leaders - 1) * lv.tone_spacing_hz
+        if top > sc.sitl.control_rate_hz / 5.0:  # a tone needs >= 5 setpoints per period to be one
+            raise ScenarioError(
+                src, "liveness.tone_spacing_hz", f"the highest leader tone ({top:g} Hz) must be at most a fifth of the "
+                f"SITL control rate ({sc.sitl.control_rate_hz:g} Hz); lower liveness.tone_base_hz or the spacing",
+            )  # fmt: skip
+        if lv.tone_spacing_hz < 2.0 / lv.window_s - 1e-9:
+            raise ScenarioError(
+                src, "liveness.tone_spacing_hz", f"tones closer than 2 / liveness.window_s ({2.0 / lv.window_s:g} Hz) "
+                "leak into each other's lock-in (the Hann window's main lobe)",
+            )  # fmt: skip
     f = sc.followers
     if f.init_angle_min_deg > f.init_angle_max_deg:
         raise ScenarioError(src, "followers.init_angle_min_deg", "must not exceed followers.init_angle_max_deg")

@@ -1,0 +1,174 @@
+"""Leader liveness through the payload (issue 7) — a Towline extension, not in the thesis.
+
+Followers never talk to anyone, so nobody can tell them that a leader stopped flying (its process
+killed: PX4 holds its vehicle after COM_OF_LOSS_T and it becomes an anchor). What they can do is read
+the payload. Each UAV leader ``k`` (its index among the leaders, ``agent_layout(sc).leader_rows``) adds
+a small pilot tone to the force its cable law commands, along its own cable,
+
+    F_k  +=  A sin(2 pi f_k t) eta_k,        f_k = tone_base_hz + k tone_spacing_hz,
+
+so it modulates that cable's tension and not its direction. Every follower lock-in detects every f_k
+in the payload's world acceleration (the estimator's ``R f + g e3``, one sample per new IMU
+message) over a sliding window (Hann, linear trend removed). A tone weaker than ``detect_fraction`` of
+its expected amplitude for ``lost_after_s`` means leader k no longer flies its law; the follower
+then hands its vehicle to hold and stays there (``agents.agent``).
+
+Why a tone and not the observer's innovation (the issue's example): measured in SITL, a killed leader
+and a legitimate reference step both show as a jump of the leaders' wrench that the observer then
+explains, and after either the payload comes to rest with the followers' estimates near zero — nothing
+persistent tells them apart, and a threshold on the innovation fires on every reference step, which is
+exactly how the followers learn the intent. A missing tone is persistent and does not depend on the
+reference.
+
+Expected amplitude. At 4-6 Hz (above every closed loop: consensus below 1 rad/s, the cable-direction
+loop 5-10 rad/s) the taut cables make the payload and the vehicles move together along the tone, so a
+tone of force A accelerates the payload by about A / (m_o + m_uav) if only the leader's own vehicle
+moves with it and by A / (m_o + n m_uav) if every vehicle does; the detector expects the smaller one
+(conservative: a live tone measures above it). Its cost: the payload moves by A / (M w^2) — for 2 N on
+10 kg at 4 Hz, 0.3 mm — and tilts by ~0.05 deg.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from towline.scenario import Scenario
+
+Array = NDArray[np.float64]
+CHECK_EVERY_S = 0.1  # the lock-in is evaluated this often (each evaluation is one pass over the window)
+
+
+@dataclass(frozen=True)
+class LivenessPlan:
+    """The tones of one scenario: who sends which frequency, how strong, and what a follower expects."""
+
+    enabled: bool
+    tone_force_N: float
+    frequencies_hz: tuple[float, ...]  # leader k's tone
+    leader_rows: tuple[int, ...]  # the cable agents' rows of the leaders (leader k is leader_rows[k])
+    expected_m_s2: float  # the payload acceleration amplitude a live tone gives at least
+    threshold_m_s2: float
+    window_s: float
+    lost_after_s: float
+
+
+def liveness_plan(sc: Scenario) -> LivenessPlan:
+    """The scenario's ``[liveness]`` section made concrete. Enabled for UAV leaders with followers (nobody
+    listens otherwise) and a positive tone force."""
+    from agents.laws.setup import agent_layout
+
+    spec = sc.liveness
+    rows = tuple(int(r) for r in agent_layout(sc).leader_rows) if sc.agents.leader_kind == "uav" else ()
+    freqs = tuple(spec.tone_base_hz + k * spec.tone_spacing_hz for k in range(len(rows)))
+    n = sc.agents.n_leaders + sc.agents.n_followers
+    expected = spec.tone_force_N / (sc.payload.mass_kg + n * sc.vehicles.mass_kg)
+    enabled = bool(rows) and sc.agents.n_followers > 0 and spec.tone_force_N > 0.0
+    return LivenessPlan(enabled, spec.tone_force_N, freqs, rows, expected, spec.detect_fraction * expected,
+                        spec.window_s, spec.lost_after_s)  # fmt: skip
+
+
+def leader_tone(plan: LivenessPlan, k: int, t_s: float, cable_direction: Array) -> Array:
+    """Leader k's tone force (3,) world at time ``t_s`` (its own continuous clock: the phase need not be
+    shared) along ``cable_direction`` (eta, attachment -> UAV; normalised here)."""
+    d = np.asarray(cable_direction, dtype=float)
+    norm = float(np.linalg.norm(d))
+    if not plan.enabled or norm <= 0.0 or not math.isfinite(norm):
+        return np.zeros(3)
+    return plan.tone_force_N * math.sin(2.0 * math.pi * plan.frequencies_hz[k] * t_s) * (d / norm)
+
+
+def tone_amplitudes(t_s: Array, accel: Array, frequencies_hz) -> Array:
+    """Lock-in amplitude (m/s^2) of each frequency in the 3-axis samples ``accel`` (N, 3) taken at
+    ``t_s`` (N,), irregular spacing allowed: a Hann window over the samples' span, each axis' linear trend
+    removed, amplitude = |sum w a e^{-i w t}| * 2 / sum w, the norm over the three axes. A sinusoid of
+    amplitude A on any axis (or split over axes) reads A."""
+    t = np.asarray(t_s, dtype=float)
+    a = np.asarray(accel, dtype=float)
+    span = t[-1] - t[0]
+    x = (t - t[0]) / span
+    w = 0.5 - 0.5 * np.cos(2.0 * np.pi * x)
+    basis = np.stack([np.ones_like(x), x], axis=1)
+    coef, *_ = np.linalg.lstsq(basis, a, rcond=None)
+    a = a - basis @ coef
+    phase = np.exp(-2j * np.pi * np.outer(np.asarray(frequencies_hz, dtype=float), t))  # (F, N)
+    z = (phase * w) @ a  # (F, 3)
+    return 2.0 * np.sqrt(np.sum(np.abs(z) ** 2, axis=1)) / np.sum(w)
+
+
+class LivenessDetector:
+    """A follower's watch over the leaders' tones. ``update`` with every new payload sample; ``check``
+    says which leader (its index k) has been silent for ``lost_after_s``, or None. ``reset`` forgets
+    the window (a stream loss or a hold: the leaders hold too, their tones stop)."""
+
+    def __init__(self, plan: LivenessPlan):
+        self.plan = plan
+        self._t: deque = deque()
+        self._a: deque = deque()
+        self._since = None  # first sample time after the last reset
+        self._quiet_since: list = [None] * len(plan.frequencies_hz)
+        self._next_check = -math.inf
+        self.amplitudes: deque = deque(maxlen=3000)  # (t_s, amplitudes) of the last evaluations (5 min)
+        self._min = np.full(len(plan.frequencies_hz), np.inf)  # the weakest each tone read, over all evaluations
+        self.evaluations = 0
+        self.lost: tuple | None = None  # (k, t_s) once declared
+
+    def reset(self) -> None:
+        self._t.clear()
+        self._a.clear()
+        self._since = None
+        self._quiet_since = [None] * len(self.plan.frequencies_hz)
+
+    def update(self, t_s: float, accel_world: Array) -> None:
+        if self._t and t_s <= self._t[-1]:
+            return  # the same IMU sample again (the loop runs faster than new ones arrive) or reordered
+        if not np.all(np.isfinite(accel_world)):
+            return
+        if self._since is None:
+            self._since = t_s
+        self._t.append(t_s)
+        self._a.append(np.asarray(accel_world, dtype=float))
+        while self._t and self._t[0] < t_s - self.plan.window_s:
+            self._t.popleft()
+            self._a.popleft()
+
+    def check(self, t_s: float) -> int | None:
+        """The lost leader's index k (once declared, always the same), else None."""
+        if self.lost is not None:
+            return self.lost[0]
+        if t_s < self._next_check or self._since is None or t_s - self._since < self.plan.window_s:
+            return None
+        self._next_check = t_s + CHECK_EVERY_S
+        if len(self._t) < 8:
+            return None  # a window with (almost) no samples judges nothing: the stream-loss failsafe's case
+        amp = tone_amplitudes(np.fromiter(self._t, float), np.array(self._a), self.plan.frequencies_hz)
+        self.amplitudes.append((t_s, amp))
+        self._min = np.minimum(self._min, amp)
+        self.evaluations += 1
+        for k, value in enumerate(amp):
+            if value >= self.plan.threshold_m_s2:
+                self._quiet_since[k] = None
+                continue
+            if self._quiet_since[k] is None:
+                self._quiet_since[k] = t_s
+            if t_s - self._quiet_since[k] >= self.plan.lost_after_s:
+                self.lost = (k, t_s)
+                return k
+        return None
+
+    def stats(self) -> dict:
+        seen = bool(self.amplitudes)
+        return {
+            "frequencies_hz": list(self.plan.frequencies_hz),
+            "expected_m_s2": self.plan.expected_m_s2,
+            "threshold_m_s2": self.plan.threshold_m_s2,
+            "evaluations": self.evaluations,
+            "amplitude_min_m_s2": self._min.tolist() if seen else None,
+            "amplitude_median_m_s2": np.median([a for _, a in self.amplitudes], axis=0).tolist() if seen else None,
+            "lost_leader_uav": None if self.lost is None else self.plan.leader_rows[self.lost[0]],
+            "lost_at_s": None if self.lost is None else self.lost[1],
+        }
