@@ -10,8 +10,12 @@ a small pilot tone to the force its cable law commands, along its own cable,
 so it modulates that cable's tension and not its direction. Every follower lock-in detects every f_k
 in the payload's world acceleration (the estimator's ``R f + g e3``, one sample per new IMU
 message) over a sliding window (Hann, linear trend removed). A tone weaker than ``detect_fraction`` of
-its expected amplitude for ``lost_after_s`` means leader k no longer flies its law; the follower
-then hands its vehicle to hold and stays there (``agents.agent``).
+its expected amplitude for ``lost_after_s`` of clean windows means leader k no longer flies its law;
+the follower then holds (``agents.agent``). A window is clean when two guard frequencies above the
+tones (``GUARD_OFFSETS_HZ`` past the highest; no tone leaks there) read below the threshold too: a
+reference step or the swing after a fault shakes the payload broadband (measured in the 13-agent run:
+up to 0.19 m/s^2 at every frequency from 3.5 to 15.5 Hz for ~2 s after the step, twice a tone), and
+such a window can neither show a tone missing nor prove it present — it resets the count.
 
 Why a tone and not the observer's innovation (the issue's example): measured in SITL, a killed leader
 and a legitimate reference step both show as a jump of the leaders' wrench that the observer then
@@ -41,6 +45,7 @@ from towline.scenario import Scenario
 
 Array = NDArray[np.float64]
 CHECK_EVERY_S = 0.1  # the lock-in is evaluated this often (each evaluation is one pass over the window)
+GUARD_OFFSETS_HZ = (1.5, 2.5)  # guard frequencies past the highest tone: 3 and 5 bins of a 2 s window away
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,7 @@ class LivenessPlan:
     enabled: bool
     tone_force_N: float
     frequencies_hz: tuple[float, ...]  # leader k's tone
+    guard_hz: tuple[float, ...]  # no tone: the window's broadband level
     leader_rows: tuple[int, ...]  # the cable agents' rows of the leaders (leader k is leader_rows[k])
     expected_m_s2: float  # the payload acceleration amplitude a live tone gives at least
     threshold_m_s2: float
@@ -65,10 +71,12 @@ def liveness_plan(sc: Scenario) -> LivenessPlan:
     spec = sc.liveness
     rows = tuple(int(r) for r in agent_layout(sc).leader_rows) if sc.agents.leader_kind == "uav" else ()
     freqs = tuple(spec.tone_base_hz + k * spec.tone_spacing_hz for k in range(len(rows)))
+    top = freqs[-1] if freqs else spec.tone_base_hz
+    guards = tuple(top + g * 2.0 / spec.window_s for g in GUARD_OFFSETS_HZ)
     n = sc.agents.n_leaders + sc.agents.n_followers
     expected = spec.tone_force_N / (sc.payload.mass_kg + n * sc.vehicles.mass_kg)
     enabled = bool(rows) and sc.agents.n_followers > 0 and spec.tone_force_N > 0.0
-    return LivenessPlan(enabled, spec.tone_force_N, freqs, rows, expected, spec.detect_fraction * expected,
+    return LivenessPlan(enabled, spec.tone_force_N, freqs, guards, rows, expected, spec.detect_fraction * expected,
                         spec.window_s, spec.lost_after_s)  # fmt: skip
 
 
@@ -115,6 +123,7 @@ class LivenessDetector:
         self.amplitudes: deque = deque(maxlen=3000)  # (t_s, amplitudes) of the last evaluations (5 min)
         self._min = np.full(len(plan.frequencies_hz), np.inf)  # the weakest each tone read, over all evaluations
         self.evaluations = 0
+        self.dirty = 0  # evaluations whose guards read above the threshold (judged nothing)
         self.lost: tuple | None = None  # (k, t_s) once declared
 
     def reset(self) -> None:
@@ -145,10 +154,17 @@ class LivenessDetector:
         self._next_check = t_s + CHECK_EVERY_S
         if len(self._t) < 8:
             return None  # a window with (almost) no samples judges nothing: the stream-loss failsafe's case
-        amp = tone_amplitudes(np.fromiter(self._t, float), np.array(self._a), self.plan.frequencies_hz)
+        n = len(self.plan.frequencies_hz)
+        freqs = self.plan.frequencies_hz + self.plan.guard_hz
+        both = tone_amplitudes(np.fromiter(self._t, float), np.array(self._a), freqs)
+        amp, guard = both[:n], both[n:]
+        self.evaluations += 1
+        if guard.max() >= self.plan.threshold_m_s2:  # broadband motion: this window proves nothing either way
+            self.dirty += 1
+            self._quiet_since = [None] * n
+            return None
         self.amplitudes.append((t_s, amp))
         self._min = np.minimum(self._min, amp)
-        self.evaluations += 1
         for k, value in enumerate(amp):
             if value >= self.plan.threshold_m_s2:
                 self._quiet_since[k] = None
@@ -167,6 +183,7 @@ class LivenessDetector:
             "expected_m_s2": self.plan.expected_m_s2,
             "threshold_m_s2": self.plan.threshold_m_s2,
             "evaluations": self.evaluations,
+            "dirty_windows": self.dirty,
             "amplitude_min_m_s2": self._min.tolist() if seen else None,
             "amplitude_median_m_s2": np.median([a for _, a in self.amplitudes], axis=0).tolist() if seen else None,
             "lost_leader_uav": None if self.lost is None else self.plan.leader_rows[self.lost[0]],

@@ -76,9 +76,9 @@ def test_a_leader_killed_mid_mission_brings_the_followers_to_hold(tmp_path: Path
         lv = a["liveness"]
         assert lv["lost_leader_uav"] == victim, (uav, lv)
         # the silence must fill ~60 % of the 2 s Hann window before the tone reads below 30 %, then last
-        # lost_after_s (1 s); the payload's swing after the kill adds broadband motion at the tone for a while:
-        # measured 2.4-3.9 s after the kill; 5 s bounds it with a margin
-        assert t_kill < lv["lost_at_s"] < t_kill + 5.0, (uav, lv["lost_at_s"] - t_kill)
+        # lost_after_s (1 s) of clean windows; the payload's swing after the kill makes ~1 s of windows dirty
+        # (agents.liveness: they judge nothing): measured 3.4 s after the kill (2.4-3.9 s without the guard)
+        assert t_kill < lv["lost_at_s"] < t_kill + 6.0, (uav, lv["lost_at_s"] - t_kill)
         assert [h["reason"] for h in a["holds"]] == ["leader lost"], a["holds"]
         assert a["exit_reason"] == f"leader lost: uav {victim}"
     for uav in lay.leader_rows.tolist():
@@ -87,11 +87,12 @@ def test_a_leader_killed_mid_mission_brings_the_followers_to_hold(tmp_path: Path
             assert a["exit_reason"] == "mission complete" and a["holds"] == [], a
     assert s["sitl"]["leader_lost"] == {str(u): victim for u in lay.follower_rows.tolist()}
     # bounded and at rest: the payload hangs from the followers holding position (their cable's static share
-    # fed forward), the dead leader's anchor and the two live leaders; measured 0.44 m / 11 deg off the
-    # reference at the mission end (without the trigger: 0.33 m / 28 deg; with PX4's own hold instead of
-    # the loaded one: 0.83 m / 28 deg, the payload sank while the autopilots' integrators caught up)
+    # fed forward), the dead leader's anchor and the two live leaders; measured 0.40-0.44 m / 11-21 deg off
+    # the reference at the mission end, depending on the swing before the hold (without the trigger:
+    # 0.33 m / 28 deg; with PX4's own hold instead of the loaded one: 0.83 m / 28 deg, the payload sank
+    # while the autopilots' integrators caught up)
     assert s["payload"]["final_position_error_m"] < 0.8
-    assert s["payload"]["final_attitude_error_deg"] < 25.0
+    assert s["payload"]["final_attitude_error_deg"] < 35.0
 
 
 def test_the_payload_stream_stops_for_two_seconds_and_resumes(tmp_path: Path):

@@ -59,13 +59,14 @@ def test_the_plan_follows_the_scenario():
     sc = load_scenario(SCENARIO, [], sitl=True)
     plan = liveness_plan(sc)
     assert plan.enabled and plan.frequencies_hz == (4.0, 5.0, 6.0) and plan.leader_rows == (0, 4, 9)
-    assert plan.expected_m_s2 == pytest.approx(2.0 / (10.0 + 13 * 1.0))
+    assert plan.expected_m_s2 == pytest.approx(3.0 / (10.0 + 13 * 1.0))
     assert plan.threshold_m_s2 == pytest.approx(0.3 * plan.expected_m_s2)
     # nobody listens without followers; a zero tone switches it off
     assert not liveness_plan(load_scenario("ch5_three_leaders", [], sitl=True)).enabled
     assert not liveness_plan(load_scenario(SCENARIO, ["liveness.tone_force_N=0"], sitl=True)).enabled
     f = leader_tone(plan, 1, 0.05, np.array([0.0, 3.0, -4.0]))  # sin(2 pi 5 0.05) = 1
-    assert np.allclose(f, 2.0 * np.array([0.0, 0.6, -0.8]))
+    assert np.allclose(f, 3.0 * np.array([0.0, 0.6, -0.8]))
+    assert plan.guard_hz == (7.5, 8.5)  # 3 and 5 bins past the highest tone
     assert np.allclose(leader_tone(plan, 1, 0.05, np.zeros(3)), 0.0)  # no direction: no tone
 
 
@@ -81,12 +82,15 @@ def test_bad_settings_name_their_key(override, key):
     assert key in str(err.value)
 
 
-def _feed(det: LivenessDetector, t0: float, t1: float, amps, rng, stop=None):
+def _feed(det: LivenessDetector, t0: float, t1: float, amps, rng, stop=None, jolt=None):
     """Samples of all tones (amplitudes ``amps``) plus IMU noise from t0 to t1; leader ``stop=(k, t)`` goes
-    silent at t. Returns the first (time, leader) the detector declared, or None."""
+    silent at t; ``jolt=(t, dv)``: a step of ``dv`` m/s^2 in the acceleration at t, decaying in 0.3 s (a
+    reference step's force jump). Returns the first (time, leader) the detector declared, or None."""
     freqs = det.plan.frequencies_hz
     for t in np.arange(t0, t1, 0.01):
         a = np.array([0.0, 0.0, 9.81]) + rng.normal(0.0, 0.02, 3)
+        if jolt is not None and t >= jolt[0]:
+            a[0] += jolt[1] * math.exp(-(t - jolt[0]) / 0.3)
         for k, (f, amp) in enumerate(zip(freqs, amps, strict=True)):
             if stop is not None and k == stop[0] and t >= stop[1]:
                 continue
@@ -110,6 +114,26 @@ def test_a_silent_leader_is_declared_after_the_window_and_the_delay_and_never_be
     delay = found[0] - 12.0
     assert plan.lost_after_s < delay < plan.window_s + plan.lost_after_s + 2 * CHECK_EVERY_S, delay
     assert det.check(25.0) == 1 and det.stats()["lost_leader_uav"] == plan.leader_rows[1]
+
+
+def test_a_jolt_hides_a_missing_tone_until_the_window_is_clean_again():
+    # a leader falls silent together with a violent transient (its kill, a reference step): while the
+    # guards read the transient the windows judge nothing (a transient's leakage can mask or fake a tone),
+    # then the loss is declared from clean windows only
+    plan = liveness_plan(load_scenario(SCENARIO, [], sitl=True))
+    live = [1.5 * plan.expected_m_s2] * 3
+    rng = np.random.default_rng(4)
+    det = LivenessDetector(plan)
+    assert _feed(det, 0.0, 6.0, live, rng) is None
+    found = _feed(det, 6.0, 20.0, live, rng, stop=(2, 8.0), jolt=(8.0, 3.0))
+    assert det.dirty > 0  # the jolt's 2 s in the window were seen as dirty
+    assert found is not None and found[1] == 2
+    # clean again once the jolt has left the 2 s window (~2 s after it), then lost_after_s of clean silence
+    assert 8.0 + plan.window_s * 0.9 + plan.lost_after_s < found[0] < 8.0 + 2 * plan.window_s + plan.lost_after_s
+    # and the same jolt with every tone on is no alarm, whatever its size (it only makes windows dirty)
+    for dv in (0.3, 3.0, 30.0):
+        det = LivenessDetector(plan)
+        assert _feed(det, 0.0, 14.0, live, np.random.default_rng(5), jolt=(6.0, dv)) is None, dv
 
 
 def test_a_stream_gap_resets_the_judgement():

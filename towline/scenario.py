@@ -163,7 +163,7 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
     # Towline extension (issue 7), not in the thesis: UAV leaders add a pilot tone to their cable force so
     # the followers can tell from the payload's motion alone that every leader still flies (agents.liveness)
     "liveness": {
-        "tone_force_N": _f(2.0, 0.0, 1e3),  # 0: off
+        "tone_force_N": _f(3.0, 0.0, 1e3),  # 0: off
         "tone_base_hz": _f(4.0, 0.5, 100.0),
         "tone_spacing_hz": _f(1.0, 0.1, 100.0),
         "window_s": _f(2.0, 0.2, 60.0),
