@@ -467,7 +467,6 @@ async def _mission_loop(
     watch = stats.watch = LivenessDetector(plan) if plan.enabled and not law.is_leader else None
     if tone_k is not None:
         stats.liveness = {"tone_hz": plan.frequencies_hz[tone_k], "tone_force_N": plan.tone_force_N}
-    attach = law.ca.model.attachment_m[law.row]
     leader_lost = None
     hold_sp = None  # after a leader loss: (position shared NED, acceleration feed-forward)
     ready = in_offboard
@@ -570,7 +569,7 @@ async def _mission_loop(
             c0 = time.thread_time()
             F, e = law.force(t_mission, meas, dt, uav_pos, uav_vel)
             if tone_k is not None:
-                F = F + leader_tone(plan, tone_k, now, uav_pos - (meas.position_m + meas.R @ attach))
+                F = F + leader_tone(plan, tone_k, now, F)
             c0 = stats.charge("laws", c0)
         else:
             # before the mission: hold where we are with the hover feed-forward of the cable

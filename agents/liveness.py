@@ -3,19 +3,22 @@
 Followers never talk to anyone, so nobody can tell them that a leader stopped flying (its process
 killed: PX4 holds its vehicle after COM_OF_LOSS_T and it becomes an anchor). What they can do is read
 the payload. Each UAV leader ``k`` (its index among the leaders, ``agent_layout(sc).leader_rows``) adds
-a small pilot tone to the force its cable law commands, along its own cable,
+a small pilot tone to the force its cable law commands, along that force (its thrust),
 
-    F_k  +=  A sin(2 pi f_k t) eta_k,        f_k = tone_base_hz + k tone_spacing_hz,
+    F_k  +=  A sin(2 pi f_k t) F_k / |F_k|,        f_k = tone_base_hz + k tone_spacing_hz,
 
-so it modulates that cable's tension and not its direction. Every follower lock-in detects every f_k
-in the payload's world acceleration (the estimator's ``R f + g e3``, one sample per new IMU
-message) over a sliding window (Hann, linear trend removed). A tone weaker than ``detect_fraction`` of
-its expected amplitude for ``lost_after_s`` of clean windows means leader k no longer flies its law;
-the follower then holds (``agents.agent``). A window is clean when two guard frequencies above the
-tones (``GUARD_OFFSETS_HZ`` past the highest; no tone leaks there) read below the threshold too: a
-reference step or the swing after a fault shakes the payload broadband (measured in the 13-agent run:
-up to 0.19 m/s^2 at every frequency from 3.5 to 15.5 Hz for ~2 s after the step, twice a tone), and
-such a window can neither show a tone missing nor prove it present — it resets the count.
+so a multirotor modulates its collective only (a 4-6 Hz tilt is beyond its attitude loop) and the
+cable, which the thrust nearly lines up with, passes it to the payload as a tension ripple.
+
+Every follower lock-in detects every f_k in the payload's world acceleration (the estimator's
+``R f + g e3``, one sample per new IMU message) over a sliding window (Hann, linear trend removed).
+A tone weaker than ``detect_fraction`` of its expected amplitude for ``lost_after_s`` of clean
+windows means leader k no longer flies its law; the follower then holds (``agents.agent``). A window
+is clean when two guard frequencies above the tones (``GUARD_OFFSETS_HZ`` past the highest; no tone
+leaks there) read below the threshold too: a reference step or the swing after a fault shakes the
+payload broadband (measured in the 13-agent run: up to 0.19 m/s^2 at every frequency from 3.5 to
+15.5 Hz for ~2 s after the step, twice a tone), and such a window can neither show a tone missing
+nor prove it present — it resets the count.
 
 Why a tone and not the observer's innovation (the issue's example): measured in SITL, a killed leader
 and a legitimate reference step both show as a jump of the leaders' wrench that the observer then
@@ -28,8 +31,8 @@ Expected amplitude. At 4-6 Hz (above every closed loop: consensus below 1 rad/s,
 loop 5-10 rad/s) the taut cables make the payload and the vehicles move together along the tone, so a
 tone of force A accelerates the payload by about A / (m_o + m_uav) if only the leader's own vehicle
 moves with it and by A / (m_o + n m_uav) if every vehicle does; the detector expects the smaller one
-(conservative: a live tone measures above it). Its cost: the payload moves by A / (M w^2) — for 2 N on
-10 kg at 4 Hz, 0.3 mm — and tilts by ~0.05 deg.
+(conservative: a live tone measures above it; measured 1.1-1.3x it with point vehicles). Its cost:
+the payload moves by A / (M w^2) — for 3 N on 10 kg at 4 Hz, 0.5 mm — and tilts by ~0.07 deg.
 """
 
 from __future__ import annotations
@@ -80,10 +83,10 @@ def liveness_plan(sc: Scenario) -> LivenessPlan:
                         spec.window_s, spec.lost_after_s)  # fmt: skip
 
 
-def leader_tone(plan: LivenessPlan, k: int, t_s: float, cable_direction: Array) -> Array:
+def leader_tone(plan: LivenessPlan, k: int, t_s: float, thrust: Array) -> Array:
     """Leader k's tone force (3,) world at time ``t_s`` (its own continuous clock: the phase need not be
-    shared) along ``cable_direction`` (eta, attachment -> UAV; normalised here)."""
-    d = np.asarray(cable_direction, dtype=float)
+    shared) along ``thrust`` (the force its law commands on the vehicle; normalised here)."""
+    d = np.asarray(thrust, dtype=float)
     norm = float(np.linalg.norm(d))
     if not plan.enabled or norm <= 0.0 or not math.isfinite(norm):
         return np.zeros(3)
