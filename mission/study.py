@@ -132,6 +132,7 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True) -> Study
         guess = initial_guesses(sc, meas.position_m, meas.nu)
         est_state = obs.init_state(meas, guess)
     ref_before, ref_after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
+    shaped = sc.reference.shaping != "step"  # a moving reference: evaluated every step (else two constants)
     zeros33 = np.zeros((3, 3))
     states = []  # observer states per step, converted to estimates in one batch afterwards
     rigid_body.warm_up()  # load the compiled integrator before the clock starts
@@ -143,7 +144,7 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True) -> Study
             meas, q_prev = measure(t, x, accel if needs_accel else None, q_prev)
             if n_f:
                 est_state = obs.step(est_state, meas, dt_c)
-        ref = ref_after if t >= sc.reference.step_time_s else ref_before
+        ref = reference_at(sc, t) if shaped else (ref_after if t >= sc.reference.step_time_s else ref_before)
         l_in, e_l = leader_inputs(laws.family, meas, ref)
         lw = laws.wrench(model, meas, l_in, laws.leader_gains, laws.n_agents)
         tau = lw.total[:, :3].sum(axis=0)

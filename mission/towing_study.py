@@ -127,6 +127,7 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -
     meas, q_prev = measure(0.0, x[:13], accel, None)
     est = obs.init_state(meas, initial_guesses(sc, meas.position_m, meas.nu)) if n_f else None
     ref_before, ref_after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
+    shaped = sc.reference.shaping != "step"  # a moving reference: evaluated every step (else two constants)
     states = []
     wall0 = time.perf_counter()
     next_report = 0.1
@@ -136,7 +137,7 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -
             meas, q_prev = measure(t, x[:13], accel, q_prev)
             if n_f:
                 est = obs.step(est, meas, dt_c)
-        ref: Reference = ref_after if t >= sc.reference.step_time_s else ref_before
+        ref: Reference = reference_at(sc, t) if shaped else (ref_after if t >= sc.reference.step_time_s else ref_before)
         R = meas.R
         e_l = np.concatenate([meas.sigma - ref.sigma, meas.position_m - ref.r])
         st = towing.unpack(spec, x)

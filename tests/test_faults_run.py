@@ -75,7 +75,7 @@ def test_a_leader_killed_mid_mission_brings_the_followers_to_hold(tmp_path: Path
         a = json.loads((out / "agents" / f"uav_{uav:02d}.json").read_text())
         lv = a["liveness"]
         assert lv["lost_leader_uav"] == victim, (uav, lv)
-        # the silence must fill ~60 % of the 2 s Hann window before the tone reads below 30 %, then last
+        # the silence must fill ~65 % of the 2 s Hann window before the tone reads below 25 %, then last
         # lost_after_s (1 s) of clean windows; the payload's swing after the kill makes ~1 s of windows dirty
         # (agents.liveness: they judge nothing): measured 3.4 s after the kill (2.4-3.9 s without the guard)
         assert t_kill < lv["lost_at_s"] < t_kill + 6.0, (uav, lv["lost_at_s"] - t_kill)

@@ -60,7 +60,7 @@ def test_the_plan_follows_the_scenario():
     plan = liveness_plan(sc)
     assert plan.enabled and plan.frequencies_hz == (4.0, 5.0, 6.0) and plan.leader_rows == (0, 4, 9)
     assert plan.expected_m_s2 == pytest.approx(3.0 / (10.0 + 13 * 1.0))
-    assert plan.threshold_m_s2 == pytest.approx(0.3 * plan.expected_m_s2)
+    assert plan.threshold_m_s2 == pytest.approx(0.25 * plan.expected_m_s2)
     # nobody listens without followers; a zero tone switches it off
     assert not liveness_plan(load_scenario("ch5_three_leaders", [], sitl=True)).enabled
     assert not liveness_plan(load_scenario(SCENARIO, ["liveness.tone_force_N=0"], sitl=True)).enabled
@@ -110,7 +110,7 @@ def test_a_silent_leader_is_declared_after_the_window_and_the_delay_and_never_be
     assert _feed(det, 0.0, 10.0, live, rng) is None  # ten seconds of live tones: no alarm
     found = _feed(det, 10.0, 20.0, live, rng, stop=(1, 12.0))
     assert found is not None and found[1] == 1
-    # the tone must fade below 30 % inside the Hann window (~60 % of it silent: 1.2 s) then stay there 1 s
+    # the tone must fade below 25 % inside the Hann window (~65 % of it silent: 1.3 s) then stay there 1 s
     delay = found[0] - 12.0
     assert plan.lost_after_s < delay < plan.window_s + plan.lost_after_s + 2 * CHECK_EVERY_S, delay
     assert det.check(25.0) == 1 and det.stats()["lost_leader_uav"] == plan.leader_rows[1]

@@ -90,7 +90,7 @@ def test_followers_hear_every_leader_tone(run_dir):
         lv = a["liveness"]
         assert lv["lost_leader_uav"] is None and a["holds"] == [], (uav, lv, a["holds"])
         assert lv["evaluations"] > 100  # judged all mission long (10 a second after the first 2 s window)
-        # margin over the threshold (0.3 x expected) the run keeps at its weakest (clean windows): measured 2.7-3.8x
+        # margin over the threshold (0.25 x expected) the run keeps at its weakest (clean windows)
         assert min(lv["amplitude_min_m_s2"]) > 1.5 * lv["threshold_m_s2"], lv
         # the median of a live tone is near its expectation A / (m_o + n m_uav), between it and A / (m_o + m_uav)
         assert all(0.7 * lv["expected_m_s2"] < m < 2.0 * lv["expected_m_s2"] for m in lv["amplitude_median_m_s2"]), lv

@@ -112,6 +112,10 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "angle_deg": _f(60.0, -359.0, 359.0),
         "axis": _v3([3.0, 2.0, 1.0], nonzero=True),
         "position_m": _v3([3.0, 2.0, 1.0]),
+        # DESIGN.md's optional reference shaping: "step" (the thesis) or "smooth" (a minimum-jerk move of the
+        # position and a constant-axis turn of the attitude over transition_s, from where the reference was)
+        "shaping": _s("step", "step", "smooth"),
+        "transition_s": _f(5.0, 0.0, 600.0, lo_open=True),
     },
     "agents": {
         "n_leaders": _i(1, 1, 20),
@@ -167,7 +171,7 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "tone_base_hz": _f(4.0, 0.5, 100.0),
         "tone_spacing_hz": _f(1.0, 0.1, 100.0),
         "window_s": _f(2.0, 0.2, 60.0),
-        "detect_fraction": _f(0.3, 0.0, 1.0, lo_open=True),
+        "detect_fraction": _f(0.25, 0.0, 1.0, lo_open=True),
         "lost_after_s": _f(1.0, 0.0, 60.0),
     },
     # chapters 5-6: UAVs on cables
@@ -245,6 +249,8 @@ class ReferenceSpec:
     angle_deg: float
     axis: tuple[float, float, float]
     position_m: tuple[float, float, float]
+    shaping: str
+    transition_s: float
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,16 @@ from agents.laws.consensus import (
     Reference,
 )
 from agents.laws.wrench import Gains, ndi_wrench, pd_wrench
-from towline.attitude import axis_angle_to_dcm, axis_angle_to_mrp
+from towline.attitude import (
+    axis_angle_to_dcm,
+    axis_angle_to_mrp,
+    mrp_to_quat,
+    quat_exp,
+    quat_log,
+    quat_multiply,
+    quat_to_dcm,
+    quat_to_principal_mrp,
+)
 from towline.payload import PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 
@@ -230,10 +239,9 @@ def check_observer_gain_constraint(sc: Scenario, obs: MrpVelocityObserver, leade
         )
 
 
-def reference_at(sc: Scenario, t_s: float, changes=()) -> Reference:
-    """The leader's reference: the origin until the step, then the scenario's step (C-1), then the
-    live changes from the GCS (``towline.commands.ReferenceChange`` with ``t_activate_s`` on the
-    same mission clock as ``t_s``): the latest one activated by ``t_s`` wins."""
+def _target_at(sc: Scenario, t_s: float, changes=()) -> Reference:
+    """The reference as a sequence of steps: the origin until the scenario's step (C-1), then the step, then
+    the live changes from the GCS: the latest one activated by ``t_s`` wins."""
     live = [c for c in changes if c.t_activate_s <= t_s]
     if live:
         c = max(live, key=lambda c: c.t_activate_s)
@@ -246,6 +254,30 @@ def reference_at(sc: Scenario, t_s: float, changes=()) -> Reference:
     return Reference(
         axis_angle_to_mrp(np.array(ref.axis), th), axis_angle_to_dcm(np.array(ref.axis), th), np.array(ref.position_m)
     )
+
+
+def reference_at(sc: Scenario, t_s: float, changes=()) -> Reference:
+    """The leader's reference at ``t_s`` on the mission clock: the steps of ``_target_at`` (``changes``:
+    ``towline.commands.ReferenceChange``, ``t_activate_s`` on the same clock), or with
+    ``reference.shaping = "smooth"`` each step made a move over ``reference.transition_s`` from where the
+    reference was when the step came (DESIGN.md's optional shaping for SITL): the position along the
+    minimum-jerk profile ``s = 10u^3 - 15u^4 + 6u^5``, the attitude turned about the one axis between the
+    two, by ``s`` of the angle (a geodesic on SO(3)). A leader's law then sees an error that grows with
+    the move instead of the whole step at once."""
+    target = _target_at(sc, t_s, changes)
+    ref = sc.reference
+    if ref.shaping == "step":
+        return target
+    past = [s for s in {ref.step_time_s, *(c.t_activate_s for c in changes)} if s <= t_s]
+    if not past or t_s - max(past) >= ref.transition_s:
+        return target
+    t_k = max(past)
+    prev = reference_at(sc, t_k - 1e-9, changes)  # where the reference was (earlier switches only: terminates)
+    u = (t_s - t_k) / ref.transition_s
+    s = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
+    q0, q1 = mrp_to_quat(prev.sigma), mrp_to_quat(target.sigma)
+    q = quat_multiply(q0, quat_exp(s * quat_log(quat_multiply(q0 * np.array([1.0, -1.0, -1.0, -1.0]), q1))))
+    return Reference(quat_to_principal_mrp(q), quat_to_dcm(q), prev.r + s * (target.r - prev.r))
 
 
 def initial_guesses(sc: Scenario, r0: Array, nu0: Array) -> DesiredGuess:
