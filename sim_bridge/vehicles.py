@@ -9,6 +9,8 @@ gravity, ground contact and an external (cable) force the server passes in.
         state() -> VehicleState
         step(dt_s, cmd: VehicleCommand, external_force_N: (3,) world) -> None
 
+``LeaderBodyVehicle`` is the chapter 6 leader (6-12): a fully actuated rigid body whose
+force and torque act as commanded; its winch cables are the server's (``towing.winch_cables``).
 ``PointVehicle`` is the thesis' fully actuated point mass: it applies the commanded
 force (limited to the maximum thrust, and to the maximum tilt from the vertical) as
 it is.  ``sim_bridge.physics.jsbsim_vehicle.JsbsimVehicle`` is the 6-DoF multirotor
@@ -25,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+
+from sim_bridge.physics import rigid_body
 
 Array = NDArray[np.float64]
 GRAVITY_M_S2 = 9.81
@@ -51,13 +55,16 @@ class VehicleCommand:
     acceleration setpoint ``a_sp`` (DESIGN.md: a = F/m + g e3); ``yaw_rad`` the heading to
     hold.  ``motors_on`` False: disarmed, no thrust.  For SET_ATTITUDE_TARGET the autopilot
     fills ``attitude_wxyz`` and ``thrust_fraction`` (0..1 of max thrust along body -z)
-    instead, and leaves ``force_N`` as the equivalent world force."""
+    instead, and leaves ``force_N`` as the equivalent world force.  The winch leader's autopilot
+(``sim_bridge.winch_autopilot``) adds the body torque and the winch tensions."""
 
     force_N: Array
     yaw_rad: float = 0.0
     motors_on: bool = True
     attitude_wxyz: Array | None = None
     thrust_fraction: float | None = None
+    torque_Nm: Array | None = None  # the chapter 6 leader body only: body FRD torque (6-16)
+    winch_tension_N: Array | None = None  # ... and its three winch tensions (6-14), N
 
 
 IDLE = VehicleCommand(np.zeros(3), 0.0, False)
@@ -135,3 +142,45 @@ class PointVehicle:
         self._landed = on_ground and thrust[2] > -m * self.gravity_m_s2 and abs(vz) < 0.2
         if cmd.motors_on:
             self.yaw_rad = float(cmd.yaw_rad)
+
+
+class LeaderBodyVehicle:
+    """The chapter 6 leader body (6-12): a rigid body under its commanded world force ``force_N``
+    (gravity excluded, limited in norm to ``max_force_N``) and body torque ``torque_Nm`` (each axis limited
+    to ``max_torque_Nm``), gravity, and the winch cables' forces the server passes in.  Airborne only (no
+    ground contact: ``check_simulable`` allows airborne starts).  ``state_x`` (13,) as ``rigid_body``:
+    [q body FRD -> NED, r m, Omega rad/s body, v m/s world]; RK4 at the server's dt."""
+
+    def __init__(self, mass_kg: float, inertia_kgm2: Array, state_x: Array, max_force_N: float,
+                 max_torque_Nm: float, gravity_m_s2: float = GRAVITY_M_S2):  # fmt: skip
+        self.mass_kg = float(mass_kg)
+        self.inertia_kgm2 = np.array(inertia_kgm2, dtype=float)
+        self._inertia_inv = np.linalg.inv(self.inertia_kgm2)
+        self.x = np.array(state_x, dtype=float)
+        self.max_thrust_N = self.max_force_N = float(max_force_N)
+        self.max_torque_Nm = float(max_torque_Nm)
+        self.max_tilt_rad = math.pi / 2  # fully actuated: the force does not tilt the body
+        self.gravity_m_s2 = float(gravity_m_s2)
+        self._accel = np.zeros(6)
+
+    def state(self) -> VehicleState:
+        x = self.x
+        return VehicleState(x[4:7].copy(), x[10:13].copy(), x[:4].copy(), x[7:10].copy(), self._accel[3:].copy(),
+                            False)  # fmt: skip
+
+    def step(self, dt_s: float, cmd: VehicleCommand, external_force_N: Array, moment_arms=None) -> None:
+        """``external_force_N`` (3,) world: the sum of the cable forces; ``moment_arms`` (3, 3)
+        ``sum_j p_j f_j^T`` of those forces at body points ``p_j`` (their torque turns with the body)."""
+        force = _ZERO3
+        torque = _ZERO3
+        if cmd.motors_on:
+            f = np.asarray(cmd.force_N, dtype=float)
+            n = float(np.linalg.norm(f))
+            force = f * (self.max_force_N / n) if n > self.max_force_N else f
+            if cmd.torque_Nm is not None:
+                torque = np.clip(np.asarray(cmd.torque_Nm, dtype=float), -self.max_torque_Nm, self.max_torque_Nm)
+        arms = np.zeros((3, 3)) if moment_arms is None else moment_arms
+        self.x = rigid_body.rk4_step(
+            self.x, torque, force + external_force_N, arms, self.inertia_kgm2, self._inertia_inv, self.mass_kg,
+            self.gravity_m_s2, dt_s, 1, self._accel,
+        )  # fmt: skip

@@ -526,6 +526,45 @@ def test_winch_pulls_the_payload_towards_the_leader_and_clips_negative_commands(
     np.testing.assert_array_equal(a.x, b.x)
 
 
+def test_winch_cables_outside_the_kernel_are_the_kernels_cables():
+    """``winch_cables`` (the SITL server steps the bodies apart) against the coupled kernel: turning, moving bodies,
+    g = 0, no damping, no other input, so the kernel's payload and leader accelerations are the winch forces alone
+    (6-12, 6-13); the reported length rates against a central difference of the lengths along the twists."""
+    rng = np.random.default_rng(11)
+    payload = PayloadModel(10.0, INERTIA, np.zeros((0, 3)), gravity_m_s2=0.0)
+    wp = disc_attachment_points(3, 0.6, [0.1, 0.0, 0.0], phase_slots=3)
+    leader = towing.LeaderBodySpec(2.0, np.diag([0.05, 0.07, 0.09]), 0.4 * wp, wp)
+    spec = towing.TowingSpec(payload, np.zeros(0), np.zeros(0), leader=leader)
+    for _ in range(5):
+        ls = np.concatenate([dcm_to_quat(axis_angle_to_dcm(rng.normal(size=3), 0.4)), [0.2, -0.1, -1.5],
+                             rng.normal(size=3), rng.normal(size=3)])  # fmt: skip
+        qo = dcm_to_quat(axis_angle_to_dcm(rng.normal(size=3), 0.3))
+        om_o, v_o = rng.normal(size=3), rng.normal(size=3)
+        x = towing.initial_state(spec, qo, np.zeros(3), om_o, v_o, np.zeros((0, 3)), np.zeros((0, 3)), ls)
+        st = towing.unpack(spec, x)
+        t_w = rng.uniform(5.0, 50.0, 3)
+        xdot, _ = towing.derivative(spec, x, np.zeros((0, 3)), None, None, t_w)
+        args = (st.payload_q, st.payload_r, st.payload_omega, st.payload_v, st.leader_q, st.leader_r,
+                st.leader_omega, st.leader_v)  # fmt: skip
+        f, length, rate = towing.winch_cables(leader, *args, t_w)
+        f_ref, _, _ = winch_forces(spec, x, t_w)
+        np.testing.assert_allclose(f, f_ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(xdot[10:13], f.sum(axis=0) / 10.0, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(xdot[-3:], -f.sum(axis=0) / 2.0, rtol=1e-12, atol=1e-12)
+        h = 1e-6  # the lengths along the state's own derivative (its kinematics), central difference
+        lp = towing.winch_cables(leader, *_along(spec, x, xdot, h), t_w)[1]
+        lm = towing.winch_cables(leader, *_along(spec, x, xdot, -h), t_w)[1]
+        np.testing.assert_allclose(rate, (lp - lm) / (2 * h), rtol=1e-6, atol=1e-8)
+        assert np.all(length > 0.0)
+
+
+def _along(spec, x, xdot, h):
+    y = x + h * xdot
+    st = towing.unpack(spec, y)
+    return (st.payload_q / np.linalg.norm(st.payload_q), st.payload_r, st.payload_omega, st.payload_v,
+            st.leader_q / np.linalg.norm(st.leader_q), st.leader_r, st.leader_omega, st.leader_v)  # fmt: skip
+
+
 def test_leader_inputs_without_a_leader_are_rejected():
     spec = make_spec(thesis_payload(3))
     x, F, _ = swinging_state(spec, np.random.default_rng(0))

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from agents.laws.consensus import Reference
 from agents.laws.ikp import IkpGeometry, IkpSolution, leader_reference, solve_ikp
-from sim_bridge.physics.towing import LeaderBodySpec
+from sim_bridge.physics.towing import LeaderBodySpec, leader_body_from_scenario
 from towline.attitude import antisym_vee, cross, dcm_to_mrp, mrp_kinematics, quat_to_dcm
 from towline.measurement import PayloadMeasurement
 from towline.payload import E3
@@ -41,11 +41,6 @@ class WinchCommand(NamedTuple):
     payload_wrench: Array  # (6,) [torque body; force world] the (clipped) winch cables apply at the CoG
     payload_feedback_wrench: Array  # (6,) the same minus the IKP's static share
     length_error_m: Array  # (3,) |rho_i| - l_i,des
-
-
-def _ring(radius: float) -> Array:
-    th = np.radians([0.0, 120.0, 240.0])
-    return radius * np.stack([np.cos(th), np.sin(th), np.zeros(3)], axis=-1)
 
 
 @dataclass
@@ -123,16 +118,32 @@ class WinchLeaderLaw:
         return WinchCommand(force, torque, lam, wrench, feedback, L - sol.cable_lengths_m)
 
 
+class LeaderBodyState(NamedTuple):
+    """The leader's own state as its autopilot reports it (the ``towing.unpack`` field names):
+    ``leader_q`` (4,) body FRD -> NED, ``leader_r`` (3,) m world, ``leader_omega`` (3,) rad/s body,
+    ``leader_v`` (3,) m/s world."""
+
+    leader_q: Array
+    leader_r: Array
+    leader_omega: Array
+    leader_v: Array
+
+
+def hover_command(law: WinchLeaderLaw) -> tuple[Array, WinchCommand]:
+    """The airborne start: the leader's state (13,) over the level payload at rest at the origin (the IKP at
+    0 deg) and the law's command there (the hover force, the static torque and the IKP tensions), which
+    SITL's autopilot holds until the mission starts."""
+    x = law.initial_state(np.zeros(3))
+    z = np.zeros(3)
+    meas = PayloadMeasurement(0.0, z, np.eye(3), z, z, z)
+    st = LeaderBodyState(x[:4], x[4:7], x[7:10], x[10:13])
+    return x, law.command(st, meas, Reference(z, np.eye(3), z))
+
+
 def build_winch_leader(sc: Scenario, alone: bool = False) -> WinchLeaderLaw:
     w, p = sc.winch_leader, sc.payload
     n = 1 if alone else sc.agents.n_agents
-    b = np.array(p.cog_offset_m)
-    body = LeaderBodySpec(
-        mass_kg=w.mass_kg,
-        inertia_kgm2=np.diag(w.inertia_kgm2),
-        attach_leader_m=_ring(w.attach_leader_radius_m),
-        attach_payload_m=_ring(w.attach_payload_radius_m) + b,
-    )
+    body = leader_body_from_scenario(sc)
     share = p.mass_kg / n
     geom = IkpGeometry(body.attach_leader_m, body.attach_payload_m, share, p.gravity_m_s2)
     return WinchLeaderLaw(

@@ -62,7 +62,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from towline.attitude import quat_to_dcm
-from towline.payload import PayloadModel
+from towline.payload import PayloadModel, rim_points
 
 Array = NDArray[np.float64]
 
@@ -127,6 +127,19 @@ class LeaderBodySpec:
         _check_inertia(self.inertia_kgm2, "leader inertia_kgm2")
         object.__setattr__(self, "attach_leader_m", _frozen_array(self.attach_leader_m, (3, 3), "attach_leader_m"))
         object.__setattr__(self, "attach_payload_m", _frozen_array(self.attach_payload_m, (3, 3), "attach_payload_m"))
+
+
+def leader_body_from_scenario(sc) -> LeaderBodySpec:
+    """The chapter 6 leader body of a scenario's ``winch_leader`` section (a ``towline.scenario.Scenario``):
+    its cable points on rings of ``attach_leader_radius_m`` (leader) and ``attach_payload_radius_m`` (payload,
+    offset by the CoG offset b) at 0, 120 and 240 deg."""
+    w, p = sc.winch_leader, sc.payload
+    return LeaderBodySpec(
+        mass_kg=w.mass_kg,
+        inertia_kgm2=np.diag(w.inertia_kgm2),
+        attach_leader_m=rim_points(3, w.attach_leader_radius_m, np.zeros(3)),
+        attach_payload_m=rim_points(3, w.attach_payload_radius_m, np.array(p.cog_offset_m)),
+    )
 
 
 def _no_damping() -> tuple:
@@ -1047,6 +1060,38 @@ def cable_forces_elastic(
     tension, eta = _elastic_once(x, p_o, l_c, float(spec.stiffness_N_m), float(spec.damping_N_s_m))
     f_payload = tension[:, None] * eta
     return -f_payload, f_payload, tension
+
+
+def winch_cables(
+    leader: LeaderBodySpec,
+    payload_q: Array,
+    payload_r: Array,
+    payload_omega: Array,
+    payload_v: Array,
+    leader_q: Array,
+    leader_r: Array,
+    leader_omega: Array,
+    leader_v: Array,
+    tension_N: Array,
+) -> tuple[Array, Array, Array]:
+    """The three winch cables between a payload and the leader body outside the coupled kernel (the SITL
+    server steps the bodies apart, as it does with ``cable_forces_elastic``): the same force law as ``step``.
+
+    Poses and twists as in ``initial_state`` (q Hamilton body -> world, r m world, Omega rad/s body, v m/s
+    world), ``tension_N`` (3,) the winch tensions (negative commands pull nothing: clipped to 0 as ``step``
+    does).  Returns (force on the payload at each ``attach_payload_m`` point (3, 3) N world
+    = ``+T_j rho_bar_j``, the leader gets the negative at ``attach_leader_m``; cable lengths ``|rho_j|`` (3,) m;
+    their rates d|rho_j|/dt (3,) m/s), with ``rho_j`` of 6-1."""
+    R_o, R_l = quat_to_dcm(np.asarray(payload_q, dtype=float)), quat_to_dcm(np.asarray(leader_q, dtype=float))
+    po_w, pl_w = leader.attach_payload_m @ R_o.T, leader.attach_leader_m @ R_l.T
+    rho = (np.asarray(leader_r) + pl_w) - (np.asarray(payload_r) + po_w)
+    length = np.linalg.norm(rho, axis=-1)
+    rho_bar = rho / np.maximum(length, 1e-12)[:, None]
+    rho_dot = (np.asarray(leader_v) + np.cross(R_l @ np.asarray(leader_omega), pl_w)) - (
+        np.asarray(payload_v) + np.cross(R_o @ np.asarray(payload_omega), po_w)
+    )
+    t = np.maximum(np.asarray(tension_N, dtype=float), 0.0)
+    return rho_bar * t[:, None], length, np.sum(rho_dot * rho_bar, axis=-1)
 
 
 def energy(spec: TowingSpec, x: Array) -> float:
