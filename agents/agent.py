@@ -5,7 +5,8 @@ acceleration setpoints), receives the signed payload-IMU broadcast, estimates th
 payload state, and every control period calls the same law functions as the study:
 its wrench share (2-3 leader / 4-1 follower), the follower observer (Prop 4-2.1 or
 2-3.1, its own discrete integrator), the cable law (Prop 5-2.1) and sends
-``a = F / m + g e3`` (DESIGN.md).  A follower receives its vehicle link and the payload
+``a = F / m + g e3`` (DESIGN.md); the chapter 6 winch leader (``WinchAgentLaw``) also sends its
+torque and winch tensions (``towline.winch_link``).  A follower receives its vehicle link and the payload
 stream, nothing else; no agent reads another's estimate.  It publishes its own
 estimate on the monitoring bus.
 
@@ -216,6 +217,53 @@ class AgentLaw:
         return cc.force_N[0], e[0]
 
 
+class WinchAgentLaw:
+    """The chapter 6 winch leader (vehicle 0, issue 5): Prop 6-3.1 (``agents.laws.winch``) from the payload
+    measurement and its own body state, as ``AgentLaw`` offers it to the mission loop.  ``force`` returns the
+    body force ``F_l`` (6-15, world, gravity excluded: the loop sends ``a = F_l / m_l + g e3``) and keeps the
+    torque (6-16) and the winch tensions (6-14) in ``actuators`` for the loop's SET_ACTUATOR_CONTROL_TARGET
+    (``towline.winch_link``).  Its attitude and body rates come from ``own["att"]`` (q (4,) FRD -> NED,
+    Omega (3,) rad/s body), which ``run_agent`` fills from the vehicle's ATTITUDE_QUATERNION."""
+
+    is_leader = True
+
+    def __init__(self, sc: Scenario):
+        from agents.laws.winch import build_winch_leader
+
+        self.sc = believed(sc)
+        self.law = build_winch_leader(self.sc)
+        self.mass_kg = self.sc.winch_leader.mass_kg
+        self.reference_changes: list = []
+        self.ref_origin_m = np.array([0.0, 0.0, -sc.scenario.start_altitude_m])
+        self.own: dict = {"att": None}
+        self.actuators: tuple[np.ndarray, np.ndarray] | None = None  # (torque N m body, tensions N)
+
+    def warm_up(self) -> None:
+        """The IKP of the references (the start and the step) solved before flying: each takes ~0.1 s."""
+        from agents.laws.winch import hover_command
+
+        hover_command(self.law)
+        self.law.ikp(reference_at(self.sc, self.sc.reference.step_time_s).R)
+
+    def start(self, meas) -> None:
+        pass  # no observer
+
+    def force(self, t_mission_s: float, meas, dt: float, pos, vel) -> tuple[np.ndarray | None, np.ndarray]:
+        from agents.laws.consensus import Reference
+        from agents.laws.winch import LeaderBodyState
+
+        att = self.own["att"]
+        ref = reference_at(self.sc, t_mission_s, self.reference_changes)
+        ref = Reference(ref.sigma, ref.R, ref.r + self.ref_origin_m)
+        e = np.concatenate([meas.sigma - ref.sigma, meas.position_m - ref.r])
+        if att is None:  # no attitude yet: nothing to send (the vehicle holds)
+            self.actuators = None
+            return None, e
+        cmd = self.law.command(LeaderBodyState(att[0], pos, att[1], vel), meas, ref)
+        self.actuators = (cmd.torque_Nm, cmd.tension_N)
+        return cmd.force_N, e
+
+
 def _observer_row(obs, j: int):
     """The observer of follower j alone (its gains' row): what its own process runs."""
     kw = {}
@@ -282,10 +330,15 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):  # stop the mission loop cleanly: hold, stats, exit
         loop.add_signal_handler(sig, task.cancel)
-    law = AgentLaw(sc, opts.uav)
+    winch = sc.agents.leader_kind == "winch" and opts.uav == 0
+    if winch:  # a fully actuated body: its force is not tilted (limit only its norm), up to the body's limit
+        from towline.winch_link import BODY_MAX_FORCE_N
+
+        opts = replace(opts, max_thrust_N=opts.max_thrust_N or BODY_MAX_FORCE_N, max_tilt_deg=89.9)
+    law = WinchAgentLaw(sc) if winch else AgentLaw(sc, opts.uav)
     law.warm_up()
     g = sc.payload.gravity_m_s2
-    m = sc.vehicles.mass_kg
+    m = law.mass_kg if winch else sc.vehicles.mass_kg
     origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
     dt = 1.0 / sc.sitl.control_rate_hz
     stats = AgentStats()
@@ -334,6 +387,19 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
                 (T.subscribe_in_air(on_value("in_air")), T.unsubscribe_in_air),
                 (T.subscribe_heading(on_value("heading_deg", "heading_deg")), T.unsubscribe_heading),
             ]
+            if winch:  # the winch leader's law needs its attitude and rates (both from ATTITUDE_QUATERNION)
+                quat = {"q": None}
+
+                def on_quat(q, _ud=None):
+                    quat["q"] = np.array([q.w, q.x, q.y, q.z])
+
+                def on_rates(w, _ud=None):  # MAVSDK calls it after on_quat for the same message: one pair
+                    if quat["q"] is not None:
+                        law.own["att"] = (quat["q"], np.array([w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s]))
+
+                subs.append((T.subscribe_attitude_angular_velocity_body(on_rates),
+                             T.unsubscribe_attitude_angular_velocity_body))  # fmt: skip
+                subs.append((T.subscribe_attitude_quaternion(on_quat), T.unsubscribe_attitude_quaternion))
             try:
                 ground = sc.scenario.start == "ground"
                 if ground:
@@ -362,6 +428,21 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
         if opts.stats_path is not None:
             opts.stats_path.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _send_actuators(off, torque_Nm: np.ndarray, tension_N: np.ndarray) -> None:
+    """The winch leader's torque and tensions as SET_ACTUATOR_CONTROL_TARGET groups 0 and 1 (MAVSDK's
+    ``set_actuator_control``; the contract and the saturation: ``towline.winch_link``).  A non-finite
+    command is not sent: the autopilot's offboard-loss hold takes over if it persists."""
+    from mavsdk.asyncio.plugins.offboard import ActuatorControl, ActuatorControlGroup
+
+    from towline.winch_link import encode_actuator_controls
+
+    try:
+        g0, g1 = encode_actuator_controls(torque_Nm, tension_N)
+    except ValueError:
+        return
+    off._plugin.set_actuator_control(ActuatorControl([ActuatorControlGroup(g0), ActuatorControlGroup(g1)]))
 
 
 async def _switch(call, what: str, uav: int) -> bool:
@@ -517,6 +598,8 @@ async def _mission_loop(
             # saves the thread-pool round trip the async wrapper pays per setpoint (~a third of the
             # agent's CPU at 100 Hz, which 13 agents on two cores cannot afford)
             off._plugin.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
+            if getattr(law, "actuators", None) is not None:  # the winch leader: torque and tensions, same tick
+                _send_actuators(off, *law.actuators)
             stats.setpoints += 1
             stats.setpoint_times.append(time.monotonic())
             stats.latencies_ms.append((time.monotonic() - imu.arrival_s) * 1e3 if imu is not None else 0.0)

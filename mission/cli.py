@@ -358,6 +358,12 @@ def cmd_sim(args) -> int:
         sensor_noise=not args.no_sensor_noise,
         **_port_plan(args.ports),
     )
+    if sc.agents.leader_kind == "winch":  # issue 5: the leader body hovers where its law's IKP puts it
+        from agents.laws.winch import build_winch_leader, hover_command
+        from sim_bridge.server import WinchStart
+
+        x, c = hover_command(build_winch_leader(sc))
+        opts.winch_start = WinchStart(tuple(x), tuple(c.force_N), tuple(c.torque_Nm), tuple(c.tension_N))
     if opts.stream_outages and opts.mission_file is None:
         raise ScenarioError("--stream-outage", "stream-outage", "needs --mission-file (towline run passes it)")
     server = SimServer(sc, opts)
@@ -441,6 +447,9 @@ def cmd_run(args) -> int:
     ports = _run_ports(args.ports)
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
+    from sim_bridge.server import check_simulable
+
+    check_simulable(sc)  # what the server cannot fly yet (e.g. the winch leader with followers), said before --out
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
     from mission.run import RunOptions, run

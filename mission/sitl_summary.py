@@ -18,7 +18,7 @@ from mission.metrics import summarize
 from mission.study import StudyResult
 from mission.trace import write_trace
 from sim_bridge.server import load_truth
-from towline.attitude import quat_to_dcm, quat_to_mrp
+from towline.attitude import mrp_to_dcm, quat_to_dcm, quat_to_mrp
 from towline.commands import ReferenceChange
 from towline.measurement import continuous_quat
 from towline.scenario import Scenario
@@ -65,7 +65,8 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     state = x.copy()
     state[:, :4] = q
     P = lay.attach_m  # towline.payload.rim_points, as the server lays them out
-    pos = truth["vehicle_pos"][sel]
+    winch = "winch_tension" in truth  # the chapter 6 leader body is vehicle 0, before the single-cable vehicles
+    pos = truth["vehicle_pos"][sel][:, 1:] if winch else truth["vehicle_pos"][sel]
     R = quat_to_dcm(q)
     pw = np.einsum("tij,nj->tni", R, P) + x[:, None, 4:7]
     d = pos - pw
@@ -89,16 +90,19 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
                     for c in range(3):
                         est[:, j, part.start + c] = np.interp(t, tm, mon["xyz"][m][:, c], left=np.nan)
     e_l = np.concatenate([mrp - ref[:, :3], x[:, 4:7] - ref[:, 3:]], axis=-1)
+    extra = {
+        "tension": truth["tension"][sel], "uav_pos": pos, "leader_uav_force": truth["force"][sel][:, lr],
+        "uav_force": truth["force"][sel][:, 1:] if winch else truth["force"][sel],
+        "cable_err_deg": np.full(truth["tension"][sel].shape, np.nan), "attach_m": P,
+    }  # fmt: skip
+    lfb = np.full_like(lw, np.nan)
+    if winch:
+        lw, lfb = _winch_leader(sc, truth, sel, state, ref, extra)
     res = StudyResult(
         scenario=sc, alone=False, t_s=t, state=state, mrp=mrp, ref=ref, leader_wrench=lw,
-        leader_feedback=np.full_like(lw, np.nan), leader_error6=e_l,
+        leader_feedback=lfb, leader_error6=e_l,
         estimates=est, follower_command=cable_force[:, lay.follower_rows],
-        wall_s=0.0,
-        extra={
-            "tension": truth["tension"][sel], "uav_pos": pos, "leader_uav_force": truth["force"][sel][:, lr],
-            "uav_force": truth["force"][sel], "cable_err_deg": np.full(truth["tension"][sel].shape, np.nan),
-            "attach_m": P,
-        },
+        wall_s=0.0, extra=extra,
     )  # fmt: skip
     write_trace(out / "trace.npz", res, mode="sitl")  # towline report reads a run as it reads a study
     s = summarize(res)
@@ -152,6 +156,35 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     s["reference_changes"] = [c.as_json() for c in changes]
     s["reference_changes_leaders_agree"] = leaders_agree
     return s
+
+
+def _winch_leader(sc: Scenario, truth, sel, state, ref, extra: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The chapter 6 leader from the truth, as the study records it: the winch cables' wrench at the payload CoG
+    [torque body; force world] (t, 1, 6) and its part beyond the IKP's static share (the same minus
+    ``rho_bar_des lambda_des``), and into ``extra`` the applied tensions, the length errors ``|rho_i| - l_i,des``
+    against the IKP of the reference flown, the body pose and the commanded body force (6-15)."""
+    from agents.laws.winch import build_winch_leader
+    from sim_bridge.physics.towing import winch_cables
+
+    law = build_winch_leader(sc)
+    lam, xl = truth["winch_tension"][sel], truth["leader_body"][sel]
+    n = lam.shape[0]
+    lw, lfb = np.zeros((n, 1, 6)), np.zeros((n, 1, 6))
+    err = np.zeros((n, 3))
+    p_o = law.body.attach_payload_m
+    for k in range(n):
+        xk = state[k]
+        f, length, _ = winch_cables(law.body, xk[:4], xk[4:7], xk[7:10], xk[10:13], xl[k, :4], xl[k, 4:7],
+                                    xl[k, 7:10], xl[k, 10:13], lam[k])  # fmt: skip
+        sol = law.ikp(mrp_to_dcm(ref[k, :3]))
+        R = quat_to_dcm(xk[:4])
+        fb = f - sol.cable_dirs * sol.tensions_N[:, None]
+        lw[k, 0] = np.concatenate([np.cross(p_o, f @ R).sum(0), f.sum(0)])
+        lfb[k, 0] = np.concatenate([np.cross(p_o, fb @ R).sum(0), fb.sum(0)])
+        err[k] = length - sol.cable_lengths_m
+    extra.update(winch_tension=lam, winch_length_error=err, leader_body_pose=xl[:, :7],
+                 leader_uav_force=truth["force"][sel][:, :1])  # fmt: skip
+    return lw, lfb
 
 
 def _reference_changes(out: Path, leader_rows, mission_start_s: float) -> tuple[list[ReferenceChange], bool]:

@@ -4,9 +4,10 @@ One process steps the physics at ``dt`` paced to the wall clock: the payload rig
 (A-30) with ground contact, every vehicle (point mass or JSBSim multirotor) behind its
 embedded PX4-compatible autopilot, elastic cables between them (taut/slack
 spring-dampers: the same ``sim_bridge.physics.towing`` cable law the studies test
-against the rigid model), the payload's IMU node broadcasting the signed payload
-stream, and the monitoring bus.  If it falls behind it runs slower than real time
-rather than taking bigger steps, and says so (real-time factor and step lag).  Every
+against the rigid model), the chapter 6 winch leader's body and its three winch cables
+behind ``sim_bridge.winch_autopilot`` (vehicle 0; docs/winch-leader-sitl.md), the payload's
+IMU node broadcasting the signed payload stream, and the monitoring bus.  If it falls behind it
+runs slower than real time rather than taking bigger steps, and says so (real-time factor and step lag).  Every
 MAVLink datagram it sends or receives goes into the run's ``telemetry.tlog``; the truth
 is logged to ``truth.npz``; statistics to ``sim_stats.json``.  SIGINT/SIGTERM stop it
 cleanly with everything flushed.
@@ -44,6 +45,7 @@ from towline.cables import hover_attachment_forces, mu_for_cable_angle
 from towline.faults import FaultInjector, FaultSpec, stream_seed
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
+from towline.winch_link import BODY_MAX_FORCE_N, TORQUE_SCALE_NM
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -62,6 +64,10 @@ AGENT_LINK_RATES_HZ = {
     "VFR_HUD": 1.0,
 }
 JSBSIM_DT_S = 0.001  # JSBSim's own step; a server step of 2 ms runs two of them
+# the winch leader (issue 5): its law (6-16) needs its own attitude and body rates as fast as its position, at the
+# agents' control rate; its autopilot passes the setpoints through at every physics step (the actuators of a fully
+# actuated body: no 100 Hz position loop in between, which would add a period of delay to its fast winch modes)
+WINCH_LEADER_LINK_RATES_HZ = dict(AGENT_LINK_RATES_HZ, LOCAL_POSITION_NED=100.0, ATTITUDE_QUATERNION=100.0)
 
 
 @dataclass
@@ -97,6 +103,21 @@ class ServerOptions:
     hil_noise: object | None = None  # sim_bridge.px4_hil.HilNoise; None: its defaults
     mag_year: float | None = None  # decimal year of the WMM field; None: today
     vehicle_fault: FaultSpec | None = None  # issue 7: faults on each autopilot's offboard link, both directions
+    # issue 5, the chapter 6 winch leader: its airborne start, from its law (the IKP is agents' code, so the caller
+    # solves it): the body state (13,) relative to the payload at the origin and the law's hover command there
+    winch_start: WinchStart | None = None
+
+
+@dataclass(frozen=True)
+class WinchStart:
+    """The winch leader's airborne start (``agents.laws.winch.hover_command``): ``state`` (13,) [q, r, Omega,
+    v] with r relative to the payload CoG at rest, level; the hover ``force_N`` (3,) world (gravity excluded),
+    ``torque_Nm`` (3,) body and ``tension_N`` (3,) that hold it there."""
+
+    state: tuple
+    force_N: tuple
+    torque_Nm: tuple
+    tension_N: tuple
 
 
 @dataclass
@@ -130,7 +151,11 @@ def check_simulable(sc: Scenario) -> None:
     """What the server can simulate (a towing scenario with UAV leaders, or free flight); one clear
     ScenarioError otherwise — ``towline run`` asks before it starts anything."""
     if sc.agents.leader_kind == "winch" and sc.payload.present:
-        raise ScenarioError(sc.source, "agents.leader_kind", "the winch leader is not simulated in SITL yet: 'uav'")
+        if sc.agents.n_followers:
+            raise ScenarioError(sc.source, "agents.n_followers",
+                                "the winch leader flies alone in SITL so far (followers with it: not yet): 0")
+        if sc.scenario.start != "airborne":
+            raise ScenarioError(sc.source, "scenario.start", "the winch leader starts in the air: 'airborne'")
     if sc.payload.present and not sc.towed:
         raise ScenarioError(
             sc.source, "agents.leader_kind", "SITL needs vehicles: a towed scenario ('uav') or free flight"
@@ -138,6 +163,8 @@ def check_simulable(sc: Scenario) -> None:
 
 
 TRUTH_KEYS = ("t_s", "payload", "vehicle_pos", "vehicle_quat", "tension", "force")
+# the winch leader adds: its body state (13,) and its three cables' applied tensions (N) and lengths (m)
+WINCH_TRUTH_KEYS = ("leader_body", "winch_tension", "winch_length")
 
 
 def load_truth(sim_dir: Path) -> dict[str, np.ndarray]:
@@ -173,6 +200,10 @@ class SimServer:
             raise ValueError(f"ServerOptions.autopilot must be 'embedded' or 'px4', got {opts.autopilot!r}")
         if self.px4:
             self._check_px4_mode()
+        self.winch = sc.payload.present and sc.agents.leader_kind == "winch"
+        if self.winch and (self.px4 or opts.winch_start is None):
+            problem = "the winch leader needs the embedded autopilot and its start (ServerOptions.winch_start)"
+            raise ScenarioError(sc.source, "agents.leader_kind", problem)
         self.stats = ServerStats()
         self._stop = threading.Event()
         self._outage_windows: list[tuple[float, float]] | None = None
@@ -195,7 +226,7 @@ class SimServer:
             noise = ImuNoise() if opts.sensor_noise else ImuNoise.none()
             self.imu = PayloadImuNode(opts.key, dest=opts.payload_stream_dest, noise=noise, seed=sc.scenario.seed,
                                       tap=tap)  # fmt: skip
-        self._truth: dict[str, list] = {k: [] for k in TRUTH_KEYS}
+        self._truth: dict[str, list] = {k: [] for k in TRUTH_KEYS + (WINCH_TRUTH_KEYS if self.winch else ())}
         self._truth_flushed = 0  # rows already in truth.d/
         self._truth_chunks = 0
         self._flusher: threading.Thread | None = None
@@ -226,6 +257,8 @@ class SimServer:
         airborne = sc.scenario.start == "airborne"
         h = sc.scenario.start_altitude_m if airborne else 0.0
         self.hover_force = []
+        self.leader = None  # the chapter 6 winch leader body's spec (towing.LeaderBodySpec), vehicle 0
+        self._payload_damping = 0.0
         if sc.free_flight:
             self.spec = None
             self.payload_x = None
@@ -234,8 +267,9 @@ class SimServer:
             self.hover_force = [np.array([0.0, 0.0, -sc.vehicles.mass_kg * g])] * len(starts)
             return
         p = sc.payload
-        # single-cable attachment points: every agent on the rim (chapter 5 layout)
-        n = sc.agents.n_agents
+        # single-cable attachment points: every agent on the rim (chapter 5 layout); the winch leader (alone so
+        # far, check_simulable) has its own three cables instead
+        n = 0 if self.winch else sc.agents.n_agents
         attach = rim_points(n, p.radius_m, np.array(p.cog_offset_m))
         model = PayloadModel(p.mass_kg, np.diag(p.inertia_kgm2), attach, g)
         c = sc.cables
@@ -254,6 +288,20 @@ class SimServer:
         # payload twist (C-2) would have decayed by then; the studies apply it at t = 0
         self.payload_x = x
         self.ref_origin = x[4:7].copy()  # references are relative to the start pose (DESIGN.md)
+        if self.winch:  # issue 5: the leader body hovers over the payload (its law's IKP, ServerOptions.winch_start)
+            from sim_bridge.vehicles import LeaderBodyVehicle
+
+            ws = self.opts.winch_start
+            self.leader = towing.leader_body_from_scenario(sc)
+            xl = np.array(ws.state, dtype=float)
+            xl[4:7] += x[4:7]
+            # the external payload damping of 6-13 (section 6-5-1: the leader alone; 6-5-2 removes it with followers)
+            self._payload_damping = sc.winch_leader.payload_damping
+            self.vehicles = [LeaderBodyVehicle(
+                self.leader.mass_kg, self.leader.inertia_kgm2, xl, BODY_MAX_FORCE_N, TORQUE_SCALE_NM, g,
+            )]  # fmt: skip
+            self.hover_force = [np.array(ws.force_N, dtype=float)]
+            return
         if airborne:
             F = hover_attachment_forces(model, mu_for_cable_angle(p.mass_kg, g, attach, c.angle_deg, c.lean))
             lam = np.linalg.norm(F, axis=-1)
@@ -284,16 +332,34 @@ class SimServer:
             st = veh.state()
             fault = FaultInjector(vf, stream_seed(vf, sc.scenario.seed, i)) if vf is not None else None
             fault_out = FaultInjector(vf, stream_seed(vf, sc.scenario.seed, 1000 + i)) if vf is not None else None
-            ap = EmbeddedAutopilot(
-                i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
-                max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), origin_lat_deg=sc.scenario.origin_lat_deg,
+            common = dict(
+                origin_lat_deg=sc.scenario.origin_lat_deg,
                 origin_lon_deg=sc.scenario.origin_lon_deg, origin_alt_m=sc.scenario.origin_alt_m,
                 start_ned_m=st.position_m, tap=tap, offboard_local_base=o.offboard_local_base,
                 offboard_remote_base=o.offboard_remote_base, offboard_remote_base_high=o.offboard_remote_high_base,
                 gcs_local_base=o.gcs_local_base, gcs_remote_port=o.gcs_port,
-                control_rate_hz=o.autopilot_rate_hz, start_armed=airborne, offboard_rates_hz=AGENT_LINK_RATES_HZ,
-                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg},  # DESIGN: PX4's limits set to the vehicle's
+                control_rate_hz=o.autopilot_rate_hz, start_armed=airborne,
                 offboard_fault=fault, offboard_fault_out=fault_out,
+            )  # fmt: skip
+            if self.winch and i == 0:
+                from sim_bridge.winch_autopilot import HoldGains, WinchLeaderAutopilot
+
+                w = sc.winch_leader
+                common["control_rate_hz"] = 1.0 / self.dt
+                ap = WinchLeaderAutopilot(
+                    i, mass_kg=veh.mass_kg, max_thrust_N=veh.max_force_N, offboard_rates_hz=WINCH_LEADER_LINK_RATES_HZ,
+                    hold_gains=HoldGains(K=w.K, beta=w.beta, k=w.k, zeta=w.zeta, k_p=w.k_p, k_d=w.k_d), **common,
+                )  # fmt: skip
+                ws = self.opts.winch_start
+                _, length, _ = self._winch_geometry([st])
+                ap.preload_winch_hold(ws.force_N, ws.torque_Nm, ws.tension_N, st, length)
+                self.autopilots.append(ap)
+                continue
+            ap = EmbeddedAutopilot(
+                i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
+                max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), offboard_rates_hz=AGENT_LINK_RATES_HZ,
+                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg},  # DESIGN: PX4's limits set to the vehicle's
+                **common,
             )  # fmt: skip
             if airborne:
                 ap.preload_hover(self.hover_force[i])
@@ -375,6 +441,11 @@ class SimServer:
         R_pts = self.contact_m
         A = self.model.attachment_m.T @ f_pay
         f = f_pay.sum(axis=0)
+        tau = np.zeros(3)
+        if self.leader is not None:  # the winch cables at their payload points, and the 6-13 external damping
+            A = A + self.leader.attach_payload_m.T @ self._winch_force
+            f = f + self._winch_force.sum(axis=0) - self._payload_damping * x[10:13]
+            tau = -self._payload_damping * x[7:10]
         if x[6] > -self._contact_reach_m:  # near the ground: contact forces at the rim points and the CoG
             R = quat_to_dcm(x[:4])
             pw = R_pts @ R.T + x[4:7]
@@ -391,8 +462,18 @@ class SimServer:
                 f = f + f_ground.sum(axis=0)
         self._accel = np.zeros(6)
         self.payload_x = rigid_body.rk4_step(
-            x, np.zeros(3), f, A, self.model.inertia_kgm2, self._inertia_inv, self.model.mass_kg,
+            x, tau, f, A, self.model.inertia_kgm2, self._inertia_inv, self.model.mass_kg,
             self.model.gravity_m_s2, self.dt, 1, self._accel,
+        )  # fmt: skip
+
+    def _winch_geometry(self, states):
+        """The winch leader's cables at the current payload and leader states: (unit directions rho_bar (3, 3)
+        world, payload point -> leader point, i.e. the force per newton of tension on the payload; lengths (3,) m;
+        their rates (3,) m/s)."""
+        x, sl = self.payload_x, states[0]
+        return towing.winch_cables(
+            self.leader, x[:4], x[4:7], x[7:10], x[10:13], sl.quat_wxyz, sl.position_m, sl.omega_rad_s,
+            sl.velocity_m_s, np.ones(3),
         )  # fmt: skip
 
     def _cable_forces(self, states):
@@ -400,8 +481,10 @@ class SimServer:
         if self.spec is None:
             return np.zeros((len(self.vehicles), 3)), None, None
         x = self.payload_x
-        pos = np.array([s.position_m for s in states])
-        vel = np.array([s.velocity_m_s for s in states])
+        if self.leader is not None:  # the single-cable vehicles come after the leader body
+            states = states[1:]
+        pos = np.array([s.position_m for s in states]).reshape(-1, 3)
+        vel = np.array([s.velocity_m_s for s in states]).reshape(-1, 3)
         return towing.cable_forces_elastic(self.spec, x[:4], x[4:7], x[7:10], x[10:13], pos, vel)
 
     def _payload_and_imu(self, t: float, f_pay) -> None:
@@ -444,16 +527,28 @@ class SimServer:
         n_ap = max(1, int(round(1.0 / (self.dt * self.opts.autopilot_rate_hz))))
         states = [v.state() for v in self.vehicles]
         # the autopilots run at their own rate, staggered over the steps so no step carries all of them
+        if self.leader is not None:  # the winch encoders: lengths and rates before the autopilot runs
+            rho_bar, self._winch_length, rate = self._winch_geometry(states)
+            self.autopilots[0].set_winch_state(self._winch_length, rate, self._winch_applied)
         for i, ap in enumerate(self.autopilots):
-            if (k + i) % n_ap == 0:
+            if (k + i) % n_ap == 0 or (i == 0 and self.leader is not None):
                 ap.poll(t)
                 self.commands[i] = ap.update(t, states[i])
         f_uav, f_pay, tension = self._cable_forces(states)
+        if self.leader is not None:
+            c = self.commands[0]
+            lam = c.winch_tension_N if c.motors_on and c.winch_tension_N is not None else np.zeros(3)
+            self._winch_applied = np.maximum(lam, 0.0)  # a winch pulls only (as towing.step clips)
+            self._winch_force = rho_bar * self._winch_applied[:, None]
+            fw = -self._winch_force  # on the leader at its cable points
+            self.vehicles[0].step(self.dt, c, fw.sum(axis=0), self.leader.attach_leader_m.T @ fw)
+            f_uav = np.vstack([np.zeros((1, 3)), f_uav])
         for i, v in enumerate(self.vehicles):
-            v.step(self.dt, self.commands[i], f_uav[i])
+            if i or self.leader is None:
+                v.step(self.dt, self.commands[i], f_uav[i])
         self._payload_and_imu(t, f_pay)
         for i, ap in enumerate(self.autopilots):
-            if (k + i) % n_ap == 0:
+            if (k + i) % n_ap == 0 or (i == 0 and self.leader is not None):
                 ap.send_telemetry(t, states[i])
         self._log(k, t, states, tension)
 
@@ -468,6 +563,10 @@ class SimServer:
         T["vehicle_quat"].append(np.array([s.quat_wxyz for s in states]))
         T["tension"].append(np.zeros(len(states)) if tension is None else tension.copy())
         T["force"].append(np.array([c.force_N if c.motors_on else np.zeros(3) for c in self.commands]))
+        if self.leader is not None:
+            T["leader_body"].append(self.vehicles[0].x.copy())
+            T["winch_tension"].append(self._winch_applied.copy())
+            T["winch_length"].append(self._winch_length.copy())
         payload = None
         if self.payload_x is not None:
             x = self.payload_x
@@ -490,6 +589,9 @@ class SimServer:
     def prepare(self) -> None:
         """What :meth:`run` does before its first step (for callers that step the server themselves)."""
         self._inertia_inv = np.linalg.inv(self.model.inertia_kgm2) if self.spec is not None else None
+        self._winch_force = np.zeros((3, 3))
+        self._winch_applied = np.zeros(3)
+        self._winch_length = np.zeros(3)
         self._accel = np.zeros(6)
         self._health = {"rtf": 1.0, "lag_ms": 0.0}
         rigid_body.warm_up()

@@ -1,0 +1,86 @@
+"""The chapter 6 winch leader in SITL end to end (issue 5): ``towline run ch6_single_leader``'s launcher with real
+processes -- the server (the leader body and its three winches behind ``WinchLeaderAutopilot``), the leader's
+agent over MAVSDK (acceleration setpoints + SET_ACTUATOR_CONTROL_TARGET), the signed payload stream -- on free
+loopback ports.  Against the thesis' claim for figure 6-10 ("the payload eventually converges to the desired
+configuration", the cables to their IKP lengths) and against the in-process study of the same scenario."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from sitl_helpers import free_run_ports
+
+from mission.catalog import load_scenario
+from mission.metrics import summarize
+from mission.run import RunOptions, RunPorts, run
+from mission.towing_study import run_towing_study
+
+NAME = "ch6_single_leader"
+DURATION_S = 12.0  # the step at 4 s and ~4.3 s to settle (study): 3.7 s of margin in the band
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory):
+    sc = load_scenario(NAME, [], sitl=True)
+    out = tmp_path_factory.mktemp("winch") / "run"
+    opts = RunOptions(NAME, [], out, duration_s=DURATION_S, ports=RunPorts(**free_run_ports(1)), ready_timeout_s=120)
+    return sc, out, run(sc, opts)
+
+
+def test_winch_leader_converges_as_in_the_study(flown):
+    sc, out, s = flown
+    # a real-time closed loop: on a host too busy to keep real time the fast winch modes see the stalls (measured:
+    # at a real-time factor of 0.3-0.5 the stream-loss failsafe holds the leader mid-mission); say so first
+    assert s["sitl"]["realtime_factor"] > 0.9 and s["sitl"]["step_lag_ms_p99"] < 100.0, s["sitl"]
+    study = summarize(run_towing_study(load_scenario(NAME, ["scenario.duration_s=12"], sitl=True), progress=False))
+    p = s["payload"]
+    # fig 6-10: converged.  Measured in SITL 4-6 mm and 0.04-0.06 deg at 20 s (the study: 1e-5 m): the payload pose
+    # reaches the leader through a 2 cm RTK-grade noisy stream and one or two control periods of link delay, so 3 cm
+    # / 0.5 deg (about 5x and 10x those) -- still six times inside the 5 % settling band of 0.19 m
+    assert p["final_position_error_m"] < 0.03
+    assert p["final_attitude_error_deg"] < 0.5
+    # settling: measured 4.30-4.32 s after the step in SITL, 4.35 s in the study; 1 s covers where the noise and the
+    # delays move the last band crossing
+    assert p["settling_time_s"] is not None
+    assert abs(p["settling_time_s"] - study["payload"]["settling_time_s"]) < 1.0
+    c = s["cables"]
+    assert c["winch_final_length_error_m"] < 0.02  # the IKP lengths (6-5-1: "converge ... without much disturbance")
+    # taut (Assumption 6-3.1): the study's least tension is 5.7 N; in SITL the stream's noise through k_p, k_d
+    # (~1 N) and the step's transient have touched 0 for an instant, so: slack in under 1 % of the samples
+    lam = np.load(out / "sim" / "truth.npz")["winch_tension"]
+    assert (lam <= 0.0).any(axis=1).mean() < 0.01
+    # the leader's effort: the force is the same law on the same body, gravity-dominated, so RMS within 10 %; the
+    # torque on the payload carries the stream's noise through the tension law (measured 1.0-1.45x the study's)
+    for key in ("force_rms_N", "uav_force_rms_N"):
+        assert s["leader"][key] == pytest.approx(study["leader"][key], rel=0.1), key
+    assert s["leader"]["torque_rms_Nm"] < 2.0 * study["leader"]["torque_rms_Nm"]
+
+
+def test_winch_leader_flew_offboard_on_standard_messages(flown):
+    sc, out, s = flown
+    assert s["sitl"]["agent_exit_reasons"] == ["mission complete"]
+    assert s["sitl"]["setpoint_rate_hz_p50"] >= 90.0
+    (ap,) = json.loads((out / "sim" / "sim_stats.json").read_text())["autopilots"]
+    assert sum(ap["rejected"].values()) == 0 and ap["offboard_loss_events"] == 0
+    assert ap["mode_changes"][0][1] == "OFFBOARD"
+    groups, winch, setpoints = set(), {}, 0
+    tlog = mavutil.mavlink_connection(str(out / "sim" / "telemetry.tlog"), dialect="common")
+    while (m := tlog.recv_match(type=["SET_ACTUATOR_CONTROL_TARGET", "DEBUG_VECT", "SET_POSITION_TARGET_LOCAL_NED"],
+                                blocking=False)) is not None:  # fmt: skip
+        if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
+            groups.add(m.group_mlx)
+        elif m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            setpoints += 1
+        elif m.get_srcSystem() == 1 and m.name in ("WINCH_L", "WINCH_T"):
+            winch.setdefault(m.name, []).append((m.x, m.y, m.z))
+    assert groups == {0, 1}  # torque and tensions
+    assert setpoints > 90 * DURATION_S
+    # the winch state in the tlog is the truth's (lengths m, applied tensions N)
+    truth = np.load(out / "sim" / "truth.npz")
+    assert np.ptp(np.array(winch["WINCH_L"]), axis=0).max() > 0.05  # the cables moved with the step
+    lo, hi = truth["winch_length"].min(), truth["winch_length"].max()
+    assert lo - 1e-6 <= np.min(winch["WINCH_L"]) and np.max(winch["WINCH_L"]) <= hi + 1e-6
+    assert np.min(winch["WINCH_T"]) >= 0.0
