@@ -335,7 +335,9 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
         from towline.winch_link import BODY_MAX_FORCE_N
 
         opts = replace(opts, max_thrust_N=opts.max_thrust_N or BODY_MAX_FORCE_N, max_tilt_deg=89.9)
-    law = WinchAgentLaw(sc) if winch else AgentLaw(sc, opts.uav)
+    # with the winch leader as vehicle 0 the followers' cable rows start at 0 with vehicle 1
+    row = opts.uav - 1 if sc.agents.leader_kind == "winch" else opts.uav
+    law = WinchAgentLaw(sc) if winch else AgentLaw(sc, row)
     law.warm_up()
     g = sc.payload.gravity_m_s2
     m = law.mass_kg if winch else sc.vehicles.mass_kg

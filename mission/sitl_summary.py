@@ -82,7 +82,7 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     if mon_path.exists() and n_f:
         mon = np.load(mon_path)
         for j, row in enumerate(lay.follower_rows):
-            sysid = int(row) + 1
+            sysid = int(row) + (2 if winch else 1)  # the winch leader is vehicle 0 (sysid 1), before the cables
             for part, name in ((slice(0, 3), "est_mrp"), (slice(3, 6), "est_pos")):
                 m = (mon["sysid"] == sysid) & (mon["name"] == name)
                 if m.sum() >= 2:

@@ -112,12 +112,14 @@ class ServerOptions:
 class WinchStart:
     """The winch leader's airborne start (``agents.laws.winch.hover_command``): ``state`` (13,) [q, r, Omega,
     v] with r relative to the payload CoG at rest, level; the hover ``force_N`` (3,) world (gravity excluded),
-    ``torque_Nm`` (3,) body and ``tension_N`` (3,) that hold it there."""
+    ``torque_Nm`` (3,) body and ``tension_N`` (3,) that hold it there; with followers, their share
+    (``mission.towing_study.hover_forces``)."""
 
     state: tuple
     force_N: tuple
     torque_Nm: tuple
     tension_N: tuple
+    follower_force_N: tuple = ()  # (n_f, 3) the followers' cable forces on the payload there (5-2 at rest), N
 
 
 @dataclass
@@ -151,9 +153,6 @@ def check_simulable(sc: Scenario) -> None:
     """What the server can simulate (a towing scenario with UAV leaders, or free flight); one clear
     ScenarioError otherwise — ``towline run`` asks before it starts anything."""
     if sc.agents.leader_kind == "winch" and sc.payload.present:
-        if sc.agents.n_followers:
-            raise ScenarioError(sc.source, "agents.n_followers",
-                                "the winch leader flies alone in SITL so far (followers with it: not yet): 0")
         if sc.scenario.start != "airborne":
             raise ScenarioError(sc.source, "scenario.start", "the winch leader starts in the air: 'airborne'")
     if sc.payload.present and not sc.towed:
@@ -267,10 +266,14 @@ class SimServer:
             self.hover_force = [np.array([0.0, 0.0, -sc.vehicles.mass_kg * g])] * len(starts)
             return
         p = sc.payload
-        # single-cable attachment points: every agent on the rim (chapter 5 layout); the winch leader (alone so
-        # far, check_simulable) has its own three cables instead
-        n = 0 if self.winch else sc.agents.n_agents
-        attach = rim_points(n, p.radius_m, np.array(p.cog_offset_m))
+        # single-cable attachment points: every agent on the rim (chapter 5 layout); with the winch leader (its own
+        # three cables) the followers at the C-1 points (agents.laws.setup.agent_layout)
+        if self.winch:
+            n = sc.agents.n_followers
+            attach = disc_attachment_points(n, p.radius_m, np.array(p.cog_offset_m), sc.agents.attachment_slots or None)
+        else:
+            n = sc.agents.n_agents
+            attach = rim_points(n, p.radius_m, np.array(p.cog_offset_m))
         model = PayloadModel(p.mass_kg, np.diag(p.inertia_kgm2), attach, g)
         c = sc.cables
         self.spec = towing.TowingSpec(
@@ -288,22 +291,11 @@ class SimServer:
         # payload twist (C-2) would have decayed by then; the studies apply it at t = 0
         self.payload_x = x
         self.ref_origin = x[4:7].copy()  # references are relative to the start pose (DESIGN.md)
-        if self.winch:  # issue 5: the leader body hovers over the payload (its law's IKP, ServerOptions.winch_start)
-            from sim_bridge.vehicles import LeaderBodyVehicle
-
-            ws = self.opts.winch_start
-            self.leader = towing.leader_body_from_scenario(sc)
-            xl = np.array(ws.state, dtype=float)
-            xl[4:7] += x[4:7]
-            # the external payload damping of 6-13 (section 6-5-1: the leader alone; 6-5-2 removes it with followers)
-            self._payload_damping = sc.winch_leader.payload_damping
-            self.vehicles = [LeaderBodyVehicle(
-                self.leader.mass_kg, self.leader.inertia_kgm2, xl, BODY_MAX_FORCE_N, TORQUE_SCALE_NM, g,
-            )]  # fmt: skip
-            self.hover_force = [np.array(ws.force_N, dtype=float)]
-            return
         if airborne:
-            F = hover_attachment_forces(model, mu_for_cable_angle(p.mass_kg, g, attach, c.angle_deg, c.lean))
+            if self.winch:  # the followers' share of the laws' equilibrium (the caller's, as the leader's start)
+                F = np.array(self.opts.winch_start.follower_force_N, dtype=float).reshape(n, 3)
+            else:
+                F = hover_attachment_forces(model, mu_for_cable_angle(p.mass_kg, g, attach, c.angle_deg, c.lean))
             lam = np.linalg.norm(F, axis=-1)
             eta = F / lam[:, None]
             stretch = lam / c.stiffness_N_m
@@ -320,6 +312,19 @@ class SimServer:
             vel = np.zeros((n, 3))
             self.hover_force = [np.array([0.0, 0.0, -sc.vehicles.mass_kg * g])] * n
         self.vehicles = [self._make_vehicle(pos[i], vel[i]) for i in range(n)]
+        if self.winch:  # issue 5: the leader body, vehicle 0, hovers over the payload (its law's IKP)
+            from sim_bridge.vehicles import LeaderBodyVehicle
+
+            ws = self.opts.winch_start
+            self.leader = towing.leader_body_from_scenario(sc)
+            xl = np.array(ws.state, dtype=float)
+            xl[4:7] += x[4:7]
+            # the external payload damping of 6-13: the leader alone (6-5-1); 6-5-2 removes it with followers
+            self._payload_damping = sc.winch_leader.payload_damping if not n else 0.0
+            self.vehicles.insert(0, LeaderBodyVehicle(
+                self.leader.mass_kg, self.leader.inertia_kgm2, xl, BODY_MAX_FORCE_N, TORQUE_SCALE_NM, g,
+            ))  # fmt: skip
+            self.hover_force.insert(0, np.array(ws.force_N, dtype=float))
 
     def _build_autopilots(self, tap) -> None:
         from sim_bridge.autopilot import EmbeddedAutopilot

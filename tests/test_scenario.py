@@ -314,8 +314,6 @@ BAD_ARGS = [
            ("--duration", "'long'")),
     BadArg("run-unknown-scenario", ("run", "no_such", *_SAFE_OUT), ("no_such", "not a shipped scenario")),
     BadArg("run-not-towing", ("run", "ch2_full_actuation", *_SAFE_OUT), ("agents.leader_kind", "'uav'")),
-    BadArg("run-winch-with-followers", ("run", "ch6_single_leader_ten_followers", *_SAFE_OUT),
-           ("agents.n_followers", "winch leader flies alone")),
     BadArg("run-winch-ground-start", ("run", "ch6_single_leader", "--set", "scenario.start=ground", *_SAFE_OUT),
            ("scenario.start", "'airborne'")),
     BadArg("run-bad-set", ("run", "ch5_three_leaders", "--set", "payload.mass_kg=-2", *_SAFE_OUT),
