@@ -359,16 +359,9 @@ def cmd_sim(args) -> int:
         **_port_plan(args.ports),
     )
     if sc.agents.leader_kind == "winch":  # issue 5: the leader body hovers where its law's IKP puts it
-        from agents.laws.winch import build_winch_leader, hover_command
-        from mission.towing_study import hover_forces
-        from sim_bridge.server import WinchStart
-        from towline.payload import E3
+        from mission.towing_study import winch_start
 
-        x, c = hover_command(build_winch_leader(sc))
-        F, _ = hover_forces(sc)  # the followers' thrust at the laws' equilibrium; the cable force is F + m g e3
-        h = F + sc.vehicles.mass_kg * sc.payload.gravity_m_s2 * E3
-        opts.winch_start = WinchStart(tuple(x), tuple(c.force_N), tuple(c.torque_Nm), tuple(c.tension_N),
-                                      tuple(map(tuple, h)))  # fmt: skip
+        opts.winch_start = winch_start(sc)
     if opts.stream_outages and opts.mission_file is None:
         raise ScenarioError("--stream-outage", "stream-outage", "needs --mission-file (towline run passes it)")
     server = SimServer(sc, opts)

@@ -235,6 +235,19 @@ def hover_forces(sc: Scenario) -> tuple[Array, Array]:
     return F, ca.model.attachment_m + sc.cables.length_m * hc.reference.eta
 
 
+def winch_start(sc: Scenario):
+    """The SITL server's airborne start of a winch-leader scenario (``sim_bridge.server.WinchStart``): the
+    leader's state and hover command from its law (the IKP at 0 deg) and the followers' cable forces on the
+    payload at the laws' equilibrium (``hover_forces``: F_i + m_i g e3), which together hold the payload."""
+    from agents.laws.winch import hover_command
+    from sim_bridge.server import WinchStart
+
+    x, c = hover_command(build_winch_leader(sc))
+    F, _ = hover_forces(sc)
+    h = F + sc.vehicles.mass_kg * sc.payload.gravity_m_s2 * E3
+    return WinchStart(tuple(x), tuple(c.force_N), tuple(c.torque_Nm), tuple(c.tension_N), tuple(map(tuple, h)))
+
+
 def feasibility(sc: Scenario) -> list[str]:
     """DESIGN.md's checks: each vehicle's hover thrust <= 70 % of its maximum and tilt <=
     35 deg (for 6-DoF vehicles), and a minimum separation between UAVs. Returns one

@@ -2,7 +2,8 @@
 pymavlink bytes, and the winch leader's autopilot (``sim_bridge.winch_autopilot``) fed those bytes: what is
 malformed, NaN or out of range is dropped and counted and never reaches the command the physics gets; the
 offboard-loss hold locks the winches.  Independent answers: the message's own normalisation (MAVLink common.xml:
-controls in -1..1, one-way actuators 0..1) and float32 wire precision; the lock law written out by hand."""
+controls in -1..1, one-way actuators 0..1) and float32 wire precision; the lock law written out by hand.
+And the server's airborne start of both ch6 scenarios, stepped without agents: a true equilibrium."""
 
 from __future__ import annotations
 
@@ -11,9 +12,12 @@ import math
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import free_port_bases, free_udp_port
+from sitl_helpers import free_port_bases, free_udp_port, udp_port_free
 
+from mission.catalog import load_scenario
+from mission.towing_study import winch_start
 from sim_bridge.autopilot import MASK_ACCELERATION
+from sim_bridge.server import ServerOptions, SimServer
 from sim_bridge.vehicles import GRAVITY_M_S2, VehicleState
 from sim_bridge.winch_autopilot import HoldGains, WinchLeaderAutopilot
 from towline.winch_link import (
@@ -190,3 +194,36 @@ def test_airborne_start_holds_the_hover_command(ap):
     assert ap.nav_state == "AUTO_LOITER"
     for got, want in zip((cmd.force_N, cmd.torque_Nm, cmd.winch_tension_N), HOVER, strict=True):
         np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["ch6_single_leader", "ch6_single_leader_ten_followers"])
+def test_the_servers_airborne_start_is_an_equilibrium(name):
+    """Every autopilot holding from t = 0 (no agent), the server stepped 3 s as fast as it goes: the payload and
+    the leader body stay where they started (the laws' equilibrium: the IKP's tensions and the followers' hover
+    forces hold the payload's weight and moment) and the winches keep their IKP tensions.  5 mm / 0.1 N: alone the
+    payload moves by round-off; with followers it sinks ~2 mm while their PX4-like position loops (soft: a few N/m
+    per vehicle) and elastic cables settle; winch tensions 20 % off their IKP values fail this for both."""
+    sc = load_scenario(name, [], sitl=True)
+    ws = winch_start(sc)
+    n = sc.agents.n_agents
+    b = next(b for b in range(31000, 60000, 60) if all(udp_port_free(b + k) for k in range(51)))
+    # 11 vehicles: instance 10's remote port is offboard_remote_high_base + 10, just past the low block
+    opts = ServerOptions(
+        realtime=False, winch_start=ws, key=bytes(32), payload_stream_dest=("127.0.0.1", free_udp_port()),
+        monitor_dest=("127.0.0.1", free_udp_port()), gcs_port=free_udp_port(), offboard_local_base=b,
+        offboard_remote_base=b + 20, offboard_remote_high_base=b + 20, gcs_local_base=b + 40,
+    )  # fmt: skip
+    srv = SimServer(sc, opts)
+    assert len(srv.vehicles) == n
+    try:
+        srv.prepare()
+        x0, l0 = srv.payload_x.copy(), srv.vehicles[0].x.copy()
+        for k in range(int(round(3.0 / srv.dt))):
+            srv.step(k)
+        assert np.abs(srv.payload_x[4:7] - x0[4:7]).max() < 5e-3
+        assert np.abs(srv.payload_x[:4] - x0[:4]).max() < 1e-3
+        assert np.abs(srv.vehicles[0].x[4:7] - l0[4:7]).max() < 5e-3
+        np.testing.assert_allclose(srv._winch_applied, ws.tension_N, atol=0.1)
+        assert {ap.nav_state for ap in srv.autopilots} == {"AUTO_LOITER"}
+    finally:
+        srv.close()
