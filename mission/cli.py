@@ -447,7 +447,10 @@ def cmd_run(args) -> int:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     from sim_bridge.server import check_simulable
 
-    check_simulable(sc)  # what the server cannot fly yet (e.g. the winch leader with followers), said before --out
+    check_simulable(sc)  # what the server cannot fly yet (e.g. a winch leader on the ground), said before --out
+    if sc.agents.leader_kind == "winch" and sc.agents.n_followers:
+        log.warning("the winch leader with followers is experimental in SITL: not yet shown to converge as the "
+                    "study does (docs/winch-leader-sitl.md)")  # fmt: skip
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
     from mission.run import RunOptions, run
