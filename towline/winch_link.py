@@ -21,9 +21,10 @@ MAVLink message a stock client (MAVSDK's offboard plugin) already sends:
   rate control, lock, ...), one COMMAND_LONG with an ACK each, not a 100 Hz stream; the law commands
   *tensions*.  A real winch would need a tension (motor-current / load-cell) loop to realise these; with a
   position-controlled winch the agent would have to send lengths instead (6-14 would become a length law).
-  PX4 itself no longer routes SET_ACTUATOR_CONTROL_TARGET to its mixer since its control-allocation
-  rework (v1.14); on a real vehicle these would go through a companion-side driver or PX4's
-  actuator-set/ROS 2 interfaces.  The scales are part of the contract, like a mixer's.
+  Older PX4 (checked: a 2019-2020 mavlink_receiver.cpp) routes SET_ACTUATOR_CONTROL_TARGET to its
+  actuator_controls groups; whether PX4 v1.16, after its control-allocation rework, still does is NOT
+  checked here -- on a real vehicle the stream may have to go to a companion-side winch driver instead.
+  The scales are part of the contract, like a mixer's.
 
 The winch state comes back (and into the tlog) as two DEBUG_VECT messages: ``WINCH_L`` (the three cable
 lengths ``|rho_i|``, m) and ``WINCH_T`` (the three applied tensions, N).  WINCH_STATUS (#9005) would be the
