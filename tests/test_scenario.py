@@ -314,6 +314,8 @@ BAD_ARGS = [
            ("--duration", "'long'")),
     BadArg("run-unknown-scenario", ("run", "no_such", *_SAFE_OUT), ("no_such", "not a shipped scenario")),
     BadArg("run-not-towing", ("run", "ch2_full_actuation", *_SAFE_OUT), ("agents.leader_kind", "'uav'")),
+    BadArg("run-winch-ground-start", ("run", "ch6_single_leader", "--set", "scenario.start=ground", *_SAFE_OUT),
+           ("scenario.start", "'airborne'")),
     BadArg("run-bad-set", ("run", "ch5_three_leaders", "--set", "payload.mass_kg=-2", *_SAFE_OUT),
            ("payload.mass_kg", "> 0")),
     BadArg("run-vehicle-choice", ("run", "ch5_three_leaders", "--vehicle", "rocket", *_SAFE_OUT),
