@@ -174,3 +174,29 @@ def test_jsbsim_vehicles_fly_the_cable_law(tmp_path):
     assert s["payload"]["final_attitude_error_deg"] < 2.0
     assert s["payload"]["settling_time_s"] is not None
     assert not processes_naming(out)
+
+
+def test_jsbsim_followers_amplify_a_shaped_move(tmp_path):
+    """Followers on 6-DoF multirotors: three leaders and three followers (JSBSim) on ch5_three_leaders_6dof's
+    2 kg payload with what ch5_three_leaders_ten_followers_6dof flies (its file says why): the reference
+    step shaped into a 6 s move and the followers' initial estimates within +-30 deg / 0.2 m. Measured
+    7 mm / 0.7 deg, tensions 1-8 N; with the thesis' step and spread the cables went slack and the payload
+    fell (3.5 m / 60 deg off)."""
+    out = tmp_path / "run"
+    sets = ["agents.n_followers=3", "reference.shaping=smooth", "reference.transition_s=6",
+            "followers.init_angle_min_deg=-30", "followers.init_angle_max_deg=30",
+            "followers.init_position_spread_m=0.2", "followers.init_velocity_spread=0.05"]  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "mission.cli", "run", "ch5_three_leaders_6dof", "--vehicle", "jsbsim",
+         *[a for o in sets for a in ("--set", o)], "--duration", "20", "--out", str(out)],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    # a few times the measured final error: sensor noise and real-time jitter
+    assert s["payload"]["final_position_error_m"] < 0.05
+    assert s["payload"]["final_attitude_error_deg"] < 2.0
+    assert s["payload"]["settling_time_s"] is not None  # 6 s of move + ~1 s
+    assert s["cables"]["min_tension_N"] > 0.0  # never slack (the step's failure)
+    assert s["sitl"]["leader_lost"] == {}  # and the liveness tones pass through 6-DoF vehicles: no false alarm
+    assert not processes_naming(out)
