@@ -91,6 +91,8 @@ BAD_INPUTS = [
     Bad("zero-axis", "reference.axis", ("zero vector",), overrides=("reference.axis=[0,0,0]",)),
     Bad("enum-pid", "law.family", ("'pid'", "not allowed", "mrp_acceleration", "ndi_velocity"),
         overrides=("law.family=pid",)),
+    Bad("enum-finish", "scenario.finish", ("'crash'", "not allowed", "'hold'", "'land'"),
+        overrides=("scenario.finish=crash",)),
     Bad("enum-actuation", "agents.follower_actuation", ("'rope'", "'force'", "'wrench'"),
         overrides=("agents.follower_actuation=rope",)),
     Bad("rate-not-multiple", "rates.control_rate_hz", ("integer multiple", "1000 Hz", "300 Hz"),
