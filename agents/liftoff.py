@@ -24,7 +24,11 @@ Phases (``LIFT_PHASES``), each a smooth move (zero velocity and acceleration at 
 The hover formation is the airborne start's (``towline.cables.hover_attachment_forces``: the forces the
 laws ask for at the agreed equilibrium), so the laws take over at the pose an airborne start begins in.
 The setpoint is what a PX4 user sends in offboard: position with velocity and acceleration fed forward
-(MAVSDK ``set_position_velocity_acceleration_ned``)."""
+(MAVSDK ``set_position_velocity_acceleration_ned``).
+
+The landing (``scenario.finish = "land"``, ``LandingPlanner``) is the same plan flown backwards from a level
+hover formation above where the payload will rest -- descend, release the tension, slack the cable, move out
+to the spot a ground start's vehicle stands on, land -- timed from the mission end on the same clock."""
 
 from __future__ import annotations
 
@@ -87,11 +91,14 @@ def _climb_profile(t: float, height_m: float) -> tuple[float, float, float]:
     return d, v / 2.0 * (1.0 + math.cos(w * u)), -v / 2.0 * w * math.sin(w * u)
 
 
-def phase_times(sc: Scenario) -> dict[str, tuple[float, float]]:
-    """(start, end) of every phase, seconds from the lift start; the same for every UAV of the scenario."""
+def phase_times(sc: Scenario, height_m: float | None = None) -> dict[str, tuple[float, float]]:
+    """(start, end) of every phase, seconds from the lift start; the same for every UAV of the scenario.
+    ``height_m``: the climb's height (default ``scenario.start_altitude_m``; a landing's descent mirrors a
+    climb of its own height)."""
     out, t = {}, 0.0
+    height = sc.scenario.start_altitude_m if height_m is None else height_m
     for name in LIFT_PHASES:
-        d = climb_duration_s(sc.scenario.start_altitude_m) if name == "climb" else PHASE_S[name]
+        d = climb_duration_s(height) if name == "climb" else PHASE_S[name]
         out[name] = (t, t + d)
         t += d
     return out
@@ -149,16 +156,18 @@ class LiftPlanner:
 
     ``start_m``: where the vehicle stands (shared NED); it must be within ``SLACK_FRACTION`` of the cable
     length from its attachment point (``ValueError`` otherwise: the cable would be taut on the ground, or
-    the scenario does not describe what stands there)."""
+    the scenario does not describe what stands there).  ``height_m``: the climb (default
+    ``scenario.start_altitude_m``)."""
 
-    def __init__(self, sc: Scenario, row: int, start_m, formation: HoverFormation | None = None):
+    def __init__(self, sc: Scenario, row: int, start_m, formation: HoverFormation | None = None,
+                 height_m: float | None = None):  # fmt: skip
         self.sc = sc
         self.row = row
         self.f = formation if formation is not None else hover_formation(sc)
         self.mass_kg = sc.vehicles.mass_kg
-        self.height_m = sc.scenario.start_altitude_m
-        self.times = phase_times(sc)
-        self.duration_s = lift_duration_s(sc)
+        self.height_m = sc.scenario.start_altitude_m if height_m is None else height_m
+        self.times = phase_times(sc, self.height_m)
+        self.duration_s = self.times["settle"][1]
         self.start_m = np.asarray(start_m, dtype=float)
         a = self.f.attach_ground_m[row]
         reach = SLACK_FRACTION * self.f.cable_length_m
@@ -207,6 +216,100 @@ class LiftPlanner:
             d, v, a = _climb_profile(t - tm["climb"][0], self.height_m)
             return LiftSetpoint("climb", self.loaded_m - d * E3, -v * E3, self.ff_m_s2 - a * E3)
         return LiftSetpoint("settle", self.loaded_m - self.height_m * E3, z3, self.ff_m_s2.copy())
+
+
+# --- the landing (``scenario.finish = "land"``): the lift flown backwards ------------------------------------
+
+LANDING_PHASES = ("level", "descend", "release", "slack", "out", "land")
+# each landing phase after ``level`` is a lift phase run backwards in time (position the same, velocity negated,
+# acceleration -- the second derivative and the cable's feed-forward -- the same)
+MIRRORED = {"descend": "climb", "release": "tension", "slack": "taut", "out": "approach", "land": "takeoff"}
+LEVEL_S = PHASE_S["settle"]  # the mirror of the settle: from where the mission ended to the level formation
+LANDING_SPOT_FRACTION = 0.6  # the vehicles land this many cable lengths out from their attachment points,
+# radially: where the simulation server stands them for a ground start, so a landing ends where a lift begins
+LANDING_HEIGHT_STEP_M = 0.5  # the descent's height is the payload's, rounded to this (below)
+DISC_MARGIN_M = 0.3  # a landing vehicle keeps this far outside the payload's disc (horizontally)
+
+
+def landing_height_m(payload_height_m: float) -> float:
+    """The descent's height (the formation is levelled to it first): the payload's height above the ground
+    where it will rest, rounded to ``LANDING_HEIGHT_STEP_M`` and at least one step.  Rounded so that every
+    agent computes the same phase times from the same payload-stream sample, and the same ones even when a
+    dropped datagram makes them read samples centimetres apart."""
+    return max(LANDING_HEIGHT_STEP_M, round(payload_height_m / LANDING_HEIGHT_STEP_M) * LANDING_HEIGHT_STEP_M)
+
+
+def landing_phase_times(sc: Scenario, height_m: float) -> dict[str, tuple[float, float]]:
+    """(start, end) of every landing phase, seconds from the landing start (the mission end), for a descent of
+    ``height_m`` (``landing_height_m``); the same for every UAV of the scenario."""
+    lift = phase_times(sc, height_m)
+    out, t = {"level": (0.0, LEVEL_S)}, LEVEL_S
+    for name in LANDING_PHASES[1:]:
+        t0, t1 = lift[MIRRORED[name]]
+        out[name] = (t, t + t1 - t0)
+        t += t1 - t0
+    return out
+
+
+def landing_duration_s(sc: Scenario, height_m: float) -> float:
+    """From the landing start to the vehicles on their landing spots (then they disarm)."""
+    return landing_phase_times(sc, height_m)["land"][1]
+
+
+def landing_spot(formation: HoverFormation, row: int) -> Array:
+    """Where UAV ``row`` lands beside the payload resting under ``formation`` (shared NED): radially out from
+    its attachment point by ``LANDING_SPOT_FRACTION`` cable lengths, on the plane of the attachment points."""
+    a = formation.attach_ground_m
+    radial = a[row] - a.mean(axis=0)
+    radial[2] = 0.0
+    spot = a[row] + LANDING_SPOT_FRACTION * formation.cable_length_m * radial / np.linalg.norm(radial)
+    spot[2] = float(a[:, 2].mean())
+    return spot
+
+
+class LandingPlanner:
+    """The landing of UAV ``row``: ``setpoint(t)`` for ``t`` seconds since the landing start (clamped to the plan).
+
+    ``formation``: the hover formation about where the payload will rest (``hover_formation`` of its position on
+    the ground below where the mission left it, and its yaw then); ``height_m``: the descent
+    (``landing_height_m``); ``start_m``: where the vehicle is at the landing start (shared NED);
+    ``start_accel_m_s2``: its last acceleration setpoint (the mission's ``F / m + g e3``: the feed-forward the
+    level phase starts from, so the cable's load is handed over smoothly).
+
+    Phases (``LANDING_PHASES``): ``level`` moves from ``start_m`` to the level hover formation ``height_m``
+    above the resting pose while the feed-forward goes over to the hover force; then the lift of a vehicle
+    standing on its landing spot (``landing_spot``), run backwards: ``descend`` (the climb: the payload
+    comes down at most ``CLIMB_SPEED_M_S`` and rests on the ground), ``release`` (the tension: the feed-forward
+    ramps out, the vehicle eases back to the cable's unstretched length), ``slack`` (in along the cable to
+    ``SLACK_FRACTION``), ``out`` (to above its landing spot, outside the payload's disc), ``land`` (straight
+    down onto the spot)."""
+
+    def __init__(self, sc: Scenario, row: int, start_m, formation: HoverFormation, height_m: float,
+                 start_accel_m_s2=None):  # fmt: skip
+        self.row = row
+        self.height_m = height_m
+        self.spot_m = landing_spot(formation, row)
+        self.lift = LiftPlanner(sc, row, self.spot_m, formation, height_m=height_m)
+        self.times = landing_phase_times(sc, height_m)
+        self.duration_s = self.times["land"][1]
+        self.start_m = np.asarray(start_m, dtype=float)
+        self._climb_end_s = self.lift.times["climb"][1]  # the lift's time at the descent's start
+        self.hover_m = self.lift.setpoint(self._climb_end_s).position_m  # the level formation's point
+        ff = self.lift.ff_m_s2
+        self.start_accel_m_s2 = ff.copy() if start_accel_m_s2 is None else np.asarray(start_accel_m_s2, dtype=float)
+
+    def setpoint(self, t: float) -> LiftSetpoint:
+        t = min(max(t, 0.0), self.duration_s)
+        t0, t1 = self.times["level"]
+        if t < t1:
+            T = t1 - t0
+            s, ds, dds = _smooth((t - t0) / T)
+            d = self.hover_m - self.start_m
+            ff = self.start_accel_m_s2 + s * (self.lift.ff_m_s2 - self.start_accel_m_s2)
+            return LiftSetpoint("level", self.start_m + s * d, ds / T * d, dds / (T * T) * d + ff)
+        sp = self.lift.setpoint(self._climb_end_s - (t - t1))
+        phase = next((n for n, m in MIRRORED.items() if m == sp.phase), "descend")  # the climb's end: "settle"
+        return LiftSetpoint(phase, sp.position_m, -sp.velocity_m_s, sp.accel_m_s2)
 
 
 def reference_clearance_m(sc: Scenario) -> float:
