@@ -130,6 +130,8 @@ def instance_env(rc_dir: Path, base: dict | None = None) -> dict:
 
 def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
     """What a towing mission needs set on every PX4 (names, values, ranges as in PX4 v1.16's parameter files)."""
+    from sim_bridge.autopilot import thrust_min_fraction
+
     v = sc.vehicles
     hover = v.mass_kg * sc.payload.gravity_m_s2 / v.max_thrust_N
     return {
@@ -140,6 +142,7 @@ def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
         "MPC_THR_HOVER": (min(max(hover, 0.1), 0.8), REAL32),
         "MPC_TILTMAX_AIR": (float(v.max_tilt_deg), REAL32),
         "MPC_THR_MAX": (1.0, REAL32),
+        "MPC_THR_MIN": (thrust_min_fraction(v.mass_kg, v.max_thrust_N, sc.payload.gravity_m_s2), REAL32),  # landing
         # offboard: 1 s without setpoints -> Hold (DESIGN.md, the embedded autopilot's behaviour)
         "COM_OF_LOSS_T": (1.0, REAL32),
         "COM_OBL_RC_ACT": (5, INT32),

@@ -281,6 +281,14 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 _PARAM_INDEX = {p.name: i for i, p in enumerate(PARAM_SPECS)}
 
 
+def thrust_min_fraction(mass_kg: float, max_thrust_N: float, gravity_m_s2: float = GRAVITY_M_S2) -> float:
+    """``MPC_THR_MIN`` for a vehicle: PX4's default 0.12 of the maximum thrust, or half the vehicle's own hover
+    thrust where that is less (at least PX4's floor of 0.05).  A vehicle powered for its cable's load (100 N for
+    a 1 kg vehicle under 46 N of cable) would otherwise never get below its own weight once the load is off: it
+    could not come down to land beside the payload."""
+    return max(0.05, min(0.12, 0.5 * mass_kg * gravity_m_s2 / max_thrust_N))
+
+
 def _param_to_wire(spec: ParamSpec, value: float) -> float:
     """PX4 encodes INT32 parameters bytewise in PARAM_VALUE.param_value."""
     if spec.type == _INT:

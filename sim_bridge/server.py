@@ -274,7 +274,7 @@ class SimServer:
         self.vehicles = [self._make_vehicle(pos[i], vel[i]) for i in range(n)]
 
     def _build_autopilots(self, tap) -> None:
-        from sim_bridge.autopilot import EmbeddedAutopilot
+        from sim_bridge.autopilot import EmbeddedAutopilot, thrust_min_fraction
 
         o, sc = self.opts, self.sc
         airborne = sc.scenario.start == "airborne"
@@ -292,7 +292,9 @@ class SimServer:
                 offboard_remote_base=o.offboard_remote_base, offboard_remote_base_high=o.offboard_remote_high_base,
                 gcs_local_base=o.gcs_local_base, gcs_remote_port=o.gcs_port,
                 control_rate_hz=o.autopilot_rate_hz, start_armed=airborne, offboard_rates_hz=AGENT_LINK_RATES_HZ,
-                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg},  # DESIGN: PX4's limits set to the vehicle's
+                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg,  # DESIGN: PX4's limits set to the vehicle's
+                        "MPC_THR_MIN": thrust_min_fraction(sc.vehicles.mass_kg, sc.vehicles.max_thrust_N,
+                                                           sc.payload.gravity_m_s2)},  # fmt: skip
                 offboard_fault=fault, offboard_fault_out=fault_out,
             )  # fmt: skip
             if airborne:

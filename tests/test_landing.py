@@ -154,3 +154,17 @@ def test_the_descent_height_is_the_same_for_nearby_samples():
         (x,) = heights
         assert abs(x - h) <= 0.25 or h < 0.5
         assert x >= 0.5
+
+
+@pytest.mark.parametrize("name", ["ch5_three_leaders", "ch5_three_leaders_6dof", "ch5_three_leaders_ten_followers"])
+def test_an_unloaded_vehicle_can_come_down(name):
+    """The autopilot's least thrust (MPC_THR_MIN, as the server and mission.px4_sitl set it) is below the vehicle's
+    own weight: ch5_three_leaders' 100 N vehicles (1 kg, under 46 N of cable) at PX4's default 12 % could not
+    descend once their cables were released -- measured: they hung 0.93 m up on 2.4 N of cable."""
+    from sim_bridge.autopilot import thrust_min_fraction
+
+    sc = load_scenario(name, [], sitl=True)
+    v = sc.vehicles
+    weight = v.mass_kg * sc.payload.gravity_m_s2
+    least = thrust_min_fraction(v.mass_kg, v.max_thrust_N, sc.payload.gravity_m_s2) * v.max_thrust_N
+    assert least < 0.6 * weight  # half the weight, or PX4's 5 % floor: room to descend at a useful rate
