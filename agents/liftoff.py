@@ -287,6 +287,7 @@ class LandingPlanner:
     def __init__(self, sc: Scenario, row: int, start_m, formation: HoverFormation, height_m: float,
                  start_accel_m_s2=None):  # fmt: skip
         self.row = row
+        self.g = sc.payload.gravity_m_s2
         self.height_m = height_m
         self.spot_m = landing_spot(formation, row)
         self.lift = LiftPlanner(sc, row, self.spot_m, formation, height_m=height_m)
@@ -306,10 +307,21 @@ class LandingPlanner:
             s, ds, dds = _smooth((t - t0) / T)
             d = self.hover_m - self.start_m
             ff = self.start_accel_m_s2 + s * (self.lift.ff_m_s2 - self.start_accel_m_s2)
-            return LiftSetpoint("level", self.start_m + s * d, ds / T * d, dds / (T * T) * d + ff)
+            kin = dds / (T * T) * d
+            return LiftSetpoint("level", self.start_m + s * d, ds / T * d, kin + self._carrying(ff, kin))
         sp = self.lift.setpoint(self._climb_end_s - (t - t1))
         phase = next((n for n, m in MIRRORED.items() if m == sp.phase), "descend")  # the climb's end: "settle"
+        if phase == "descend":
+            kin = sp.accel_m_s2 - self.lift.ff_m_s2
+            return LiftSetpoint(phase, sp.position_m, -sp.velocity_m_s, kin + self._carrying(self.lift.ff_m_s2, kin))
         return LiftSetpoint(phase, sp.position_m, -sp.velocity_m_s, sp.accel_m_s2)
+
+    def _carrying(self, ff: Array, kin: Array) -> Array:
+        """The cable's feed-forward while the formation (payload included) accelerates vertically by ``kin[2]``:
+        the cables then carry ``m_o (g - a_z)`` rather than ``m_o g``, so every cable's hover force scales by
+        ``1 - a_z / g`` (torque balance kept).  Without it the payload's inertia (10 kg on three vehicles) comes
+        out of the vehicles' position error: late into the descent's cruise, and late out of it onto the ground."""
+        return ff * (1.0 - kin[2] / self.g)
 
 
 def reference_clearance_m(sc: Scenario) -> float:
