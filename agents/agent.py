@@ -18,8 +18,10 @@ mission -> hold at the end; ground start (``agents.ground``): preflight (vehicle
 local position, landed and disarmed; payload stream present and correctly signed; payload
 at rest on the ground; this vehicle within reach of its cable) -> setpoints, offboard, arm
 -> the lift of ``agents.liftoff`` (take off, tension, climb to the hover formation) ->
-mission (observers start: all airborne, cables taut) -> hold.  A failed check exits
-cleanly with ``exit_reason`` saying which.  Failsafes: payload stream older than
+mission (observers start: all airborne, cables taut) -> hold, or (``scenario.finish = "land"``,
+``agents.landing``) the landing: level, descend together until the payload rests on the ground, release the
+tension, slack the cable, move out beside the payload, land and disarm (``exit_reason`` 'landed').  A failed
+check exits cleanly with ``exit_reason`` saying which.  Failsafes: payload stream older than
 ``stream_timeout_s`` -> hold; vehicle link lost -> clean exit.  Safety: the commanded
 acceleration is limited in magnitude and tilt, and a geofence around the start holds.
 """
@@ -102,6 +104,7 @@ class AgentStats:
     mission_cpu0: tuple | None = None  # (wall, process CPU) at the mission start
     mission_cpu1: tuple | None = None  # ... at the last tick
     ground: dict | None = None  # ground start: preflight, arming and the lift (agents.ground)
+    landing: dict | None = None  # scenario.finish = "land": the plan and the touchdown (agents.landing)
 
     def charge(self, part: str, t0: float) -> float:
         """Add the thread CPU time since ``t0`` to ``part``; returns the new mark."""
@@ -141,6 +144,7 @@ class AgentStats:
             "command_link": self.command_link,
             "cpu": self.cpu_summary(),
             "ground": self.ground,
+            "landing": self.landing,
         }
 
 
@@ -341,9 +345,13 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
 
                     lifted = await ground_start(sc, opts, law, rx, own, off, ActionAsync(system), stats, dt)
                 if not ground or lifted:  # a failed ground start has said why in exit_reason: hold and exit
-                    await _mission_loop(
+                    last_accel, offboard = await _mission_loop(
                         sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m, cmd, in_offboard=ground
                     )
+                    if sc.scenario.finish == "land" and stats.exit_reason == "mission complete":
+                        from agents.landing import land
+
+                        await land(sc, opts, law, rx, own, off, ActionAsync(system), stats, dt, last_accel, offboard)
             finally:
                 for handle, unsubscribe in subs:
                     unsubscribe(handle)
@@ -417,9 +425,11 @@ def _read_mission(opts: AgentOptions) -> bool:
 
 async def _mission_loop(
     sc, opts, law, rx, est, mon, own, off, AccelerationNed, stats, dt, g, m, cmd=None, in_offboard=False
-) -> None:
+) -> tuple[np.ndarray | None, bool]:
     """The mission (and, airborne, the wait for it in hold). ``in_offboard``: after a ground start, already
-    flying offboard at the hover formation and ready (the lift flew up to the mission start)."""
+    flying offboard at the hover formation and ready (the lift flew up to the mission start).  Returns the
+    last acceleration setpoint sent (None if none) and whether the vehicle is still in offboard: where a
+    landing takes over."""
     max_thrust = opts.max_thrust_N if opts.max_thrust_N is not None else sc.vehicles.max_thrust_N
     max_tilt = opts.max_tilt_deg if opts.max_tilt_deg is not None else sc.vehicles.max_tilt_deg
     mission_started = False
@@ -429,6 +439,7 @@ async def _mission_loop(
     ready = in_offboard
     offboard = in_offboard
     start_pos = None
+    last_a = None
     next_tick = time.monotonic()
     last_mon = 0.0
     last_rate = time.monotonic()
@@ -451,7 +462,7 @@ async def _mission_loop(
             continue
         if now - pv[2] > 2.0:
             stats.exit_reason = "vehicle link lost"
-            return
+            return last_a, offboard
         uav_pos, uav_vel = own["home"] + pv[0], pv[1]
         if start_pos is None:
             start_pos = uav_pos.copy()
@@ -490,12 +501,12 @@ async def _mission_loop(
                 law.reference_changes.append(replace(change, t_activate_s=change.t_activate_s - opts.mission_start_s))
         if opts.mission_end_s is not None and t_sim >= opts.mission_end_s:
             stats.exit_reason = "mission complete"
-            return
+            return last_a, offboard
         if np.linalg.norm(uav_pos - start_pos) > opts.geofence_m:
             log.warning("uav %d: geofence: at %s, started at %s", opts.uav, uav_pos.round(2), start_pos.round(2))
             stats.exit_reason = "geofence"
             stats.holds.append({"t_wall": now, "reason": "geofence"})
-            return
+            return last_a, offboard
         if t_mission >= 0.0 and not mission_started:
             law.start(meas)
             mission_started = True
@@ -517,6 +528,7 @@ async def _mission_loop(
             # saves the thread-pool round trip the async wrapper pays per setpoint (~a third of the
             # agent's CPU at 100 Hz, which 13 agents on two cores cannot afford)
             off._plugin.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
+            last_a = a
             stats.setpoints += 1
             stats.setpoint_times.append(time.monotonic())
             stats.latencies_ms.append((time.monotonic() - imu.arrival_s) * 1e3 if imu is not None else 0.0)

@@ -5,8 +5,9 @@ Timeline: the server starts the vehicles airborne in hold (or landed) and stream
 agents connect to their own vehicle and the payload stream and report ready; once all
 are ready the launcher fixes the mission start on the shared (stream) clock, two
 seconds ahead, in ``mission.json``; every agent starts its observer and offboard
-control there; at the end of the mission the agents hand back to hold and exit, and the
-launcher stops the server.  Everything is torn down on success, failure or Ctrl-C:
+control there; at the end of the mission the agents hand back to hold and exit (or, with
+``scenario.finish = "land"``, land together from ``mission_end_s`` on, disarm and exit:
+``agents.landing``), and the launcher stops the server.  Everything is torn down on success, failure or Ctrl-C:
 each child runs in its own process group and is terminated, then killed.
 
 Interruptions (issue 7): SIGTERM is handled like Ctrl-C (SIGINT).  Either one stops the run
@@ -354,6 +355,21 @@ def mission_window(sc: Scenario, now_s: float, lead_in_s: float, duration_s: flo
     return {"mission_start_s": start, "mission_end_s": start + duration_s}
 
 
+def landing_bound_s(sc: Scenario) -> float:
+    """How long the agents may take after the mission end (``scenario.finish = "land"``; 0 for "hold"): the
+    landing from as high as the geofence lets the payload go (``AgentOptions.geofence_m`` above the start
+    altitude), plus the agents' own timeout for landing and disarming.  The agents end the landing themselves;
+    this only bounds how long the launcher waits for them."""
+    if sc.scenario.finish != "land":
+        return 0.0
+    from agents.agent import AgentOptions
+    from agents.landing import LANDING_TIMEOUT_S
+    from agents.liftoff import landing_duration_s, landing_height_m
+
+    height = landing_height_m(sc.scenario.start_altitude_m + AgentOptions.geofence_m)
+    return landing_duration_s(sc, height) + LANDING_TIMEOUT_S
+
+
 def run(sc: Scenario, opts: RunOptions) -> dict:
     """Run the SITL system; returns the summary (also written to ``out/summary.json``). On SIGINT
     or SIGTERM the run stops, a partial summary is written and :class:`RunInterrupted` is raised
@@ -441,7 +457,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
             duration,
         )
         agents = [p for name, p in children.procs.items() if name.startswith("agent_")]
-        deadline = time.monotonic() + (start - logger.sim_time_s) + duration + 30.0
+        deadline = time.monotonic() + (start - logger.sim_time_s) + duration + landing_bound_s(sc) + 30.0
         while any(p.poll() is None for p in agents) and time.monotonic() < deadline:
             if children.procs["sim"].poll() is not None:
                 raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")

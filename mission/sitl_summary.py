@@ -147,6 +147,8 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     s["sitl"]["vehicle_failsafes"] = {
         str(i): ap["mode_changes"] for i, ap in enumerate(aps) if ap.get("offboard_loss_events")
     }
+    if sc.scenario.finish == "land":
+        s["landing"] = landing_summary(sc, truth, mission, agents, aps)
     s["timing"] = {"wall_s": sim_stats.get("wall_s"), "realtime_factor": sim_stats.get("realtime_factor")}
     # live GCS changes (towline reference): the metrics above are against the reference the leaders flew
     s["reference_changes"] = [c.as_json() for c in changes]
@@ -192,3 +194,62 @@ def ground_start_summary(sc: Scenario, truth, mission: dict, hover_m) -> dict:
         "min_vehicle_altitude_m": float(-truth["vehicle_pos"][k, :, 2].max()),
         "min_tension_N": float(truth["tension"][k].min()),
     }
+
+
+LANDING_ON_GROUND_M = 0.05  # the payload "on the ground": its CoG within this of where it rests (the contact's
+# penetration under the 10 kg payload is millimetres), and slower than LANDING_AT_REST_M_S
+LANDING_AT_REST_M_S = 0.05
+
+
+def landing_summary(sc: Scenario, truth, mission: dict, agents: list, autopilots: list) -> dict:
+    """The landing after the mission (``scenario.finish = "land"``), from the truth and the agents' statistics:
+    the payload at the end (on the ground? height above where it rests, tilt), its descent speed when its rim
+    first touched the ground and over the descent, the cables' least tension while it came down (taut: the
+    formation carried it), every vehicle landed and disarmed (the autopilots' own state), and the time from the
+    mission end until the last agent saw its vehicle disarmed."""
+    from towline.payload import rim_points
+
+    t = truth["t_s"]
+    start = mission["mission_end_s"]
+    plans = [a.get("landing") if a else None for a in agents]
+    known = [p for p in plans if p]
+    phases = known[0]["phase_times_s"] if known else None
+    # where the payload rests: where it lay before a ground start, else the simulated ground plane (z = 0)
+    ground_z = 0.0
+    if mission.get("lift_start_s") is not None:
+        ground_z = float(truth["payload"][min(int(np.searchsorted(t, mission["lift_start_s"])), t.size - 1), 6])
+    after = t >= start
+    x = truth["payload"][after]
+    ta = t[after]
+    out: dict = {"landing_start_s": start, "agents_planned": len(known),
+                 "phase_times_agree": all(p["phase_times_s"] == phases for p in known) and len(known) == len(plans),
+                 "phase_times_s": phases}  # fmt: skip
+    if ta.size < 2:
+        return out
+    q = x[:, :4] * np.where(x[:, :1] < 0.0, -1.0, 1.0)
+    R = quat_to_dcm(q)
+    height = ground_z - x[:, 6]
+    rim = np.einsum("tij,nj->tni", R, rim_points(36, sc.payload.radius_m, np.array(sc.payload.cog_offset_m)))
+    rim_z = rim[..., 2].max(axis=1) + x[:, 6]  # the rim's lowest point (NED: largest z)
+    touch = np.flatnonzero(rim_z >= ground_z - 0.005)  # 5 mm: the first contact (the stiff ground's penetration)
+    vz = x[:, 12]  # CoG velocity, world NED: down is positive
+    desc = (ta >= phases["descend"][0]) & (ta < phases["descend"][1]) if phases else np.zeros(ta.size, bool)
+    disarmed = [p.get("disarmed_at_s") if p else None for p in plans]
+    out.update({
+        "payload_on_ground": bool(abs(height[-1]) < LANDING_ON_GROUND_M
+                                  and np.linalg.norm(x[-1, 10:13]) < LANDING_AT_REST_M_S),
+        "final_payload_height_m": float(height[-1]),
+        "final_payload_tilt_deg": float(np.degrees(np.arccos(np.clip(R[-1, 2, 2], -1.0, 1.0)))),
+        "touchdown_s": float(ta[touch[0]] - start) if touch.size else None,
+        "touchdown_speed_m_s": float(vz[touch[0]]) if touch.size else None,
+        "max_descent_speed_m_s": float(vz[desc].max()) if desc.any() else None,
+        "min_tension_descent_N": float(truth["tension"][after][desc].min()) if desc.any() else None,
+        "final_vehicle_altitude_max_m": float(-truth["vehicle_pos"][-1, :, 2].min()),
+        "vehicles_landed": [bool(ap.get("landed")) for ap in autopilots],
+        "vehicles_disarmed": [not ap.get("armed", True) for ap in autopilots],
+        "all_landed_and_disarmed": bool(autopilots) and all(ap.get("landed") and not ap.get("armed", True)
+                                                            for ap in autopilots),
+        "disarmed_by": [p.get("disarmed_by") if p else None for p in plans],
+        "all_disarmed_after_s": (max(disarmed) - start) if disarmed and None not in disarmed else None,
+    })  # fmt: skip
+    return out
