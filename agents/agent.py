@@ -304,7 +304,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
 
         cmd = CommandReceiver(opts.command_key, opts.uav + 1, opts.command_port, opts.geofence_m)
     url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
-    own = {"pv": None, "home": None, "armed": None, "in_air": None, "heading_deg": None}
+    own = {"pv": None, "home": None, "armed": None, "in_air": None, "heading_deg": None, "flight_mode": None}
     config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
     try:
         async with Mavsdk(config) as mavsdk:
@@ -337,6 +337,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
                 (T.subscribe_armed(on_value("armed")), T.unsubscribe_armed),
                 (T.subscribe_in_air(on_value("in_air")), T.unsubscribe_in_air),
                 (T.subscribe_heading(on_value("heading_deg", "heading_deg")), T.unsubscribe_heading),
+                (T.subscribe_flight_mode(on_value("flight_mode")), T.unsubscribe_flight_mode),  # the landing's check
             ]
             try:
                 ground = sc.scenario.start == "ground"
@@ -351,7 +352,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
                     if sc.scenario.finish == "land" and stats.exit_reason == "mission complete":
                         from agents.landing import land
 
-                        await land(sc, opts, law, rx, own, off, ActionAsync(system), stats, dt, last_accel, offboard)
+                        await land(sc, opts, rx, own, off, ActionAsync(system), stats, dt, last_accel, offboard)
             finally:
                 for handle, unsubscribe in subs:
                     unsubscribe(handle)

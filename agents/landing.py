@@ -18,9 +18,10 @@ thrust than its weight (``TOUCHDOWN_ACCEL_M_S2`` down), which PX4's land detecto
 ``DISARM_WAIT_S`` on the ground, the agent disarms it (MAVSDK ``ActionAsync.disarm``, accepted once landed).
 
 ``land`` returns True once the vehicle is disarmed on the ground (``stats.exit_reason`` 'landed'), False after
-a failure (the payload stream lost for ``LIFT_STREAM_LOSS_S`` during the landing, the vehicle link lost, not
-landed and disarmed within ``LANDING_TIMEOUT_S`` of the plan's end) with ``exit_reason`` saying which; the
-caller then hands the vehicle to hold."""
+a failure (the payload stream lost for ``LIFT_STREAM_LOSS_S`` during the landing, the vehicle link lost, the
+vehicle out of offboard on its own (a failsafe) or disarmed in the air, not landed and disarmed within
+``LANDING_TIMEOUT_S`` of the plan's end) with ``exit_reason`` saying which; the caller then hands the vehicle
+to hold."""
 
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ def ground_z_m(stats) -> float:
     return float(g["payload_ground_m"][2]) if g else 0.0
 
 
-async def land(sc, opts, law, rx, own, off, action, stats, dt, last_accel, in_offboard: bool) -> bool:
+async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboard: bool) -> bool:
     from mavsdk.asyncio.plugins.offboard import AccelerationNed
 
     from agents.agent import OFFBOARD_AFTER_SETPOINTS, _switch, limit_accel
@@ -67,7 +68,17 @@ async def land(sc, opts, law, rx, own, off, action, stats, dt, last_accel, in_of
     end_s = opts.mission_end_s
     a = np.asarray(last_accel, dtype=float) if last_accel is not None else None  # None: no mission setpoint
     offboard = in_offboard
+    offboard_since = time.monotonic() if offboard else None
     sent = 0
+
+    def left_offboard() -> str | None:
+        """The vehicle's mode if it left offboard on its own (a failsafe: PX4's offboard loss -> Hold) while the
+        agent flies it offboard: the landing is then not the agent's to fly (a second of grace after a switch)."""
+        mode = own.get("flight_mode")
+        name = getattr(mode, "name", None)
+        if not offboard or name in (None, "OFFBOARD", "UNKNOWN") or time.monotonic() - offboard_since < 1.0:
+            return None
+        return name
 
     def send(acc) -> None:
         nonlocal sent
@@ -90,6 +101,8 @@ async def land(sc, opts, law, rx, own, off, action, stats, dt, last_accel, in_of
         if a is not None:
             send(a)
         next_tick = await _tick(next_tick, dt)
+    if (mode := left_offboard()) is not None:
+        return _fail(stats, uav, f"landing: the vehicle left offboard for {mode} (failsafe?) before the landing")
     ground_z = ground_z_m(stats)
     R = odom.R
     height = ground_z - float(odom.position_m[2])
@@ -130,6 +143,8 @@ async def land(sc, opts, law, rx, own, off, action, stats, dt, last_accel, in_of
             stats.exit_reason = "landed"
             log.info("uav %d: landed and disarmed at t = %.2f s", uav, t_stream)
             return True
+        if (mode := left_offboard()) is not None:
+            return _fail(stats, uav, f"landing: the vehicle left offboard for {mode} (failsafe?) in the {phase} phase")
         pos, vel = home + pv[0], pv[1]
         if flying:
             sp = plan.setpoint(t)
@@ -159,4 +174,5 @@ async def land(sc, opts, law, rx, own, off, action, stats, dt, last_accel, in_of
             send(a)
         if not offboard and sent >= OFFBOARD_AFTER_SETPOINTS:  # the mission ended in hold (stream lost)
             offboard = await _switch(off.start, "start", uav)
+            offboard_since = time.monotonic()
         next_tick = await _tick(next_tick, dt)
