@@ -168,3 +168,26 @@ def test_an_unloaded_vehicle_can_come_down(name):
     weight = v.mass_kg * sc.payload.gravity_m_s2
     least = thrust_min_fraction(v.mass_kg, v.max_thrust_N, sc.payload.gravity_m_s2) * v.max_thrust_N
     assert least < 0.6 * weight  # half the weight, or PX4's 5 % floor: room to descend at a useful rate
+
+
+@pytest.mark.parametrize(("name", "overrides"), SCENARIOS)
+def test_the_descent_feeds_forward_what_the_payload_needs(name, overrides):
+    """Newton on the payload, which the planner does not integrate: while the formation (payload included) comes
+    down with acceleration a (the vehicles' own, the position's second derivative), the cables' feed-forward
+    (each vehicle's acceleration setpoint less its own a, times its mass) must sum to m_o (g e3 - a) upward --
+    the payload's weight less what its descent takes -- and still exert no torque about its CoG."""
+    sc, f, h, plans = _plans(name, overrides)
+    t0, t1 = landing_phase_times(sc, h)["descend"]
+    m, mo, g = sc.vehicles.mass_kg, sc.payload.mass_kg, sc.payload.gravity_m_s2
+    for t in np.linspace(t0 + 0.01, t1 - 0.01, 37):
+        sps = [p.setpoint(t) for p in plans]
+        pos = np.array([s.position_m for s in sps])
+        # the formation's acceleration, by central differences of the positions (O(DT^2) off)
+        kin = np.array([(p.setpoint(t + DT).position_m - 2 * pos[i] + p.setpoint(t - DT).position_m) / DT**2
+                        for i, p in enumerate(plans)])  # fmt: skip
+        np.testing.assert_allclose(kin, kin[0][None].repeat(len(plans), 0), atol=1e-3)  # rigidly
+        cable = m * (np.array([s.accel_m_s2 for s in sps]) - kin)  # the cable force each vehicle carries
+        np.testing.assert_allclose(cable.sum(axis=0), mo * (kin[0] - g * E3), atol=2e-3 * mo * g)
+        # the attachment points about the CoG (the formation translates rigidly: the same arms at any height)
+        arms = f.attach_ground_m - (f.hover_position_m + sc.scenario.start_altitude_m * E3)
+        np.testing.assert_allclose(np.cross(arms, cable).sum(axis=0), 0.0, atol=2e-3 * mo * g)
