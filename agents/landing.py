@@ -12,10 +12,11 @@ from the plan's position, velocity and feed-forward, through the mission's safet
 autopilot's position loop.  A PX4 position loop that was last used before the mission (an airborne start's
 hold, a ground start's lift) kept its velocity integrator through the acceleration-only mission (PX4 freezes
 it while the velocity setpoint is NaN): switched back to position setpoints it would add that stale load to
-the plan's feed-forward.  At the plan's end every vehicle stands on its landing spot; it then asks for less
-thrust than its weight (``TOUCHDOWN_ACCEL_M_S2`` down), which PX4's land detector reads as landed
-(``LNDMC_TRIG_TIME``), and PX4 disarms by itself ``COM_DISARM_LAND`` later; if it has not after
-``DISARM_WAIT_S`` on the ground, the agent disarms it (MAVSDK ``ActionAsync.disarm``, accepted once landed).
+the plan's feed-forward.  At the plan's end every vehicle stands on its landing spot; it then keeps coming
+down at ``TOUCHDOWN_SPEED_M_S``, which on the ground asks for less thrust than its weight: PX4's land
+detector reads that as landed (``LNDMC_TRIG_TIME``), and PX4 disarms by itself ``COM_DISARM_LAND`` later;
+if it has not after ``DISARM_WAIT_S`` on the ground, the agent disarms it (MAVSDK ``ActionAsync.disarm``,
+accepted once landed).
 
 ``land`` returns True once the vehicle is disarmed on the ground (``stats.exit_reason`` 'landed'), False after
 a failure (the payload stream lost for ``LIFT_STREAM_LOSS_S`` during the landing, the vehicle link lost, the
@@ -33,7 +34,6 @@ import numpy as np
 
 from agents.ground import LIFT_STREAM_LOSS_S, _fail, _tick
 from agents.liftoff import LandingPlanner, hover_formation, landing_height_m
-from towline.payload import E3
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +45,9 @@ log = logging.getLogger(__name__)
 # touched the ground a second early at 0.5 m/s.
 LAND_KP_S2 = 16.0
 LAND_KD_S = 8.0
-TOUCHDOWN_ACCEL_M_S2 = 3.0  # on the spot: ask for 70 % of the weight in thrust, so the land detector triggers
+# after the plan: come down at this speed until standing (a vehicle still above its spot touches at it); standing,
+# the velocity term asks for LAND_KD_S x 0.3 = 2.4 m/s^2 down, 75 % of the weight in thrust: the land detector's cue
+TOUCHDOWN_SPEED_M_S = 0.3
 DISARM_WAIT_S = 5.0  # PX4: LNDMC_TRIG_TIME (1 s) + COM_DISARM_LAND (2 s) after touchdown, plus margin
 LANDING_TIMEOUT_S = 10.0  # from the plan's end: landed and disarmed by then, or the landing failed
 
@@ -154,7 +156,9 @@ async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboar
             a = sp.accel_m_s2 + LAND_KP_S2 * (sp.position_m - pos) + LAND_KD_S * (sp.velocity_m_s - vel)
             a = limit_accel(a, g, max_thrust / m, max_tilt)
         else:
-            a = TOUCHDOWN_ACCEL_M_S2 * E3
+            a = LAND_KP_S2 * (plan.spot_m - pos) - LAND_KD_S * vel  # held over the spot ...
+            a[2] = LAND_KD_S * (TOUCHDOWN_SPEED_M_S - vel[2])  # ... coming down (or pressing down) at the speed
+            a = limit_accel(a, g, max_thrust / m, max_tilt)
             on_spot_wall = on_spot_wall or now
             if own.get("in_air") is False and landed_wall is None:
                 stats.landing["landed_at_s"] = t_stream
