@@ -13,8 +13,8 @@ autopilot's position loop.  A PX4 position loop that was last used before the mi
 hold, a ground start's lift) kept its velocity integrator through the acceleration-only mission (PX4 freezes
 it while the velocity setpoint is NaN): switched back to position setpoints it would add that stale load to
 the plan's feed-forward.  At the plan's end every vehicle stands on its landing spot; it then keeps coming
-down at ``TOUCHDOWN_SPEED_M_S``, which on the ground asks for less thrust than its weight: PX4's land
-detector reads that as landed (``LNDMC_TRIG_TIME``), and PX4 disarms by itself ``COM_DISARM_LAND`` later;
+down at ``TOUCHDOWN_SPEED_M_S`` and, standing, eases its thrust down towards idle: PX4's land detector
+reads that as landed (``LNDMC_TRIG_TIME``), and PX4 disarms by itself ``COM_DISARM_LAND`` later;
 if it has not after ``DISARM_WAIT_S`` on the ground, the agent disarms it (MAVSDK ``ActionAsync.disarm``,
 accepted once landed).
 
@@ -45,9 +45,13 @@ log = logging.getLogger(__name__)
 # touched the ground a second early at 0.5 m/s.
 LAND_KP_S2 = 16.0
 LAND_KD_S = 8.0
-# after the plan: come down at this speed until standing (a vehicle still above its spot touches at it); standing,
-# the velocity term asks for LAND_KD_S x 0.3 = 2.4 m/s^2 down, 75 % of the weight in thrust: the land detector's cue
+# after the plan: come down at this speed until standing (a vehicle still above its spot touches at it); standing
+# (within STANDING_M of the spot's height, slower than 0.1 m/s), the thrust asked for ramps down over IDLE_RAMP_S
+# to the least limit_accel allows (10 % of g): PX4's land detector wants the thrust near MPC_THR_MIN ("maybe
+# landed" needs it below MPC_THR_MIN + 0.3 (MPC_THR_HOVER - MPC_THR_MIN)), not merely below the weight
 TOUCHDOWN_SPEED_M_S = 0.3
+STANDING_M = 0.15  # the spot is the attachment points' plane; a JSBSim quad's origin rests 5 cm above the ground
+IDLE_RAMP_S = 1.0
 DISARM_WAIT_S = 5.0  # PX4: LNDMC_TRIG_TIME (1 s) + COM_DISARM_LAND (2 s) after touchdown, plus margin
 LANDING_TIMEOUT_S = 10.0  # from the plan's end: landed and disarmed by then, or the landing failed
 
@@ -123,7 +127,7 @@ async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboar
              uav, height, descent, end_s + plan.duration_s)  # fmt: skip
     phase, t_stream = None, odom.time_usec * 1e-6
     disarm_sent = False
-    on_spot_wall = landed_wall = None  # wall clock: the stream may stop once the payload is down
+    on_spot_wall = landed_wall = standing_wall = None  # wall clock: the stream may stop once the payload is down
     while True:
         rx.poll()
         odom, imu, pv = rx.latest_odometry, rx.latest_imu, own["pv"]
@@ -158,6 +162,12 @@ async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboar
         else:
             a = LAND_KP_S2 * (plan.spot_m - pos) - LAND_KD_S * vel  # held over the spot ...
             a[2] = LAND_KD_S * (TOUCHDOWN_SPEED_M_S - vel[2])  # ... coming down (or pressing down) at the speed
+            standing = abs(pos[2] - plan.spot_m[2]) < STANDING_M and abs(vel[2]) < 0.1
+            standing_wall = (standing_wall or now) if standing else None
+            if standing_wall is not None:  # on the ground: ease the thrust down towards idle
+                u = min(1.0, (now - standing_wall) / IDLE_RAMP_S)
+                a[:2] *= 1.0 - u
+                a[2] += u * (g - a[2])
             a = limit_accel(a, g, max_thrust / m, max_tilt)
             on_spot_wall = on_spot_wall or now
             if own.get("in_air") is False and landed_wall is None:
