@@ -343,10 +343,7 @@ class SimServer:
                 start_ned_m=st.position_m, tap=tap, offboard_local_base=o.offboard_local_base,
                 offboard_remote_base=o.offboard_remote_base, offboard_remote_base_high=o.offboard_remote_high_base,
                 gcs_local_base=o.gcs_local_base, gcs_remote_port=o.gcs_port,
-                control_rate_hz=o.autopilot_rate_hz, start_armed=airborne, offboard_rates_hz=AGENT_LINK_RATES_HZ,
-                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg,  # DESIGN: PX4's limits set to the vehicle's
-                        "MPC_THR_MIN": thrust_min_fraction(sc.vehicles.mass_kg, sc.vehicles.max_thrust_N,
-                                                           sc.payload.gravity_m_s2)},  # fmt: skip
+                control_rate_hz=o.autopilot_rate_hz, start_armed=airborne,
                 offboard_fault=fault, offboard_fault_out=fault_out,
             )  # fmt: skip
             if self.winch and i == 0:
@@ -366,7 +363,9 @@ class SimServer:
             ap = EmbeddedAutopilot(
                 i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
                 max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), offboard_rates_hz=AGENT_LINK_RATES_HZ,
-                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg},  # DESIGN: PX4's limits set to the vehicle's
+                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg,  # DESIGN: PX4's limits set to the vehicle's
+                        "MPC_THR_MIN": thrust_min_fraction(sc.vehicles.mass_kg, sc.vehicles.max_thrust_N,
+                                                           sc.payload.gravity_m_s2)},  # fmt: skip
                 **common,
             )  # fmt: skip
             if airborne:
