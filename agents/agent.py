@@ -300,6 +300,15 @@ def limit_accel(a: np.ndarray, g: float, max_thrust_accel: float, max_tilt_deg: 
     return thrust + g * E3
 
 
+def track_accel(accel_ff, pos_sp, vel_sp, pos, vel, kp, kd) -> np.ndarray:
+    """An acceleration setpoint (= F/m + g e3, shared NED) that flies ``pos_sp`` / ``vel_sp``: the feed-forward
+    plus a PD on the offsets, ``kp`` (1/s^2) and ``kd`` (1/s) scalars or per axis. What an agent sends when it
+    tracks a position itself through the acceleration setpoints it flies the mission with (the leader-loss hold,
+    the landing): a position setpoint would engage the autopilot's velocity integrator, frozen since before the
+    mission with a share of the cable load in it, on top of the feed-forward."""
+    return accel_ff + kp * (np.asarray(pos_sp) - pos) + kd * (np.asarray(vel_sp) - vel)
+
+
 class MonitorTx:
     """This agent's estimate on the monitoring bus (DEBUG_VECT ``est_mrp``, ``est_pos``)."""
 
@@ -496,16 +505,20 @@ def _hold_quietly(off, timeout_s: float) -> None:
     t.join(timeout_s)
 
 
-# the leader-loss hold's position loop: PX4's defaults as a cascade (MPC_XY_P, MPC_Z_P; MPC_XY/Z_VEL_P_ACC)
-HOLD_POS_P = np.array([0.95, 0.95, 1.0])
-HOLD_VEL_P = np.array([1.8, 1.8, 4.0])
+# the leader-loss hold's position loop: PX4's defaults as a cascade, P = MPC_XY_P / MPC_Z_P (0.95, 1.0) times the
+# velocity loop's MPC_XY/Z_VEL_P_ACC (1.8, 4.0), D = the velocity loop's gain
+HOLD_KP_S2 = np.array([0.95 * 1.8, 0.95 * 1.8, 1.0 * 4.0])
+HOLD_KD_S = np.array([1.8, 1.8, 4.0])
 
 
 def _loaded_hold(law: AgentLaw, meas, uav_pos, m: float, g: float) -> tuple[np.ndarray, np.ndarray]:
     """A follower's hold after a leader loss: where to stay (``uav_pos``, shared NED) and the acceleration
     its own cable law commands for the payload at rest where it is now with no error (Prop 5-2.1 with
     e = 0, nu = 0: its share of the gravity compensation at the current attitude, 2-25, through its
-    cable), the feed-forward of ``hold_accel``."""
+    cable), the feed-forward of its ``track_accel`` hold. Through the mission's acceleration setpoints (not a
+    position setpoint) because, measured, a position setpoint with this feed-forward doubled the follower's
+    thrust and lifted the payload 0.9 m (the autopilot's frozen velocity integrator added the share again);
+    PX4's own hold (no feed-forward) let it sink 0.8 m."""
     z6 = np.zeros((1, 6))
     cc = cable_commands(law.ca, meas.R, meas.sigma, np.zeros(6), meas.position_m, z6, z6, uav_pos[None],
                         np.zeros((1, 3)))  # fmt: skip
@@ -513,18 +526,6 @@ def _loaded_hold(law: AgentLaw, meas, uav_pos, m: float, g: float) -> tuple[np.n
     if not np.all(np.isfinite(a_ff)):
         a_ff = np.zeros(3)  # a zero acceleration setpoint: the autopilot's hover
     return np.asarray(uav_pos, dtype=float).copy(), a_ff
-
-
-def hold_accel(hold: tuple[np.ndarray, np.ndarray], uav_pos, uav_vel) -> np.ndarray:
-    """The acceleration setpoint holding ``hold = (position, feed-forward)``: the feed-forward plus PX4's
-    position/velocity cascade on the offset. Through the same acceleration setpoints as the mission, so
-    the vehicle stays in offboard and its autopilot's velocity integrator (frozen in acceleration-only
-    offboard since before the mission, as PX4's: it still holds the pre-mission hold's share of the cable
-    load) is not engaged on top of the feed-forward — measured, a position setpoint with the feed-forward
-    doubled the follower's thrust and lifted the payload 0.9 m; PX4's own hold (no feed-forward) let it
-    sink 0.8 m."""
-    p_h, a_ff = hold
-    return a_ff + HOLD_VEL_P * (HOLD_POS_P * (p_h - uav_pos) - uav_vel)
 
 
 def _read_mission(opts: AgentOptions) -> bool:
@@ -649,8 +650,9 @@ async def _mission_loop(
                 hold_sp = _loaded_hold(law, meas, uav_pos, m, g)
         if leader_lost is not None:
             # a leader no longer flies: this follower stops amplifying what it cannot interpret and holds where
-            # it is, still carrying its cable's share of the payload's weight (hold_accel)
-            a = limit_accel(hold_accel(hold_sp, uav_pos, uav_vel), g, max_thrust / m, max_tilt)
+            # it is, still carrying its cable's share of the payload's weight (_loaded_hold)
+            a = track_accel(hold_sp[1], hold_sp[0], np.zeros(3), uav_pos, uav_vel, HOLD_KP_S2, HOLD_KD_S)
+            a = limit_accel(a, g, max_thrust / m, max_tilt)
             off._plugin.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
             last_a = a
             stats.setpoints += 1

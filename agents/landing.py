@@ -66,7 +66,7 @@ def ground_z_m(stats) -> float:
 async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboard: bool) -> bool:
     from mavsdk.asyncio.plugins.offboard import AccelerationNed
 
-    from agents.agent import OFFBOARD_AFTER_SETPOINTS, _switch, limit_accel
+    from agents.agent import OFFBOARD_AFTER_SETPOINTS, _switch, limit_accel, track_accel
 
     uav, g, m = opts.uav, sc.payload.gravity_m_s2, sc.vehicles.mass_kg
     max_thrust = opts.max_thrust_N if opts.max_thrust_N is not None else sc.vehicles.max_thrust_N
@@ -157,10 +157,10 @@ async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboar
             if sp.phase != phase:
                 phase = sp.phase
                 log.info("uav %d: landing phase %s at t = %.2f s", uav, phase, t_stream)
-            a = sp.accel_m_s2 + LAND_KP_S2 * (sp.position_m - pos) + LAND_KD_S * (sp.velocity_m_s - vel)
+            a = track_accel(sp.accel_m_s2, sp.position_m, sp.velocity_m_s, pos, vel, LAND_KP_S2, LAND_KD_S)
             a = limit_accel(a, g, max_thrust / m, max_tilt)
         else:
-            a = LAND_KP_S2 * (plan.spot_m - pos) - LAND_KD_S * vel  # held over the spot ...
+            a = track_accel(np.zeros(3), plan.spot_m, np.zeros(3), pos, vel, LAND_KP_S2, LAND_KD_S)  # over the spot ...
             a[2] = LAND_KD_S * (TOUCHDOWN_SPEED_M_S - vel[2])  # ... coming down (or pressing down) at the speed
             standing = abs(pos[2] - plan.spot_m[2]) < STANDING_M and abs(vel[2]) < 0.1
             standing_wall = (standing_wall or now) if standing else None

@@ -123,7 +123,7 @@ class LivenessDetector:
         self._since = None  # first sample time after the last reset
         self._quiet_since: list = [None] * len(plan.frequencies_hz)
         self._next_check = -math.inf
-        self.amplitudes: deque = deque(maxlen=3000)  # (t_s, amplitudes) of the last evaluations (5 min)
+        self.amplitudes: deque = deque(maxlen=3000)  # the tones' amplitudes of the last clean evaluations (5 min)
         self._min = np.full(len(plan.frequencies_hz), np.inf)  # the weakest each tone read, over all evaluations
         self.evaluations = 0
         self.dirty = 0  # evaluations whose guards read above the threshold (judged nothing)
@@ -166,7 +166,7 @@ class LivenessDetector:
             self.dirty += 1
             self._quiet_since = [None] * n
             return None
-        self.amplitudes.append((t_s, amp))
+        self.amplitudes.append(amp)
         self._min = np.minimum(self._min, amp)
         for k, value in enumerate(amp):
             if value >= self.plan.threshold_m_s2:
@@ -188,7 +188,7 @@ class LivenessDetector:
             "evaluations": self.evaluations,
             "dirty_windows": self.dirty,
             "amplitude_min_m_s2": self._min.tolist() if seen else None,
-            "amplitude_median_m_s2": np.median([a for _, a in self.amplitudes], axis=0).tolist() if seen else None,
+            "amplitude_median_m_s2": np.median(self.amplitudes, axis=0).tolist() if seen else None,
             "lost_leader_uav": None if self.lost is None else self.plan.leader_rows[self.lost[0]],
             "lost_at_s": None if self.lost is None else self.lost[1],
         }
