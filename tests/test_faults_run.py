@@ -22,20 +22,27 @@ SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = ["agents.n_followers=3"]
 
 
-def test_a_follower_killed_mid_mission(tmp_path: Path):
-    sc = load_scenario(SCENARIO, OVERRIDES, sitl=True)
-    victim = int(agent_layout(sc).follower_rows[0])
-    out = tmp_path / "run"
-    proc = start_run(SCENARIO, OVERRIDES, 24, out)
+def _kill_at(victim: int, t_mission_s: float, duration_s: float, out: Path) -> tuple[float, str, int]:
+    """A run of the scenario in which agent ``victim`` gets SIGKILL at mission time ``t_mission_s``: the stream
+    clock just before the kill, the run's output and its exit code."""
+    proc = start_run(SCENARIO, OVERRIDES, duration_s, out)
     try:
         start = wait_for_mission(proc, out)["mission_start_s"]
-        now = stream_time_from_bus()
-        time.sleep(max(0.0, start + 12.0 - now))  # t = 12 s of the mission (the step was at 4 s)
+        time.sleep(max(0.0, start + t_mission_s - stream_time_from_bus()))
+        t_kill = stream_time_from_bus()
         os.kill(agent_pids(out)[victim], signal.SIGKILL)
         log, _ = proc.communicate(timeout=240)
     finally:
         stop_run(proc)
-    assert proc.returncode == 0, log[-3000:]
+    return t_kill, log, proc.returncode
+
+
+def test_a_follower_killed_mid_mission(tmp_path: Path):
+    sc = load_scenario(SCENARIO, OVERRIDES, sitl=True)
+    victim = int(agent_layout(sc).follower_rows[0])
+    out = tmp_path / "run"
+    _, log, code = _kill_at(victim, 12.0, 24, out)  # t = 12 s of the mission (the step was at 4 s)
+    assert code == 0, log[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["sitl"]["agents_failed"] == [victim]
     assert s["sitl"]["agent_exit_codes"][victim] == -signal.SIGKILL
@@ -58,17 +65,8 @@ def test_a_leader_killed_mid_mission_brings_the_followers_to_hold(tmp_path: Path
     lay = agent_layout(sc)
     victim = int(lay.leader_rows[1])
     out = tmp_path / "run"
-    proc = start_run(SCENARIO, OVERRIDES, 22, out)
-    try:
-        start = wait_for_mission(proc, out)["mission_start_s"]
-        now = stream_time_from_bus()
-        time.sleep(max(0.0, start + 12.0 - now))
-        t_kill = stream_time_from_bus()
-        os.kill(agent_pids(out)[victim], signal.SIGKILL)
-        log, _ = proc.communicate(timeout=240)
-    finally:
-        stop_run(proc)
-    assert proc.returncode == 0, log[-3000:]
+    t_kill, log, code = _kill_at(victim, 12.0, 22, out)
+    assert code == 0, log[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["sitl"]["agents_failed"] == [victim]
     for uav in lay.follower_rows.tolist():

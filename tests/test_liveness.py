@@ -102,11 +102,15 @@ def _feed(det: LivenessDetector, t0: float, t1: float, amps, rng, stop=None, jol
     return None
 
 
-def test_a_silent_leader_is_declared_after_the_window_and_the_delay_and_never_before():
+def _listening(seed: int):
+    """The 13-agent scenario's plan, live tones of 1.5 x the expectation (the 6-agent SITL run measured 1.05-1.25 x),
+    a noise generator and a fresh detector."""
     plan = liveness_plan(load_scenario(SCENARIO, [], sitl=True))
-    live = [1.5 * plan.expected_m_s2] * 3  # what the 6-agent SITL run measured: 1.05-1.25 x expected
-    rng = np.random.default_rng(1)
-    det = LivenessDetector(plan)
+    return plan, [1.5 * plan.expected_m_s2] * 3, np.random.default_rng(seed), LivenessDetector(plan)
+
+
+def test_a_silent_leader_is_declared_after_the_window_and_the_delay_and_never_before():
+    plan, live, rng, det = _listening(1)
     assert _feed(det, 0.0, 10.0, live, rng) is None  # ten seconds of live tones: no alarm
     found = _feed(det, 10.0, 20.0, live, rng, stop=(1, 12.0))
     assert found is not None and found[1] == 1
@@ -120,10 +124,7 @@ def test_a_jolt_hides_a_missing_tone_until_the_window_is_clean_again():
     # a leader falls silent together with a violent transient (its kill, a reference step): while the
     # guards read the transient the windows judge nothing (a transient's leakage can mask or fake a tone),
     # then the loss is declared from clean windows only
-    plan = liveness_plan(load_scenario(SCENARIO, [], sitl=True))
-    live = [1.5 * plan.expected_m_s2] * 3
-    rng = np.random.default_rng(4)
-    det = LivenessDetector(plan)
+    plan, live, rng, det = _listening(4)
     assert _feed(det, 0.0, 6.0, live, rng) is None
     found = _feed(det, 6.0, 20.0, live, rng, stop=(2, 8.0), jolt=(8.0, 3.0))
     assert det.dirty > 0  # the jolt's 2 s in the window were seen as dirty
@@ -139,10 +140,7 @@ def test_a_jolt_hides_a_missing_tone_until_the_window_is_clean_again():
 def test_a_stream_gap_resets_the_judgement():
     # after a reset (a stream loss: every agent holds, the tones stop) nothing is judged until a whole
     # window of fresh samples has arrived, so the leaders' own resume (0.3 s hysteresis) never reads as a loss
-    plan = liveness_plan(load_scenario(SCENARIO, [], sitl=True))
-    live = [1.5 * plan.expected_m_s2] * 3
-    rng = np.random.default_rng(2)
-    det = LivenessDetector(plan)
+    plan, live, rng, det = _listening(2)
     assert _feed(det, 0.0, 5.0, live, rng) is None
     det.reset()
     # the leaders come back 0.3 s after the followers start listening again: silence first, then tones
