@@ -89,6 +89,9 @@ class AgentOptions:
     ready_file: Path | None = None  # touched once connected with a valid stream (ground: preflight passed)
     preflight_timeout_s: float = 20.0  # ground start: wall seconds for the vehicle and the payload stream
     payload_fault: FaultSpec | None = None  # issue 7: --fault, network faults on the received payload stream
+    # the shared-frame NED of the vehicle's LOCAL_NED origin (towline run: the server's spawn point, exact); None:
+    # from HOME_POSITION, whose degE7 latitude/longitude are ~1.1 cm / ~0.7 cm steps (see local_origin)
+    local_origin_m: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -106,6 +109,7 @@ class AgentStats:
     mission_cpu0: tuple | None = None  # (wall, process CPU) at the mission start
     mission_cpu1: tuple | None = None  # ... at the last tick
     ground: dict | None = None  # ground start: preflight, arming and the lift (agents.ground)
+    origin: dict | None = None  # where the vehicle's local frame sits in the shared one, and how it was found
     liveness: dict | None = None  # leaders: the tone they send (agents.liveness)
     watch: object | None = None  # followers: their LivenessDetector (its statistics: what they heard)
     landing: dict | None = None  # scenario.finish = "land": the plan and the touchdown (agents.landing)
@@ -148,9 +152,42 @@ class AgentStats:
             "command_link": self.command_link,
             "cpu": self.cpu_summary(),
             "ground": self.ground,
+            "origin": self.origin,
             "liveness": self.watch.stats() if self.watch is not None else self.liveness,
             "landing": self.landing,
         }
+
+
+# A given local origin (--local-origin) against the vehicle's HOME_POSITION: the degE7 steps (here at most
+# ~7 mm) and, on a ground start, the few millimetres between the spawn and where the vehicle armed
+LOCAL_ORIGIN_TOLERANCE_M = 0.05
+
+
+def local_origin(home_ned_m: np.ndarray, given_m) -> tuple[np.ndarray | None, dict]:
+    """Where the vehicle's LOCAL_NED origin is in the shared frame, from its first HOME_POSITION (``home_ned_m``,
+    the shared-frame NED of its latitude/longitude/altitude) and the origin ``given_m`` (or None).
+
+    HOME_POSITION carries latitude and longitude in 1e-7 deg: 1.1 cm north, 0.7 cm east at 52 deg.  A UAV's
+    world position is that origin plus its local position, and the cable direction (5-8) comes from it and
+    the payload's pose: a 3 mm error is 0.17 deg on a 1 m cable, a static force error of 0.04 N on a 13 N
+    cable.  With one leader of eleven (ch6_single_leader_ten_followers) only the leader's 1/11 of the gain
+    answers a static error (the followers see no motion, their estimates stay at zero): measured, a 3.2 deg /
+    5 cm offset with exact sensors.  So towline run passes the spawn point; a deployment passes a surveyed
+    origin or accepts the home's steps.  Returns the origin to use (None: the given one disagrees with the
+    home by more than LOCAL_ORIGIN_TOLERANCE_M -- a wrong origin or a wrong vehicle) and what to report."""
+    home = np.asarray(home_ned_m, dtype=float)
+    if given_m is None:
+        return home.copy(), {"source": "HOME_POSITION", "home_gap_m": 0.0, "origin_m": home.tolist()}
+    given = np.asarray(given_m, dtype=float)
+    gap = float(np.linalg.norm(home - given))
+    info = {"source": "--local-origin", "home_gap_m": gap, "origin_m": given.tolist()}
+    return (given.copy() if gap <= LOCAL_ORIGIN_TOLERANCE_M else None), info
+
+
+def origin_failure(info: dict) -> str:
+    """The exit reason of a rejected --local-origin (``local_origin``'s report)."""
+    return (f"vehicle link: --local-origin is {info['home_gap_m']:.3f} m from the vehicle's HOME_POSITION "
+            f"(allowed {LOCAL_ORIGIN_TOLERANCE_M} m): a wrong origin or a wrong vehicle")  # fmt: skip
 
 
 class AgentLaw:
@@ -384,7 +421,14 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
             # telemetry straight from MAVSDK's callback thread into ``own`` (plain assignments under the GIL):
             # the async subscriptions would wake the event loop for every sample, ~60 times a second
             def on_home(h, _ud=None):
-                own["home"] = ned_from_geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m, origin)
+                if stats.origin is not None:  # the local origin is fixed at the first HOME (it moves when armed)
+                    return
+                home = ned_from_geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m, origin)
+                use, stats.origin = local_origin(home, opts.local_origin_m)
+                if use is not None:
+                    own["home"] = use  # the shared-frame NED of the vehicle's LOCAL_NED origin
+                else:
+                    own["origin_rejected"] = origin_failure(stats.origin)
 
             def on_pv(pv, _ud=None):
                 p, v = pv.position, pv.velocity
@@ -586,6 +630,9 @@ async def _mission_loop(
         now = time.monotonic()
         pv = own["pv"]
         if pv is None or own["home"] is None:
+            if own.get("origin_rejected"):
+                stats.exit_reason = own["origin_rejected"]
+                return last_a, offboard
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
             continue
         if now - pv[2] > 2.0:

@@ -66,6 +66,8 @@ async def _preflight(opts, rx, own, dt) -> dict | str:
         now = time.monotonic()
         odom = rx.latest_odometry
         pv = own["pv"]
+        if own.get("origin_rejected"):
+            return f"preflight: {own['origin_rejected']}"
         if now > deadline:
             if pv is None or own["home"] is None:
                 return "preflight: vehicle has no local position (no LOCAL_POSITION_NED/HOME_POSITION)"

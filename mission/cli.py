@@ -281,12 +281,20 @@ def cmd_gains(args) -> int:
     return 0
 
 
-def _axis(text: str):
+def _three(text: str, flag: str, what: str = "three finite numbers N,E,D") -> list[float]:
+    """``N,E,D`` (or X,Y,Z) of a command-line flag: three finite numbers, or a ScenarioError naming ``flag``."""
     try:
         v = [float(x) for x in text.split(",")]
     except ValueError:
         v = []
-    if len(v) != 3 or not any(v):
+    if len(v) != 3 or not all(math.isfinite(a) for a in v):
+        raise ScenarioError(flag, flag.lstrip("-"), f"expected {what}, got {text!r}")
+    return v
+
+
+def _axis(text: str):
+    v = _three(text, "--axis", "three comma-separated numbers, not all zero")
+    if not any(v):
         raise ScenarioError("--axis", "axis", f"expected three comma-separated numbers, not all zero, got {text!r}")
     return v
 
@@ -417,6 +425,7 @@ def cmd_agent(args) -> int:
         command_port=args.command_port,
         payload_fault=faults.get("payload"),
         monitor_dest=("127.255.255.255", args.monitor_port),
+        local_origin_m=_three(args.local_origin, "--local-origin") if args.local_origin else None,
     )
     if args.lift_start is not None:  # a ground start without towline run's mission file
         from agents.liftoff import lift_duration_s
@@ -534,12 +543,7 @@ def cmd_reference(args) -> int:
     from towline.commands import DENY_REASONS, reference_change_from_params
     from towline.keys import load_key
 
-    try:
-        position = [float(x) for x in args.position.split(",")]
-    except ValueError:
-        position = []
-    if len(position) != 3 or not all(math.isfinite(v) for v in position):
-        raise ScenarioError("--position", "position", f"expected three finite numbers N,E,D, got {args.position!r}")
+    position = _three(args.position, "--position")
     if not -180.0 <= args.angle_deg <= 180.0:
         raise ScenarioError("--angle-deg", "angle-deg", f"must be in -180..180, got {args.angle_deg}")
     axis = _axis(args.axis)
@@ -649,6 +653,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
+    p.add_argument("--local-origin", metavar="N,E,D",
+                   help="where the vehicle's LOCAL_NED origin is in the shared frame, m (towline run: the spawn "
+                        "point); default: from HOME_POSITION (1e-7 deg latitude/longitude: ~1 cm steps)")  # fmt: skip
     p.add_argument(
         "--command-key",
         metavar="FILE",

@@ -267,6 +267,18 @@ class Children:
                 p.wait(timeout=2.0)
 
 
+def _local_origins(ready_file: Path, n: int) -> list | None:
+    """Each vehicle's LOCAL_NED origin in the shared frame, from the server's ready file (embedded autopilots;
+    None with PX4, whose origin is its own first GPS fix: the agents then take HOME_POSITION)."""
+    info = json.loads(ready_file.read_text())
+    origins = info.get("local_origins_ned_m")
+    if origins is None:
+        return None
+    if len(origins) != n:
+        raise RuntimeError(f"{ready_file}: local_origins_ned_m has {len(origins)} vehicles, the scenario {n}")
+    return origins
+
+
 def _wait_for(pred, timeout_s: float, what: str, children: Children) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -443,8 +455,11 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         if opts.autopilot == "px4":
             _configure_px4(sc, n)
         leaders = set(agent_layout(sc).leader_rows.tolist())
+        origins = _local_origins(out / "sim_ready", n)
         for i in range(n):
             command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never
+            if origins is not None:  # exact, not HOME_POSITION's ~1 cm steps (agents.agent.local_origin)
+                command += ["--local-origin=" + ",".join(repr(v) for v in origins[i])]  # '=': it may start with '-'
             if ports is not None:
                 command += ports.agent_args(i)
             children.start(

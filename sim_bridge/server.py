@@ -326,6 +326,15 @@ class SimServer:
             ))  # fmt: skip
             self.hover_force.insert(0, np.array(ws.force_N, dtype=float))
 
+    def ready_info(self) -> dict:
+        """What the ready file says: with the embedded autopilots, each vehicle's LOCAL_NED origin in the shared
+        frame (its spawn point, exactly; towline run passes it to the agents: HOME_POSITION's degE7 would round
+        it to ~1 cm, agents.agent.local_origin).  PX4 sets its own origin at its first GPS fix: not given."""
+        info: dict = {"ready": True}
+        if not self.px4:
+            info["local_origins_ned_m"] = [[float(v) for v in ap.start_ned_m] for ap in self.autopilots]
+        return info
+
     def _build_autopilots(self, tap) -> None:
         from sim_bridge.autopilot import EmbeddedAutopilot, thrust_min_fraction
 
@@ -628,7 +637,9 @@ class SimServer:
         next_outage_check = 0.0 if self.opts.stream_outages and self.opts.mission_file is not None else None
         behind_logged = False
         if self.opts.ready_file is not None:
-            self.opts.ready_file.write_text("ready\n")
+            tmp = self.opts.ready_file.with_suffix(".tmp")  # atomic: towline run reads it as soon as it exists
+            tmp.write_text(json.dumps(self.ready_info()) + "\n")
+            tmp.replace(self.opts.ready_file)
         try:
             while not self._stop.is_set() and (end is None or k * dt < end - 1e-12):
                 self.step(k)
