@@ -458,8 +458,9 @@ def cmd_run(args) -> int:
 
     check_simulable(sc)  # what the server cannot fly yet (e.g. a winch leader on the ground), said before --out
     if sc.agents.leader_kind == "winch" and sc.agents.n_followers:
-        log.warning("the winch leader with followers is experimental in SITL: not yet shown to converge as the "
-                    "study does (docs/winch-leader-sitl.md)")  # fmt: skip
+        log.warning("the winch leader with followers in SITL: the payload pose's noise keeps it wandering "
+                    "2-3 deg / 3-5 cm about the reference (only the leader's 1/n of the gain holds it; "
+                    "docs/winch-leader-sitl.md)")  # fmt: skip
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
     from mission.run import RunOptions, run

@@ -151,22 +151,24 @@ def find_free_instances(count: int = 1, start: int = 20, stop: int = 200) -> int
     raise RuntimeError("no free autopilot instance ports")
 
 
-def free_port_bases(count: int, start: int = 30000, stop: int = 60000, step: int = 40) -> dict[str, int]:
+def free_port_bases(count: int, start: int = 30000, stop: int = 60000) -> dict[str, int]:
     """Constructor port bases (``EmbeddedAutopilot`` kwargs) putting instances 0..count-1
-    (sysids 1..count) on free non-standard ports, so tests never touch 14540-14599/18570+."""
-    if not 0 < count <= 10:
-        raise ValueError("count must be 1..10")
-    for b in range(start, stop, step):
-        ports = [b + k for k in range(count)] + [b + 10 + k for k in range(count)] + [b + 20 + k for k in range(count)]
+    (sysids 1..count) on free non-standard ports, so tests never touch 14540-14599/18570+.  Three blocks of
+    ``max(10, count)`` ports; the high remote base equals the low one, so instance 10 and above continue it."""
+    if not 0 < count <= 100:
+        raise ValueError("count must be 1..100")
+    w = max(10, count)
+    for b in range(start, stop, 3 * w + 10):
+        ports = [b + j * w + k for j in range(3) for k in range(count)]
         if all(udp_port_free(p) for p in ports):
-            return {"offboard_local_base": b, "offboard_remote_base": b + 10, "offboard_remote_base_high": b + 10,
-                    "gcs_local_base": b + 20}
+            return {"offboard_local_base": b, "offboard_remote_base": b + w, "offboard_remote_base_high": b + w,
+                    "gcs_local_base": b + 2 * w}
     raise RuntimeError("no free port block")
 
 
 def free_run_ports(count: int = 3) -> dict[str, int]:
     """A whole run's port plan on free loopback ports (``mission.run.RunPorts`` fields, ``towline run
-    --ports``) for up to ``count`` vehicles (at most 10)."""
+    --ports``) for up to ``count`` vehicles."""
     b = free_port_bases(count)
     return {
         "payload_stream": free_udp_port(), "monitor": free_udp_port(), "command": free_udp_port(),

@@ -86,3 +86,30 @@ def test_winch_leader_flew_offboard_on_standard_messages(flown):
     lo, hi = truth["winch_length"].min(), truth["winch_length"].max()
     assert lo - 1e-6 <= np.min(winch["WINCH_L"]) and np.max(winch["WINCH_L"]) <= hi + 1e-6
     assert np.min(winch["WINCH_T"]) >= 0.0
+
+
+def test_with_exact_sensors_ten_followers_reach_the_reference_as_the_study_does(tmp_path):
+    """Section 6-5-2 flown: the winch leader and ten follower processes, the payload stream exact
+    (``--no-sensor-noise``), against the study of the same [sitl] settings at the same control rate.  With one
+    leader of eleven a payload at rest is held by the leader's 1/11 of the gain alone, so this is the check that
+    nothing in SITL pulls statically: HOME_POSITION's degE7 rounding of each vehicle's origin (2-4 mm) held the
+    payload 3.2 deg / 5 cm off for good before towline run passed the exact spawn points (agents.agent.local_origin)."""
+    name, duration = "ch6_single_leader_ten_followers", 40.0
+    sc = load_scenario(name, [], sitl=True)
+    out = tmp_path / "run"
+    opts = RunOptions(name, [], out, duration_s=duration, ports=RunPorts(**free_run_ports(sc.agents.n_agents)),
+                      ready_timeout_s=120, sensor_noise=False)  # fmt: skip
+    s = run(sc, opts)
+    host = {k: s["sitl"][k] for k in ("realtime_factor", "step_lag_ms_p99", "step_lag_ms_max")}
+    study_sc = load_scenario(name, [f"scenario.duration_s={duration}", "rates.control_rate_hz=100"], sitl=True)
+    study = summarize(run_towing_study(study_sc, progress=False))["payload"]
+    p = s["payload"]
+    assert s["sitl"]["agent_exit_reasons"] == ["mission complete"] * sc.agents.n_agents, s["sitl"]
+    # measured at 40 s: SITL 0.6 mm / 0.30 deg, the study 0.5 mm / 0.45 deg, both still in the slow attitude tail;
+    # the rounding's static offset was 5 cm / 3.2 deg.  1 cm and 1 deg sit between
+    assert p["final_position_error_m"] < 0.01, (p, host)
+    assert p["final_attitude_error_deg"] < 1.0, (p, host)
+    # settling (5 % / 3 deg band): measured 17.1-17.4 s in SITL, 18.5 s in the study; the last crossing of a slow tail
+    # moves with the run's delays, so 2.5 s
+    assert p["settling_time_s"] is not None, (p, host)
+    assert abs(p["settling_time_s"] - study["settling_time_s"]) < 2.5, (p, study, host)
