@@ -11,6 +11,7 @@ import json
 import numpy as np
 from sitl_helpers import free_run_ports, processes_naming
 
+from agents.ground import LIFT_STREAM_LOSS_S
 from agents.landing import DISARM_WAIT_S
 from agents.liftoff import CLIMB_SPEED_M_S, DISC_MARGIN_M, landing_duration_s
 from mission.catalog import load_scenario
@@ -61,3 +62,50 @@ def test_the_team_lands_the_payload_and_itself_after_the_mission(tmp_path):
     for ap in json.loads((out / "sim" / "sim_stats.json").read_text())["autopilots"]:
         assert not ap["armed"] and ap["landed"] and ap["offboard_loss_events"] == 0
         assert sum(ap["rejected"].values()) == 0
+
+
+def test_a_payload_stream_lost_during_the_landing_hands_the_team_to_hold_in_the_air(tmp_path):
+    """A landing failure path: the payload stream stops 6 s into the landing and stays off (fault injection,
+    ``--stream-outage``).  The plan runs on the stream's clock, so it pauses, each agent tracking its last
+    setpoint with its cable's feed-forward; after LIFT_STREAM_LOSS_S of silence every agent gives up with its
+    reason and hands its vehicle to PX4's hold -- no descent on dead reckoning, no landing blind -- and the
+    launcher tears down.  (What PX4's hold then does with the load is the autopilot's: the embedded one, as PX4
+    with MPC_USE_HTE = 0, clamps its vertical integrator at 1 g and lets a vehicle carrying three times its
+    weight sink: docs/px4-sitl.md, "The landing".)"""
+    overrides = ["scenario.finish=land", "scenario.start_altitude_m=2"]
+    name = "ch5_three_leaders"
+    sc = load_scenario(name, overrides, sitl=True)
+    out = tmp_path / "run"
+    mission_s, lost_after_s = 2.0, 6.0  # the outage from 6 s into the landing: levelled, descending
+    s = run(sc, RunOptions(name, overrides, out, duration_s=mission_s, ports=RunPorts(**free_run_ports(3)),
+                           ready_timeout_s=120, stream_outages=[(mission_s + lost_after_s, 600.0)]))  # fmt: skip
+
+    agents = [json.loads((out / "agents" / f"uav_{i:02d}.json").read_text()) for i in range(sc.agents.n_agents)]
+    reasons = [a["exit_reason"] for a in agents]
+    assert reasons == [f"landing: payload stream lost for {LIFT_STREAM_LOSS_S:g} s: hold"] * 3, reasons
+    assert processes_naming(out) == []
+    g = s["landing"]
+    assert g["agents_planned"] == 3 and not g["all_landed_and_disarmed"]
+    assert g["vehicles_landed"] == [False] * 3 and g["vehicles_disarmed"] == [False] * 3
+    end = json.loads((out / "mission.json").read_text())["mission_end_s"]
+    aps = json.loads((out / "sim" / "sim_stats.json").read_text())["autopilots"]
+    # each vehicle's last mode is PX4's hold, entered once the agents gave up: the stream's last sample (6 s in)
+    # plus LIFT_STREAM_LOSS_S, within a second (the agents' loop and MAVSDK's mode switch; measured 11.0 s)
+    handover = []
+    for ap in aps:
+        t_mode, mode = ap["mode_changes"][-1]
+        assert mode == "AUTO_LOITER", ap["mode_changes"]
+        handover.append(t_mode - end)
+    assert all(lost_after_s + LIFT_STREAM_LOSS_S - 0.5 < t < lost_after_s + LIFT_STREAM_LOSS_S + 1.0
+               for t in handover), handover  # fmt: skip
+    # until then the agents held the team in the air on their own feed-forward through the silence: the payload
+    # 0.5 m or more off the ground (it was descending from 1.5 m; measured 0.72 m at least) and every cable taut
+    # (10 kg on three: ~45 N; measured 43 N at least)
+    truth = np.load(out / "sim" / "truth.npz")
+    t = truth["t_s"] - end
+    silent = (t > lost_after_s + 2.0) & (t < min(handover) - 0.05)  # 2 s: stopping from the 0.5 m/s descent
+    assert silent.sum() > 100
+    assert (-truth["payload"][silent, 6]).min() > 0.5
+    assert truth["tension"][silent].min() > 20.0
+    # the payload's vertical speed that of a hold, not a fall (measured 0.11 m/s at most)
+    assert np.abs(truth["payload"][silent, 12]).max() < 0.2
