@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from agents.laws.consensus import Reference
 from agents.laws.ikp import IkpGeometry, IkpSolution, leader_reference, solve_ikp
-from sim_bridge.physics.towing import LeaderBodySpec, leader_body_from_scenario
+from sim_bridge.physics.towing import LeaderBodySpec, leader_body_from_scenario, winch_geometry
 from towline.attitude import antisym_vee, cross, dcm_to_mrp, mrp_kinematics, quat_to_dcm
 from towline.measurement import PayloadMeasurement
 from towline.payload import E3
@@ -91,14 +91,9 @@ class WinchLeaderLaw:
         R_l = quat_to_dcm(st.leader_q)
         p_l, p_o = self.body.attach_leader_m, self.body.attach_payload_m
         R_o = meas.R
-        pl_w, po_w = p_l @ R_l.T, p_o @ R_o.T
-        rho = (st.leader_r + pl_w) - (meas.position_m + po_w)
-        L = np.linalg.norm(rho, axis=-1)
-        rho_bar = rho / L[:, None]
-        rho_dot = (st.leader_v + cross(R_l @ st.leader_omega, pl_w)) - (
-            meas.velocity_m_s + cross(R_o @ meas.omega_rad_s, po_w)
-        )
-        lam = self.k_p * (L - sol.cable_lengths_m) + sol.tensions_N + self.k_d * np.sum(rho_dot * rho_bar, -1)
+        rho_bar, L, L_dot = winch_geometry(self.body, R_o, meas.position_m, meas.omega_rad_s, meas.velocity_m_s,
+                                           R_l, st.leader_r, st.leader_omega, st.leader_v)  # fmt: skip
+        lam = self.k_p * (L - sol.cable_lengths_m) + sol.tensions_N + self.k_d * L_dot
         g = self.gravity_m_s2
         force = -(self.body.mass_kg + self.payload_mass_share_kg) * g * E3 - self.beta * st.leader_v
         force = force - self.K * (st.leader_r - r_l_des)

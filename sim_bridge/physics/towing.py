@@ -1062,6 +1062,33 @@ def cable_forces_elastic(
     return -f_payload, f_payload, tension
 
 
+def winch_geometry(
+    leader: LeaderBodySpec,
+    R_o: Array,
+    r_o: Array,
+    omega_o: Array,
+    v_o: Array,
+    R_l: Array,
+    r_l: Array,
+    omega_l: Array,
+    v_l: Array,
+) -> tuple[Array, Array, Array]:
+    """The three winch cables' geometry (6-1) between a payload and the leader body: ``R`` (3, 3) body FRD ->
+    world NED, ``r`` m world, ``omega`` rad/s body, ``v`` m/s world, for the payload (``_o``) and the leader
+    (``_l``).  Returns the unit directions ``rho_bar_j`` (3, 3) world, payload point -> leader point (the force
+    on the payload per newton of tension), the lengths ``|rho_j|`` (3,) m and their rates d|rho_j|/dt (3,) m/s.
+    The one place outside the coupled kernel that computes them: the SITL server's cables (``winch_cables``)
+    and the leader's law (``agents.laws.winch``, 6-14) both call it."""
+    po_w, pl_w = leader.attach_payload_m @ np.asarray(R_o).T, leader.attach_leader_m @ np.asarray(R_l).T
+    rho = (np.asarray(r_l) + pl_w) - (np.asarray(r_o) + po_w)
+    length = np.linalg.norm(rho, axis=-1)
+    rho_bar = rho / np.maximum(length, 1e-12)[:, None]
+    rho_dot = (np.asarray(v_l) + np.cross(np.asarray(R_l) @ np.asarray(omega_l), pl_w)) - (
+        np.asarray(v_o) + np.cross(np.asarray(R_o) @ np.asarray(omega_o), po_w)
+    )
+    return rho_bar, length, np.sum(rho_dot * rho_bar, axis=-1)
+
+
 def winch_cables(
     leader: LeaderBodySpec,
     payload_q: Array,
@@ -1081,17 +1108,13 @@ def winch_cables(
     world), ``tension_N`` (3,) the winch tensions (negative commands pull nothing: clipped to 0 as ``step``
     does).  Returns (force on the payload at each ``attach_payload_m`` point (3, 3) N world
     = ``+T_j rho_bar_j``, the leader gets the negative at ``attach_leader_m``; cable lengths ``|rho_j|`` (3,) m;
-    their rates d|rho_j|/dt (3,) m/s), with ``rho_j`` of 6-1."""
-    R_o, R_l = quat_to_dcm(np.asarray(payload_q, dtype=float)), quat_to_dcm(np.asarray(leader_q, dtype=float))
-    po_w, pl_w = leader.attach_payload_m @ R_o.T, leader.attach_leader_m @ R_l.T
-    rho = (np.asarray(leader_r) + pl_w) - (np.asarray(payload_r) + po_w)
-    length = np.linalg.norm(rho, axis=-1)
-    rho_bar = rho / np.maximum(length, 1e-12)[:, None]
-    rho_dot = (np.asarray(leader_v) + np.cross(R_l @ np.asarray(leader_omega), pl_w)) - (
-        np.asarray(payload_v) + np.cross(R_o @ np.asarray(payload_omega), po_w)
-    )
+    their rates d|rho_j|/dt (3,) m/s), with ``rho_j`` of 6-1 (``winch_geometry``)."""
+    rho_bar, length, rate = winch_geometry(
+        leader, quat_to_dcm(np.asarray(payload_q, dtype=float)), payload_r, payload_omega, payload_v,
+        quat_to_dcm(np.asarray(leader_q, dtype=float)), leader_r, leader_omega, leader_v,
+    )  # fmt: skip
     t = np.maximum(np.asarray(tension_N, dtype=float), 0.0)
-    return rho_bar * t[:, None], length, np.sum(rho_dot * rho_bar, axis=-1)
+    return rho_bar * t[:, None], length, rate
 
 
 def energy(spec: TowingSpec, x: Array) -> float:
