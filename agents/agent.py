@@ -190,13 +190,26 @@ def origin_failure(info: dict) -> str:
             f"(allowed {LOCAL_ORIGIN_TOLERANCE_M} m): a wrong origin or a wrong vehicle")  # fmt: skip
 
 
+def _leader_error(sc: Scenario, t_mission_s: float, changes, ref_origin_m, meas):
+    """A leader's reference at ``t_mission_s`` (``reference_at`` with the live ``changes``), moved from the start
+    pose to the shared frame by ``ref_origin_m``, and its true error e (6,) = [sigma - sigma_des; r - r_des]."""
+    from agents.laws.consensus import Reference
+
+    ref = reference_at(sc, t_mission_s, changes)
+    ref = Reference(ref.sigma, ref.R, ref.r + ref_origin_m)
+    return ref, np.concatenate([meas.sigma - ref.sigma, meas.position_m - ref.r])
+
+
 class AgentLaw:
     """The laws of one UAV row: a leader (its true error from the reference) or a
     follower (its own observer), then the cable law. Pure apart from its own state."""
 
+    actuators = None  # no actuator stream besides the acceleration setpoints (``WinchAgentLaw`` has one)
+
     def __init__(self, sc: Scenario, uav: int):
         sc = believed(sc)  # the payload as this agent's model has it (scenario model_error; the truth otherwise)
         self.sc = sc
+        self.mass_kg = sc.vehicles.mass_kg
         lay = agent_layout(sc)
         self.row = uav
         self.is_leader = uav in set(lay.leader_rows.tolist())
@@ -253,8 +266,7 @@ class AgentLaw:
             rate = self.observer.control_inputs(self.state, meas).rate6
             rate = rate.reshape(1, 6)
         else:
-            ref = reference_at(self.sc, t_mission_s, self.reference_changes)
-            e = np.concatenate([meas.sigma - ref.sigma, meas.position_m - (ref.r + self.ref_origin_m)])[None]
+            e = _leader_error(self.sc, t_mission_s, self.reference_changes, self.ref_origin_m, meas)[1][None]
             rate = meas.nu[None]
         cc = cable_commands(
             self.ca, meas.R, meas.sigma, meas.nu, meas.position_m, e, rate, uav_pos[None], uav_vel[None]
@@ -294,13 +306,10 @@ class WinchAgentLaw:
         pass  # no observer
 
     def force(self, t_mission_s: float, meas, dt: float, pos, vel) -> tuple[np.ndarray | None, np.ndarray]:
-        from agents.laws.consensus import Reference
         from agents.laws.winch import LeaderBodyState
 
         att = self.own["att"]
-        ref = reference_at(self.sc, t_mission_s, self.reference_changes)
-        ref = Reference(ref.sigma, ref.R, ref.r + self.ref_origin_m)
-        e = np.concatenate([meas.sigma - ref.sigma, meas.position_m - ref.r])
+        ref, e = _leader_error(self.sc, t_mission_s, self.reference_changes, self.ref_origin_m, meas)
         if att is None:  # no attitude yet: nothing to send (the vehicle holds)
             self.actuators = None
             return None, e
@@ -389,13 +398,17 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
         from towline.winch_link import BODY_MAX_FORCE_N
 
         opts = replace(opts, max_thrust_N=opts.max_thrust_N or BODY_MAX_FORCE_N, max_tilt_deg=89.9)
+    else:  # the limits the mission and the landing fly with: the options', else the scenario's vehicle
+        v = sc.vehicles
+        opts = replace(opts, max_thrust_N=v.max_thrust_N if opts.max_thrust_N is None else opts.max_thrust_N,
+                       max_tilt_deg=v.max_tilt_deg if opts.max_tilt_deg is None else opts.max_tilt_deg)  # fmt: skip
     # with the winch leader as vehicle 0 the followers' cable rows start at 0 with vehicle 1
     row = opts.uav - 1 if sc.agents.leader_kind == "winch" else opts.uav
     law = WinchAgentLaw(sc) if winch else AgentLaw(sc, row)
     law.warm_up()
     g = sc.payload.gravity_m_s2
-    m = law.mass_kg if winch else sc.vehicles.mass_kg
-    origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
+    m = law.mass_kg
+    geo_origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)  # shared NED
     dt = 1.0 / sc.sitl.control_rate_hz
     stats = AgentStats()
     rx = PayloadStreamReceiver(opts.key, port=opts.stream_port, fault=_fault(opts, sc)) if opts.key else None
@@ -409,7 +422,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
 
         cmd = CommandReceiver(opts.command_key, opts.uav + 1, opts.command_port, opts.geofence_m)
     url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
-    own = {"pv": None, "home": None, "armed": None, "in_air": None, "heading_deg": None, "flight_mode": None}
+    own = {"pv": None, "origin": None, "armed": None, "in_air": None, "heading_deg": None, "flight_mode": None}
     config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
     try:
         async with Mavsdk(config) as mavsdk:
@@ -423,10 +436,10 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
             def on_home(h, _ud=None):
                 if stats.origin is not None:  # the local origin is fixed at the first HOME (it moves when armed)
                     return
-                home = ned_from_geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m, origin)
+                home = ned_from_geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m, geo_origin)
                 use, stats.origin = local_origin(home, opts.local_origin_m)
                 if use is not None:
-                    own["home"] = use  # the shared-frame NED of the vehicle's LOCAL_NED origin
+                    own["origin"] = use  # the shared-frame NED of the vehicle's LOCAL_NED origin
                 else:
                     own["origin_rejected"] = origin_failure(stats.origin)
 
@@ -594,8 +607,7 @@ async def _mission_loop(
     flying offboard at the hover formation and ready (the lift flew up to the mission start).  Returns the
     last acceleration setpoint sent (None if none) and whether the vehicle is still in offboard: where a
     landing takes over."""
-    max_thrust = opts.max_thrust_N if opts.max_thrust_N is not None else sc.vehicles.max_thrust_N
-    max_tilt = opts.max_tilt_deg if opts.max_tilt_deg is not None else sc.vehicles.max_tilt_deg
+    max_thrust, max_tilt = opts.max_thrust_N, opts.max_tilt_deg  # resolved by run_agent
     mission_started = False
     held_for_stream = False
     stream_ok_since = None
@@ -629,7 +641,7 @@ async def _mission_loop(
         c0 = stats.charge("estimate", c0)
         now = time.monotonic()
         pv = own["pv"]
-        if pv is None or own["home"] is None:
+        if pv is None or own["origin"] is None:
             if own.get("origin_rejected"):
                 stats.exit_reason = own["origin_rejected"]
                 return last_a, offboard
@@ -638,7 +650,7 @@ async def _mission_loop(
         if now - pv[2] > 2.0:
             stats.exit_reason = "vehicle link lost"
             return last_a, offboard
-        uav_pos, uav_vel = own["home"] + pv[0], pv[1]
+        uav_pos, uav_vel = own["origin"] + pv[0], pv[1]
         if start_pos is None:
             start_pos = uav_pos.copy()
         stream_ok = meas is not None and odom is not None and now - odom.arrival_s < opts.stream_timeout_s
@@ -727,7 +739,7 @@ async def _mission_loop(
             # saves the thread-pool round trip the async wrapper pays per setpoint (~a third of the
             # agent's CPU at 100 Hz, which 13 agents on two cores cannot afford)
             off._plugin.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
-            if getattr(law, "actuators", None) is not None:  # the winch leader: torque and tensions, same tick
+            if law.actuators is not None:  # the winch leader: torque and tensions, same tick
                 _send_actuators(off, *law.actuators)
             last_a = a
             stats.setpoints += 1

@@ -69,7 +69,7 @@ async def _preflight(opts, rx, own, dt) -> dict | str:
         if own.get("origin_rejected"):
             return f"preflight: {own['origin_rejected']}"
         if now > deadline:
-            if pv is None or own["home"] is None:
+            if pv is None or own["origin"] is None:
                 return "preflight: vehicle has no local position (no LOCAL_POSITION_NED/HOME_POSITION)"
             if odom is None:
                 bad = rx.rejected
@@ -78,7 +78,7 @@ async def _preflight(opts, rx, own, dt) -> dict | str:
                 return "preflight: no payload stream"
             return "preflight: payload stream stalled"
         fresh = odom is not None and now - odom.arrival_s < opts.stream_timeout_s
-        if pv is not None and own["home"] is not None and fresh:
+        if pv is not None and own["origin"] is not None and fresh:
             if not samples or odom.time_usec != samples[-1].time_usec:
                 samples.append(odom)
             if samples[-1].arrival_s - samples[0].arrival_s >= PREFLIGHT_SAMPLE_S:
@@ -104,7 +104,7 @@ async def _preflight(opts, rx, own, dt) -> dict | str:
         return f"preflight: payload not on the ground ({-ground[2]:.2f} m above the origin's altitude)"
     R = samples[-1].R
     yaw = math.atan2(R[1, 0], R[0, 0])
-    return {"payload_ground_m": ground, "payload_yaw_rad": yaw, "start_m": own["home"] + p,
+    return {"payload_ground_m": ground, "payload_yaw_rad": yaw, "start_m": own["origin"] + p,
             "stream_rejected": rx.rejected}  # fmt: skip
 
 
@@ -142,7 +142,7 @@ async def ground_start(sc, opts, law, rx, own, off, action, stats, dt) -> bool:
     log.info("uav %d: preflight passed; payload on the ground at %s", uav, found["payload_ground_m"].round(2))
     if opts.ready_file is not None:
         opts.ready_file.write_text(json.dumps({"preflight": "passed"}))
-    home = own["home"].copy()  # shared NED of the vehicle's LOCAL_NED origin (as the mission loop converts)
+    origin = own["origin"].copy()  # shared NED of the vehicle's LOCAL_NED origin (as the mission loop converts)
     heading = own.get("heading_deg")
     yaw_deg = float(heading) if heading is not None else math.nan  # keep the heading it stands with
     if not math.isfinite(yaw_deg):
@@ -171,7 +171,7 @@ async def ground_start(sc, opts, law, rx, own, off, action, stats, dt) -> bool:
             next_tick = await _tick(next_tick, dt)
             continue
         sp = plan.setpoint(max(t, 0.0))
-        p, v, a = sp.position_m - home, sp.velocity_m_s, sp.accel_m_s2
+        p, v, a = sp.position_m - origin, sp.velocity_m_s, sp.accel_m_s2
         off._plugin.set_position_velocity_acceleration_ned(
             PositionNedYaw(float(p[0]), float(p[1]), float(p[2]), yaw_deg),
             VelocityNedYaw(float(v[0]), float(v[1]), float(v[2]), yaw_deg),
@@ -197,7 +197,7 @@ async def ground_start(sc, opts, law, rx, own, off, action, stats, dt) -> bool:
         if t >= plan.duration_s - CHECK_WINDOW_S and odom.time_usec != last_usec:
             last_usec = odom.time_usec
             attach = odom.position_m + odom.R @ law.ca.model.attachment_m[uav]
-            cables.append(float(np.linalg.norm(own["home"] + pv[0] - attach)))
+            cables.append(float(np.linalg.norm(own["origin"] + pv[0] - attach)))
             heights.append(found["payload_ground_m"][2] - odom.position_m[2])
         if t >= plan.duration_s:
             break

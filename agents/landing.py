@@ -69,8 +69,7 @@ async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboar
     from agents.agent import OFFBOARD_AFTER_SETPOINTS, _switch, limit_accel, track_accel
 
     uav, g, m = opts.uav, sc.payload.gravity_m_s2, sc.vehicles.mass_kg
-    max_thrust = opts.max_thrust_N if opts.max_thrust_N is not None else sc.vehicles.max_thrust_N
-    max_tilt = opts.max_tilt_deg if opts.max_tilt_deg is not None else sc.vehicles.max_tilt_deg
+    max_thrust, max_tilt = opts.max_thrust_N, opts.max_tilt_deg  # resolved by run_agent
     end_s = opts.mission_end_s
     a = np.asarray(last_accel, dtype=float) if last_accel is not None else None  # None: no mission setpoint
     offboard = in_offboard
@@ -115,8 +114,8 @@ async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboar
     descent = landing_height_m(height)
     formation = hover_formation(sc, (float(odom.position_m[0]), float(odom.position_m[1]), ground_z),
                                 math.atan2(R[1, 0], R[0, 0]))  # fmt: skip
-    home = own["home"].copy()
-    plan = LandingPlanner(sc, uav, home + pv[0], formation, descent, a)
+    origin = own["origin"].copy()  # shared NED of the vehicle's LOCAL_NED origin
+    plan = LandingPlanner(sc, uav, origin + pv[0], formation, descent, a)
     stats.landing = {
         "landing_start_s": end_s, "plan_sample_s": odom.time_usec * 1e-6,
         "payload_start_m": odom.position_m.tolist(), "payload_height_m": height, "descent_height_m": descent,
@@ -151,7 +150,7 @@ async def land(sc, opts, rx, own, off, action, stats, dt, last_accel, in_offboar
             return True
         if (mode := left_offboard()) is not None:
             return _fail(stats, uav, f"landing: the vehicle left offboard for {mode} (failsafe?) in the {phase} phase")
-        pos, vel = home + pv[0], pv[1]
+        pos, vel = origin + pv[0], pv[1]
         if flying:
             sp = plan.setpoint(t)
             if sp.phase != phase:

@@ -107,7 +107,7 @@ class _Stream:
 def _run_preflight(stream_key: bytes, agent_key: bytes, **motion) -> dict | str:
     stream = _Stream(stream_key)
     rx = PayloadStreamReceiver(agent_key, port=stream.port)
-    own = {"pv": (np.zeros(3), np.zeros(3), time.monotonic()), "home": np.zeros(3), "armed": False, "in_air": False}
+    own = {"pv": (np.zeros(3), np.zeros(3), time.monotonic()), "origin": np.zeros(3), "armed": False, "in_air": False}
     opts = AgentOptions(uav=0, preflight_timeout_s=2.0)
 
     async def main():
