@@ -40,6 +40,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from agents.laws.setup import agent_layout
 from mission.monitor import AGENT_COMPID, SERVER_SYSID, bus_socket
 from sim_bridge.server import check_simulable, load_truth
+from towline.jsonfile import write_json_atomic
 from towline.keys import write_key
 from towline.mavlink_signing import decode_datagram
 from towline.scenario import Scenario, ScenarioError
@@ -476,9 +477,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         _wait_for(all_ready, opts.ready_timeout_s, f"{n} agents to connect", children)
         mission = mission_window(sc, logger.sim_time_s, opts.lead_in_s, duration)
         start = mission["mission_start_s"]
-        tmp = mission_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(mission))
-        tmp.replace(mission_file)
+        write_json_atomic(mission_file, mission)
         log.info(
             "%d agents ready after %.1f s; mission from t = %.1f s for %.1f s",
             n,
@@ -527,6 +526,4 @@ def _teardown(children: Children, logger: MonitorLogger, out: Path) -> None:
 
 
 def _write_summary(out: Path, summary: dict) -> None:
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    tmp.replace(out / "summary.json")  # a reader never sees half a file
+    write_json_atomic(out / "summary.json", summary, indent=2)

@@ -43,6 +43,7 @@ from sim_bridge.vehicles import IDLE, PointVehicle, VehicleCommand
 from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.cables import hover_attachment_forces, mu_for_cable_angle
 from towline.faults import FaultInjector, FaultSpec, stream_seed
+from towline.jsonfile import write_json_atomic
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 from towline.winch_link import BODY_MAX_FORCE_N, TORQUE_SCALE_NM
@@ -637,9 +638,7 @@ class SimServer:
         next_outage_check = 0.0 if self.opts.stream_outages and self.opts.mission_file is not None else None
         behind_logged = False
         if self.opts.ready_file is not None:
-            tmp = self.opts.ready_file.with_suffix(".tmp")  # atomic: towline run reads it as soon as it exists
-            tmp.write_text(json.dumps(self.ready_info()) + "\n")
-            tmp.replace(self.opts.ready_file)
+            write_json_atomic(self.opts.ready_file, self.ready_info())  # towline run reads it once it exists
         try:
             while not self._stop.is_set() and (end is None or k * dt < end - 1e-12):
                 self.step(k)
