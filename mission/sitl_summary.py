@@ -269,8 +269,7 @@ def landing_summary(sc: Scenario, truth, mission: dict, agents: list, autopilots
                  "phase_times_s": phases}  # fmt: skip
     if ta.size < 2:
         return out
-    q = x[:, :4] * np.where(x[:, :1] < 0.0, -1.0, 1.0)
-    R = quat_to_dcm(q)
+    R = quat_to_dcm(x[:, :4])  # either sign of the quaternion: the same rotation
     height = ground_z - x[:, 6]
     rim = np.einsum("tij,nj->tni", R, rim_points(36, sc.payload.radius_m, np.array(sc.payload.cog_offset_m)))
     rim_z = rim[..., 2].max(axis=1) + x[:, 6]  # the rim's lowest point (NED: largest z)
@@ -278,6 +277,8 @@ def landing_summary(sc: Scenario, truth, mission: dict, agents: list, autopilots
     vz = x[:, 12]  # CoG velocity, world NED: down is positive
     desc = (ta >= phases["descend"][0]) & (ta < phases["descend"][1]) if phases else np.zeros(ta.size, bool)
     disarmed = [p.get("disarmed_at_s") if p else None for p in plans]
+    landed = [bool(ap.get("landed")) for ap in autopilots]
+    off = [not ap.get("armed", True) for ap in autopilots]
     out.update({
         "payload_on_ground": bool(abs(height[-1]) < LANDING_ON_GROUND_M
                                   and np.linalg.norm(x[-1, 10:13]) < LANDING_AT_REST_M_S),
@@ -288,10 +289,9 @@ def landing_summary(sc: Scenario, truth, mission: dict, agents: list, autopilots
         "max_descent_speed_m_s": float(vz[desc].max()) if desc.any() else None,
         "min_tension_descent_N": float(truth["tension"][after][desc].min()) if desc.any() else None,
         "final_vehicle_altitude_max_m": float(-truth["vehicle_pos"][-1, :, 2].min()),
-        "vehicles_landed": [bool(ap.get("landed")) for ap in autopilots],
-        "vehicles_disarmed": [not ap.get("armed", True) for ap in autopilots],
-        "all_landed_and_disarmed": bool(autopilots) and all(ap.get("landed") and not ap.get("armed", True)
-                                                            for ap in autopilots),
+        "vehicles_landed": landed,
+        "vehicles_disarmed": off,
+        "all_landed_and_disarmed": bool(autopilots) and all(landed) and all(off),
         "disarmed_by": [p.get("disarmed_by") if p else None for p in plans],
         "all_disarmed_after_s": (max(disarmed) - start) if disarmed and None not in disarmed else None,
     })  # fmt: skip
