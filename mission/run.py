@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from agents.laws.setup import agent_layout
+from agents.laws.setup import leader_agents
 from mission.monitor import AGENT_COMPID, SERVER_SYSID, bus_socket
 from sim_bridge.server import check_simulable, load_truth
 from towline.jsonfile import write_json_atomic
@@ -455,7 +455,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
         if opts.autopilot == "px4":
             _configure_px4(sc, n)
-        leaders = set(agent_layout(sc).leader_rows.tolist())
+        leaders = set(leader_agents(sc))  # the winch leader too: it takes live changes as UAV leaders do
         origins = _local_origins(out / "sim_ready", n)
         for i in range(n):
             command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never

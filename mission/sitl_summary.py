@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.laws.setup import agent_layout, reference_at
+from agents.laws.setup import agent_layout, leader_agents, reference_at
 from mission.metrics import summarize
 from mission.study import StudyResult
 from mission.trace import write_trace
@@ -57,7 +57,7 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         k0 = min(int(np.searchsorted(t_all, mission["lift_start_s"])), t_all.size - 1)
         origin = truth["payload"][k0, 4:7] + origin
     lay = agent_layout(sc)
-    changes, leaders_agree = _reference_changes(out, lay.leader_rows, start)
+    changes, leaders_agree = _reference_changes(out, leader_agents(sc), start)
     ref = np.zeros((t.size, 6))
     for k, tk in enumerate(t):
         r = reference_at(sc, tk, changes)
@@ -199,12 +199,12 @@ def _winch_leader(sc: Scenario, truth, sel, state, ref, extra: dict) -> tuple[np
     return lw, lfb
 
 
-def _reference_changes(out: Path, leader_rows, mission_start_s: float) -> tuple[list[ReferenceChange], bool]:
+def _reference_changes(out: Path, leaders, mission_start_s: float) -> tuple[list[ReferenceChange], bool]:
     """The live reference changes the leaders accepted (on the mission clock), and whether every leader
     accepted the same ones (one broadcast command to all: they should)."""
     seen = []
-    for row in leader_rows:
-        stats = _read_json(out / "agents" / f"uav_{int(row):02d}.json")
+    for uav in leaders:
+        stats = _read_json(out / "agents" / f"uav_{int(uav):02d}.json")
         if stats is not None:
             seen.append(stats.get("reference_changes") or [])
     if not seen:

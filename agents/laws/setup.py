@@ -107,6 +107,14 @@ def agent_layout(sc: Scenario, alone: bool = False) -> AgentLayout:
     return AgentLayout(pts, np.arange(0), np.arange(a.n_followers))
 
 
+def leader_agents(sc: Scenario) -> tuple[int, ...]:
+    """The agent (process, vehicle) indices of the leaders in SITL: the chapter 6 winch leader is vehicle 0, before
+    the single-cable followers; UAV leaders are their cable rows (``agent_layout``)."""
+    if sc.agents.leader_kind == "winch":
+        return (0,)
+    return tuple(int(r) for r in agent_layout(sc).leader_rows)
+
+
 def payload_model(sc: Scenario, alone: bool = False) -> PayloadModel:
     p = sc.payload
     return PayloadModel(
