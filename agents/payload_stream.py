@@ -56,6 +56,20 @@ _SO_TIMESTAMP = 29
 _TIMEVAL = struct.Struct("@ll")
 
 
+def wall_minus_monotonic_s(tries: int = 3) -> float:
+    """``time.time() - time.monotonic()`` now, from the tightest of ``tries`` monotonic brackets around one
+    wall-clock read: a process descheduled between two clock reads (tens of ms on a loaded two-core host)
+    would otherwise shift an arrival time by the whole pause."""
+    best_width, best = float("inf"), 0.0
+    for _ in range(tries):
+        a = time.monotonic()
+        w = time.time()
+        b = time.monotonic()
+        if b - a < best_width:
+            best_width, best = b - a, w - 0.5 * (a + b)
+    return best
+
+
 def covariance21_to_matrix(cov21) -> Array:
     """A MAVLink 21-element row-major upper triangle -> the symmetric (6, 6) matrix."""
     c = np.asarray(cov21, dtype=float)
@@ -239,6 +253,7 @@ class PayloadStreamReceiver:
         # --- issue 7: the fault layer sits in front of feed(); the plain path is untouched ---
         self.fault = fault
         self._kernel_time = False
+        self._last_arrival_s = float("-inf")  # behind the fault layer: arrivals kept in receive order
         if fault is not None:
             self.counters.update(fault_dropped=0, fault_delayed=0)
             self.feed = self._feed_through_fault  # type: ignore[method-assign]
@@ -325,6 +340,7 @@ class PayloadStreamReceiver:
         would reorder datagrams that really arrived far apart (and count genuine ones as replayed)."""
         accepted = self.release_due(time.monotonic())
         sock = self.sock
+        offset = wall_minus_monotonic_s() if self._kernel_time else 0.0  # once per poll: one pause shifts all
         for _ in range(max_datagrams):
             try:
                 data, anc, _, _ = sock.recvmsg(65535, 64)
@@ -339,7 +355,12 @@ class PayloadStreamReceiver:
             for level, kind, raw in anc:
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(raw) >= _TIMEVAL.size:
                     sec, usec = _TIMEVAL.unpack_from(raw)
-                    arrival = min(now, now - (time.time() - (sec + usec * 1e-6)))  # wall -> monotonic clock
+                    arrival = sec + usec * 1e-6 - offset  # wall -> monotonic clock
+            # A socket's queue is first in, first out: a datagram read later did not arrive earlier (a wall
+            # clock step or an offset error must not reorder what the kernel delivered in order), nor later
+            # than it was read.
+            arrival = min(now, max(arrival, self._last_arrival_s))
+            self._last_arrival_s = arrival
             accepted += self.feed(data, arrival)
         return accepted
 

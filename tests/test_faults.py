@@ -258,33 +258,52 @@ def test_an_unanswered_or_refused_offboard_switch_does_not_stop_the_agent():
     assert asyncio.run(attempt_until_switched()) == [False, False, True] and len(calls) == 3
 
 
+def _send_spaced(frames, port: int, spacing_s: float) -> float:
+    """Send ``frames`` to ``port`` on loopback ``spacing_s`` apart (busy wait); returns the worst lateness [s]."""
+    import socket
+
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    worst = 0.0
+    t0 = time.monotonic()
+    for k, f in enumerate(frames):
+        due = t0 + spacing_s * k
+        while time.monotonic() < due:
+            pass
+        tx.sendto(f, ("127.0.0.1", port))
+        worst = max(worst, time.monotonic() - due)
+    tx.close()
+    return worst
+
+
 def test_a_burst_read_at_once_keeps_its_real_spacing_behind_the_fault_layer():
     # Why: an agent polls at 100 Hz, so it reads several stream datagrams at once (hundreds after a
     # stall). The fault layer must delay and jitter each from its real (kernel) arrival time: with a
     # read-time arrival, 5 ms of jitter shuffled a 0.6 s burst and counted genuine frames as replayed.
+    # The premise is frames 4 ms apart on the wire; a sender descheduled for 0.5 s (seen once in CI) bunches
+    # 125 frames whose 5 ms jitter then reorders them by more than the 0.5 s late window: that is a real
+    # replay by the policy, not the receiver's fault. Such a try is repeated (lateness bound 10 ms: it
+    # bunches at most 3 frames, 10 ms of signing time).
     import select
-    import socket
 
-    sig = Signer(KEY)
-    fault = FaultInjector(FaultSpec(delay_ms=20.0, jitter_ms=5.0), seed=4)
-    with PayloadStreamReceiver(KEY, port=0, bind_addr="127.0.0.1", fault=fault) as rx:
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        frames = []
-        for _ in range(150):  # 0.6 s of 250 Hz stream, 4 ms apart in signing time and on the wire
-            sig.ts += 400
-            frames.append(sig(imu_msg(), ts=sig.ts))
-        t0 = time.monotonic()
-        for k, f in enumerate(frames):
-            while time.monotonic() < t0 + 0.004 * k:
-                pass
-            tx.sendto(f, ("127.0.0.1", rx.port))
-        tx.close()
-        time.sleep(0.1)  # the receiver "stalled": everything is read in one burst below
-        select.select([rx], [], [], 1.0)
-        rx.poll()
-        time.sleep(0.05)
-        rx.poll()
-        c = rx.counters
-        assert c["datagrams"] == 150 and rx.rejected == 0  # nothing genuine counted as an attack
-        assert c["accepted"] + c["late"] == 150
-        assert c["late"] <= 0.25 * 150  # only neighbours (4 ms apart) swap under 5 ms of jitter
+    for _attempt in range(5):
+        sig = Signer(KEY)
+        fault = FaultInjector(FaultSpec(delay_ms=20.0, jitter_ms=5.0), seed=4)
+        with PayloadStreamReceiver(KEY, port=0, bind_addr="127.0.0.1", fault=fault) as rx:
+            frames = []
+            for _ in range(150):  # 0.6 s of 250 Hz stream, 4 ms apart in signing time and on the wire
+                sig.ts += 400
+                frames.append(sig(imu_msg(), ts=sig.ts))
+            late_s = _send_spaced(frames, rx.port, 0.004)
+            time.sleep(0.1)  # the receiver "stalled": everything is read in one burst below
+            select.select([rx], [], [], 1.0)
+            rx.poll()
+            time.sleep(0.05)
+            rx.poll()
+            c = rx.counters
+        if late_s <= 0.010:
+            break
+    else:
+        raise AssertionError(f"the sender could not keep 4 ms spacing in 5 tries (last {late_s * 1e3:.0f} ms late)")
+    assert c["datagrams"] == 150 and rx.rejected == 0, c  # nothing genuine counted as an attack
+    assert c["accepted"] + c["late"] == 150
+    assert c["late"] <= 0.25 * 150  # only neighbours (4 ms apart) swap under 5 ms of jitter
