@@ -203,7 +203,12 @@ def hanging_pose(geom, lengths, psi, r0, R_start, strings: str):
         constraints=[cons],
         options={"ftol": 1e-14, "maxiter": 500},
     )
-    assert res.success, res.message
+    # SLSQP's status 8 ("Positive directional derivative for linesearch") at this ftol is its line search
+    # meeting rounding at the optimum: on an AMD EPYC host two slack cases stopped so at the rigid links' pose
+    # (to 1e-8) with the objective 2.5e-14 below -1.5, i.e. the constraints off by ~1e-14 m^2. Accepted only
+    # with every constraint met to 1e-9 m^2 (1 nm on a metre cable); the caller's pose checks still judge it.
+    violation = np.max(np.abs(cons["fun"](res.x)) if strings == "rigid" else np.maximum(0.0, -cons["fun"](res.x)))
+    assert res.success or (res.status == 8 and violation < 1e-9), (res.message, violation)
     return pose(res.x)
 
 
