@@ -23,7 +23,9 @@ mission (observers start: all airborne, cables taut) -> hold, or (``scenario.fin
 ``agents.landing``) the landing: level, descend together until the payload rests on the ground, release the
 tension, slack the cable, move out beside the payload, land and disarm (``exit_reason`` 'landed').  A failed
 check exits cleanly with ``exit_reason`` saying which.  Failsafes: payload stream older than
-``stream_timeout_s`` -> hold; vehicle link lost -> clean exit.  Safety: the commanded
+``stream_timeout_s`` -> hold where it is, in offboard, still carrying its cable's share at the last attitude seen
+(``_loaded_hold``; the winch leader, or a UAV agent that never saw the payload, hands over to the autopilot's
+hold), back to the mission once the stream is healthy for ``stream_resume_s``; vehicle link lost -> clean exit.  Safety: the commanded
 acceleration is limited in magnitude and tilt, and a geofence around the start holds.
 """
 
@@ -569,13 +571,13 @@ HOLD_KD_S = np.array([1.8, 1.8, 4.0])
 
 
 def _loaded_hold(law: AgentLaw, meas, uav_pos, m: float, g: float) -> tuple[np.ndarray, np.ndarray]:
-    """A follower's hold after a leader loss: where to stay (``uav_pos``, shared NED) and the acceleration
-    its own cable law commands for the payload at rest where it is now with no error (Prop 5-2.1 with
-    e = 0, nu = 0: its share of the gravity compensation at the current attitude, 2-25, through its
-    cable), the feed-forward of its ``track_accel`` hold. Through the mission's acceleration setpoints (not a
-    position setpoint) because, measured, a position setpoint with this feed-forward doubled the follower's
-    thrust and lifted the payload 0.9 m (the autopilot's frozen velocity integrator added the share again);
-    PX4's own hold (no feed-forward) let it sink 0.8 m."""
+    """A UAV agent's hold (a follower after a leader loss; any UAV agent after a payload-stream loss): where to
+    stay (``uav_pos``, shared NED) and the acceleration its own cable law commands for the payload at rest where
+    it is now with no error (Prop 5-2.1 with e = 0, nu = 0: its share of the gravity compensation at the current
+    attitude, 2-25, through its cable), the feed-forward of its ``track_accel`` hold. Through the mission's
+    acceleration setpoints (not a position setpoint) because, measured, a position setpoint with this
+    feed-forward doubled the follower's thrust and lifted the payload 0.9 m (the autopilot's frozen velocity
+    integrator added the share again); PX4's own hold (no feed-forward) let it sink 0.8 m."""
     z6 = np.zeros((1, 6))
     cc = cable_commands(law.ca, meas.R, meas.sigma, np.zeros(6), meas.position_m, z6, z6, uav_pos[None],
                         np.zeros((1, 3)))  # fmt: skip
@@ -583,6 +585,15 @@ def _loaded_hold(law: AgentLaw, meas, uav_pos, m: float, g: float) -> tuple[np.n
     if not np.all(np.isfinite(a_ff)):
         a_ff = np.zeros(3)  # a zero acceleration setpoint: the autopilot's hover
     return np.asarray(uav_pos, dtype=float).copy(), a_ff
+
+
+def _fly_hold(off, AccelerationNed, hold_sp, uav_pos, uav_vel, g: float, max_thrust_accel: float, max_tilt_deg: float):
+    """One tick of a ``_loaded_hold``: PX4's position-loop gains about the held point, its feed-forward, the
+    mission's limits, sent as the acceleration setpoint; returns it."""
+    a = track_accel(hold_sp[1], hold_sp[0], np.zeros(3), uav_pos, uav_vel, HOLD_KP_S2, HOLD_KD_S)
+    a = limit_accel(a, g, max_thrust_accel, max_tilt_deg)
+    off._plugin.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
+    return a
 
 
 def _read_mission(opts: AgentOptions) -> bool:
@@ -619,7 +630,9 @@ async def _mission_loop(
     if tone_k is not None:
         stats.liveness = {"tone_hz": plan.frequencies_hz[tone_k], "tone_force_N": plan.tone_force_N}
     leader_lost = None
-    hold_sp = None  # after a leader loss: (position shared NED, acceleration feed-forward)
+    hold_sp = None  # after a leader loss or a stream loss: (position shared NED, acceleration feed-forward)
+    stream_hold = False  # hold_sp is the stream loss's (left when the stream is back), not the leader loss's
+    last_meas = None  # the last measurement of a healthy stream: the stream-loss hold's attitude
     ready = in_offboard
     offboard = in_offboard
     start_pos = None
@@ -659,12 +672,26 @@ async def _mission_loop(
             stream_ok_since = None
             if watch is not None:
                 watch.reset()  # the leaders hold too (their tones stop): judge afresh once flying again
-            if offboard:
+            if offboard and not held_for_stream:
                 log.warning("uav %d: payload stream lost: hold", opts.uav)
-                if await _switch(off.stop, "stop (hold)", opts.uav):  # else: again next tick
+                if hold_sp is None and last_meas is not None and isinstance(law, AgentLaw):
+                    # a UAV agent in the mission holds where it is with its cable's share of the payload's
+                    # weight at the last attitude it saw (_loaded_hold): PX4's own hold has no feed-forward and,
+                    # measured, let the payload sink 1.4 m in a 2 s outage (tests/test_faults_run.py)
+                    hold_sp = _loaded_hold(law, last_meas, uav_pos, m, g)
+                    stream_hold = True
                     stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
+                    held_for_stream = True
+                elif hold_sp is not None:  # already in the leader-loss hold, which needs no stream
+                    stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
+                    held_for_stream = True
+                elif await _switch(off.stop, "stop (hold)", opts.uav):  # the winch leader, or no pose seen yet:
+                    stats.holds.append({"t_wall": now, "reason": "payload stream lost"})  # the autopilot's hold
                     offboard = False
                     held_for_stream = True
+            if hold_sp is not None and offboard:
+                last_a = _fly_hold(off, AccelerationNed, hold_sp, uav_pos, uav_vel, g, max_thrust / m, max_tilt)
+                stats.setpoints += 1
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
             continue
         if stream_ok_since is None:
@@ -672,9 +699,15 @@ async def _mission_loop(
         if held_for_stream and now - stream_ok_since < opts.stream_resume_s:
             # a returning stream must be healthy for a while before the vehicle leaves hold: its first
             # samples may pair a fresh IMU with a stale pose, and a flapping stream must not flap the vehicle
+            if hold_sp is not None and offboard:
+                last_a = _fly_hold(off, AccelerationNed, hold_sp, uav_pos, uav_vel, g, max_thrust / m, max_tilt)
+                stats.setpoints += 1
             await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
             continue
         held_for_stream = False
+        if stream_hold:  # the stream is back: the mission goes on from where the laws left it
+            hold_sp, stream_hold = None, False
+        last_meas = meas
         if not ready and opts.ready_file is not None:
             opts.ready_file.write_text(json.dumps({"t_sim_s": t_sim}))
             ready = True
@@ -710,10 +743,7 @@ async def _mission_loop(
         if leader_lost is not None:
             # a leader no longer flies: this follower stops amplifying what it cannot interpret and holds where
             # it is, still carrying its cable's share of the payload's weight (_loaded_hold)
-            a = track_accel(hold_sp[1], hold_sp[0], np.zeros(3), uav_pos, uav_vel, HOLD_KP_S2, HOLD_KD_S)
-            a = limit_accel(a, g, max_thrust / m, max_tilt)
-            off._plugin.set_acceleration_ned(AccelerationNed(float(a[0]), float(a[1]), float(a[2])))
-            last_a = a
+            last_a = _fly_hold(off, AccelerationNed, hold_sp, uav_pos, uav_vel, g, max_thrust / m, max_tilt)
             stats.setpoints += 1
             if not offboard:  # back from a stream-loss hold: offboard again once setpoints flow
                 offboard = await _switch(off.start, "start", opts.uav)

@@ -12,11 +12,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from sitl_helpers import agent_pids, start_run, stop_run, wait_for_mission
 
 from agents.laws.setup import agent_layout
 from mission.catalog import load_scenario
 from mission.gcs import stream_time_from_bus
+from mission.trace import read_trace
 
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = ["agents.n_followers=3"]
@@ -95,8 +97,9 @@ def test_a_leader_killed_mid_mission_brings_the_followers_to_hold(tmp_path: Path
 
 def test_the_payload_stream_stops_for_two_seconds_and_resumes(tmp_path: Path):
     """The server stops the payload stream at mission t = 10 s for 2 s (fault injection): every agent
-    notices within its stream timeout (0.5 s) and hands its vehicle to hold; when the stream resumes
-    they take offboard again and the payload still reaches the reference."""
+    notices within its stream timeout (0.5 s) and holds where it is, still carrying its cable's share of the
+    payload (agents.agent._loaded_hold, in offboard); when the stream resumes the mission goes on and the
+    payload still reaches the reference."""
     out = tmp_path / "run"
     sets = [a for o in OVERRIDES for a in ("--set", o)]
     proc = subprocess.run(
@@ -114,9 +117,17 @@ def test_the_payload_stream_stops_for_two_seconds_and_resumes(tmp_path: Path):
     sim = json.loads((out / "sim" / "sim_stats.json").read_text())
     for ap in sim["autopilots"]:
         modes = [(t - start, m) for t, m in ap["mode_changes"]]
-        held = [t for t, m in modes if m == "AUTO_LOITER" and 10.0 < t < 12.0]
-        back = [t for t, m in modes if m == "OFFBOARD" and t > 12.0]
-        assert held and back, modes  # hold inside the outage, offboard again after it
+        assert [m for t, m in modes if 1.0 < t < 21.0] == [], modes  # the hold is the agent's, in offboard
+    # the payload hangs where it was through the outage and the resumption (measured 0.7 cm, 1.1 cm / 0.5 deg
+    # from the reference; PX4's own hold, which the agents used before, let it sink 1.44 m, 47 deg): bounds 4x
+    # the measured figures
+    _, tr = read_trace(out / "trace.npz")
+    t, z, e6 = tr["t_s"], tr["payload_position_m"][:, 2], tr["leader_error6"]
+    before, during = (t > 9.0) & (t < 10.0), (t >= 10.0) & (t <= 14.0)
+    assert np.abs(z[during] - z[before].mean()).max() < 0.03
+    assert np.linalg.norm(e6[during, 3:], axis=1).max() < 0.05
+    assert np.degrees(4 * np.arctan(np.linalg.norm(e6[during, :3], axis=1))).max() < 2.0
+    assert tr["tension"][during].min() > 0.0  # no cable went slack
     # 10 s after the outage: inside the settling band again (the clean run ends at ~5 cm / 1 deg)
     assert s["payload"]["final_position_error_m"] < 0.19
     assert s["payload"]["final_attitude_error_deg"] < 3.0
