@@ -25,8 +25,8 @@ tension, slack the cable, move out beside the payload, land and disarm (``exit_r
 check exits cleanly with ``exit_reason`` saying which.  Failsafes: payload stream older than
 ``stream_timeout_s`` -> hold where it is, in offboard, still carrying its cable's share at the last attitude seen
 (``_loaded_hold``; the winch leader, or a UAV agent that never saw the payload, hands over to the autopilot's
-hold), back to the mission once the stream is healthy for ``stream_resume_s``; vehicle link lost -> clean exit.  Safety: the commanded
-acceleration is limited in magnitude and tilt, and a geofence around the start holds.
+hold), back to the mission once the stream is healthy for ``stream_resume_s``; vehicle link lost -> clean exit.
+Safety: the commanded acceleration is limited in magnitude and tilt, and a geofence around the start holds.
 """
 
 from __future__ import annotations
