@@ -40,6 +40,23 @@ def _wild_messages(t_us: int) -> list:
     return [imu, odom]
 
 
+def _forged_datagrams(rate_hz: float, seconds: float) -> tuple[list[bytes], list[bytes]]:
+    """The unsigned and the wrong-key datagrams of a whole flood, built before it starts (in send order, the
+    wild messages' time fields on the flood's schedule): packing and signing in the send loop cost the
+    attacker a quarter of a core, taken from the agents it attacks on a two-core test host (a real attacker
+    runs on its own machine)."""
+    unsigned = mavlink2.MAVLink(None, srcSystem=PAYLOAD_IDS[0], srcComponent=PAYLOAD_IDS[1])
+    future = unix_to_signing_timestamp(time.time() + 365 * 86400.0)
+    forged = signing_mavlink(generate_key(), *PAYLOAD_IDS, timestamp=future)
+    plain, signed = [], []
+    for j in range(int(rate_hz * seconds) // 4 + 1):  # one of each per four datagrams
+        t_us = int(4 * j / rate_hz * 1e6) + 10_000_000
+        msg = _wild_messages(t_us)[j % 2]
+        plain.append(msg.pack(unsigned))
+        signed.append(msg.pack(forged))
+    return plain, signed
+
+
 def flood(rate_hz: float, seconds: float, dest: tuple[str, int], listen_port: int | None = None) -> dict:
     out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     out.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
@@ -50,12 +67,11 @@ def flood(rate_hz: float, seconds: float, dest: tuple[str, int], listen_port: in
         cap.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         cap.bind(("0.0.0.0", listen_port))
         cap.setblocking(False)
-    unsigned = mavlink2.MAVLink(None, srcSystem=PAYLOAD_IDS[0], srcComponent=PAYLOAD_IDS[1])
-    future = unix_to_signing_timestamp(time.time() + 365 * 86400.0)
-    forged = signing_mavlink(generate_key(), *PAYLOAD_IDS, timestamp=future)
+    plain, signed = _forged_datagrams(rate_hz, seconds)
     sent = {"unsigned": 0, "wrong_key_future": 0, "replayed": 0, "random": 0, "send_errors": 0}
     rng = random.Random(7)
-    period = 1.0 / rate_hz
+    burst = max(1, int(rate_hz / 500.0))  # datagrams per wake-up: a sleep per datagram costs more than the send
+    period = burst / rate_hz
     t0 = time.monotonic()
     next_t = t0
     k = 0
@@ -67,24 +83,24 @@ def flood(rate_hz: float, seconds: float, dest: tuple[str, int], listen_port: in
                 except BlockingIOError:
                     break
             del captured[:-500]
-        kind = k % 4
-        t_us = int((time.monotonic() - t0) * 1e6) + 10_000_000
-        if kind == 0:
-            data, key = _wild_messages(t_us)[k // 4 % 2].pack(unsigned), "unsigned"
-        elif kind == 1:
-            data, key = _wild_messages(t_us)[k // 4 % 2].pack(forged), "wrong_key_future"
-        elif kind == 2 and len(captured) > 100:
-            data, key = captured[rng.randrange(len(captured) - 100)], "replayed"  # at least ~0.3 s old
-        else:
-            n = rng.randrange(1, 300)
-            data = (b"\xfd" if rng.random() < 0.5 else b"") + os.urandom(n)
-            key = "random"
-        try:
-            out.sendto(data, dest)
-            sent[key] += 1
-        except OSError:
-            sent["send_errors"] += 1
-        k += 1
+        for _ in range(burst):
+            kind = k % 4
+            if kind == 0:
+                data, key = plain[min(k // 4, len(plain) - 1)], "unsigned"
+            elif kind == 1:
+                data, key = signed[min(k // 4, len(signed) - 1)], "wrong_key_future"
+            elif kind == 2 and len(captured) > 100:
+                data, key = captured[rng.randrange(len(captured) - 100)], "replayed"  # at least ~0.3 s old
+            else:
+                n = rng.randrange(1, 300)
+                data = (b"\xfd" if rng.random() < 0.5 else b"") + os.urandom(n)
+                key = "random"
+            try:
+                out.sendto(data, dest)
+                sent[key] += 1
+            except OSError:
+                sent["send_errors"] += 1
+            k += 1
         next_t += period
         delay = next_t - time.monotonic()
         if delay > 0:

@@ -23,7 +23,7 @@ def test_a_spoofing_flood_changes_nothing_and_is_counted(tmp_path: Path):
         wait_for_mission(proc, out)
         # from just before the mission start to its end (the start is 2 s after mission.json appears)
         attacker = threading.Thread(
-            target=lambda: sent.update(flood(3000.0, 21.0, ("127.255.255.255", 14650), listen_port=14650)),
+            target=lambda: sent.update(flood(3000.0, 22.0, ("127.255.255.255", 14650), listen_port=14650)),
             daemon=True,
         )
         attacker.start()
