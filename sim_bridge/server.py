@@ -7,7 +7,8 @@ spring-dampers: the same ``sim_bridge.physics.towing`` cable law the studies tes
 against the rigid model), the chapter 6 winch leader's body and its three winch cables
 behind ``sim_bridge.winch_autopilot`` (vehicle 0; docs/winch-leader-sitl.md), the payload's
 IMU node broadcasting the signed payload stream, and the monitoring bus.  If it falls behind it
-runs slower than real time rather than taking bigger steps, and says so (real-time factor and step lag).  Every
+runs slower than real time rather than taking bigger steps or catching up in a burst (at most
+``MAX_CATCH_UP_S``), and says so (real-time factor, step lag, ``slips`` and ``slipped_s``).  Every
 MAVLink datagram it sends or receives goes into the run's ``telemetry.tlog``; the truth
 is logged to ``truth.npz``; statistics to ``sim_stats.json``.  SIGINT/SIGTERM stop it
 cleanly with everything flushed.
@@ -130,6 +131,8 @@ class ServerStats:
     wall_s: float = 0.0
     lags_ms: list = field(default_factory=list)  # one array per stats interval
     behind_since_s: float | None = None
+    slips: int = 0  # times the schedule was moved on instead of caught up (MAX_CATCH_UP_S)
+    slipped_s: float = 0.0  # wall time given up in those: sim_time_s = wall_s - slipped_s, give or take a step
 
     def summary(self) -> dict:
         lags = np.concatenate(self.lags_ms) if self.lags_ms else np.zeros(1)
@@ -141,7 +144,17 @@ class ServerStats:
             "step_lag_ms_p50": float(np.percentile(lags, 50)),
             "step_lag_ms_p99": float(np.percentile(lags, 99)),
             "step_lag_ms_max": float(lags.max()),
+            "slips": self.slips,
+            "slipped_s": self.slipped_s,
         }
+
+
+# The most a late server catches up in one burst of steps. Behind by more (a host stall: measured 100-170 ms
+# lags on a loaded two-core host), it moves its schedule on and runs slower than real time (DESIGN.md): a
+# catch-up burst steps the physics faster than the agents can answer, i.e. open loop for as long as the stall,
+# which made the 6-DoF followers of tests/test_sitl_run.py lose the payload (4 m, cables slack). One agent
+# control period at 100 Hz: a burst never outruns the agents by more than one of their ticks.
+MAX_CATCH_UP_S = 0.01
 
 
 def _vehicle_spacing(count: int) -> Array:
@@ -632,7 +645,8 @@ class SimServer:
         gc.freeze()
         gc_was_enabled = gc.isenabled()
         gc.disable()
-        wall0 = time.perf_counter() - dt
+        wall0 = time.perf_counter() - dt  # the schedule: step k is due at wall0 + k dt (moved on by a slip)
+        wall_start = wall0
         next_stats = self.opts.stats_interval_s
         # injected stream outages wait for the mission file (towline run writes it): looked for twice a second
         next_outage_check = 0.0 if self.opts.stream_outages and self.opts.mission_file is not None else None
@@ -649,17 +663,22 @@ class SimServer:
                 chunk.append(max(lag, 0.0) * 1e3)
                 if self.opts.realtime and lag < -2e-4:
                     time.sleep(-lag)
-                elif self.opts.realtime and lag > 0.05 and not behind_logged:
-                    log.warning(
-                        "falling behind real time (lag %.0f ms): running slower rather than bigger steps", lag * 1e3
-                    )
-                    behind_logged = True
+                elif self.opts.realtime and lag > MAX_CATCH_UP_S:
+                    wall0 += lag - MAX_CATCH_UP_S  # slower than real time from here, not a burst of steps
+                    self.stats.slips += 1
+                    self.stats.slipped_s += lag - MAX_CATCH_UP_S
+                    if not behind_logged:
+                        log.warning(
+                            "fell behind real time by %.0f ms: running slower rather than catching up in a burst "
+                            "(slips and slipped_s in the statistics)", lag * 1e3,
+                        )  # fmt: skip
+                        behind_logged = True
                 if next_outage_check is not None and k * dt >= next_outage_check:
                     next_outage_check = None if self._place_outages() else next_outage_check + 0.5
                 if k * dt >= next_stats:
                     self.stats.lags_ms.append(np.array(chunk))
                     chunk = []
-                    wall = time.perf_counter() - wall0
+                    wall = time.perf_counter() - wall_start
                     self._health = {"rtf": k * dt / wall, "lag_ms": float(np.percentile(self.stats.lags_ms[-1], 99))}
                     log.info(
                         "sim t=%.1f s, real-time factor %.3f, step lag p99 %.2f ms",
@@ -675,7 +694,7 @@ class SimServer:
                 self.stats.lags_ms.append(np.array(chunk))
             self.stats.steps = k
             self.stats.sim_time_s = k * dt
-            self.stats.wall_s = time.perf_counter() - wall0
+            self.stats.wall_s = time.perf_counter() - wall_start
             self.close()
         return self.stats.summary()
 

@@ -103,6 +103,18 @@ def wait_for_mission(proc, out: Path, timeout_s: float = 150.0) -> dict:
     return json.loads((out / "mission.json").read_text())
 
 
+# How fast the agents' 100 Hz loop runs is a speed figure of the host, measured by benchmarks/agent_scaling.py
+# (and `towline run`'s summary), not by tests: a CI host's stall once gave 87 Hz p50 in the clean 6-agent run
+# (server step lag p99 55 ms) where an idle host gives 100. The tests check that the loop ran at its own rate
+# and not at the 50 Hz of the poses it waits for, and that it never bursts (late ticks are skipped).
+POSE_RATE_HZ = 50.0
+
+
+def assert_setpoint_loop_ran(sitl: dict, loop_hz: float = 100.0) -> None:
+    p50 = sitl["setpoint_rate_hz_p50"]
+    assert 1.2 * POSE_RATE_HZ <= p50 <= loop_hz + 2.0, p50  # +2: a 1 s window's edges can hold 101 ticks
+
+
 def agent_pids(out: Path) -> dict[int, int]:
     """UAV index -> pid of the agent processes of the run writing into ``out``."""
     pids = {}

@@ -25,11 +25,11 @@ from sim_bridge.server import TRUTH_KEYS, ServerOptions, SimServer, load_truth
 from towline.keys import generate_key
 
 
-def _server(out, duration_s):
+def _server(out, duration_s, realtime: bool = False):
     sc = load_scenario("ch5_three_leaders", ["cables.model=elastic", "cables.lean=outward"])
     b = free_port_bases(3, start=47200)
     opts = ServerOptions(
-        key=generate_key(), out_dir=out, duration_s=duration_s, realtime=False, stats_interval_s=0.5,
+        key=generate_key(), out_dir=out, duration_s=duration_s, realtime=realtime, stats_interval_s=0.5,
         payload_stream_dest=("127.0.0.1", free_udp_port()), monitor_dest=("127.0.0.1", free_udp_port()),
         gcs_port=free_udp_port(), offboard_local_base=b["offboard_local_base"],
         offboard_remote_base=b["offboard_remote_base"], offboard_remote_high_base=b["offboard_remote_base_high"],

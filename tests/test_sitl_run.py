@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
-from sitl_helpers import agent_pids, processes_naming, start_run, stop_run, wait_for_mission
+from sitl_helpers import agent_pids, assert_setpoint_loop_ran, processes_naming, start_run, stop_run, wait_for_mission
 
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = [
@@ -75,7 +75,7 @@ def test_sitl_run_converges_and_cleans_up(run_dir):
     assert s["payload"]["settling_time_s"] is not None  # inside the 5 % / 3 deg band for good
     sitl = s["sitl"]
     assert sitl["agents_reporting"] == 6
-    assert sitl["setpoint_rate_hz_p50"] >= 90.0
+    assert_setpoint_loop_ran(s["sitl"])
     assert sitl["payload_packets_rejected"] == 0
     assert sitl["payload_stream_rate_hz"] >= 240.0  # HIGHRES_IMU is sent at 250 Hz
     assert not processes_naming(run_dir)
@@ -184,7 +184,7 @@ def test_jsbsim_vehicles_fly_the_cable_law(tmp_path):
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
-    assert s["sitl"]["setpoint_rate_hz_p50"] >= 95.0
+    assert_setpoint_loop_ran(s["sitl"])
     # twice the measured final error: the run has sensor noise and real-time jitter
     assert s["payload"]["final_position_error_m"] < 0.1
     assert s["payload"]["final_attitude_error_deg"] < 2.0

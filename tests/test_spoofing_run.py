@@ -8,7 +8,7 @@ import json
 import threading
 from pathlib import Path
 
-from sitl_helpers import start_run, stop_run, wait_for_mission
+from sitl_helpers import assert_setpoint_loop_ran, start_run, stop_run, wait_for_mission
 from spoofer import flood
 
 SCENARIO = "ch5_three_leaders_ten_followers"
@@ -38,7 +38,7 @@ def test_a_spoofing_flood_changes_nothing_and_is_counted(tmp_path: Path):
     assert s["payload"]["final_position_error_m"] < 0.19
     assert s["payload"]["final_attitude_error_deg"] < 3.0
     assert s["payload"]["settling_time_s"] is not None
-    assert sitl["setpoint_rate_hz_p50"] >= 90.0
+    assert_setpoint_loop_ran(s["sitl"])
     # the forged future timestamps did not lock the genuine stream out: its full rate was accepted
     assert sitl["payload_stream_rate_hz"] >= 240.0
     # every agent receives every forged datagram (broadcast); each is dropped and counted at least once

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from sitl_helpers import free_run_ports
+from sitl_helpers import assert_setpoint_loop_ran, free_run_ports
 
 from mission.catalog import load_scenario
 from mission.metrics import summarize
@@ -68,7 +68,7 @@ def test_winch_leader_flew_offboard_on_standard_messages(flown):
     # change 3.4 s into a 20 s run accepted and flown to 1.5 mm / 0.24 deg
     leader = json.loads((out / "agents" / "uav_00.json").read_text())
     assert leader["command_link"] is not None and leader["command_link"]["malformed"] == 0, leader["command_link"]
-    assert s["sitl"]["setpoint_rate_hz_p50"] >= 90.0
+    assert_setpoint_loop_ran(s["sitl"])
     (ap,) = json.loads((out / "sim" / "sim_stats.json").read_text())["autopilots"]
     assert sum(ap["rejected"].values()) == 0 and ap["offboard_loss_events"] == 0
     assert ap["mode_changes"][0][1] == "OFFBOARD"
