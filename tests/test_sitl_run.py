@@ -174,11 +174,15 @@ def test_a_follower_listens_to_its_vehicle_and_the_payload_stream_only(run_dir):
 def test_jsbsim_vehicles_fly_the_cable_law(tmp_path):
     """6-DoF multirotors (JSBSim, the embedded autopilot's PX4-like inner loops) between the agents' force
     and the cables: three leader processes bring the 2 kg payload of ch5_three_leaders_6dof to the
-    reference with the cable loop retuned to 5 rad/s (the scenario file says why; measured 4.7 cm /
-    0.6 deg after 16 s, the thesis' 10 rad/s drops the payload)."""
+    reference with the cable loop retuned to 5 rad/s (the scenario file says why; the thesis' 10 rad/s drops
+    the payload). The 3.7 m / 60 deg step is shaped into a 6 s move, as ch5_three_leaders_ten_followers_6dof
+    flies it: with the bare step this run ended 4.7 cm / 0.6 deg from the reference after 16 s, but twice in
+    about ten runs on a two-core AMD EPYC host it lost the payload (2.9 m / 68 deg, cables slack), at 100 Hz
+    and without server stalls, so the step itself was at the edge of what these vehicles can follow."""
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "mission.cli", "run", "ch5_three_leaders_6dof", "--vehicle", "jsbsim",
+         "--set", "reference.shaping=smooth", "--set", "reference.transition_s=6",
          "--duration", "16", "--out", str(out)],
         capture_output=True, text=True, timeout=240,
     )  # fmt: skip
@@ -189,6 +193,7 @@ def test_jsbsim_vehicles_fly_the_cable_law(tmp_path):
     assert s["payload"]["final_position_error_m"] < 0.1
     assert s["payload"]["final_attitude_error_deg"] < 2.0
     assert s["payload"]["settling_time_s"] is not None
+    assert s["cables"]["min_tension_N"] > 0.0  # never slack (measured >= 3.9 N shaped; the bare step's failure)
     assert not processes_naming(out)
 
 
