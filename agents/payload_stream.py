@@ -341,6 +341,7 @@ class PayloadStreamReceiver:
         accepted = self.release_due(time.monotonic())
         sock = self.sock
         offset = wall_minus_monotonic_s() if self._kernel_time else 0.0  # once per poll: one pause shifts all
+        burst: list[tuple[bytes, float]] = []
         for _ in range(max_datagrams):
             try:
                 data, anc, _, _ = sock.recvmsg(65535, 64)
@@ -355,11 +356,18 @@ class PayloadStreamReceiver:
             for level, kind, raw in anc:
                 if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(raw) >= _TIMEVAL.size:
                     sec, usec = _TIMEVAL.unpack_from(raw)
-                    arrival = sec + usec * 1e-6 - offset  # wall -> monotonic clock
-            # A socket's queue is first in, first out: a datagram read later did not arrive earlier (a wall
-            # clock step or an offset error must not reorder what the kernel delivered in order), nor later
-            # than it was read.
-            arrival = min(now, max(arrival, self._last_arrival_s))
+                    arrival = min(now, sec + usec * 1e-6 - offset)  # wall -> monotonic clock; not after the read
+            burst.append((data, arrival))
+        # A socket's queue is first in, first out, so a datagram arrived no later than any read after it. The
+        # kernel stamps a datagram that came before its timestamping was switched on (Linux defers that switch
+        # after the first SO_TIMESTAMP socket, on a fresh host seen to miss the burst's first datagram) when
+        # it is read instead: 0.6 s late, and that one genuine frame was counted as replayed. The earliest
+        # stamp read after it bounds it. Nor did it arrive before what an earlier poll read (a clock step).
+        later = float("inf")
+        for k in range(len(burst) - 1, -1, -1):
+            later = min(later, burst[k][1])
+            burst[k] = (burst[k][0], max(later, self._last_arrival_s))
+        for data, arrival in burst:
             self._last_arrival_s = arrival
             accepted += self.feed(data, arrival)
         return accepted

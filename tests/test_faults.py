@@ -293,6 +293,11 @@ def test_a_burst_read_at_once_keeps_its_real_spacing_behind_the_fault_layer():
             for _ in range(150):  # 0.6 s of 250 Hz stream, 4 ms apart in signing time and on the wire
                 sig.ts += 400
                 frames.append(sig(imu_msg(), ts=sig.ts))
+            # Linux switches receive timestamps on for the first SO_TIMESTAMP socket with a deferred work item:
+            # datagrams before it are stamped when read (a fresh CI host: 1 and ~20 frames counted replayed).
+            # The receiver bounds those by the stamps read after them; an agent's receiver lives for minutes,
+            # so the burst comes after the switch, as in a run
+            time.sleep(0.3)
             late_s = _send_spaced(frames, rx.port, 0.004)
             time.sleep(0.1)  # the receiver "stalled": everything is read in one burst below
             select.select([rx], [], [], 1.0)
