@@ -678,17 +678,13 @@ async def _mission_loop(
                     # a UAV agent in the mission holds where it is with its cable's share of the payload's
                     # weight at the last attitude it saw (_loaded_hold): PX4's own hold has no feed-forward and,
                     # measured, let the payload sink 1.4 m in a 2 s outage (tests/test_faults_run.py)
-                    hold_sp = _loaded_hold(law, last_meas, uav_pos, m, g)
-                    stream_hold = True
+                    hold_sp, stream_hold = _loaded_hold(law, last_meas, uav_pos, m, g), True
+                # a leader-loss hold needs no stream and goes on; the winch leader, or an agent that has seen no
+                # pose yet, hands over to the autopilot's hold (else: again next tick)
+                if hold_sp is not None or await _switch(off.stop, "stop (hold)", opts.uav):
                     stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
                     held_for_stream = True
-                elif hold_sp is not None:  # already in the leader-loss hold, which needs no stream
-                    stats.holds.append({"t_wall": now, "reason": "payload stream lost"})
-                    held_for_stream = True
-                elif await _switch(off.stop, "stop (hold)", opts.uav):  # the winch leader, or no pose seen yet:
-                    stats.holds.append({"t_wall": now, "reason": "payload stream lost"})  # the autopilot's hold
-                    offboard = False
-                    held_for_stream = True
+                    offboard = hold_sp is not None
             if hold_sp is not None and offboard:
                 last_a = _fly_hold(off, AccelerationNed, hold_sp, uav_pos, uav_vel, g, max_thrust / m, max_tilt)
                 stats.setpoints += 1

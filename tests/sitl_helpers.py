@@ -6,6 +6,7 @@ Everything talks real UDP on 127.0.0.1 only.
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import socket
@@ -24,6 +25,7 @@ from sim_bridge.autopilot import (
     EmbeddedAutopilot,
     offboard_remote_port,
 )
+from sim_bridge.payload_imu import PayloadImuNode
 from sim_bridge.vehicles import GRAVITY_M_S2, PointVehicle
 
 HOST = "127.0.0.1"
@@ -107,7 +109,7 @@ def wait_for_mission(proc, out: Path, timeout_s: float = 150.0) -> dict:
 # (and `towline run`'s summary), not by tests: a CI host's stall once gave 87 Hz p50 in the clean 6-agent run
 # (server step lag p99 55 ms) where an idle host gives 100. The tests check that the loop ran at its own rate
 # and not at the 50 Hz of the poses it waits for, and that it never bursts (late ticks are skipped).
-POSE_RATE_HZ = 50.0
+POSE_RATE_HZ = inspect.signature(PayloadImuNode).parameters["odom_rate_hz"].default  # the server's ODOMETRY rate
 
 
 def assert_setpoint_loop_ran(sitl: dict, loop_hz: float = 100.0) -> None:
