@@ -4,8 +4,11 @@ Binds the payload node's broadcast port with SO_REUSEADDR (and SO_REUSEPORT wher
 has it), so several receivers on one host each get every datagram. :meth:`poll` drains the
 socket without blocking; every frame goes through the shared
 :class:`towline.mavlink_signing.SignatureVerifier` first (length, CRC, source, signature,
-replay) and only ACCEPTED frames are decoded by pymavlink. The newest HIGHRES_IMU and
-ODOMETRY are kept with their local arrival time (``time.monotonic()``).
+replay) and only ACCEPTED frames are decoded: HIGHRES_IMU and ODOMETRY (~300 a second)
+straight from their payload with the dialect's own struct layout (``_Wire``; pymavlink's
+decode builds a message object per frame and checks the CRC a second time, half the
+receiver's cost), anything else by pymavlink. The newest HIGHRES_IMU and ODOMETRY are kept
+with their local arrival time (``time.monotonic()``).
 
 Nothing that arrives can raise: a malformed, unsigned, forged, replayed, late or
 non-finite frame is dropped and counted. NaN/inf in a field the loop would use is
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import socket
 import struct
 import time
@@ -167,8 +171,51 @@ class _BadMessage(ValueError):
     pass
 
 
-def _finite(*xs: float) -> bool:
-    return all(math.isfinite(x) for x in xs)
+def _finite_f32(xs) -> bool:
+    """Every one of ``xs`` (decoded float32 fields) finite, in one C-level sum: a float32 is at most 3.4e38,
+    so a sum of a few of them in double precision is finite exactly when every term is (NaN and inf
+    propagate, inf - inf is NaN)."""
+    return math.isfinite(sum(xs))
+
+
+class _Wire:
+    """One message type's payload as the tuple of its struct fields, in MAVLink's wire order, and where each
+    named field sits in it (an array field as a slice): what pymavlink's decode unpacks, without its message
+    object. MAVLink 2 drops a payload's trailing zero bytes; they are put back, as pymavlink does.
+    tests/test_payload_stream.py checks both decodes agree."""
+
+    def __init__(self, msgtype) -> None:
+        self.msgid = msgtype.id
+        self.struct = msgtype.unpacker
+        self.at: dict[str, int | slice] = {}
+        pos = 0
+        for name, n in zip(msgtype.ordered_fieldnames, msgtype.lengths, strict=True):
+            self.at[name] = pos if n == 1 else slice(pos, pos + n)
+            pos += n
+        if pos != len(self.struct.unpack(bytes(self.struct.size))):  # a char[] field would break the offsets
+            raise TypeError(f"{msgtype.msgname}: not a fixed-layout numeric message")
+
+    def getter(self, *names: str):
+        """``operator.itemgetter`` of the named fields (arrays as tuples)."""
+        return operator.itemgetter(*(self.at[n] for n in names))
+
+    def fields(self, payload: bytes) -> tuple:
+        size = self.struct.size
+        n = len(payload)
+        return self.struct.unpack(payload + bytes(size - n) if n < size else payload[:size])
+
+
+_IMU_WIRE = _Wire(mavlink2.MAVLink_highres_imu_message)
+_IMU_VALUES = _IMU_WIRE.getter(
+    "xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "xmag", "ymag", "zmag",
+    "abs_pressure", "diff_pressure", "pressure_alt", "temperature",
+)  # fmt: skip
+_IMU_INTS = _IMU_WIRE.getter("time_usec", "fields_updated")
+_ODOM_WIRE = _Wire(mavlink2.MAVLink_odometry_message)
+_ODOM_VALUES = _ODOM_WIRE.getter("x", "y", "z", "vx", "vy", "vz", "rollspeed", "pitchspeed", "yawspeed")
+_ODOM_Q = _ODOM_WIRE.getter("q")
+_ODOM_COV = _ODOM_WIRE.getter("pose_covariance", "velocity_covariance")
+_ODOM_INTS = _ODOM_WIRE.getter("time_usec", "frame_id", "child_frame_id", "reset_counter", "estimator_type", "quality")
 
 
 def _covariance(c) -> Array | None:
@@ -176,7 +223,7 @@ def _covariance(c) -> Array | None:
         raise _BadMessage("covariance length")
     if math.isnan(c[0]):
         return None  # MAVLink: NaN in the first element = unknown
-    if not _finite(*c):
+    if not _finite_f32(c):
         raise _BadMessage("non-finite covariance")
     return _ro(c)
 
@@ -395,14 +442,16 @@ class PayloadStreamReceiver:
             c["dropped"] += (f.seq - last - 1) & 0xFF
         self._last_seq[src] = f.seq
         try:
-            msg = self._mav.decode(bytearray(f.raw))
-            name = msg.get_type()
-            if name == "HIGHRES_IMU":
-                self.latest_imu = self._imu_sample(msg, f, arrival_s)
-            elif name == "ODOMETRY":
-                self.latest_odometry = self._odometry_sample(msg, f, arrival_s)
-            elif name == "HEARTBEAT":
-                self.latest_heartbeat_arrival_s = arrival_s
+            if f.msgid == _IMU_WIRE.msgid:
+                name = "HIGHRES_IMU"
+                self.latest_imu = self._imu_sample(_IMU_WIRE.fields(f.payload), f, arrival_s)
+            elif f.msgid == _ODOM_WIRE.msgid:
+                name = "ODOMETRY"
+                self.latest_odometry = self._odometry_sample(_ODOM_WIRE.fields(f.payload), f, arrival_s)
+            else:
+                name = self._mav.decode(bytearray(f.raw)).get_type()
+                if name == "HEARTBEAT":
+                    self.latest_heartbeat_arrival_s = arrival_s
         except Exception as e:  # pymavlink MAVError, struct errors, our own checks
             c["malformed"] += 1
             logger.debug("payload stream: dropped a genuine but unusable msgid %d: %s", f.msgid, e)
@@ -420,37 +469,39 @@ class PayloadStreamReceiver:
         return 1
 
     @staticmethod
-    def _imu_sample(m, f: FrameView, arrival_s: float) -> ImuSample:
-        vals = (m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro, m.zgyro, m.xmag, m.ymag, m.zmag,
-                m.abs_pressure, m.diff_pressure, m.pressure_alt, m.temperature)  # fmt: skip
-        if not _finite(*vals):
+    def _imu_sample(t: tuple, f: FrameView, arrival_s: float) -> ImuSample:
+        """An ImuSample from HIGHRES_IMU's wire fields ``t`` (``_IMU_WIRE``)."""
+        vals = _IMU_VALUES(t)
+        if not _finite_f32(vals):
             raise _BadMessage("non-finite HIGHRES_IMU field")
         if max(map(abs, vals[0:3])) > MAX_ACCEL_M_S2 or max(map(abs, vals[3:6])) > MAX_RATE_RAD_S:
             raise _BadMessage("HIGHRES_IMU accel/gyro out of range")
-        return ImuSample(
-            int(m.time_usec), arrival_s, _ro(vals[0:3]), _ro(vals[3:6]), _ro(vals[6:9]),
-            float(m.abs_pressure), float(m.pressure_alt), float(m.temperature), int(m.fields_updated),
-            f.sysid, f.compid,
-        )  # fmt: skip
+        v = _ro(vals[0:9])  # one read-only array; its views are read-only too
+        time_usec, fields_updated = _IMU_INTS(t)
+        return ImuSample(time_usec, arrival_s, v[0:3], v[3:6], v[6:9], vals[9], vals[11], vals[12], fields_updated,
+                         f.sysid, f.compid)  # fmt: skip
 
     @staticmethod
-    def _odometry_sample(m, f: FrameView, arrival_s: float) -> OdometrySample:
-        if m.frame_id != mavlink2.MAV_FRAME_LOCAL_NED or m.child_frame_id != mavlink2.MAV_FRAME_BODY_FRD:
-            raise _BadMessage(f"unsupported ODOMETRY frames {m.frame_id}/{m.child_frame_id}")
-        vals = (m.x, m.y, m.z, *m.q, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed)
-        if len(vals) != 13 or not _finite(*vals):
+    def _odometry_sample(t: tuple, f: FrameView, arrival_s: float) -> OdometrySample:
+        """An OdometrySample from ODOMETRY's wire fields ``t`` (``_ODOM_WIRE``)."""
+        time_usec, frame_id, child_frame_id, reset_counter, estimator_type, quality = _ODOM_INTS(t)
+        if frame_id != mavlink2.MAV_FRAME_LOCAL_NED or child_frame_id != mavlink2.MAV_FRAME_BODY_FRD:
+            raise _BadMessage(f"unsupported ODOMETRY frames {frame_id}/{child_frame_id}")
+        vals = _ODOM_VALUES(t)  # x y z, vx vy vz, rollspeed pitchspeed yawspeed
+        q = _ODOM_Q(t)
+        if not _finite_f32(vals) or not _finite_f32(q):
             raise _BadMessage("non-finite ODOMETRY field")
-        if (max(map(abs, vals[0:3])) > MAX_POSITION_M or max(map(abs, vals[7:10])) > MAX_SPEED_M_S
-                or max(map(abs, vals[10:13])) > MAX_RATE_RAD_S):  # fmt: skip
+        if (max(map(abs, vals[0:3])) > MAX_POSITION_M or max(map(abs, vals[3:6])) > MAX_SPEED_M_S
+                or max(map(abs, vals[6:9])) > MAX_RATE_RAD_S):  # fmt: skip
             raise _BadMessage("ODOMETRY position/velocity/rate out of range")
-        q = np.array(vals[3:7])
-        qn = float(np.linalg.norm(q))
+        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         if abs(qn - 1.0) > _QUAT_NORM_TOL:
             raise _BadMessage(f"ODOMETRY quaternion norm {qn}")
+        v = _ro(vals)
+        pose_cov, vel_cov = _ODOM_COV(t)
         return OdometrySample(
-            int(m.time_usec), arrival_s, _ro(vals[0:3]), _ro(q / qn), _ro(vals[7:10]), _ro(vals[10:13]),
-            _covariance(m.pose_covariance), _covariance(m.velocity_covariance),
-            int(m.reset_counter), int(m.estimator_type), int(m.quality), f.sysid, f.compid,
+            time_usec, arrival_s, v[0:3], _ro([q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn]), v[3:6], v[6:9],
+            _covariance(pose_cov), _covariance(vel_cov), reset_counter, estimator_type, quality, f.sysid, f.compid,
         )  # fmt: skip
 
     # --- statistics ----------------------------------------------------------------------

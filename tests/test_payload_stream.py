@@ -624,3 +624,64 @@ def test_decode_round_trip_equals_what_the_node_encoded():
     assert np.all(np.abs(o.velocity_world_m_s - v_true) < 5 * 0.02 + 0.02)
     err = quat_multiply(np.array([q_true[0], *(-q_true[1:])]), o.quat_wxyz)
     assert 2 * math.degrees(np.linalg.norm(err[1:])) < 5 * 0.2 * math.sqrt(3)
+
+
+def test_wire_decode_agrees_with_pymavlink_including_truncated_payloads():
+    # Why: the receiver unpacks HIGHRES_IMU and ODOMETRY straight from the payload with the dialect's struct
+    # layout (payload_stream._Wire) instead of pymavlink's decode; both must give the same values, bit for bit
+    # (same float32 -> double conversion), also when MAVLink 2 has cut the payload's trailing zero bytes.
+    key = generate_key()
+    rng = np.random.default_rng(5)
+    tx = mavlink2.MAVLink(None, srcSystem=100, srcComponent=200)
+    tx.signing.secret_key, tx.signing.sign_outgoing = key, True
+    tx.signing.timestamp = unix_to_signing_timestamp(time.time())
+    ref = mavlink2.MAVLink(None)
+    truncated = {"HIGHRES_IMU": 0, "ODOMETRY": 0}
+    with PayloadStreamReceiver(key, port=0) as rx:
+        for k in range(400):
+            f = rng.uniform(-50.0, 50.0, 40)
+            if k % 2:  # zero the last fields: MAVLink 2 truncates the payload
+                f[-25:] = 0.0
+            if k % 4 < 2:
+                msg = mavlink2.MAVLink_highres_imu_message(
+                    int(rng.integers(0, 2**63)), *f[:13], int(rng.integers(0, 2**16)) if k % 2 == 0 else 0, 0
+                )
+            else:
+                q = rng.normal(size=4)
+                q /= np.linalg.norm(q)
+                pose_cov = [float("nan"), *f[:20]] if k % 8 == 2 else list(f[:21])
+                vel_cov = list(f[19:40]) if k % 2 == 0 else [0.0] * 21
+                x, y, z, vx, vy, vz, p, qq, r = f[21:30]
+                msg = mavlink2.MAVLink_odometry_message(
+                    time_usec=int(rng.integers(0, 2**63)), frame_id=mavlink2.MAV_FRAME_LOCAL_NED,
+                    child_frame_id=mavlink2.MAV_FRAME_BODY_FRD, x=x, y=y, z=z, q=list(q), vx=vx, vy=vy, vz=vz,
+                    rollspeed=p, pitchspeed=qq, yawspeed=r, pose_covariance=pose_cov, velocity_covariance=vel_cov,
+                    reset_counter=k % 256, estimator_type=k % 8, quality=0 if k % 2 else 50,
+                )  # fmt: skip
+            frame = msg.pack(tx)
+            tx.seq = (tx.seq + 1) % 256
+            view = split_frames(frame)[0]
+            truncated[msg.get_type()] += view.payload_len < type(msg).unpacker.size
+            m = ref.decode(bytearray(frame))
+            rx.feed(frame, time.monotonic())
+            if m.get_type() == "HIGHRES_IMU":
+                s = rx.latest_imu
+                assert (s.time_usec, s.fields_updated) == (m.time_usec, m.fields_updated)
+                assert [*s.accel_m_s2, *s.gyro_rad_s, *s.mag_gauss] == [m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro,
+                                                                        m.zgyro, m.xmag, m.ymag, m.zmag]  # fmt: skip
+                assert (s.abs_pressure_hPa, s.pressure_alt_m, s.temperature_degC) == (
+                    m.abs_pressure, m.pressure_alt, m.temperature)  # fmt: skip
+            else:
+                o = rx.latest_odometry
+                assert o.time_usec == m.time_usec
+                assert [*o.position_m, *o.velocity_body_m_s, *o.omega_rad_s] == [
+                    m.x, m.y, m.z, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed]  # fmt: skip
+                np.testing.assert_allclose(o.quat_wxyz, np.array(m.q) / np.linalg.norm(m.q), rtol=0, atol=1e-15)
+                if math.isnan(m.pose_covariance[0]):
+                    assert o.pose_covariance is None
+                else:
+                    assert list(o.pose_covariance) == list(m.pose_covariance)
+                assert list(o.velocity_covariance) == list(m.velocity_covariance)
+                assert (o.reset_counter, o.estimator_type, o.quality) == (m.reset_counter, m.estimator_type, m.quality)
+    assert rx.counters["accepted"] == 400 and rx.counters["malformed"] == 0
+    assert truncated["HIGHRES_IMU"] > 50 and truncated["ODOMETRY"] > 50  # the zero-padding path was exercised
