@@ -61,6 +61,15 @@ ONBOARD_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 OFFBOARD_AFTER_SETPOINTS = 5  # streamed before switching to offboard (>= 2 Hz for PX4 by then)
 MAX_OBSERVER_STEP_S = 0.05  # longer gaps (a stalled agent) are capped; the stream-loss failsafe covers real stalls
 CPU_PARTS = ("receive", "estimate", "laws", "setpoint", "monitor")  # the control loop's parts (AgentStats.cpu_s)
+# The vehicle's streams on this link that the agent does not read, turned off or down once connected (MAVSDK's
+# set_rate_*: MAV_CMD_SET_MESSAGE_INTERVAL on this link only; a negative rate stops a stream), as a companion
+# computer does: PX4's "onboard" profile sends ATTITUDE at 100 Hz (the embedded autopilot 50) and
+# ATTITUDE_QUATERNION and GLOBAL_POSITION_INT at 50 Hz, ~210 messages a second in all, which the autopilot packs
+# and this process's MAVSDK parses for nothing (measured: with 13 agents on two cores, a tenth of the CPU). Kept:
+# LOCAL_POSITION_NED (the loop's own position), HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, GPS_*;
+# GLOBAL_POSITION_INT at 5 Hz for the heading (the ground start's); the winch leader keeps ATTITUDE_QUATERNION.
+TRIMMED_STREAMS_HZ = {"set_rate_attitude_euler": -1.0, "set_rate_fixedwing_metrics": -1.0, "set_rate_position": 5.0,
+                      "set_rate_attitude_quaternion": -1.0}  # fmt: skip
 
 
 def vehicle_port(index: int, low_base: int = 14540, high_base: int = 14700) -> int:
@@ -417,6 +426,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     if rx is None:
         raise ValueError("an agent needs the payload stream's key (--key)")
     est = PayloadEstimator(gravity_m_s2=g)
+    est.warm_up()
     mon = MonitorTx(opts.uav + 1, opts.monitor_dest)
     cmd = None
     if law.is_leader and opts.command_key is not None:  # followers never bind the command port
@@ -479,6 +489,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
                 subs.append((T.subscribe_attitude_angular_velocity_body(on_rates),
                              T.unsubscribe_attitude_angular_velocity_body))  # fmt: skip
                 subs.append((T.subscribe_attitude_quaternion(on_quat), T.unsubscribe_attitude_quaternion))
+            await _trim_streams(tel, keep_attitude=winch, uav=opts.uav)
             try:
                 ground = sc.scenario.start == "ground"
                 if ground:
@@ -526,6 +537,20 @@ def _send_actuators(off, torque_Nm: np.ndarray, tension_N: np.ndarray) -> None:
     except ValueError:
         return
     off._plugin.set_actuator_control(ActuatorControl([ActuatorControlGroup(g0), ActuatorControlGroup(g1)]))
+
+
+async def _trim_streams(tel, keep_attitude: bool, uav: int) -> None:
+    """Turn off or down the vehicle's streams the agent does not read (``TRIMMED_STREAMS_HZ``). A vehicle that
+    refuses or does not answer keeps sending them: a warning, not a failure (it costs CPU, not correctness)."""
+    from mavsdk.exceptions import MavsdkError
+
+    for call, hz in TRIMMED_STREAMS_HZ.items():
+        if keep_attitude and call == "set_rate_attitude_quaternion":
+            continue
+        try:
+            await getattr(tel, call)(hz)
+        except MavsdkError as e:
+            log.warning("uav %d: %s(%s) refused (%s): the stream stays at the vehicle's rate", uav, call, hz, e)
 
 
 async def _switch(call, what: str, uav: int) -> bool:

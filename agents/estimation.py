@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from towline.attitude import quat_exp, quat_log, quat_multiply, quat_to_dcm, quat_to_mrp
-from towline.measurement import PayloadMeasurement, continuous_quat
-from towline.payload import E3, GRAVITY_M_S2
+from towline.measurement import PayloadMeasurement
+from towline.payload import GRAVITY_M_S2
 
 Array = NDArray[np.float64]
 
@@ -47,14 +48,7 @@ class PayloadEstimator:
     translation_tau_s: float = 0.1
     # attitude: the same with the gyro integrated between control instants (0: the latest pose alone)
     attitude_tau_s: float = 0.1
-    _q_prev: Array | None = None
-    _q_f: Array | None = None
-    _t_qf: float | None = None
-    _odom_tq: float | None = None
-    _r_f: Array | None = None
-    _v_f: Array | None = None
-    _t_f: float | None = None
-    _odom_t: float | None = None
+    _state: Array | None = None  # the filters' state (``_estimate``'s S), from the first measurement
     _gyro_prev: Array | None = None
     _t_gyro_prev: float | None = None
     _omega_dot: Array | None = None
@@ -70,85 +64,189 @@ class PayloadEstimator:
         if self._omega_dot is None:
             self._omega_dot = np.zeros(3)
 
-    def _filter_translation(self, t: float, t_o: float, r: Array, v: Array, a: Array) -> tuple[Array, Array]:
-        """Position and velocity at ``t``: the filter's own, propagated with the IMU acceleration ``a`` since
-        its last call, pulled toward the propagated pose (``r``, ``v``) when a new pose (``t_o``) arrived."""
-        tau = self.translation_tau_s
-        if tau <= 0.0:
-            return r, v
-        if self._t_f is None or t < self._t_f or t - self._t_f > self.max_pose_age_s:
-            self._r_f, self._v_f, self._t_f, self._odom_t = r.copy(), v.copy(), t, t_o
-            return r, v
-        h = t - self._t_f
-        self._r_f = self._r_f + self._v_f * h + 0.5 * a * h * h
-        self._v_f = self._v_f + a * h
-        self._t_f = t
-        if t_o > self._odom_t:  # a new pose: blend it in, weighted by the time it stands for
-            k = 1.0 - math.exp(-(t_o - self._odom_t) / tau)
-            self._r_f = self._r_f + k * (r - self._r_f)
-            self._v_f = self._v_f + k * (v - self._v_f)
-            self._odom_t = t_o
-        return self._r_f.copy(), self._v_f.copy()
-
-    def _filter_attitude(self, t: float, t_o: float, q: Array, gyro: Array) -> Array:
-        """The attitude at ``t``: the filter's own, turned by the gyro since its last call, pulled toward the
-        propagated pose ``q`` (along the rotation between them) when a new pose (``t_o``) arrived."""
-        tau = self.attitude_tau_s
-        if tau <= 0.0:
-            return q
-        if self._t_qf is None or t < self._t_qf or t - self._t_qf > self.max_pose_age_s:
-            self._q_f, self._t_qf, self._odom_tq = q.copy(), t, t_o
-            return q
-        q_f = quat_multiply(self._q_f, quat_exp(gyro * (t - self._t_qf)))
-        self._t_qf = t
-        if t_o > self._odom_tq:
-            k = 1.0 - math.exp(-(t_o - self._odom_tq) / tau)
-            q_err = quat_multiply(q_f * np.array([1.0, -1.0, -1.0, -1.0]), q)  # q_f^-1 q, body axes
-            q_f = quat_multiply(q_f, quat_exp(k * quat_log(q_err)))
-            self._odom_tq = t_o
-        self._q_f = q_f / np.linalg.norm(q_f)
-        return self._q_f.copy()
+    def warm_up(self) -> None:
+        """Build (or load from numba's cache) the kernel for the stream's read-only sample arrays before the
+        vehicle is flown: a first compile takes seconds and must not stall the control loop. The state is
+        left as it was."""
+        ro = np.zeros(3)
+        ro.flags.writeable = False
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        q.flags.writeable = False
+        sample = SimpleNamespace(time_usec=0, quat_wxyz=q, velocity_body_m_s=ro, position_m=ro, omega_rad_s=ro,
+                                 gyro_rad_s=ro, accel_m_s2=ro)  # fmt: skip
+        saved, self._state = self._state, None
+        self.measurement(sample, sample)
+        self._state = saved
 
     def measurement(self, odom, imu) -> PayloadMeasurement | None:
         """The payload state at the latest IMU sample's time, or None without a recent pose.
 
         ``odom``: position_m (NED), quat_wxyz, velocity_body_m_s, omega_rad_s, time_usec;
-        ``imu``: accel_m_s2 (specific force, FRD), gyro_rad_s, time_usec (stream clock)."""
+        ``imu``: accel_m_s2 (specific force, FRD), gyro_rad_s, time_usec (stream clock).
+        The arithmetic is one compiled kernel (``_estimate``): as numpy calls on 3- and 4-vectors it was a
+        sixth of an agent's CPU, most of it per-call overhead (tests/test_estimation.py checks the two agree)."""
         if odom is None:
             return None
-        t_o = odom.time_usec * 1e-6
-        t = t_o if imu is None else max(t_o, imu.time_usec * 1e-6)
-        dt = t - t_o
-        if dt > self.max_pose_age_s:
+        if self._state is None:
+            self._state = np.zeros(_STATE_LEN)
+        has_imu = imu is not None
+        out = np.empty(_OUT_LEN)
+        ok = _estimate(
+            odom.time_usec * 1e-6, np.asarray(odom.quat_wxyz, dtype=float),
+            np.asarray(odom.velocity_body_m_s, dtype=float), np.asarray(odom.position_m, dtype=float),
+            np.asarray(odom.omega_rad_s, dtype=float), has_imu, imu.time_usec * 1e-6 if has_imu else 0.0,
+            np.asarray(imu.gyro_rad_s, dtype=float) if has_imu else _ZERO3,
+            np.asarray(imu.accel_m_s2, dtype=float) if has_imu else _ZERO3, float(self.gravity_m_s2),
+            float(self.attitude_tau_s), float(self.translation_tau_s), float(self.max_pose_age_s), self._state, out,
+        )  # fmt: skip
+        if not ok:
             return None
-        q_o = np.asarray(odom.quat_wxyz, dtype=float)
-        q_o = q_o / np.linalg.norm(q_o)
-        R_o = quat_to_dcm(q_o)
-        v_o = R_o @ np.asarray(odom.velocity_body_m_s, dtype=float)
-        r_o = np.asarray(odom.position_m, dtype=float)
-        if imu is not None:
-            gyro = np.asarray(imu.gyro_rad_s, dtype=float)
-            q = quat_multiply(q_o, quat_exp(gyro * dt))  # R = R_o exp(hat(gyro) dt), in quaternions
-            # the specific force is measured now: rotate it with the attitude now, not the pose's
-            a = quat_to_dcm(q) @ np.asarray(imu.accel_m_s2, dtype=float) + self.gravity_m_s2 * E3
-            omega = gyro
-        else:
-            a = np.zeros(3)
-            q, omega = q_o, np.asarray(odom.omega_rad_s, dtype=float)
-        if imu is not None:
-            q = self._filter_attitude(t, t_o, q, gyro)
-        q = continuous_quat(q, self._q_prev)
-        self._q_prev = q
-        r = r_o + v_o * dt + 0.5 * a * dt * dt
-        v = v_o + a * dt
-        r, v = self._filter_translation(t, t_o, r, v, a)
         return PayloadMeasurement(
-            t_s=t,
-            sigma=quat_to_mrp(q),
-            R=quat_to_dcm(q),
-            omega_rad_s=omega,
-            position_m=r,
-            velocity_m_s=v,
+            t_s=float(out[0]),
+            sigma=out[1:4],
+            R=out[4:13].reshape(3, 3),
+            omega_rad_s=out[13:16],
+            position_m=out[16:19],
+            velocity_m_s=out[19:22],
             omega_dot_rad_s2=None if self._omega_dot is None else self._omega_dot.copy(),
-            accel_m_s2=a,
+            accel_m_s2=out[22:25],
         )
+
+
+# _estimate's state vector: the sign-continuous quaternion's last value, the attitude filter's quaternion and the
+# stream times it stands for, the translation filter's position, velocity and times; each block with a flag
+# "set" (the original's None)
+_QP, _QP_SET = 0, 4
+_QF, _QF_T, _QF_ODOM_T, _QF_SET = 5, 9, 10, 11
+_RF, _VF, _F_T, _F_ODOM_T, _F_SET = 12, 15, 18, 19, 20
+_STATE_LEN = 21
+_OUT_LEN = 25  # t, sigma (3), R (9, row-major), omega (3), r (3), v (3), a (3)
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False  # as the stream's sample arrays are: the same compiled kernel
+
+
+@njit(cache=True)
+def _qmul(p, q):
+    """``towline.attitude.quat_multiply`` for one pair, compiled."""
+    return np.array([
+        p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3],
+        p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2],
+        p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1],
+        p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0],
+    ])  # fmt: skip
+
+
+@njit(cache=True)
+def _qexp(phi):
+    """``towline.attitude.quat_exp``, compiled (the same small-angle series)."""
+    th = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    k = 0.5 - th * th / 48.0 if th < 1e-4 else math.sin(0.5 * th) / th
+    return np.array([math.cos(0.5 * th), k * phi[0], k * phi[1], k * phi[2]])
+
+
+@njit(cache=True)
+def _qlog(q):
+    """``towline.attitude.quat_log``, compiled (the short way round, the same series)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 / w * (1.0 + s * s / (3.0 * w * w)) if s < 1e-8 else 2.0 * math.atan2(s, w) / s
+    return np.array([k * x, k * y, k * z])
+
+
+@njit(cache=True)
+def _qdcm(q, out, off):
+    """``towline.attitude.quat_to_dcm`` written row-major into ``out[off:off + 9]``."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    out[off + 0] = 1 - 2 * (y * y + z * z)
+    out[off + 1] = 2 * (x * y - w * z)
+    out[off + 2] = 2 * (x * z + w * y)
+    out[off + 3] = 2 * (x * y + w * z)
+    out[off + 4] = 1 - 2 * (x * x + z * z)
+    out[off + 5] = 2 * (y * z - w * x)
+    out[off + 6] = 2 * (x * z - w * y)
+    out[off + 7] = 2 * (y * z + w * x)
+    out[off + 8] = 1 - 2 * (x * x + y * y)
+
+
+@njit(cache=True)
+def _rot(M, off, x):
+    """``M[off:off + 9]`` (a row-major 3x3) times ``x``."""
+    return np.array([M[off + 0] * x[0] + M[off + 1] * x[1] + M[off + 2] * x[2],
+                     M[off + 3] * x[0] + M[off + 4] * x[1] + M[off + 5] * x[2],
+                     M[off + 6] * x[0] + M[off + 7] * x[1] + M[off + 8] * x[2]])  # fmt: skip
+
+
+@njit(cache=True)
+def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, att_tau, trans_tau, max_age, S, out):
+    """One ``PayloadEstimator.measurement`` (the module docstring's propagation and filters) into ``out``; False
+    when the pose is older than ``max_age`` (nothing written, the state untouched)."""
+    t = t_imu if has_imu and t_imu > t_o else t_o
+    dt = t - t_o
+    if dt > max_age:
+        return False
+    qn = math.sqrt(q_in[0] * q_in[0] + q_in[1] * q_in[1] + q_in[2] * q_in[2] + q_in[3] * q_in[3])
+    q_o = q_in / qn
+    _qdcm(q_o, out, 4)  # R_o, for v_o; overwritten with R(q) below
+    v_o = _rot(out, 4, v_body)
+    if has_imu:
+        q = _qmul(q_o, _qexp(gyro * dt))  # R = R_o exp(hat(gyro) dt)
+        _qdcm(q, out, 4)
+        a = _rot(out, 4, accel)  # the specific force is measured now: rotated with the attitude now
+        a[2] += g
+        omega = gyro.copy()
+        if att_tau > 0.0:  # the attitude filter: the gyro between calls, each new pose blended in
+            if S[_QF_SET] == 0.0 or t < S[_QF_T] or t - S[_QF_T] > max_age:
+                S[_QF : _QF + 4] = q
+                S[_QF_T], S[_QF_ODOM_T], S[_QF_SET] = t, t_o, 1.0
+            else:
+                q_f = _qmul(S[_QF : _QF + 4], _qexp(gyro * (t - S[_QF_T])))
+                S[_QF_T] = t
+                if t_o > S[_QF_ODOM_T]:
+                    k = 1.0 - math.exp(-(t_o - S[_QF_ODOM_T]) / att_tau)
+                    conj = np.array([q_f[0], -q_f[1], -q_f[2], -q_f[3]])
+                    q_f = _qmul(q_f, _qexp(k * _qlog(_qmul(conj, q))))  # along q_f^-1 q, body axes
+                    S[_QF_ODOM_T] = t_o
+                q = q_f / math.sqrt(q_f[0] * q_f[0] + q_f[1] * q_f[1] + q_f[2] * q_f[2] + q_f[3] * q_f[3])
+                S[_QF : _QF + 4] = q
+    else:
+        a = np.zeros(3)
+        q = q_o
+        omega = w_odom.copy()
+    # continuous_quat: the sign on the hemisphere of the last one
+    if S[_QP_SET] == 0.0:
+        if q[0] < 0.0:
+            q = -q
+    elif q[0] * S[0] + q[1] * S[1] + q[2] * S[2] + q[3] * S[3] < 0.0:
+        q = -q
+    S[_QP : _QP + 4] = q
+    S[_QP_SET] = 1.0
+    r = r_o + v_o * dt + 0.5 * a * dt * dt
+    v = v_o + a * dt
+    if trans_tau > 0.0:  # the translation filter: the IMU's acceleration between calls, each new pose blended in
+        if S[_F_SET] == 0.0 or t < S[_F_T] or t - S[_F_T] > max_age:
+            S[_RF : _RF + 3] = r
+            S[_VF : _VF + 3] = v
+            S[_F_T], S[_F_ODOM_T], S[_F_SET] = t, t_o, 1.0
+        else:
+            h = t - S[_F_T]
+            r_f = S[_RF : _RF + 3] + S[_VF : _VF + 3] * h + 0.5 * a * h * h
+            v_f = S[_VF : _VF + 3] + a * h
+            S[_F_T] = t
+            if t_o > S[_F_ODOM_T]:  # a new pose, weighted by the time it stands for
+                k = 1.0 - math.exp(-(t_o - S[_F_ODOM_T]) / trans_tau)
+                r_f = r_f + k * (r - r_f)
+                v_f = v_f + k * (v - v_f)
+                S[_F_ODOM_T] = t_o
+            S[_RF : _RF + 3] = r_f
+            S[_VF : _VF + 3] = v_f
+            r, v = r_f, v_f
+    out[0] = t
+    out[1:4] = q[1:] / (1.0 + q[0])  # quat_to_mrp
+    _qdcm(q, out, 4)
+    out[13:16] = omega
+    out[16:19] = r
+    out[19:22] = v
+    out[22:25] = a
+    return True

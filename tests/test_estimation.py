@@ -4,12 +4,24 @@ read at the agents' 100 Hz."""
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import numpy as np
 
 from agents.estimation import PayloadEstimator
-from towline.attitude import antisym_vee, axis_angle_to_dcm, dcm_to_quat, so3_exp
+from towline.attitude import (
+    antisym_vee,
+    axis_angle_to_dcm,
+    dcm_to_quat,
+    quat_exp,
+    quat_log,
+    quat_multiply,
+    quat_to_dcm,
+    quat_to_mrp,
+    so3_exp,
+)
+from towline.measurement import continuous_quat
 
 G = 9.81
 A0 = np.array([0.4, -0.2, 0.1])  # constant world acceleration (gravity excluded), m/s^2
@@ -78,3 +90,105 @@ def test_the_attitude_filter_cuts_pose_attitude_noise():
     filt = run(PayloadEstimator(gravity_m_s2=G, attitude_tau_s=0.1), 0.0, noise_rad=noise)[2]
     assert filt.std() < 0.45 * raw.std()
     assert np.abs(filt.mean(axis=0)).max() < 0.1 * noise
+
+
+class _NumpyReference:
+    """The estimator as it was written before its arithmetic became one compiled kernel (numpy calls on
+    towline.attitude's functions): the independent implementation the kernel must reproduce."""
+
+    def __init__(self, g, tau_r, tau_q, max_age=0.5):
+        self.g, self.tau_r, self.tau_q, self.max_age = g, tau_r, tau_q, max_age
+        self.q_prev = self.q_f = self.t_qf = self.odom_tq = None
+        self.r_f = self.v_f = self.t_f = self.odom_t = None
+
+    def _translation(self, t, t_o, r, v, a):
+        if self.tau_r <= 0.0:
+            return r, v
+        if self.t_f is None or t < self.t_f or t - self.t_f > self.max_age:
+            self.r_f, self.v_f, self.t_f, self.odom_t = r.copy(), v.copy(), t, t_o
+            return r, v
+        h = t - self.t_f
+        self.r_f = self.r_f + self.v_f * h + 0.5 * a * h * h
+        self.v_f = self.v_f + a * h
+        self.t_f = t
+        if t_o > self.odom_t:
+            k = 1.0 - math.exp(-(t_o - self.odom_t) / self.tau_r)
+            self.r_f = self.r_f + k * (r - self.r_f)
+            self.v_f = self.v_f + k * (v - self.v_f)
+            self.odom_t = t_o
+        return self.r_f.copy(), self.v_f.copy()
+
+    def _attitude(self, t, t_o, q, gyro):
+        if self.tau_q <= 0.0:
+            return q
+        if self.t_qf is None or t < self.t_qf or t - self.t_qf > self.max_age:
+            self.q_f, self.t_qf, self.odom_tq = q.copy(), t, t_o
+            return q
+        q_f = quat_multiply(self.q_f, quat_exp(gyro * (t - self.t_qf)))
+        self.t_qf = t
+        if t_o > self.odom_tq:
+            k = 1.0 - math.exp(-(t_o - self.odom_tq) / self.tau_q)
+            q_err = quat_multiply(q_f * np.array([1.0, -1.0, -1.0, -1.0]), q)
+            q_f = quat_multiply(q_f, quat_exp(k * quat_log(q_err)))
+            self.odom_tq = t_o
+        self.q_f = q_f / np.linalg.norm(q_f)
+        return self.q_f.copy()
+
+    def measurement(self, odom, imu):
+        t_o = odom.time_usec * 1e-6
+        t = t_o if imu is None else max(t_o, imu.time_usec * 1e-6)
+        dt = t - t_o
+        if dt > self.max_age:
+            return None
+        q_o = np.asarray(odom.quat_wxyz, dtype=float)
+        q_o = q_o / np.linalg.norm(q_o)
+        R_o = quat_to_dcm(q_o)
+        v_o = R_o @ np.asarray(odom.velocity_body_m_s, dtype=float)
+        r_o = np.asarray(odom.position_m, dtype=float)
+        if imu is not None:
+            gyro = np.asarray(imu.gyro_rad_s, dtype=float)
+            q = quat_multiply(q_o, quat_exp(gyro * dt))
+            a = quat_to_dcm(q) @ np.asarray(imu.accel_m_s2, dtype=float) + self.g * np.array([0.0, 0.0, 1.0])
+            omega = gyro
+            q = self._attitude(t, t_o, q, gyro)
+        else:
+            a, q, omega = np.zeros(3), q_o, np.asarray(odom.omega_rad_s, dtype=float)
+        q = continuous_quat(q, self.q_prev)
+        self.q_prev = q
+        r, v = self._translation(t, t_o, r_o + v_o * dt + 0.5 * a * dt * dt, v_o + a * dt, a)
+        return t, quat_to_mrp(q), quat_to_dcm(q), omega, r, v, a
+
+
+def test_the_compiled_estimator_matches_the_numpy_one():
+    """The kernel against the numpy implementation it replaced, on a tumbling noisy stream with what the
+    filters must survive: IMU-less ticks, a pose too old (None), a stream-time jump backwards and a gap longer
+    than max_pose_age (both reset the filters), attitudes through the quaternion sign flip. Tolerance 1e-12:
+    the same operations in the same order on doubles (the kernel's helpers are towline.attitude's formulas);
+    only LLVM's different rounding of e.g. sqrt/sin could differ, at ~1e-16."""
+    rng = np.random.default_rng(11)
+    for tau in (0.0, 0.1):
+        est = PayloadEstimator(gravity_m_s2=G, translation_tau_s=tau, attitude_tau_s=tau)
+        ref = _NumpyReference(G, tau, tau)
+        t_odom, odom, n_none, n_cmp = 0.0, None, 0, 0
+        for k in range(3000):
+            t = 1.0 + k * 0.004 + (5.0 if k >= 2000 else 0.0) - (0.3 if 1500 <= k < 1510 else 0.0)
+            if k % 5 == 0 or odom is None:
+                t_odom = t - 0.02 - (0.6 if k % 700 == 350 else 0.0)  # now and then a pose too old
+                q = rng.normal(size=4)
+                odom = SimpleNamespace(time_usec=int(round(t_odom * 1e6)), quat_wxyz=q * rng.uniform(0.9, 1.1),
+                                       position_m=rng.normal(0, 3, 3), velocity_body_m_s=rng.normal(0, 1, 3),
+                                       omega_rad_s=rng.normal(0, 1, 3))  # fmt: skip
+            imu = SimpleNamespace(time_usec=int(round(t * 1e6)), gyro_rad_s=rng.normal(0, 2, 3),
+                                  accel_m_s2=rng.normal(0, 5, 3))  # fmt: skip
+            if k % 13 == 0:
+                imu = None
+            m, want = est.measurement(odom, imu), ref.measurement(odom, imu)
+            if want is None:
+                assert m is None
+                n_none += 1
+                continue
+            got = (m.t_s, m.sigma, m.R, m.omega_rad_s, m.position_m, m.velocity_m_s, m.accel_m_s2)
+            for a, b in zip(got, want, strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+            n_cmp += 1
+        assert n_none >= 3 and n_cmp > 2900
