@@ -65,7 +65,8 @@ CPU_PARTS = ("receive", "estimate", "laws", "setpoint", "monitor")  # the contro
 # set_rate_*: MAV_CMD_SET_MESSAGE_INTERVAL on this link only; a negative rate stops a stream), as a companion
 # computer does: PX4's "onboard" profile sends ATTITUDE at 100 Hz (the embedded autopilot 50) and
 # ATTITUDE_QUATERNION and GLOBAL_POSITION_INT at 50 Hz, ~210 messages a second in all, which the autopilot packs
-# and this process's MAVSDK parses for nothing (measured: with 13 agents on two cores, a tenth of the CPU). Kept:
+# and this process's MAVSDK parses for nothing (towline run's embedded autopilots start the agents' links trimmed
+# already, sim_bridge.server.AGENT_LINK_RATES_HZ; this is for a PX4 on the other end). Kept:
 # LOCAL_POSITION_NED (the loop's own position), HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, GPS_*;
 # GLOBAL_POSITION_INT at 5 Hz for the heading (the ground start's); the winch leader keeps ATTITUDE_QUATERNION.
 TRIMMED_STREAMS_HZ = {"set_rate_attitude_euler": -1.0, "set_rate_fixedwing_metrics": -1.0, "set_rate_position": 5.0,
