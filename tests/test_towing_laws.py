@@ -196,3 +196,41 @@ def test_mu_gives_the_cable_angle():
     thesis_mu = -model.mass_kg * model.gravity_m_s2 / n
     assert abs(np.degrees(np.arctan(abs(thesis_mu) * 1.59 * n / (model.mass_kg * model.gravity_m_s2))) - 57.8) < 0.2
     assert agent_layout(sc).leader_rows.tolist() == [0, 1, 2]
+
+
+def test_cable_commands_is_its_five_steps_in_turn():
+    """cable_commands runs desired_motion, desired_force_derivatives, cable_reference, cable_kinematics and
+    uav_force inside one compiled call; called one by one (the public functions) they must give the same
+    numbers, for all rows at once, for one agent's own row (what an agent process runs), and with the true
+    motion given (Theorem 5-1.1). 1e-12: the same kernels on the same doubles; only the wiring (which array
+    goes where) can differ, and a wrong wiring is off by O(1)."""
+    from agents.laws.setup import cable_agents
+    from agents.laws.towing import DesiredMotion, cable_commands, cable_kinematics, uav_force
+    from towline.attitude import quat_to_dcm, quat_to_mrp
+
+    sc = load_scenario("ch5_three_leaders_ten_followers")
+    rng = np.random.default_rng(3)
+    for rows in (None, [4], [0, 7, 12]):
+        ca = cable_agents(sc, rows=rows)
+        n = ca.rows.size
+        for trial in range(20):
+            q = rng.normal(size=4)
+            q = q / np.linalg.norm(q) * (1 if q[0] > 0 else -1)
+            R, sigma = quat_to_dcm(q), quat_to_mrp(q)
+            nu, r_o = rng.normal(0, 0.5, 6), rng.normal(0, 1, 3)
+            e, rate = rng.normal(0, 0.3, (n, 6)), rng.normal(0, 0.5, (n, 6))
+            P = ca.model.attachment_m[ca.rows]
+            pos = r_o + P + rng.normal(0, 0.2, (n, 3)) + np.array([0.0, 0.0, -1.0])
+            vel = rng.normal(0, 0.5, (n, 3))
+            true = DesiredMotion(rng.normal(size=(n, 6)), rng.normal(size=(n, 6))) if trial % 2 else None
+            cc = cable_commands(ca, R, sigma, nu, r_o, e, rate, pos, vel, true)
+            motion = true or desired_motion(ca.model, sigma, nu, e, ca.zeta_sum, ca.k_sum)
+            fd = desired_force_derivatives(ca.model, R, sigma, nu, e, rate, ca.zeta, ca.K, ca.n_agents, ca.mu, motion,
+                                           ca.rows)  # fmt: skip
+            ref = cable_reference(fd)
+            cab = cable_kinematics(R, r_o, nu[3:], nu[:3], P, pos, vel)
+            F = uav_force(cab, ref, fd.h, ca.uav_mass_kg, ca.cable_length_m, R, nu[:3], motion.nu_dot[:, :3],
+                          motion.nu_dot[:, 3:], P, ca.gains, ca.model.gravity_m_s2)  # fmt: skip
+            got = (cc.force_N, *cc.desired, *cc.reference, *cc.cable)
+            for a, b in zip(got, (F, *fd, *ref, *cab), strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)

@@ -25,6 +25,7 @@ the Coriolis cancellation of 2-3/4-1 included.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -390,6 +391,18 @@ class CableAgents:
     cable_length_m: Array
     gains: CableGains
 
+    @cached_property
+    def kernel_constants(self) -> tuple:
+        """What ``cable_commands``' kernel needs of the model and the rows, gathered once (contiguous):
+        D_i, p^c_i, p_i of the rows, the inertia, and the scalars (mass, gravity, n, points, mu, k_p, k_d)."""
+        m = self.model
+        scalars = np.array([m.mass_kg, m.gravity_m_s2, self.n_agents, m.attachment_m.shape[0], self.mu,
+                            self.gains.k_p, self.gains.k_d], dtype=float)  # fmt: skip
+        return (np.ascontiguousarray(m.distribution_body[self.rows], dtype=float),
+                np.ascontiguousarray(m.attachment_from_centroid_m[self.rows], dtype=float),
+                np.ascontiguousarray(m.attachment_m[self.rows], dtype=float),
+                np.ascontiguousarray(m.inertia_kgm2, dtype=float), scalars)  # fmt: skip
+
 
 class CableCommand(NamedTuple):
     force_N: Array  # (n, 3) F_i of 5-8, world, gravity excluded
@@ -413,16 +426,48 @@ def cable_commands(
     """One control step of the cable law for the agents ``ca.rows``: the desired attachment
     force and its reference (Prop 5-2.1 along the desired motion, or Theorem 5-1.1 when
     the true payload ``true_motion`` is given) and the UAV force (5-8).  e_rows, rate_rows
-    (n, 6): each agent's tracking error and fed-back twist; uav_pos, uav_vel (n, 3) world."""
-    motion = true_motion or desired_motion(ca.model, sigma, nu, e_rows, ca.zeta_sum, ca.k_sum)
-    fd = desired_force_derivatives(
-        ca.model, R, sigma, nu, e_rows, rate_rows, ca.zeta, ca.K, ca.n_agents, ca.mu, motion, ca.rows
-    )
-    ref = cable_reference(fd)
-    P = ca.model.attachment_m[ca.rows]
-    cab = cable_kinematics(R, position_m, nu[3:], nu[:3], P, uav_pos, uav_vel)
-    F = uav_force(
-        cab, ref, fd.h, ca.uav_mass_kg, ca.cable_length_m, R, nu[:3], motion.nu_dot[:, :3], motion.nu_dot[:, 3:], P,
-        ca.gains, ca.model.gravity_m_s2,
+    (n, 6): each agent's tracking error and fed-back twist; uav_pos, uav_vel (n, 3) world.
+
+    The steps are ``desired_motion``, ``desired_force_derivatives``, ``cable_reference``,
+    ``cable_kinematics`` and ``uav_force``, their kernels called in turn inside one compiled
+    call (``_cable_commands_kernel``): called one by one from Python, their argument
+    conversions and dispatch were most of an agent's laws time per tick."""
+    e = np.ascontiguousarray(e_rows, dtype=float)
+    n = e.shape[0]
+    rate = np.ascontiguousarray(rate_rows if np.shape(rate_rows) == e.shape else np.broadcast_to(rate_rows, e.shape),
+                                dtype=float)  # fmt: skip
+    if true_motion is None:
+        nd, ndd = np.empty((n, 6)), np.empty((n, 6))
+    else:
+        nd = np.ascontiguousarray(true_motion.nu_dot, dtype=float)
+        ndd = np.ascontiguousarray(true_motion.nu_ddot, dtype=float)
+    D, pc, P, inertia, scalars = ca.kernel_constants
+    out = np.empty((10, n, 3))
+    L = np.empty(n)
+    _cable_commands_kernel(
+        np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(sigma, dtype=float),
+        np.ascontiguousarray(nu, dtype=float), np.ascontiguousarray(position_m, dtype=float), e, rate,
+        np.ascontiguousarray(uav_pos, dtype=float), np.ascontiguousarray(uav_vel, dtype=float), true_motion is None,
+        nd, ndd, ca.zeta, ca.K, ca.zeta_sum, ca.k_sum, D, pc, P, inertia, ca.uav_mass_kg, ca.cable_length_m, scalars,
+        out, L,
     )  # fmt: skip
-    return CableCommand(F, fd, ref, cab)
+    h, h_d, h_dd, eta_des, w_des, w_dot_des, eta, eta_dot, omega, F = out[:10]
+    return CableCommand(F, ForceDerivatives(h, h_d, h_dd), CableReference(eta_des, w_des, w_dot_des),
+                        CableKinematics(eta, eta_dot, omega, L))  # fmt: skip
+
+
+@njit(cache=True)
+def _cable_commands_kernel(R, sigma, nu, r_o, e, rate6, uav_pos, uav_vel, compute_motion, nd, ndd, zeta, K, zeta_sum,
+                           k_sum, D, pc, P, inertia, m_uav, l_cable, scalars, out, L):  # fmt: skip
+    """``cable_commands``' five steps: ``scalars`` = (mass, gravity, n_agents, n_points, mu, k_p, k_d); ``out``
+    (10, n, 3) receives h, h_dot, h_ddot, eta_des, w_des, w_dot_des, eta, eta_dot, omega, F; ``nd``, ``ndd``
+    are filled along the desired motion when ``compute_motion``, else given."""
+    mass, gravity, n_agents, n_pts, mu, k_p, k_d = scalars
+    if compute_motion:
+        _desired_motion_kernel(sigma, nu, e, zeta_sum, k_sum, nd, ndd)
+    _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, inertia, mass, gravity, n_agents,
+                              n_pts, mu, out[0], out[1], out[2])  # fmt: skip
+    _cable_reference_kernel(out[0], out[1], out[2], out[3], out[4], out[5])
+    _cable_kinematics_kernel(R, r_o, nu[3:].copy(), nu[:3].copy(), P, uav_pos, uav_vel, out[6], out[7], out[8], L)
+    _uav_force_kernel(out[6], out[8], out[3], out[4], out[5], out[0], m_uav, l_cable, R, nu[:3].copy(),
+                      nd[:, :3].copy(), nd[:, 3:].copy(), P, k_p, k_d, gravity, out[9])  # fmt: skip
