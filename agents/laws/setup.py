@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -258,10 +259,18 @@ def _target_at(sc: Scenario, t_s: float, changes=()) -> Reference:
     if t_s < sc.reference.step_time_s:
         return Reference(np.zeros(3), np.eye(3), np.zeros(3))
     ref = sc.reference
-    th = np.radians(ref.angle_deg)
-    return Reference(
-        axis_angle_to_mrp(np.array(ref.axis), th), axis_angle_to_dcm(np.array(ref.axis), th), np.array(ref.position_m)
-    )
+    return _step_reference(tuple(ref.axis), float(ref.angle_deg), tuple(ref.position_m))
+
+
+@lru_cache(maxsize=16)
+def _step_reference(axis: tuple, angle_deg: float, position_m: tuple) -> Reference:
+    """The scenario's step as a Reference, built once (a leader agent asks for it every tick; the axis-angle
+    conversions were a third of its laws' time). Its arrays are read-only: every caller shares them."""
+    th = np.radians(angle_deg)
+    out = Reference(axis_angle_to_mrp(np.array(axis), th), axis_angle_to_dcm(np.array(axis), th), np.array(position_m))
+    for a in (out.sigma, out.R, out.r):
+        a.flags.writeable = False
+    return out
 
 
 def reference_at(sc: Scenario, t_s: float, changes=()) -> Reference:
