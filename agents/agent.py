@@ -32,6 +32,7 @@ Safety: the commanded acceleration is limited in magnitude and tilt, and a geofe
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import math
@@ -139,6 +140,9 @@ class AgentStats:
         return {
             "process_percent": 100.0 * (self.mission_cpu1[1] - self.mission_cpu0[1]) / wall,
             "loop_percent": {k: 100.0 * v / wall for k, v in self.cpu_s.items()},
+            # the cyclic collector's runs per generation over the process's life (a full one walks every object:
+            # ~85 ms with MAVSDK, numpy and numba loaded)
+            "gc_collections": [d["collections"] for d in gc.get_stats()],
         }
 
     def summary(self, rx_counters: dict) -> dict:
@@ -352,7 +356,7 @@ def limit_accel(a: np.ndarray, g: float, max_thrust_accel: float, max_tilt_deg: 
     hmax = up * math.tan(math.radians(max_tilt_deg))
     if h > hmax:
         thrust[:2] *= hmax / h
-    n = float(np.linalg.norm(thrust))
+    n = math.sqrt(thrust[0] * thrust[0] + thrust[1] * thrust[1] + thrust[2] * thrust[2])
     if n > max_thrust_accel:
         thrust *= max_thrust_accel / n
     return thrust + g * E3
@@ -746,7 +750,7 @@ async def _mission_loop(
         if opts.mission_end_s is not None and t_sim >= opts.mission_end_s:
             stats.exit_reason = "mission complete" if leader_lost is None else f"leader lost: uav {leader_lost}"
             return last_a, offboard
-        if np.linalg.norm(uav_pos - start_pos) > opts.geofence_m:
+        if math.dist(uav_pos, start_pos) > opts.geofence_m:
             log.warning("uav %d: geofence: at %s, started at %s", opts.uav, uav_pos.round(2), start_pos.round(2))
             stats.exit_reason = "geofence"
             stats.holds.append({"t_wall": now, "reason": "geofence"})
