@@ -432,6 +432,9 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
         raise ValueError("an agent needs the payload stream's key (--key)")
     est = PayloadEstimator(gravity_m_s2=g)
     est.warm_up()
+    # what start-up loaded (numpy, MAVSDK, pymavlink, numba's kernels: ~130,000 objects) leaves the cyclic
+    # collector's view: a full collection mid-mission would walk it all (~85 ms, eight ticks, measured here)
+    gc.freeze()
     mon = MonitorTx(opts.uav + 1, opts.monitor_dest)
     cmd = None
     if law.is_leader and opts.command_key is not None:  # followers never bind the command port

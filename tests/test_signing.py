@@ -23,6 +23,7 @@ from towline.mavlink_signing import (
     Malformed,
     SignatureVerifier,
     Verdict,
+    decode_datagram,
     parse_frame,
     sign,
     signing_timestamp_to_unix,
@@ -378,3 +379,54 @@ def test_bad_key_files(tmp_path, content, problem):
         keys.load_key(p)
     assert str(e.value).startswith(f"{p}: ") and problem in str(e.value)
     assert e.value.path == str(p) and isinstance(e.value, ValueError)
+
+
+def _parser():
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    return mav
+
+
+def _slow_decode(data: bytes):
+    """pymavlink's byte parser alone (decode_datagram's general way)."""
+    mav = _parser()
+    return [m for m in (mav.parse_buffer(data) or []) if m.get_type() != "BAD_DATA"]
+
+
+def test_decode_datagram_single_frame_shortcut_matches_the_parser():
+    # Why: a datagram holding exactly one unsigned MAVLink 2 frame skips pymavlink's byte parser (the server
+    # reads ~1,500 setpoints a second); what comes out must be what the parser gives, and damage must still be
+    # reported with its reason.
+    tx = mavlink2.MAVLink(None, srcSystem=245, srcComponent=191)
+    msgs = [
+        mavlink2.MAVLink_set_position_target_local_ned_message(
+            123, 1, 1, 1, 0b110000111111, 0, 0, 0, 0, 0, 0, 0.1, 0.2, -9.7, 0, 0
+        ),  # fmt: skip
+        mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3),
+        mavlink2.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0),
+        mavlink2.MAVLink_debug_vect_message(b"est_mrp", 5, 0.0, 0.0, 0.0),  # trailing zeros: a truncated payload
+        mavlink2.MAVLink_statustext_message(4, b"hello"),
+    ]
+    mav = _parser()
+    parse_buffer = mav.parse_buffer
+    mav.parse_buffer = None  # the shortcut must not need the byte parser (calling it here would raise)
+    for k, msg in enumerate(msgs):
+        data = msg.pack(tx)
+        tx.seq = (tx.seq + 1) % 256
+        got, problems = decode_datagram(mav, data)
+        (want,) = _slow_decode(data)
+        assert problems == [] and len(got) == 1
+        assert got[0].get_type() == want.get_type() and got[0].to_dict() == want.to_dict()
+        assert (got[0].get_srcSystem(), got[0].get_srcComponent(), got[0].get_seq()) == (245, 191, k)
+    assert mav.total_packets_received == len(msgs)
+    mav.parse_buffer = parse_buffer
+    good = msgs[0].pack(tx)
+    bad_crc = good[:-1] + bytes([good[-1] ^ 0xFF])
+    assert decode_datagram(mav, bad_crc)[0] == [] and "CRC" in decode_datagram(mav, bad_crc)[1][0]
+    unknown = bytearray(good)
+    unknown[7] = 0xEE  # a message id the dialect lacks
+    assert decode_datagram(mav, bytes(unknown)) == ([], ["unknown MAVLink message ID 238"])
+    two, problems = decode_datagram(mav, good + msgs[1].pack(tx))  # two frames: the parser's way, both out
+    assert [m.get_type() for m in two] == ["SET_POSITION_TARGET_LOCAL_NED", "HEARTBEAT"] and problems == []
+    assert decode_datagram(mav, good[:-3])[0] == []  # truncated: nothing out, a problem named
+    assert decode_datagram(mav, good[:-3])[1]

@@ -441,6 +441,18 @@ def decode_datagram(mav, data: bytes) -> tuple[list, list[str]]:
     nothing carries over into the next datagram.
     Never raises on any bytes.
     """
+    n = len(data)
+    if n > HEADER_LEN_V2 and data[0] == MAGIC_V2 and data[2] == 0 and n == HEADER_LEN_V2 + data[1] + CRC_LEN:
+        # the usual case, one unsigned MAVLink 2 frame filling the datagram: pymavlink's decode (length, CRC,
+        # payload) without its byte-by-byte parser, ~1.6x cheaper (the server reads ~1,500 setpoints a second);
+        # anything it does not take whole (an unknown id, a bad CRC) goes the general way below, which says why
+        try:
+            m = mav.decode(bytearray(data))
+        except Exception:  # noqa: BLE001 - judged again below
+            m = None
+        if m is not None and not m.get_type().startswith("UNKNOWN_"):
+            mav.total_packets_received += 1  # as the parser counts
+            return [m], []
     problems: list[str] = []
     try:
         parsed = mav.parse_buffer(data) or []
