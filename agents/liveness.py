@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 from towline.scenario import Scenario
 
 Array = NDArray[np.float64]
+_CAPACITY = 2048  # samples the detector's arrays hold at first (a 2 s window at 250 Hz is 500); they grow if needed
 CHECK_EVERY_S = 0.1  # the lock-in is evaluated this often (each evaluation is one pass over the window)
 GUARD_OFFSETS_HZ = (1.5, 2.5)  # guard frequencies past the highest tone: 3 and 5 bins of a 2 s window away
 
@@ -118,8 +119,11 @@ class LivenessDetector:
 
     def __init__(self, plan: LivenessPlan):
         self.plan = plan
-        self._t: deque = deque()
-        self._a: deque = deque()
+        # the window's samples in order, in [lo, hi) of two preallocated arrays (moved to the front when full):
+        # the lock-in reads them as they are, without building arrays from a queue at each evaluation
+        self._T = np.empty(_CAPACITY)
+        self._A = np.empty((_CAPACITY, 3))
+        self._lo = self._hi = 0
         self._since = None  # first sample time after the last reset
         self._quiet_since: list = [None] * len(plan.frequencies_hz)
         self._next_check = -math.inf
@@ -129,24 +133,38 @@ class LivenessDetector:
         self.dirty = 0  # evaluations whose guards read above the threshold (judged nothing)
         self.lost: tuple | None = None  # (k, t_s) once declared
 
+    def window(self) -> tuple[Array, Array]:
+        """The samples in the window, oldest first (copies): stream times (N,), world accelerations (N, 3)."""
+        return self._T[self._lo : self._hi].copy(), self._A[self._lo : self._hi].copy()
+
     def reset(self) -> None:
-        self._t.clear()
-        self._a.clear()
+        self._lo = self._hi = 0
         self._since = None
         self._quiet_since = [None] * len(self.plan.frequencies_hz)
 
     def update(self, t_s: float, accel_world: Array) -> None:
-        if self._t and t_s <= self._t[-1]:
+        lo, hi, T = self._lo, self._hi, self._T
+        if hi > lo and t_s <= T[hi - 1]:
             return  # the same IMU sample again (the loop runs faster than new ones arrive) or reordered
-        if not np.all(np.isfinite(accel_world)):
+        ax, ay, az = (float(v) for v in accel_world)
+        if not math.isfinite(ax + ay + az):
             return
         if self._since is None:
             self._since = t_s
-        self._t.append(t_s)
-        self._a.append(np.asarray(accel_world, dtype=float))
-        while self._t and self._t[0] < t_s - self.plan.window_s:
-            self._t.popleft()
-            self._a.popleft()
+        horizon = t_s - self.plan.window_s
+        while lo < hi and T[lo] < horizon:
+            lo += 1
+        if hi == T.shape[0]:  # full: the window moves to the front, into arrays twice its size if it needs them
+            n = hi - lo
+            size = max(T.shape[0], 2 * (n + 1))
+            T2, A2 = (T, self._A) if size == T.shape[0] else (np.empty(size), np.empty((size, 3)))
+            T2[:n] = T[lo:hi]
+            A2[:n] = self._A[lo:hi]
+            self._T, self._A, T = T2, A2, T2
+            lo, hi = 0, n
+        T[hi] = t_s
+        self._A[hi] = (ax, ay, az)
+        self._lo, self._hi = lo, hi + 1
 
     def check(self, t_s: float) -> int | None:
         """The lost leader's index k (once declared, always the same), else None."""
@@ -155,11 +173,11 @@ class LivenessDetector:
         if t_s < self._next_check or self._since is None or t_s - self._since < self.plan.window_s:
             return None
         self._next_check = t_s + CHECK_EVERY_S
-        if len(self._t) < 8:
+        if self._hi - self._lo < 8:
             return None  # a window with (almost) no samples judges nothing: the stream-loss failsafe's case
         n = len(self.plan.frequencies_hz)
         freqs = self.plan.frequencies_hz + self.plan.guard_hz
-        both = tone_amplitudes(np.fromiter(self._t, float), np.array(self._a), freqs)
+        both = tone_amplitudes(self._T[self._lo : self._hi], self._A[self._lo : self._hi], freqs)
         amp, guard = both[:n], both[n:]
         self.evaluations += 1
         if guard.max() >= self.plan.threshold_m_s2:  # broadband motion: this window proves nothing either way

@@ -156,4 +156,24 @@ def test_repeated_and_nonfinite_samples_are_ignored():
     det.update(1.0, np.array([5.0, 0.0, 9.81]))  # the same IMU sample read again by the next tick
     det.update(0.99, np.array([5.0, 0.0, 9.81]))  # reordered
     det.update(1.01, np.array([np.nan, 0.0, 9.81]))
-    assert list(det._t) == [1.0]
+    assert list(det.window()[0]) == [1.0]
+
+
+def test_the_window_survives_moving_to_the_front_and_growing():
+    # Why: the detector keeps its window in preallocated arrays that are moved to the front when full and
+    # enlarged when a window holds more samples than they do; either way the window must be exactly the
+    # samples of the last window_s, in order, with their accelerations.
+    from dataclasses import replace
+
+    base = liveness_plan(load_scenario(SCENARIO, [], sitl=True))
+    rng = np.random.default_rng(2)
+    for window_s in (base.window_s, 30.0):  # 500 samples at 250 Hz (moves), 7,500 (grows past 2,048)
+        det = LivenessDetector(replace(base, window_s=window_s))
+        ts = np.arange(0, 40.0, 0.004)
+        acc = rng.normal(size=(ts.size, 3))
+        for t, a in zip(ts, acc, strict=True):
+            det.update(float(t), a)
+        keep = ts >= ts[-1] - window_s
+        t_w, a_w = det.window()
+        np.testing.assert_array_equal(t_w, ts[keep])
+        np.testing.assert_array_equal(a_w, acc[keep])
