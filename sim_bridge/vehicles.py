@@ -116,10 +116,10 @@ class PointVehicle:
         self._landed = self.position_m[2] >= -1e-6
 
     def state(self) -> VehicleState:
-        c, s = np.cos(self.yaw_rad / 2), np.sin(self.yaw_rad / 2)
+        h = 0.5 * self.yaw_rad  # math, not numpy, on one float: the server takes every vehicle's state each step
         return VehicleState(
-            self.position_m.copy(), self.velocity_m_s.copy(), np.array([c, 0.0, 0.0, s]), np.zeros(3),
-            self._accel.copy(), self._landed,
+            self.position_m.copy(), self.velocity_m_s.copy(), np.array([math.cos(h), 0.0, 0.0, math.sin(h)]),
+            np.zeros(3), self._accel.copy(), self._landed,
         )  # fmt: skip
 
     def step(self, dt_s: float, cmd: VehicleCommand, external_force_N: Array) -> None:
