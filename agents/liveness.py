@@ -104,12 +104,15 @@ def tone_amplitudes(t_s: Array, accel: Array, frequencies_hz) -> Array:
     span = t[-1] - t[0]
     x = (t - t[0]) / span
     w = 0.5 - 0.5 * np.cos(2.0 * np.pi * x)
-    basis = np.stack([np.ones_like(x), x], axis=1)
-    coef, *_ = np.linalg.lstsq(basis, a, rcond=None)
-    a = a - basis @ coef
-    phase = np.exp(-2j * np.pi * np.outer(np.asarray(frequencies_hz, dtype=float), t))  # (F, N)
-    z = (phase * w) @ a  # (F, 3)
-    return 2.0 * np.sqrt(np.sum(np.abs(z) ** 2, axis=1)) / np.sum(w)
+    # the least-squares line a ~ c0 + c1 x per axis, from its 2x2 normal equations (each follower evaluates ten
+    # windows a second: np.linalg.lstsq and a complex exponential were two thirds of the cost)
+    xm, am = x.mean(), a.mean(axis=0)
+    dx = x - xm
+    a = a - am - np.outer(dx, (dx @ (a - am)) / (dx @ dx))
+    arg = (2.0 * np.pi) * np.outer(np.asarray(frequencies_hz, dtype=float), t)  # (F, N)
+    wa = w[:, None] * a
+    re, im = np.cos(arg) @ wa, np.sin(arg) @ wa  # sum w a e^{-i w t} = re - i im, (F, 3) each
+    return 2.0 * np.sqrt(np.sum(re * re + im * im, axis=1)) / np.sum(w)
 
 
 class LivenessDetector:
