@@ -35,6 +35,7 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import ModuleType
+from typing import NamedTuple
 
 from pymavlink.dialects.v20 import common as _common
 
@@ -77,12 +78,13 @@ def signing_timestamp_to_unix(timestamp: int) -> float:
     return SIGNING_EPOCH_UNIX_S + timestamp / TIMESTAMP_TICKS_PER_S
 
 
-@dataclass(frozen=True, slots=True)
-class FrameView:
+class FrameView(NamedTuple):
     """One well-formed MAVLink frame (length and CRC checked) inside a datagram.
 
     ``raw`` is the whole frame; ``offset`` its position in the datagram. The signature
     fields are None for an unsigned frame. Nothing of the payload has been decoded.
+    (A named tuple: immutable, and built ~5x faster than a frozen dataclass; every agent
+    makes ~300 a second.)
     """
 
     raw: bytes
