@@ -62,15 +62,18 @@ ONBOARD_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 OFFBOARD_AFTER_SETPOINTS = 5  # streamed before switching to offboard (>= 2 Hz for PX4 by then)
 MAX_OBSERVER_STEP_S = 0.05  # longer gaps (a stalled agent) are capped; the stream-loss failsafe covers real stalls
 CPU_PARTS = ("receive", "estimate", "laws", "setpoint", "monitor")  # the control loop's parts (AgentStats.cpu_s)
-# The vehicle's streams on this link that the agent does not read, turned off or down once connected (MAVSDK's
-# set_rate_*: MAV_CMD_SET_MESSAGE_INTERVAL on this link only; a negative rate stops a stream), as a companion
-# computer does: PX4's "onboard" profile sends ATTITUDE at 100 Hz (the embedded autopilot 50) and
+# The vehicle's streams on this link that the agent does not read, or reads rarely, turned off or down once
+# connected (MAVSDK's set_rate_*: MAV_CMD_SET_MESSAGE_INTERVAL on this link only; a negative rate stops a stream),
+# as a companion computer does: PX4's "onboard" profile sends ATTITUDE at 100 Hz (the embedded autopilot 50) and
 # ATTITUDE_QUATERNION and GLOBAL_POSITION_INT at 50 Hz, ~210 messages a second in all, which the autopilot packs
 # and this process's MAVSDK parses for nothing (towline run's embedded autopilots start the agents' links trimmed
-# already, sim_bridge.server.AGENT_LINK_RATES_HZ; this is for a PX4 on the other end). Kept:
-# LOCAL_POSITION_NED (the loop's own position), HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, GPS_*;
-# GLOBAL_POSITION_INT at 5 Hz for the heading (the ground start's); the winch leader keeps ATTITUDE_QUATERNION.
-TRIMMED_STREAMS_HZ = {"set_rate_attitude_euler": -1.0, "set_rate_fixedwing_metrics": -1.0, "set_rate_position": 5.0,
+# already, sim_bridge.server.AGENT_LINK_RATES_HZ). Every message costs the agent a wake-up of MAVSDK's threads
+# (measured with perf, 13 agents on two cores: a fifth of an agent's CPU is MAVSDK's receive and callback
+# threads). Kept: LOCAL_POSITION_NED (the loop's own position, 50 Hz), HEARTBEAT, SYS_STATUS, HOME_POSITION;
+# GLOBAL_POSITION_INT at 1 Hz for the heading (read once, by the ground start), GPS_RAW_INT at 1 Hz,
+# EXTENDED_SYS_STATE at 2 Hz (in_air: the landing's touchdown); the winch leader keeps ATTITUDE_QUATERNION.
+TRIMMED_STREAMS_HZ = {"set_rate_attitude_euler": -1.0, "set_rate_fixedwing_metrics": -1.0, "set_rate_position": 1.0,
+                      "set_rate_gps_info": 1.0, "set_rate_in_air": 2.0,
                       "set_rate_attitude_quaternion": -1.0}  # fmt: skip
 
 
