@@ -62,6 +62,9 @@ ONBOARD_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 OFFBOARD_AFTER_SETPOINTS = 5  # streamed before switching to offboard (>= 2 Hz for PX4 by then)
 MAX_OBSERVER_STEP_S = 0.05  # longer gaps (a stalled agent) are capped; the stream-loss failsafe covers real stalls
 CPU_PARTS = ("receive", "estimate", "laws", "setpoint", "monitor")  # the control loop's parts (AgentStats.cpu_s)
+# the parts are timed on every CPU_SAMPLE_EVERY-th tick and weighted by it: a thread CPU clock read is a system
+# call, and six a tick were ~5 % of the loop's own CPU (py-spy, holding the GIL)
+CPU_SAMPLE_EVERY = 10
 # The vehicle's streams on this link that the agent does not read, or reads rarely, turned off or down once
 # connected (MAVSDK's set_rate_*: MAV_CMD_SET_MESSAGE_INTERVAL on this link only; a negative rate stops a stream),
 # as a companion computer does: PX4's "onboard" profile sends ATTITUDE at 100 Hz (the embedded autopilot 50) and
@@ -123,17 +126,20 @@ class AgentStats:
     # CPU seconds of the control loop's parts (thread CPU time) and of the whole process, over the mission
     cpu_s: dict = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
     mission_cpu0: tuple | None = None  # (wall, process CPU) at the mission start
-    mission_cpu1: tuple | None = None  # ... at the last tick
+    mission_cpu1: tuple | None = None  # ... at the last timed tick (CPU_SAMPLE_EVERY)
     ground: dict | None = None  # ground start: preflight, arming and the lift (agents.ground)
     origin: dict | None = None  # where the vehicle's local frame sits in the shared one, and how it was found
     liveness: dict | None = None  # leaders: the tone they send (agents.liveness)
     watch: object | None = None  # followers: their LivenessDetector (its statistics: what they heard)
     landing: dict | None = None  # scenario.finish = "land": the plan and the touchdown (agents.landing)
 
-    def charge(self, part: str, t0: float) -> float:
-        """Add the thread CPU time since ``t0`` to ``part``; returns the new mark."""
+    def charge(self, part: str, t0: float | None) -> float | None:
+        """Add the thread CPU time since ``t0`` to ``part``, weighted by ``CPU_SAMPLE_EVERY`` (a tick that is
+        not timed passes None: nothing is read); returns the new mark."""
+        if t0 is None:
+            return None
         t = time.thread_time()
-        self.cpu_s[part] += t - t0
+        self.cpu_s[part] += (t - t0) * CPU_SAMPLE_EVERY
         return t
 
     def cpu_summary(self) -> dict | None:
@@ -674,13 +680,16 @@ async def _mission_loop(
     start_pos = None
     last_a = None
     next_tick = time.monotonic()
+    tick = 0
     last_mon = 0.0
     last_rate = time.monotonic()
     while True:
         next_tick += dt
         if time.monotonic() - next_tick > dt:  # running late: skip ticks instead of bursting
             next_tick = time.monotonic()
-        c0 = time.thread_time()
+        tick += 1
+        timed = tick % CPU_SAMPLE_EVERY == 0
+        c0 = time.thread_time() if timed else None
         rx.poll()
         c0 = stats.charge("receive", c0)
         imu, odom = rx.latest_imu, rx.latest_odometry
@@ -785,7 +794,7 @@ async def _mission_loop(
             if stats.mission_cpu0 is None:
                 stats.mission_cpu0 = (now, time.process_time())
                 stats.cpu_s = dict.fromkeys(CPU_PARTS, 0.0)
-            c0 = time.thread_time()
+            c0 = time.thread_time() if timed else None
             F, e = law.force(t_mission, meas, dt, uav_pos, uav_vel)
             if tone_k is not None:
                 F = F + leader_tone(plan, tone_k, now, F)
@@ -795,7 +804,7 @@ async def _mission_loop(
             F, e = None, np.zeros(6)
         if F is not None:
             a = limit_accel(F / m + g * E3, g, max_thrust / m, max_tilt)
-            if not np.all(np.isfinite(a)):
+            if not math.isfinite(a[0] + a[1] + a[2]):  # (bounded by limit_accel: only a NaN or inf is not finite)
                 a = np.array([0.0, 0.0, 0.0])  # never send NaN: a zero acceleration setpoint is a hover
             # the binding's blocking call only queues one MAVLink message (~0.1 ms): made directly it
             # saves the thread-pool round trip the async wrapper pays per setpoint (~a third of the
@@ -811,11 +820,11 @@ async def _mission_loop(
                 offboard = await _switch(off.start, "start", opts.uav)  # PX4's rule: setpoints before the switch
             c0 = stats.charge("setpoint", c0)
         if now - last_mon > 0.05:
-            c0 = time.thread_time()
+            c0 = time.thread_time() if timed else None
             mon.send(t_sim, e)
             last_mon = now
             stats.charge("monitor", c0)
-        if mission_started:
+        if mission_started and timed:
             stats.mission_cpu1 = (time.monotonic(), time.process_time())
         if mission_started and now - last_rate > 1.0:
             stats.stream_rates_hz.append(rx.rates_hz(now).get("HIGHRES_IMU", 0.0))

@@ -73,3 +73,22 @@ def test_the_tolerance_admits_the_rounding_and_nothing_like_a_vehicle_spacing():
     """0.05 m: over seven times the rounding's worst case, a tenth of the closest spacing the scenarios allow
     (vehicles.min_separation_m 0.5)."""
     assert 7.0 * np.linalg.norm(_half_step_m()) < LOCAL_ORIGIN_TOLERANCE_M <= 0.1 * 0.5
+
+
+def test_the_loops_cpu_split_is_sampled_and_weighted():
+    # Why: the loop times its parts on every CPU_SAMPLE_EVERY-th tick only (a thread CPU clock read is a system
+    # call); a timed part is weighted by the sampling so the split still estimates the whole, and an untimed
+    # tick reads no clock and changes nothing.
+    import time
+
+    from agents.agent import CPU_PARTS, CPU_SAMPLE_EVERY, AgentStats
+
+    st = AgentStats()
+    assert st.charge("laws", None) is None and st.cpu_s == dict.fromkeys(CPU_PARTS, 0.0)
+    t0 = time.thread_time()
+    x = 0.0
+    for i in range(200000):  # burn a few ms of this thread's CPU
+        x += i * 1e-9
+    t1 = st.charge("laws", t0)
+    assert t1 is not None and t1 > t0
+    assert abs(st.cpu_s["laws"] - CPU_SAMPLE_EVERY * (t1 - t0)) < 1e-12
