@@ -30,6 +30,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from agents.laws.towing import _mv  # the compiled 3x3 matrix-vector product the cable law's kernels use
 from towline.measurement import PayloadMeasurement
 from towline.payload import GRAVITY_M_S2
 
@@ -156,26 +157,14 @@ def _qlog(q):
 
 
 @njit(cache=True)
-def _qdcm(q, out, off):
-    """``towline.attitude.quat_to_dcm`` written row-major into ``out[off:off + 9]``."""
+def _qdcm(q):
+    """``towline.attitude.quat_to_dcm`` for one quaternion, compiled."""
     w, x, y, z = q[0], q[1], q[2], q[3]
-    out[off + 0] = 1 - 2 * (y * y + z * z)
-    out[off + 1] = 2 * (x * y - w * z)
-    out[off + 2] = 2 * (x * z + w * y)
-    out[off + 3] = 2 * (x * y + w * z)
-    out[off + 4] = 1 - 2 * (x * x + z * z)
-    out[off + 5] = 2 * (y * z - w * x)
-    out[off + 6] = 2 * (x * z - w * y)
-    out[off + 7] = 2 * (y * z + w * x)
-    out[off + 8] = 1 - 2 * (x * x + y * y)
-
-
-@njit(cache=True)
-def _rot(M, off, x):
-    """``M[off:off + 9]`` (a row-major 3x3) times ``x``."""
-    return np.array([M[off + 0] * x[0] + M[off + 1] * x[1] + M[off + 2] * x[2],
-                     M[off + 3] * x[0] + M[off + 4] * x[1] + M[off + 5] * x[2],
-                     M[off + 6] * x[0] + M[off + 7] * x[1] + M[off + 8] * x[2]])  # fmt: skip
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
 
 
 @njit(cache=True)
@@ -188,12 +177,10 @@ def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, at
         return False
     qn = math.sqrt(q_in[0] * q_in[0] + q_in[1] * q_in[1] + q_in[2] * q_in[2] + q_in[3] * q_in[3])
     q_o = q_in / qn
-    _qdcm(q_o, out, 4)  # R_o, for v_o; overwritten with R(q) below
-    v_o = _rot(out, 4, v_body)
+    v_o = _mv(_qdcm(q_o), v_body)
     if has_imu:
         q = _qmul(q_o, _qexp(gyro * dt))  # R = R_o exp(hat(gyro) dt)
-        _qdcm(q, out, 4)
-        a = _rot(out, 4, accel)  # the specific force is measured now: rotated with the attitude now
+        a = _mv(_qdcm(q), accel)  # the specific force is measured now: rotated with the attitude now
         a[2] += g
         omega = gyro.copy()
         if att_tau > 0.0:  # the attitude filter: the gyro between calls, each new pose blended in
@@ -218,7 +205,7 @@ def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, at
     if S[_QP_SET] == 0.0:
         if q[0] < 0.0:
             q = -q
-    elif q[0] * S[0] + q[1] * S[1] + q[2] * S[2] + q[3] * S[3] < 0.0:
+    elif q[0] * S[_QP] + q[1] * S[_QP + 1] + q[2] * S[_QP + 2] + q[3] * S[_QP + 3] < 0.0:
         q = -q
     S[_QP : _QP + 4] = q
     S[_QP_SET] = 1.0
@@ -244,7 +231,7 @@ def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, at
             r, v = r_f, v_f
     out[0] = t
     out[1:4] = q[1:] / (1.0 + q[0])  # quat_to_mrp
-    _qdcm(q, out, 4)
+    out[4:13] = _qdcm(q).ravel()
     out[13:16] = omega
     out[16:19] = r
     out[19:22] = v
