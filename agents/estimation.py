@@ -170,7 +170,13 @@ def _qdcm(q):
 @njit(cache=True)
 def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, att_tau, trans_tau, max_age, S, out):
     """One ``PayloadEstimator.measurement`` (the module docstring's propagation and filters) into ``out``; False
-    when the pose is older than ``max_age`` (nothing written, the state untouched)."""
+    when the pose is older than ``max_age`` (nothing written, the state untouched).
+
+    Inputs (SI, stream clock in s): the pose's ``t_o``, ``q_in`` (4,) wxyz body FRD -> world NED (any norm),
+    ``v_body`` (3,) body FRD, ``r_o`` (3,) world NED, ``w_odom`` (3,) body rate; the IMU's ``t_imu``, ``gyro``
+    (3,) body FRD rad/s, ``accel`` (3,) specific force body FRD m/s^2 (ignored unless ``has_imu``); ``S``
+    (_STATE_LEN,) the filters' state, updated in place. ``out`` (_OUT_LEN,): t, sigma (3), R (9, row-major,
+    FRD -> NED), omega (3, body), r (3, NED), v (3, NED), a (3, NED, gravity included)."""
     t = t_imu if has_imu and t_imu > t_o else t_o
     dt = t - t_o
     if dt > max_age:
