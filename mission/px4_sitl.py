@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -103,8 +104,11 @@ def build_version(root: Path) -> str | None:
     return m[1] if m else None
 
 
-def prepare_instances(out: Path, count: int, remote_high_base: int = 14700) -> Path:
-    """Instance work directories ``out/px4/<i>`` and the rc directory to put first on PX4's PATH."""
+def prepare_instances(out: Path, count: int, remote_high_base: int = 14700, build: Px4Build | None = None) -> Path:
+    """Instance work directories ``out/px4/<i>``, the module links of ``build`` (:func:`link_modules`) and the rc
+    directory to put first on PX4's PATH."""
+    if build is not None:
+        link_modules(build, out)
     rc = out / "px4" / "rc"
     rc.mkdir(parents=True, exist_ok=True)
     script = rc / "px4-rc.mavlink"
@@ -115,8 +119,50 @@ def prepare_instances(out: Path, count: int, remote_high_base: int = 14700) -> P
     return rc
 
 
+def link_dir(out: Path) -> Path:
+    """Where a run's own links to the PX4 binary live (``out/px4/bin``)."""
+    return out / "px4" / "bin"
+
+
+def module_names(build: Px4Build) -> list[str]:
+    """The ``px4-<module>`` commands PX4's start-up scripts call: the build's ``links.txt`` where it has one (the
+    shared runtime's), else the ``px4-*`` entries of its ``bin/`` (a build tree's symbolic links)."""
+    listing = build.root / "links.txt"
+    if listing.is_file():
+        names = [ln.strip() for ln in listing.read_text(errors="replace").splitlines()]
+    else:
+        names = [p.name for p in (build.root / "bin").iterdir()]
+    return sorted(n for n in names if n.startswith("px4-") and "/" not in n and not n.endswith(".sh"))
+
+
+def link_modules(build: Px4Build, out: Path) -> Path:
+    """``out/px4/bin``: ``px4`` linked to the build's binary, every module command linked to that ``px4``, and the
+    build's ``px4-alias.sh``.  PX4 puts the directory of the binary it was started as first on the start-up
+    script's PATH and each ``px4-<module>`` client is the binary under another name (platforms/posix main.cpp),
+    so the build's own ``bin/px4-*`` links are only needed if PX4 is started from there.  A copy that lost them
+    (archive tools, read-only shared folders: they arrive as small regular files without the execute bit, and
+    the start-up script then fails on every ``param`` with "Permission denied") runs as it is, unmodified."""
+    d = link_dir(out)
+    d.mkdir(parents=True, exist_ok=True)
+
+    def link(name: str, target: str | Path) -> None:
+        p = d / name
+        if p.is_symlink() or p.exists():
+            p.unlink()
+        p.symlink_to(target)
+
+    link("px4", build.binary)
+    for name in module_names(build):
+        link(name, "px4")
+    alias = build.root / "bin" / "px4-alias.sh"
+    if alias.is_file():
+        link("px4-alias.sh", alias)
+    return d
+
+
 def instance_command(build: Px4Build, out: Path, i: int) -> list[str]:
-    return [str(build.binary), "-d", "-i", str(i), "-w", str(out / "px4" / str(i)), str(build.etc)]
+    """PX4 instance ``i``, started through the run's own links (:func:`link_modules`)."""
+    return [str(link_dir(out) / "px4"), "-d", "-i", str(i), "-w", str(out / "px4" / str(i)), str(build.etc)]
 
 
 def instance_env(rc_dir: Path, base: dict | None = None) -> dict:
@@ -139,6 +185,10 @@ def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
         # force the agent asked for: off, with the vehicle's own hover output (thrust linear in the output,
         # THR_MDL_FAC 0, as the simulated rotors are)
         "MPC_USE_HTE": (0, INT32),
+        # the agents' contract is a = F/m + g e3 (DESIGN.md): PX4's default (1) tilts for the horizontal acceleration
+        # as if the vertical one were 0, which scales the horizontal force by (g - a_z)/g -- x1.6 for a vehicle
+        # carrying ~0.7 of its weight on its cable (ULog of instance 0, lift hover: thrust x 0.31 for 0.19 asked)
+        "MPC_ACC_DECOUPLE": (0, INT32),
         "MPC_THR_HOVER": (min(max(hover, 0.1), 0.8), REAL32),
         "MPC_TILTMAX_AIR": (float(v.max_tilt_deg), REAL32),
         "MPC_THR_MAX": (1.0, REAL32),
@@ -154,7 +204,56 @@ def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
         "COM_DISARM_LAND": (-1.0, REAL32),  # a vehicle on slack cables beside the payload is not "landed for good"
         # the simulated GNSS is RTK grade (sim_bridge.px4_hil.HilNoise): let EKF2 trust it accordingly
         "EKF2_GPS_P_NOISE": (0.1, REAL32),
+        # height from the GNSS, not the barometer: the simulated baro's noise and drift put EKF2's height 3-6 cm
+        # off the truth (ULog, lift hover), more than the mission's 5 cm budget; the RTK-grade GNSS is better
+        "EKF2_HGT_REF": (1, INT32),
+        **inner_loop_params(sc),
     }
+
+
+def torque_authority_rad_s2(rotor_xy_m, rotor_km_m: float, rotor_max_thrust_N: float, inertia_kgm2) -> np.ndarray:
+    """Angular acceleration (rad/s^2, body FRD roll, pitch, yaw) that a unit normalised torque setpoint of PX4's
+    rate controller produces on the simulated vehicle: PX4's control allocation (ControlAllocationPseudoInverse,
+    multirotor: the pseudo-inverse of the rotors' effectiveness, roll and pitch columns scaled to
+    ``sqrt(|col|^2 / (n / 2))``, yaw to its largest entry) applied to rotors of ``rotor_max_thrust_N`` each at
+    ``rotor_xy_m`` (FRD, the airframe's CA_ROTOR<i>_PX/PY) with moment ratio +-``rotor_km_m`` (CCW rotors 0 and
+    1 positive).  The allocation's own CA_ROTOR_CT cancels out of the normalised columns."""
+    xy = np.asarray(rotor_xy_m, dtype=float)
+    km = np.array([rotor_km_m, rotor_km_m, -rotor_km_m, -rotor_km_m])
+    eff = np.vstack([-xy[:, 1], xy[:, 0], km, -np.ones(len(xy))])  # roll, pitch, yaw torque and thrust per unit thrust
+    mix = np.linalg.pinv(eff)
+    n = len(xy)
+    rp = max(math.sqrt(float(mix[:, 0] @ mix[:, 0]) / (n / 2)), math.sqrt(float(mix[:, 1] @ mix[:, 1]) / (n / 2)))
+    cols = np.column_stack([mix[:, 0] / rp, mix[:, 1] / rp, mix[:, 2] / float(mix[:, 2].max())])
+    torque = (eff[:3] * rotor_max_thrust_N) @ cols  # (3, 3): torque about each axis per unit setpoint of each
+    return np.diag(torque) / np.asarray(inertia_kgm2, dtype=float)
+
+
+def inner_loop_params(sc: Scenario) -> dict[str, tuple[float, int]]:
+    """PX4's attitude and rate gains that give the scenario's vehicle the inner loops of the embedded autopilot
+    (``sim_bridge.physics.jsbsim_vehicle.InnerLoopGains``: attitude P 14 / 14 / 2.8 rad/s per rad, rate loop
+    60 / 60 / 20 rad/s with the D zero on the motor pole).  PX4's defaults are tuned for the iris (1.5 kg, half
+    this vehicle's inertia): on this vehicle they give a rate loop of ~7.5 rad/s (0.15 x 52 rad/s^2 per unit
+    torque), an attitude response lagging its setpoint by 150-250 ms (ULog), and the cable law's 5 rad/s
+    direction loop on top of it diverges within 1-2 s of the mission start.  PX4's rate controller is
+    ``K (P e + I int e - D de/dt)`` in normalised torque (mc_rate_control), so ``K P = rate_p / authority``;
+    MC_*RATE_K carries the factor PX4's MC_*RATE_P range (<= 0.5 to 0.6) cannot."""
+    from sim_bridge.physics.jsbsim_vehicle import InnerLoopGains
+    from sim_bridge.px4_hil import PX4_IRIS_ROTOR_KM_M, PX4_IRIS_ROTOR_XY_M
+
+    v, g = sc.vehicles, InnerLoopGains()
+    auth = torque_authority_rad_s2(PX4_IRIS_ROTOR_XY_M, PX4_IRIS_ROTOR_KM_M, v.max_thrust_N / 4, v.inertia_kgm2)
+    tau_m = 0.02  # the motor time constant of the simulated rotors (sim_bridge.px4_hil): the D zero cancels it
+    out: dict[str, tuple[float, int]] = {}
+    for axis, name in enumerate(("ROLL", "PITCH", "YAW")):
+        kp = g.rate_p[axis] / auth[axis]  # normalised torque per rad/s of rate error
+        k = min(5.0, max(1.0, kp / 0.3))  # keep P in PX4's usual range, the rest in K
+        out[f"MC_{name}RATE_K"] = (k, REAL32)
+        out[f"MC_{name}RATE_P"] = (kp / k, REAL32)
+        out[f"MC_{name}RATE_D"] = (tau_m * kp / k if axis < 2 else 0.0, REAL32)
+        out[f"MC_{name}RATE_I"] = ((1.33 if axis < 2 else 0.5) * kp / k, REAL32)  # PX4's default I/P ratios
+        out[f"MC_{name}_P"] = (g.attitude_p[axis], REAL32)
+    return out
 
 
 def _wire(value: float, ptype: int) -> float:

@@ -567,7 +567,7 @@ def test_build_check_accepts_v1_16(tmp_path):
     b = check_build(fake_build(tmp_path / "build", tag="v1.16.1"))
     assert b.version == "v1.16.1" and b.binary.name == "px4"
     cmd = instance_command(b, tmp_path / "out", 3)
-    assert cmd == [str(b.binary), "-d", "-i", "3", "-w", str(tmp_path / "out" / "px4" / "3"), str(b.etc)]
+    assert cmd == [str(tmp_path / "out" / "px4" / "bin" / "px4"), "-d", "-i", "3", "-w", str(tmp_path / "out" / "px4" / "3"), str(b.etc)]
 
 
 def test_rc_wrapper_gives_high_instances_their_own_offboard_port(tmp_path):
