@@ -267,6 +267,16 @@ def _print_summary(s: dict, out: Path) -> None:
             f" agent loop latency p50 {g(sitl['agent_loop_latency_ms_p50'], '.1f')} ms, server step lag p99"
             f" {g(sitl['step_lag_ms_p99'], '.1f')} ms"
         )
+        px4 = s.get("px4")
+        if px4 is not None:
+            if "error" in px4:
+                print(f"  px4: ULogs not read ({px4['error']})")
+            else:
+                n = len(px4["instances"])
+                mood = "unhappy" if px4["unhappy"] else "no failsafe, no EKF2 validity loss or reset in flight"
+                print(f"  px4 ({n} instance(s), their ULogs under {out}/px4/I/log): {mood}")
+                for line in px4["unhappy"][:12]:
+                    print(f"    {line}")
         print(f"  wrote {out}/summary.json, {out}/sim/telemetry.tlog, {out}/sim/truth.npz and logs in {out}/logs")
     else:
         print(f"  wrote {out}/summary.json and {out}/trace.npz (towline report {out})")

@@ -349,7 +349,7 @@ def _partial_summary(sc: Scenario, out: Path, mission: dict | None, interrupted_
 def _start_px4(sc: Scenario, opts: RunOptions, children: Children, n: int) -> None:
     from mission.px4_sitl import instance_command, instance_env, prepare_instances
 
-    rc = prepare_instances(opts.out, n)
+    rc = prepare_instances(opts.out, n, build=opts.px4_build)
     env = instance_env(rc)
     for i in range(n):
         children.start(f"px4_{i:02d}", instance_command(opts.px4_build, opts.out, i), env=env)
@@ -500,6 +500,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         summary = _partial_summary(sc, out, mission, str(interrupted) if interrupted else None,
                                    None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
         summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
+        _add_px4_view(summary, opts, out, n)
         _write_summary(out, summary)
         exc.summary = summary
         raise
@@ -512,8 +513,22 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
     summary = sitl_summary(sc, out, mission)
     summary["partial"] = False
     summary["sitl"]["monitor_bus"] = dict(logger.recorder.counters)
+    _add_px4_view(summary, opts, out, n)
     _write_summary(out, summary)
     return summary
+
+
+def _add_px4_view(summary: dict, opts: RunOptions, out: Path, n: int) -> None:
+    """PX4's own account (its ULogs, read once every instance has stopped): ``summary["px4"]``."""
+    if opts.autopilot != "px4":
+        return
+    from mission.px4_ulog import px4_summary
+
+    try:
+        summary["px4"] = px4_summary(out / "px4", n)
+    except Exception as exc:  # noqa: BLE001 - pyulog on a damaged log: say so, keep the rest of the summary
+        log.warning("cannot read the PX4 ULogs under %s: %s", out / "px4", exc)
+        summary["px4"] = {"error": f"{type(exc).__name__}: {exc}"}
 
 
 def _teardown(children: Children, logger: MonitorLogger, out: Path) -> None:
