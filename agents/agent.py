@@ -109,7 +109,7 @@ class AgentOptions:
     preflight_timeout_s: float = 20.0  # ground start: wall seconds for the vehicle and the payload stream
     payload_fault: FaultSpec | None = None  # issue 7: --fault, network faults on the received payload stream
     # the shared-frame NED of the vehicle's LOCAL_NED origin (towline run: the server's spawn point, exact); None:
-    # from HOME_POSITION, whose degE7 latitude/longitude are ~1.1 cm / ~0.7 cm steps (see local_origin)
+    # from GPS_GLOBAL_ORIGIN, whose degE7 latitude/longitude are ~1.1 cm / ~0.7 cm steps (see local_origin)
     local_origin_m: tuple[float, float, float] | None = None
 
 
@@ -183,35 +183,40 @@ class AgentStats:
         }
 
 
-# A given local origin (--local-origin) against the vehicle's HOME_POSITION: the degE7 steps (here at most
+# A given local origin (--local-origin) against the vehicle's reported one: the degE7 steps (here at most
 # ~7 mm) and, on a ground start, the few millimetres between the spawn and where the vehicle armed
 LOCAL_ORIGIN_TOLERANCE_M = 0.05
 
 
-def local_origin(home_ned_m: np.ndarray, given_m) -> tuple[np.ndarray | None, dict]:
-    """Where the vehicle's LOCAL_NED origin is in the shared frame, from its first HOME_POSITION (``home_ned_m``,
-    the shared-frame NED of its latitude/longitude/altitude) and the origin ``given_m`` (or None).
+def local_origin(reported_ned_m: np.ndarray, given_m, source: str = "GPS_GLOBAL_ORIGIN") -> tuple[np.ndarray | None, dict]:
+    """Where the vehicle's LOCAL_NED origin is in the shared frame, from the origin the vehicle reports
+    (``reported_ned_m``: the shared-frame NED of its estimator's origin, GPS_GLOBAL_ORIGIN, named by ``source``)
+    and the origin ``given_m`` (or None).
 
-    HOME_POSITION carries latitude and longitude in 1e-7 deg: 1.1 cm north, 0.7 cm east at 52 deg.  A UAV's
+    LOCAL_POSITION_NED is relative to the estimator's origin, not to the home: PX4 sets its home from its
+    global position estimate when that first becomes valid, a few centimetres (the estimate's error then)
+    from its EKF origin, and moves it on arming (measured on PX4 v1.16 SITL: a home 2-3 cm off the EKF origin).
+    GPS_GLOBAL_ORIGIN carries latitude and longitude in 1e-7 deg: 1.1 cm north, 0.7 cm east at 52 deg.  A UAV's
     world position is that origin plus its local position, and the cable direction (5-8) comes from it and
     the payload's pose: a 3 mm error is 0.17 deg on a 1 m cable, a static force error of 0.04 N on a 13 N
     cable.  With one leader of eleven (ch6_single_leader_ten_followers) only the leader's 1/11 of the gain
     answers a static error (the followers see no motion, their estimates stay at zero): measured, a 3.2 deg /
-    5 cm offset with exact sensors.  So towline run passes the spawn point; a deployment passes a surveyed
-    origin or accepts the home's steps.  Returns the origin to use (None: the given one disagrees with the
-    home by more than LOCAL_ORIGIN_TOLERANCE_M -- a wrong origin or a wrong vehicle) and what to report."""
-    home = np.asarray(home_ned_m, dtype=float)
+    5 cm offset with exact sensors.  So towline run passes the spawn point where it knows the vehicle's origin
+    (the embedded autopilot); a deployment passes a surveyed origin or accepts the steps.  Returns the origin
+    to use (None: the given one disagrees with the reported one by more than LOCAL_ORIGIN_TOLERANCE_M -- a
+    wrong origin or a wrong vehicle) and what to report."""
+    reported = np.asarray(reported_ned_m, dtype=float)
     if given_m is None:
-        return home.copy(), {"source": "HOME_POSITION", "home_gap_m": 0.0, "origin_m": home.tolist()}
+        return reported.copy(), {"source": source, "reported_gap_m": 0.0, "origin_m": reported.tolist()}
     given = np.asarray(given_m, dtype=float)
-    gap = float(np.linalg.norm(home - given))
-    info = {"source": "--local-origin", "home_gap_m": gap, "origin_m": given.tolist()}
+    gap = float(np.linalg.norm(reported - given))
+    info = {"source": "--local-origin", "checked_against": source, "reported_gap_m": gap, "origin_m": given.tolist()}
     return (given.copy() if gap <= LOCAL_ORIGIN_TOLERANCE_M else None), info
 
 
 def origin_failure(info: dict) -> str:
     """The exit reason of a rejected --local-origin (``local_origin``'s report)."""
-    return (f"vehicle link: --local-origin is {info['home_gap_m']:.3f} m from the vehicle's HOME_POSITION "
+    return (f"vehicle link: --local-origin is {info['reported_gap_m']:.3f} m from the vehicle's {info['checked_against']} "
             f"(allowed {LOCAL_ORIGIN_TOLERANCE_M} m): a wrong origin or a wrong vehicle")  # fmt: skip
 
 
@@ -462,16 +467,6 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
 
             # telemetry straight from MAVSDK's callback thread into ``own`` (plain assignments under the GIL):
             # the async subscriptions would wake the event loop for every sample, ~60 times a second
-            def on_home(h, _ud=None):
-                if stats.origin is not None:  # the local origin is fixed at the first HOME (it moves when armed)
-                    return
-                home = ned_from_geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m, geo_origin)
-                use, stats.origin = local_origin(home, opts.local_origin_m)
-                if use is not None:
-                    own["origin"] = use  # the shared-frame NED of the vehicle's LOCAL_NED origin
-                else:
-                    own["origin_rejected"] = origin_failure(stats.origin)
-
             def on_pv(pv, _ud=None):
                 p, v = pv.position, pv.velocity
                 # one assignment: the control loop never sees a position and a velocity of different samples
@@ -486,7 +481,6 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
 
             T = tel._plugin
             subs = [
-                (T.subscribe_home(on_home), T.unsubscribe_home),
                 (T.subscribe_position_velocity_ned(on_pv), T.unsubscribe_position_velocity_ned),
                 (T.subscribe_armed(on_value("armed")), T.unsubscribe_armed),
                 (T.subscribe_in_air(on_value("in_air")), T.unsubscribe_in_air),
@@ -507,6 +501,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
                              T.unsubscribe_attitude_angular_velocity_body))  # fmt: skip
                 subs.append((T.subscribe_attitude_quaternion(on_quat), T.unsubscribe_attitude_quaternion))
             await _trim_streams(tel, keep_attitude=winch, uav=opts.uav)
+            origin_task = asyncio.ensure_future(_read_local_origin(tel, geo_origin, opts.local_origin_m, stats, own))
             try:
                 ground = sc.scenario.start == "ground"
                 if ground:
@@ -522,6 +517,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
 
                         await land(sc, opts, rx, own, off, ActionAsync(system), stats, dt, last_accel, offboard)
             finally:
+                origin_task.cancel()
                 for handle, unsubscribe in subs:
                     unsubscribe(handle)
                 _hold_quietly(off, 2.0)
@@ -554,6 +550,27 @@ def _send_actuators(off, torque_Nm: np.ndarray, tension_N: np.ndarray) -> None:
     except ValueError:
         return
     off._plugin.set_actuator_control(ActuatorControl([ActuatorControlGroup(g0), ActuatorControlGroup(g1)]))
+
+
+async def _read_local_origin(tel, geo_origin, given_m, stats: AgentStats, own: dict) -> None:
+    """``own["origin"]``: the shared-frame NED of the vehicle's LOCAL_NED origin (``local_origin``), from its
+    estimator's origin (MAVSDK's ``get_gps_global_origin``: REQUEST_MESSAGE for GPS_GLOBAL_ORIGIN), asked again
+    every half second until the estimator has one; a refused --local-origin sets ``own["origin_rejected"]``."""
+    from mavsdk.asyncio.plugins.telemetry import TelemetryError
+
+    while True:
+        try:
+            o = await tel.get_gps_global_origin()
+        except TelemetryError:  # no origin yet (no position estimate) or no answer in MAVSDK's timeout
+            await asyncio.sleep(0.5)
+            continue
+        reported = ned_from_geodetic(o.latitude_deg, o.longitude_deg, o.altitude_m, geo_origin)
+        use, stats.origin = local_origin(reported, given_m)
+        if use is not None:
+            own["origin"] = use
+        else:
+            own["origin_rejected"] = origin_failure(stats.origin)
+        return
 
 
 async def _trim_streams(tel, keep_attitude: bool, uav: int) -> None:

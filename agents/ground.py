@@ -70,7 +70,7 @@ async def _preflight(opts, rx, own, dt) -> dict | str:
             return f"preflight: {own['origin_rejected']}"
         if now > deadline:
             if pv is None or own["origin"] is None:
-                return "preflight: vehicle has no local position (no LOCAL_POSITION_NED/HOME_POSITION)"
+                return "preflight: vehicle has no local position (no LOCAL_POSITION_NED/GPS_GLOBAL_ORIGIN)"
             if odom is None:
                 bad = rx.rejected
                 if bad:

@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -273,7 +274,7 @@ def _print_summary(s: dict, out: Path) -> None:
                 print(f"  px4: ULogs not read ({px4['error']})")
             else:
                 n = len(px4["instances"])
-                mood = "unhappy" if px4["unhappy"] else "no failsafe, no EKF2 validity loss or reset in flight"
+                mood = "unhappy" if px4["unhappy"] else "no failsafe, no EKF2 validity loss, no unexpected reset in flight"
                 print(f"  px4 ({n} instance(s), their ULogs under {out}/px4/I/log): {mood}")
                 for line in px4["unhappy"][:12]:
                     print(f"    {line}")
@@ -453,7 +454,8 @@ def cmd_run(args) -> int:
     if args.autopilot == "px4":
         from mission.px4_sitl import check_build
 
-        build = check_build(args.px4, any_version=args.px4_any_version)  # before anything starts
+        build_dir = args.px4 or os.environ.get("TOWLINE_PX4_BUILD") or None
+        build = check_build(build_dir, any_version=args.px4_any_version)  # before anything starts
         args.overrides = [*PX4_DEFAULTS, *args.overrides]
         vehicle = vehicle or ["vehicles.model=jsbsim"]
     elif args.px4 is not None:
@@ -666,7 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
     p.add_argument("--local-origin", metavar="N,E,D",
                    help="where the vehicle's LOCAL_NED origin is in the shared frame, m (towline run: the spawn "
-                        "point); default: from HOME_POSITION (1e-7 deg latitude/longitude: ~1 cm steps)")  # fmt: skip
+                        "point); default: the vehicle's GPS_GLOBAL_ORIGIN (1e-7 deg latitude/longitude: ~1 cm steps)")  # fmt: skip
     p.add_argument(
         "--command-key",
         metavar="FILE",
@@ -705,7 +707,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
     p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
                    help="embedded autopilot, or one PX4 SITL instance per vehicle (needs --px4)")  # fmt: skip
-    p.add_argument("--px4", metavar="PX4_BUILD_DIR", help="PX4 SITL build, e.g. PX4-Autopilot/build/px4_sitl_default")
+    p.add_argument("--px4", metavar="PX4_BUILD_DIR",
+                   help="PX4 SITL build, e.g. PX4-Autopilot/build/px4_sitl_default (default: $TOWLINE_PX4_BUILD)")
     p.add_argument("--px4-any-version", action="store_true", help="run a PX4 build other than v1.16")
     p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
                    help="fault injection: stop the payload stream at mission time T for D seconds (repeatable)")

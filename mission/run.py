@@ -270,7 +270,7 @@ class Children:
 
 def _local_origins(ready_file: Path, n: int) -> list | None:
     """Each vehicle's LOCAL_NED origin in the shared frame, from the server's ready file (embedded autopilots;
-    None with PX4, whose origin is its own first GPS fix: the agents then take HOME_POSITION)."""
+    None with PX4, whose origin is its own first GPS fix: the agents then ask for GPS_GLOBAL_ORIGIN)."""
     info = json.loads(ready_file.read_text())
     origins = info.get("local_origins_ned_m")
     if origins is None:
@@ -459,7 +459,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         origins = _local_origins(out / "sim_ready", n)
         for i in range(n):
             command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never
-            if origins is not None:  # exact, not HOME_POSITION's ~1 cm steps (agents.agent.local_origin)
+            if origins is not None:  # exact, not GPS_GLOBAL_ORIGIN's ~1 cm steps (agents.agent.local_origin)
                 command += ["--local-origin=" + ",".join(repr(v) for v in origins[i])]  # '=': it may start with '-'
             if ports is not None:
                 command += ports.agent_args(i)

@@ -342,7 +342,7 @@ class SimServer:
 
     def ready_info(self) -> dict:
         """What the ready file says: with the embedded autopilots, each vehicle's LOCAL_NED origin in the shared
-        frame (its spawn point, exactly; towline run passes it to the agents: HOME_POSITION's degE7 would round
+        frame (its spawn point, exactly; towline run passes it to the agents: GPS_GLOBAL_ORIGIN's degE7 would round
         it to ~1 cm, agents.agent.local_origin).  PX4 sets its own origin at its first GPS fix: not given."""
         info: dict = {"ready": True}
         if not self.px4:

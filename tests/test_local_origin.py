@@ -1,8 +1,9 @@
 """Where an agent puts its vehicle's local frame in the shared one (agents.agent.local_origin).
 
-HOME_POSITION carries latitude and longitude in 1e-7 deg, so the origin an agent derives from it is off by up
-to half a step (~5.6 mm north, ~3.4 mm east at 52 deg); towline run passes the exact spawn point instead
-(--local-origin), checked against the home."""
+GPS_GLOBAL_ORIGIN (the vehicle's estimator origin, which LOCAL_POSITION_NED is relative to) carries latitude and
+longitude in 1e-7 deg, so the origin an agent derives from it is off by up to half a step (~5.6 mm north, ~3.4 mm
+east at 52 deg); towline run passes the exact spawn point instead where it knows it (--local-origin), checked
+against the reported origin."""
 
 from __future__ import annotations
 
@@ -40,11 +41,11 @@ def test_the_home_position_rounds_a_spawn_point_to_about_a_centimetre():
     assert np.max(np.linalg.norm(err, axis=1)) > 0.005
 
 
-def test_without_a_given_origin_the_home_is_the_origin():
+def test_without_a_given_origin_the_reported_one_is_used():
     home = np.array([1.0, -2.0, -5.0])
     use, info = local_origin(home, None)
     np.testing.assert_array_equal(use, home)
-    assert info == {"source": "HOME_POSITION", "home_gap_m": 0.0, "origin_m": home.tolist()}
+    assert info == {"source": "GPS_GLOBAL_ORIGIN", "reported_gap_m": 0.0, "origin_m": home.tolist()}
 
 
 def test_a_given_origin_is_used_exactly_and_its_gap_to_the_home_reported():
@@ -53,8 +54,8 @@ def test_a_given_origin_is_used_exactly_and_its_gap_to_the_home_reported():
     use, info = local_origin(home, tuple(spawn))
     np.testing.assert_array_equal(use, spawn)  # exactly, not the rounded home
     assert info["source"] == "--local-origin" and info["origin_m"] == spawn.tolist()
-    assert info["home_gap_m"] == pytest.approx(np.linalg.norm(home - spawn), abs=1e-12)
-    assert 0.0 < info["home_gap_m"] <= np.linalg.norm(_half_step_m()) + 1e-9
+    assert info["reported_gap_m"] == pytest.approx(np.linalg.norm(home - spawn), abs=1e-12)
+    assert 0.0 < info["reported_gap_m"] <= np.linalg.norm(_half_step_m()) + 1e-9
 
 
 @pytest.mark.parametrize("offset_m", [0.06, 0.5, 30.0])
@@ -64,7 +65,7 @@ def test_an_origin_far_from_the_home_is_refused_with_the_reason(offset_m):
     spawn = np.array([2.0, 1.0, -5.0])
     use, info = local_origin(spawn + [0.0, offset_m, 0.0], spawn)
     assert use is None
-    assert info["home_gap_m"] == pytest.approx(offset_m)
+    assert info["reported_gap_m"] == pytest.approx(offset_m)
     msg = origin_failure(info)
     assert "--local-origin" in msg and f"{offset_m:.3f} m" in msg and str(LOCAL_ORIGIN_TOLERANCE_M) in msg
 

@@ -198,6 +198,7 @@ def test_bad_input_through_the_cli(case: Bad, tmp_path: Path):
 
 def _env():
     env = dict(os.environ)
+    env.pop("TOWLINE_PX4_BUILD", None)  # CI points it at the shared PX4 build; these cases test "no build given"
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     return env
 

@@ -84,7 +84,8 @@ def test_sitl_run_converges_and_cleans_up(run_dir):
 def test_each_agent_places_its_vehicle_at_its_true_spawn_point(run_dir):
     """towline run passes each agent its vehicle's LOCAL_NED origin from the server (agents.agent.local_origin):
     the truth's first position of that vehicle to float precision (the airborne start spawns it there), and
-    within HOME_POSITION's degE7 half step (<= 6.6 mm here, tests/test_local_origin.py) of the home."""
+    within GPS_GLOBAL_ORIGIN's degE7 half step (<= 6.6 mm here, tests/test_local_origin.py) of the origin the
+    autopilot reports."""
     import numpy as np
 
     from sim_bridge.server import load_truth
@@ -94,7 +95,7 @@ def test_each_agent_places_its_vehicle_at_its_true_spawn_point(run_dir):
         origin = json.loads((run_dir / "agents" / f"uav_{uav:02d}.json").read_text())["origin"]
         assert origin["source"] == "--local-origin", origin
         np.testing.assert_allclose(origin["origin_m"], first[uav], atol=1e-9)
-        assert origin["home_gap_m"] <= 0.0066, origin
+        assert origin["checked_against"] == "GPS_GLOBAL_ORIGIN" and origin["reported_gap_m"] <= 0.0066, origin
 
 
 def test_followers_hear_every_leader_tone(run_dir):
