@@ -10,7 +10,9 @@ logger from boot) with pyulog after the instances stopped and puts the result un
 * ``ekf_validity_losses``: each time ``vehicle_local_position`` lost one of ``xy_valid``, ``z_valid``,
   ``v_xy_valid``, ``v_z_valid`` while armed (before arming EKF2 is still converging, which is no fault);
 * ``ekf_resets``: how often EKF2 reset its position, height, velocities or heading (the ``*_reset_counter``
-  increments) while armed;
+  increments) while armed; one heading reset per flight is EKF2's in-flight magnetometer alignment (its yaw is
+  realigned once the vehicle is clear of the ground's magnetic disturbances, ``mag_aligned_in_flight``) and is
+  not counted as a fault (``EXPECTED_RESETS``);
 * ``mode_changes``: every ``nav_state`` change, with PX4's mode names;
 * ``warnings``: PX4's log messages of level WARNING or worse (count and the first ones);
 * ``unhappy``: a list of one-line findings (failsafes, validity losses, resets, errors) -- empty when PX4 saw
@@ -37,6 +39,8 @@ NAV_STATES = {
 VALIDITY_FLAGS = ("xy_valid", "z_valid", "v_xy_valid", "v_z_valid")
 RESET_COUNTERS = ("xy_reset_counter", "z_reset_counter", "vxy_reset_counter", "vz_reset_counter",
                   "heading_reset_counter")  # fmt: skip
+# resets EKF2 makes in every normal flight (see the module docstring): not reported as unhappy
+EXPECTED_RESETS = {"heading_resets": 1}
 WARNING_LEVEL = 4  # ULog log levels are syslog's: 0 EMERG .. 4 WARNING .. 7 DEBUG
 MAX_LISTED = 20  # events listed per kind and instance (counts are always complete)
 
@@ -138,7 +142,7 @@ def unhappy(i: int, r: dict) -> list[str]:
         first = r["ekf_validity_losses"][0]
         lines.append(f"px4 {i}: EKF2 lost validity {r['n_validity_losses']} time(s) in flight, first {first['flag']} "
                      f"at {first['t_s']:.2f} s")  # fmt: skip
-    resets = {k: v for k, v in r.get("ekf_resets", {}).items() if v}
+    resets = {k: v for k, v in r.get("ekf_resets", {}).items() if v > EXPECTED_RESETS.get(k, 0)}
     if resets:
         lines.append(f"px4 {i}: EKF2 resets in flight: " + ", ".join(f"{k} {v}" for k, v in resets.items()))
     errors = [w for w in r.get("warnings", {}).get("first", []) if "ERROR" in w.upper() or "rror" in w]
