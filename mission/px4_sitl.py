@@ -22,6 +22,7 @@ import math
 import os
 import re
 import struct
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,8 +162,11 @@ def link_modules(build: Px4Build, out: Path) -> Path:
 
 
 def instance_command(build: Px4Build, out: Path, i: int) -> list[str]:
-    """PX4 instance ``i``, started through the run's own links (:func:`link_modules`)."""
-    return [str(link_dir(out) / "px4"), "-d", "-i", str(i), "-w", str(out / "px4" / str(i)), str(build.etc)]
+    """PX4 instance ``i``, started through the run's own links (:func:`link_modules`) with a /tmp of its own
+    (``mission.px4_private_tmp``: PX4's lock and socket paths there are fixed per instance index)."""
+    px4 = [str(link_dir(out) / "px4"), "-d", "-i", str(i), "-w", str(out / "px4" / str(i)), str(build.etc)]
+    keep = [str(out.resolve()), str(build.root), str(Path(build.binary).resolve().parent)]
+    return [sys.executable, "-m", "mission.px4_private_tmp", *(a for k in keep for a in ("--keep", k)), "--", *px4]
 
 
 def instance_env(rc_dir: Path, base: dict | None = None) -> dict:

@@ -528,6 +528,7 @@ def _cli(args: list[str], cwd: Path):
     import sys
 
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("TOWLINE_PX4_BUILD", None)  # CI points it at the shared build; "no-option" tests the missing --px4
     return subprocess.run([sys.executable, "-m", "mission.cli", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=60, env=env)  # fmt: skip
 
@@ -567,7 +568,9 @@ def test_build_check_accepts_v1_16(tmp_path):
     b = check_build(fake_build(tmp_path / "build", tag="v1.16.1"))
     assert b.version == "v1.16.1" and b.binary.name == "px4"
     cmd = instance_command(b, tmp_path / "out", 3)
-    assert cmd == [str(tmp_path / "out" / "px4" / "bin" / "px4"), "-d", "-i", "3", "-w", str(tmp_path / "out" / "px4" / "3"), str(b.etc)]
+    px4 = cmd[cmd.index("--") + 1 :]  # behind the private-/tmp launcher (mission.px4_private_tmp)
+    assert cmd[1:3] == ["-m", "mission.px4_private_tmp"]
+    assert px4 == [str(tmp_path / "out" / "px4" / "bin" / "px4"), "-d", "-i", "3", "-w", str(tmp_path / "out" / "px4" / "3"), str(b.etc)]
 
 
 def test_rc_wrapper_gives_high_instances_their_own_offboard_port(tmp_path):

@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 import pytest
-from px4_helpers import px4_build, require_px4, run_px4
+from px4_helpers import Netns, px4_build, require_px4, run_px4
 from sitl_helpers import assert_setpoint_loop_ran, processes_naming
 
 from mission.catalog import load_scenario
@@ -23,9 +23,12 @@ from mission.px4_sitl import (
     Px4Build,
     check_build,
     inner_loop_params,
+    instance_command,
+    instance_env,
     link_modules,
     mission_params,
     module_names,
+    prepare_instances,
     torque_authority_rad_s2,
 )
 
@@ -94,6 +97,55 @@ def test_the_run_links_every_module_command_to_the_binary(build, tmp_path):
     for n in names:
         assert (d / n).resolve() == build.binary.resolve(), n
         assert os.access(d / n, os.X_OK)
+
+
+def _boot_two(build, tmp_path, private: bool) -> list[str]:
+    """Instance 0 of two runs at once, each in its own network namespace (their UDP ports cannot meet): what
+    each printed by the time both waited for their simulator or one had exited (PX4 stops there without one)."""
+    import subprocess
+    import time
+
+    pid = os.getpid()
+    with Netns(f"tl-a-{pid}") as na, Netns(f"tl-b-{pid}") as nb:
+        if na.name is None:
+            pytest.skip("needs root and ip(8) for the network namespaces")
+        procs, logs = [], []
+        for ns, name in ((na, "a"), (nb, "b")):
+            out = tmp_path / name
+            rc = prepare_instances(out, 1, build=build)
+            cmd = instance_command(build, out, 0)
+            if not private:
+                cmd = cmd[cmd.index("--") + 1 :]  # PX4 itself, on the machine's /tmp
+            logs.append(tmp_path / f"{name}.log")
+            with logs[-1].open("w") as fh:
+                procs.append(subprocess.Popen([*ns.prefix(), *cmd], env=instance_env(rc), stdout=fh,
+                                              stderr=subprocess.STDOUT, start_new_session=True))  # fmt: skip
+            time.sleep(1.0)  # the first holds its lock before the second starts
+        try:
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline:
+                texts = [p.read_text(errors="replace") for p in logs]
+                if all("Waiting for simulator" in t for t in texts) or any(p.poll() is not None for p in procs):
+                    break
+                time.sleep(0.2)
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    os.killpg(p.pid, 9)
+                p.wait()
+    return [p.read_text(errors="replace") for p in logs]
+
+
+def test_two_runs_side_by_side_each_get_their_own_px4_lock(build, tmp_path):
+    """PX4 keeps its lock and socket at /tmp/px4_lock-<i> and /tmp/px4-sock-<i>: with the machine's /tmp the
+    second run's instance 0 refuses to start (the control: the collision is real); behind
+    mission.px4_private_tmp both boot to the point where they wait for their simulator."""
+    shared = _boot_two(build, tmp_path / "shared", private=False)
+    assert "Waiting for simulator" in shared[0]
+    assert "already running" in shared[1] and "Waiting for simulator" not in shared[1], shared[1][-500:]
+    private = _boot_two(build, tmp_path / "private", private=True)
+    for text in private:
+        assert "Waiting for simulator" in text and "already running" not in text, text[-800:]
 
 
 # ----------------------------------------------------------------------------- flown on PX4
