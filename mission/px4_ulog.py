@@ -15,6 +15,9 @@ logger from boot) with pyulog after the instances stopped and puts the result un
   not counted as a fault (``EXPECTED_RESETS``);
 * ``mode_changes``: every ``nav_state`` change, with PX4's mode names;
 * ``warnings``: PX4's log messages of level WARNING or worse (count and the first ones);
+* ``armed_at_end``, ``landed_at_end``: PX4's arming state and land detector (``vehicle_land_detected.landed``)
+  at the end of its log -- what a run that lands (``scenario.finish = "land"``) reports as each vehicle's own
+  state (:func:`fill_landing`);
 * ``unhappy``: a list of one-line findings (failsafes, validity losses, resets, errors) -- empty when PX4 saw
   nothing wrong; the printed summary shows it.
 
@@ -93,6 +96,10 @@ def read_instance(path: Path) -> dict:
             res["mode_changes"].append({"t_s": round(float(ts[k]), 3), "from": NAV_STATES.get(int(nav[k - 1]), str(nav[k - 1])),
                                         "to": NAV_STATES.get(int(nav[k]), str(nav[k]))})  # fmt: skip
         res["final_mode"] = NAV_STATES.get(int(nav[-1]), str(nav[-1]))
+        res["armed_at_end"] = bool(st["arming_state"][-1] == 2)
+    ld = _topic(ulog, "vehicle_land_detected")
+    if ld is not None and len(ld["timestamp"]):
+        res["landed_at_end"] = bool(ld["landed"][-1])
         ff = _topic(ulog, "failsafe_flags")
         for k in _rising(st["failsafe"]):
             t = float(ts[k])
@@ -149,6 +156,18 @@ def unhappy(i: int, r: dict) -> list[str]:
     if errors:
         lines.append(f"px4 {i}: {errors[0]}")
     return lines
+
+
+def fill_landing(summary: dict) -> None:
+    """A landing run's vehicles' own state from PX4 (``summary["px4"]``): the run's summary takes it from the
+    embedded autopilots' statistics, which a PX4 run has not."""
+    landing, px4 = summary.get("landing"), summary.get("px4")
+    if not landing or not px4 or "instances" not in px4:
+        return
+    landed = [bool(x.get("landed_at_end")) for x in px4["instances"]]
+    disarmed = [x.get("armed_at_end") is False for x in px4["instances"]]
+    landing.update({"vehicles_landed": landed, "vehicles_disarmed": disarmed, "vehicle_state_from": "PX4 ULog",
+                    "all_landed_and_disarmed": bool(landed) and all(landed) and all(disarmed)})  # fmt: skip
 
 
 def px4_summary(px4_dir: Path, n: int) -> dict:

@@ -522,13 +522,14 @@ def _add_px4_view(summary: dict, opts: RunOptions, out: Path, n: int) -> None:
     """PX4's own account (its ULogs, read once every instance has stopped): ``summary["px4"]``."""
     if opts.autopilot != "px4":
         return
-    from mission.px4_ulog import px4_summary
+    from mission.px4_ulog import fill_landing, px4_summary
 
     try:
         summary["px4"] = px4_summary(out / "px4", n)
     except Exception as exc:  # noqa: BLE001 - pyulog on a damaged log: say so, keep the rest of the summary
         log.warning("cannot read the PX4 ULogs under %s: %s", out / "px4", exc)
         summary["px4"] = {"error": f"{type(exc).__name__}: {exc}"}
+    fill_landing(summary)
 
 
 def _teardown(children: Children, logger: MonitorLogger, out: Path) -> None:
