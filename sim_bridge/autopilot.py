@@ -39,9 +39,17 @@ MAVSDK or pymavlink script flies it unmodified:
 
 Deviations from PX4, on purpose: a setpoint with a NaN/inf in a field its type_mask uses is
 dropped and counted (PX4 treats NaN as "not controlled"), as is one that leaves an axis
-without any setpoint (PX4 would fail its controller's input check); a HEARTBEAT is also sent
+without any setpoint (PX4 would fail its controller's input check) and one beyond the physical
+ranges ``MAX_SETPOINT_*`` (``out_of_range``; PX4 takes any finite value); a HEARTBEAT is also sent
 at once when the mode or arming state changes (PX4 waits for the next 1 Hz one), so clients
 see mode changes within milliseconds; forced arming (param2 = 21196) skips the checks.
+
+Hostile traffic (issue 15) costs a bounded amount per ``poll``: a datagram longer than PX4's receive
+buffer (``MAX_DATAGRAM_BYTES``) is dropped whole (``oversized``), each link reads at most
+``POLL_MAX_BYTES`` and stops after ``POLL_BUDGET_S`` (the rest waits in the socket for the next poll; each cut is counted in the link's ``budget_hits``); a parameter list (34 replies) is sent at most
+once per ``PARAM_LIST_INTERVAL_S`` per requesting system/component and ``PARAM_LISTS_PER_INTERVAL`` times per
+link (further requests: ``rate_limited``).  Only an address that sent a whole, valid MAVLink frame becomes a
+peer, and a link keeps at most ``MAX_PEERS`` of them (more: ``peers_refused``, logged once per link).
 """
 
 from __future__ import annotations
@@ -50,6 +58,7 @@ import logging
 import math
 import socket
 import struct
+import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -77,6 +86,12 @@ OFFBOARD_REMOTE_BASE_HIGH = 14700  # Towline: instances >= 10 send to 14700+i (P
 GCS_LOCAL_BASE = 18570
 GCS_REMOTE_PORT = 14550
 PEER_TIMEOUT_S = 10.0  # an address that talked to a link keeps getting its traffic this long
+MAX_PEERS = 8  # per link: a GCS, a MAVSDK script, a logger... each gets every stream, so the count is bounded
+MAX_DATAGRAM_BYTES = 1600  # PX4's MavlinkReceiver reads UDP into a 1600-byte buffer; a MAVLink 2 frame is <= 280
+POLL_MAX_BYTES = 32768  # per link per poll: ~100x what a 100 Hz setpoint stream and a GCS bring in one
+POLL_BUDGET_S = 0.001  # per link per poll: a server step is 1-2 ms, and a few vehicles' polls share each one
+PARAM_LIST_INTERVAL_S = 1.0  # a full parameter list per source at most this often (QGC/MAVSDK ask once on connect)
+PARAM_LISTS_PER_INTERVAL = 4  # ... and per link, whatever the sources claim to be (a sysid costs nothing to forge)
 COMP_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 
 
@@ -179,6 +194,13 @@ def _pv_control_kernel(dt, pos, vel, acc_meas, pos_sp, vel_ff, acc_ff, lim_h, li
     if np.isfinite(vel_sp[2]):
         vel_sp[2] = min(max(vel_sp[2], -lim_up), lim_dn)
     vel_int[2] = min(max(vel_int[2], -g), g)
+    # horizontal: no more than the thrust can deliver sideways (t_max / m); PX4 relies on its tracking
+    # anti-windup alone, which an absurd feed-forward defeats (issue 15: afx = 1e38 wound it beyond recovery)
+    ih = math.hypot(vel_int[0], vel_int[1])
+    ih_max = t_max / m
+    if ih > ih_max:
+        vel_int[0] *= ih_max / ih
+        vel_int[1] *= ih_max / ih
     vel_err = np.empty(3)
     acc_sp = np.empty(3)
     for k in range(3):
@@ -419,6 +441,15 @@ def _finite3(v) -> bool:
 
 MAX_ALT_M = 1e5  # |altitude| a command may ask for: HOME_POSITION / GLOBAL_POSITION_INT carry mm in int32
 
+# Physical ranges of what an offboard setpoint may ask for (issue 15): finite but absurd values are refused and
+# counted in ``rejected["out_of_range"]``, as NaN is.  Generous on purpose: no client flying this vehicle wants
+# more, so a valid setpoint is never refused.
+MAX_SETPOINT_DISTANCE_M = 5000.0  # |local position| per axis: the flat-earth mapping (towline.geo) holds within a few km
+MAX_SETPOINT_SPEED_M_S = 40.0  # |velocity|: twice the highest MPC_XY_VEL_MAX may be set to (20 m/s)
+SETPOINT_THRUST_MARGIN = 2.0  # |a - g e3| <= this x max thrust / mass: a = F/m + g e3 with twice the thrust there is
+MAX_SETPOINT_YAW_RAD = 2.0 * math.pi  # MAVLink's yaw is -pi..pi; 0..2 pi clients are common
+MAX_SETPOINT_RATE_RAD_S = math.radians(1800.0)  # yaw rate, body rates: the top of MC_YAWRATE_MAX's range
+
 
 def _geodetic_ok(lat_deg: float, lon_deg: float, alt_m: float) -> bool:
     """A commanded position the telemetry can carry back (degE7 and mm in int32): finite, on the globe."""
@@ -464,6 +495,11 @@ class _Link:
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMP_ID)
         self.mav.robust_parsing = True
         self.peers: dict[tuple[str, int], float] = {}
+        self.peers_refused = 0  # addresses not taken as peers: MAX_PEERS live ones already
+        self.peer_cap_logged = False
+        self.budget_hits = 0  # polls cut short by POLL_MAX_BYTES or POLL_BUDGET_S (the rest waited)
+        self.param_lists: dict[tuple[int, int], float] = {}  # source (sysid, compid) -> time of its last list
+        self.param_list_times: deque[float] = deque()  # lists sent within the last PARAM_LIST_INTERVAL_S
         self.default_rates = {k: float(v) for k, v in rates_hz.items()}
         self.interval_s: dict[str, float] = {}  # <= 0: off
         self.next_due: dict[str, float] = {}
@@ -481,12 +517,26 @@ class _Link:
 
     def destinations(self, t: float) -> list[tuple[str, int]]:
         out = [self.dest]
-        if len(self.peers) > 16:
-            self.peers = {a: ts for a, ts in self.peers.items() if t - ts <= PEER_TIMEOUT_S}
         for addr, seen in self.peers.items():
             if t - seen <= PEER_TIMEOUT_S and addr != self.dest:
                 out.append(addr)
         return out
+
+    def heard_from(self, addr: tuple[str, int], t: float) -> bool:
+        """``addr`` sent a valid frame at ``t``: it becomes (or stays) a peer unless ``MAX_PEERS`` live ones are
+        already there; False if refused."""
+        if addr == self.dest:  # the link's own destination gets everything anyway
+            return True
+        if addr in self.peers:
+            self.peers[addr] = t
+            return True
+        if len(self.peers) >= MAX_PEERS:
+            self.peers = {a: ts for a, ts in self.peers.items() if t - ts <= PEER_TIMEOUT_S}
+            if len(self.peers) >= MAX_PEERS:
+                self.peers_refused += 1
+                return False
+        self.peers[addr] = t
+        return True
 
 
 class EmbeddedAutopilot:
@@ -605,7 +655,8 @@ class EmbeddedAutopilot:
 
         # counters
         self.rejected: dict[str, int] = {
-            k: 0 for k in ("malformed", "nonfinite", "force", "frame", "incomplete", "unsupported", "other_target")
+            k: 0 for k in ("malformed", "nonfinite", "out_of_range", "force", "frame", "incomplete", "unsupported",
+                           "other_target", "oversized", "rate_limited")
         }
         self.commands: dict[int, int] = {}
         self.command_results: dict[int, int] = {}
@@ -686,6 +737,10 @@ class EmbeddedAutopilot:
             "messages_received": {lk.name: lk.received for lk in self.links},
             "rejected": dict(self.rejected),
             "handler_errors": self.handler_errors,
+            "peers": {lk.name: len(lk.destinations(self._t)) - 1 for lk in self.links},
+            "peers_refused": {lk.name: lk.peers_refused for lk in self.links},
+            "max_peers": MAX_PEERS,
+            "receive_budget_hits": {lk.name: lk.budget_hits for lk in self.links},
             "commands": dict(self.commands),
             "command_results": dict(self.command_results),
             "datagrams_sent": self.datagrams_sent,
@@ -739,43 +794,59 @@ class EmbeddedAutopilot:
         self._send_all(lambda: mavlink.MAVLink_statustext_message(severity, text.encode()[:50]))
 
     def poll(self, t_s: float, max_datagrams: int = 1000) -> int:
-        """Drain both sockets (at most ``max_datagrams`` each) and handle what arrived; returns
-        the number of datagrams read."""
+        """Drain both sockets (at most ``max_datagrams``, ``POLL_MAX_BYTES`` and ``POLL_BUDGET_S`` each) and
+        handle what arrived; returns the number of datagrams read."""
         self._t = float(t_s)
         n = 0
-        for link in self.links:
-            budget = max_datagrams
+        for link in self.links:  # each its own budget: a flood on one link does not starve the other
+            budget, nbytes = max_datagrams, 0
+            give_up = time.perf_counter() + POLL_BUDGET_S
             while budget > 0:
+                if nbytes >= POLL_MAX_BYTES or time.perf_counter() > give_up:
+                    link.budget_hits += 1
+                    break
                 budget -= 1
-                try:
-                    data, addr = link.sock.recvfrom(65535)
+                try:  # one byte more than the limit: the kernel truncates a longer datagram, which tells
+                    data, addr = link.sock.recvfrom(MAX_DATAGRAM_BYTES + 1)
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:  # e.g. ICMP errors surfaced on some platforms
                     break
                 n += 1
+                nbytes += len(data)
                 if self.tap is not None:
                     self.tap(data)
-                link.peers[addr] = self._t
+                if len(data) > MAX_DATAGRAM_BYTES:
+                    self.rejected["oversized"] += 1
+                    continue
                 if link.fault is None:
-                    self.feed(link, data)
+                    self.feed(link, data, addr)
                 else:
-                    link.fault.offer(data, self._t)
+                    link.fault.offer((addr, data), self._t)
             if link.fault is not None:
-                for _, data in link.fault.release(self._t):
-                    self.feed(link, data)
+                for _, (addr, data) in link.fault.release(self._t):
+                    self.feed(link, data, addr)
         if self._status_dirty:
             self._status_dirty = False
             self._send_all(self._msg_heartbeat)
         return n
 
-    def feed(self, link: _Link, data: bytes) -> None:
+    def _heard_from(self, link: _Link, addr) -> None:
+        if not link.heard_from(addr, self._t) and not link.peer_cap_logged:
+            link.peer_cap_logged = True
+            log.warning("autopilot %d, %s link: %d peers already, %s:%d not added (MAX_PEERS; further refusals "
+                        "counted in peers_refused)", self.sysid, link.name, MAX_PEERS, *addr)  # fmt: skip
+
+    def feed(self, link: _Link, data: bytes, addr: tuple[str, int] | None = None) -> int:
         """Handle one received datagram on ``link`` (what :meth:`poll` does per datagram, at the
         autopilot's current time): every message in it is handled; anything else (bad bytes, CRC,
         an unfinished frame, an unknown message id) is one count in ``rejected`` (``malformed`` /
         ``unsupported``) and dropped; nothing that arrives raises. A handler that fails on a
-        message is a bug of ours: counted in ``handler_errors`` and logged, never fatal."""
+        message is a bug of ours: counted in ``handler_errors`` and logged, never fatal.  The sender ``addr``
+        becomes a peer (before its messages are answered) only if there was a valid message; returns their number."""
         msgs, problems = decode_datagram(link.mav, data)
+        if msgs and addr is not None:
+            self._heard_from(link, addr)
         for reason in problems:
             self.rejected["unsupported" if "unknown MAVLink message ID" in reason else "malformed"] += 1
         for msg in msgs:
@@ -784,6 +855,7 @@ class EmbeddedAutopilot:
             except Exception:  # noqa: BLE001 - nothing that arrives may stop the simulation
                 self.handler_errors += 1
                 log.exception("autopilot %d: handling %s failed", self.sysid, msg.get_type())
+        return len(msgs)
 
     # ------------------------------------------------------------------ dispatch
     def _handle(self, link: _Link, msg) -> None:
@@ -1046,9 +1118,22 @@ class EmbeddedAutopilot:
         )
 
     def _on_param_request_list(self, link: _Link, m) -> None:
-        if self._for_us(m.target_system, m.target_component):
-            for i in range(len(PARAM_SPECS)):
-                self._send(link, self._msg_param(i))
+        if not self._for_us(m.target_system, m.target_component):
+            return
+        t, src = self._t, (m.get_srcSystem(), m.get_srcComponent())
+        recent = link.param_list_times
+        while recent and recent[0] <= t - PARAM_LIST_INTERVAL_S:
+            recent.popleft()
+        last = link.param_lists.get(src)
+        if (last is not None and t - last < PARAM_LIST_INTERVAL_S) or len(recent) >= PARAM_LISTS_PER_INTERVAL:
+            self.rejected["rate_limited"] += 1  # the list is on its way (or was just sent): not again yet
+            return
+        if len(link.param_lists) > 64:  # sources forget their last list once it is old
+            link.param_lists = {k: v for k, v in link.param_lists.items() if t - v < PARAM_LIST_INTERVAL_S}
+        link.param_lists[src] = t
+        recent.append(t)
+        for i in range(len(PARAM_SPECS)):
+            self._send(link, self._msg_param(i))
 
     def _on_param_request_read(self, link: _Link, m) -> None:
         if not self._for_us(m.target_system, m.target_component):
@@ -1101,6 +1186,9 @@ class EmbeddedAutopilot:
         if any(not (tm & bit) and not math.isfinite(v) for v, bit in used):
             self.rejected["nonfinite"] += 1
             return
+        if not self._local_in_range(m, tm):
+            self.rejected["out_of_range"] += 1
+            return
 
         # scalar Python, not numpy: the server handles ~100 of these per vehicle and second
         nan = math.nan
@@ -1135,6 +1223,25 @@ class EmbeddedAutopilot:
         )
         self._accept_setpoint(link, sp)
 
+    def _local_in_range(self, m, tm: int) -> bool:
+        """The fields of a SET_POSITION_TARGET_LOCAL_NED its type_mask uses, within their physical ranges (the
+        module's ``MAX_SETPOINT_*``); every one is finite here."""
+        d = MAX_SETPOINT_DISTANCE_M
+        if any(not tm & bit and abs(v) > d for v, bit in ((m.x, TM_X), (m.y, TM_Y), (m.z, TM_Z))):
+            return False
+        vx, vy, vz = (0.0 if tm & TM_VX else m.vx), (0.0 if tm & TM_VY else m.vy), (0.0 if tm & TM_VZ else m.vz)
+        if vx * vx + vy * vy + vz * vz > MAX_SETPOINT_SPEED_M_S**2:
+            return False
+        if not (tm & TM_AX and tm & TM_AY and tm & TM_AZ):
+            ax, ay = (0.0 if tm & TM_AX else m.afx), (0.0 if tm & TM_AY else m.afy)
+            az = (0.0 if tm & TM_AZ else m.afz - GRAVITY_M_S2)
+            a_max = SETPOINT_THRUST_MARGIN * self.max_thrust_N / self.mass_kg
+            if ax * ax + ay * ay + az * az > a_max * a_max:
+                return False
+        if not tm & TM_YAW and abs(m.yaw) > MAX_SETPOINT_YAW_RAD:
+            return False
+        return tm & TM_YAW_RATE or abs(m.yaw_rate) <= MAX_SETPOINT_RATE_RAD_S
+
     def _on_set_attitude_target(self, link: _Link, m) -> None:
         if not self._for_us(m.target_system, m.target_component):
             return
@@ -1143,17 +1250,21 @@ class EmbeddedAutopilot:
         if not all(math.isfinite(v) for v in vals):  # PX4 requires every field finite
             self.rejected["nonfinite"] += 1
             return
+        # MAVLink: thrust 0..1 (-1..1 with reverse thrust, clipped to 0 here); rates in rad/s; a unit quaternion
+        # (the tolerance: float32 rounding and clients that normalise loosely; 1e30 is not a rotation)
+        qn2 = m.q[0] ** 2 + m.q[1] ** 2 + m.q[2] ** 2 + m.q[3] ** 2
+        if (not -1.0 <= m.thrust <= 1.0
+                or any(abs(w) > MAX_SETPOINT_RATE_RAD_S for w in (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate))
+                or (not tm & ATT_ATTITUDE and not 0.81 <= qn2 <= 1.21)):  # fmt: skip
+            self.rejected["out_of_range"] += 1
+            return
         if tm & ATT_THRUST_BODY or tm & ATT_THROTTLE:
             self.rejected["unsupported"] += 1  # thrust_body extension / thrust-less targets not simulated
             return
         q = rates = None
         if not tm & ATT_ATTITUDE:
             q = np.array(m.q, dtype=float)
-            n = float(np.linalg.norm(q))
-            if n < 1e-6:
-                self.rejected["nonfinite"] += 1
-                return
-            q = q / n
+            q = q / float(np.linalg.norm(q))
         else:
             rates = np.array(
                 [

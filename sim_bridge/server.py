@@ -133,6 +133,8 @@ class ServerStats:
     behind_since_s: float | None = None
     slips: int = 0  # times the schedule was moved on instead of caught up (MAX_CATCH_UP_S)
     slipped_s: float = 0.0  # wall time given up in those: sim_time_s = wall_s - slipped_s, give or take a step
+    stalls: list = field(default_factory=list)  # (sim t_s, lag_ms) of every step late by > STALL_S (the first
+    stall_count: int = 0  # MAX_STALLS_LISTED listed; all counted)
 
     def summary(self) -> dict:
         lags = np.concatenate(self.lags_ms) if self.lags_ms else np.zeros(1)
@@ -146,6 +148,9 @@ class ServerStats:
             "step_lag_ms_max": float(lags.max()),
             "slips": self.slips,
             "slipped_s": self.slipped_s,
+            "stall_count": self.stall_count,
+            "stall_max_ms": max((lag for _, lag in self.stalls), default=None),
+            "stalls": [{"t_s": t, "lag_ms": lag} for t, lag in self.stalls],
         }
 
 
@@ -155,6 +160,12 @@ class ServerStats:
 # which made the 6-DoF followers of tests/test_sitl_run.py lose the payload (4 m, cables slack). One agent
 # control period at 100 Hz: a burst never outruns the agents by more than one of their ticks.
 MAX_CATCH_UP_S = 0.01
+# A step this late is a stall (issue 15): ten agent control periods without physics, the agents flying open
+# loop on old data. Every one is recorded (ServerStats.stalls) and logged, at most one line per STALL_LOG_S of
+# wall time (with the count since the last line), never only once per run.
+STALL_S = 0.1
+STALL_LOG_S = 1.0
+MAX_STALLS_LISTED = 1000
 
 
 def _vehicle_spacing(count: int) -> Array:
@@ -651,6 +662,7 @@ class SimServer:
         # injected stream outages wait for the mission file (towline run writes it): looked for twice a second
         next_outage_check = 0.0 if self.opts.stream_outages and self.opts.mission_file is not None else None
         behind_logged = False
+        stall_logged_at, stalls_logged, worst_unlogged = -math.inf, 0, 0.0
         if self.opts.ready_file is not None:
             write_json_atomic(self.opts.ready_file, self.ready_info())  # towline run reads it once it exists
         try:
@@ -667,7 +679,21 @@ class SimServer:
                     wall0 += lag - MAX_CATCH_UP_S  # slower than real time from here, not a burst of steps
                     self.stats.slips += 1
                     self.stats.slipped_s += lag - MAX_CATCH_UP_S
-                    if not behind_logged:
+                    if lag > STALL_S:
+                        st = self.stats
+                        st.stall_count += 1
+                        if len(st.stalls) < MAX_STALLS_LISTED:
+                            st.stalls.append((k * dt, lag * 1e3))
+                        worst_unlogged = max(worst_unlogged, lag)
+                        if now - stall_logged_at >= STALL_LOG_S:
+                            log.warning(
+                                "STALL: step at t = %.2f s ran %.0f ms late (%d stall(s) since the last report, the "
+                                "worst %.0f ms; %d in all): the physics stood still meanwhile",
+                                k * dt, lag * 1e3, st.stall_count - stalls_logged, worst_unlogged * 1e3,
+                                st.stall_count,
+                            )  # fmt: skip
+                            stall_logged_at, stalls_logged, worst_unlogged = now, st.stall_count, 0.0
+                    elif not behind_logged:
                         log.warning(
                             "fell behind real time by %.0f ms: running slower rather than catching up in a burst "
                             "(slips and slipped_s in the statistics)", lag * 1e3,
@@ -685,6 +711,11 @@ class SimServer:
                         k * dt, self._health["rtf"], self._health["lag_ms"],
                     )  # fmt: skip
                     next_stats += self.opts.stats_interval_s
+                    if self.stats.stall_count > stalls_logged:  # stalls the rate limit kept out of the log
+                        log.warning("STALL: %d more step(s) late by > %.0f ms since the last report, the worst %.0f ms",
+                                    self.stats.stall_count - stalls_logged, STALL_S * 1e3, worst_unlogged * 1e3)
+                        stall_logged_at, stalls_logged, worst_unlogged = time.perf_counter(), self.stats.stall_count, 0.0
+                    self._report_refusals()
                     self._flush_truth_chunk()
                     gc.collect(0)
         finally:
@@ -697,6 +728,23 @@ class SimServer:
             self.stats.wall_s = time.perf_counter() - wall_start
             self.close()
         return self.stats.summary()
+
+    def _report_refusals(self) -> None:
+        """One warning per statistics interval in which the autopilots refused hostile or absurd traffic (what
+        and how much), so a run under attack says so while it goes on, not only in sim_stats.json."""
+        now: dict[str, int] = {}
+        for ap in getattr(self, "autopilots", []):
+            for key in ("out_of_range", "oversized", "rate_limited", "malformed", "nonfinite"):
+                now[key] = now.get(key, 0) + ap.rejected.get(key, 0)
+            for lk in ap.links:
+                now["receive_budget_hits"] = now.get("receive_budget_hits", 0) + lk.budget_hits
+                now["peers_refused"] = now.get("peers_refused", 0) + lk.peers_refused
+        last = getattr(self, "_refusals_reported", {})
+        grew = {k: v - last.get(k, 0) for k, v in now.items() if v > last.get(k, 0)}
+        self._refusals_reported = now
+        if grew:
+            log.warning("autopilots refused in the last %.0f s: %s", self.opts.stats_interval_s,
+                        ", ".join(f"{k} {v}" for k, v in sorted(grew.items())))  # fmt: skip
 
     def _flush_truth_chunk(self) -> None:
         """Hand the truth rows since the last chunk to a writer thread (a previous write still
