@@ -18,6 +18,14 @@ still written from whatever was recorded, marked ``"partial": true`` with ``inte
 before the mission started).  A run that fails (a child exits early, a timeout) writes its
 partial summary too, with ``failed`` saying why, before the error is raised.  A complete
 run's summary says ``"partial": false``.
+
+Failures and orphans (issue 15): an agent that ends before the mission's end for any reason but the plan
+(``PLANNED_EXITS``: "vehicle link lost", "geofence", a crash...) fails the run: ``sitl.agent_failures`` says
+which, why and when (mission time), ``failed`` and ``"partial": true`` are set and :class:`RunFailed` is raised
+(``towline run`` exits 1).  An agent killed from outside (a signal: ``kill -9``) is listed the same way, but the
+run goes on and succeeds if the others fly the mission to its end: that is the fault the fleet's failsafes are
+for (its vehicle holds; followers detect a lost leader).  Every child gets SIGTERM from the kernel if the
+launcher dies without tearing down (``towline.lifeline``), so none outlives it.
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ from mission.monitor import AGENT_COMPID, SERVER_SYSID, bus_socket
 from sim_bridge.server import check_simulable, load_truth
 from towline.jsonfile import write_json_atomic
 from towline.keys import write_key
+from towline.lifeline import die_with_parent
 from towline.mavlink_signing import decode_datagram
 from towline.scenario import Scenario, ScenarioError
 
@@ -226,10 +235,15 @@ class Children:
         fh = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
         env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
 
+        parent = os.getpid()
+
         def lower_priority() -> None:  # in the child, before exec
             # the parent blocks SIGINT/SIGTERM around the fork (below) and a child inherits the mask:
             # unblock them, or the child could never be stopped cleanly
             signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+            # issue 15: a launcher killed outright (kill -9) cannot tear down; the kernel then sends the child
+            # the SIGTERM the teardown would have (it stops cleanly and flushes what it had)
+            die_with_parent(signal.SIGTERM, parent)
             if nice:
                 os.nice(nice)
 
@@ -290,6 +304,72 @@ def _wait_for(pred, timeout_s: float, what: str, children: Children) -> None:
             raise RuntimeError(f"{', '.join(dead)} exited while waiting for {what} (see {children.log_dir})")
         time.sleep(0.1)
     raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+class RunFailed(RuntimeError):
+    """The run went to its end but did not fly the mission as planned (an agent gave up early: class 4 of
+    issue 15); its summary (``exc.summary``, also in summary.json) says which agents, why and when."""
+
+
+# How an agent's mission ends by the plan (agents.agent's exit_reason): anything else before the mission's
+# end -- "vehicle link lost", "geofence", a failed ground start, no autopilot, a crash -- is a failure.
+PLANNED_EXITS = ("mission complete", "landed")
+PLANNED_EXIT_PREFIXES = ("leader lost: uav ",)  # a follower that held to the end after a leader's loss
+
+
+def agent_outcomes(sc: Scenario, out: Path, exit_at: dict[str, float],
+                   running_ok: bool = False) -> tuple[list[dict], bool]:  # fmt: skip
+    """Every agent that did not end its mission by the plan, as ``{"uav", "reason", "exit_code", "at_s"}``
+    (``at_s``: mission time the launcher saw it gone, +-0.2 s; null if it never left before the teardown; with
+    ``running_ok``, a run stopped early, those are not failures), and
+    whether any of them failed on its own (rather than being killed by a signal from outside the run, a fault
+    the fleet's failsafes are built to absorb: its vehicle holds, the others fly on)."""
+    codes_path = out / "agents" / "exit_codes.json"
+    try:
+        codes = json.loads(codes_path.read_text())
+    except (OSError, ValueError):
+        codes = {}
+    failures, own = [], False
+    for i in range(sc.agents.n_agents):
+        name = f"agent_{i:02d}"
+        try:
+            reason = json.loads((out / "agents" / f"uav_{i:02d}.json").read_text()).get("exit_reason")
+        except (OSError, ValueError, AttributeError):
+            reason = None
+        code = codes.get(name)
+        planned = code == 0 and (reason in PLANNED_EXITS or str(reason).startswith(PLANNED_EXIT_PREFIXES))
+        if planned or (code is None and running_ok):
+            continue
+        if code is None:
+            why = "still running at the end of the run (terminated)"
+        elif code < 0:
+            why = f"killed by {signal.Signals(-code).name}" if -code in signal.valid_signals() else f"signal {-code}"
+        elif reason:
+            why = reason if code == 0 else f"{reason} (exit code {code})"
+        else:
+            why = f"exit code {code}, no statistics"
+        own = own or code is None or code >= 0
+        failures.append({"uav": i, "reason": why, "exit_code": code, "at_s": exit_at.get(name)})
+    return failures, own
+
+
+def _judge_agents(sc: Scenario, out: Path, summary: dict, exit_at: dict[str, float],
+                  running_ok: bool = False) -> str | None:  # fmt: skip
+    """Put the agents' failures into ``summary`` (``sitl.agent_failures``, ``sitl.agents_failed``); returns what
+    failed the run (also ``summary["failed"]``, with ``partial`` true), or None.  Agents killed from outside are
+    failures of the fleet, not of the run, unless no agent flew the mission to its end."""
+    failures, own = agent_outcomes(sc, out, exit_at, running_ok)
+    sitl = summary.setdefault("sitl", {})
+    sitl["agent_failures"] = failures
+    sitl["agents_failed"] = sorted({f["uav"] for f in failures} | set(sitl.get("agents_failed") or ()))
+    if not failures or not (own or len(failures) == sc.agents.n_agents):
+        return None
+    at = [f"uav {f['uav']}: {f['reason']}" + (f" at {f['at_s']:.1f} s" if f["at_s"] is not None else "")
+          for f in failures]  # fmt: skip
+    failed = f"{len(failures)} of {sc.agents.n_agents} agents did not fly the mission to its end ({'; '.join(at)})"
+    summary["failed"] = failed
+    summary["partial"] = True
+    return failed
 
 
 class RunInterrupted(Exception):
@@ -441,6 +521,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
     logger.start()
     mission_file = out / "mission.json"
     mission: dict | None = None
+    exit_at: dict[str, float] = {}  # agent name -> mission time it was seen gone
     t0 = time.monotonic()
     try:
         children.start(
@@ -485,12 +566,21 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
             start,
             duration,
         )
-        agents = [p for name, p in children.procs.items() if name.startswith("agent_")]
+        agents = {name: p for name, p in children.procs.items() if name.startswith("agent_")}
         deadline = time.monotonic() + (start - logger.sim_time_s) + duration + landing_bound_s(sc) + 30.0
-        while any(p.poll() is None for p in agents) and time.monotonic() < deadline:
+        def note_exits() -> None:  # when each agent left, on the mission clock (the bus's server time)
+            for name, p in agents.items():
+                if name not in exit_at and p.poll() is not None:
+                    exit_at[name] = round(logger.sim_time_s - start, 2)
+                    log.log(logging.INFO if logger.sim_time_s >= mission["mission_end_s"] else logging.WARNING,
+                            "%s exited at mission t = %.1f s", name, exit_at[name])  # fmt: skip
+
+        while any(p.poll() is None for p in agents.values()) and time.monotonic() < deadline:
             if children.procs["sim"].poll() is not None:
                 raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")
+            note_exits()
             time.sleep(0.2)
+        note_exits()
     except (RunInterrupted, RuntimeError, TimeoutError) as exc:
         _set_handlers(_during_teardown)
         interrupted = exc if isinstance(exc, RunInterrupted) else None
@@ -500,6 +590,12 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         summary = _partial_summary(sc, out, mission, str(interrupted) if interrupted else None,
                                    None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
         summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
+        if mission is not None:  # who had already given up (agents the teardown stopped had not)
+            _judge_agents(sc, out, summary, exit_at, running_ok=True)
+            if interrupted:
+                summary.pop("failed", None)  # the interruption ended the run (interrupted_by)
+            else:
+                summary["failed"] = f"{type(exc).__name__}: {exc}"
         _add_px4_view(summary, opts, out, n)
         _write_summary(out, summary)
         exc.summary = summary
@@ -510,11 +606,19 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         raise
     _set_handlers(_during_teardown)
     _teardown(children, logger, out)
-    summary = sitl_summary(sc, out, mission)
-    summary["partial"] = False
-    summary["sitl"]["monitor_bus"] = dict(logger.recorder.counters)
+    try:
+        summary = sitl_summary(sc, out, mission)
+    except Exception as exc:  # noqa: BLE001 - e.g. every agent gone before the mission start: say so, exit 1
+        summary = _partial_summary(sc, out, mission, None, f"{type(exc).__name__}: {exc}")
+    summary.setdefault("partial", False)
+    summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
+    failed = _judge_agents(sc, out, summary, exit_at) or summary.get("failed")
     _add_px4_view(summary, opts, out, n)
     _write_summary(out, summary)
+    if failed:
+        exc = RunFailed(failed)
+        exc.summary = summary
+        raise exc
     return summary
 
 

@@ -151,6 +151,9 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     s["sitl"]["vehicle_failsafes"] = {
         str(i): ap["mode_changes"] for i, ap in enumerate(aps) if ap.get("offboard_loss_events")
     }
+    s["sitl"].update(vehicle_refusals(aps))
+    s["sitl"]["stall_count"] = sim_stats.get("stall_count")
+    s["sitl"]["stall_max_ms"] = sim_stats.get("stall_max_ms")
     # leader liveness (agents.liveness): which follower declared which leader lost, and the weakest any
     # follower heard a tone relative to its detection threshold (the false-alarm margin of the run)
     heard = {i: a["liveness"] for i, a in enumerate(agents) if a and (a.get("liveness") or {}).get("frequencies_hz")}
@@ -168,6 +171,25 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     s["reference_changes"] = [c.as_json() for c in changes]
     s["reference_changes_leaders_agree"] = leaders_agree
     return s
+
+
+def vehicle_refusals(autopilots: list) -> dict:
+    """What the vehicles' autopilots refused (sim_stats.json's ``autopilots``): ``vehicle_rejected`` summed over
+    vehicles per reason, ``vehicle_rejected_by_uav`` (the non-zero counts of each), and the totals of
+    ``vehicle_peers_refused`` and ``vehicle_receive_budget_hits`` (issue 15, classes 2-3)."""
+    total: dict[str, int] = {}
+    by_uav: dict[str, dict] = {}
+    peers = budget = 0
+    for i, ap in enumerate(autopilots):
+        rej = {k: int(v) for k, v in (ap.get("rejected") or {}).items() if v}
+        for k, v in rej.items():
+            total[k] = total.get(k, 0) + v
+        if rej:
+            by_uav[str(i)] = rej
+        peers += sum((ap.get("peers_refused") or {}).values())
+        budget += sum((ap.get("receive_budget_hits") or {}).values())
+    return {"vehicle_rejected": total, "vehicle_rejected_by_uav": by_uav, "vehicle_peers_refused": peers,
+            "vehicle_receive_budget_hits": budget}  # fmt: skip
 
 
 def _winch_leader(sc: Scenario, truth, sel, state, ref, extra: dict) -> tuple[np.ndarray, np.ndarray]:
