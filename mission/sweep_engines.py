@@ -177,7 +177,7 @@ class DaskCluster:
             fut = self.client.submit(fn, t, key=self.dask_key(t), pure=False)
             futures[fut] = t
         try:
-            for fut in as_completed(list(futures)):
+            for fut in as_completed(list(futures), loop=self.client.loop):
                 t = futures.pop(fut)
                 try:
                     yield fut.result()
