@@ -232,6 +232,16 @@ def _print_summary(s: dict, out: Path) -> None:
             f"{g(gs['hover_position_error_m'], '.3f')} m from the hover pose, tilt {g(gs['hover_tilt_deg'], '.2f')} "
             f"deg, yaw {g(gs['hover_yaw_deg'], '.2f')} deg, cables >= {g(gs['min_tension_N'], '.1f')} N"
         )
+    ld = s.get("landing")
+    if ld and "vehicles_landed" in ld:
+        n = len(ld["vehicles_landed"])
+        print(
+            f"  landing: payload {'on the ground' if ld['payload_on_ground'] else 'NOT on the ground'} "
+            f"({g(ld['final_payload_height_m'], '.3f')} m, tilt {g(ld['final_payload_tilt_deg'], '.1f')} deg), "
+            f"touchdown at {g(ld['touchdown_speed_m_s'], '.2f')} m/s; vehicles landed {sum(ld['vehicles_landed'])}/{n}, "
+            f"disarmed {sum(ld['vehicles_disarmed'])}/{n}"
+            + (f" ({ld['vehicle_state_from']})" if ld.get("vehicle_state_from") else "")
+        )
     if "amplification" in s:
         a = s["amplification"]
         print(

@@ -197,6 +197,12 @@ def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
         "MPC_TILTMAX_AIR": (float(v.max_tilt_deg), REAL32),
         "MPC_THR_MAX": (1.0, REAL32),
         "MPC_THR_MIN": (thrust_min_fraction(v.mass_kg, v.max_thrust_N, sc.payload.gravity_m_s2), REAL32),  # landing
+        # PX4's land detector (MulticopterLandDetector::_get_maybe_landed_state) judges "no thrust" against
+        # MPC_MANTHR_MIN + 0.01 whenever climb-rate control is off -- as in offboard acceleration control, the
+        # agents' mode -- while the position controller never outputs less than MPC_THR_MIN: with the defaults
+        # (0.08 against 0.12) a vehicle standing on the ground at idle is never "landed" (ULog, finish = land:
+        # ground_contact 1, maybe_landed 0 for 10 s).  MANTHR_MIN only bounds the stabilized mode's stick.
+        "MPC_MANTHR_MIN": (thrust_min_fraction(v.mass_kg, v.max_thrust_N, sc.payload.gravity_m_s2), REAL32),
         # offboard: 1 s without setpoints -> Hold (DESIGN.md, the embedded autopilot's behaviour)
         "COM_OF_LOSS_T": (1.0, REAL32),
         "COM_OBL_RC_ACT": (5, INT32),

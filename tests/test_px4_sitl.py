@@ -77,6 +77,9 @@ def test_the_mission_parameters_keep_the_force_contract():
     acceleration (x1.6 horizontal force under a cable's load otherwise), and the height from the GNSS."""
     p = mission_params(load_scenario("ch5_three_leaders_6dof", sitl=True))
     assert p["MPC_USE_HTE"] == (0, INT32) and p["MPC_ACC_DECOUPLE"] == (0, INT32) and p["EKF2_HGT_REF"] == (1, INT32)
+    # PX4's land detector counts "no thrust" at MPC_MANTHR_MIN + 0.01 in offboard acceleration control, and the
+    # position controller's floor is MPC_THR_MIN: a vehicle at idle on the ground must pass that test
+    assert p["MPC_MANTHR_MIN"][0] + 0.01 >= p["MPC_THR_MIN"][0]
 
 
 # ----------------------------------------------------------------------------- the build as it is shipped
