@@ -13,18 +13,37 @@ wrench at the CoG (full actuation) or their force at their attachment point.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from agents.laws.consensus import leader_inputs
+from agents.laws import consensus, wrench
+from agents.laws.consensus import (
+    _mrp_velocity_rk4,
+    geometric_inputs_kernel,
+    geometric_step_kernel,
+    jt_rows_kernel,
+    leader_inputs,
+    mrp_acceleration_step_kernel,
+    ndi_velocity_rk4_kernel,
+)
 from agents.laws.setup import LawSet, build_laws, initial_guesses, payload_model, reference_at
-from agents.laws.wrench import attachment_forces
+from agents.laws.wrench import (
+    attachment_forces,
+    attachment_forces_kernel,
+    compensation_kernel,
+    gain_feedback_kernel,
+    ndi_matrices_kernel,
+)
 from sim_bridge.physics import rigid_body
-from towline.attitude import quat_to_dcm, quat_to_mrp
+from sim_bridge.physics.rigid_body import rk4_step
+from towline.attitude import dcm_to_mrp_batch, quat_to_dcm, quat_to_mrp
 from towline.measurement import PayloadMeasurement, continuous_quat
 from towline.payload import PayloadModel
 from towline.scenario import Scenario
@@ -88,12 +107,18 @@ def measure(t_s: float, x: Array, accel: Array | None, q_prev: Array | None) -> 
     return meas, q
 
 
-def run_study(sc: Scenario, alone: bool = False, progress: bool = True) -> StudyResult:
-    """Integrate one scenario; ``alone`` runs the benchmark (the leader(s) with the full gains)."""
+def run_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled: bool = True) -> StudyResult:
+    """Integrate one scenario; ``alone`` runs the benchmark (the leader(s) with the full gains).
+
+    ``compiled`` (chapters 2-4): the closed loop in one compiled function (``_closed_loop``, built from the
+    laws' compiled forms), else step by step in Python through the agents' own per-agent laws, the form
+    tests hold the compiled one to."""
     if sc.towed:
         from mission.towing_study import run_towing_study
 
         return run_towing_study(sc, alone, progress)
+    if compiled:
+        return _run_compiled(sc, alone, progress)
     laws: LawSet = build_laws(sc, alone)
     model = payload_model(sc, alone)
     p = sc.payload
@@ -215,3 +240,341 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True) -> Study
         wall_s=wall,
         model=model,
     )
+
+
+# --- the compiled closed loop (chapters 2-4) ----------------------------------------------------------
+
+FAMILY_CODES = {"mrp_acceleration": 0, "geometric_acceleration": 1, "mrp_velocity": 2, "ndi_velocity": 3}
+CHUNKS = 10  # the loop returns to Python ten times: progress lines, and nothing else
+
+
+@njit(cache=True)
+def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, est, E,
+                 ref_sigma, ref_R, ref_r, inertia, inertia_inv, mass, g, M, n_agents,
+                 lz, lK, fz, fK, D, P, g1, g2, e1, e2, k_sum, zeta_sum, gamma_R, k_sum_R, epsilon,
+                 out_state, out_mrp, out_lw, out_lfb, out_le, out_fc, out_est, out_E):  # fmt: skip
+    """Steps k0..k1-1 of ``run_study``'s loop (the same order of operations, see it for the why), the state
+    carried in ``x`` (13,), ``accel`` (6,), ``q_prev`` (4,), ``est`` (n_f, 12) and ``E`` (n_f, 3, 3, the
+    geometric observer's) between calls. Observer gains by family: 0 mrp_acceleration g1 = Gamma;
+    1 geometric g1[:, :3] = gamma_r (gamma_R, k_sum_R its scalars); 2 mrp_velocity g1, g2 = Gamma_nu,
+    Gamma_e, e1, e2 = eps_nu, eps_e; 3 ndi_velocity g1, g2. Returns -1, or the step at which the
+    payload's state stopped being finite."""
+    n_l = lz.shape[0]
+    n_f = fz.shape[0]
+    N = out_state.shape[0]
+    q = np.empty(4)
+    sigma = np.empty(3)
+    R = np.empty((3, 3))
+    nu = np.empty(6)
+    nu_dot = np.empty(6)
+    q_dot = np.empty(6)
+    Xi = np.empty((3, 3))
+    Xi_inv = np.empty((3, 3))
+    comp = np.empty(6)
+    A = np.empty((6, 6))
+    l_err = np.empty((1, 6))
+    l_rate = np.empty((1, 6))
+    l_tot = np.empty((n_l, 6))
+    l_fb = np.empty((n_l, 6))
+    f_err = np.empty((n_f, 6))
+    f_tot = np.empty((n_f, 6))
+    f_fb = np.empty((n_f, 6))
+    F = np.empty((n_f, 3))
+    tau = np.empty(3)
+    force = np.empty(3)
+    arms = np.zeros((3, 3))
+    new_est = np.empty(est.shape)
+    E_new = np.empty((n_f, 3, 3))
+    er_new = np.empty((n_f, 3))
+    for k in range(k0, k1):
+        # measure (study.measure): the quaternion on the previous one's hemisphere, R, MRPs, twist
+        dot = x[0] * q_prev[0] + x[1] * q_prev[1] + x[2] * q_prev[2] + x[3] * q_prev[3]
+        flip = (x[0] < 0.0) if k == 0 else (dot < 0.0)
+        for j in range(4):
+            q[j] = -x[j] if flip else x[j]
+            q_prev[j] = q[j]
+        w, qx, qy, qz = q[0], q[1], q[2], q[3]
+        R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+        R[0, 1] = 2 * (qx * qy - w * qz)
+        R[0, 2] = 2 * (qx * qz + w * qy)
+        R[1, 0] = 2 * (qx * qy + w * qz)
+        R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+        R[1, 2] = 2 * (qy * qz - w * qx)
+        R[2, 0] = 2 * (qx * qz - w * qy)
+        R[2, 1] = 2 * (qy * qz + w * qx)
+        R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+        for j in range(3):
+            sigma[j] = q[1 + j] / (1.0 + q[0])
+            nu[j] = x[7 + j]
+            nu[3 + j] = x[10 + j]
+            nu_dot[j] = accel[j]
+            nu_dot[3 + j] = accel[3 + j]
+        sx, sy, sz = sigma[0], sigma[1], sigma[2]
+        ss = sx * sx + sy * sy + sz * sz
+        d = 1.0 - ss
+        Xi[0, 0] = 0.25 * (d + 2 * sx * sx)
+        Xi[0, 1] = 0.25 * (2 * (sx * sy - sz))
+        Xi[0, 2] = 0.25 * (2 * (sx * sz + sy))
+        Xi[1, 0] = 0.25 * (2 * (sx * sy + sz))
+        Xi[1, 1] = 0.25 * (d + 2 * sy * sy)
+        Xi[1, 2] = 0.25 * (2 * (sy * sz - sx))
+        Xi[2, 0] = 0.25 * (2 * (sx * sz - sy))
+        Xi[2, 1] = 0.25 * (2 * (sy * sz + sx))
+        Xi[2, 2] = 0.25 * (d + 2 * sz * sz)
+        c = 16.0 / (1.0 + ss) ** 2
+        for a in range(3):
+            for b in range(3):
+                Xi_inv[a, b] = c * Xi[b, a]
+        for a in range(3):
+            q_dot[a] = Xi[a, 0] * nu[0] + Xi[a, 1] * nu[1] + Xi[a, 2] * nu[2]
+            q_dot[3 + a] = nu[3 + a]
+        # each follower's observer over the last period (its own discrete integrator)
+        if k > 0 and n_f > 0:
+            if family == 0:
+                mrp_acceleration_step_kernel(est, g1, k_sum, zeta_sum, epsilon, Xi, Xi_inv, nu, nu_dot,
+                                             dt_c, new_est)  # fmt: skip
+                est[:] = new_est
+            elif family == 1:
+                geometric_step_kernel(E, est, gamma_R, k_sum_R, zeta_sum[:3], g1[:, :3], k_sum[3:],
+                                      zeta_sum[3:], nu, nu_dot, dt_c, E_new, er_new)  # fmt: skip
+                E[:] = E_new
+                est[:] = er_new
+            elif family == 2:
+                est[:] = _mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
+            else:
+                est[:] = ndi_velocity_rk4_kernel(est, g1, g2, k_sum, zeta_sum, q_dot, dt_c)
+        # the leader(s): its true error in its family's coordinates (consensus.leader_inputs)
+        for j in range(3):
+            l_err[0, 3 + j] = x[4 + j] - ref_r[k, j]
+            out_le[k, 3 + j] = l_err[0, 3 + j]
+        if family == 1:
+            for a in range(3):  # E_l = R_des^T R; its MRPs (e_l) are added after the loop, in one batch
+                for b in range(3):
+                    A[a, b] = ref_R[k, 0, a] * R[0, b] + ref_R[k, 1, a] * R[1, b] + ref_R[k, 2, a] * R[2, b]
+            l_err[0, 0] = 0.5 * (A[2, 1] - A[1, 2])
+            l_err[0, 1] = 0.5 * (A[0, 2] - A[2, 0])
+            l_err[0, 2] = 0.5 * (A[1, 0] - A[0, 1])
+        else:
+            for j in range(3):
+                l_err[0, j] = sigma[j] - ref_sigma[k, j]
+                out_le[k, j] = l_err[0, j]
+            if family != 3:
+                jt_rows_kernel(Xi, out_le[k : k + 1], l_err)
+        for j in range(6):
+            l_rate[0, j] = q_dot[j] if family == 3 else nu[j]
+        if family == 3:
+            ndi_matrices_kernel(inertia, mass, g, sigma, Xi, nu, n_agents, A, comp)
+        else:
+            compensation_kernel(inertia, mass, g, nu, n_agents, comp)
+            A[:, :] = M
+        for i in range(n_l):
+            gain_feedback_kernel(A, lz[i : i + 1], lK[i : i + 1], l_err, l_rate, comp, l_tot[i : i + 1],
+                                 l_fb[i : i + 1])  # fmt: skip
+        for j in range(3):
+            tau[j] = 0.0
+            force[j] = 0.0
+            for i in range(n_l):
+                tau[j] += l_tot[i, j]
+                force[j] += l_tot[i, 3 + j]
+        arms[:, :] = 0.0
+        if n_f > 0:
+            if family == 0:
+                jt_rows_kernel(Xi, est, f_err)
+                gain_feedback_kernel(A, fz, fK, f_err, nu.reshape((1, 6)), comp, f_tot, f_fb)
+            elif family == 1:
+                geometric_inputs_kernel(E, est, f_err)
+                gain_feedback_kernel(A, fz, fK, f_err, nu.reshape((1, 6)), comp, f_tot, f_fb)
+            elif family == 2:
+                jt_rows_kernel(Xi, est[:, 6:], f_err)
+                gain_feedback_kernel(A, fz, fK, f_err, est[:, :6], comp, f_tot, f_fb)
+            else:
+                gain_feedback_kernel(A, fz, fK, est[:, 6:], est[:, :6], comp, f_tot, f_fb)
+            if force_act:
+                attachment_forces_kernel(D, R, f_tot, F)
+                for j in range(3):  # the followers' sum, then added: the Python loop's association
+                    acc = 0.0
+                    for i in range(n_f):
+                        acc += F[i, j]
+                    force[j] += acc
+                for a in range(3):
+                    for b in range(3):
+                        for i in range(n_f):
+                            arms[a, b] += P[i, a] * F[i, b]
+                out_fc[k] = F
+            else:
+                for j in range(3):
+                    acc_t = 0.0
+                    acc_f = 0.0
+                    for i in range(n_f):
+                        acc_t += f_tot[i, j]
+                        acc_f += f_tot[i, 3 + j]
+                    tau[j] += acc_t
+                    force[j] += acc_f
+                out_fc[k] = f_tot
+            out_est[k] = est
+            if family == 1:
+                out_E[k] = E
+        out_state[k] = x
+        out_mrp[k] = sigma
+        out_lw[k] = l_tot
+        out_lfb[k] = l_fb
+        if k + 1 < N:
+            x[:] = rk4_step(x, tau, force, arms, inertia, inertia_inv, mass, g, dt, n_sub, accel)
+            if k % 100 == 0:
+                for j in range(13):
+                    if not np.isfinite(x[j]):
+                        return k
+    return -1
+
+
+def _flush_if_kernels_changed(dispatcher, modules) -> None:
+    """numba keys a cached function by its own file's time stamp only: ``_closed_loop`` compiled with an
+    older kernel from another module would be loaded as it was. A digest of those modules' sources kept
+    beside the cache drops it when one of them changed."""
+    cache = getattr(dispatcher, "_cache", None)
+    where = getattr(cache, "cache_path", None)
+    if not where:
+        return
+    digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in modules)).hexdigest()
+    stamp = Path(where) / f"{dispatcher.__name__}.kernels-sha256"
+    try:
+        if stamp.read_text() == digest:
+            return
+    except OSError:
+        pass
+    cache.flush()
+    try:
+        stamp.write_text(digest)
+    except OSError:  # a read-only cache: numba then compiles in memory anyway
+        pass
+
+
+_flush_if_kernels_changed(_closed_loop, (consensus, wrench, rigid_body))
+
+
+def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
+    """``run_study`` through ``_closed_loop``: the same set-up and outputs as the Python loop above."""
+    laws: LawSet = build_laws(sc, alone)
+    model = payload_model(sc, alone)
+    p = sc.payload
+    dt = sc.rates.physics_dt_s
+    n_sub = sc.rates.physics_steps_per_control
+    dt_c = dt * n_sub
+    n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
+    n_l = sc.agents.n_leaders
+    n_f = 0 if alone else sc.agents.n_followers
+    obs = laws.observer
+    family = FAMILY_CODES[laws.family]
+    force_act = laws.follower_actuation == "force"
+
+    x = np.zeros(rigid_body.STATE_SIZE)
+    x[0] = 1.0
+    x[rigid_body.OMEGA] = p.initial_omega_rad_s
+    x[rigid_body.VEL] = p.initial_velocity_m_s
+    inertia = np.ascontiguousarray(model.inertia_kgm2, dtype=float)
+    inertia_inv = np.linalg.inv(inertia)
+    t_s = np.arange(n_steps) * dt_c
+
+    width = (6, 3, 12, 12)[family]
+    est = np.zeros((n_f, width))
+    E = np.zeros((n_f, 3, 3))
+    if n_f:
+        meas, _ = measure(0.0, x, np.zeros(6) if obs.needs_acceleration else None, None)
+        state = obs.init_state(meas, initial_guesses(sc, meas.position_m, meas.nu))
+        if family == 1:
+            E[:], est[:] = state.E, state.e_r
+        else:
+            est[:] = state
+    ref_sigma, ref_R, ref_r = _references(sc, t_s)
+    f = obs if n_f else None
+    one = np.ones((max(n_f, 1), 6))
+    if family == 0 and f is not None:
+        g1, g2, e1, e2 = _rows(f.gamma, n_f), one, one, one
+    elif family == 1 and f is not None:
+        g1 = np.zeros((n_f, 6))
+        g1[:, :3] = f.gamma_r
+        g2, e1, e2 = one, one, one
+    elif family == 2 and f is not None:
+        g1, g2, _, _, e1, e2 = f._kernel_gains(n_f)
+    elif family == 3 and f is not None:
+        g1, g2, e1, e2 = _rows(f.gamma_nu, n_f), _rows(f.gamma_e, n_f), one, one
+    else:
+        g1 = g2 = e1 = e2 = one
+    gamma_R = float(f.gamma_R) if family == 1 and f is not None else 0.0
+    k_sum_R = float(f.k_sum) if family == 1 and f is not None else 0.0
+    epsilon = float(f.epsilon) if family == 0 and f is not None else 0.0
+    D = np.ascontiguousarray(model.distribution_body) if n_f and force_act else np.zeros((0, 3, 6))
+    P = np.ascontiguousarray(model.attachment_m, dtype=float) if n_f else np.zeros((0, 3))
+
+    out_state = np.empty((n_steps, rigid_body.STATE_SIZE))
+    out_mrp = np.empty((n_steps, 3))
+    out_lw = np.empty((n_steps, n_l, 6))
+    out_lfb = np.empty((n_steps, n_l, 6))
+    out_le = np.empty((n_steps, 6))
+    out_est = np.empty((n_steps, n_f, width))
+    out_fc = np.empty((n_steps, n_f, 3 if force_act else 6))
+    out_E = np.empty((n_steps if family == 1 else 0, n_f, 3, 3))
+    accel = np.zeros(6)
+    q_prev = np.zeros(4)
+    args = (family, force_act, n_sub, dt, dt_c, x, accel, q_prev, est, E, ref_sigma, ref_R, ref_r, inertia,
+            inertia_inv, float(model.mass_kg), float(model.gravity_m_s2), np.ascontiguousarray(model.mass_tensor),
+            float(laws.n_agents), _rows(laws.leader_gains.zeta, n_l), _rows(laws.leader_gains.K, n_l),
+            _rows(laws.follower_gains.zeta, n_f), _rows(laws.follower_gains.K, n_f), D, P, g1, g2, e1, e2,
+            np.ascontiguousarray(laws.k_sum, dtype=float), np.ascontiguousarray(laws.zeta_sum, dtype=float),
+            gamma_R, k_sum_R, epsilon, out_state, out_mrp, out_lw, out_lfb, out_le, out_fc, out_est, out_E)  # fmt: skip
+    _closed_loop(0, 0, *args)  # compile or load from numba's cache before the clock starts
+    dcm_to_mrp_batch(np.eye(3)[None])
+    wall0 = time.perf_counter()
+    bounds = np.linspace(0, n_steps, min(CHUNKS, n_steps) + 1).round().astype(int)
+    for k0, k1 in zip(bounds[:-1], bounds[1:], strict=True):
+        bad = _closed_loop(int(k0), int(k1), *args)
+        if bad >= 0:
+            raise FloatingPointError(f"{sc.name}: the payload state diverged at t = {t_s[bad]:.3f} s")
+        if progress:
+            done = 100.0 * k1 / n_steps
+            log.info("%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)", sc.name, " benchmark" * alone, done,
+                     t_s[k1 - 1], sc.scenario.duration_s, time.perf_counter() - wall0)  # fmt: skip
+    if family == 1:  # consensus.leader_inputs' e_l and GeometricAccelerationObserver.estimate6, in compiled batches
+        out_le[:, :3] = dcm_to_mrp_batch(np.swapaxes(ref_R, -1, -2) @ quat_to_dcm(out_state[:, :4]))
+    if not n_f:
+        estimates = np.empty((n_steps, 0, 6))
+    elif family == 1:
+        estimates = np.concatenate([dcm_to_mrp_batch(out_E), out_est], axis=-1)
+    else:
+        estimates = obs.estimate6(out_est)
+    wall = time.perf_counter() - wall0
+    out_ref = np.concatenate([ref_sigma, ref_r], axis=-1)
+    return StudyResult(
+        scenario=sc,
+        alone=alone,
+        t_s=t_s,
+        state=out_state,
+        mrp=out_mrp,
+        ref=out_ref,
+        leader_wrench=out_lw,
+        leader_feedback=out_lfb,
+        leader_error6=out_le,
+        estimates=np.ascontiguousarray(estimates),
+        follower_command=out_fc,
+        wall_s=wall,
+        model=model,
+    )
+
+
+def _rows(a, n: int) -> Array:
+    """Gains as the kernels take them: (n, 6) contiguous float rows."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), (n, np.shape(a)[-1])))
+
+
+def _references(sc: Scenario, t_s: Array) -> tuple[Array, Array, Array]:
+    """The leader's reference at every control instant: MRPs (N, 3), the same as matrices (N, 3, 3), position
+    (N, 3). A step is two constants (before / after it); a shaped move is evaluated at each instant."""
+    if sc.reference.shaping != "step":
+        refs = [reference_at(sc, float(t)) for t in t_s]
+        return (np.array([r.sigma for r in refs]), np.array([r.R for r in refs]), np.array([r.r for r in refs]))
+    before, after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
+    late = (t_s >= sc.reference.step_time_s)[:, None]
+    sigma = np.where(late, after.sigma, before.sigma)
+    r = np.where(late, after.r, before.r)
+    R = np.where(late[:, :, None], after.R, before.R)
+    return np.ascontiguousarray(sigma), np.ascontiguousarray(R), np.ascontiguousarray(r)

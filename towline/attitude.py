@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 Vec3 = NDArray[np.float64]  # shape (..., 3)
@@ -321,3 +322,46 @@ def so3_exp(phi: Vec3) -> Mat3:
     a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th_safe) / th_safe)
     b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_safe)) / th_safe**2)
     return _EYE3 + a * P + b * (P @ P)
+
+
+# --- compiled batch forms (the lockstep study's post-processing of whole runs) ----------------------
+
+
+def dcm_to_mrp_batch(R: Mat3) -> Vec3:
+    """``dcm_to_mrp`` of many matrices (..., 3, 3) at once, compiled: the same Shepperd branch and
+    normalisation per matrix (a test checks they agree to 1e-15), ~50x faster than the vectorised form
+    on the (steps x followers) matrices of a study."""
+    R = np.asarray(R, dtype=float)
+    flat = np.ascontiguousarray(R.reshape(-1, 3, 3))
+    out = np.empty((flat.shape[0], 3))
+    _dcm_to_mrp_rows(flat, out)
+    return out.reshape(R.shape[:-2] + (3,))
+
+
+@njit(cache=True)
+def _dcm_to_mrp_rows(R, out):
+    """R (m, 3, 3) -> out (m, 3): ``dcm_to_quat`` then ``quat_to_principal_mrp``, one matrix at a time."""
+    for m in range(R.shape[0]):
+        r = R[m]
+        tr = r[0, 0] + r[1, 1] + r[2, 2]
+        k = 0
+        best = tr
+        for j in range(3):
+            if r[j, j] > best:
+                best = r[j, j]
+                k = j + 1
+        if k == 0:
+            q0, q1, q2, q3 = 1 + tr, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]
+        elif k == 1:
+            q0, q1, q2, q3 = r[2, 1] - r[1, 2], 1 + 2 * r[0, 0] - tr, r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]
+        elif k == 2:
+            q0, q1, q2, q3 = r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 + 2 * r[1, 1] - tr, r[1, 2] + r[2, 1]
+        else:
+            q0, q1, q2, q3 = r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 + 2 * r[2, 2] - tr
+        n = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        q0, q1, q2, q3 = q0 / n, q1 / n, q2 / n, q3 / n
+        if q0 < 0.0:  # dcm_to_quat's w >= 0 (quat_to_principal_mrp's own sign is then a no-op)
+            q0, q1, q2, q3 = -q0, -q1, -q2, -q3
+        out[m, 0] = q1 / (1.0 + q0)
+        out[m, 1] = q2 / (1.0 + q0)
+        out[m, 2] = q3 / (1.0 + q0)

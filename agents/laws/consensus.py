@@ -347,3 +347,146 @@ def leader_inputs(family: str, meas: PayloadMeasurement, ref: Reference) -> tupl
     if family == "ndi_velocity":
         return ControlInputs(e_l[None], meas.q_dot[None]), e_l[None]
     return ControlInputs(jt_apply(meas.Xi, e_l)[None], meas.nu[None]), e_l[None]
+
+
+# --- compiled forms for the lockstep study's closed loop (mission.study) ----------------------------
+# Each is its observer's ``step`` / ``control_inputs`` for every follower at once, from the measurement's
+# parts, without Python in between (``MrpVelocityObserver.step`` already is ``_mrp_velocity_rk4``);
+# tests/test_study_compiled.py checks each against the observer's own method to 1e-12.
+
+
+@njit(cache=True)
+def mrp_acceleration_step_kernel(e, gamma, k_sum, zeta_sum, epsilon, Xi, Xi_inv, nu, nu_dot, dt, out):
+    """``MrpAccelerationObserver.step`` into ``out``: e (n, 6), gamma (n, 6), ``Xi`` (3, 3) = Xi(sigma) and
+    ``Xi_inv`` its inverse (as ``PayloadMeasurement`` has them), nu / nu_dot (6,), k_sum / zeta_sum (6,)."""
+    w = np.empty(6)
+    for j in range(6):
+        w[j] = nu_dot[j] + zeta_sum[j] * nu[j]
+    y = np.empty(6)
+    q_dot = np.empty(6)
+    for r in range(3):  # y = -J^-T w (2-10 with its erratum), q_dot = J nu
+        y[r] = -(w[0] * Xi_inv[0, r] + w[1] * Xi_inv[1, r] + w[2] * Xi_inv[2, r])
+        y[3 + r] = -w[3 + r]
+        q_dot[r] = Xi[r, 0] * nu[0] + Xi[r, 1] * nu[1] + Xi[r, 2] * nu[2]
+        q_dot[3 + r] = nu[3 + r]
+    for i in range(e.shape[0]):
+        for j in range(6):
+            u = (1.0 + gamma[i, j] * epsilon) * q_dot[j] + gamma[i, j] * y[j]
+            rate = gamma[i, j] * k_sum[j]
+            a = np.exp(-rate * dt)
+            out[i, j] = a * e[i, j] + (1.0 - a) / rate * u
+
+
+@njit(cache=True)
+def jt_rows_kernel(Xi, e6, out):
+    """``jt_apply`` for rows: out_i = [Xi^T e_i[:3]; e_i[3:]], e6 (n, 6) (a view of wider rows is fine)."""
+    for i in range(e6.shape[0]):
+        for r in range(3):
+            out[i, r] = e6[i, 0] * Xi[0, r] + e6[i, 1] * Xi[1, r] + e6[i, 2] * Xi[2, r]
+            out[i, 3 + r] = e6[i, 3 + r]
+
+
+@njit(cache=True)
+def _so3_exp_into(phi, out):
+    """``towline.attitude.so3_exp`` of one vector (its small-angle branch included)."""
+    th = np.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    if th < 1e-6:
+        a = 1.0 - th**2 / 6.0
+        b = 0.5 - th**2 / 24.0
+    else:
+        a = np.sin(th) / th
+        b = (1.0 - np.cos(th)) / th**2
+    x, y, z = phi[0], phi[1], phi[2]
+    # hat(phi) and hat(phi)^2 = phi phi^T - |phi|^2 I, written out (no 3x3 products through BLAS)
+    P = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
+    for r in range(3):
+        for c in range(3):
+            pp = P[r][0] * P[0][c] + P[r][1] * P[1][c] + P[r][2] * P[2][c]
+            out[r, c] = (1.0 if r == c else 0.0) + a * P[r][c] + b * pp
+
+
+@njit(cache=True)
+def _mm3_into(A, B, out):
+    """out = A B for 3x3 matrices (``out`` not ``A`` or ``B``)."""
+    for r in range(3):
+        for c in range(3):
+            out[r, c] = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
+
+
+@njit(cache=True)
+def _geometric_spin(E, omega, y_R, gamma_R, k_sum, out):
+    av0 = 0.5 * (E[2, 1] - E[1, 2])
+    av1 = 0.5 * (E[0, 2] - E[2, 0])
+    av2 = 0.5 * (E[1, 0] - E[0, 1])
+    out[0] = omega[0] - gamma_R * (k_sum * av0 - y_R[0])
+    out[1] = omega[1] - gamma_R * (k_sum * av1 - y_R[1])
+    out[2] = omega[2] - gamma_R * (k_sum * av2 - y_R[2])
+
+
+@njit(cache=True)
+def geometric_step_kernel(E, e_r, gamma_R, k_sum, zeta_sum, gamma_r, K_r_sum, beta_sum, nu, nu_dot, dt,
+                          E_out, e_r_out):  # fmt: skip
+    """``GeometricAccelerationObserver.step`` into ``E_out`` (n, 3, 3) and ``e_r_out`` (n, 3): E (n, 3, 3),
+    e_r (n, 3), gamma_r (n, 3), zeta_sum / K_r_sum / beta_sum (3,), nu = [Omega; v], nu_dot (6,)."""
+    omega = nu[:3]
+    y_R = np.empty(3)
+    y_r = np.empty(3)
+    for j in range(3):
+        y_R[j] = -nu_dot[j] - zeta_sum[j] * omega[j]
+        y_r[j] = -nu_dot[3 + j] - beta_sum[j] * nu[3 + j]
+    k1 = np.empty(3)
+    k2 = np.empty(3)
+    phi = np.empty(3)
+    X = np.empty((3, 3))
+    EX = np.empty((3, 3))
+    for i in range(E.shape[0]):
+        Ei = E[i]
+        _geometric_spin(Ei, omega, y_R, gamma_R, k_sum, k1)
+        for j in range(3):
+            phi[j] = dt * k1[j]
+        _so3_exp_into(phi, X)
+        _mm3_into(Ei, X, EX)
+        _geometric_spin(EX, omega, y_R, gamma_R, k_sum, k2)
+        for j in range(3):
+            phi[j] = 0.5 * dt * (k1[j] + k2[j])
+        _so3_exp_into(phi, X)
+        _mm3_into(Ei, X, E_out[i])
+        for j in range(3):
+            u = nu[3 + j] + gamma_r[i, j] * y_r[j]
+            rate = gamma_r[i, j] * K_r_sum[j]
+            a = np.exp(-rate * dt)
+            e_r_out[i, j] = a * e_r[i, j] + (1.0 - a) / rate * u
+
+
+@njit(cache=True)
+def geometric_inputs_kernel(E, e_r, out):
+    """``GeometricAccelerationObserver.control_inputs``' error: [P_a{E_i}^V; e_r,i] (n, 6)."""
+    for i in range(E.shape[0]):
+        out[i, 0] = 0.5 * (E[i, 2, 1] - E[i, 1, 2])
+        out[i, 1] = 0.5 * (E[i, 0, 2] - E[i, 2, 0])
+        out[i, 2] = 0.5 * (E[i, 1, 0] - E[i, 0, 1])
+        for j in range(3):
+            out[i, 3 + j] = e_r[i, j]
+
+
+@njit(cache=True)
+def _ndi_rate(x, gamma_nu, gamma_e, k_sum, zeta_sum, q_dot, out):
+    for i in range(x.shape[0]):
+        for j in range(6):
+            d = x[i, j] - q_dot[j]
+            out[i, j] = -zeta_sum[j] * x[i, j] - k_sum[j] * x[i, 6 + j] - gamma_nu[i, j] * d
+            out[i, 6 + j] = x[i, j] + gamma_e[i, j] * d
+
+
+@njit(cache=True)
+def ndi_velocity_rk4_kernel(x, gamma_nu, gamma_e, k_sum, zeta_sum, q_dot, dt):
+    """``NdiVelocityObserver.step``: classical RK4 of 4-27 over ``dt``, q_dot (6,) held; x (n, 12)."""
+    k1 = np.empty_like(x)
+    k2 = np.empty_like(x)
+    k3 = np.empty_like(x)
+    k4 = np.empty_like(x)
+    _ndi_rate(x, gamma_nu, gamma_e, k_sum, zeta_sum, q_dot, k1)
+    _ndi_rate(x + 0.5 * dt * k1, gamma_nu, gamma_e, k_sum, zeta_sum, q_dot, k2)
+    _ndi_rate(x + 0.5 * dt * k2, gamma_nu, gamma_e, k_sum, zeta_sum, q_dot, k3)
+    _ndi_rate(x + dt * k3, gamma_nu, gamma_e, k_sum, zeta_sum, q_dot, k4)
+    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
