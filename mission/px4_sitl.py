@@ -69,7 +69,8 @@ def check_build(build_dir: str | os.PathLike | None, any_version: bool = False) 
     than v1.16 (``any_version`` accepts it with a warning)."""
     if build_dir is None:
         raise ScenarioError("--px4", "PX4_BUILD_DIR", "required with --autopilot px4 (or TOWLINE_PX4_BUILD): a PX4 "
-                            "SITL build directory such as PX4-Autopilot/build/px4_sitl_default (make px4_sitl_default)")  # fmt: skip
+                            "SITL build directory such as PX4-Autopilot/build/px4_sitl_default "
+                            "(make px4_sitl_default)")  # fmt: skip
     root = Path(build_dir).expanduser().resolve()
     if not root.is_dir():
         raise ScenarioError("--px4", str(root), "no such directory (expected a PX4 SITL build directory)")

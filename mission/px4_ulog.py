@@ -93,7 +93,8 @@ def read_instance(path: Path) -> dict:
         ts = st["timestamp"] * 1e-6
         nav = st["nav_state"].astype(int)
         for k in np.flatnonzero(np.diff(nav)) + 1:
-            res["mode_changes"].append({"t_s": round(float(ts[k]), 3), "from": NAV_STATES.get(int(nav[k - 1]), str(nav[k - 1])),
+            res["mode_changes"].append({"t_s": round(float(ts[k]), 3),
+                                        "from": NAV_STATES.get(int(nav[k - 1]), str(nav[k - 1])),
                                         "to": NAV_STATES.get(int(nav[k]), str(nav[k]))})  # fmt: skip
         res["final_mode"] = NAV_STATES.get(int(nav[-1]), str(nav[-1]))
         res["armed_at_end"] = bool(st["arming_state"][-1] == 2)
@@ -123,8 +124,8 @@ def read_instance(path: Path) -> dict:
             lost = np.flatnonzero((lp[flag][1:] == 0) & (lp[flag][:-1] != 0)) + 1
             for k in lost[armed[lost]]:
                 back = np.flatnonzero(lp[flag][k:] != 0)
-                res["ekf_validity_losses"].append({"t_s": round(float(t[k]), 3), "flag": flag,
-                                                   "for_s": round(float(t[k + back[0]] - t[k]), 3) if back.size else None})  # fmt: skip
+                gone_s = round(float(t[k + back[0]] - t[k]), 3) if back.size else None  # None: never back
+                res["ekf_validity_losses"].append({"t_s": round(float(t[k]), 3), "flag": flag, "for_s": gone_s})
         res["ekf_validity_losses"].sort(key=lambda e: e["t_s"])
         for c in RESET_COUNTERS:
             steps = np.flatnonzero(np.diff(lp[c].astype(int)) != 0) + 1

@@ -44,7 +44,7 @@ class Netns:
     """A network namespace with only its loopback up, removed on exit (a no-op without root or ``ip``)."""
 
     def __init__(self, name: str):
-        self.name = name if _netns_ok() else None
+        self.name = name if name and _netns_ok() else None  # "": none, the machine's network
 
     def __enter__(self) -> Netns:
         if self.name is not None:
@@ -77,3 +77,10 @@ def run_px4(build: Path, scenario: str, out: Path, duration_s: float, *extra: st
     s["_returncode"] = proc.returncode
     s["_output"] = proc.stdout[-3000:] + proc.stderr[-3000:]
     return s
+
+
+def start_px4_run(build: Path, scenario: str, out: Path, duration_s: float, *extra: str) -> subprocess.Popen:
+    """``towline run --autopilot px4`` as a child on the machine's loopback (a test that reads the run's monitoring
+    bus, as tests/test_faults_run.py does, shares its network), its output captured."""
+    return subprocess.Popen(px4_run_command(Netns(""), build, scenario, out, duration_s, *extra), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip

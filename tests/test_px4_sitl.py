@@ -220,3 +220,28 @@ def test_px4_build_is_found_for_ci():
     """CI points TOWLINE_PX4_BUILD at the shared build (.ci/run): there the PX4 tests must run, not skip."""
     if os.environ.get("CI"):
         assert px4_build() is not None, "CI without a PX4 build: .ci/run should export TOWLINE_PX4_BUILD"
+
+
+def test_px4_lands_the_formation(tmp_path):
+    """``--set scenario.finish=land`` on PX4: after a 16 s mission (the shaped move done by 10 s) the formation
+    puts the payload down and lands beside it; every PX4 reports itself landed (its land detector) and
+    disarmed (the agent disarms DISARM_WAIT_S after PX4 saw it landed: COM_DISARM_LAND is off, see
+    mission.px4_sitl), every agent exits 'landed'.  Bounds as for the embedded autopilot
+    (tests/test_landing_run.py); measured on PX4: touchdown 0.05 m/s, >= 8 N of cable while descending, the
+    payload level to 0.004 deg."""
+    from agents.liftoff import CLIMB_SPEED_M_S
+
+    build = require_px4()
+    out = tmp_path / "run"
+    s = run_px4(build, "ch5_three_leaders_6dof", out, 16.0, "--set", "scenario.finish=land")
+    assert s["_returncode"] == 0, s["_output"]
+    assert s["sitl"]["agent_exit_reasons"] == ["landed"] * 3, s["sitl"]["agent_exit_reasons"]
+    g = s["landing"]
+    assert g["vehicle_state_from"] == "PX4 ULog"
+    assert g["all_landed_and_disarmed"], g
+    assert g["payload_on_ground"] and abs(g["final_payload_height_m"]) < 0.02 and g["final_payload_tilt_deg"] < 2.0
+    assert g["max_descent_speed_m_s"] < 1.2 * CLIMB_SPEED_M_S and g["touchdown_speed_m_s"] < 0.2
+    assert g["min_tension_descent_N"] > 1.0  # carried all the way down
+    assert g["final_vehicle_altitude_max_m"] < 0.05
+    assert s["px4"]["failsafes"] == 0, s["px4"]["unhappy"]
+    assert not processes_naming(out)
