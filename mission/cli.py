@@ -476,6 +476,11 @@ def cmd_run(args) -> int:
     ports = _run_ports(args.ports)
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
+    if args.autopilot == "px4" and sc.agents.leader_kind == "winch":
+        raise ScenarioError(sc.source, "agents.leader_kind", "the winch leader cannot fly on PX4 v1.16: it commands "
+                            "body torques and winch tensions (SET_ACTUATOR_CONTROL_TARGET), which PX4 dropped in v1.14, "
+                            "and PX4 has no airframe for a fully actuated body; use the embedded autopilot "
+                            "(docs/winch-leader-sitl.md)")  # fmt: skip
     from sim_bridge.server import check_simulable
 
     check_simulable(sc)  # what the server cannot fly yet (e.g. a winch leader on the ground), said before --out

@@ -695,3 +695,15 @@ def test_sim_px4_refuses_what_px4_cannot_fly(extra, expect, tmp_path):
     errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("towline: error: ")]
     assert len(errors) == 1 and expect in errors[0] and "Traceback" not in proc.stderr, proc.stderr
     assert proc.stderr.splitlines()[-1] == errors[0]  # (after the no---key warning)
+
+
+def test_run_px4_refuses_the_winch_leader_with_the_reason(tmp_path):
+    """The chapter 6 winch leader commands torques and tensions over SET_ACTUATOR_CONTROL_TARGET, which PX4 v1.14
+    removed: refused before anything starts, with the reason and where to read on, not a server dying later."""
+    build = fake_build(tmp_path / "build")
+    proc = _cli(["run", "ch6_single_leader", "--autopilot", "px4", "--px4", str(build), "--out", str(tmp_path / "out")],
+                tmp_path)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    line = proc.stderr.strip()
+    assert "\n" not in line and "agents.leader_kind" in line and "SET_ACTUATOR_CONTROL_TARGET" in line, line
+    assert not (tmp_path / "out").exists()
