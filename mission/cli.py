@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -157,6 +158,11 @@ def _check_out(out: Path) -> Path:
         p = p.parent
     if not p.is_dir():
         raise ScenarioError(str(out), "--out", f"{p} is not a directory; give a directory to write into")
+    try:  # writable? (a read-only mount, no permission): found out now, not after the work (issue 15)
+        tempfile.TemporaryFile(dir=p).close()
+    except OSError as exc:
+        raise ScenarioError(str(out), "--out", f"{p} is not writable ({exc.strerror}); give a directory to "
+                                               "write into") from None  # fmt: skip
     return out
 
 
@@ -356,7 +362,7 @@ def cmd_keygen(args) -> int:
 
 
 def cmd_sim(args) -> int:
-    from towline.keys import load_key
+    from towline.keys import load_signing_key as load_key  # refuses others-readable and one-byte keys
 
     extra = [f"vehicles.model={args.vehicle}"] if args.vehicle else []
     if args.autopilot == "px4":  # PX4 boots disarmed on the ground and flies rotors (6-DoF vehicles)
@@ -409,12 +415,32 @@ def _port_plan(text: str | None) -> dict:
     """``--ports`` (towline run with a moved port plan, mission.run.RunPorts): ServerOptions fields as JSON."""
     if not text:
         return {}
-    plan = json.loads(text)
+    from mission.run import RunPorts
+
+    names = set(RunPorts().server_options())  # the ServerOptions fields towline run moves
+
+    def port_ok(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and 0 < v < 65536
+
+    try:
+        plan = json.loads(text)
+        if not isinstance(plan, dict):
+            raise TypeError
+        bad = [k for k, v in plan.items() if k not in names or not (
+            port_ok(v) if not k.endswith("_dest") else
+            isinstance(v, list) and len(v) == 2 and isinstance(v[0], str) and port_ok(v[1]))]  # fmt: skip
+        bad += [f"{k} (missing)" for k in sorted(names - set(plan))]
+    except (ValueError, TypeError, AttributeError):
+        bad = ["(not a JSON object)"]
+    if bad:
+        raise ScenarioError("--ports", "ports", f"bad {', '.join(map(str, bad))}; expected a JSON object with every "
+                                                f"one of {', '.join(sorted(names))}: ports 1..65535, the *_dest "
+                                                "ones [HOST, PORT]")  # fmt: skip
     return {k: tuple(v) if isinstance(v, list) else v for k, v in plan.items()}
 
 
 def cmd_agent(args) -> int:
-    from towline.keys import load_key
+    from towline.keys import load_signing_key as load_key  # refuses others-readable and one-byte keys
 
     sc = _load(argparse.Namespace(scenario=args.scenario, overrides=args.overrides), sitl=True)
     if not sc.towed:
@@ -533,12 +559,16 @@ def _run_ports(text: str | None):
     names = [f.name for f in fields(RunPorts)]
     try:
         d = json.loads(text)
-        bad = [k for k in d if k not in names or not isinstance(d[k], int) or not 0 < d[k] < 65536]
+        if not isinstance(d, dict):
+            raise TypeError
+        bad = [k for k in d if k not in names or not isinstance(d[k], int) or isinstance(d[k], bool)
+               or not 0 < d[k] < 65536]  # fmt: skip
+        bad += [f"{k} (missing: a partial plan would put the rest on the standard ports)" for k in names if k not in d]
     except (ValueError, TypeError, AttributeError):
         bad = ["(not a JSON object)"]
     if bad:
         raise ScenarioError("--ports", "ports", f"bad {', '.join(map(str, bad))}; expected a JSON object of ports "
-                                                f"1..65535 with keys from {', '.join(names)}")  # fmt: skip
+                                                f"1..65535 with every key of {', '.join(names)}")  # fmt: skip
     return RunPorts(**d)
 
 
@@ -569,7 +599,7 @@ def cmd_reference(args) -> int:
 
     from mission.gcs import send_reference_change, stream_time_from_bus
     from towline.commands import DENY_REASONS, reference_change_from_params
-    from towline.keys import load_key
+    from towline.keys import load_signing_key as load_key  # refuses others-readable and one-byte keys
 
     position = _three(args.position, "--position")
     if not -180.0 <= args.angle_deg <= 180.0:

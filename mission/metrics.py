@@ -125,10 +125,11 @@ def cable_metrics(res: StudyResult) -> dict:
         out["direction_settling_time_s"] = _f(
             stays_below_from(res.t_s, worst < CABLE_SETTLE_DEG, res.scenario.reference.step_time_s)
         )
-        out["min_tension_N"] = _f(ten[1:].min())
-        out["max_tension_N"] = _f(ten[1:].max())
-        pushing = ten[1:] < 0.0
-        out["rigid_pushing_fraction"] = _f(pushing.any(axis=1).mean())  # of steps where some cable would push
+        if ten.shape[0] > 1:  # a run of one sample has no tension after its start
+            out["min_tension_N"] = _f(ten[1:].min())
+            out["max_tension_N"] = _f(ten[1:].max())
+            pushing = ten[1:] < 0.0
+            out["rigid_pushing_fraction"] = _f(pushing.any(axis=1).mean())  # of steps where some cable would push
     w = res.extra.get("winch_tension")
     if w is not None:
         out["winch_min_tension_N"] = _f(w.min())
@@ -143,6 +144,9 @@ def deviation(res: StudyResult, other: StudyResult) -> dict:
     angle between the two attitudes (deg), both sampled at the coarser run's times."""
     t0 = res.scenario.reference.step_time_s
     sel = res.t_s >= t0
+    if not sel.any():  # the run ended before the step (issue 15: any duration has its summary)
+        return dict.fromkeys(("max_position_deviation_m", "max_position_deviation_at_s", "max_attitude_deviation_deg",
+                              "max_attitude_deviation_at_s"))  # fmt: skip
     idx = np.clip(np.searchsorted(other.t_s, res.t_s[sel]), 0, other.t_s.size - 1)
     dp = np.linalg.norm(res.state[sel, 4:7] - other.state[idx, 4:7], axis=-1)
     da = attitude_error_deg(quat_to_dcm(other.state[idx, :4]), quat_to_dcm(res.state[sel, :4]))

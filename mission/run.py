@@ -85,6 +85,16 @@ class RunPorts:
             "offboard_remote_high_base": self.offboard_remote_high_base, "gcs_local_base": self.gcs_local_base,
         }  # fmt: skip
 
+    def check(self, sc: Scenario) -> None:
+        """The whole plan for the scenario's vehicles, before anything starts (``sim_bridge.server.port_plan``):
+        a ScenarioError naming the collision and the most vehicles the plan allows."""
+        from sim_bridge.server import check_port_plan
+
+        o = self.server_options()
+        ports = {k: v for k, v in o.items() if not k.endswith("_dest") and k != "gcs_port"}
+        ports.update(payload_stream=self.payload_stream, monitor=self.monitor, gcs=self.gcs, command=self.command)
+        check_port_plan(sc, sc.agents.n_agents, ports)
+
     def agent_args(self, uav: int) -> list[str]:
         from agents.agent import vehicle_port
 
@@ -494,6 +504,8 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
     from mission.sitl_summary import sitl_summary
 
     out = opts.out
+    if opts.autopilot != "px4":  # PX4 instances bring their own ports (mission.px4_sitl)
+        (opts.ports or RunPorts()).check(sc)
     for sub in ("logs", "agents"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     # a reused --out: the readiness and mission files of an earlier run must not start this one

@@ -9,6 +9,7 @@ code 2.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import secrets
@@ -79,14 +80,14 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     """Read a key file: exactly 64 hex characters, optionally one trailing newline.
 
     Returns the 32-byte key. Raises :class:`KeyFileError` naming the path and the problem
-    ("no such file", "is a directory", "permission denied", "not 64 hex characters ...").
-    A key readable by group or others is accepted with a logged warning.
+    ("no such file", "is a directory", "is a FIFO, not a regular file", "permission denied", "not 64 hex
+    characters ..."); a FIFO or device is never opened for a blocking read.  A key readable by group or others
+    is accepted with a logged warning (:func:`load_signing_key`, what the CLI loads, refuses it).
     """
     p = Path(path)
     try:
-        with open(p, "rb") as f:
-            raw = f.read(_MAX_READ_BYTES + 1)
-            mode = os.fstat(f.fileno()).st_mode
+        # O_NONBLOCK: a FIFO (or a device) named as the key must not block the open; only a regular file is read
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise KeyFileError(p, "no such file") from None
     except IsADirectoryError:
@@ -94,7 +95,18 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     except PermissionError:
         raise KeyFileError(p, "permission denied") from None
     except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise KeyFileError(p, "is a symlink loop") from None
         raise KeyFileError(p, e.strerror or str(e)) from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        raise KeyFileError(p, f"is {file_kind(mode)}, not a regular file; a key is a file (towline keygen)")
+    with os.fdopen(fd, "rb") as f:
+        try:
+            raw = f.read(_MAX_READ_BYTES + 1)
+        except OSError as e:
+            raise KeyFileError(p, e.strerror or str(e)) from None
     if raw.endswith(b"\r\n"):
         body = raw[:-2]
     elif raw.endswith(b"\n"):
@@ -113,3 +125,26 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     if stat.S_IMODE(mode) & 0o077:
         logger.warning("%s: signing key is readable by group/others (mode %o); chmod 600 it", p, stat.S_IMODE(mode))
     return bytes.fromhex(body.decode("ascii"))
+
+
+def file_kind(mode: int) -> str:
+    """What a non-regular file is, for an error message ("a FIFO", "a directory", ...)."""
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):  # fmt: skip
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def load_signing_key(path: str | os.PathLike[str]) -> bytes:
+    """A key a run may sign with (issue 15; what the CLI's ``--key`` options load): :func:`load_key`, and refused
+    (:class:`KeyFileError`) if others may read it (mode bits for group/others: anyone who reads it can forge the
+    stream) or if it is one byte repeated (all zeros: no secret at all)."""
+    key = load_key(path)
+    mode = stat.S_IMODE(os.stat(path).st_mode)
+    if mode & 0o077:
+        raise KeyFileError(path, f"readable or writable by group/others (mode {mode:o}); chmod 600 it")
+    if len(set(key)) == 1:
+        raise KeyFileError(path, f"is one byte repeated ({key[:1].hex()} x {KEY_LEN_BYTES}): not a secret; "
+                                 "write a new one with towline keygen")  # fmt: skip
+    return key

@@ -9,6 +9,7 @@ the simulator read scenarios too, so the schema lives here, below them.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -53,8 +54,22 @@ def _range(lo=None, hi=None, lo_open=False, hi_open=False):
     return check, " and ".join(s for s in (lo_s, hi_s) if s)
 
 
-def _f(default, lo=None, hi=None, lo_open=False, hi_open=False, kind="float"):
-    check, txt = _range(lo, hi, lo_open, hi_open)
+def _floored(check, txt: str, floor):
+    """A range with a physical floor above its open lower bound (issue 15): the smallest value the laws and
+    integrators were checked to run at, the other fields at their defaults; below it they diverge."""
+    if floor is None:
+        return check, txt
+
+    def chk(x):
+        if any(v < floor for v in np.atleast_1d(np.asarray(x, dtype=float))):
+            return "out of range"
+        return check(x)
+
+    return chk, f"{txt}, and >= {floor:g} (the smallest the physics is checked at)"
+
+
+def _f(default, lo=None, hi=None, lo_open=False, hi_open=False, kind="float", floor=None):
+    check, txt = _floored(*_range(lo, hi, lo_open, hi_open), floor)
     return _Spec(kind, default, check, f"a number {txt}".strip() if kind == "float" else f"{kind} {txt}")
 
 
@@ -63,8 +78,8 @@ def _i(default, lo=None, hi=None):
     return _Spec("int", default, check, f"an integer {txt}".strip())
 
 
-def _v3(default, nonzero=False, lo=None, lo_open=False):
-    check, txt = _range(lo, None, lo_open)
+def _v3(default, nonzero=False, lo=None, lo_open=False, floor=None):
+    check, txt = _floored(*_range(lo, None, lo_open), floor)
 
     def chk(x):
         if nonzero and np.linalg.norm(x) == 0.0:
@@ -100,13 +115,13 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
     },
     "payload": {
         "present": _Spec("bool", True, None, "true or false"),
-        "mass_kg": _f(10.0, 0.0, 1e4, lo_open=True),
-        "radius_m": _f(1.59, 0.0, 100.0, lo_open=True),
-        "inertia_kgm2": _v3([6.333, 6.333, 12.665], lo=0.0, lo_open=True),
+        "mass_kg": _f(10.0, 0.0, 1e4, lo_open=True, floor=0.1),
+        "radius_m": _f(1.59, 0.0, 100.0, lo_open=True, floor=0.1),
+        "inertia_kgm2": _v3([6.333, 6.333, 12.665], lo=0.0, lo_open=True, floor=0.01),
         "cog_offset_m": _v3([0.1, 0.0, 0.0]),
         "initial_omega_rad_s": _v3([0.3, 0.2, 0.1]),
         "initial_velocity_m_s": _v3([0.3, 0.2, 0.1]),
-        "gravity_m_s2": _f(9.81, 0.0, 30.0),
+        "gravity_m_s2": _f(9.81, 0.0, 30.0, lo_open=True, floor=1.0),
     },
     "reference": {
         "step_time_s": _f(4.0, 0.0),
@@ -179,26 +194,26 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
     "vehicles": {
         "model": _s("point", "point", "jsbsim"),
         "count": _i(1, 1, 100),
-        "mass_kg": _f(1.0, 0.0, 100.0, lo_open=True),
-        "inertia_kgm2": _v3([0.062, 0.062, 0.125], lo=0.0, lo_open=True),
+        "mass_kg": _f(1.0, 0.0, 100.0, lo_open=True, floor=0.05),
+        "inertia_kgm2": _v3([0.062, 0.062, 0.125], lo=0.0, lo_open=True, floor=1e-3),
         "max_thrust_N": _f(30.0, 0.0, 1e4, lo_open=True),
         "max_tilt_deg": _f(45.0, 0.0, 90.0, lo_open=True),
         "min_separation_m": _f(0.5, 0.0, 100.0),
     },
     "cables": {
         "model": _s("rigid", "rigid", "elastic"),
-        "length_m": _f(1.0, 0.0, 100.0, lo_open=True),
+        "length_m": _f(1.0, 0.0, 100.0, lo_open=True, floor=0.1),
         "angle_deg": _f(45.0, 0.0, 80.0),
         "lean": _s("inward", "inward", "outward"),
-        "stiffness_N_m": _f(2e4, 0.0, 1e8, lo_open=True),
+        "stiffness_N_m": _f(2e4, 0.0, 1e8, lo_open=True, floor=100.0),
         "damping_N_s_m": _f(50.0, 0.0, 1e6),
         "k_p": _f(100.0, 0.0, 1e6, lo_open=True),
         "k_d": _f(14.14, 0.0, 1e6, lo_open=True),
         "law": _s("decentralized", "decentralized", "centralized"),
     },
     "winch_leader": {
-        "mass_kg": _f(1.0, 0.0, 100.0, lo_open=True),
-        "inertia_kgm2": _v3([0.062, 0.062, 0.125], lo=0.0, lo_open=True),
+        "mass_kg": _f(1.0, 0.0, 100.0, lo_open=True, floor=0.05),
+        "inertia_kgm2": _v3([0.062, 0.062, 0.125], lo=0.0, lo_open=True, floor=1e-3),
         "attach_leader_radius_m": _f(0.5, 0.0, 10.0, lo_open=True),
         "attach_payload_radius_m": _f(0.9, 0.0, 10.0, lo_open=True),
         "dz_m": _f(1.5, 0.0, 100.0, lo_open=True),
@@ -426,9 +441,9 @@ _SECTION_TYPES = {
 def resolve(name_or_path: str, shipped_dir: Path) -> Path:
     """A shipped scenario name (a ``NAME.toml`` in ``shipped_dir``) or a path to a TOML file."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    if p.suffix == ".toml" or p.exists() or p.is_symlink():
         if not p.is_file():
-            raise ScenarioError(str(p), "file", "no such scenario file")
+            raise ScenarioError(str(p), "file", _not_a_file(p) + "; allowed: a TOML file or a shipped name")
         return p
     shipped = shipped_dir / f"{name_or_path}.toml"
     if shipped.is_file():
@@ -437,6 +452,23 @@ def resolve(name_or_path: str, shipped_dir: Path) -> Path:
     raise ScenarioError(
         name_or_path, "scenario", "not a shipped scenario or a file (shipped: " + ", ".join(names) + ")"
     )
+
+
+def _not_a_file(p: Path) -> str:
+    """What ``p`` is when it is not a regular file: a scenario is read whole, so a FIFO (which would block) or a
+    device is refused by name, as are a directory and a symlink that leads nowhere or in a loop."""
+    import errno
+    import os
+
+    from towline.keys import file_kind
+
+    try:
+        mode = os.stat(p).st_mode
+    except FileNotFoundError:
+        return "a symlink to nothing" if p.is_symlink() else "no such scenario file"
+    except OSError as e:
+        return "a symlink loop" if e.errno == errno.ELOOP else f"cannot be read ({e.strerror})"
+    return f"is {file_kind(mode)}, not a scenario file"
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -554,14 +586,46 @@ def from_dict(data: dict, source: str = "<scenario>", default_name: str = "scena
         built[section] = _SECTION_TYPES[section](**values)
     if not built["scenario"].name:
         built["scenario"] = ScenarioMeta(**{**built["scenario"].__dict__, "name": default_name})
+    else:
+        _check_name(source, built["scenario"].name)
     sc = Scenario(source=source, raw=data, **built)
     _cross_checks(sc)
     return sc
 
 
+_NAME_CHARS = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}")
+# principal moments of a rigid body satisfy I_i + I_j >= I_k; the slack covers rounded inputs (the default
+# vehicle's 0.062 + 0.062 against 0.125 is 0.8 % short: a flat disc's I_z = I_x + I_y, rounded)
+_INERTIA_SLACK = 0.01
+
+
+def _check_name(source: str, name: str) -> None:
+    """scenario.name makes the default output directory ``runs/NAME-...``: a plain name, never a path."""
+    if not _NAME_CHARS.fullmatch(name):
+        raise ScenarioError(source, "scenario.name", f"{name!r} is not a plain name; allowed: up to 100 letters, "
+                                                     "digits and _ . + - (no path, no leading dot)")  # fmt: skip
+
+
+def _check_inertia(source: str, key: str, inertia) -> None:
+    a, b, c = (float(v) for v in inertia)
+    for i, j, k, name in ((a, b, c, "I_z"), (b, c, a, "I_x"), (a, c, b, "I_y")):
+        if i + j < k * (1.0 - _INERTIA_SLACK):
+            raise ScenarioError(source, key, f"{list(inertia)} is not a rigid body's: {name} exceeds the sum of "
+                                             "the other two principal moments; allowed: I_x + I_y >= I_z and "
+                                             "its permutations")  # fmt: skip
+
+
 def _cross_checks(sc: Scenario) -> None:
     src = sc.source
     r = sc.rates
+    _check_inertia(src, "payload.inertia_kgm2", sc.payload.inertia_kgm2)
+    _check_inertia(src, "vehicles.inertia_kgm2", sc.vehicles.inertia_kgm2)
+    _check_inertia(src, "winch_leader.inertia_kgm2", sc.winch_leader.inertia_kgm2)
+    v = sc.vehicles
+    if (sc.towed or sc.free_flight) and v.max_thrust_N <= v.mass_kg * sc.payload.gravity_m_s2:
+        raise ScenarioError(src, "vehicles.max_thrust_N", f"{v.max_thrust_N:g} N cannot lift the vehicle's own "
+                                                          f"weight ({v.mass_kg * sc.payload.gravity_m_s2:g} N); "
+                                                          "allowed: more than vehicles.mass_kg x gravity")  # fmt: skip
     for key, rate, what in (("rates.control_rate_hz", r.control_rate_hz, "control rate"),
                             ("sitl.control_rate_hz", sc.sitl.control_rate_hz, "SITL control rate")):  # fmt: skip
         ratio = 1.0 / (r.physics_dt_s * rate)
