@@ -152,6 +152,12 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         str(i): ap["mode_changes"] for i, ap in enumerate(aps) if ap.get("offboard_loss_events")
     }
     s["sitl"].update(vehicle_refusals(aps))
+    # issue 15, class 12: did the mission start from the pose the run was set up in (airborne: the payload
+    # hanging where it started; the server holds it there until the mission starts)
+    k0 = min(int(np.searchsorted(t_all, start)), t_all.size - 1)
+    s["sitl"]["start_pose_error_m"] = (float(np.linalg.norm(truth["payload"][k0, 4:7] - truth["payload"][0, 4:7]))
+                                       if sc.scenario.start == "airborne" else None)  # fmt: skip
+    s["sitl"]["held_until_s"] = sim_stats.get("pinned_until_s")
     s["sitl"]["stall_count"] = sim_stats.get("stall_count")
     s["sitl"]["stall_max_ms"] = sim_stats.get("stall_max_ms")
     # leader liveness (agents.liveness): which follower declared which leader lost, and the weakest any

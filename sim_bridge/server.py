@@ -135,6 +135,7 @@ class ServerStats:
     slipped_s: float = 0.0  # wall time given up in those: sim_time_s = wall_s - slipped_s, give or take a step
     stalls: list = field(default_factory=list)  # (sim t_s, lag_ms) of every step late by > STALL_S (the first
     stall_count: int = 0  # MAX_STALLS_LISTED listed; all counted)
+    pinned_until_s: float | None = None  # an airborne start held as set up until then (sim clock)
 
     def summary(self) -> dict:
         lags = np.concatenate(self.lags_ms) if self.lags_ms else np.zeros(1)
@@ -148,6 +149,7 @@ class ServerStats:
             "step_lag_ms_max": float(lags.max()),
             "slips": self.slips,
             "slipped_s": self.slipped_s,
+            "pinned_until_s": self.pinned_until_s,
             "stall_count": self.stall_count,
             "stall_max_ms": max((lag for _, lag in self.stalls), default=None),
             "stalls": [{"t_s": t, "lag_ms": lag} for t, lag in self.stalls],
@@ -280,6 +282,10 @@ class SimServer:
             check_port_plan(sc, sc.vehicles.count if sc.free_flight else sc.agents.n_agents, self._ports())
         self.stats = ServerStats()
         self._stop = threading.Event()
+        # issue 15, class 12: a launcher's airborne start (it writes the mission file) holds until its mission
+        self._pin_start = (not self.px4 and sc.payload.present and sc.scenario.start == "airborne"
+                           and opts.mission_file is not None)  # fmt: skip
+        self._pinned = False
         self._outage_windows: list[tuple[float, float]] | None = None
         self._in_outage = False
         out = opts.out_dir
@@ -604,21 +610,50 @@ class SimServer:
             log.warning("payload stream %s at t = %.2f s (fault injection)", "stopped" if out else "resumed", t)
         return out
 
+    def _mission_start(self) -> float | None:
+        """The mission start (sim clock) from ``ServerOptions.mission_file``, None while it is not there."""
+        try:
+            return float(json.loads(self.opts.mission_file.read_text())["mission_start_s"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
     def _place_outages(self) -> bool:
         """Read the mission start from ``ServerOptions.mission_file`` and put the outages on the sim clock;
         False while the file is not there yet.  Called from the run loop, outside the physics step."""
         o = self.opts
-        try:
-            start = float(json.loads(o.mission_file.read_text())["mission_start_s"])
-        except (OSError, ValueError, KeyError, TypeError):
+        start = self._mission_start()
+        if start is None:
             return False
         self._outage_windows = [(start + a, start + a + d) for a, d in o.stream_outages]
         log.info("payload stream outages (sim clock): %s", self._outage_windows)
         return True
 
+    def _step_pinned(self, k: int) -> None:
+        """An airborne start waiting for its agents (issue 12 of 15): the system stays as it was set up -- the
+        payload hanging still, the vehicles where they hover, the cables loaded -- while the clock, the
+        autopilots' links and the payload stream go on (the stream reports the payload at rest).  No physics and
+        no controller runs, so nothing sinks or winds up however long the agents take to connect."""
+        t = k * self.dt
+        n_ap = max(1, int(round(1.0 / (self.dt * self.opts.autopilot_rate_hz))))
+        states = [v.state() for v in self.vehicles]
+        _, _, tension = self._cable_forces(states)
+        for i, ap in enumerate(self.autopilots):
+            if (k + i) % n_ap == 0:
+                ap.poll(t)
+        x = self.payload_x
+        if not self._stream_out(t + self.dt):
+            self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], np.zeros(3))
+        for i, ap in enumerate(self.autopilots):
+            if (k + i) % n_ap == 0:
+                ap.send_telemetry(t, states[i])
+        self._log(k, t, states, tension)
+
     def step(self, k: int) -> None:
         if self.px4:
             self._step_px4(k)
+            return
+        if self._pinned:
+            self._step_pinned(k)
             return
         t = k * self.dt
         n_ap = max(1, int(round(1.0 / (self.dt * self.opts.autopilot_rate_hz))))
@@ -701,6 +736,11 @@ class SimServer:
         chunk: list[float] = []
         self.step(0)  # compiles every kernel on the path before the clock starts
         k = 1
+        # towline run's airborne start: held as set up until the mission starts (its file says when)
+        self._pinned = self._pin_start
+        next_pin_check = 0.0 if self._pinned else None
+        if self._pinned:
+            log.info("airborne start: the payload and the vehicles are held as set up until the mission starts")
         if self.px4:  # the clock holds at 0 until every PX4 is connected (they all start from the same time)
             from sim_bridge.px4_hil import wait_for_connections
 
@@ -755,6 +795,14 @@ class SimServer:
                             "(slips and slipped_s in the statistics)", lag * 1e3,
                         )  # fmt: skip
                         behind_logged = True
+                if next_pin_check is not None and k * dt >= next_pin_check:
+                    start = self._mission_start()
+                    if start is not None and k * dt >= start - 1e-9:
+                        self._pinned, next_pin_check = False, None
+                        self.stats.pinned_until_s = k * dt
+                        log.info("mission start at t = %.2f s: the physics runs", k * dt)
+                    else:  # to the step once the start is known, else ten times a second
+                        next_pin_check = start if start is not None and start - k * dt < 0.1 else k * dt + 0.1
                 if next_outage_check is not None and k * dt >= next_outage_check:
                     next_outage_check = None if self._place_outages() else next_outage_check + 0.5
                 if k * dt >= next_stats:

@@ -179,3 +179,49 @@ def test_lifeline_sends_the_signal_when_the_parent_dies(tmp_path: Path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def _agent_pids(out: Path) -> list[int]:
+    pids = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            args = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if "agent" in args and "mission.cli" in args and any(str(out) in a for a in args):
+            pids.append(int(pid))
+    return pids
+
+
+def test_an_airborne_start_holds_as_set_up_while_the_agents_are_late(tmp_path: Path):
+    """Class 12: the agents frozen (SIGSTOP) for 12 s before they connect, as on a loaded machine. The server holds
+    the payload and the vehicles as set up until the mission starts, so the mission starts from the pose the run
+    was set up in, and the run flies as usual."""
+    out = tmp_path / "run"
+    proc = _start(out, duration_s=8.0)
+    try:
+        _wait(lambda: (out / "sim_ready").exists(), 150, proc, "the server")
+        _wait(lambda: len(_agent_pids(out)) == 3, 30, proc, "the agents to start")
+        pids = _agent_pids(out)
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)
+        time.sleep(12.0)
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+        stdout, stderr = proc.communicate(timeout=150)
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    mission = json.loads((out / "mission.json").read_text())
+    assert s["sitl"]["held_until_s"] == pytest.approx(mission["mission_start_s"], abs=0.01)  # one check period
+    assert s["sitl"]["held_until_s"] > 12.0  # the wait was real
+    # held, not hovering in the autopilots' hold: the payload at the mission start is where it was set up
+    # (measured 3e-6 m: the one physics step before the clock starts; without the hold it sank 5.0 m onto the
+    # ground, the issue's 5.1 m)
+    assert s["sitl"]["start_pose_error_m"] < 1e-3, s["sitl"]
+    assert s["payload"]["final_position_error_m"] < 0.5  # and the mission flew (8 s: past the 4 s step)
