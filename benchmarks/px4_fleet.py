@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from mission.netns import Netns
 
 REPO = Path(__file__).resolve().parents[1]
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -61,39 +62,32 @@ def _sample(out: Path) -> dict[int, tuple[str, float]]:
 
 
 def run_one(build: Path, scenario: str, leaders: int, followers: int, duration_s: float, out: Path) -> dict:
-    ns = f"tl-fleet-{os.getpid()}"
-    use_ns = os.geteuid() == 0 and shutil.which("ip") is not None
-    prefix = []
-    if use_ns:
-        subprocess.run(["ip", "netns", "delete", ns], capture_output=True)
-        subprocess.run(["ip", "netns", "add", ns], check=True)
-        subprocess.run(["ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up"], check=True)
-        prefix = ["ip", "netns", "exec", ns]
-    argv = [*prefix, sys.executable, "-m", "mission.cli", "run", scenario, "--autopilot", "px4", "--px4", str(build),
-            "--set", f"agents.n_leaders={leaders}", "--set", f"agents.n_followers={followers}",
-            "--duration", str(duration_s), "--out", str(out), "--ready-timeout", "900"]  # fmt: skip
-    t0 = time.monotonic()
-    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     first: dict[int, tuple[str, float, float]] = {}  # pid -> (kind, cpu, wall) at the mission's start
     last: dict[int, tuple[str, float, float]] = {}
-    try:
-        while proc.poll() is None:
-            now = time.monotonic()
-            started = (out / "mission.json").exists()
-            for pid, (kind, cpu) in _sample(out).items():
-                if started and pid not in first:
-                    first[pid] = (kind, cpu, now)
-                last[pid] = (kind, cpu, now)
-            print(f"\r  {leaders}+{followers}: {now - t0:5.0f} s wall, {'mission' if started else 'start-up'}   ",
-                  end="", flush=True, file=sys.stderr)  # fmt: skip
-            time.sleep(1.0)
-        log = proc.stdout.read()
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-            proc.wait()
-        if use_ns:
-            subprocess.run(["ip", "netns", "delete", ns], capture_output=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log_path = out.parent / f"{out.name}.log"
+    with Netns(f"tl-fleet-{os.getpid()}") as ns, log_path.open("w") as log_file:
+        argv = [*ns.prefix(), sys.executable, "-m", "mission.cli", "run", scenario, "--autopilot", "px4",
+                "--px4", str(build), "--set", f"agents.n_leaders={leaders}", "--set", f"agents.n_followers={followers}",
+                "--duration", str(duration_s), "--out", str(out), "--ready-timeout", "900"]  # fmt: skip
+        t0 = time.monotonic()
+        proc = subprocess.Popen(argv, cwd=REPO, stdout=log_file, stderr=subprocess.STDOUT, text=True)
+        try:
+            while proc.poll() is None:
+                now = time.monotonic()
+                started = (out / "mission.json").exists()
+                for pid, (kind, cpu) in _sample(out).items():
+                    if started and pid not in first:
+                        first[pid] = (kind, cpu, now)
+                    last[pid] = (kind, cpu, now)
+                print(f"\r  {leaders}+{followers}: {now - t0:5.0f} s wall, {'mission' if started else 'start-up'}   ",
+                      end="", flush=True, file=sys.stderr)  # fmt: skip
+                time.sleep(1.0)
+        finally:
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait()
+    log = log_path.read_text(errors="replace")
     print(file=sys.stderr)
     if not (out / "summary.json").exists():
         return {"error": log.strip().splitlines()[-3:]}

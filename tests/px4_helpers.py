@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from mission.netns import Netns
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_BUILD = REPO.parent / "shared" / "px4-sitl-v1.16.0"
@@ -34,31 +35,6 @@ def require_px4() -> Path:
         where = os.environ.get("TOWLINE_PX4_BUILD") or SHARED_BUILD
         pytest.skip(f"no PX4 SITL build at {where} (set TOWLINE_PX4_BUILD to a PX4 v1.16 build directory)")
     return build
-
-
-def _netns_ok() -> bool:
-    return os.geteuid() == 0 and shutil.which("ip") is not None
-
-
-class Netns:
-    """A network namespace with only its loopback up, removed on exit (a no-op without root or ``ip``)."""
-
-    def __init__(self, name: str):
-        self.name = name if name and _netns_ok() else None  # "": none, the machine's network
-
-    def __enter__(self) -> Netns:
-        if self.name is not None:
-            subprocess.run(["ip", "netns", "delete", self.name], capture_output=True)  # a leftover of a killed run
-            subprocess.run(["ip", "netns", "add", self.name], check=True)
-            subprocess.run(["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"], check=True)
-        return self
-
-    def prefix(self) -> list[str]:
-        return ["ip", "netns", "exec", self.name] if self.name is not None else []
-
-    def __exit__(self, *exc) -> None:
-        if self.name is not None:
-            subprocess.run(["ip", "netns", "delete", self.name], capture_output=True)
 
 
 def px4_run_command(ns: Netns, build: Path, scenario: str, out: Path, duration_s: float, *extra: str) -> list[str]:

@@ -14,10 +14,11 @@ import os
 
 import numpy as np
 import pytest
-from px4_helpers import Netns, px4_build, require_px4, run_px4
+from px4_helpers import px4_build, require_px4, run_px4
 from sitl_helpers import assert_setpoint_loop_ran, processes_naming
 
 from mission.catalog import load_scenario
+from mission.netns import Netns
 from mission.px4_sitl import (
     INT32,
     Px4Build,
