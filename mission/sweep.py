@@ -443,6 +443,12 @@ def run_one(task: dict) -> dict:
     return row
 
 
+def warm_up(task: dict) -> None:
+    """Run ``task``'s study for one control period and drop the result: numba's compiled code is loaded
+    in this process, so pool workers forked from it start warm (each would load it at its first run)."""
+    run_one({**task, "overrides": [*task["overrides"], "scenario.duration_s=1e-6"]})
+
+
 def failed_row(task: dict, error: str) -> dict:
     """The row of a task the engine could not run (its worker died every time it was tried)."""
     row = {"run_key": task["key"], "status": "failed", "error": error}

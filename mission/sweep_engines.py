@@ -17,17 +17,21 @@ studies has no use for.
 
 from __future__ import annotations
 
+import json
 import logging
 import multiprocessing as mp
 import os
+import subprocess
+import sys
 import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 
-from mission.sweep import failed_row
+from mission.sweep import failed_row, run_one, warm_up
 from towline.scenario import ScenarioError
 
 log = logging.getLogger(__name__)
@@ -66,6 +70,8 @@ class LocalPool:
         is unknown: those runs are redone one at a time (nothing else in flight), so a run that kills its
         worker again is known to, and after ``MAX_CRASHES`` such deaths it becomes a failed row."""
         pending = list(tasks)[::-1]  # popped from the end: the sweep's order
+        if pending and fn is run_one:
+            warm_up(pending[-1])
         suspects: list[dict] = []  # in flight when a worker died: run alone
         crashes: dict[str, int] = {}
         window = 2 * self.workers  # bounded submission: a 10,000-run sweep holds a few futures, not 10,000
@@ -190,6 +196,62 @@ class DaskCluster:
 
     def close(self) -> None:
         self.client.close()
+
+
+class LocalDaskCluster:
+    """A Dask scheduler and ``n_workers`` single-threaded workers on 127.0.0.1, each its own process
+    (``dask scheduler`` / ``dask worker``, no nanny: a killed worker stays dead), for tests and
+    ``benchmarks/sweep_scaling.py``; ``address`` is what ``--cluster`` takes. ``close()`` ends them."""
+
+    def __init__(self, directory: Path, n_workers: int = 2, timeout_s: float = 60.0):
+        dask = str(Path(sys.executable).parent / "dask")
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        self.procs: list[subprocess.Popen] = []
+        sf = directory / "scheduler.json"
+        sf.unlink(missing_ok=True)
+        self.procs.append(self._start([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                       "--scheduler-file", str(sf)], directory / "scheduler.log"))  # fmt: skip
+        deadline = time.monotonic() + timeout_s
+        address = None
+        while address is None and time.monotonic() < deadline and self.procs[0].poll() is None:
+            try:
+                address = json.loads(sf.read_text())["address"]
+            except (OSError, ValueError, KeyError):  # not there yet, or half written
+                time.sleep(0.1)
+        if address is None:
+            self.close()
+            raise RuntimeError(f"the Dask scheduler did not start: {(directory / 'scheduler.log').read_text()}")
+        self.address = address
+        self.workers: dict[str, subprocess.Popen] = {}
+        for i in range(n_workers):
+            name = f"w{i}"
+            self.workers[name] = self._start([dask, "worker", address, "--nthreads", "1", "--no-nanny",
+                                              "--no-dashboard", "--host", "127.0.0.1", "--name", name,
+                                              "--memory-limit", "0"], directory / f"{name}.log")  # fmt: skip
+            self.procs.append(self.workers[name])
+
+    @staticmethod
+    def _start(cmd: list[str], log_path: Path) -> subprocess.Popen:
+        with log_path.open("w") as fh:
+            return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+    def close(self) -> None:
+        for p in self.procs[::-1]:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def __enter__(self) -> LocalDaskCluster:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def _worker_check() -> str:

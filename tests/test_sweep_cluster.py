@@ -5,12 +5,10 @@ are the same rows the local code computes. Needs the ``cluster`` extra (``pip in
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -20,62 +18,22 @@ from towline.scenario import ScenarioError
 # CI installs '.[dev]' only (.ci/run): the skip says so, and .ci/run should install '.[dev,cluster]'
 distributed = pytest.importorskip("distributed", reason="the cluster extra is missing: pip install -e '.[cluster]'")
 
-from mission.sweep_engines import DaskCluster  # noqa: E402
+from mission.sweep_engines import DaskCluster, LocalDaskCluster  # noqa: E402
 
-DASK = str(Path(sys.executable).parent / "dask")
 SCENARIO = "ch2_underactuated"
-
-
-class LocalDask:
-    """A scheduler and ``n`` workers on 127.0.0.1, each its own process (``dask scheduler`` / ``dask worker``)."""
-
-    def __init__(self, tmp: Path, n: int = 2):
-        self.procs: list[subprocess.Popen] = []
-        sf = tmp / "scheduler.json"
-        self.procs.append(self._start([DASK, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                                       "--scheduler-file", str(sf)], tmp / "scheduler.log"))  # fmt: skip
-        deadline = time.monotonic() + 60
-        while not sf.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert sf.exists(), (tmp / "scheduler.log").read_text()
-        time.sleep(0.2)  # the file is written whole before the scheduler serves, but not atomically
-        self.address = json.loads(sf.read_text())["address"]
-        self.workers: dict[str, subprocess.Popen] = {}
-        for i in range(n):
-            name = f"w{i}"
-            self.workers[name] = self._start([DASK, "worker", self.address, "--nthreads", "1", "--no-nanny",
-                                              "--no-dashboard", "--host", "127.0.0.1", "--name", name,
-                                              "--memory-limit", "0"], tmp / f"{name}.log")  # fmt: skip
-            self.procs.append(self.workers[name])
-
-    @staticmethod
-    def _start(cmd: list[str], log: Path) -> subprocess.Popen:
-        return subprocess.Popen(cmd, stdout=log.open("w"), stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-
-    def close(self) -> None:
-        for p in self.procs[::-1]:
-            if p.poll() is None:
-                p.terminate()
-        for p in self.procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 @pytest.fixture
 def cluster(tmp_path):
-    c = LocalDask(tmp_path)
-    yield c
-    c.close()
+    with LocalDaskCluster(tmp_path / "dask") as c:
+        yield c
 
 
 class KillOneWorker:
     """The cluster engine, and once the first row is in and a worker is running a study, that worker is
     sent SIGKILL; what it was running (or holding) is recorded."""
 
-    def __init__(self, engine: DaskCluster, cluster: LocalDask):
+    def __init__(self, engine: DaskCluster, cluster: LocalDaskCluster):
         self.engine, self.cluster = engine, cluster
         self.killed: str | None = None
         self.lost_keys: set[str] = set()
