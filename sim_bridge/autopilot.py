@@ -457,6 +457,17 @@ def _geodetic_ok(lat_deg: float, lon_deg: float, alt_m: float) -> bool:
             and abs(lon_deg) <= 180.0 and abs(alt_m) <= MAX_ALT_M)  # fmt: skip
 
 
+def _pending(sock: socket.socket) -> bool:
+    """A datagram waits on the non-blocking ``sock``."""
+    try:
+        sock.recv(1, socket.MSG_PEEK)
+    except (BlockingIOError, InterruptedError):
+        return False
+    except OSError:  # an ICMP error queued: there is something, if not a datagram
+        return True
+    return True
+
+
 def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -803,7 +814,8 @@ class EmbeddedAutopilot:
             give_up = time.perf_counter() + POLL_BUDGET_S
             while budget > 0:
                 if nbytes >= POLL_MAX_BYTES or time.perf_counter() > give_up:
-                    link.budget_hits += 1
+                    if _pending(link.sock):  # a cut only if something waits (not a poll merely preempted)
+                        link.budget_hits += 1
                     break
                 budget -= 1
                 try:  # one byte more than the limit: the kernel truncates a longer datagram, which tells
