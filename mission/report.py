@@ -136,6 +136,11 @@ def _load(directory: Path) -> tuple[dict, _Run, _Run | None, dict]:
             summary = json.loads(sp.read_text())
         except (OSError, ValueError) as exc:
             log.warning("%s: unreadable (%s); figures without the summary's metrics", sp, exc)
+        if not isinstance(summary, dict):  # issue 15: [1, 2, 3] or null is valid JSON, not a summary
+            kind = {list: "array", str: "string", bool: "boolean", int: "number", float: "number"}.get(
+                type(summary), "null")  # fmt: skip
+            raise ScenarioError(str(sp), "summary", f"holds a JSON {kind}, not the object a towline study or run "
+                                                    "writes; remove it or write it again")  # fmt: skip
     else:
         log.warning("%s: missing; figures without the summary's metrics", sp)
     run = _Run(arrays, "")
@@ -925,9 +930,14 @@ def make_report(directory: Path) -> list[Path]:
     meta, run, bench, summary = _load(directory)
     if run.t is None:
         raise ValueError(f"{directory / 'trace.npz'}: no t_s array (not a towline trace)")
+    if not np.size(run.t):
+        raise ScenarioError(str(directory / "trace.npz"), "trace", "no samples: nothing to plot")
     if bench is None:
         log.info("%s: no benchmark run in the trace (towline study --benchmark adds it)", directory)
     out = directory / "figures"
+    if out.exists() and not out.is_dir():
+        raise ScenarioError(str(out), "figures", "is a file, not a directory: towline report writes its figures "
+                                                 "there; move it away")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     paths = [
         _save(_motion_figure(meta, run, bench, "attitude"), out / "attitude.png"),
