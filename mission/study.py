@@ -116,7 +116,7 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled
     if sc.towed:
         from mission.towing_study import run_towing_study
 
-        return run_towing_study(sc, alone, progress)
+        return run_towing_study(sc, alone, progress, compiled)
     if compiled:
         return _run_compiled(sc, alone, progress)
     laws: LawSet = build_laws(sc, alone)
@@ -390,7 +390,7 @@ def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, e
             else:
                 gain_feedback_kernel(A, fz, fK, est[:, 6:], est[:, :6], comp, f_tot, f_fb)
             if force_act:
-                attachment_forces_kernel(D, R, f_tot, F)
+                attachment_forces_kernel(D, R, f_tot, float(n_f), F)
                 for j in range(3):  # the followers' sum, then added: the Python loop's association
                     acc = 0.0
                     for i in range(n_f):

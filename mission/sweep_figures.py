@@ -54,6 +54,14 @@ def _positions(values: list) -> tuple[list[float], list[str] | None]:
     return [float(cats.index(str(v))) for v in values], cats
 
 
+def _sort_key(text: str) -> tuple:
+    """Numbers in numeric order (50 before 100), then words."""
+    try:
+        return (0, float(text), "")
+    except ValueError:
+        return (1, 0.0, text)
+
+
 def _log_scale(y: np.ndarray) -> bool:
     y = y[np.isfinite(y)]
     return bool(y.size) and bool(np.all(y > 0)) and y.max() / y.min() > 100.0
@@ -73,7 +81,7 @@ def _panel(ax, rows: list[dict], field: str, metric: str, spec: SweepSpec) -> No
     if len(groups) > MAX_LINES:
         groups = {("all settings of " + ", ".join(others) + " pooled",): ok}
     ys_all = []
-    for gi, (label, grp) in enumerate(sorted(groups.items())):
+    for gi, (label, grp) in enumerate(sorted(groups.items(), key=lambda kv: [_sort_key(v) for v in kv[0]])):
         color = f"C{gi % 10}"
         xs = np.array([xpos[id(r)] for r in grp])
         ys = np.array([np.nan if _number(r.get(metric)) is None else _number(r.get(metric)) for r in grp])

@@ -17,9 +17,12 @@ import logging
 import time
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from agents.laws.consensus import Reference
+from agents.laws import consensus, wrench
+from agents.laws import towing as agents_towing
+from agents.laws.consensus import Reference, _mrp_velocity_rk4, mrp_acceleration_step_kernel
 from agents.laws.setup import (
     agent_layout,
     believed,
@@ -29,10 +32,12 @@ from agents.laws.setup import (
     payload_model,
     reference_at,
 )
-from agents.laws.towing import CableAgents, DesiredMotion, cable_commands
+from agents.laws.towing import CableAgents, DesiredMotion, _cable_commands_kernel, cable_commands
 from agents.laws.winch import WinchLeaderLaw, build_winch_leader
-from mission.study import StudyResult, measure, stack_states
+from agents.laws.wrench import attachment_forces_kernel
+from mission.study import CHUNKS, StudyResult, _flush_if_kernels_changed, _references, _rows, measure, stack_states
 from sim_bridge.physics import towing
+from sim_bridge.physics.towing import _rk4 as _physics_rk4
 from towline.attitude import cross
 from towline.payload import E3
 from towline.scenario import Scenario, from_dict
@@ -68,7 +73,11 @@ def hover_command(ca: CableAgents):
     return cable_commands(ca, np.eye(3), np.zeros(3), np.zeros(6), np.zeros(3), e, e, pos, np.zeros((n, 3)))
 
 
-def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True) -> StudyResult:
+def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled: bool = True) -> StudyResult:
+    """``compiled``: UAV leaders (chapter 5) with MRP followers run ``_towing_loop``, the loop below in one
+    compiled function; the winch leader (chapter 6) and the other observer families run this Python loop."""
+    if compiled and sc.agents.leader_kind == "uav" and build_laws(believed(sc), alone).family in TOWING_FAMILIES:
+        return _run_towing_compiled(sc, alone, progress)
     laws = build_laws(believed(sc), alone)  # the agents' model (model_error); the physics below: the truth
     lay = agent_layout(sc, alone)
     model = payload_model(sc, alone)
@@ -287,3 +296,250 @@ def ideal_wrench_scenario(sc: Scenario) -> Scenario:
         {"leader_kind": "wrench", "n_leaders": 1, "n_followers": 0, "leader_slots": []}
     )
     return from_dict(data, sc.source + " (ideal wrench)", default_name=sc.name)
+
+
+# --- the compiled loop (chapter 5: UAV leaders, MRP followers) ----------------------------------------
+
+TOWING_FAMILIES = {"mrp_acceleration": 0, "mrp_velocity": 2}  # estimate6 and rate6 without a conversion
+
+
+@njit(cache=True, error_model="numpy")
+def _towing_loop(k0, k1, family, centralized, n_sub, dt, dt_c, x, accel, accel_prev, tension, q_prev, est,
+                 ref_sigma, ref_r, lead_rows, foll_rows, P, D_lead, n_c, M, Z, K, g1, g2, e1, e2, k_sum, zeta_sum,
+                 epsilon, ca_zeta, ca_K, ca_zeta_sum, ca_k_sum, ca_D, ca_pc, ca_P, ca_inertia, ca_m, ca_l, ca_scal,
+                 p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, proj_tol, proj_iter,
+                 o_state, o_mrp, o_lw, o_lfb, o_le, o_est, o_fc, o_uav_pos, o_uav_force, o_tension, o_err,
+                 o_luf):  # fmt: skip
+    """Steps k0..k1-1 of ``run_towing_study``'s loop for UAV leaders (the same order of operations; see it
+    for the why); state carried in ``x``, ``accel``, ``accel_prev``, ``tension``, ``q_prev``, ``est``.
+    Returns (-1, 0), or (k, status) when the physics reported ``status`` (sim_bridge.physics.towing) at k."""
+    n_l = lead_rows.shape[0]
+    n_f = foll_rows.shape[0]
+    N = o_state.shape[0]
+    q = np.empty(4)
+    sigma = np.empty(3)
+    R = np.empty((3, 3))
+    nu = np.empty(6)
+    Xi = np.empty((3, 3))
+    Xi_inv = np.empty((3, 3))
+    e_l = np.empty(6)
+    e_rows = np.zeros((n_c, 6))
+    rate_rows = np.zeros((n_c, 6))
+    nd = np.empty((n_c, 6))
+    ndd = np.empty((n_c, 6))
+    out = np.empty((10, n_c, 3))
+    L = np.empty(n_c)
+    new_est = np.empty(est.shape)
+    fb = np.empty((n_l, 6))
+    f_fb = np.empty((n_l, 3))
+    zero3 = np.zeros(3)
+    n_uav = m_u.shape[0]
+    for k in range(k0, k1):
+        dot = x[0] * q_prev[0] + x[1] * q_prev[1] + x[2] * q_prev[2] + x[3] * q_prev[3]
+        flip = (x[0] < 0.0) if k == 0 else (dot < 0.0)
+        for j in range(4):
+            q[j] = -x[j] if flip else x[j]
+            q_prev[j] = q[j]
+        w, qx, qy, qz = q[0], q[1], q[2], q[3]
+        R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+        R[0, 1] = 2 * (qx * qy - w * qz)
+        R[0, 2] = 2 * (qx * qz + w * qy)
+        R[1, 0] = 2 * (qx * qy + w * qz)
+        R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+        R[1, 2] = 2 * (qy * qz - w * qx)
+        R[2, 0] = 2 * (qx * qz - w * qy)
+        R[2, 1] = 2 * (qy * qz + w * qx)
+        R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+        for j in range(3):
+            sigma[j] = q[1 + j] / (1.0 + q[0])
+            nu[j] = x[7 + j]
+            nu[3 + j] = x[10 + j]
+        sx, sy, sz = sigma[0], sigma[1], sigma[2]
+        ss = sx * sx + sy * sy + sz * sz
+        d = 1.0 - ss
+        Xi[0, 0] = 0.25 * (d + 2 * sx * sx)
+        Xi[0, 1] = 0.25 * (2 * (sx * sy - sz))
+        Xi[0, 2] = 0.25 * (2 * (sx * sz + sy))
+        Xi[1, 0] = 0.25 * (2 * (sx * sy + sz))
+        Xi[1, 1] = 0.25 * (d + 2 * sy * sy)
+        Xi[1, 2] = 0.25 * (2 * (sy * sz - sx))
+        Xi[2, 0] = 0.25 * (2 * (sx * sz - sy))
+        Xi[2, 1] = 0.25 * (2 * (sy * sz + sx))
+        Xi[2, 2] = 0.25 * (d + 2 * sz * sz)
+        c = 16.0 / (1.0 + ss) ** 2
+        for a in range(3):
+            for b in range(3):
+                Xi_inv[a, b] = c * Xi[b, a]
+        if k > 0 and n_f > 0:
+            if family == 0:
+                mrp_acceleration_step_kernel(est, g1, k_sum, zeta_sum, epsilon, Xi, Xi_inv, nu, accel, dt_c, new_est)
+                est[:] = new_est
+            else:
+                est[:] = _mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
+        for j in range(3):
+            e_l[j] = sigma[j] - ref_sigma[k, j]
+            e_l[3 + j] = x[4 + j] - ref_r[k, j]
+        for i in range(n_l):
+            for j in range(6):
+                e_rows[lead_rows[i], j] = e_l[j]
+                rate_rows[lead_rows[i], j] = nu[j]
+        for i in range(n_f):
+            for j in range(6):
+                e_rows[foll_rows[i], j] = est[i, 6 + j] if family == 2 else est[i, j]
+                rate_rows[foll_rows[i], j] = est[i, j] if family == 2 else nu[j]
+        if centralized:  # Theorem 5-1.1: the true acceleration and its rate from the last two steps
+            for i in range(n_c):
+                for j in range(6):
+                    nd[i, j] = accel[j]
+                    ndd[i, j] = (accel[j] - accel_prev[j]) / dt_c if k > 1 else 0.0
+        uav_pos = x[13 : 13 + 3 * n_uav].reshape((n_uav, 3))
+        uav_vel = x[13 + 3 * n_uav : 13 + 6 * n_uav].reshape((n_uav, 3))
+        _cable_commands_kernel(R, sigma, nu, x[4:7].copy(), e_rows, rate_rows, uav_pos.copy(), uav_vel.copy(),
+                               not centralized, nd, ndd, ca_zeta, ca_K, ca_zeta_sum, ca_k_sum, ca_D, ca_pc, ca_P,
+                               ca_inertia, ca_m, ca_l, ca_scal, out, L)  # fmt: skip
+        for i in range(n_c):
+            cs = out[6, i, 0] * out[3, i, 0] + out[6, i, 1] * out[3, i, 1] + out[6, i, 2] * out[3, i, 2]
+            o_err[k, i] = np.degrees(np.arccos(min(max(cs, -1.0), 1.0)))
+        for i in range(n_l):  # the leaders' effort: their cables' force on the payload, and its feedback part
+            r_ = lead_rows[i]
+            for j in range(3):
+                o_lw[k, i, 3 + j] = tension[r_] * out[6, r_, j]
+                o_luf[k, i, j] = out[9, r_, j]
+            fbody = R.T @ o_lw[k, i, 3:]
+            pa = P[r_]
+            o_lw[k, i, 0] = pa[1] * fbody[2] - pa[2] * fbody[1]
+            o_lw[k, i, 1] = pa[2] * fbody[0] - pa[0] * fbody[2]
+            o_lw[k, i, 2] = pa[0] * fbody[1] - pa[1] * fbody[0]
+        if n_l > 0:
+            u = np.empty((n_l, 6))
+            jt = np.empty(3)
+            for a in range(3):
+                jt[a] = e_l[0] * Xi[0, a] + e_l[1] * Xi[1, a] + e_l[2] * Xi[2, a]
+            for i in range(n_l):
+                r_ = lead_rows[i]
+                for j in range(3):
+                    u[i, j] = Z[r_, j] * nu[j] + K[r_, j] * jt[j]
+                    u[i, 3 + j] = Z[r_, 3 + j] * nu[3 + j] + K[r_, 3 + j] * e_l[3 + j]
+                for a in range(6):
+                    acc = 0.0
+                    for b in range(6):
+                        acc += u[i, b] * M[a, b]
+                    fb[i, a] = -acc
+            attachment_forces_kernel(D_lead, R, fb, float(n_c), f_fb)
+            for i in range(n_l):
+                fbody = R.T @ f_fb[i]
+                pa = P[lead_rows[i]]
+                o_lfb[k, i, 0] = pa[1] * fbody[2] - pa[2] * fbody[1]
+                o_lfb[k, i, 1] = pa[2] * fbody[0] - pa[0] * fbody[2]
+                o_lfb[k, i, 2] = pa[0] * fbody[1] - pa[1] * fbody[0]
+                for j in range(3):
+                    o_lfb[k, i, 3 + j] = f_fb[i, j]
+        for i in range(n_f):
+            for j in range(3):
+                o_fc[k, i, j] = tension[foll_rows[i]] * out[6, foll_rows[i], j]
+            o_est[k, i] = est[i]
+        o_state[k] = x[:13]
+        o_mrp[k] = sigma
+        o_le[k] = e_l
+        o_uav_pos[k] = uav_pos
+        o_uav_force[k] = out[9]
+        o_tension[k] = tension
+        if k + 1 < N:
+            y, xdot, ten, _, _, status = _physics_rk4(x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo,
+                                                      out[9].copy(), zero3, zero3, zero3, dt, n_sub, proj_tol,
+                                                      proj_iter)  # fmt: skip
+            if status != 0:
+                return k, status
+            x[:] = y
+            for j in range(6):
+                accel_prev[j] = accel[j]
+                accel[j] = xdot[7 + j]
+            tension[:] = ten
+    return -1, 0
+
+
+def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
+    """``run_towing_study`` through ``_towing_loop``: the same set-up and outputs as the Python loop."""
+    laws = build_laws(believed(sc), alone)
+    lay = agent_layout(sc, alone)
+    model = payload_model(sc, alone)
+    spec = towing_spec(sc, alone, None)
+    n_c = model.attachment_m.shape[0]
+    n_l = sc.agents.n_leaders
+    n_f = 0 if alone else sc.agents.n_followers
+    obs = laws.observer
+    family = TOWING_FAMILIES[laws.family]
+    P = np.ascontiguousarray(model.attachment_m, dtype=float)
+    dt = sc.rates.physics_dt_s
+    n_sub = sc.rates.physics_steps_per_control
+    dt_c = dt * n_sub
+    n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
+    ca = cable_agents(believed(sc), alone)
+    p = sc.payload
+    q0 = np.array([1.0, 0.0, 0.0, 0.0])
+    om0, v0 = np.array(p.initial_omega_rad_s), np.array(p.initial_velocity_m_s)
+    eta0 = hover_command(ca).reference.eta if n_c else np.zeros((0, 3))
+    uav_pos = P + ca.cable_length_m[:, None] * eta0
+    uav_vel = v0 + cross(om0, P)
+    x = towing.initial_state(spec, q0, np.zeros(3), om0, v0, uav_pos, uav_vel, None)
+    towing.warm_up()
+    t_s = np.arange(n_steps) * dt_c
+    width = 12 if family == 2 else 6
+    est = np.zeros((n_f, width))
+    q_prev = np.zeros(4)
+    if n_f:
+        meas, _ = measure(0.0, x[:13], np.zeros(6), None)
+        est[:] = obs.init_state(meas, initial_guesses(sc, meas.position_m, meas.nu))
+    ref_sigma, _, ref_r = _references(sc, t_s)
+    one = np.ones((max(n_f, 1), 6))
+    if n_f and family == 2:
+        g1, g2, _, _, e1, e2 = obs._kernel_gains(n_f)
+    elif n_f:
+        g1, g2, e1, e2 = _rows(obs.gamma, n_f), one, one, one
+    else:
+        g1 = g2 = e1 = e2 = one
+    lead = np.ascontiguousarray(lay.leader_rows, dtype=np.int64)
+    foll = np.ascontiguousarray(lay.follower_rows, dtype=np.int64)
+    D_lead = np.ascontiguousarray(model.distribution_body[lead]) if n_c else np.zeros((0, 3, 6))
+    ca_D, ca_pc, ca_P, ca_inertia, ca_scal = ca.kernel_constants
+    out = {
+        "state": np.empty((n_steps, 13)), "mrp": np.empty((n_steps, 3)), "lw": np.zeros((n_steps, n_l, 6)),
+        "lfb": np.zeros((n_steps, n_l, 6)), "le": np.empty((n_steps, 6)), "est": np.empty((n_steps, n_f, width)),
+        "fc": np.empty((n_steps, n_f, 3)), "uav_pos": np.empty((n_steps, n_c, 3)),
+        "uav_force": np.empty((n_steps, n_c, 3)), "tension": np.empty((n_steps, n_c)),
+        "cable_err_deg": np.empty((n_steps, n_c)), "leader_uav_force": np.zeros((n_steps, n_l, 3)),
+    }  # fmt: skip
+    p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo = spec._kernel_args
+    args = (family, sc.cables.law == "centralized", n_sub, dt, dt_c, x, np.zeros(6), np.zeros(6), np.zeros(n_c),
+            q_prev, est, ref_sigma, ref_r, lead, foll, P, D_lead, n_c, np.ascontiguousarray(model.mass_tensor),
+            np.ascontiguousarray(ca.zeta), np.ascontiguousarray(ca.K), g1, g2, e1, e2,
+            np.ascontiguousarray(laws.k_sum, dtype=float), np.ascontiguousarray(laws.zeta_sum, dtype=float),
+            float(getattr(obs, "epsilon", 0.0)) if family == 0 and n_f else 0.0,
+            ca.zeta, ca.K, ca.zeta_sum, ca.k_sum, ca_D, ca_pc, ca_P, ca_inertia, ca.uav_mass_kg, ca.cable_length_m,
+            ca_scal, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, float(spec.projection_tol),
+            towing.PROJECTION_MAX_ITER, out["state"], out["mrp"], out["lw"], out["lfb"], out["le"], out["est"],
+            out["fc"], out["uav_pos"], out["uav_force"], out["tension"], out["cable_err_deg"],
+            out["leader_uav_force"])  # fmt: skip
+    _towing_loop(0, 0, *args)  # compile or load from numba's cache before the clock starts
+    wall0 = time.perf_counter()
+    bounds = np.linspace(0, n_steps, min(CHUNKS, n_steps) + 1).round().astype(int)
+    for k0, k1 in zip(bounds[:-1], bounds[1:], strict=True):
+        _, status = _towing_loop(int(k0), int(k1), *args)
+        towing._raise_status(status)
+        if progress:
+            done = 100.0 * k1 / n_steps
+            log.info("%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)", sc.name, " benchmark" * alone, done,
+                     t_s[k1 - 1], sc.scenario.duration_s, time.perf_counter() - wall0)  # fmt: skip
+    est_out = obs.estimate6(out["est"]) if n_f else np.empty((n_steps, 0, 6))
+    wall = time.perf_counter() - wall0
+    extra = {k: out[k] for k in ("uav_pos", "uav_force", "tension", "cable_err_deg", "leader_uav_force")}
+    extra["attach_m"] = model.attachment_m
+    return StudyResult(
+        scenario=sc, alone=alone, t_s=t_s, state=out["state"], mrp=out["mrp"],
+        ref=np.concatenate([ref_sigma, ref_r], axis=-1), leader_wrench=out["lw"], leader_feedback=out["lfb"],
+        leader_error6=out["le"], estimates=np.ascontiguousarray(est_out), follower_command=out["fc"], wall_s=wall,
+        model=model, extra=extra,
+    )  # fmt: skip
+
+
+_flush_if_kernels_changed(_towing_loop, (consensus, wrench, agents_towing, towing))

@@ -133,7 +133,7 @@ def test_wrench_kernels_are_the_wrench_laws(seed, law):
     want = (ndi_wrench if law == "ndi" else pd_wrench)(model, meas, shared, g, laws.n_agents)
     close(total, want.total)
     F = np.empty((n, 3))
-    attachment_forces_kernel(np.ascontiguousarray(model.distribution_body), meas.R, want.total, F)
+    attachment_forces_kernel(np.ascontiguousarray(model.distribution_body), meas.R, want.total, float(n), F)
     close(F, attachment_forces(model, meas.R, want.total))
 
 
@@ -184,3 +184,42 @@ def test_compiled_study_reports_divergence_as_the_python_loop_does():
     with pytest.raises(FloatingPointError) as b:
         run_study(sc, progress=False, compiled=False)
     assert str(a.value) == str(b.value) and "diverged at t = 0.300 s" in str(a.value)
+
+
+TOWING_SERIES = ("uav_pos", "uav_force", "tension", "cable_err_deg", "leader_uav_force")
+
+
+@pytest.mark.parametrize(
+    "name, extra",
+    [
+        ("ch5_three_leaders", []),
+        ("ch5_three_leaders", ["cables.law='centralized'"]),
+        ("ch5_three_leaders_ten_followers", []),
+        ("ch5_three_leaders_ten_followers", ["law.family='mrp_acceleration'", "model_error.mass_scale=1.1"]),
+        ("ch5_three_leaders", ["cables.model='elastic'"]),
+    ],
+)
+@pytest.mark.parametrize("alone", [False, True])
+def test_compiled_towing_study_is_the_python_loop(name, extra, alone):
+    sc = load_scenario(name, ["scenario.duration_s=1.2", "reference.step_time_s=0.4", *extra])
+    a = run_study(sc, alone, progress=False, compiled=True)
+    b = run_study(sc, alone, progress=False, compiled=False)
+    pairs = [(f, getattr(a, f), getattr(b, f)) for f in SERIES]
+    pairs += [(f, a.extra[f], b.extra[f]) for f in TOWING_SERIES]
+    for f, x, y in pairs:
+        assert x.shape == y.shape, f
+        scale = float(np.max(np.abs(y))) if y.size else 1.0
+        # as for the chapter 2-4 loop; cable_err_deg is an arccos near 1, whose slope turns 1e-16 in the cosine
+        # into ~1e-8 deg: compared absolutely at 1e-6 deg
+        if f == "cable_err_deg":
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-6, err_msg=f)
+        else:
+            np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-10 * max(1.0, scale), err_msg=f)
+
+
+def test_the_winch_leader_keeps_the_python_loop():
+    """Chapter 6's winch leader (a law of its own, not compiled) runs the step-by-step loop either way."""
+    sc = load_scenario("ch6_single_leader", ["scenario.duration_s=0.2"])
+    a = run_study(sc, progress=False, compiled=True)
+    b = run_study(sc, progress=False, compiled=False)
+    np.testing.assert_array_equal(a.state, b.state)

@@ -187,13 +187,13 @@ def ndi_matrices_kernel(inertia, mass, g, sigma, Xi, nu, n_agents, A, comp):
 
 
 @njit(cache=True)
-def attachment_forces_kernel(D, R, wrenches, out):
-    """``attachment_forces`` without weights: F_i = n R D_i [tau_i; R^T f_i] (2-26), ``D`` the constant
-    ``PayloadModel.distribution_body`` (n, 3, 6), R (3, 3) body->world, wrenches (n, 6) -> out (n, 3) world."""
-    n = D.shape[0]
+def attachment_forces_kernel(D, R, wrenches, n, out):
+    """``attachment_forces`` without weights: F_i = n R D_i [tau_i; R^T f_i] (2-26), ``D`` rows of the constant
+    ``PayloadModel.distribution_body`` (m, 3, 6), ``n`` the number of points it was built for (the model's rows:
+    m when every row is given), R (3, 3) body->world, wrenches (m, 6) -> out (m, 3) world."""
     wb = np.empty(6)
     fb = np.empty(3)
-    for i in range(n):
+    for i in range(D.shape[0]):
         for j in range(3):
             wb[j] = wrenches[i, j]
             wb[3 + j] = R[0, j] * wrenches[i, 3] + R[1, j] * wrenches[i, 4] + R[2, j] * wrenches[i, 5]
