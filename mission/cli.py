@@ -835,7 +835,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_count, metavar="N",
                    help="N seeds per setting: the scenario's seed and the N-1 after it (default: its seed)")
     p.add_argument("--seed-list", metavar="A,B,C", help="these seeds per setting")
-    p.add_argument("--file", metavar="SWEEP.toml", help="a sweep file (grid, random, seeds, set, ...; see docs)")
+    p.add_argument("--file", metavar="SWEEP.toml",
+                   help="a sweep file: scenario, set, seeds (a count) or seed_list, samples, sample_seed, benchmark, "
+                        "duration_s, [grid] KEY = [V1, V2], [random] KEY = {dist = 'uniform', low = 1, high = 5}")
     p.add_argument("--duration", type=_seconds, metavar="S", help="simulated seconds of every run")
     p.add_argument("--benchmark", action="store_true", help="each run also flies the leader alone (amplification.*)")
     p.add_argument("--out", metavar="DIR",
