@@ -9,6 +9,7 @@ inside each agent) and the cable direction error (its reference lives in the age
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,12 @@ from towline.attitude import mrp_to_dcm, quat_to_dcm, quat_to_mrp
 from towline.commands import ReferenceChange
 from towline.measurement import continuous_quat
 from towline.scenario import Scenario
+
+
+log = logging.getLogger(__name__)
+# an airborne mission starts "as planned" if the payload is this close to where the run set it up: ten times
+# the pose noise of the stream, far below the metres a slow start sank it (issue 15, class 12)
+START_POSE_TOLERANCE_M = 0.2
 
 
 def _read_json(path: Path) -> dict | None:
@@ -158,6 +165,11 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     s["sitl"]["start_pose_error_m"] = (float(np.linalg.norm(truth["payload"][k0, 4:7] - truth["payload"][0, 4:7]))
                                        if sc.scenario.start == "airborne" else None)  # fmt: skip
     s["sitl"]["held_until_s"] = sim_stats.get("pinned_until_s")
+    err = s["sitl"]["start_pose_error_m"]
+    s["sitl"]["started_as_planned"] = None if err is None else bool(err <= START_POSE_TOLERANCE_M)
+    if err is not None and err > START_POSE_TOLERANCE_M:
+        log.warning("the mission did not start as planned: the payload was %.2f m from where the run set it up "
+                    "(the vehicles held in the autopilots' hold while the agents connected)", err)
     s["sitl"]["stall_count"] = sim_stats.get("stall_count")
     s["sitl"]["stall_max_ms"] = sim_stats.get("stall_max_ms")
     # leader liveness (agents.liveness): which follower declared which leader lost, and the weakest any

@@ -282,9 +282,12 @@ class SimServer:
             check_port_plan(sc, sc.vehicles.count if sc.free_flight else sc.agents.n_agents, self._ports())
         self.stats = ServerStats()
         self._stop = threading.Event()
-        # issue 15, class 12: a launcher's airborne start (it writes the mission file) holds until its mission
-        self._pin_start = (not self.px4 and sc.payload.present and sc.scenario.start == "airborne"
-                           and opts.mission_file is not None)  # fmt: skip
+        # issue 15, class 12: a launcher's airborne start (it writes the mission file) holds until its mission.
+        # Point vehicles only: a JSBSim multirotor's rotors and inner loops must fly to settle into their hover;
+        # held from its first step it was released mid-transient (measured: two cables slack for 20 ms at the
+        # release). Its run reports where the mission started instead (sitl.started_as_planned)
+        self._pin_start = (not self.px4 and opts.vehicle == "point" and sc.payload.present
+                           and sc.scenario.start == "airborne" and opts.mission_file is not None)  # fmt: skip
         self._pinned = False
         self._outage_windows: list[tuple[float, float]] | None = None
         self._in_outage = False
@@ -631,20 +634,26 @@ class SimServer:
     def _step_pinned(self, k: int) -> None:
         """An airborne start waiting for its agents (issue 12 of 15): the system stays as it was set up -- the
         payload hanging still, the vehicles where they hover, the cables loaded -- while the clock, the
-        autopilots' links and the payload stream go on (the stream reports the payload at rest).  No physics and
-        no controller runs, so nothing sinks or winds up however long the agents take to connect."""
+        autopilots' links and the payload stream go on (the stream reports the payload at rest).  No physics runs,
+        so nothing sinks however long the agents take to connect; the autopilots run as usual on the held state (at
+        their hover point with no motion: their integrators stay where the hover put them; their commands wait),
+        so their controllers' clocks and inner loops carry on without a jump when the physics resumes."""
         t = k * self.dt
         n_ap = max(1, int(round(1.0 / (self.dt * self.opts.autopilot_rate_hz))))
         states = [v.state() for v in self.vehicles]
+        if self.leader is not None:
+            _, self._winch_length, rate = self._winch_geometry(states)
+            self.autopilots[0].set_winch_state(self._winch_length, rate, self._winch_applied)
         _, _, tension = self._cable_forces(states)
         for i, ap in enumerate(self.autopilots):
-            if (k + i) % n_ap == 0:
+            if (k + i) % n_ap == 0 or (i == 0 and self.leader is not None):
                 ap.poll(t)
+                self.commands[i] = ap.update(t, states[i])
         x = self.payload_x
         if not self._stream_out(t + self.dt):
             self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], np.zeros(3))
         for i, ap in enumerate(self.autopilots):
-            if (k + i) % n_ap == 0:
+            if (k + i) % n_ap == 0 or (i == 0 and self.leader is not None):
                 ap.send_telemetry(t, states[i])
         self._log(k, t, states, tension)
 
