@@ -59,6 +59,7 @@ log = logging.getLogger(__name__)
 # on two cores for the largest scenario) yield to it: an agent that runs late sees a late stream
 # (and says so in its latency figures), a late simulator would falsify the physics.
 AGENT_NICE = 10
+CLOCK_STALL_S = 30.0  # wall seconds without a new server clock reading after which a run stops waiting for it
 
 
 @dataclass(frozen=True)
@@ -579,7 +580,18 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
             duration,
         )
         agents = {name: p for name, p in children.procs.items() if name.startswith("agent_")}
-        deadline = time.monotonic() + (start - logger.sim_time_s) + duration + landing_bound_s(sc) + 30.0
+        # the end on the stream clock, not the wall's: lockstepped PX4s may run the simulation below real time
+        # (six on two cores: a real-time factor of 0.5-0.9), and a wall deadline then cut their missions short;
+        # a clock that stands still for CLOCK_STALL_S of wall time (a stuck server) ends the wait as well
+        end_s = mission["mission_end_s"] + landing_bound_s(sc) + 30.0
+        clock_seen = (logger.sim_time_s, time.monotonic())
+
+        def clock_runs() -> bool:
+            nonlocal clock_seen
+            if logger.sim_time_s > clock_seen[0]:
+                clock_seen = (logger.sim_time_s, time.monotonic())
+            return logger.sim_time_s < end_s and time.monotonic() - clock_seen[1] < CLOCK_STALL_S
+
         def note_exits() -> None:  # when each agent left, on the mission clock (the bus's server time)
             for name, p in agents.items():
                 if name not in exit_at and p.poll() is not None:
@@ -587,7 +599,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
                     log.log(logging.INFO if logger.sim_time_s >= mission["mission_end_s"] else logging.WARNING,
                             "%s exited at mission t = %.1f s", name, exit_at[name])  # fmt: skip
 
-        while any(p.poll() is None for p in agents.values()) and time.monotonic() < deadline:
+        while any(p.poll() is None for p in agents.values()) and clock_runs():
             if children.procs["sim"].poll() is not None:
                 raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")
             note_exits()
