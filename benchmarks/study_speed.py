@@ -4,8 +4,8 @@
 
 Runs each scenario's main run (no benchmark run) ``--repeat`` times in this process and prints the best
 and median figure: the machine is shared, the best run is the one least disturbed. ``--python`` also
-times the chapter 2-4 studies through the step-by-step Python loop (``run_study(compiled=False)``, the
-loop before the compiled one) in the same process, for a before/after on the same machine and load.
+times each study through the step-by-step Python loop (``run_study(compiled=False)``, the loop before the
+compiled one) in the same process, for a before/after on the same machine and load.
 Targets (issue 18, median, 2 cores): chapters 2-4 >= 100x, chapters 5-6 >= 50x. Scenarios without a
 payload (free_flight) have no study and are left out.
 """
@@ -36,7 +36,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenarios", nargs="*", help="default: every shipped scenario with a payload")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--python", action="store_true", help="also time chapters 2-4 through the Python loop")
+    ap.add_argument("--python", action="store_true", help="also time the step-by-step Python loop")
     args = ap.parse_args()
     names = args.scenarios or shipped()
     print(f"load average at the start: {', '.join(f'{x:.1f}' for x in os.getloadavg())} ({os.cpu_count()} cores)")
@@ -52,7 +52,7 @@ def main() -> None:
         line = (f"{name:38s} {sc.agents.n_followers:9d} {sc.rates.control_rate_hz:7.0f} {sc.scenario.duration_s:6.1f} "
                 f"{max(r):7.1f} {med:8.1f} {'>=' + format(target(sc), '.0f'):>7s}"
                 f"{'' if med >= target(sc) else ' (below)'}")  # fmt: skip
-        if args.python and not sc.towed:
+        if args.python:  # the winch leader (chapter 6) runs the Python loop either way
             line += f"  {statistics.median(rtf(sc, args.repeat, False)):8.1f}"
         print(line, flush=True)
     print(f"load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}")
