@@ -253,7 +253,8 @@ def live_case(name: str, args, root: Path) -> dict:
             if attack is not None:
                 sent = attack(ctx)
         if proc.poll() is None:
-            proc.communicate(timeout=args.duration + 180)
+            _, err = proc.communicate(timeout=args.duration + 180)
+            (out / "launcher.log").write_text(err)  # what towline run said (its error line, if any)
     finally:
         if proc.poll() is None:
             proc.terminate()

@@ -624,9 +624,14 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         _write_summary(out, summary)
         exc.summary = summary
         raise
-    except BaseException:
+    except BaseException as exc:  # a bug of ours (or KeyboardInterrupt outside the handlers): still a summary
         _set_handlers(_during_teardown)
         _teardown(children, logger, out)
+        try:
+            summary = _partial_summary(sc, out, mission, None, f"{type(exc).__name__}: {exc}")
+            _write_summary(out, summary)
+        except Exception as inner:  # noqa: BLE001 - the original error is what must surface
+            log.warning("no partial summary: %s: %s", type(inner).__name__, inner)
         raise
     _set_handlers(_during_teardown)
     _teardown(children, logger, out)
