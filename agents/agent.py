@@ -188,7 +188,9 @@ class AgentStats:
 LOCAL_ORIGIN_TOLERANCE_M = 0.05
 
 
-def local_origin(reported_ned_m: np.ndarray, given_m, source: str = "GPS_GLOBAL_ORIGIN") -> tuple[np.ndarray | None, dict]:
+def local_origin(
+    reported_ned_m: np.ndarray, given_m, source: str = "GPS_GLOBAL_ORIGIN"
+) -> tuple[np.ndarray | None, dict]:
     """Where the vehicle's LOCAL_NED origin is in the shared frame, from the origin the vehicle reports
     (``reported_ned_m``: the shared-frame NED of its estimator's origin, GPS_GLOBAL_ORIGIN, named by ``source``)
     and the origin ``given_m`` (or None).
@@ -216,7 +218,8 @@ def local_origin(reported_ned_m: np.ndarray, given_m, source: str = "GPS_GLOBAL_
 
 def origin_failure(info: dict) -> str:
     """The exit reason of a rejected --local-origin (``local_origin``'s report)."""
-    return (f"vehicle link: --local-origin is {info['reported_gap_m']:.3f} m from the vehicle's {info['checked_against']} "
+    return (f"vehicle link: --local-origin is {info['reported_gap_m']:.3f} m from the vehicle's "
+            f"{info['checked_against']} "
             f"(allowed {LOCAL_ORIGIN_TOLERANCE_M} m): a wrong origin or a wrong vehicle")  # fmt: skip
 
 
@@ -813,8 +816,8 @@ async def _mission_loop(
                 stats.cpu_s = dict.fromkeys(CPU_PARTS, 0.0)
             c0 = time.thread_time() if timed else None
             F, e = law.force(t_mission, meas, dt, uav_pos, uav_vel)
-            if tone_k is not None:
-                F = F + leader_tone(plan, tone_k, now, F)
+            if tone_k is not None:  # on the stream clock, as the followers hear it: the vehicles' time, whatever
+                F = F + leader_tone(plan, tone_k, t_sim, F)  # the wall's (lockstepped PX4s may run below real time)
             c0 = stats.charge("laws", c0)
         else:
             # before the mission: hold where we are with the hover feed-forward of the cable
