@@ -46,7 +46,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -60,6 +59,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mission.netns import Netns
 from towline.attitude import quat_to_dcm
 
 log = logging.getLogger(__name__)
@@ -807,28 +807,6 @@ def sequences_named(names) -> tuple[Sequence, ...]:
 
 
 # ----------------------------------------------------------------------------------------------- isolation
-
-
-class Netns:
-    """A network namespace with only its loopback up (PX4's ports are fixed per instance: a run of its own cannot
-    meet another's), removed on exit; without root or ``ip`` a no-op (the machine's loopback then)."""
-
-    def __init__(self, name: str):
-        self.name = name if (os.geteuid() == 0 and shutil.which("ip")) else None
-
-    def __enter__(self) -> Netns:
-        if self.name is not None:
-            subprocess.run(["ip", "netns", "delete", self.name], capture_output=True)
-            subprocess.run(["ip", "netns", "add", self.name], check=True)
-            subprocess.run(["ip", "netns", "exec", self.name, "ip", "link", "set", "lo", "up"], check=True)
-        return self
-
-    def prefix(self) -> list[str]:
-        return ["ip", "netns", "exec", self.name] if self.name is not None else []
-
-    def __exit__(self, *exc) -> None:
-        if self.name is not None:
-            subprocess.run(["ip", "netns", "delete", self.name], capture_output=True)
 
 
 def fly_both(out: Path, names, px4_build, *, speed: float = 1.0, netns: str | None = None, nice: int = 0,
