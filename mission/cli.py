@@ -271,8 +271,8 @@ def _print_summary(s: dict, out: Path) -> None:
     if "ideal_wrench" in s:
         iw = s["ideal_wrench"]
         print(
-            f"  vs the ideal wrench at the CoG: largest deviation {iw['max_position_deviation_m']:.3g} m, "
-            f"{iw['max_attitude_deviation_deg']:.3g} deg after the step"
+            f"  vs the ideal wrench at the CoG: largest deviation {g(iw['max_position_deviation_m'], '.3g')} m, "
+            f"{g(iw['max_attitude_deviation_deg'], '.3g')} deg after the step"
         )
     print(f"  timing: {tim['wall_s']:.2f} s wall, {tim['realtime_factor']:.1f}x real time")
     if s["mode"] == "sitl":

@@ -117,6 +117,14 @@ def test_a_study_shorter_than_its_step_has_a_summary(scenario, duration):
     assert math.isfinite(s["payload"]["final_position_error_m"])
 
 
+def test_the_cli_prints_a_short_studys_summary(tmp_path):
+    """The same through ``towline study``: the printed summary shows the undefined metrics as n/a and exits 0."""
+    p = _cli("study", "ch5_three_leaders", "--duration", "2", "--out", str(tmp_path / "o"))
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr and "largest deviation n/a m" in p.stdout
+    assert (tmp_path / "o" / "summary.json").exists()
+
+
 # ----------------------------------------------------------------------------- class 6: the port plan
 def test_the_standard_plan_holds_70_vehicles_and_says_so():
     std = RunPorts()

@@ -388,6 +388,11 @@ BAD_ARGS = [
     BadArg("monitor-duration", ("monitor", "--duration", "-1", "--no-bus"), ("--duration", "> 0")),
     # report
     BadArg("report-no-directory", ("report", "{missing}"), ("{missing}", "no trace.npz")),
+    # sweep
+    BadArg("sweep-grid-no-values", ("sweep", "ch2_underactuated", "--grid", "law.k_sum", *_SAFE_OUT),
+           ("--grid", "law.k_sum", "SECTION.KEY=")),
+    BadArg("sweep-grid-unknown-key", ("sweep", "ch2_underactuated", "--grid", "law.nosuch=1,2", *_SAFE_OUT),
+           ("--grid", "law.nosuch", "unknown key", "k_sum")),
     BadArg("report-no-trace", ("report", "{empty}"), ("{empty}", "no trace.npz", "towline study")),
     BadArg("report-bad-trace", ("report", "{badtrace}"), ("trace.npz", "not a readable towline trace")),
     # gains
