@@ -1,0 +1,121 @@
+"""Followers on real PX4 v1.16 SITL: three leaders and three followers, each vehicle a PX4 instance; the followers
+join and amplify, a killed follower is held by its PX4, a killed leader is noticed through PX4's controllers.
+
+The build and the namespaces as in tests/test_px4_sitl.py (``tests/px4_helpers.py``); skipped without a build.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+from px4_helpers import require_px4, run_px4, start_px4_run
+from sitl_helpers import agent_pids, stop_run, wait_for_mission
+
+from mission.catalog import load_scenario
+
+# three JSBSim followers beside the three leaders.  Their initial estimates start exact: after a ground start
+# the thesis-style spread (+-30 deg / 0.2 m, what tests/test_sitl_run.py gives the airborne followers) loses the
+# payload on the embedded autopilot as on PX4 (measured: 4.0 m / 61 deg and 5.7 m off; airborne it converges),
+# so the lift's hover is no place to start a consensus from far off (the issue's closing note says more)
+FOLLOWERS = ["agents.n_followers=3", "followers.init_angle_min_deg=0", "followers.init_angle_max_deg=0",
+             "followers.init_position_spread_m=0", "followers.init_velocity_spread=0"]  # fmt: skip
+FOLLOWER_ARGS = [a for o in FOLLOWERS for a in ("--set", o)] + ["--ready-timeout", "300"]  # six PX4s boot slower
+
+
+def test_px4_followers_join_and_amplify(tmp_path):
+    """Three leaders and three followers, all on PX4: the payload reaches the reference, the followers' tones
+    raise no false alarm, and the leaders' force is well below what the same leaders need alone (the followers
+    carry part of the move: their estimate of the leaders' intent, amplified through their own cables)."""
+    build = require_px4()
+    s = run_px4(build, "ch5_three_leaders_6dof", tmp_path / "run", 30.0, *FOLLOWER_ARGS, timeout_s=600)
+    assert s["_returncode"] == 0, s["_output"]
+    # measured 5.4 cm / 2.65 deg at the end, the payload wandering 3-7 cm about the reference over the last 16 s
+    # (the embedded autopilot: 1.2 cm / 0.4 deg): each PX4's EKF2 puts its vehicle 1-3 cm off the truth, the
+    # cable directions carry it, and at rest only the leaders' half of the gain answers (the followers see no
+    # motion to estimate).  10 cm / 4 deg: about twice that, still a converged run (the step is 3.7 m / 60 deg)
+    assert s["payload"]["final_position_error_m"] < 0.10
+    assert s["payload"]["final_attitude_error_deg"] < 4.0
+    assert s["payload"]["settling_time_s"] is not None
+    assert s["cables"]["min_tension_N"] > 0.0  # never slack (measured >= 1.0 N)
+    assert s["sitl"]["leader_lost"] == {}  # no false alarm through PX4's controllers
+    assert s["px4"]["failsafes"] == 0, s["px4"]["unhappy"]
+    # the leaders' own force: 8.8 N RMS without followers (three PX4 runs), 4.6 N with them (measured)
+    assert s["leader"]["force_rms_N"] < 0.7 * 8.8, s["leader"]
+
+
+def _kill_on_px4(build, victim: int, t_mission_s: float, duration_s: float, out):
+    """A PX4 run with followers in which agent ``victim`` gets SIGKILL at mission time ``t_mission_s`` (on the
+    stream clock, read from the run's monitoring bus): the clock at the kill and the run's summary."""
+    import signal
+    import time
+
+    from mission.monitor import bus_socket
+    from mission.run import BusRecorder
+
+    proc = start_px4_run(build, "ch5_three_leaders_6dof", out, duration_s, *FOLLOWER_ARGS)
+    sock = bus_socket(14651)
+    sock.settimeout(0.2)
+    try:
+        target = wait_for_mission(proc, out, timeout_s=400)["mission_start_s"] + t_mission_s
+        # six PX4s in lockstep may run below real time: wait on the stream clock itself (the server's readings on
+        # the monitoring bus, through the launcher's own checks), not on the wall clock
+        rec = BusRecorder(late_join=True)
+        while rec.sim_time_s < target:
+            assert proc.poll() is None, "the run ended before the kill"
+            try:
+                rec.handle(sock.recv(65536), time.monotonic())
+            except TimeoutError:
+                continue
+        t_kill = rec.sim_time_s
+        os.kill(agent_pids(out)[victim], signal.SIGKILL)
+        log, _ = proc.communicate(timeout=400)
+    finally:
+        sock.close()
+        stop_run(proc)
+    s = json.loads((out / "summary.json").read_text())
+    s["_output"] = log[-3000:]
+    return t_kill, s
+
+
+def test_a_follower_killed_on_px4_is_held_by_px4(tmp_path):
+    """kill -9 of a follower's agent at mission t = 12 s: its PX4 sees the offboard setpoints stop and fails
+    safe to hold (COM_OF_LOSS_T, COM_OBL_RC_ACT) -- PX4's own log says so -- and the other five keep the
+    payload bounded (the bounds of the embedded autopilot's test, tests/test_faults_run.py)."""
+    from agents.laws.setup import agent_layout
+
+    build = require_px4()
+    sc = load_scenario("ch5_three_leaders_6dof", FOLLOWERS, sitl=True)
+    victim = int(agent_layout(sc).follower_rows[0])
+    t_kill, s = _kill_on_px4(build, victim, 12.0, 24.0, tmp_path / "run")
+    assert s["sitl"]["agents_failed"] == [victim], s["_output"]
+    px4 = {x["instance"]: x for x in s["px4"]["instances"]}
+    fs = px4[victim]["failsafes"]
+    assert fs and "offboard_control_signal_lost" in fs[0]["reasons"], fs
+    assert t_kill < fs[0]["t_s"] < t_kill + 3.0  # COM_OF_LOSS_T after the last setpoint, on PX4's clock
+    assert fs[0]["mode"] == "AUTO_LOITER", fs  # COM_OBL_RC_ACT 5: hold
+    assert all(not px4[i]["failsafes"] for i in px4 if i != victim), s["px4"]["unhappy"]
+    assert s["payload"]["final_position_error_m"] < 0.5
+    assert s["payload"]["final_attitude_error_deg"] < 15.0
+
+
+def test_a_leader_killed_on_px4_is_noticed_by_the_followers(tmp_path):
+    """kill -9 of a leader's agent at mission t = 12 s: its pilot tone stops, and every follower, hearing it
+    through PX4's controllers and the payload's motion, hands its vehicle to hold within the embedded
+    autopilot's bound (tests/test_faults_run.py: window + lost_after_s + the swing's dirty windows, 6 s)."""
+    from agents.laws.setup import agent_layout
+
+    build = require_px4()
+    sc = load_scenario("ch5_three_leaders_6dof", FOLLOWERS, sitl=True)
+    lay = agent_layout(sc)
+    victim = int(lay.leader_rows[1])
+    t_kill, s = _kill_on_px4(build, victim, 12.0, 22.0, tmp_path / "run")
+    assert s["sitl"]["agents_failed"] == [victim], s["_output"]
+    out = tmp_path / "run"
+    for uav in lay.follower_rows.tolist():
+        lv = json.loads((out / "agents" / f"uav_{uav:02d}.json").read_text())["liveness"]
+        assert lv["lost_leader_uav"] == victim, (uav, lv)
+        assert t_kill < lv["lost_at_s"] < t_kill + 6.0, (uav, lv["lost_at_s"] - t_kill)
+    assert s["sitl"]["leader_lost"] == {str(u): victim for u in lay.follower_rows.tolist()}
+    assert s["payload"]["final_position_error_m"] < 0.8
+    assert s["payload"]["final_attitude_error_deg"] < 35.0
