@@ -155,10 +155,11 @@ _INT, _REAL = mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_REAL32
 
 @njit(cache=True)
 def _pv_control_kernel(dt, pos, vel, acc_meas, pos_sp, vel_ff, acc_ff, lim_h, lim_up, lim_dn, gains, m, g, t_max,
-                       t_min, tilt, vel_int, out):  # fmt: skip
+                       t_min, tilt, vel_int, out, xy_margin=0.0):  # fmt: skip
     """Compiled ``EmbeddedAutopilot._position_velocity_control`` (PX4 PositionControl, see there): writes the
     thrust force to ``out[0:3]`` and the limited velocity setpoint to ``out[3:6]``; updates ``vel_int`` in place.
-    ``gains``: MPC_XY_P, MPC_Z_P, MPC_{XY,Z}_VEL_P_ACC, MPC_{XY,Z}_VEL_I_ACC, MPC_{XY,Z}_VEL_D_ACC."""
+    ``gains``: MPC_XY_P, MPC_Z_P, MPC_{XY,Z}_VEL_P_ACC, MPC_{XY,Z}_VEL_I_ACC, MPC_{XY,Z}_VEL_D_ACC;
+    ``xy_margin``: the thrust (N) kept for the horizontal when the vertical saturates (MPC_THR_XY_MARG)."""
     pgain = (gains[0], gains[0], gains[1])
     kp = (gains[2], gains[2], gains[3])
     ki = (gains[4], gains[4], gains[5])
@@ -214,7 +215,11 @@ def _pv_control_kernel(dt, pos, vel, acc_meas, pos_sp, vel_ff, acc_ff, lim_h, li
         f[k] = m * acc_sp[k]
     f[2] -= m * g
     f[2] = min(f[2], -t_min)
-    f[2] = max(f[2], -t_max)
+    # PX4 PositionControl::_accelerationControl: the vertical has priority, but keeps MPC_THR_XY_MARG of the
+    # thrust for the horizontal (measured on PX4 v1.16 at saturation: 0.300 horizontal, 0.954 vertical of the
+    # maximum; docs/px4-conformance.md); then the horizontal gets what is left
+    z_cap = math.sqrt(max(t_max * t_max - min(math.hypot(f[0], f[1]), xy_margin) ** 2, 0.0))
+    f[2] = max(f[2], -z_cap)
     h_max = min(abs(f[2]) * math.tan(tilt), math.sqrt(max(t_max * t_max - f[2] * f[2], 0.0)))
     hn = math.hypot(f[0], f[1])
     if hn > h_max:
@@ -235,7 +240,7 @@ def _pv_control_kernel(dt, pos, vel, acc_meas, pos_sp, vel_ff, acc_ff, lim_h, li
             for k in range(3):
                 f[k] *= t_max / n
     at_min = f[2] >= -t_min * 1.0001
-    at_max = f[2] <= -t_max * 0.9999
+    at_max = f[2] <= -z_cap * 0.9999
     if np.isfinite(vel_err[2]) and ((at_min and vel_err[2] >= 0.0) or (at_max and vel_err[2] <= 0.0)):
         vel_err[2] = 0.0
     apx, apy = f[0] / m, f[1] / m
@@ -280,6 +285,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_LAND_SPEED", _REAL, 0.7, 0.1, 5.0),  # m/s
     ParamSpec("MPC_THR_MAX", _REAL, 1.0, 0.0, 1.0),  # fraction of max thrust
     ParamSpec("MPC_THR_MIN", _REAL, 0.12, 0.0, 0.5),  # fraction of max thrust (airborne)
+    ParamSpec("MPC_THR_XY_MARG", _REAL, 0.3, 0.0, 0.5),  # fraction of max thrust kept for the horizontal
     ParamSpec("MPC_TILTMAX_AIR", _REAL, 45.0, 1.0, 89.0),  # deg
     ParamSpec("MPC_TKO_SPEED", _REAL, 1.5, 0.1, 5.0),  # m/s
     ParamSpec("MPC_USE_HTE", _INT, 0, 0, 1, True),  # PX4 default 1; Towline needs 0 (see reference)
@@ -1531,9 +1537,9 @@ class EmbeddedAutopilot:
         """PX4 PositionControl::_positionControl / _velocityControl / _accelerationControl, in force: position
         error -> velocity setpoint (P, feed-forward added where finite, constrainXY with the position part first,
         vertical limits) -> acceleration (PID on velocity, the D term on the measured acceleration) -> thrust
-        force (PX4 limits: min thrust, tilt, max thrust with vertical priority; ``limit_force``), with PX4's
-        anti-windup (vertical clamp at saturation, horizontal tracking ARW).  Compiled
-        (``_pv_control_kernel``): 13 vehicles at 250 Hz cost the server a sixth of a core in numpy.
+        force (PX4 limits: min thrust, tilt, max thrust with vertical priority keeping MPC_THR_XY_MARG for the
+        horizontal; ``limit_force``), with PX4's anti-windup (vertical clamp at saturation, horizontal tracking
+        ARW).  Compiled (``_pv_control_kernel``): 13 vehicles at 250 Hz cost the server a sixth of a core in numpy.
 
         Returns the thrust force and the (limited) velocity setpoint."""
         P = self._params
@@ -1548,7 +1554,7 @@ class EmbeddedAutopilot:
             dt, s.position_m, s.velocity_m_s, s.accel_m_s2, np.asarray(pos_sp, dtype=float),
             np.asarray(vel_ff, dtype=float), np.asarray(acc_ff, dtype=float), lim_h, lim_up, lim_dn, gains,
             self.mass_kg, GRAVITY_M_S2, P["MPC_THR_MAX"] * self.max_thrust_N, P["MPC_THR_MIN"] * self.max_thrust_N,
-            self._tilt_limit(), self._vel_int, out,
+            self._tilt_limit(), self._vel_int, out, P["MPC_THR_XY_MARG"] * self.max_thrust_N,
         )  # fmt: skip
         return out[0:3], out[3:6]
 

@@ -397,3 +397,20 @@ def test_peers_are_capped_counted_and_expire():
         for sk in socks:
             sk.close()
         s.close()
+
+
+def test_at_saturation_the_horizontal_keeps_px4s_margin():
+    """PX4 v1.16 (PositionControl::_accelerationControl) keeps MPC_THR_XY_MARG (0.3) of the thrust for the
+    horizontal when the vertical saturates: a setpoint asking 12 N sideways and more than the whole 30 N upwards
+    gets 0.300 x 30 N sideways and sqrt(1 - 0.3^2) = 0.954 x 30 N up -- what PX4's own log shows for that
+    setpoint (docs/px4-conformance.md).  Below the margin the horizontal is served in full; float rounding only."""
+    m, g, t_max = 1.0, 9.81, 30.0
+    gains = np.array([0.95, 1.0, 1.8, 4.0, 0.4, 2.0, 0.2, 0.0])
+    nan3 = np.full(3, np.nan)
+    for ask_h, want_h in ((12.0, 9.0), (5.0, 5.0)):
+        out = np.empty(6)
+        acc = np.array([ask_h / m, 0.0, -30.0])  # far more than 30 N up
+        _pv_control_kernel(0.004, np.zeros(3), np.zeros(3), np.zeros(3), nan3, nan3, acc, 12.0, 3.0, 1.5, gains, m,
+                           g, t_max, 0.1 * t_max, math.radians(60.0), np.zeros(3), out, 0.3 * t_max)  # fmt: skip
+        assert math.hypot(out[0], out[1]) == pytest.approx(want_h, rel=1e-12)
+        assert -out[2] == pytest.approx(math.sqrt(t_max**2 - want_h**2), rel=1e-12)
