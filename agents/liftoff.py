@@ -327,11 +327,14 @@ class LandingPlanner:
 def reference_clearance_m(sc: Scenario) -> float:
     """How high above the ground the scenario's reference (after its step; relative to the lift-off hover pose,
     ``start_altitude_m`` up) leaves the lowest point of the payload's rim: a disc of ``payload.radius_m`` about
-    the point ``cog_offset_m`` from the CoG, turned by the reference attitude.  Negative: underground."""
+    the point ``cog_offset_m`` from the CoG, turned by the reference attitude.  Negative: underground.  A shaped
+    reference (``reference.shaping = "smooth"``) is judged where its move ends: it goes there monotonically
+    (minimum jerk along the position, a constant-axis turn), so no pose on the way is lower."""
     from agents.laws.setup import reference_at
 
     p = sc.payload
-    ref = reference_at(sc, sc.reference.step_time_s)
+    r = sc.reference
+    ref = reference_at(sc, r.step_time_s + (r.transition_s if r.shaping == "smooth" else 0.0))
     R = ref.R
     centre_z = -sc.scenario.start_altitude_m + ref.r[2] + float(R[2] @ np.asarray(p.cog_offset_m))
     return -(centre_z + p.radius_m * math.hypot(R[2, 0], R[2, 1]))
