@@ -55,8 +55,8 @@ def run_px4(build: Path, scenario: str, out: Path, duration_s: float, *extra: st
     return s
 
 
-def start_px4_run(build: Path, scenario: str, out: Path, duration_s: float, *extra: str) -> subprocess.Popen:
-    """``towline run --autopilot px4`` as a child on the machine's loopback (a test that reads the run's monitoring
-    bus, as tests/test_faults_run.py does, shares its network), its output captured."""
-    return subprocess.Popen(px4_run_command(Netns(""), build, scenario, out, duration_s, *extra), cwd=REPO,
+def start_px4_run(ns: Netns, build: Path, scenario: str, out: Path, duration_s: float, *extra: str) -> subprocess.Popen:
+    """``towline run --autopilot px4`` as a child inside ``ns`` (``Netns.bind_udp`` listens to its monitoring bus
+    there), its output captured."""
+    return subprocess.Popen(px4_run_command(ns, build, scenario, out, duration_s, *extra), cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip

@@ -22,7 +22,6 @@ from sitl_helpers import HOST, LockstepSim, MavClient, find_free_instances, free
 
 import sim_bridge.autopilot as autopilot_mod
 from sim_bridge.autopilot import (
-    MASK_ACCELERATION,
     MASK_VELOCITY,
     MAX_DATAGRAM_BYTES,
     MAX_PEERS,

@@ -109,6 +109,7 @@ def _steady(f: Flight, name: str, after_s: float = 0.5):
     return {k: np.asarray(getattr(f, k))[sel] for k in ("vel", "acc", "quat")}
 
 
+@pytest.mark.px4
 @pytest.mark.parametrize("name", FLOWN)
 def test_both_autopilots_give_the_acceleration_asked_for(flights, name):
     """Independent of the comparison: 0.5 s after the step each vehicle accelerates north at the commanded
@@ -127,6 +128,7 @@ def test_both_autopilots_give_the_acceleration_asked_for(flights, name):
         assert tilt == pytest.approx(want_tilt, abs=0.1), (f.autopilot, tilt, want_tilt)
 
 
+@pytest.mark.px4
 @pytest.mark.parametrize("name", FLOWN)
 def test_the_embedded_autopilot_flies_the_acceleration_step_as_px4_does(flights, name):
     """The issue's metric over the 1.5 s step window: RMS difference of position, velocity and attitude between

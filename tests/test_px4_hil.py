@@ -570,7 +570,8 @@ def test_build_check_accepts_v1_16(tmp_path):
     cmd = instance_command(b, tmp_path / "out", 3)
     px4 = cmd[cmd.index("--") + 1 :]  # behind the private-/tmp launcher (mission.px4_private_tmp)
     assert cmd[1:3] == ["-m", "mission.px4_private_tmp"]
-    assert px4 == [str(tmp_path / "out" / "px4" / "bin" / "px4"), "-d", "-i", "3", "-w", str(tmp_path / "out" / "px4" / "3"), str(b.etc)]
+    out = tmp_path / "out" / "px4"
+    assert px4 == [str(out / "bin" / "px4"), "-d", "-i", "3", "-w", str(out / "3"), str(b.etc)]
 
 
 def test_rc_wrapper_gives_high_instances_their_own_offboard_port(tmp_path):

@@ -140,6 +140,7 @@ def _boot_two(build, tmp_path, private: bool) -> list[str]:
     return [p.read_text(errors="replace") for p in logs]
 
 
+@pytest.mark.px4
 def test_two_runs_side_by_side_each_get_their_own_px4_lock(build, tmp_path):
     """PX4 keeps its lock and socket at /tmp/px4_lock-<i> and /tmp/px4-sock-<i>: with the machine's /tmp the
     second run's instance 0 refuses to start (the control: the collision is real); behind
@@ -164,6 +165,7 @@ def mission(tmp_path_factory):
     return s, out
 
 
+@pytest.mark.px4
 def test_px4_flies_the_mission_to_its_reference(mission):
     s, out = mission
     assert s["_returncode"] == 0, s["_output"]
@@ -177,6 +179,7 @@ def test_px4_flies_the_mission_to_its_reference(mission):
     assert not processes_naming(out)
 
 
+@pytest.mark.px4
 def test_px4_saw_nothing_wrong(mission):
     """PX4's own account (its ULogs, mission.px4_ulog): no failsafe, no EKF2 validity loss, no reset but the
     one in-flight heading realignment, and every instance flew the mission in offboard."""
@@ -190,6 +193,7 @@ def test_px4_saw_nothing_wrong(mission):
         assert "OFFBOARD" in [m["to"] for m in inst["mode_changes"]], inst["mode_changes"]
 
 
+@pytest.mark.px4
 def test_px4s_estimate_agrees_with_the_truth(mission):
     """Independent of the agents: each instance's logged vehicle_local_position, put in the shared frame by the
     origin its agent read (GPS_GLOBAL_ORIGIN), against the server's truth at the same times over the mission.
@@ -223,6 +227,7 @@ def test_px4_build_is_found_for_ci():
         assert px4_build() is not None, "CI without a PX4 build: .ci/run should export TOWLINE_PX4_BUILD"
 
 
+@pytest.mark.px4
 def test_px4_lands_the_formation(tmp_path):
     """``--set scenario.finish=land`` on PX4: after a 16 s mission (the shaped move done by 10 s) the formation
     puts the payload down and lands beside it; every PX4 reports itself landed (its land detector) and
