@@ -816,8 +816,14 @@ async def _mission_loop(
                 stats.cpu_s = dict.fromkeys(CPU_PARTS, 0.0)
             c0 = time.thread_time() if timed else None
             F, e = law.force(t_mission, meas, dt, uav_pos, uav_vel)
-            if tone_k is not None:  # on the stream clock, as the followers hear it: the vehicles' time, whatever
-                F = F + leader_tone(plan, tone_k, t_sim, F)  # the wall's (lockstepped PX4s may run below real time)
+            if tone_k is not None:
+                # on the stream clock, as the followers hear it: the vehicles' time, whatever the wall's (lockstepped
+                # PX4s may run below real time), carried on by the wall clock from the latest sample's arrival so
+                # it stays continuous between samples and through a stream outage until the hold takes over
+                # (frozen there, the tone was a static 3 N push: the payload moved 4.7 cm, not < 3)
+                latest = imu if imu is not None else odom
+                t_tone = t_sim + max(0.0, now - latest.arrival_s)
+                F = F + leader_tone(plan, tone_k, t_tone, F)
             c0 = stats.charge("laws", c0)
         else:
             # before the mission: hold where we are with the hover feed-forward of the cable

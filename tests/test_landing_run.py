@@ -9,13 +9,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from sitl_helpers import free_run_ports, processes_naming
 
 from agents.ground import LIFT_STREAM_LOSS_S
 from agents.landing import DISARM_WAIT_S
 from agents.liftoff import CLIMB_SPEED_M_S, DISC_MARGIN_M, landing_duration_s
 from mission.catalog import load_scenario
-from mission.run import RunOptions, RunPorts, run
+from mission.run import RunFailed, RunOptions, RunPorts, run
 
 
 def test_the_team_lands_the_payload_and_itself_after_the_mission(tmp_path):
@@ -77,8 +78,11 @@ def test_a_payload_stream_lost_during_the_landing_hands_the_team_to_hold_in_the_
     sc = load_scenario(name, overrides, sitl=True)
     out = tmp_path / "run"
     mission_s, lost_after_s = 2.0, 6.0  # the outage from 6 s into the landing: levelled, descending
-    s = run(sc, RunOptions(name, overrides, out, duration_s=mission_s, ports=RunPorts(**free_run_ports(3)),
+    with pytest.raises(RunFailed) as failed:  # a landing that did not land is a failed run (issue 15, class 4)
+        run(sc, RunOptions(name, overrides, out, duration_s=mission_s, ports=RunPorts(**free_run_ports(3)),
                            ready_timeout_s=120, stream_outages=[(mission_s + lost_after_s, 600.0)]))  # fmt: skip
+    s = failed.value.summary
+    assert "landing: payload stream lost" in s["failed"] and s == json.loads((out / "summary.json").read_text())
 
     agents = [json.loads((out / "agents" / f"uav_{i:02d}.json").read_text()) for i in range(sc.agents.n_agents)]
     reasons = [a["exit_reason"] for a in agents]
