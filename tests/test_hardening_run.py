@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
-from sitl_helpers import free_run_ports, processes_naming
+from sitl_helpers import agent_pids, free_run_ports, processes_naming
 
 from mission.catalog import load_scenario
 from mission.run import agent_outcomes
@@ -181,20 +181,6 @@ def test_lifeline_sends_the_signal_when_the_parent_dies(tmp_path: Path):
             proc.kill()
 
 
-def _agent_pids(out: Path) -> list[int]:
-    pids = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            args = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
-        except OSError:
-            continue
-        if "agent" in args and "mission.cli" in args and any(str(out) in a for a in args):
-            pids.append(int(pid))
-    return pids
-
-
 def test_an_airborne_start_holds_as_set_up_while_the_agents_are_late(tmp_path: Path):
     """Class 12: the agents frozen (SIGSTOP) for 12 s before they connect, as on a loaded machine. The server holds
     the payload and the vehicles as set up until the mission starts, so the mission starts from the pose the run
@@ -203,8 +189,8 @@ def test_an_airborne_start_holds_as_set_up_while_the_agents_are_late(tmp_path: P
     proc = _start(out, duration_s=8.0)
     try:
         _wait(lambda: (out / "sim_ready").exists(), 150, proc, "the server")
-        _wait(lambda: len(_agent_pids(out)) == 3, 30, proc, "the agents to start")
-        pids = _agent_pids(out)
+        _wait(lambda: len(agent_pids(out)) == 3, 30, proc, "the agents to start")
+        pids = list(agent_pids(out).values())
         for pid in pids:
             os.kill(pid, signal.SIGSTOP)
         time.sleep(12.0)
