@@ -249,6 +249,32 @@ CHUNKS = 10  # the loop returns to Python ten times: progress lines, and nothing
 
 
 @njit(cache=True)
+def _measure_into(x, q_prev, first, q, R, sigma, nu):
+    """The compiled loops' ``measure``: the payload state ``x`` (13,: quaternion w x y z body -> world, position,
+    body twist) read as the laws see it -- the quaternion on the previous one's hemisphere (``q_prev``, updated;
+    the first on w >= 0), ``R`` (3, 3) body -> world, the MRPs ``sigma`` (3,) and the twist ``nu`` (6,)."""
+    dot = x[0] * q_prev[0] + x[1] * q_prev[1] + x[2] * q_prev[2] + x[3] * q_prev[3]
+    flip = (x[0] < 0.0) if first else (dot < 0.0)
+    for j in range(4):
+        q[j] = -x[j] if flip else x[j]
+        q_prev[j] = q[j]
+    w, qx, qy, qz = q[0], q[1], q[2], q[3]
+    R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+    R[0, 1] = 2 * (qx * qy - w * qz)
+    R[0, 2] = 2 * (qx * qz + w * qy)
+    R[1, 0] = 2 * (qx * qy + w * qz)
+    R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+    R[1, 2] = 2 * (qy * qz - w * qx)
+    R[2, 0] = 2 * (qx * qz - w * qy)
+    R[2, 1] = 2 * (qy * qz + w * qx)
+    R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    for j in range(3):
+        sigma[j] = q[1 + j] / (1.0 + q[0])
+        nu[j] = x[7 + j]
+        nu[3 + j] = x[10 + j]
+
+
+@njit(cache=True)
 def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, est, E,
                  ref_sigma, ref_R, ref_r, inertia, inertia_inv, mass, g, M, n_agents,
                  lz, lK, fz, fK, D, P, g1, g2, e1, e2, k_sum, zeta_sum, gamma_R, k_sum_R, epsilon,
@@ -288,25 +314,8 @@ def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, e
     er_new = np.empty((n_f, 3))
     for k in range(k0, k1):
         # measure (study.measure): the quaternion on the previous one's hemisphere, R, MRPs, twist
-        dot = x[0] * q_prev[0] + x[1] * q_prev[1] + x[2] * q_prev[2] + x[3] * q_prev[3]
-        flip = (x[0] < 0.0) if k == 0 else (dot < 0.0)
-        for j in range(4):
-            q[j] = -x[j] if flip else x[j]
-            q_prev[j] = q[j]
-        w, qx, qy, qz = q[0], q[1], q[2], q[3]
-        R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-        R[0, 1] = 2 * (qx * qy - w * qz)
-        R[0, 2] = 2 * (qx * qz + w * qy)
-        R[1, 0] = 2 * (qx * qy + w * qz)
-        R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-        R[1, 2] = 2 * (qy * qz - w * qx)
-        R[2, 0] = 2 * (qx * qz - w * qy)
-        R[2, 1] = 2 * (qy * qz + w * qx)
-        R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+        _measure_into(x, q_prev, k == 0, q, R, sigma, nu)
         for j in range(3):
-            sigma[j] = q[1 + j] / (1.0 + q[0])
-            nu[j] = x[7 + j]
-            nu[3 + j] = x[10 + j]
             nu_dot[j] = accel[j]
             nu_dot[3 + j] = accel[3 + j]
         sx, sy, sz = sigma[0], sigma[1], sigma[2]

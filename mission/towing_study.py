@@ -35,7 +35,17 @@ from agents.laws.setup import (
 from agents.laws.towing import CableAgents, DesiredMotion, _cable_commands_kernel, cable_commands
 from agents.laws.winch import WinchLeaderLaw, build_winch_leader
 from agents.laws.wrench import attachment_forces_kernel
-from mission.study import CHUNKS, StudyResult, _flush_if_kernels_changed, _references, _rows, measure, stack_states
+from mission import study as _study
+from mission.study import (
+    CHUNKS,
+    StudyResult,
+    _flush_if_kernels_changed,
+    _measure_into,
+    _references,
+    _rows,
+    measure,
+    stack_states,
+)
 from sim_bridge.physics import towing
 from sim_bridge.physics.towing import _rk4 as _physics_rk4
 from towline.attitude import cross
@@ -335,25 +345,7 @@ def _towing_loop(k0, k1, family, centralized, n_sub, dt, dt_c, x, accel, accel_p
     zero3 = np.zeros(3)
     n_uav = m_u.shape[0]
     for k in range(k0, k1):
-        dot = x[0] * q_prev[0] + x[1] * q_prev[1] + x[2] * q_prev[2] + x[3] * q_prev[3]
-        flip = (x[0] < 0.0) if k == 0 else (dot < 0.0)
-        for j in range(4):
-            q[j] = -x[j] if flip else x[j]
-            q_prev[j] = q[j]
-        w, qx, qy, qz = q[0], q[1], q[2], q[3]
-        R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-        R[0, 1] = 2 * (qx * qy - w * qz)
-        R[0, 2] = 2 * (qx * qz + w * qy)
-        R[1, 0] = 2 * (qx * qy + w * qz)
-        R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-        R[1, 2] = 2 * (qy * qz - w * qx)
-        R[2, 0] = 2 * (qx * qz - w * qy)
-        R[2, 1] = 2 * (qy * qz + w * qx)
-        R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
-        for j in range(3):
-            sigma[j] = q[1 + j] / (1.0 + q[0])
-            nu[j] = x[7 + j]
-            nu[3 + j] = x[10 + j]
+        _measure_into(x, q_prev, k == 0, q, R, sigma, nu)  # study.measure, as the chapter 2-4 loop reads it
         sx, sy, sz = sigma[0], sigma[1], sigma[2]
         ss = sx * sx + sy * sy + sz * sz
         d = 1.0 - ss
@@ -542,4 +534,4 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
     )  # fmt: skip
 
 
-_flush_if_kernels_changed(_towing_loop, (consensus, wrench, agents_towing, towing))
+_flush_if_kernels_changed(_towing_loop, (consensus, wrench, agents_towing, towing, _study))
