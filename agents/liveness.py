@@ -134,6 +134,7 @@ class LivenessDetector:
         self._min = np.full(len(plan.frequencies_hz), np.inf)  # the weakest each tone read, over all evaluations
         self.evaluations = 0
         self.dirty = 0  # evaluations whose guards read above the threshold (judged nothing)
+        self.last_dirty_s: float | None = None  # the latest of them: a declaration comes lost_after_s after it at best
         self.lost: tuple | None = None  # (k, t_s) once declared
 
     def window(self) -> tuple[Array, Array]:
@@ -185,6 +186,7 @@ class LivenessDetector:
         self.evaluations += 1
         if guard.max() >= self.plan.threshold_m_s2:  # broadband motion: this window proves nothing either way
             self.dirty += 1
+            self.last_dirty_s = t_s
             self._quiet_since = [None] * n
             return None
         self.amplitudes.append(amp)
@@ -208,6 +210,7 @@ class LivenessDetector:
             "threshold_m_s2": self.plan.threshold_m_s2,
             "evaluations": self.evaluations,
             "dirty_windows": self.dirty,
+            "last_dirty_at_s": self.last_dirty_s,
             "amplitude_min_m_s2": self._min.tolist() if seen else None,
             "amplitude_median_m_s2": np.median(self.amplitudes, axis=0).tolist() if seen else None,
             "lost_leader_uav": None if self.lost is None else self.plan.leader_rows[self.lost[0]],

@@ -181,7 +181,7 @@ def instance_env(rc_dir: Path, base: dict | None = None) -> dict:
 
 def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
     """What a towing mission needs set on every PX4 (names, values, ranges as in PX4 v1.16's parameter files)."""
-    from sim_bridge.autopilot import thrust_min_fraction
+    from sim_bridge.autopilot import MISSION_OFFBOARD_LOSS_S, thrust_min_fraction
 
     v = sc.vehicles
     hover = v.mass_kg * sc.payload.gravity_m_s2 / v.max_thrust_N
@@ -204,8 +204,8 @@ def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
         # (0.08 against 0.12) a vehicle standing on the ground at idle is never "landed" (ULog, finish = land:
         # ground_contact 1, maybe_landed 0 for 10 s).  MANTHR_MIN only bounds the stabilized mode's stick.
         "MPC_MANTHR_MIN": (thrust_min_fraction(v.mass_kg, v.max_thrust_N, sc.payload.gravity_m_s2), REAL32),
-        # offboard: 1 s without setpoints -> Hold (DESIGN.md, the embedded autopilot's behaviour)
-        "COM_OF_LOSS_T": (1.0, REAL32),
+        # offboard: setpoints stop -> Hold, as the embedded autopilot does (why 0.3 s and not PX4's 1 s: there)
+        "COM_OF_LOSS_T": (MISSION_OFFBOARD_LOSS_S, REAL32),
         "COM_OBL_RC_ACT": (5, INT32),
         # SITL has no RC and no GCS; the agents arm and take off on their own schedule
         "COM_RC_IN_MODE": (4, INT32),

@@ -309,6 +309,15 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 _PARAM_INDEX = {p.name: i for i, p in enumerate(PARAM_SPECS)}
 
 
+# COM_OF_LOSS_T for a towing mission, PX4 and the embedded autopilot alike (PX4's default: 1 s).  Until it runs out
+# the autopilot keeps flying the last setpoint, and a cable law's last setpoint is no hover: a leader's carries
+# its pilot tone (agents.liveness, 3 N on a 1 kg vehicle) at whatever phase the agent died in.  Measured on PX4
+# (ULog of a leader killed at mission t = 12 s): the frozen acceleration setpoint had 30 % less thrust than hover,
+# the vehicle sank 1.9 m in the 1 s before Hold, slackened its cable and the payload fell.  0.3 s keeps that sink
+# to ~0.15 m and is still 18 setpoint periods of the slowest agent link measured (62 Hz, 13 PX4 on two cores).
+MISSION_OFFBOARD_LOSS_S = 0.3
+
+
 def thrust_min_fraction(mass_kg: float, max_thrust_N: float, gravity_m_s2: float = GRAVITY_M_S2) -> float:
     """``MPC_THR_MIN`` for a vehicle: PX4's default 0.12 of the maximum thrust, or half the vehicle's own hover
     thrust where that is less (at least PX4's floor of 0.05).  A vehicle powered for its cable's load (100 N for

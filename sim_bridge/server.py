@@ -426,7 +426,7 @@ class SimServer:
         return info
 
     def _build_autopilots(self, tap) -> None:
-        from sim_bridge.autopilot import EmbeddedAutopilot, thrust_min_fraction
+        from sim_bridge.autopilot import MISSION_OFFBOARD_LOSS_S, EmbeddedAutopilot, thrust_min_fraction
 
         o, sc = self.opts, self.sc
         airborne = sc.scenario.start == "airborne"
@@ -464,7 +464,8 @@ class SimServer:
                 max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), offboard_rates_hz=AGENT_LINK_RATES_HZ,
                 params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg,  # DESIGN: PX4's limits set to the vehicle's
                         "MPC_THR_MIN": thrust_min_fraction(sc.vehicles.mass_kg, sc.vehicles.max_thrust_N,
-                                                           sc.payload.gravity_m_s2)},  # fmt: skip
+                                                           sc.payload.gravity_m_s2),
+                        "COM_OF_LOSS_T": MISSION_OFFBOARD_LOSS_S},  # fmt: skip
                 **common,
             )  # fmt: skip
             if airborne:
