@@ -145,8 +145,10 @@ def attack_c2(ctx) -> str:
 
     n = _paced(ctx["attack_s"], 50.0, send)
     sk.close()
-    return (f"{n} datagrams in {ctx['attack_s']:.0f} s: {sent['big']} of 65,507 B PARAM_REQUEST_LIST frames, "
-            f"{sent['zeros']} of 65,507 zeros, {sent['small']} of {len(small)} B PARAM_REQUEST_LIST frames")
+    return (
+        f"{n} datagrams in {ctx['attack_s']:.0f} s: {sent['big']} of 65,507 B PARAM_REQUEST_LIST frames, "
+        f"{sent['zeros']} of 65,507 zeros, {sent['small']} of {len(small)} B PARAM_REQUEST_LIST frames"
+    )
 
 
 def attack_c3(ctx) -> str:
@@ -187,8 +189,10 @@ def attack_c3(ctx) -> str:
             except BlockingIOError:
                 break
         s.close()
-    return (f"{n_garbage} one-byte datagrams from 2,000 sources in {garbage_s:.2f} s, then HEARTBEATs from 40 "
-            f"sources to every link: {got} datagrams came back to them in {ctx['attack_s']:.0f} s")
+    return (
+        f"{n_garbage} one-byte datagrams from 2,000 sources in {garbage_s:.2f} s, then HEARTBEATs from 40 "
+        f"sources to every link: {got} datagrams came back to them in {ctx['attack_s']:.0f} s"
+    )
 
 
 def attack_c4(ctx) -> str:
@@ -267,8 +271,16 @@ def live_case(name: str, args, root: Path) -> dict:
     if name == "c5":
         st = json.loads((out / "sim" / "sim_stats.json").read_text()) if (out / "sim" / "sim_stats.json").exists() \
             else {}  # fmt: skip
-        flushed = [p for p in ("sim/sim_stats.json", "sim/truth.npz", "sim/telemetry.tlog",
-                               *[f"agents/uav_{i:02d}.json" for i in range(N_VEHICLES)]) if (out / p).exists()]
+        flushed = [
+            p
+            for p in (
+                "sim/sim_stats.json",
+                "sim/truth.npz",
+                "sim/telemetry.tlog",
+                *[f"agents/uav_{i:02d}.json" for i in range(N_VEHICLES)],
+            )
+            if (out / p).exists()
+        ]
         row.update(rtf=st.get("realtime_factor"), lag_max_ms=st.get("step_lag_ms_max"),
                    counted=f"{len(ctx.get('left', []))} processes left after 30 s; flushed: {len(flushed)} of "
                            f"{3 + N_VEHICLES} files", pos_m=None, att_deg=None,
@@ -364,15 +376,19 @@ def main() -> int:
     print(f"\nlive cases ({SCENARIO}, {args.duration:g} s missions, free loopback ports; runs in {root}):")
     for r in rows:
         print(f"- class {r['class']} [{r['case']}]: sent {r['sent']}")
-        print(f"    exit {r['rc']}, real-time factor {_fmt(r['rtf'], '.3f')}, step lag p99/max "
-              f"{_fmt(r.get('lag_p99_ms'), '.1f')}/{_fmt(r['lag_max_ms'], '.0f')} ms, payload final "
-              f"{_fmt(r['pos_m'], '.3f')} m / {_fmt(r['att_deg'], '.2f')} deg, nothing lost: {r['nothing_lost']}")
+        print(
+            f"    exit {r['rc']}, real-time factor {_fmt(r['rtf'], '.3f')}, step lag p99/max "
+            f"{_fmt(r.get('lag_p99_ms'), '.1f')}/{_fmt(r['lag_max_ms'], '.0f')} ms, payload final "
+            f"{_fmt(r['pos_m'], '.3f')} m / {_fmt(r['att_deg'], '.2f')} deg, nothing lost: {r['nothing_lost']}"
+        )
         print(f"    counted: {r['counted']}")
     if inputs:
         print("\ninput cases (one line and exit 2 expected; a study of any duration exits 0):")
         for r in inputs:
-            print(f"- class {r['class']}: towline {r['sent']}\n    exit {r['rc']}"
-                  f"{' WITH A TRACEBACK' if r['traceback'] else ''}, wrote {r['wrote']}: {r['said']}")
+            print(
+                f"- class {r['class']}: towline {r['sent']}\n    exit {r['rc']}"
+                f"{' WITH A TRACEBACK' if r['traceback'] else ''}, wrote {r['wrote']}: {r['said']}"
+            )
     if args.json:
         args.json.write_text(json.dumps({"live": rows, "inputs": inputs}, indent=2, default=str) + "\n")
     return 0

@@ -284,8 +284,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the four corner cells, 12 s each")
     ap.add_argument("--in-process", action="store_true", help="the lockstep path in this process (private ports)")
-    ap.add_argument("--standard-ports", action="store_true",
-                    help="towline run on the standard SITL ports (default: a free loopback port plan per cell)")
+    ap.add_argument(
+        "--standard-ports",
+        action="store_true",
+        help="towline run on the standard SITL ports (default: a free loopback port plan per cell)",
+    )
     ap.add_argument("--scenario", default="ch5_three_leaders")
     ap.add_argument("--duration", type=float, default=None, help="mission seconds per cell (default 20, quick 12)")
     ap.add_argument("--jitter-frac", type=float, default=0.25, help="jitter_ms = this x delay_ms (default 0.25)")

@@ -244,7 +244,8 @@ def _print_summary(s: dict, out: Path) -> None:
         print(
             f"  landing: payload {'on the ground' if ld['payload_on_ground'] else 'NOT on the ground'} "
             f"({g(ld['final_payload_height_m'], '.3f')} m, tilt {g(ld['final_payload_tilt_deg'], '.1f')} deg), "
-            f"touchdown at {g(ld['touchdown_speed_m_s'], '.2f')} m/s; vehicles landed {sum(ld['vehicles_landed'])}/{n}, "
+            f"touchdown at {g(ld['touchdown_speed_m_s'], '.2f')} m/s; "
+            f"vehicles landed {sum(ld['vehicles_landed'])}/{n}, "
             f"disarmed {sum(ld['vehicles_disarmed'])}/{n}"
             + (f" ({ld['vehicle_state_from']})" if ld.get("vehicle_state_from") else "")
         )
@@ -290,7 +291,9 @@ def _print_summary(s: dict, out: Path) -> None:
                 print(f"  px4: ULogs not read ({px4['error']})")
             else:
                 n = len(px4["instances"])
-                mood = "unhappy" if px4["unhappy"] else "no failsafe, no EKF2 validity loss, no unexpected reset in flight"
+                mood = (
+                    "unhappy" if px4["unhappy"] else "no failsafe, no EKF2 validity loss, no unexpected reset in flight"
+                )
                 print(f"  px4 ({n} instance(s), their ULogs under {out}/px4/I/log): {mood}")
                 for line in px4["unhappy"][:12]:
                     print(f"    {line}")
@@ -370,8 +373,9 @@ def cmd_sim(args) -> int:
         extra = extra or ["vehicles.model=jsbsim"]
     sc = _load(args, extra, sitl=True)
     # every user input is checked before anything is printed or started
-    faults = _faults(args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)",
-                     args.autopilot)
+    faults = _faults(
+        args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)", args.autopilot
+    )
     outages = tuple(_outage(x) for x in args.stream_outage)
     key = load_key(args.key) if args.key else None
     out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -504,7 +508,8 @@ def cmd_run(args) -> int:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     if args.autopilot == "px4" and sc.agents.leader_kind == "winch":
         raise ScenarioError(sc.source, "agents.leader_kind", "the winch leader cannot fly on PX4 v1.16: it commands "
-                            "body torques and winch tensions (SET_ACTUATOR_CONTROL_TARGET), which PX4 dropped in v1.14, "
+                            "body torques and winch tensions (SET_ACTUATOR_CONTROL_TARGET), "
+                            "which PX4 dropped in v1.14, "
                             "and PX4 has no airframe for a fully actuated body; use the embedded autopilot "
                             "(docs/winch-leader-sitl.md)")  # fmt: skip
     from sim_bridge.server import check_simulable
@@ -703,8 +708,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--angle-deg", type=_finite, required=True, help="desired payload rotation angle")
     p.add_argument("--axis", required=True, metavar="X,Y,Z", help="rotation axis, e.g. 3,2,1")
     p.add_argument("--dz", type=_finite, metavar="M", help="vertical distance leader -> payload (default 1.5 m)")
-    p.add_argument("--mass-kg", type=_positive("a mass in kg"), default=10.0,
-                   help="payload mass for the 6-2-5 geometry (default 10)")
+    p.add_argument(
+        "--mass-kg",
+        type=_positive("a mass in kg"),
+        default=10.0,
+        help="payload mass for the 6-2-5 geometry (default 10)",
+    )
     p.add_argument("--scenario", metavar="SCENARIO", help="take geometry and mass from a chapter 6 scenario")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", action="store_true")
@@ -747,7 +756,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats", metavar="FILE", help="write the agent's statistics (JSON) here at exit")
     p.add_argument("--local-origin", metavar="N,E,D",
                    help="where the vehicle's LOCAL_NED origin is in the shared frame, m (towline run: the spawn "
-                        "point); default: the vehicle's GPS_GLOBAL_ORIGIN (1e-7 deg latitude/longitude: ~1 cm steps)")  # fmt: skip
+                        "point); default: the vehicle's GPS_GLOBAL_ORIGIN "
+                        "(1e-7 deg latitude/longitude: ~1 cm steps)")  # fmt: skip
     p.add_argument(
         "--command-key",
         metavar="FILE",
@@ -786,11 +796,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
     p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
                    help="embedded autopilot, or one PX4 SITL instance per vehicle (needs --px4)")  # fmt: skip
-    p.add_argument("--px4", metavar="PX4_BUILD_DIR",
-                   help="PX4 SITL build, e.g. PX4-Autopilot/build/px4_sitl_default (default: $TOWLINE_PX4_BUILD)")
+    p.add_argument(
+        "--px4",
+        metavar="PX4_BUILD_DIR",
+        help="PX4 SITL build, e.g. PX4-Autopilot/build/px4_sitl_default (default: $TOWLINE_PX4_BUILD)",
+    )
     p.add_argument("--px4-any-version", action="store_true", help="run a PX4 build other than v1.16")
-    p.add_argument("--stream-outage", action="append", default=[], metavar="T:D",
-                   help="fault injection: stop the payload stream at mission time T for D seconds (repeatable)")
+    p.add_argument(
+        "--stream-outage",
+        action="append",
+        default=[],
+        metavar="T:D",
+        help="fault injection: stop the payload stream at mission time T for D seconds (repeatable)",
+    )
     p.add_argument("--no-sensor-noise", action="store_true", help="the payload IMU reports the truth (experiments)")
     p.add_argument(
         "--ready-timeout",
@@ -818,36 +836,80 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_monitor)
 
     p = sub.add_parser("sweep", help="many studies of a scenario over a grid / random samples of fields and seeds")
-    p.add_argument("scenario", metavar="SCENARIO", nargs="?",
-                   help="a shipped scenario name or a path to a TOML file (or scenario = ... in --file)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field in every run, e.g. --set payload.mass_kg=4 (repeatable)")
-    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
-                   help="vary a field over values, every combination with the other grids, e.g. "
-                        "--grid law.k_sum=1,2.53,5 (repeatable)")
-    p.add_argument("--random", action="append", default=[], metavar="KEY=DIST:ARGS",
-                   help="draw a field: uniform:LOW,HIGH, loguniform:LOW,HIGH, int:LOW,HIGH or choice:V1,V2 "
-                        "(repeatable; needs --samples)")
-    p.add_argument("--samples", type=_arg(int, lambda n: n >= 0, "a whole number >= 0"), metavar="N",
-                   help="random draws, each run at every grid point")
-    p.add_argument("--sample-seed", type=_arg(int, lambda n: n >= 0, "a whole number >= 0"), metavar="N",
-                   help="seed of the random draws (default 0; the same seed draws the same samples)")
-    p.add_argument("--seeds", type=_count, metavar="N",
-                   help="N seeds per setting: the scenario's seed and the N-1 after it (default: its seed)")
+    p.add_argument(
+        "scenario",
+        metavar="SCENARIO",
+        nargs="?",
+        help="a shipped scenario name or a path to a TOML file (or scenario = ... in --file)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field in every run, e.g. --set payload.mass_kg=4 (repeatable)",
+    )
+    p.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="vary a field over values, every combination with the other grids, e.g. "
+        "--grid law.k_sum=1,2.53,5 (repeatable)",
+    )
+    p.add_argument(
+        "--random",
+        action="append",
+        default=[],
+        metavar="KEY=DIST:ARGS",
+        help="draw a field: uniform:LOW,HIGH, loguniform:LOW,HIGH, int:LOW,HIGH or choice:V1,V2 "
+        "(repeatable; needs --samples)",
+    )
+    p.add_argument(
+        "--samples",
+        type=_arg(int, lambda n: n >= 0, "a whole number >= 0"),
+        metavar="N",
+        help="random draws, each run at every grid point",
+    )
+    p.add_argument(
+        "--sample-seed",
+        type=_arg(int, lambda n: n >= 0, "a whole number >= 0"),
+        metavar="N",
+        help="seed of the random draws (default 0; the same seed draws the same samples)",
+    )
+    p.add_argument(
+        "--seeds",
+        type=_count,
+        metavar="N",
+        help="N seeds per setting: the scenario's seed and the N-1 after it (default: its seed)",
+    )
     p.add_argument("--seed-list", metavar="A,B,C", help="these seeds per setting")
-    p.add_argument("--file", metavar="SWEEP.toml",
-                   help="a sweep file: scenario, set, seeds (a count) or seed_list, samples, sample_seed, benchmark, "
-                        "duration_s, [grid] KEY = [V1, V2], [random] KEY = {dist = 'uniform', low = 1, high = 5}")
+    p.add_argument(
+        "--file",
+        metavar="SWEEP.toml",
+        help="a sweep file: scenario, set, seeds (a count) or seed_list, samples, sample_seed, benchmark, "
+        "duration_s, [grid] KEY = [V1, V2], [random] KEY = {dist = 'uniform', low = 1, high = 5}",
+    )
     p.add_argument("--duration", type=_seconds, metavar="S", help="simulated seconds of every run")
     p.add_argument("--benchmark", action="store_true", help="each run also flies the leader alone (amplification.*)")
-    p.add_argument("--out", metavar="DIR",
-                   help="output directory (default runs/SCENARIO-sweep-HASH: the same sweep resumes there)")
+    p.add_argument(
+        "--out", metavar="DIR", help="output directory (default runs/SCENARIO-sweep-HASH: the same sweep resumes there)"
+    )
     p.add_argument("--workers", type=_count, metavar="N", help="local pool size (default: one per core)")
-    p.add_argument("--cluster", metavar="ADDRESS",
-                   help="run on a Dask distributed scheduler, e.g. tcp://127.0.0.1:8786 (pip install '.[cluster]')")
+    p.add_argument(
+        "--cluster",
+        metavar="ADDRESS",
+        help="run on a Dask distributed scheduler, e.g. tcp://127.0.0.1:8786 (pip install '.[cluster]')",
+    )
     p.add_argument("--retry-failed", action="store_true", help="run again the runs that failed last time")
-    p.add_argument("--metric", action="append", default=[], metavar="NAME",
-                   help="a summary metric to plot, e.g. payload.settling_time_s (repeatable; default: the main ones)")
+    p.add_argument(
+        "--metric",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a summary metric to plot, e.g. payload.settling_time_s (repeatable; default: the main ones)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sweep)
 

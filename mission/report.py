@@ -127,8 +127,12 @@ def _load(directory: Path) -> tuple[dict, _Run, _Run | None, dict]:
     try:
         meta, arrays = read_trace(trace)
     except Exception as exc:  # noqa: BLE001 - a damaged or foreign file is the user's input: one clear line
-        raise ScenarioError(str(trace), "trace", f"not a readable towline trace ({type(exc).__name__}: {exc}); "
-                                                 "expected the trace.npz a towline study or run writes") from None
+        raise ScenarioError(
+            str(trace),
+            "trace",
+            f"not a readable towline trace ({type(exc).__name__}: {exc}); "
+            "expected the trace.npz a towline study or run writes",
+        ) from None
     summary: dict = {}
     sp = directory / "summary.json"
     if sp.is_file():

@@ -24,7 +24,6 @@ from towline.commands import ReferenceChange
 from towline.measurement import continuous_quat
 from towline.scenario import Scenario
 
-
 log = logging.getLogger(__name__)
 # an airborne mission starts "as planned" if the payload is this close to where the run set it up: ten times
 # the pose noise of the stream, far below the metres a slow start sank it (issue 15, class 12)
@@ -168,8 +167,11 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     err = s["sitl"]["start_pose_error_m"]
     s["sitl"]["started_as_planned"] = None if err is None else bool(err <= START_POSE_TOLERANCE_M)
     if err is not None and err > START_POSE_TOLERANCE_M:
-        log.warning("the mission did not start as planned: the payload was %.2f m from where the run set it up "
-                    "(the vehicles held in the autopilots' hold while the agents connected)", err)
+        log.warning(
+            "the mission did not start as planned: the payload was %.2f m from where the run set it up "
+            "(the vehicles held in the autopilots' hold while the agents connected)",
+            err,
+        )
     s["sitl"]["stall_count"] = sim_stats.get("stall_count")
     s["sitl"]["stall_max_ms"] = sim_stats.get("stall_max_ms")
     # leader liveness (agents.liveness): which follower declared which leader lost, and the weakest any

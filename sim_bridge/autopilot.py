@@ -46,7 +46,8 @@ see mode changes within milliseconds; forced arming (param2 = 21196) skips the c
 
 Hostile traffic (issue 15) costs a bounded amount per ``poll``: a datagram longer than PX4's receive
 buffer (``MAX_DATAGRAM_BYTES``) is dropped whole (``oversized``), each link reads at most
-``POLL_MAX_BYTES`` and stops after ``POLL_BUDGET_S`` (the rest waits in the socket for the next poll; each cut is counted in the link's ``budget_hits``); a parameter list (34 replies) is sent at most
+``POLL_MAX_BYTES`` and stops after ``POLL_BUDGET_S`` (the rest waits in the socket for the next poll; each cut
+is counted in the link's ``budget_hits``); a parameter list (34 replies) is sent at most
 once per ``PARAM_LIST_INTERVAL_S`` per requesting system/component and ``PARAM_LISTS_PER_INTERVAL`` times per
 link (further requests: ``rate_limited``).  Only an address that sent a whole, valid MAVLink frame becomes a
 peer, and a link keeps at most ``MAX_PEERS`` of them (more: ``peers_refused``, logged once per link).
@@ -459,7 +460,9 @@ MAX_ALT_M = 1e5  # |altitude| a command may ask for: HOME_POSITION / GLOBAL_POSI
 # Physical ranges of what an offboard setpoint may ask for (issue 15): finite but absurd values are refused and
 # counted in ``rejected["out_of_range"]``, as NaN is.  Generous on purpose: no client flying this vehicle wants
 # more, so a valid setpoint is never refused.
-MAX_SETPOINT_DISTANCE_M = 5000.0  # |local position| per axis: the flat-earth mapping (towline.geo) holds within a few km
+MAX_SETPOINT_DISTANCE_M = (
+    5000.0  # |local position| per axis: the flat-earth mapping (towline.geo) holds within a few km
+)
 MAX_SETPOINT_SPEED_M_S = 40.0  # |velocity|: twice the highest MPC_XY_VEL_MAX may be set to (20 m/s)
 SETPOINT_THRUST_MARGIN = 2.0  # |a - g e3| <= this x max thrust / mass: a = F/m + g e3 with twice the thrust there is
 MAX_SETPOINT_YAW_RAD = 2.0 * math.pi  # MAVLink's yaw is -pi..pi; 0..2 pi clients are common
@@ -681,8 +684,19 @@ class EmbeddedAutopilot:
 
         # counters
         self.rejected: dict[str, int] = {
-            k: 0 for k in ("malformed", "nonfinite", "out_of_range", "force", "frame", "incomplete", "unsupported",
-                           "other_target", "oversized", "rate_limited")
+            k: 0
+            for k in (
+                "malformed",
+                "nonfinite",
+                "out_of_range",
+                "force",
+                "frame",
+                "incomplete",
+                "unsupported",
+                "other_target",
+                "oversized",
+                "rate_limited",
+            )
         }
         self.commands: dict[int, int] = {}
         self.command_results: dict[int, int] = {}
@@ -1261,7 +1275,7 @@ class EmbeddedAutopilot:
             return False
         if not (tm & TM_AX and tm & TM_AY and tm & TM_AZ):
             ax, ay = (0.0 if tm & TM_AX else m.afx), (0.0 if tm & TM_AY else m.afy)
-            az = (0.0 if tm & TM_AZ else m.afz - GRAVITY_M_S2)
+            az = 0.0 if tm & TM_AZ else m.afz - GRAVITY_M_S2
             a_max = SETPOINT_THRUST_MARGIN * self.max_thrust_N / self.mass_kg
             if ax * ax + ay * ay + az * az > a_max * a_max:
                 return False

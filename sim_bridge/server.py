@@ -220,8 +220,12 @@ def check_port_plan(sc: Scenario, n_vehicles: int, ports: dict) -> None:
         port_plan(n_vehicles, **ports)
     except ValueError as exc:
         key = "vehicles.count" if sc.free_flight else "agents.n_followers"
-        raise ScenarioError(sc.source, key, f"{n_vehicles} vehicles do not fit the port plan: {exc}; allowed: at "
-                                            f"most {max_vehicles(**ports)} vehicles with these ports") from None
+        raise ScenarioError(
+            sc.source,
+            key,
+            f"{n_vehicles} vehicles do not fit the port plan: {exc}; allowed: at "
+            f"most {max_vehicles(**ports)} vehicles with these ports",
+        ) from None
 
 
 def check_simulable(sc: Scenario) -> None:
@@ -320,7 +324,8 @@ class SimServer:
         o = self.opts
         return {"payload_stream": o.payload_stream_dest[1], "monitor": o.monitor_dest[1], "gcs": o.gcs_port,
                 "offboard_local_base": o.offboard_local_base, "offboard_remote_base": o.offboard_remote_base,
-                "offboard_remote_high_base": o.offboard_remote_high_base, "gcs_local_base": o.gcs_local_base}  # fmt: skip
+                "offboard_remote_high_base": o.offboard_remote_high_base,
+                "gcs_local_base": o.gcs_local_base}  # fmt: skip
 
     def _make_vehicle(self, position: Array, velocity: Array, yaw: float = 0.0):
         v = self.sc.vehicles
@@ -826,9 +831,17 @@ class SimServer:
                     )  # fmt: skip
                     next_stats += self.opts.stats_interval_s
                     if self.stats.stall_count > stalls_logged:  # stalls the rate limit kept out of the log
-                        log.warning("STALL: %d more step(s) late by > %.0f ms since the last report, the worst %.0f ms",
-                                    self.stats.stall_count - stalls_logged, STALL_S * 1e3, worst_unlogged * 1e3)
-                        stall_logged_at, stalls_logged, worst_unlogged = time.perf_counter(), self.stats.stall_count, 0.0
+                        log.warning(
+                            "STALL: %d more step(s) late by > %.0f ms since the last report, the worst %.0f ms",
+                            self.stats.stall_count - stalls_logged,
+                            STALL_S * 1e3,
+                            worst_unlogged * 1e3,
+                        )
+                        stall_logged_at, stalls_logged, worst_unlogged = (
+                            time.perf_counter(),
+                            self.stats.stall_count,
+                            0.0,
+                        )
                     self._report_refusals()
                     self._flush_truth_chunk()
                     gc.collect(0)

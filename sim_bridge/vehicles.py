@@ -51,12 +51,12 @@ class VehicleState:
 class VehicleCommand:
     """What the vehicle must produce.
 
-    force_N (3,) world: the thrust force (gravity excluded), e.g. ``m (a_sp - g e3)`` for an
-    acceleration setpoint ``a_sp`` (DESIGN.md: a = F/m + g e3); ``yaw_rad`` the heading to
-    hold.  ``motors_on`` False: disarmed, no thrust.  For SET_ATTITUDE_TARGET the autopilot
-    fills ``attitude_wxyz`` and ``thrust_fraction`` (0..1 of max thrust along body -z)
-    instead, and leaves ``force_N`` as the equivalent world force.  The winch leader's autopilot
-(``sim_bridge.winch_autopilot``) adds the body torque and the winch tensions."""
+        force_N (3,) world: the thrust force (gravity excluded), e.g. ``m (a_sp - g e3)`` for an
+        acceleration setpoint ``a_sp`` (DESIGN.md: a = F/m + g e3); ``yaw_rad`` the heading to
+        hold.  ``motors_on`` False: disarmed, no thrust.  For SET_ATTITUDE_TARGET the autopilot
+        fills ``attitude_wxyz`` and ``thrust_fraction`` (0..1 of max thrust along body -z)
+        instead, and leaves ``force_N`` as the equivalent world force.  The winch leader's autopilot
+    (``sim_bridge.winch_autopilot``) adds the body torque and the winch tensions."""
 
     force_N: Array
     yaw_rad: float = 0.0

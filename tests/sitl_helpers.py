@@ -175,8 +175,12 @@ def free_port_bases(count: int, start: int = 30000, stop: int = 60000) -> dict[s
     for b in range(start, stop, 3 * w + 10):
         ports = [b + j * w + k for j in range(3) for k in range(count)]
         if all(udp_port_free(p) for p in ports):
-            return {"offboard_local_base": b, "offboard_remote_base": b + w, "offboard_remote_base_high": b + w,
-                    "gcs_local_base": b + 2 * w}
+            return {
+                "offboard_local_base": b,
+                "offboard_remote_base": b + w,
+                "offboard_remote_base_high": b + w,
+                "gcs_local_base": b + 2 * w,
+            }
     raise RuntimeError("no free port block")
 
 
@@ -196,8 +200,9 @@ def free_run_ports(count: int = 3) -> dict[str, int]:
 class MavClient:
     """A pymavlink endpoint on its own UDP socket (sysid 245, compid 190 like a GCS/MAVSDK)."""
 
-    def __init__(self, bind_port: int = 0, dest: tuple[str, int] | None = None, sysid: int = 245,
-                 compid: int = 190) -> None:
+    def __init__(
+        self, bind_port: int = 0, dest: tuple[str, int] | None = None, sysid: int = 245, compid: int = 190
+    ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self.sock.bind((HOST, bind_port))
@@ -247,8 +252,9 @@ class MavClient:
 
 # ----------------------------------------------------------------------------- lockstep sim
 def make_vehicle(start_ned=(0.0, 0.0, 0.0), mass_kg: float = MASS_KG) -> PointVehicle:
-    return PointVehicle(mass_kg, THRUST_TO_WEIGHT * mass_kg * GRAVITY_M_S2, math.radians(MAX_TILT_DEG),
-                        np.array(start_ned, dtype=float))
+    return PointVehicle(
+        mass_kg, THRUST_TO_WEIGHT * mass_kg * GRAVITY_M_S2, math.radians(MAX_TILT_DEG), np.array(start_ned, dtype=float)
+    )
 
 
 def make_autopilot(instance: int, vehicle: PointVehicle, **kw) -> EmbeddedAutopilot:
@@ -320,8 +326,9 @@ class SitlRunner:
     EmbeddedAutopilot in real time: physics at ``dt_s`` (1 kHz), paced to the wall clock,
     polling and streaming every step; the autopilot runs its controller at its own rate."""
 
-    def __init__(self, instance: int, *, gcs_port: int, start_ned=(0.0, 0.0, 0.0), dt_s: float = 0.001,
-                 **autopilot_kw) -> None:
+    def __init__(
+        self, instance: int, *, gcs_port: int, start_ned=(0.0, 0.0, 0.0), dt_s: float = 0.001, **autopilot_kw
+    ) -> None:
         self.vehicle = make_vehicle(start_ned)
         self.autopilot = make_autopilot(instance, self.vehicle, gcs_remote_port=gcs_port, **autopilot_kw)
         self.dt = dt_s

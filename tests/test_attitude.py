@@ -285,10 +285,12 @@ def test_fast_paths_match_batch_paths(ss, vs):
     assert mrp_kinematics(S[None]).shape == (1, len(ss), 3, 3)
     assert so3_exp(V[None]).shape == (1, len(vs), 3, 3)
     np.testing.assert_allclose(so3_exp(V), np.stack([so3_exp(v) for v in V]), rtol=1e-15, atol=1e-15)
-    np.testing.assert_allclose(dcm_to_mrp(mrp_to_dcm(S)), np.stack([dcm_to_mrp(mrp_to_dcm(s)) for s in ss]),
-                               rtol=1e-15, atol=1e-15)
-    np.testing.assert_allclose(rotation_angle_rad(mrp_to_dcm(S)),
-                               [rotation_angle_rad(mrp_to_dcm(s)) for s in ss], rtol=1e-15, atol=1e-15)
+    np.testing.assert_allclose(
+        dcm_to_mrp(mrp_to_dcm(S)), np.stack([dcm_to_mrp(mrp_to_dcm(s)) for s in ss]), rtol=1e-15, atol=1e-15
+    )
+    np.testing.assert_allclose(
+        rotation_angle_rad(mrp_to_dcm(S)), [rotation_angle_rad(mrp_to_dcm(s)) for s in ss], rtol=1e-15, atol=1e-15
+    )
 
 
 def _rk4_mrp(s0, omega, t_end, n):
@@ -328,8 +330,9 @@ def test_mrp_kinematics_dot_is_the_time_derivative(s, sd):
     # round-off of O(|Xi| eps / h) ~ 20 * 2e-16 / 1e-3 ~ 5e-12 remains
     np.testing.assert_allclose(mrp_kinematics_dot(s, sd), fd, atol=1e-9)
     # batch path
-    np.testing.assert_allclose(mrp_kinematics_dot(s[None], sd[None])[0], mrp_kinematics_dot(s, sd), rtol=1e-15,
-                               atol=1e-15)
+    np.testing.assert_allclose(
+        mrp_kinematics_dot(s[None], sd[None])[0], mrp_kinematics_dot(s, sd), rtol=1e-15, atol=1e-15
+    )
 
 
 # --- angles and errors -------------------------------------------------------------------

@@ -41,8 +41,12 @@ from sim_bridge.autopilot import (
 from sim_bridge.vehicles import GRAVITY_M_S2, VehicleState
 
 R = mavlink  # constants
-ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED = (R.MAV_RESULT_ACCEPTED, R.MAV_RESULT_TEMPORARILY_REJECTED,
-                                                R.MAV_RESULT_DENIED, R.MAV_RESULT_UNSUPPORTED)
+ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED = (
+    R.MAV_RESULT_ACCEPTED,
+    R.MAV_RESULT_TEMPORARILY_REJECTED,
+    R.MAV_RESULT_DENIED,
+    R.MAV_RESULT_UNSUPPORTED,
+)
 HOLD_MODE = (4, 3)
 NAN = float("nan")
 
@@ -77,8 +81,16 @@ def command(sim, client, cmd, *params, target=None):
     return None if ack is None else ack.result
 
 
-def sp_local(sysid, mask, frame=R.MAV_FRAME_LOCAL_NED, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0),
-             acc=(0.0, 0.0, 0.0), yaw=0.0, yaw_rate=0.0):
+def sp_local(
+    sysid,
+    mask,
+    frame=R.MAV_FRAME_LOCAL_NED,
+    pos=(0.0, 0.0, 0.0),
+    vel=(0.0, 0.0, 0.0),
+    acc=(0.0, 0.0, 0.0),
+    yaw=0.0,
+    yaw_rate=0.0,
+):
     return R.MAVLink_set_position_target_local_ned_message(0, sysid, 1, frame, mask, *pos, *vel, *acc, yaw, yaw_rate)
 
 
@@ -109,10 +121,22 @@ def heartbeats(client, sysid=None):
 
 
 def quat_from_euler(roll, pitch, yaw):
-    cr, sr, cp, spi, cy, sy = (math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2),
-                               math.cos(yaw / 2), math.sin(yaw / 2))
-    return np.array([cr * cp * cy + sr * spi * sy, sr * cp * cy - cr * spi * sy, cr * spi * cy + sr * cp * sy,
-                     cr * cp * sy - sr * spi * cy])
+    cr, sr, cp, spi, cy, sy = (
+        math.cos(roll / 2),
+        math.sin(roll / 2),
+        math.cos(pitch / 2),
+        math.sin(pitch / 2),
+        math.cos(yaw / 2),
+        math.sin(yaw / 2),
+    )
+    return np.array(
+        [
+            cr * cp * cy + sr * spi * sy,
+            sr * cp * cy - cr * spi * sy,
+            cr * spi * cy + sr * cp * sy,
+            cr * cp * sy - sr * spi * cy,
+        ]
+    )
 
 
 def yaw_of(q):
@@ -169,9 +193,13 @@ def test_every_command_is_acknowledged(make_sim):
 
     check(R.MAV_CMD_REQUEST_MESSAGE, R.MAVLINK_MSG_ID_AUTOPILOT_VERSION, expect=ACCEPTED)
     av = client.take("AUTOPILOT_VERSION")[-1]
-    need = (R.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | R.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-            | R.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | R.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-            | R.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+    need = (
+        R.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        | R.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+        | R.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+        | R.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+        | R.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    )
     assert av.capabilities & need == need and not av.capabilities & R.MAV_PROTOCOL_CAPABILITY_MISSION_INT
     check(R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1, expect=ACCEPTED)
     assert client.take("AUTOPILOT_VERSION")
@@ -217,8 +245,23 @@ def test_every_command_is_acknowledged(make_sim):
 
     # COMMAND_INT: set home to a given place, an unsupported one
     lat, lon, alt = ned_to_geodetic(*ap.origin, (20.0, -10.0, 0.0))
-    client.send(R.MAVLink_command_int_message(ap.sysid, 1, R.MAV_FRAME_GLOBAL, R.MAV_CMD_DO_SET_HOME, 0, 0,
-                                              0, 0, 0, NAN, round(lat * 1e7), round(lon * 1e7), alt + 3.0))
+    client.send(
+        R.MAVLink_command_int_message(
+            ap.sysid,
+            1,
+            R.MAV_FRAME_GLOBAL,
+            R.MAV_CMD_DO_SET_HOME,
+            0,
+            0,
+            0,
+            0,
+            0,
+            NAN,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            alt + 3.0,
+        )
+    )
     ack = sim.wait_for(client, "COMMAND_ACK", lambda m: m.command == R.MAV_CMD_DO_SET_HOME)
     assert ack.result == ACCEPTED and ack.target_system == 245 and ack.target_component == 190
     home = sim.wait_for(client, "HOME_POSITION")
@@ -326,10 +369,12 @@ def test_nan_setpoints_are_ignored_and_counted(make_sim):
     ap = sim.ap
     good = sp_local(ap.sysid, MASK_VELOCITY, vel=(1.0, 0.0, 0.0))
     start_offboard(sim, client, good)
-    bad = [sp_local(ap.sysid, MASK_VELOCITY, vel=(NAN, 0.0, 0.0)),
-           sp_local(ap.sysid, MASK_VELOCITY, vel=(1.0, 0.0, 0.0), yaw=math.inf),
-           sp_local(ap.sysid, MASK_ACCELERATION, acc=(0.0, NAN, 0.0)),
-           sp_attitude(ap.sysid, (NAN, 0.0, 0.0, 0.0), 0.5)]
+    bad = [
+        sp_local(ap.sysid, MASK_VELOCITY, vel=(NAN, 0.0, 0.0)),
+        sp_local(ap.sysid, MASK_VELOCITY, vel=(1.0, 0.0, 0.0), yaw=math.inf),
+        sp_local(ap.sysid, MASK_ACCELERATION, acc=(0.0, NAN, 0.0)),
+        sp_attitude(ap.sysid, (NAN, 0.0, 0.0, 0.0), 0.5),
+    ]
     for i in range(200):  # 4 s: good and bad interleaved
         client.send(good if i % 2 else bad[i % 4])
         sim.advance(0.02)
@@ -507,8 +552,9 @@ def test_parameters_are_served_and_used(make_sim):
     assert sysid_bits == ap.sysid
 
     def pset(name, value, ptype=R.MAV_PARAM_TYPE_REAL32):
-        wire = float(np.array([value], dtype=np.int32).view(np.float32)[0]) if ptype == R.MAV_PARAM_TYPE_INT32 \
-            else value
+        wire = (
+            float(np.array([value], dtype=np.int32).view(np.float32)[0]) if ptype == R.MAV_PARAM_TYPE_INT32 else value
+        )
         client.send(R.MAVLink_param_set_message(ap.sysid, 1, name.encode(), wire, ptype))
         return sim.wait_for(client, "PARAM_VALUE", lambda m: m.param_id == name)
 
@@ -534,12 +580,19 @@ def test_parameters_are_served_and_used(make_sim):
 def test_local_and_global_positions_agree_through_the_origin(make_sim):
     origin = (47.397742, 8.545594, 488.0)
     start = np.array([10.0, -5.0, 0.0])
-    sim, client = make_sim(start=tuple(start), origin_lat_deg=origin[0], origin_lon_deg=origin[1],
-                           origin_alt_m=origin[2])
+    sim, client = make_sim(
+        start=tuple(start), origin_lat_deg=origin[0], origin_lon_deg=origin[1], origin_alt_m=origin[2]
+    )
     ap = sim.ap
     yaw = math.radians(30.0)
-    state = VehicleState(np.array([13.0, -1.0, -4.0]), np.array([1.0, 2.0, -0.5]),
-                         np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]), np.zeros(3), np.zeros(3), False)
+    state = VehicleState(
+        np.array([13.0, -1.0, -4.0]),
+        np.array([1.0, 2.0, -0.5]),
+        np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]),
+        np.zeros(3),
+        np.zeros(3),
+        False,
+    )
     client.pump()
     client.inbox.clear()
     for k in range(120):  # 2.4 s of telemetry about this one state
@@ -571,8 +624,12 @@ def test_local_and_global_positions_agree_through_the_origin(make_sim):
     aq = client.take("ATTITUDE_QUATERNION")[-1]
     assert np.allclose([aq.q1, aq.q2, aq.q3, aq.q4], state.quat_wxyz, atol=1e-7)
     sys_status = client.take("SYS_STATUS")[-1]  # what MAVSDK's health reads
-    need = (R.MAV_SYS_STATUS_SENSOR_3D_GYRO | R.MAV_SYS_STATUS_SENSOR_3D_ACCEL | R.MAV_SYS_STATUS_SENSOR_3D_MAG
-            | R.MAV_SYS_STATUS_SENSOR_GPS)
+    need = (
+        R.MAV_SYS_STATUS_SENSOR_3D_GYRO
+        | R.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+        | R.MAV_SYS_STATUS_SENSOR_3D_MAG
+        | R.MAV_SYS_STATUS_SENSOR_GPS
+    )
     assert sys_status.onboard_control_sensors_present & need == need
     assert sys_status.onboard_control_sensors_health & need == need
 

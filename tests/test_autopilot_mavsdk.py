@@ -105,8 +105,11 @@ async def fly(url: str, w: Watch, report: dict) -> None:
             await action.arm()
             await action.takeoff()
             await _until(lambda: w.mode == FlightMode.TAKEOFF or w.mode == FlightMode.HOLD, 5.0, "takeoff mode")
-            await _until(lambda: w.mode == FlightMode.HOLD and w.pv is not None and w.pv.position.down_m < -2.0,
-                         20.0, "takeoff complete (HOLD above 2 m)")
+            await _until(
+                lambda: w.mode == FlightMode.HOLD and w.pv is not None and w.pv.position.down_m < -2.0,
+                20.0,
+                "takeoff complete (HOLD above 2 m)",
+            )
             await asyncio.sleep(1.0)
             report["hover_before_offboard"] = w.samples[-1]
 

@@ -189,7 +189,7 @@ _ACTIONS = st.lists(
         st.tuples(st.just("genuine"), st.integers(1, 3000)),  # next genuine frame, dt in ticks (10 us)
         st.tuples(st.just("reordered"), st.integers(1, 80_000)),  # a genuine frame from up to 0.8 s back
         st.tuples(st.just("replay"), st.integers(0, 50)),  # re-send the k-th newest genuine frame
-        st.tuples(st.just("wrong_key"), st.integers(-10**6, 10**12)),  # forged, any timestamp offset
+        st.tuples(st.just("wrong_key"), st.integers(-(10**6), 10**12)),  # forged, any timestamp offset
         st.tuples(st.just("future_forgery"), st.integers(10**5, 2**47)),  # forged, far ahead
         st.tuples(st.just("unsigned"), st.just(0)),
         st.tuples(st.just("other_link"), st.integers(1, 255)),  # genuine, another link_id: its own stream
@@ -374,7 +374,8 @@ def _setpoints():
                       st.integers(0, 10))  # fmt: skip
     # the mode switches that put what follows through the offboard controller or the auto modes
     modes = st.sampled_from([(129, 6, 0), (129, 4, 3), (129, 4, 2), (129, 4, 6)]).map(
-        lambda mode: mavlink2.MAVLink_command_long_message(1, 1, 176, 0, *mode, 0, 0, 0, 0))
+        lambda mode: mavlink2.MAVLink_command_long_message(1, 1, 176, 0, *mode, 0, 0, 0, 0)
+    )
     return st.one_of(local, att, cmd, cmd_int, param, modes)
 
 
@@ -472,12 +473,16 @@ def _command_datagram():
     targets = st.tuples(st.sampled_from([0, 0, 1, 2, 255]), st.sampled_from([191, 191, 0, 1, 200]))
     genuine = st.builds(lambda c, t, p: _GCS(mavlink2.MAVLink_command_long_message(*t, c, 0, *p)), cmd_ids, targets,
                         params)  # fmt: skip
-    forged = st.builds(lambda p, dt: _GCS(mavlink2.MAVLink_command_long_message(0, 191, 31010, 0, *p),
-                                          ts=_GCS.ts + dt, key=WRONG_KEY), params, st.integers(-10**6, 2**46))
+    forged = st.builds(
+        lambda p, dt: _GCS(mavlink2.MAVLink_command_long_message(0, 191, 31010, 0, *p), ts=_GCS.ts + dt, key=WRONG_KEY),
+        params,
+        st.integers(-(10**6), 2**46),
+    )
     unsigned = st.builds(lambda p: mavlink2.MAVLink_command_long_message(0, 191, 31010, 0, *p).pack(
         mavlink2.MAVLink(None, 255, 190)), params)  # fmt: skip
     damaged = st.tuples(genuine, st.integers(0, 10**4)).map(
-        lambda a: a[0][: a[1] % len(a[0])] + bytes([a[0][a[1] % len(a[0])] ^ 0x10]) + a[0][a[1] % len(a[0]) + 1:])
+        lambda a: a[0][: a[1] % len(a[0])] + bytes([a[0][a[1] % len(a[0])] ^ 0x10]) + a[0][a[1] % len(a[0]) + 1 :]
+    )
     return st.one_of(genuine, genuine, forged, unsigned, damaged, st.binary(max_size=120))
 
 

@@ -126,9 +126,16 @@ def test_the_cli_prints_a_short_studys_summary(tmp_path):
 # ----------------------------------------------------------------------------- class 6: the port plan
 def test_the_standard_plan_holds_70_vehicles_and_says_so():
     std = RunPorts()
-    ports = dict(payload_stream=std.payload_stream, monitor=std.monitor, gcs=std.gcs, command=std.command,
-                 offboard_local_base=std.offboard_local_base, offboard_remote_base=std.offboard_remote_base,
-                 offboard_remote_high_base=std.offboard_remote_high_base, gcs_local_base=std.gcs_local_base)
+    ports = dict(
+        payload_stream=std.payload_stream,
+        monitor=std.monitor,
+        gcs=std.gcs,
+        command=std.command,
+        offboard_local_base=std.offboard_local_base,
+        offboard_remote_base=std.offboard_remote_base,
+        offboard_remote_high_base=std.offboard_remote_high_base,
+        gcs_local_base=std.gcs_local_base,
+    )
     # 14580 + 70 = 14650, the payload stream: the "from 71 agents on"
     assert max_vehicles(**ports) == 70
     assert len(port_plan(70, **ports)) == 4 + 3 * 70  # every port distinct
@@ -151,8 +158,16 @@ def test_a_scenario_beyond_the_plan_is_refused_before_anything_starts(tmp_path):
 @given(st.integers(1, 65535), st.integers(1, 65535), st.integers(1, 65535), st.integers(1, 65535),
        st.integers(1, 65000), st.integers(1, 65000), st.integers(1, 65000), st.integers(1, 40))  # fmt: skip
 def test_any_plan_port_plan_accepts_has_no_shared_port(ps, mon, gcs, cmd, off_l, off_r, gcs_l, n):
-    ports = dict(payload_stream=ps, monitor=mon, gcs=gcs, command=cmd, offboard_local_base=off_l,
-                 offboard_remote_base=off_r, offboard_remote_high_base=off_r, gcs_local_base=gcs_l)
+    ports = dict(
+        payload_stream=ps,
+        monitor=mon,
+        gcs=gcs,
+        command=cmd,
+        offboard_local_base=off_l,
+        offboard_remote_base=off_r,
+        offboard_remote_high_base=off_r,
+        gcs_local_base=gcs_l,
+    )
     try:
         plan = port_plan(n, **ports)
     except ValueError as e:
@@ -264,5 +279,3 @@ def test_an_unwritable_out_is_refused_before_any_work(tmp_path):
         os.chmod(tmp_path / "ro", 0o700)
         if (tmp_path / "mnt").exists():
             subprocess.run(["umount", str(tmp_path / "mnt")], capture_output=True)
-
-

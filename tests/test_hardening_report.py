@@ -42,8 +42,13 @@ def test_a_summary_that_is_not_an_object_is_one_line(study_dir, tmp_path, text, 
     (d / "summary.json").write_text(text)
     p = _report(d)
     assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
-    assert p.stderr.strip().splitlines()[-1].endswith(f"summary: holds a JSON {kind}, not the object a towline "
-                                                      "study or run writes; remove it or write it again")
+    assert (
+        p.stderr.strip()
+        .splitlines()[-1]
+        .endswith(
+            f"summary: holds a JSON {kind}, not the object a towline study or run writes; remove it or write it again"
+        )
+    )
 
 
 def test_a_file_named_figures_is_one_line(study_dir, tmp_path):
