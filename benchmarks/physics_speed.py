@@ -19,6 +19,7 @@ import numpy as np
 
 from sim_bridge.physics import towing
 from towline.payload import PayloadModel, disc_attachment_points
+from towline.winch_geometry import LeaderBodySpec
 
 INERTIA = np.diag([6.333, 6.333, 12.665])
 
@@ -31,7 +32,7 @@ def case(n: int, model: str, with_leader: bool):
     leader_state = None
     if with_leader:
         wp = disc_attachment_points(3, 0.5, [0.0, 0.0, 0.0], phase_slots=3)
-        leader = towing.LeaderBodySpec(2.0, np.diag([0.05, 0.05, 0.09]), wp * 0.4, wp)
+        leader = LeaderBodySpec(2.0, np.diag([0.05, 0.05, 0.09]), wp * 0.4, wp)
         leader_state = np.zeros(13)
         leader_state[0] = 1.0
         leader_state[4:7] = [0.0, 0.0, -2.0]

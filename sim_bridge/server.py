@@ -47,6 +47,7 @@ from towline.faults import FaultInjector, FaultSpec, stream_seed
 from towline.jsonfile import write_json_atomic
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
+from towline.winch_geometry import leader_body_from_scenario
 from towline.winch_link import BODY_MAX_FORCE_N, TORQUE_SCALE_NM
 
 log = logging.getLogger(__name__)
@@ -351,7 +352,7 @@ class SimServer:
         airborne = sc.scenario.start == "airborne"
         h = sc.scenario.start_altitude_m if airborne else 0.0
         self.hover_force = []
-        self.leader = None  # the chapter 6 winch leader body's spec (towing.LeaderBodySpec), vehicle 0
+        self.leader = None  # the chapter 6 winch leader body's spec (towline.winch_geometry.LeaderBodySpec), vehicle 0
         self._payload_damping = 0.0
         if sc.free_flight:
             self.spec = None
@@ -411,7 +412,7 @@ class SimServer:
             from sim_bridge.vehicles import LeaderBodyVehicle
 
             ws = self.opts.winch_start
-            self.leader = towing.leader_body_from_scenario(sc)
+            self.leader = leader_body_from_scenario(sc)
             xl = np.array(ws.state, dtype=float)
             xl[4:7] += x[4:7]
             # the external payload damping of 6-13: the leader alone (6-5-1); 6-5-2 removes it with followers

@@ -15,6 +15,7 @@ from scipy.linalg import block_diag
 from sim_bridge.physics import towing
 from towline.attitude import axis_angle_to_dcm, dcm_to_quat, hat, quat_to_dcm, rotation_angle_rad
 from towline.payload import PayloadModel, accel_full, adjoint_transpose, disc_attachment_points, generalized_inverse
+from towline.winch_geometry import LeaderBodySpec
 
 G = 9.81
 E3 = np.array([0.0, 0.0, 1.0])
@@ -332,7 +333,7 @@ def random_consistent_state(spec, rng):
 
 def damped_leader_spec(n=5, model="rigid", length=1.7):
     wp = disc_attachment_points(3, 0.6, [0.05, 0.0, 0.0], phase_slots=3)
-    leader = towing.LeaderBodySpec(2.0, np.diag([0.05, 0.07, 0.09]), 0.4 * wp, wp)
+    leader = LeaderBodySpec(2.0, np.diag([0.05, 0.07, 0.09]), 0.4 * wp, wp)
     payload = thesis_payload(n)
     return towing.TowingSpec(
         payload, np.linspace(0.8, 1.4, n), np.linspace(0.9, length, n), cable_model=model, leader=leader,
@@ -506,7 +507,7 @@ def test_winch_pulls_the_payload_towards_the_leader_and_clips_negative_commands(
     gives the same motion as commanding 0."""
     payload = PayloadModel(10.0, INERTIA, np.zeros((0, 3)), gravity_m_s2=0.0)
     wp = disc_attachment_points(3, 0.6, [0.0, 0.0, 0.0], phase_slots=3)
-    leader = towing.LeaderBodySpec(2.0, np.diag([0.05, 0.07, 0.09]), 0.4 * wp, wp)
+    leader = LeaderBodySpec(2.0, np.diag([0.05, 0.07, 0.09]), 0.4 * wp, wp)
     spec = towing.TowingSpec(payload, np.zeros(0), np.zeros(0), leader=leader)
     ls = np.zeros(13)
     ls[0], ls[6] = 1.0, -2.0
@@ -533,7 +534,7 @@ def test_winch_cables_outside_the_kernel_are_the_kernels_cables():
     rng = np.random.default_rng(11)
     payload = PayloadModel(10.0, INERTIA, np.zeros((0, 3)), gravity_m_s2=0.0)
     wp = disc_attachment_points(3, 0.6, [0.1, 0.0, 0.0], phase_slots=3)
-    leader = towing.LeaderBodySpec(2.0, np.diag([0.05, 0.07, 0.09]), 0.4 * wp, wp)
+    leader = LeaderBodySpec(2.0, np.diag([0.05, 0.07, 0.09]), 0.4 * wp, wp)
     spec = towing.TowingSpec(payload, np.zeros(0), np.zeros(0), leader=leader)
     for _ in range(5):
         ls = np.concatenate([dcm_to_quat(axis_angle_to_dcm(rng.normal(size=3), 0.4)), [0.2, -0.1, -1.5],

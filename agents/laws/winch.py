@@ -25,11 +25,11 @@ from numpy.typing import NDArray
 
 from agents.laws.consensus import Reference
 from agents.laws.ikp import IkpGeometry, IkpSolution, leader_reference, solve_ikp
-from sim_bridge.physics.towing import LeaderBodySpec, leader_body_from_scenario, winch_geometry
 from towline.attitude import antisym_vee, cross, dcm_to_mrp, mrp_kinematics, quat_to_dcm
 from towline.measurement import PayloadMeasurement
 from towline.payload import E3
 from towline.scenario import Scenario, ScenarioError
+from towline.winch_geometry import LeaderBodySpec, leader_body_from_scenario, winch_geometry
 
 Array = NDArray[np.float64]
 

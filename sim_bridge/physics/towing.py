@@ -61,8 +61,10 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from towline.arrays import check_inertia, frozen_array
 from towline.attitude import quat_to_dcm
-from towline.payload import PayloadModel, rim_points
+from towline.payload import PayloadModel
+from towline.winch_geometry import LeaderBodySpec, winch_geometry
 
 Array = NDArray[np.float64]
 
@@ -81,65 +83,11 @@ _NONFINITE = 2  # the state became inf/NaN: the step is too large for the stiffn
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def _frozen_array(a, shape: tuple, name: str) -> Array:
-    out = np.array(a, dtype=np.float64, copy=True)
-    if out.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {out.shape}")
-    if not np.all(np.isfinite(out)):
-        raise ValueError(f"{name} must be finite")
-    out.flags.writeable = False
-    return out
-
-
-def _check_inertia(inertia: Array, name: str) -> None:
-    if not np.allclose(inertia, inertia.T, rtol=1e-12, atol=1e-12 * np.abs(inertia).max()):
-        raise ValueError(f"{name} must be symmetric")
-    if np.linalg.eigvalsh(inertia).min() <= 0.0:
-        raise ValueError(f"{name} must be positive definite")
-
-
 def _damping_matrix(d, name: str) -> Array:
     d = np.asarray(d, dtype=np.float64)
     if d.shape == (3,):
         d = np.diag(d)
-    return _frozen_array(d, (3, 3), name)
-
-
-@dataclass(frozen=True, eq=False)
-class LeaderBodySpec:
-    """The chapter 6 leader: a rigid body tied to the payload by three winch cables.
-
-    ``mass_kg`` kg; ``inertia_kgm2`` (3, 3) about the leader CoG, leader body axes; ``attach_leader_m`` (3, 3) rows:
-    the cable points on the leader (leader body frame, from its CoG); ``attach_payload_m`` (3, 3) rows: the other ends
-    on the payload (payload body frame, from the payload CoG).  Row j of both is winch cable j.
-    """
-
-    mass_kg: float
-    inertia_kgm2: Array
-    attach_leader_m: Array
-    attach_payload_m: Array
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.mass_kg) and self.mass_kg > 0.0):
-            raise ValueError(f"leader mass_kg must be positive, got {self.mass_kg}")
-        object.__setattr__(self, "mass_kg", float(self.mass_kg))
-        object.__setattr__(self, "inertia_kgm2", _frozen_array(self.inertia_kgm2, (3, 3), "leader inertia_kgm2"))
-        _check_inertia(self.inertia_kgm2, "leader inertia_kgm2")
-        object.__setattr__(self, "attach_leader_m", _frozen_array(self.attach_leader_m, (3, 3), "attach_leader_m"))
-        object.__setattr__(self, "attach_payload_m", _frozen_array(self.attach_payload_m, (3, 3), "attach_payload_m"))
-
-
-def leader_body_from_scenario(sc) -> LeaderBodySpec:
-    """The chapter 6 leader body of a scenario's ``winch_leader`` section (a ``towline.scenario.Scenario``):
-    its cable points on rings of ``attach_leader_radius_m`` (leader) and ``attach_payload_radius_m`` (payload,
-    offset by the CoG offset b) at 0, 120 and 240 deg."""
-    w, p = sc.winch_leader, sc.payload
-    return LeaderBodySpec(
-        mass_kg=w.mass_kg,
-        inertia_kgm2=np.diag(w.inertia_kgm2),
-        attach_leader_m=rim_points(3, w.attach_leader_radius_m, np.zeros(3)),
-        attach_payload_m=rim_points(3, w.attach_payload_radius_m, np.array(p.cog_offset_m)),
-    )
+    return frozen_array(d, (3, 3), name)
 
 
 def _no_damping() -> tuple:
@@ -178,8 +126,8 @@ class TowingSpec:
         if p.ndim != 2 or p.shape[1] != 3:
             raise ValueError(f"payload.attachment_m must have shape (n, 3), got {p.shape}")
         n = p.shape[0]
-        object.__setattr__(self, "uav_mass_kg", _frozen_array(self.uav_mass_kg, (n,), "uav_mass_kg"))
-        object.__setattr__(self, "cable_length_m", _frozen_array(self.cable_length_m, (n,), "cable_length_m"))
+        object.__setattr__(self, "uav_mass_kg", frozen_array(self.uav_mass_kg, (n,), "uav_mass_kg"))
+        object.__setattr__(self, "cable_length_m", frozen_array(self.cable_length_m, (n,), "cable_length_m"))
         if np.any(self.uav_mass_kg <= 0.0):
             raise ValueError("uav_mass_kg must be positive")
         if np.any(self.cable_length_m <= 0.0):
@@ -204,7 +152,7 @@ class TowingSpec:
         )
         if not (self.payload.mass_kg > 0.0):
             raise ValueError("payload mass_kg must be positive")
-        _check_inertia(np.asarray(self.payload.inertia_kgm2, dtype=np.float64), "payload inertia_kgm2")
+        check_inertia(np.asarray(self.payload.inertia_kgm2, dtype=np.float64), "payload inertia_kgm2")
 
     @property
     def n(self) -> int:
@@ -1007,16 +955,16 @@ def initial_state(
     """
     L = layout(spec)
     x = np.zeros(L.size)
-    x[L.payload_q] = _frozen_array(payload_q, (4,), "payload_q")
-    x[L.payload_r] = _frozen_array(payload_r, (3,), "payload_r")
-    x[L.payload_omega] = _frozen_array(payload_omega, (3,), "payload_omega")
-    x[L.payload_v] = _frozen_array(payload_v, (3,), "payload_v")
-    x[L.uav_pos] = _frozen_array(uav_pos, (L.n, 3), "uav_pos").ravel()
-    x[L.uav_vel] = _frozen_array(uav_vel, (L.n, 3), "uav_vel").ravel()
+    x[L.payload_q] = frozen_array(payload_q, (4,), "payload_q")
+    x[L.payload_r] = frozen_array(payload_r, (3,), "payload_r")
+    x[L.payload_omega] = frozen_array(payload_omega, (3,), "payload_omega")
+    x[L.payload_v] = frozen_array(payload_v, (3,), "payload_v")
+    x[L.uav_pos] = frozen_array(uav_pos, (L.n, 3), "uav_pos").ravel()
+    x[L.uav_vel] = frozen_array(uav_vel, (L.n, 3), "uav_vel").ravel()
     if L.has_leader:
         if leader_state is None:
             raise ValueError("the spec has a leader body: give leader_state (13,)")
-        x[L.leader] = _frozen_array(leader_state, (13,), "leader_state")
+        x[L.leader] = frozen_array(leader_state, (13,), "leader_state")
     elif leader_state is not None:
         raise ValueError("leader_state given, but the spec has no leader body")
     for sl in (L.payload_q, L.leader_q):
@@ -1060,33 +1008,6 @@ def cable_forces_elastic(
     tension, eta = _elastic_once(x, p_o, l_c, float(spec.stiffness_N_m), float(spec.damping_N_s_m))
     f_payload = tension[:, None] * eta
     return -f_payload, f_payload, tension
-
-
-def winch_geometry(
-    leader: LeaderBodySpec,
-    R_o: Array,
-    r_o: Array,
-    omega_o: Array,
-    v_o: Array,
-    R_l: Array,
-    r_l: Array,
-    omega_l: Array,
-    v_l: Array,
-) -> tuple[Array, Array, Array]:
-    """The three winch cables' geometry (6-1) between a payload and the leader body: ``R`` (3, 3) body FRD ->
-    world NED, ``r`` m world, ``omega`` rad/s body, ``v`` m/s world, for the payload (``_o``) and the leader
-    (``_l``).  Returns the unit directions ``rho_bar_j`` (3, 3) world, payload point -> leader point (the force
-    on the payload per newton of tension), the lengths ``|rho_j|`` (3,) m and their rates d|rho_j|/dt (3,) m/s.
-    The one place outside the coupled kernel that computes them: the SITL server's cables (``winch_cables``)
-    and the leader's law (``agents.laws.winch``, 6-14) both call it."""
-    po_w, pl_w = leader.attach_payload_m @ np.asarray(R_o).T, leader.attach_leader_m @ np.asarray(R_l).T
-    rho = (np.asarray(r_l) + pl_w) - (np.asarray(r_o) + po_w)
-    length = np.linalg.norm(rho, axis=-1)
-    rho_bar = rho / np.maximum(length, 1e-12)[:, None]
-    rho_dot = (np.asarray(v_l) + np.cross(np.asarray(R_l) @ np.asarray(omega_l), pl_w)) - (
-        np.asarray(v_o) + np.cross(np.asarray(R_o) @ np.asarray(omega_o), po_w)
-    )
-    return rho_bar, length, np.sum(rho_dot * rho_bar, axis=-1)
 
 
 def winch_cables(
