@@ -293,9 +293,12 @@ class EmbeddedLoop:
 
     name = "embedded"
 
-    def __init__(self, sc, vehicle, tick_offset_steps: int = EMBEDDED_TICK_OFFSET_STEPS, command_delay_s: float = 0.0):
-        from sim_bridge.autopilot import EmbeddedAutopilot, thrust_min_fraction
-        from sim_bridge.server import AGENT_LINK_RATES_HZ, ServerOptions
+    def __init__(self, sc, vehicle, tick_offset_steps: int = EMBEDDED_TICK_OFFSET_STEPS,
+                 command_delay_s: float | None = None):  # fmt: skip
+        from sim_bridge.autopilot import EmbeddedAutopilot
+        from sim_bridge.command_pipeline import CommandPipeline
+        from sim_bridge.server import AGENT_LINK_RATES_HZ, ServerOptions, embedded_autopilot_params
+        from sim_bridge.vehicles import IDLE
 
         o = ServerOptions(vehicle="jsbsim")
         v, s = sc.vehicles, sc.scenario
@@ -303,9 +306,7 @@ class EmbeddedLoop:
         self.vehicle = vehicle
         self.ap = EmbeddedAutopilot(
             0, mass_kg=v.mass_kg, max_thrust_N=v.max_thrust_N, max_tilt_rad=math.radians(v.max_tilt_deg),
-            offboard_rates_hz=AGENT_LINK_RATES_HZ,
-            params={"MPC_TILTMAX_AIR": v.max_tilt_deg,
-                    "MPC_THR_MIN": thrust_min_fraction(v.mass_kg, v.max_thrust_N, sc.payload.gravity_m_s2)},
+            offboard_rates_hz=AGENT_LINK_RATES_HZ, params=embedded_autopilot_params(sc),
             origin_lat_deg=s.origin_lat_deg, origin_lon_deg=s.origin_lon_deg, origin_alt_m=s.origin_alt_m,
             start_ned_m=vehicle.state().position_m, control_rate_hz=o.autopilot_rate_hz, start_armed=False,
             gcs_remote_port=o.gcs_port,
@@ -313,10 +314,9 @@ class EmbeddedLoop:
         self.n_ap = max(1, int(round(1.0 / (self.dt * o.autopilot_rate_hz))))
         self.tick_offset = int(tick_offset_steps) % self.n_ap
         self.cmd = None
-        # experiments only (--embedded-command-delay-ms): the autopilot's command reaches the vehicle this much later,
-        # as PX4's staged controllers pass a setpoint on at the HIL rate (the proposed fix, tried without editing it)
-        self.delay_steps = int(round(command_delay_s / self.dt))
-        self._pending: list = []
+        # the command reaches the vehicle as in a run (the server's pipeline, PX4's staged controllers' delay);
+        # --embedded-command-delay-ms tries another
+        self.pipeline = CommandPipeline(IDLE, o.command_delay_s if command_delay_s is None else command_delay_s)
         self.lockstep = True  # nothing to wait for: every step is the autopilot's
 
     def ready(self) -> bool:
@@ -329,11 +329,8 @@ class EmbeddedLoop:
         if tick or self.cmd is None:
             self.ap.poll(t)
             self.cmd = self.ap.update(t, st)
-        cmd = self.cmd
-        if self.delay_steps:
-            self._pending.append(cmd)
-            cmd = self._pending.pop(0) if len(self._pending) > self.delay_steps else self._pending[0]
-        self.vehicle.step(self.dt, cmd, external_force_N)
+            self.pipeline.push(t, self.cmd)
+        self.vehicle.step(self.dt, self.pipeline.at(t), external_force_N)
         if tick:
             self.ap.send_telemetry(t, st)
 
@@ -343,7 +340,7 @@ class EmbeddedLoop:
     def info(self) -> dict:
         return {"autopilot": "embedded", "control_rate_hz": 1.0 / (self.n_ap * self.dt),
                 "setpoint_wait_s": self.tick_offset * self.dt,
-                "command_delay_s": self.delay_steps * self.dt}  # fmt: skip
+                "command_delay_s": self.pipeline.delay_s}  # fmt: skip
 
 
 # what the evidence needs at every sample (``--full-rate-log``): the setpoint's way through PX4 to its motors
@@ -844,8 +841,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sequences", default=",".join(SEQUENCE_NAMES))
     ap.add_argument("--speed", type=float, default=1.0, help="simulated s per wall s with PX4 (0: unpaced)")
     ap.add_argument("--full-rate-log", action="store_true", help="PX4 logs the control topics at every sample")
-    ap.add_argument("--embedded-command-delay-ms", type=float, default=0.0,
-                    help="experiments: delay the embedded autopilot's command to its vehicle")  # fmt: skip
+    ap.add_argument("--embedded-command-delay-ms", type=float, default=None,
+                    help="experiments: the embedded autopilot's command delay to its vehicle (default: a run's, "
+                         "sim_bridge.command_pipeline.PX4_PIPELINE_DELAY_S)")  # fmt: skip
     ap.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
                     help="experiments: set or override a PX4 parameter (VALUE:int for an integer one)")  # fmt: skip
     a = ap.parse_args(argv)
@@ -860,8 +858,9 @@ def main(argv: list[str] | None = None) -> int:
         log.info("flying %d sequence(s) on the %s autopilot", len(seqs), which)
         w0 = time.monotonic()
         vehicle = make_vehicle(sc)
+        delay = None if a.embedded_command_delay_ms is None else a.embedded_command_delay_ms * 1e-3
         loop = (
-            EmbeddedLoop(sc, vehicle, command_delay_s=a.embedded_command_delay_ms * 1e-3)
+            EmbeddedLoop(sc, vehicle, command_delay_s=delay)
             if which == "embedded"
             else Px4Loop(sc, vehicle, a.px4, a.out, full_rate_log=a.full_rate_log, extra_params=extra)
         )

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from sim_bridge.command_pipeline import PX4_PIPELINE_DELAY_S
 from sim_bridge.monitor_bus import MonitorPublisher
 from sim_bridge.physics import rigid_body, towing
 from sim_bridge.tlog import TlogWriter
@@ -91,6 +92,7 @@ class ServerOptions:
     offboard_remote_high_base: int = 14700
     gcs_local_base: int = 18570
     autopilot_rate_hz: float = 100.0  # PX4 runs its position controller at the estimator rate (EKF2: 100 Hz)
+    command_delay_s: float = PX4_PIPELINE_DELAY_S  # the embedded autopilot's command to its motors, as PX4's
     truth_rate_hz: float = 100.0
     stats_interval_s: float = 5.0
     ready_file: Path | None = None  # touched when the loop runs (towline run waits for it)
@@ -227,6 +229,19 @@ def check_port_plan(sc: Scenario, n_vehicles: int, ports: dict) -> None:
             f"{n_vehicles} vehicles do not fit the port plan: {exc}; allowed: at "
             f"most {max_vehicles(**ports)} vehicles with these ports",
         ) from None
+
+
+def embedded_autopilot_params(sc: Scenario) -> dict[str, float]:
+    """The parameters a towing mission sets on every embedded autopilot (on PX4: ``mission.px4_sitl.mission_params``):
+    PX4's limits set to the vehicle's (DESIGN.md) and the mission's offboard-loss time."""
+    from sim_bridge.autopilot import MISSION_OFFBOARD_LOSS_S, thrust_min_fraction
+
+    v = sc.vehicles
+    return {
+        "MPC_TILTMAX_AIR": v.max_tilt_deg,
+        "MPC_THR_MIN": thrust_min_fraction(v.mass_kg, v.max_thrust_N, sc.payload.gravity_m_s2),
+        "COM_OF_LOSS_T": MISSION_OFFBOARD_LOSS_S,
+    }
 
 
 def check_simulable(sc: Scenario) -> None:
@@ -432,7 +447,8 @@ class SimServer:
         return info
 
     def _build_autopilots(self, tap) -> None:
-        from sim_bridge.autopilot import MISSION_OFFBOARD_LOSS_S, EmbeddedAutopilot, thrust_min_fraction
+        from sim_bridge.autopilot import EmbeddedAutopilot
+        from sim_bridge.command_pipeline import CommandPipeline
 
         o, sc = self.opts, self.sc
         airborne = sc.scenario.start == "airborne"
@@ -468,16 +484,16 @@ class SimServer:
             ap = EmbeddedAutopilot(
                 i, mass_kg=sc.vehicles.mass_kg, max_thrust_N=sc.vehicles.max_thrust_N,
                 max_tilt_rad=math.radians(sc.vehicles.max_tilt_deg), offboard_rates_hz=AGENT_LINK_RATES_HZ,
-                params={"MPC_TILTMAX_AIR": sc.vehicles.max_tilt_deg,  # DESIGN: PX4's limits set to the vehicle's
-                        "MPC_THR_MIN": thrust_min_fraction(sc.vehicles.mass_kg, sc.vehicles.max_thrust_N,
-                                                           sc.payload.gravity_m_s2),
-                        "COM_OF_LOSS_T": MISSION_OFFBOARD_LOSS_S},  # fmt: skip
-                **common,
+                params=embedded_autopilot_params(sc), **common,
             )  # fmt: skip
             if airborne:
                 ap.preload_hover(self.hover_force[i])
             self.autopilots.append(ap)
         self.commands: list[VehicleCommand] = [IDLE] * len(self.vehicles)
+        # what reaches the motors: PX4's staged controllers' delay (sim_bridge.command_pipeline); the winch leader is
+        # no PX4 vehicle (its body carries winches PX4 cannot drive): its commands apply at once
+        self.pipelines = [CommandPipeline(IDLE, 0.0 if self.winch and i == 0 else o.command_delay_s)
+                          for i in range(len(self.vehicles))]  # fmt: skip
 
     # --- PX4 mode (issue 6): the server as PX4's simulator; sim_bridge.px4_hil has the protocol ------------
 
@@ -656,6 +672,7 @@ class SimServer:
             if (k + i) % n_ap == 0 or (i == 0 and self.leader is not None):
                 ap.poll(t)
                 self.commands[i] = ap.update(t, states[i])
+                self.pipelines[i].push(t, self.commands[i])
         x = self.payload_x
         if not self._stream_out(t + self.dt):
             self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], np.zeros(3))
@@ -682,9 +699,11 @@ class SimServer:
             if (k + i) % n_ap == 0 or (i == 0 and self.leader is not None):
                 ap.poll(t)
                 self.commands[i] = ap.update(t, states[i])
+                self.pipelines[i].push(t, self.commands[i])
         f_uav, f_pay, tension = self._cable_forces(states)
+        applied = [p.at(t) for p in self.pipelines]
         if self.leader is not None:
-            c = self.commands[0]
+            c = applied[0]
             lam = c.winch_tension_N if c.motors_on and c.winch_tension_N is not None else np.zeros(3)
             self._winch_applied = np.maximum(lam, 0.0)  # a winch pulls only (as towing.step clips)
             self._winch_force = rho_bar * self._winch_applied[:, None]
@@ -693,7 +712,7 @@ class SimServer:
             f_uav = np.vstack([np.zeros((1, 3)), f_uav])
         for i, v in enumerate(self.vehicles):
             if i or self.leader is None:
-                v.step(self.dt, self.commands[i], f_uav[i])
+                v.step(self.dt, applied[i], f_uav[i])
         self._payload_and_imu(t, f_pay)
         for i, ap in enumerate(self.autopilots):
             if (k + i) % n_ap == 0 or (i == 0 and self.leader is not None):

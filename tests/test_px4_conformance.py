@@ -90,6 +90,7 @@ def test_the_setpoints_carry_the_agents_masks_and_the_loads_feed_forward():
 # ----------------------------------------------------------------------------- flown on both autopilots
 
 FLOWN = ("acc_step", "acc_step_load")
+TONE = "ripple_5hz_load"  # the leaders' liveness tone, under a cable's load
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +99,7 @@ def flights(tmp_path_factory):
     (about 50 s of simulation each, PX4 on real time as towline run paces it)."""
     build = require_px4()
     out = tmp_path_factory.mktemp("conformance")
-    emb, px4 = fly_both(out, FLOWN, build, nice=5, capture=True, timeout_s=600.0)
+    emb, px4 = fly_both(out, (*FLOWN, TONE), build, nice=5, capture=True, timeout_s=600.0)
     return emb, px4
 
 
@@ -141,3 +142,20 @@ def test_the_embedded_autopilot_flies_the_acceleration_step_as_px4_does(flights,
     r = compare(emb, px4, sequences_named([name])[0])
     assert r["pos_rel"] <= TOLERANCE and r["vel_rel"] <= TOLERANCE and r["att_rel"] <= TOLERANCE, r
     assert r["att_scale_deg"] > 5.0  # PX4 did fly the step (it tilts 5.8-11.5 deg), not a hover against a hover
+
+
+@pytest.mark.px4
+def test_the_liveness_tone_reaches_the_vehicle_as_late_on_both(flights):
+    """The leaders' 5 Hz pilot tone (agents.liveness: 3 m/s^2 of acceleration setpoint along the thrust) under a
+    cable's load: the truth's vertical acceleration at 5 Hz has the same amplitude and lag on both autopilots, and
+    its velocity agrees within the issue's 10 %.  The embedded lag includes PX4's staged controllers
+    (sim_bridge.command_pipeline.PX4_PIPELINE_DELAY_S); measured 33.8 / 34.3 ms, 2.53 / 2.52 m/s^2, velocity
+    2.7 % apart; without the delay 27.8 ms and 13 %.  Tolerances: 2 ms of lag (one 2 ms physics step, on which a
+    delay falls due; PX4's setpoint waits 0-8 ms for its position controller, 4 ms on average, which the harness
+    matches only on average) and 3 % of amplitude (the 20 ms motor lag is the same model on both: measured 0.4 %)."""
+    emb, px4 = flights
+    r = compare(emb, px4, sequences_named([TONE])[0])
+    tone = r["tone"]
+    assert abs(tone["embedded_lag_ms"] - tone["px4_lag_ms"]) < 2.0, tone
+    assert tone["embedded_m_s2"] == pytest.approx(tone["px4_m_s2"], rel=0.03), tone
+    assert r["vel_rel"] <= TOLERANCE, r
