@@ -17,7 +17,6 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from agents.payload_stream import broadcast_receiver_socket
 from towline.commands import (
-    COMMAND_PORT,
     DENY_REASONS,
     REFERENCE_COMMAND,
     ReferenceChange,
@@ -30,6 +29,7 @@ from towline.mavlink_signing import (
     split_frames,
     unix_to_signing_timestamp,
 )
+from towline.wiring import COMMAND_PORT, ONBOARD_COMPID
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ class CommandReceiver:
     """Non-blocking: ``poll(now_stream_s)`` returns the reference changes accepted since the last call.
 
     key         the GCS link's 32-byte signing key (not the payload stream's)
-    sysid       this leader's system id (its vehicle's); it acks from (sysid, 191)
+    sysid       this leader's system id (its vehicle's); it acks from (sysid, ONBOARD_COMPID)
     port        UDP port the GCS broadcasts to (14652); bound with SO_REUSEADDR like the payload stream
     geofence_m  the largest reference offset from the start pose it accepts
     """
@@ -49,7 +49,7 @@ class CommandReceiver:
         self.geofence_m = float(geofence_m)
         self.sock = broadcast_receiver_socket(port, bind_addr)
         self._rx = mavlink2.MAVLink(None)
-        self._tx = signing_mavlink(key, sysid, 191)
+        self._tx = signing_mavlink(key, sysid, ONBOARD_COMPID)
         self.sysid = int(sysid)
         self.counters = {"datagrams": 0, "accepted": 0, "denied": 0, "not_for_us": 0, "malformed": 0,
                          **{v.value: 0 for v in Verdict if v is not Verdict.ACCEPTED}}  # fmt: skip
@@ -88,7 +88,7 @@ class CommandReceiver:
                 if msg.get_type() != "COMMAND_LONG" or msg.command != REFERENCE_COMMAND:
                     self.counters["not_for_us"] += 1
                     continue
-                if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, 191):
+                if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, ONBOARD_COMPID):
                     self.counters["not_for_us"] += 1
                     continue
                 params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)

@@ -37,12 +37,12 @@ from pymavlink.dialects.v20 import common as mavlink2
 from towline.attitude import quat_to_dcm
 from towline.faults import FaultInjector
 from towline.mavlink_signing import FrameView, SignatureVerifier, Verdict, split_frames
+from towline.wiring import PAYLOAD_STREAM_PORT
 
 logger = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
-PAYLOAD_STREAM_PORT = 14650
 COV21_DIAGONAL = (0, 6, 11, 15, 18, 20)  # diagonal of a 6x6 row-major upper triangle (MAVLink)
 _QUAT_NORM_TOL = 1e-3  # float32 rounding of a unit quaternion is ~1e-7; anything worse is not a rotation
 # Bounds [SI] on the fields the loop uses (issue 7): far beyond any sensor's range (MEMS accelerometers

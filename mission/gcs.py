@@ -15,13 +15,14 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mission.monitor import bus_socket
 from mission.run import BusRecorder
-from towline.commands import DENY_REASONS, ONBOARD_COMPID, REFERENCE_COMMAND, ReferenceChange
+from towline.commands import DENY_REASONS, REFERENCE_COMMAND, ReferenceChange
 from towline.mavlink_signing import SignatureVerifier, Verdict, signing_mavlink, split_frames
+from towline.wiring import MONITOR_PORT, ONBOARD_COMPID
 
 GCS_SYSID = 255  # QGroundControl's default system id
 
 
-def stream_time_from_bus(port: int = 14651, timeout_s: float = 5.0) -> float:
+def stream_time_from_bus(port: int = MONITOR_PORT, timeout_s: float = 5.0) -> float:
     """The current shared (stream) clock, read from the server's messages on the monitoring bus through
     the run logger's checks (``mission.run.BusRecorder``: the server's ids, finite values, a plausible
     clock — the bus is unsigned)."""

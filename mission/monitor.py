@@ -34,13 +34,13 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sim_bridge.autopilot import decode_px4_custom_mode
 from towline.attitude import mrp_to_dcm, rotation_angle_rad
 from towline.mavlink_signing import decode_datagram
+from towline.wiring import AUTOPILOT_COMPID, ONBOARD_COMPID, SERVER_SYSID
 
 PX4_MODES = {
     (1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (4, 1): "READY", (4, 2): "TAKEOFF", (4, 3): "HOLD",
     (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND", (6, 0): "OFFBOARD",
 }  # fmt: skip
-SERVER_SYSID = 250
-AGENT_COMPID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER  # 191: what the agents publish as (agents.agent)
+AGENT_COMPID = ONBOARD_COMPID  # 191: what the agents publish as (towline.wiring)
 
 
 def _finite(*xs) -> bool:
@@ -94,7 +94,11 @@ class MonitorState:
             if not _finite(*vals):
                 self.nonfinite += 1
                 return
-        if t == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID and msg.get_srcComponent() == 1:
+        if (
+            t == "HEARTBEAT"
+            and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
+            and msg.get_srcComponent() == AUTOPILOT_COMPID
+        ):
             v = self.vehicle(src)
             main, sub = decode_px4_custom_mode(msg.custom_mode)
             v.mode = PX4_MODES.get((main, sub if main == 4 else 0), f"{main}/{sub}")
@@ -109,7 +113,7 @@ class MonitorState:
             name = _name(msg)
             vec = np.array([msg.x, msg.y, msg.z])
             comp = msg.get_srcComponent()
-            if src == SERVER_SYSID and comp == 1:
+            if src == SERVER_SYSID and comp == AUTOPILOT_COMPID:
                 if name in ("pl_pos", "pl_mrp", "ref_pos", "ref_mrp"):
                     self.payload[name] = vec
                 elif len(name) == 7 and name[0] == "v" and name[1:3].isdigit() and name[3:] == "_pos":
@@ -121,7 +125,7 @@ class MonitorState:
             else:
                 self.unexpected_source += 1
         elif t == "NAMED_VALUE_FLOAT":
-            if src == SERVER_SYSID and msg.get_srcComponent() == 1:
+            if src == SERVER_SYSID and msg.get_srcComponent() == AUTOPILOT_COMPID:
                 self.health[_name(msg)] = float(msg.value)
             else:
                 self.unexpected_source += 1

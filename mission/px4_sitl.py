@@ -32,6 +32,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from towline.scenario import Scenario, ScenarioError
+from towline.wiring import VEHICLE_PORT_HIGH_BASE, VEHICLE_PORT_LOW_MAX
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +46,7 @@ RC_MAVLINK = """#!/bin/sh
 # PX4's own links first; PX4 sends the offboard link of every instance above 9 to 14549, which
 # separate agent processes cannot share, so those instances get one more onboard link to 14700+i.
 . "${{R}}etc/init.d-posix/px4-rc.mavlink"
-if [ "$px4_instance" -gt 9 ]; then
+if [ "$px4_instance" -gt {low_max} ]; then
 \tmavlink start -x -u $(({local_base}+px4_instance)) -r 4000000 -f -m onboard -o $(({remote_base}+px4_instance))
 fi
 """
@@ -106,7 +107,9 @@ def build_version(root: Path) -> str | None:
     return m[1] if m else None
 
 
-def prepare_instances(out: Path, count: int, remote_high_base: int = 14700, build: Px4Build | None = None) -> Path:
+def prepare_instances(
+    out: Path, count: int, remote_high_base: int = VEHICLE_PORT_HIGH_BASE, build: Px4Build | None = None
+) -> Path:
     """Instance work directories ``out/px4/<i>``, the module links of ``build`` (:func:`link_modules`) and the rc
     directory to put first on PX4's PATH."""
     if build is not None:
@@ -114,7 +117,11 @@ def prepare_instances(out: Path, count: int, remote_high_base: int = 14700, buil
     rc = out / "px4" / "rc"
     rc.mkdir(parents=True, exist_ok=True)
     script = rc / "px4-rc.mavlink"
-    script.write_text(RC_MAVLINK.format(local_base=HIGH_INSTANCE_LOCAL_BASE, remote_base=remote_high_base))
+    script.write_text(
+        RC_MAVLINK.format(
+            local_base=HIGH_INSTANCE_LOCAL_BASE, remote_base=remote_high_base, low_max=VEHICLE_PORT_LOW_MAX
+        )
+    )  # the port rule: towline.wiring
     script.chmod(0o755)
     for i in range(count):
         (out / "px4" / str(i)).mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,8 @@ port), carries the new reference and the instant all leaders switch to it togeth
 
 Each leader answers with a signed COMMAND_ACK (ACCEPTED, or DENIED with ``result_param2``
 naming the reason: see ``DENY_REASONS``) to the sender's address.  Signing and sockets live
-above (``agents.command_link``, ``mission.gcs``); this module is the pure contract.
+above (``agents.command_link``, ``mission.gcs``); this module is the pure contract.  Its port and the leaders'
+component id: ``towline.wiring`` (``COMMAND_PORT``, ``ONBOARD_COMPID``).
 """
 
 from __future__ import annotations
@@ -28,8 +29,6 @@ import numpy as np
 from towline.attitude import axis_angle_to_dcm, axis_angle_to_mrp
 
 REFERENCE_COMMAND = 31010  # MAV_CMD_USER_1
-COMMAND_PORT = 14652  # SITL: broadcast to 127.255.255.255:14652, beside the payload stream (14650) and bus (14651)
-ONBOARD_COMPID = 191
 MAX_ANGLE_RAD = math.pi  # a rotation vector longer than pi names the same attitude the short way round
 DENY_REASONS = {1: "a field is not finite", 2: "rotation angle above 180 deg", 3: "outside the geofence",
                 4: "activation time already past"}  # fmt: skip
