@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from mission.study import StudyResult
+from mission.lockstep import StudyResult
 from towline.attitude import attitude_error_deg, mrp_to_dcm, quat_to_dcm
 
 Array = NDArray[np.float64]
@@ -102,7 +102,7 @@ def leader_metrics(res: StudyResult) -> dict:
 
 def towing_leader_metrics(res: StudyResult) -> dict:
     """UAV leaders: the commanded force on the UAV body (5-8, 6-15) over [step, end]."""
-    f = res.extra.get("leader_uav_force")
+    f = res.towing.leader_uav_force if res.towing is not None else None
     sel = res.t_s >= res.scenario.reference.step_time_s
     if f is None or not f.shape[1] or not sel.any():
         return {}
@@ -117,7 +117,8 @@ def cable_metrics(res: StudyResult) -> dict:
     """Single cables (chapters 5-6): direction error to the reference eta_des (5-21, as an
     angle), tensions over the run (after the first step: the start has no tension sample)."""
     keys = ("final_direction_error_deg", "min_tension_N", "max_tension_N", "direction_settling_time_s")
-    err, ten = res.extra.get("cable_err_deg"), res.extra.get("tension")
+    towed = res.towing
+    err, ten = (towed.cable_err_deg, towed.tension) if towed is not None else (None, None)
     out = dict.fromkeys(keys)
     if err is not None and err.shape[1]:
         worst = err.max(axis=1)
@@ -130,11 +131,11 @@ def cable_metrics(res: StudyResult) -> dict:
             out["max_tension_N"] = _f(ten[1:].max())
             pushing = ten[1:] < 0.0
             out["rigid_pushing_fraction"] = _f(pushing.any(axis=1).mean())  # of steps where some cable would push
-    w = res.extra.get("winch_tension")
+    w = towed.winch_tension if towed is not None else None
     if w is not None:
         out["winch_min_tension_N"] = _f(w.min())
         out["winch_max_tension_N"] = _f(w.max())
-        out["winch_final_length_error_m"] = _f(np.abs(res.extra["winch_length_error"][-1]).max())
+        out["winch_final_length_error_m"] = _f(np.abs(towed.winch_length_error[-1]).max())
     return out
 
 

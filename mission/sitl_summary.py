@@ -8,6 +8,7 @@ inside each agent) and the cable direction error (its reference lives in the age
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from pathlib import Path
@@ -15,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.laws.setup import agent_layout, leader_agents, reference_at
+from mission.lockstep import StudyResult, TowingSeries
 from mission.metrics import summarize
-from mission.study import StudyResult
 from mission.trace import write_trace
 from sim_bridge.server import load_truth
 from towline.attitude import mrp_to_dcm, quat_to_dcm, quat_to_mrp
@@ -96,19 +97,19 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
                     for c in range(3):
                         est[:, j, part.start + c] = np.interp(t, tm, mon["xyz"][m][:, c], left=np.nan)
     e_l = np.concatenate([mrp - ref[:, :3], x[:, 4:7] - ref[:, 3:]], axis=-1)
-    extra = {
-        "tension": truth["tension"][sel], "uav_pos": pos, "leader_uav_force": truth["force"][sel][:, lr],
-        "uav_force": truth["force"][sel][:, 1:] if winch else truth["force"][sel],
-        "cable_err_deg": np.full(truth["tension"][sel].shape, np.nan), "attach_m": P,
-    }  # fmt: skip
+    towed = TowingSeries(
+        tension=truth["tension"][sel], uav_pos=pos, leader_uav_force=truth["force"][sel][:, lr],
+        uav_force=truth["force"][sel][:, 1:] if winch else truth["force"][sel],
+        cable_err_deg=np.full(truth["tension"][sel].shape, np.nan), attach_m=P,
+    )  # fmt: skip
     lfb = np.full_like(lw, np.nan)
     if winch:
-        lw, lfb = _winch_leader(sc, truth, sel, state, ref, extra)
+        lw, lfb, towed = _winch_leader(sc, truth, sel, state, ref, towed)
     res = StudyResult(
         scenario=sc, alone=False, t_s=t, state=state, mrp=mrp, ref=ref, leader_wrench=lw,
         leader_feedback=lfb, leader_error6=e_l,
         estimates=est, follower_command=cable_force[:, lay.follower_rows],
-        wall_s=0.0, extra=extra,
+        wall_s=0.0, towing=towed,
     )  # fmt: skip
     write_trace(out / "trace.npz", res, mode="sitl")  # towline report reads a run as it reads a study
     s = summarize(res)
@@ -212,10 +213,12 @@ def vehicle_refusals(autopilots: list) -> dict:
             "vehicle_receive_budget_hits": budget}  # fmt: skip
 
 
-def _winch_leader(sc: Scenario, truth, sel, state, ref, extra: dict) -> tuple[np.ndarray, np.ndarray]:
+def _winch_leader(
+    sc: Scenario, truth, sel, state, ref, towed: TowingSeries
+) -> tuple[np.ndarray, np.ndarray, TowingSeries]:
     """The chapter 6 leader from the truth, as the study records it: the winch cables' wrench at the payload CoG
     [torque body; force world] (t, 1, 6) and its part beyond the IKP's static share (the same minus
-    ``rho_bar_des lambda_des``), and into ``extra`` the applied tensions, the length errors ``|rho_i| - l_i,des``
+    ``rho_bar_des lambda_des``), and ``towed`` with the applied tensions, the length errors ``|rho_i| - l_i,des``
     against the IKP of the reference flown, the body pose and the commanded body force (6-15)."""
     from agents.laws.winch import build_winch_leader
     from sim_bridge.physics.towing import winch_cables
@@ -236,9 +239,9 @@ def _winch_leader(sc: Scenario, truth, sel, state, ref, extra: dict) -> tuple[np
         lw[k, 0] = np.concatenate([np.cross(p_o, f @ R).sum(0), f.sum(0)])
         lfb[k, 0] = np.concatenate([np.cross(p_o, fb @ R).sum(0), fb.sum(0)])
         err[k] = length - sol.cable_lengths_m
-    extra.update(winch_tension=lam, winch_length_error=err, leader_body_pose=xl[:, :7],
-                 leader_uav_force=truth["force"][sel][:, :1])  # fmt: skip
-    return lw, lfb
+    towed = dataclasses.replace(towed, winch_tension=lam, winch_length_error=err, leader_body_pose=xl[:, :7],
+                                leader_uav_force=truth["force"][sel][:, :1])  # fmt: skip
+    return lw, lfb, towed
 
 
 def _reference_changes(out: Path, leaders, mission_start_s: float) -> tuple[list[ReferenceChange], bool]:

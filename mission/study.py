@@ -13,11 +13,8 @@ wrench at the CoG (full actuation) or their force at their attachment point.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -41,70 +38,25 @@ from agents.laws.wrench import (
     gain_feedback_kernel,
     ndi_matrices_kernel,
 )
+from mission import lockstep
+from mission.lockstep import (
+    CHUNKS,
+    StudyResult,
+    flush_if_kernels_changed,
+    gain_rows,
+    measure,
+    measure_into,
+    references,
+    stack_states,
+)
+from mission.towing_study import run_towing_study
 from sim_bridge.physics import rigid_body
 from sim_bridge.physics.rigid_body import rk4_step
-from towline.attitude import dcm_to_mrp_batch, quat_to_dcm, quat_to_mrp
-from towline.measurement import PayloadMeasurement, continuous_quat
-from towline.payload import PayloadModel
+from towline.attitude import dcm_to_mrp_batch, quat_to_dcm
 from towline.scenario import Scenario
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
-
-
-@dataclass
-class StudyResult:
-    """Time series at the control rate (k = 0..N-1 at t_s[k]); frames as in the names.
-
-    state (N, 13)            payload [q_wxyz, r_world, Omega_body, v_world] at t_k
-    mrp (N, 3)               payload MRPs on the continuous branch
-    ref (N, 6)               leader reference [sigma_des; r_des]
-    leader_wrench (N, nl, 6) applied [tau_body N m; F_world N] at the CoG
-    leader_feedback (N, nl, 6) the same without the compensation share
-    leader_error6 (N, 6)     the true tracking error e_l (the followers' target)
-    estimates (N, nf, 6)     followers' tracking-error estimates e_i
-    follower_command (N, nf, 3|6)  world force at p_i (force) or CoG wrench (wrench)
-    """
-
-    scenario: Scenario
-    alone: bool
-    t_s: Array
-    state: Array
-    mrp: Array
-    ref: Array
-    leader_wrench: Array
-    leader_feedback: Array
-    leader_error6: Array
-    estimates: Array
-    follower_command: Array
-    wall_s: float = 0.0
-    model: PayloadModel | None = field(default=None, repr=False)
-    extra: dict = field(default_factory=dict, repr=False)  # towing series (mission.towing_study)
-
-
-def stack_states(states: list):
-    """Observer states recorded per step -> one state stacked over time (leading axis N),
-    for plain arrays and for tuple states (the geometric observer's (E, e_r))."""
-    if isinstance(states[0], tuple):
-        return type(states[0])(*(np.stack(parts) for parts in zip(*states, strict=True)))
-    return np.stack(states)
-
-
-def measure(t_s: float, x: Array, accel: Array | None, q_prev: Array | None) -> tuple[PayloadMeasurement, Array]:
-    """Truth -> measurement; returns it with the sign-continuous quaternion used."""
-    q = continuous_quat(x[rigid_body.Q], q_prev)
-    R = quat_to_dcm(q)
-    meas = PayloadMeasurement(
-        t_s=t_s,
-        sigma=quat_to_mrp(q),
-        R=R,
-        omega_rad_s=x[rigid_body.OMEGA].copy(),
-        position_m=x[rigid_body.R_POS].copy(),
-        velocity_m_s=x[rigid_body.VEL].copy(),
-        omega_dot_rad_s2=None if accel is None else accel[:3].copy(),
-        accel_m_s2=None if accel is None else accel[3:].copy(),
-    )
-    return meas, q
 
 
 def run_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled: bool = True) -> StudyResult:
@@ -114,8 +66,6 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled
     laws' compiled forms), else step by step in Python through the agents' own per-agent laws, the form
     tests hold the compiled one to."""
     if sc.towed:
-        from mission.towing_study import run_towing_study
-
         return run_towing_study(sc, alone, progress, compiled)
     if compiled:
         return _run_compiled(sc, alone, progress)
@@ -245,33 +195,6 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled
 # --- the compiled closed loop (chapters 2-4) ----------------------------------------------------------
 
 FAMILY_CODES = {"mrp_acceleration": 0, "geometric_acceleration": 1, "mrp_velocity": 2, "ndi_velocity": 3}
-CHUNKS = 10  # the loop returns to Python ten times: progress lines, and nothing else
-
-
-@njit(cache=True)
-def _measure_into(x, q_prev, first, q, R, sigma, nu):
-    """The compiled loops' ``measure``: the payload state ``x`` (13,: quaternion w x y z body -> world, position,
-    body twist) read as the laws see it -- the quaternion on the previous one's hemisphere (``q_prev``, updated;
-    the first on w >= 0), ``R`` (3, 3) body -> world, the MRPs ``sigma`` (3,) and the twist ``nu`` (6,)."""
-    dot = x[0] * q_prev[0] + x[1] * q_prev[1] + x[2] * q_prev[2] + x[3] * q_prev[3]
-    flip = (x[0] < 0.0) if first else (dot < 0.0)
-    for j in range(4):
-        q[j] = -x[j] if flip else x[j]
-        q_prev[j] = q[j]
-    w, qx, qy, qz = q[0], q[1], q[2], q[3]
-    R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-    R[0, 1] = 2 * (qx * qy - w * qz)
-    R[0, 2] = 2 * (qx * qz + w * qy)
-    R[1, 0] = 2 * (qx * qy + w * qz)
-    R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-    R[1, 2] = 2 * (qy * qz - w * qx)
-    R[2, 0] = 2 * (qx * qz - w * qy)
-    R[2, 1] = 2 * (qy * qz + w * qx)
-    R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
-    for j in range(3):
-        sigma[j] = q[1 + j] / (1.0 + q[0])
-        nu[j] = x[7 + j]
-        nu[3 + j] = x[10 + j]
 
 
 @njit(cache=True)
@@ -313,8 +236,8 @@ def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, e
     E_new = np.empty((n_f, 3, 3))
     er_new = np.empty((n_f, 3))
     for k in range(k0, k1):
-        # measure (study.measure): the quaternion on the previous one's hemisphere, R, MRPs, twist
-        _measure_into(x, q_prev, k == 0, q, R, sigma, nu)
+        # measure (lockstep.measure): the quaternion on the previous one's hemisphere, R, MRPs, twist
+        measure_into(x, q_prev, k == 0, q, R, sigma, nu)
         for j in range(3):
             nu_dot[j] = accel[j]
             nu_dot[3 + j] = accel[3 + j]
@@ -436,29 +359,7 @@ def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, e
     return -1
 
 
-def _flush_if_kernels_changed(dispatcher, modules) -> None:
-    """numba keys a cached function by its own file's time stamp only: ``_closed_loop`` compiled with an
-    older kernel from another module would be loaded as it was. A digest of those modules' sources kept
-    beside the cache drops it when one of them changed."""
-    cache = getattr(dispatcher, "_cache", None)
-    where = getattr(cache, "cache_path", None)
-    if not where:
-        return
-    digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in modules)).hexdigest()
-    stamp = Path(where) / f"{dispatcher.__name__}.kernels-sha256"
-    try:
-        if stamp.read_text() == digest:
-            return
-    except OSError:
-        pass
-    cache.flush()
-    try:
-        stamp.write_text(digest)
-    except OSError:  # a read-only cache: numba then compiles in memory anyway
-        pass
-
-
-_flush_if_kernels_changed(_closed_loop, (consensus, wrench, rigid_body))
+flush_if_kernels_changed(_closed_loop, (consensus, wrench, rigid_body, lockstep))
 
 
 def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
@@ -494,11 +395,11 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
             E[:], est[:] = state.E, state.e_r
         else:
             est[:] = state
-    ref_sigma, ref_R, ref_r = _references(sc, t_s)
+    ref_sigma, ref_R, ref_r = references(sc, t_s)
     f = obs if n_f else None
     one = np.ones((max(n_f, 1), 6))
     if family == 0 and f is not None:
-        g1, g2, e1, e2 = _rows(f.gamma, n_f), one, one, one
+        g1, g2, e1, e2 = gain_rows(f.gamma, n_f), one, one, one
     elif family == 1 and f is not None:
         g1 = np.zeros((n_f, 6))
         g1[:, :3] = f.gamma_r
@@ -506,7 +407,7 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
     elif family == 2 and f is not None:
         g1, g2, _, _, e1, e2 = f._kernel_gains(n_f)
     elif family == 3 and f is not None:
-        g1, g2, e1, e2 = _rows(f.gamma_nu, n_f), _rows(f.gamma_e, n_f), one, one
+        g1, g2, e1, e2 = gain_rows(f.gamma_nu, n_f), gain_rows(f.gamma_e, n_f), one, one
     else:
         g1 = g2 = e1 = e2 = one
     gamma_R = float(f.gamma_R) if family == 1 and f is not None else 0.0
@@ -527,8 +428,8 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
     q_prev = np.zeros(4)
     args = (family, force_act, n_sub, dt, dt_c, x, accel, q_prev, est, E, ref_sigma, ref_R, ref_r, inertia,
             inertia_inv, float(model.mass_kg), float(model.gravity_m_s2), np.ascontiguousarray(model.mass_tensor),
-            float(laws.n_agents), _rows(laws.leader_gains.zeta, n_l), _rows(laws.leader_gains.K, n_l),
-            _rows(laws.follower_gains.zeta, n_f), _rows(laws.follower_gains.K, n_f), D, P, g1, g2, e1, e2,
+            float(laws.n_agents), gain_rows(laws.leader_gains.zeta, n_l), gain_rows(laws.leader_gains.K, n_l),
+            gain_rows(laws.follower_gains.zeta, n_f), gain_rows(laws.follower_gains.K, n_f), D, P, g1, g2, e1, e2,
             np.ascontiguousarray(laws.k_sum, dtype=float), np.ascontiguousarray(laws.zeta_sum, dtype=float),
             gamma_R, k_sum_R, epsilon, out_state, out_mrp, out_lw, out_lfb, out_le, out_fc, out_est, out_E)  # fmt: skip
     _closed_loop(0, 0, *args)  # compile or load from numba's cache before the clock starts
@@ -568,22 +469,3 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
         wall_s=wall,
         model=model,
     )
-
-
-def _rows(a, n: int) -> Array:
-    """Gains as the kernels take them: (n, 6) contiguous float rows."""
-    return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=float), (n, np.shape(a)[-1])))
-
-
-def _references(sc: Scenario, t_s: Array) -> tuple[Array, Array, Array]:
-    """The leader's reference at every control instant: MRPs (N, 3), the same as matrices (N, 3, 3), position
-    (N, 3). A step is two constants (before / after it); a shaped move is evaluated at each instant."""
-    if sc.reference.shaping != "step":
-        refs = [reference_at(sc, float(t)) for t in t_s]
-        return (np.array([r.sigma for r in refs]), np.array([r.R for r in refs]), np.array([r.r for r in refs]))
-    before, after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
-    late = (t_s >= sc.reference.step_time_s)[:, None]
-    sigma = np.where(late, after.sigma, before.sigma)
-    r = np.where(late, after.r, before.r)
-    R = np.where(late[:, :, None], after.R, before.R)
-    return np.ascontiguousarray(sigma), np.ascontiguousarray(R), np.ascontiguousarray(r)

@@ -35,15 +35,16 @@ from agents.laws.setup import (
 from agents.laws.towing import CableAgents, DesiredMotion, _cable_commands_kernel, cable_commands
 from agents.laws.winch import WinchLeaderLaw, build_winch_leader
 from agents.laws.wrench import attachment_forces_kernel
-from mission import study as _study
-from mission.study import (
+from mission import lockstep
+from mission.lockstep import (
     CHUNKS,
     StudyResult,
-    _flush_if_kernels_changed,
-    _measure_into,
-    _references,
-    _rows,
+    TowingSeries,
+    flush_if_kernels_changed,
+    gain_rows,
     measure,
+    measure_into,
+    references,
     stack_states,
 )
 from sim_bridge.physics import towing
@@ -54,6 +55,8 @@ from towline.scenario import Scenario, from_dict
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
+_SERIES = ("uav_pos", "uav_force", "tension", "cable_err_deg", "leader_uav_force")  # TowingSeries' from ``out``
+_WINCH_SERIES = ("winch_tension", "winch_length_error", "leader_body_pose")  # the winch leader's
 
 
 def towing_spec(sc: Scenario, alone: bool, winch: WinchLeaderLaw | None) -> towing.TowingSpec:
@@ -232,15 +235,11 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True, c
     if n_f:
         out["est"][:] = obs.estimate6(stack_states(states))
     wall = time.perf_counter() - wall0
-    extra = {k: out[k] for k in ("uav_pos", "uav_force", "tension", "cable_err_deg", "leader_uav_force")}
-    extra["attach_m"] = P
-    for key in ("winch_tension", "winch_length_error", "leader_body_pose"):
-        if key in out:
-            extra[key] = out[key]
+    towed = TowingSeries(attach_m=P, **{k: out[k] for k in _SERIES}, **{k: out[k] for k in _WINCH_SERIES if k in out})
     return StudyResult(
         scenario=sc, alone=alone, t_s=t_s, state=out["state"], mrp=out["mrp"], ref=out["ref"],
         leader_wrench=out["lw"], leader_feedback=out["lfb"], leader_error6=out["le"], estimates=out["est"],
-        follower_command=out["fc"], wall_s=wall, model=model, extra=extra,
+        follower_command=out["fc"], wall_s=wall, model=model, towing=towed,
     )  # fmt: skip
 
 
@@ -345,7 +344,7 @@ def _towing_loop(k0, k1, family, centralized, n_sub, dt, dt_c, x, accel, accel_p
     zero3 = np.zeros(3)
     n_uav = m_u.shape[0]
     for k in range(k0, k1):
-        _measure_into(x, q_prev, k == 0, q, R, sigma, nu)  # study.measure, as the chapter 2-4 loop reads it
+        measure_into(x, q_prev, k == 0, q, R, sigma, nu)  # lockstep.measure, as the chapter 2-4 loop reads it
         sx, sy, sz = sigma[0], sigma[1], sigma[2]
         ss = sx * sx + sy * sy + sz * sz
         d = 1.0 - ss
@@ -482,12 +481,12 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
     if n_f:
         meas, _ = measure(0.0, x[:13], np.zeros(6), None)
         est[:] = obs.init_state(meas, initial_guesses(sc, meas.position_m, meas.nu))
-    ref_sigma, _, ref_r = _references(sc, t_s)
+    ref_sigma, _, ref_r = references(sc, t_s)
     one = np.ones((max(n_f, 1), 6))
     if n_f and family == 2:
         g1, g2, _, _, e1, e2 = obs._kernel_gains(n_f)
     elif n_f:
-        g1, g2, e1, e2 = _rows(obs.gamma, n_f), one, one, one
+        g1, g2, e1, e2 = gain_rows(obs.gamma, n_f), one, one, one
     else:
         g1 = g2 = e1 = e2 = one
     lead = np.ascontiguousarray(lay.leader_rows, dtype=np.int64)
@@ -524,14 +523,13 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
                      t_s[k1 - 1], sc.scenario.duration_s, time.perf_counter() - wall0)  # fmt: skip
     est_out = obs.estimate6(out["est"]) if n_f else np.empty((n_steps, 0, 6))
     wall = time.perf_counter() - wall0
-    extra = {k: out[k] for k in ("uav_pos", "uav_force", "tension", "cable_err_deg", "leader_uav_force")}
-    extra["attach_m"] = model.attachment_m
+    towed = TowingSeries(attach_m=model.attachment_m, **{k: out[k] for k in _SERIES})
     return StudyResult(
         scenario=sc, alone=alone, t_s=t_s, state=out["state"], mrp=out["mrp"],
         ref=np.concatenate([ref_sigma, ref_r], axis=-1), leader_wrench=out["lw"], leader_feedback=out["lfb"],
         leader_error6=out["le"], estimates=np.ascontiguousarray(est_out), follower_command=out["fc"], wall_s=wall,
-        model=model, extra=extra,
+        model=model, towing=towed,
     )  # fmt: skip
 
 
-_flush_if_kernels_changed(_towing_loop, (consensus, wrench, agents_towing, towing, _study))
+flush_if_kernels_changed(_towing_loop, (consensus, wrench, agents_towing, towing, lockstep))

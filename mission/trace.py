@@ -13,20 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from mission.study import StudyResult
+from mission.lockstep import StudyResult, TowingSeries
 
 TRACE_VERSION = 1
-# towing runs (chapters 5-6) add these series, see docs/trace.md
-_TOWING_SERIES = (
-    "uav_pos",
-    "uav_force",
-    "tension",
-    "cable_err_deg",
-    "leader_uav_force",
-    "winch_tension",
-    "winch_length_error",
-    "leader_body_pose",
-)
+
+
+def _towing_arrays(towed: TowingSeries | None, idx: np.ndarray, prefix: str) -> dict[str, np.ndarray]:
+    """Towing runs (chapters 5-6) add their series (``TowingSeries``, docs/trace.md) and the attachment points."""
+    if towed is None:
+        return {}
+    return {**{f"{prefix}{k}": v[idx] for k, v in towed.series().items()}, f"{prefix}attach_m": towed.attach_m}
 
 
 def _arrays(res: StudyResult, prefix: str) -> dict[str, np.ndarray]:
@@ -50,8 +46,7 @@ def _arrays(res: StudyResult, prefix: str) -> dict[str, np.ndarray]:
         f"{prefix}leader_error6": res.leader_error6[idx],
         f"{prefix}follower_estimate6": res.estimates[idx],
         f"{prefix}follower_command": res.follower_command[idx],
-        **{f"{prefix}{k}": v[idx] for k, v in res.extra.items() if k in _TOWING_SERIES},
-        **({f"{prefix}attach_m": res.extra["attach_m"]} if "attach_m" in res.extra else {}),
+        **_towing_arrays(res.towing, idx, prefix),
     }
 
 

@@ -9,8 +9,9 @@ from scipy.linalg import expm
 
 from agents.laws.setup import build_laws, initial_guesses, payload_model
 from mission.catalog import load_scenario
+from mission.lockstep import measure
 from mission.metrics import errors, stays_below_from, summarize
-from mission.study import measure, run_study
+from mission.study import run_study
 from towline.attitude import mrp_kinematics, rotation_angle_rad
 
 CONVERGED_POS_M = 1e-4  # issue 2: final errors below 1e-4 m and 0.01 deg

@@ -205,7 +205,7 @@ def test_compiled_towing_study_is_the_python_loop(name, extra, alone):
     a = run_study(sc, alone, progress=False, compiled=True)
     b = run_study(sc, alone, progress=False, compiled=False)
     pairs = [(f, getattr(a, f), getattr(b, f)) for f in SERIES]
-    pairs += [(f, a.extra[f], b.extra[f]) for f in TOWING_SERIES]
+    pairs += [(f, getattr(a.towing, f), getattr(b.towing, f)) for f in TOWING_SERIES]
     for f, x, y in pairs:
         assert x.shape == y.shape, f
         scale = float(np.max(np.abs(y))) if y.size else 1.0

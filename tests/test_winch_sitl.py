@@ -16,7 +16,7 @@ from sitl_helpers import assert_setpoint_loop_ran, free_run_ports
 from mission.catalog import load_scenario
 from mission.metrics import summarize
 from mission.run import RunOptions, RunPorts, run
-from mission.towing_study import run_towing_study
+from mission.study import run_study
 
 NAME = "ch6_single_leader"
 DURATION_S = 12.0  # the step at 4 s and ~4.3 s to settle (study): 3.7 s of margin in the band
@@ -35,7 +35,7 @@ def test_winch_leader_converges_as_in_the_study(flown):
     # a real-time closed loop: on a host too busy to keep real time (measured: real-time factor 0.3-0.5, stalls of
     # seconds) the stream-loss failsafe holds the leader mid-mission; every message below says how the host kept up
     host = {k: s["sitl"][k] for k in ("realtime_factor", "step_lag_ms_p99", "step_lag_ms_max")}
-    study = summarize(run_towing_study(load_scenario(NAME, ["scenario.duration_s=12"], sitl=True), progress=False))
+    study = summarize(run_study(load_scenario(NAME, ["scenario.duration_s=12"], sitl=True), progress=False))
     p = s["payload"]
     # fig 6-10: converged.  Measured in SITL 2-9 mm and 0.04-0.2 deg at 12-20 s (the study: 1e-5 m): the payload pose
     # reaches the leader through a 2 cm RTK-grade noisy stream and one or two control periods of link delay, so 3 cm
@@ -106,7 +106,7 @@ def test_with_exact_sensors_ten_followers_reach_the_reference_as_the_study_does(
     s = run(sc, opts)
     host = {k: s["sitl"][k] for k in ("realtime_factor", "step_lag_ms_p99", "step_lag_ms_max")}
     study_sc = load_scenario(name, [f"scenario.duration_s={duration}", "rates.control_rate_hz=100"], sitl=True)
-    study = summarize(run_towing_study(study_sc, progress=False))["payload"]
+    study = summarize(run_study(study_sc, progress=False))["payload"]
     p = s["payload"]
     assert s["sitl"]["agent_exit_reasons"] == ["mission complete"] * sc.agents.n_agents, s["sitl"]
     # measured at 40 s: SITL 0.6 mm / 0.30 deg, the study 0.5 mm / 0.45 deg, both still in the slow attitude tail;
