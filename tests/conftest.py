@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import settings
 
 from agents.laws.consensus import leader_inputs
@@ -35,3 +36,11 @@ def total_wrench(laws, model, meas, ref, follower_state) -> np.ndarray:
 def true_accel(laws, model, meas, ref, follower_state) -> np.ndarray:
     """nu_dot of the full model (2-2) under every agent's command."""
     return accel_full(model, meas.nu, total_wrench(laws, model, meas, ref, follower_state))
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """A test that flies real PX4 starts its processes: every ``px4`` test is a ``sitl`` test too, so that
+    ``-m 'not sitl'`` (the quick loop) leaves them out with the rest."""
+    for item in items:
+        if item.get_closest_marker("px4") is not None:
+            item.add_marker(pytest.mark.sitl)

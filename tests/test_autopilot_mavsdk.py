@@ -14,6 +14,7 @@ import gc
 import time
 
 import numpy as np
+import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync, VelocityNedYaw
@@ -21,6 +22,8 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryA
 from sitl_helpers import SitlRunner, find_free_instances, free_udp_port
 
 from sim_bridge.autopilot import offboard_remote_port
+
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
 
 FLIGHT_TIMEOUT_S = 75.0  # hard limit for the whole flight (pytest-timeout is not installed)
 # Velocity tracking 2-4 s after a step, MAVSDK-measured: PX4's default velocity PID

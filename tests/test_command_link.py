@@ -159,6 +159,7 @@ def test_reference_at_takes_the_latest_activated_change():
     np.testing.assert_allclose(reference_at(sc, 30.0, [a, b]).r, [0.0, 2.0, 0.0])
 
 
+@pytest.mark.sitl
 def test_live_change_in_a_sitl_run(tmp_path: Path):
     """Three leader processes get one `towline reference` and switch together; the payload goes there."""
     out = tmp_path / "run"

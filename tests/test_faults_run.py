@@ -13,12 +13,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from sitl_helpers import agent_pids, start_run, stop_run, wait_for_mission
 
 from agents.laws.setup import agent_layout
 from mission.catalog import load_scenario
 from mission.gcs import stream_time_from_bus
 from mission.trace import read_trace
+
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
 
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = ["agents.n_followers=3"]

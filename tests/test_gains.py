@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from mission.catalog import load_scenario
 from mission.gains import (
@@ -71,6 +72,7 @@ def test_consensus_rates_of_the_shipped_gains():
     assert abs(r4["position"] + np.linalg.eigvals(A).real.max()) < 1e-12
 
 
+@pytest.mark.sitl
 def test_gains_cli_json():
     out = subprocess.run(
         [sys.executable, "-m", "mission.cli", "gains", "ch4_velocity_observer", "--json"],

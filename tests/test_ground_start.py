@@ -44,6 +44,7 @@ def _free_ports() -> RunPorts:
         ("ch5_three_leaders_6dof", "jsbsim"),  # 2 kg on three JSBSim multirotors behind PX4-like inner loops
     ],
 )
+@pytest.mark.sitl
 def test_ground_start_lifts_the_payload_and_flies_the_mission(name, vehicle, tmp_path):
     # the scenarios' 5 m hover: their reference (60 deg about [3,2,1], 1 m down) tilts the 1.6 m disc's rim 1.4 m
     # lower, so a hover pose much lower than that would ask the laws to put the payload into the ground

@@ -89,6 +89,7 @@ def test_a_vehicle_that_cannot_lift_itself_is_refused():
 
 
 @pytest.mark.parametrize("cmd", ["study", "sim"])
+@pytest.mark.sitl
 def test_the_issues_examples_are_one_line_and_exit_2(tmp_path, cmd):
     p = _cli(cmd, "ch5_three_leaders", "--set", "payload.gravity_m_s2=0", "--out", str(tmp_path / "o"),
              "--duration", "1")  # fmt: skip
@@ -115,6 +116,7 @@ def test_a_study_shorter_than_its_step_has_a_summary(scenario, duration):
     assert math.isfinite(s["payload"]["final_position_error_m"])
 
 
+@pytest.mark.sitl
 def test_the_cli_prints_a_short_studys_summary(tmp_path):
     """The same through ``towline study``: the printed summary shows the undefined metrics as n/a and exits 0."""
     p = _cli("study", "ch5_three_leaders", "--duration", "2", "--out", str(tmp_path / "o"))
@@ -143,6 +145,7 @@ def test_the_standard_plan_holds_70_vehicles_and_says_so():
         port_plan(71, **ports)
 
 
+@pytest.mark.sitl
 def test_a_scenario_beyond_the_plan_is_refused_before_anything_starts(tmp_path):
     sc = load_scenario("ch5_three_leaders_ten_followers", ["agents.n_followers=80"], sitl=True)
     with pytest.raises(ScenarioError) as e:
@@ -178,6 +181,7 @@ def test_any_plan_port_plan_accepts_has_no_shared_port(ps, mon, gcs, cmd, off_l,
 
 
 # ----------------------------------------------------------------------------- classes 10 and 13: files, keys
+@pytest.mark.sitl
 def test_a_fifo_as_the_key_is_refused_without_blocking(tmp_path):
     fifo = tmp_path / "k.key"
     os.mkfifo(fifo)
@@ -188,6 +192,7 @@ def test_a_fifo_as_the_key_is_refused_without_blocking(tmp_path):
 
 
 @pytest.mark.parametrize("kind", ["directory", "fifo", "loop", "dangling"])
+@pytest.mark.sitl
 def test_a_scenario_that_is_not_a_file_says_what_it_is(tmp_path, kind):
     p = tmp_path / "s.toml"
     expected = {"directory": "is a directory", "fifo": "is a FIFO", "loop": "symlink loop",
@@ -207,6 +212,7 @@ def test_a_scenario_that_is_not_a_file_says_what_it_is(tmp_path, kind):
 
 
 @pytest.mark.parametrize("byte", [0x00, 0xFF, 0x5A])
+@pytest.mark.sitl
 def test_a_one_byte_key_is_no_secret(tmp_path, byte):
     k = tmp_path / "k.key"
     write_key(k, bytes([byte]) * 32)
@@ -246,6 +252,7 @@ def test_scenario_name_must_be_a_plain_name(tmp_path, name):
     ('[1, 2]', "not a JSON object"),
     ('{"payload_stream": true}', "bad payload_stream,"),
 ])  # fmt: skip
+@pytest.mark.sitl
 def test_run_ports_must_be_a_complete_valid_plan(tmp_path, ports, snippet):
     _one_line_error(_cli("run", "ch5_three_leaders", "--ports", ports, "--out", str(tmp_path / "o")), "--ports",
                     snippet)  # fmt: skip
@@ -256,11 +263,13 @@ def test_run_ports_must_be_a_complete_valid_plan(tmp_path, ports, snippet):
     ('{"payload_stream_dest": [1, 2]}', "bad payload_stream_dest,"),
     ('{"gcs_port": 70000}', "bad gcs_port,"),
 ])  # fmt: skip
+@pytest.mark.sitl
 def test_sim_ports_are_validated_too(tmp_path, ports, snippet):
     _one_line_error(_cli("sim", "free_flight", "--ports", ports, "--duration", "1", "--out", str(tmp_path / "o")),
                     "--ports", snippet)  # fmt: skip
 
 
+@pytest.mark.sitl
 def test_an_unwritable_out_is_refused_before_any_work(tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir()

@@ -37,6 +37,7 @@ def _copy(src: Path, dst: Path) -> Path:
 
 
 @pytest.mark.parametrize("text, kind", [("[1,2,3]", "array"), ("null", "null"), ("3", "number"), ('"x"', "string")])
+@pytest.mark.sitl
 def test_a_summary_that_is_not_an_object_is_one_line(study_dir, tmp_path, text, kind):
     d = _copy(study_dir, tmp_path / "d")
     (d / "summary.json").write_text(text)
@@ -51,6 +52,7 @@ def test_a_summary_that_is_not_an_object_is_one_line(study_dir, tmp_path, text, 
     )
 
 
+@pytest.mark.sitl
 def test_a_file_named_figures_is_one_line(study_dir, tmp_path):
     d = _copy(study_dir, tmp_path / "d")
     (d / "figures").write_text("not a directory\n")
@@ -59,6 +61,7 @@ def test_a_file_named_figures_is_one_line(study_dir, tmp_path):
 
 
 @pytest.mark.parametrize("rows", [0, 1, 2])
+@pytest.mark.sitl
 def test_traces_of_few_samples(study_dir, tmp_path, rows):
     d = tmp_path / "d"
     d.mkdir()

@@ -58,6 +58,7 @@ def _pid_of(role: str, out: Path) -> int:
     raise AssertionError(f"no {role} process for {out}")
 
 
+@pytest.mark.sitl
 def test_a_run_whose_agents_all_give_up_fails_loudly(tmp_path: Path):
     out = tmp_path / "run"
     proc = _start(out)
@@ -91,6 +92,7 @@ def test_a_run_whose_agents_all_give_up_fails_loudly(tmp_path: Path):
 
 
 @pytest.mark.parametrize("when", ["before the mission", "mid-mission"])
+@pytest.mark.sitl
 def test_kill_9_of_the_launcher_takes_every_child_with_it(tmp_path: Path, when: str):
     out = tmp_path / "run"
     proc = _start(out, duration_s=30.0)
@@ -153,6 +155,7 @@ def test_what_counts_as_an_agent_failure(tmp_path, endings, failed_uavs, own):
         assert failures[0]["reason"] == "killed by SIGKILL"
 
 
+@pytest.mark.sitl
 def test_lifeline_sends_the_signal_when_the_parent_dies(tmp_path: Path):
     """A parent starting a child with ``die_with_parent`` in its preexec, then SIGKILLed: the child gets SIGTERM
     (its handler writes a file) instead of living on under PID 1."""
@@ -181,6 +184,7 @@ def test_lifeline_sends_the_signal_when_the_parent_dies(tmp_path: Path):
             proc.kill()
 
 
+@pytest.mark.sitl
 def test_an_airborne_start_holds_as_set_up_while_the_agents_are_late(tmp_path: Path):
     """Class 12: the agents frozen (SIGSTOP) for 12 s before they connect, as on a loaded machine. The server holds
     the payload and the vehicles as set up until the mission starts, so the mission starts from the pose the run

@@ -78,6 +78,7 @@ def yaw_of(q):
 # --- loading, units, frames ----------------------------------------------------------------------------------------
 
 
+@pytest.mark.sitl
 def test_loads_silently_from_any_working_directory(tmp_path):
     """The model is found through the package path, and JSBSim prints nothing (banner, model echo, warnings)."""
     code = (

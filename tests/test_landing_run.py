@@ -18,6 +18,8 @@ from agents.liftoff import CLIMB_SPEED_M_S, DISC_MARGIN_M, landing_duration_s
 from mission.catalog import load_scenario
 from mission.run import RunFailed, RunOptions, RunPorts, run
 
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
+
 
 def test_the_team_lands_the_payload_and_itself_after_the_mission(tmp_path):
     # 2 m up and a 2 s mission (before the reference step at 4 s): ~24 s of landing, ~31 s wall in all (measured)

@@ -8,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission.monitor import MonitorState, render
@@ -39,6 +40,7 @@ def test_state_from_messages():
     assert "lost" in render(st, 20.0)  # no heartbeat for 10 s
 
 
+@pytest.mark.sitl
 def test_live_view_of_a_running_server(tmp_path):
     ready = tmp_path / "ready"
     sim = subprocess.Popen(

@@ -38,6 +38,7 @@ def _server(out, duration_s, realtime: bool = False):
     return SimServer(sc, opts)
 
 
+@pytest.mark.sitl
 def test_truth_chunks_while_running_equal_the_final_truth(tmp_path):
     srv = _server(tmp_path / "sim", 2.0)
     chunks_seen = []
@@ -55,6 +56,7 @@ def test_truth_chunks_while_running_equal_the_final_truth(tmp_path):
     assert set(whole) == set(TRUTH_KEYS) and whole["t_s"].size == pytest.approx(200, abs=2)  # 2 s at 100 Hz
 
 
+@pytest.mark.sitl
 def test_a_killed_server_leaves_chunks_that_load_truth_reads(tmp_path):
     # the server is "killed" after the loop: close() never runs, only the chunks flushed so far exist
     srv = _server(tmp_path / "sim", 2.0)
@@ -84,6 +86,7 @@ def test_no_truth_at_all_is_a_clear_error(tmp_path):
 
 
 @pytest.mark.parametrize("killed", [False, True], ids=["server-stopped", "server-killed"])
+@pytest.mark.sitl
 def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
     # 6 s of simulation, a mission scheduled from 3 s to 23 s: interrupted 3 s into it
     out = tmp_path / "run"
@@ -119,6 +122,7 @@ def test_partial_summary_before_the_mission_and_without_any_truth(tmp_path):
     assert s["interrupted_at_s"] is None
 
 
+@pytest.mark.sitl
 def test_children_logs_survive_a_crash_and_nothing_is_left_behind(tmp_path):
     logs = tmp_path / "logs"
     logs.mkdir()

@@ -238,6 +238,7 @@ def hover_fraction(sc) -> float:
 # --- the tests ------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.sitl
 def test_protocol_rates_groups_and_clock(make_server):
     """Field groups, rates on PX4's clock, monotonic time, the interval request answered, real-time pacing."""
     srv = make_server()
@@ -296,6 +297,7 @@ def test_protocol_rates_groups_and_clock(make_server):
     assert seen.get("COMMAND_LONG") == 1 and seen.get("COMMAND_ACK") == 1 and seen.get("HEARTBEAT", 0) >= 1
 
 
+@pytest.mark.sitl
 def test_sensors_at_rest_match_px4_expectations(make_server):
     """On the ground, level: specific force, gyro, WMM field vs PX4's own table at the GPS home, baro vs GPS."""
     srv = make_server()
@@ -344,6 +346,7 @@ def test_sensors_at_rest_match_px4_expectations(make_server):
     assert np.mean(baro_alt) == pytest.approx(np.mean(gps_alt), abs=0.3)
 
 
+@pytest.mark.sitl
 def test_lockstep_waits_for_every_vehicle(make_server):
     """With two PX4s in lockstep the shared physics waits while either one has not answered."""
     srv = make_server(count=2)
@@ -381,6 +384,7 @@ def test_lockstep_waits_for_every_vehicle(make_server):
     assert stats["sim_time_s"] > 0
 
 
+@pytest.mark.sitl
 def test_hover_holds_altitude_and_motor_geometry_is_px4s(make_server):
     """Climb with a simple altitude loop, hold at the hover output open loop, then pulse each motor and
     recover PX4's CA_ROTOR positions and moment ratios from the body's angular response."""
@@ -445,6 +449,7 @@ def test_hover_holds_altitude_and_motor_geometry_is_px4s(make_server):
     c.close()
 
 
+@pytest.mark.sitl
 def test_towing_scenario_rests_on_the_ground_until_px4_flies(make_server):
     """The flyable towing scenario as PX4 runs it: landed vehicles, a light (2 kg) payload resting on the ground
     at the 2 ms physics step, every PX4 disarmed. Nothing may move: the payload's ground contact has to stay
@@ -473,6 +478,7 @@ def test_towing_scenario_rests_on_the_ground_until_px4_flies(make_server):
     assert np.abs(v - v[0]).max() < 0.01  # and the vehicles stay landed
 
 
+@pytest.mark.sitl
 def test_bad_packets_and_disconnects_do_not_stop_the_server(make_server):
     srv = make_server(lockstep_timeout_s=0.2)
     c = Px4LikeClient(srv.port(0))
@@ -543,6 +549,7 @@ def _cli(args: list[str], cwd: Path):
         ("wrong-version", "PX4 v1.14.3: Towline's PX4 mode needs v1.16.x"),
     ],
 )
+@pytest.mark.sitl
 def test_run_px4_refuses_a_missing_or_wrong_build(case, expect, tmp_path):
     build = tmp_path / "build"
     if case == "no-binary":
@@ -574,6 +581,7 @@ def test_build_check_accepts_v1_16(tmp_path):
     assert px4 == [str(out / "bin" / "px4"), "-d", "-i", "3", "-w", str(out / "3"), str(b.etc)]
 
 
+@pytest.mark.sitl
 def test_rc_wrapper_gives_high_instances_their_own_offboard_port(tmp_path):
     """PX4's rcS runs `. px4-rc.mavlink` with etc/init.d-posix appended to PATH: our wrapper, first on PATH, runs
     PX4's own script and adds a link to 14700+i for instances above 9 (DESIGN.md's port plan)."""
@@ -649,6 +657,7 @@ class FakePx4Params(threading.Thread):
                 self.tx(self.mav.param_value_encode(name.encode(), value, m.param_type, 1, 0))
 
 
+@pytest.mark.sitl
 def test_parameters_are_set_and_confirmed(tmp_path):
     from mission.px4_sitl import INT32, REAL32, Px4SetupError, mission_params, set_parameters
 
@@ -689,6 +698,7 @@ def test_parameters_are_set_and_confirmed(tmp_path):
         (["--set", "scenario.start=airborne"], "scenario.start: PX4 boots disarmed on the ground"),
     ],
 )
+@pytest.mark.sitl
 def test_sim_px4_refuses_what_px4_cannot_fly(extra, expect, tmp_path):
     # refused while building the server, before any socket is opened
     proc = _cli(["sim", "free_flight", "--autopilot", "px4", "--out", str(tmp_path / "out"), *extra], tmp_path)
@@ -698,6 +708,7 @@ def test_sim_px4_refuses_what_px4_cannot_fly(extra, expect, tmp_path):
     assert proc.stderr.splitlines()[-1] == errors[0]  # (after the no---key warning)
 
 
+@pytest.mark.sitl
 def test_run_px4_refuses_the_winch_leader_with_the_reason(tmp_path):
     """The chapter 6 winch leader commands torques and tensions over SET_ACTUATOR_CONTROL_TARGET, which PX4 v1.14
     removed: refused before anything starts, with the reason and where to read on, not a server dying later."""

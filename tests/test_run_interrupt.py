@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 from sitl_helpers import free_run_ports, processes_naming
 
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
+
 SCENARIO = "ch5_three_leaders"
 
 

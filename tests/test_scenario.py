@@ -273,6 +273,7 @@ def test_bad_input_raises_scenario_error(case: Bad, tmp_path: Path):
 
 
 @pytest.mark.parametrize("case", BAD_INPUTS, ids=lambda c: c.id)
+@pytest.mark.sitl
 def test_bad_input_through_the_cli(case: Bad, tmp_path: Path):
     arg, source = _materialise(case, tmp_path)
     # guard: only a row that fails to load in-process goes to the CLI, so no study ever runs
@@ -307,6 +308,7 @@ def _env():
     return env
 
 
+@pytest.mark.sitl
 def test_cli_argparse_error_exits_2(tmp_path: Path):
     proc = subprocess.run(
         [sys.executable, "-m", "mission.cli", "study", "ch2_full_actuation", "--no-such-option"],
@@ -609,6 +611,7 @@ def cli_results(cli_places, tmp_path_factory):
 
 
 @pytest.mark.parametrize("case", BAD_ARGS, ids=lambda c: c.id)
+@pytest.mark.sitl
 def test_bad_cli_argument(case: BadArg, cli_results, cli_places):
     procs, cwd = cli_results
     proc = procs[case.id]

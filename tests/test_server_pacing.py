@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import time
 
+import pytest
 from test_nothing_lost import _server
 
 from sim_bridge.server import MAX_CATCH_UP_S
+
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
 
 STALL_S = 0.2
 

@@ -17,6 +17,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 from test_autopilot_mavsdk import FLIGHT_TIMEOUT_S, Watch, fly
 
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
+
 
 def _start_sim(tmp_path, *args):
     out = tmp_path / "sim"

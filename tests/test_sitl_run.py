@@ -17,6 +17,8 @@ import pytest
 from pymavlink import mavutil
 from sitl_helpers import agent_pids, assert_setpoint_loop_ran, processes_naming, start_run, stop_run, wait_for_mission
 
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
+
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = [
     "agents.n_followers=3",

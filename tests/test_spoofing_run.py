@@ -8,8 +8,11 @@ import json
 import threading
 from pathlib import Path
 
+import pytest
 from sitl_helpers import assert_setpoint_loop_ran, start_run, stop_run, wait_for_mission
 from spoofer import flood
+
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
 
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = ["agents.n_followers=3"]  # the clean run of tests/test_sitl_run.py, under attack

@@ -150,6 +150,7 @@ def test_a_failing_run_is_a_row_with_its_error():
 # --- whole sweeps on the local pool --------------------------------------------------------------
 
 
+@pytest.mark.sitl
 def test_local_sweep_table_figures_and_failed_rows(tmp_path):
     spec = build_spec(SCENARIO, grid=[f"law.k_sum=1,2.53,{DIVERGES}"], n_seeds=2, duration_s=SHORT)
     res = run_sweep(spec, tmp_path, LocalPool(2), progress=False)
@@ -177,6 +178,7 @@ def test_local_sweep_table_figures_and_failed_rows(tmp_path):
     assert retried.n_computed == 2 and retried.n_failed == 2 and len(read_table(retried.table)) == 6
 
 
+@pytest.mark.sitl
 def test_store_ignores_a_last_line_cut_by_a_kill(tmp_path):
     spec = build_spec(SCENARIO, grid=["law.k_sum=1,2"], duration_s=SHORT)
     tasks = expand(spec)
@@ -196,6 +198,7 @@ def _children(pid: int) -> list[int]:
     return [int(p) for p in out]
 
 
+@pytest.mark.sitl
 def test_cli_sweep_resumes_after_kill_9_without_recomputing(tmp_path):
     out = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "mission.cli", "sweep", SCENARIO, "--grid", "law.k_sum=1,2.53,5",
@@ -260,6 +263,7 @@ def dies_once_then_runs(task: dict) -> dict:
     return {"run_key": task["key"], "status": "ok", "pid": os.getpid(), "value": task["value"]}
 
 
+@pytest.mark.sitl
 def test_pool_redoes_the_runs_of_a_dead_worker_and_gives_up_on_a_killer(tmp_path):
     tasks = [
         {

@@ -61,6 +61,7 @@ class KillOneWorker:
         raise AssertionError("no worker was running a study to kill")
 
 
+@pytest.mark.sitl
 def test_cluster_sweep_survives_a_killed_worker(cluster, tmp_path):
     spec = build_spec(SCENARIO, grid=["law.k_sum=1,2.53,5"], n_seeds=3, duration_s=6.0)
     engine = DaskCluster(cluster.address)
@@ -90,6 +91,7 @@ def test_cluster_sweep_survives_a_killed_worker(cluster, tmp_path):
     assert {r[PARAM_PREFIX + "law.k_sum"] for r in rows} == {1.0, 2.53, 5.0}
 
 
+@pytest.mark.sitl
 def test_cli_sweep_on_the_cluster_then_resumed(cluster, tmp_path):
     out = tmp_path / "s"
     cmd = [sys.executable, "-m", "mission.cli", "sweep", SCENARIO, "--grid", "law.k_sum=1,2.53", "--seeds", "2",

@@ -197,6 +197,7 @@ def test_airborne_start_holds_the_hover_command(ap):
 
 
 @pytest.mark.parametrize("name", ["ch6_single_leader", "ch6_single_leader_ten_followers"])
+@pytest.mark.sitl
 def test_the_servers_airborne_start_is_an_equilibrium(name):
     """Every autopilot holding from t = 0 (no agent), the server stepped 3 s as fast as it goes: the payload and
     the leader body stay where they started (the laws' equilibrium: the IKP's tensions and the followers' hover

@@ -18,6 +18,8 @@ from mission.metrics import summarize
 from mission.run import RunOptions, RunPorts, run
 from mission.study import run_study
 
+pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
+
 NAME = "ch6_single_leader"
 DURATION_S = 12.0  # the step at 4 s and ~4.3 s to settle (study): 3.7 s of margin in the band
 
