@@ -489,11 +489,17 @@ class SimServer:
             if airborne:
                 ap.preload_hover(self.hover_force[i])
             self.autopilots.append(ap)
-        self.commands: list[VehicleCommand] = [IDLE] * len(self.vehicles)
+        # an airborne start's vehicles hover from the first step: each autopilot's first command now, not idle until
+        # its first staggered tick (up to 1 / autopilot_rate_hz) and the pipeline's delay after it (the winch leader's
+        # autopilot needs its winch state first: it runs on every step from the first)
+        self.commands: list[VehicleCommand] = [
+            ap.update(0.0, veh.state()) if airborne and not (self.winch and i == 0) else IDLE
+            for i, (ap, veh) in enumerate(zip(self.autopilots, self.vehicles, strict=True))
+        ]
         # what reaches the motors: PX4's staged controllers' delay (sim_bridge.command_pipeline); the winch leader is
         # no PX4 vehicle (its body carries winches PX4 cannot drive): its commands apply at once
-        self.pipelines = [CommandPipeline(IDLE, 0.0 if self.winch and i == 0 else o.command_delay_s)
-                          for i in range(len(self.vehicles))]  # fmt: skip
+        self.pipelines = [CommandPipeline(c, 0.0 if self.winch and i == 0 else o.command_delay_s)
+                          for i, c in enumerate(self.commands)]  # fmt: skip
 
     # --- PX4 mode (issue 6): the server as PX4's simulator; sim_bridge.px4_hil has the protocol ------------
 

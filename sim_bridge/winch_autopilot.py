@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim_bridge.autopilot import _E3, EmbeddedAutopilot
+from sim_bridge.autopilot import EmbeddedAutopilot
+from sim_bridge.autopilot.setpoints import E3
 from sim_bridge.vehicles import GRAVITY_M_S2, VehicleCommand, VehicleState
 from towline.attitude import antisym_vee, quat_to_dcm
 from towline.winch_link import WINCH_LENGTH_NAME, WINCH_TENSION_NAME, decode_actuator_controls
@@ -128,7 +129,7 @@ class WinchLeaderAutopilot(EmbeddedAutopilot):
             self.nav_state == "OFFBOARD" and sp is not None and sp.kind == "local"
             and np.all(np.isfinite(sp.acc)) and self._actuators_fresh()
         ):  # fmt: skip
-            force = self.mass_kg * (sp.acc - GRAVITY_M_S2 * _E3)
+            force = self.mass_kg * (sp.acc - GRAVITY_M_S2 * E3)
             n = float(np.linalg.norm(force))
             if n > self.max_thrust_N:
                 force *= self.max_thrust_N / n

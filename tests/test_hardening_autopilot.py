@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import HOST, LockstepSim, MavClient, find_free_instances, free_udp_port, make_autopilot, make_vehicle
 
-import sim_bridge.autopilot as autopilot_mod
+import sim_bridge.autopilot.link as autopilot_link
 from sim_bridge.autopilot import (
     MASK_VELOCITY,
     MAX_DATAGRAM_BYTES,
@@ -34,9 +34,9 @@ from sim_bridge.autopilot import (
     PARAM_SPECS,
     POLL_MAX_BYTES,
     SETPOINT_THRUST_MARGIN,
-    _pv_control_kernel,
     offboard_remote_port,
 )
+from sim_bridge.autopilot.position_control import pv_control_kernel
 from sim_bridge.vehicles import GRAVITY_M_S2
 from towline.mavlink_signing import decode_datagram
 
@@ -179,7 +179,7 @@ def test_a_long_saturating_but_valid_feed_forward_leaves_the_vehicle_recoverable
 
 
 def test_the_velocity_integrator_is_clamped_in_every_direction():
-    """``_pv_control_kernel`` directly: whatever the integral comes in as, its horizontal norm leaves at most
+    """``pv_control_kernel`` directly: whatever the integral comes in as, its horizontal norm leaves at most
     t_max / m (plus one step of integration) and its vertical part within +-g (PX4's clamp)."""
     m, g, t_max = 1.5, GRAVITY_M_S2, 29.4
     defaults = {p.name: p.default for p in PARAM_SPECS}
@@ -191,7 +191,7 @@ def test_the_velocity_integrator_is_clamped_in_every_direction():
         vel_int = np.array([1e30 * math.cos(ang), 1e30 * math.sin(ang), -1e30])
         out = np.empty(6)
         nan3 = np.full(3, np.nan)
-        _pv_control_kernel(dt, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), nan3, nan3, 12.0, 3.0, 1.5,
+        pv_control_kernel(dt, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), nan3, nan3, 12.0, 3.0, 1.5,
                            gains, m, g, t_max, 0.1 * t_max, math.radians(45.0), vel_int, out)  # fmt: skip
         # one step's integration after the clamp: ki x (error <= a few m/s from the P term) x dt
         assert math.hypot(vel_int[0], vel_int[1]) <= t_max / m + 0.4 * 20.0 * dt
@@ -294,7 +294,7 @@ def test_parameter_lists_are_rate_limited_per_source_and_per_link(sim):
 def test_one_poll_reads_a_bounded_number_of_bytes_and_the_rest_waits(sim, monkeypatch):
     s, client = sim
     ap = s.ap
-    monkeypatch.setattr(autopilot_mod, "POLL_BUDGET_S", 60.0)  # the byte budget alone (the time one: below)
+    monkeypatch.setattr(autopilot_link, "POLL_BUDGET_S", 60.0)  # the byte budget alone (the time one: below)
     hb = _pack(R.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
     datagram = hb * (MAX_DATAGRAM_BYTES // len(hb))  # as large as a datagram may be, all valid frames
     count = 3 * POLL_MAX_BYTES // len(datagram) + 3
@@ -318,7 +318,7 @@ def test_a_poll_stops_at_its_time_budget(sim, monkeypatch):
     ap = s.ap
     for _ in range(5):
         client.send(R.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
-    monkeypatch.setattr(autopilot_mod, "POLL_BUDGET_S", -1.0)
+    monkeypatch.setattr(autopilot_link, "POLL_BUDGET_S", -1.0)
     assert ap.poll(s.t) == 0 and ap.offboard_link.budget_hits == 1
     monkeypatch.undo()
     assert ap.poll(s.t) == 5
@@ -386,7 +386,7 @@ def test_peers_are_capped_counted_and_expire():
         got = [_drain(sk) for sk in socks]
         assert all(n > 0 for n in got[:MAX_PEERS]) and got[MAX_PEERS:] == [0] * 5, got
         # the first MAX_PEERS fall silent: after PEER_TIMEOUT_S a refused one is taken
-        s.advance(autopilot_mod.PEER_TIMEOUT_S + 0.1)
+        s.advance(autopilot_link.PEER_TIMEOUT_S + 0.1)
         socks[-1].sendto(hb, dest)
         s.advance(0.5)
         _drain(socks[-1])
@@ -409,7 +409,7 @@ def test_at_saturation_the_horizontal_keeps_px4s_margin():
     for ask_h, want_h in ((12.0, 9.0), (5.0, 5.0)):
         out = np.empty(6)
         acc = np.array([ask_h / m, 0.0, -30.0])  # far more than 30 N up
-        _pv_control_kernel(0.004, np.zeros(3), np.zeros(3), np.zeros(3), nan3, nan3, acc, 12.0, 3.0, 1.5, gains, m,
+        pv_control_kernel(0.004, np.zeros(3), np.zeros(3), np.zeros(3), nan3, nan3, acc, 12.0, 3.0, 1.5, gains, m,
                            g, t_max, 0.1 * t_max, math.radians(60.0), np.zeros(3), out, 0.3 * t_max)  # fmt: skip
         assert math.hypot(out[0], out[1]) == pytest.approx(want_h, rel=1e-12)
         assert -out[2] == pytest.approx(math.sqrt(t_max**2 - want_h**2), rel=1e-12)

@@ -1,0 +1,218 @@
+"""``EmbeddedAutopilot``: one PX4-compatible MAVLink endpoint per simulated vehicle, composed of the concerns the
+other modules of this package hold (the package docstring says what it does and how it differs from PX4)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+
+import numpy as np
+
+from sim_bridge.autopilot.commands import Commands
+from sim_bridge.autopilot.frames import Frames
+from sim_bridge.autopilot.link import (
+    GCS_LOCAL_BASE,
+    GCS_REMOTE_PORT,
+    MAX_PEERS,
+    OFFBOARD_LOCAL_BASE,
+    OFFBOARD_REMOTE_BASE,
+    OFFBOARD_REMOTE_BASE_HIGH,
+    Link,
+    LinkIO,
+    Tap,
+    offboard_remote_port,
+)
+from sim_bridge.autopilot.modes import FlightModes
+from sim_bridge.autopilot.parameters import PARAM_SPECS, ParameterProtocol
+from sim_bridge.autopilot.position_control import Control
+from sim_bridge.autopilot.setpoints import Setpoint, Setpoints
+from sim_bridge.autopilot.streams import NORMAL_RATES_HZ, ONBOARD_RATES_HZ, STREAM_IDS, Telemetry
+from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState
+from towline.faults import FaultInjector
+
+Array = np.ndarray
+
+
+class EmbeddedAutopilot(LinkIO, ParameterProtocol, Commands, Setpoints, FlightModes, Control, Telemetry, Frames):
+    """A PX4-like MAVLink autopilot for one simulated vehicle (see the module docstring).
+
+    Parameters: ``instance`` (0-based, sysid = instance+1); the vehicle's ``mass_kg``,
+    ``max_thrust_N`` and ``max_tilt_rad``; the shared world origin ``origin_lat_deg``,
+    ``origin_lon_deg``, ``origin_alt_m`` (AMSL of NED z = 0) and the vehicle's start point
+    ``start_ned_m`` in the shared NED frame (the LOCAL_NED origin and initial home); ``tap``
+    gets every MAVLink datagram sent or received on any link; port bases and the GCS port
+    are overridable (``gcs_remote_port`` for tests, so 14550 stays free for a real GCS);
+    ``offboard_rates_hz`` / ``gcs_rates_hz`` override entries of ``ONBOARD_RATES_HZ`` /
+    ``NORMAL_RATES_HZ``; ``params`` overrides parameter defaults; ``start_armed`` starts armed
+    and holding the start point (for airborne starts); ``offboard_fault`` / ``offboard_fault_out``
+    put a network-fault layer (``towline.faults``) on what the offboard link receives / sends:
+    datagrams are dropped, or handled / sent later on the simulation clock (the tap sees a received
+    one when it reaches the socket, a sent one when it leaves).
+    """
+
+    _handlers: dict[str, Callable] = {
+        **LinkIO.link_handlers,
+        **Commands.commands_handlers,
+        **ParameterProtocol.parameters_handlers,
+        **Setpoints.setpoints_handlers,
+    }
+
+    def __init__(
+        self,
+        instance: int,
+        *,
+        mass_kg: float,
+        max_thrust_N: float,
+        max_tilt_rad: float = math.radians(60.0),
+        origin_lat_deg: float = 47.397742,
+        origin_lon_deg: float = 8.545594,
+        origin_alt_m: float = 488.0,
+        start_ned_m=(0.0, 0.0, 0.0),
+        tap: Tap | None = None,
+        host: str = "127.0.0.1",
+        offboard_local_base: int = OFFBOARD_LOCAL_BASE,
+        offboard_remote_base: int = OFFBOARD_REMOTE_BASE,
+        offboard_remote_base_high: int = OFFBOARD_REMOTE_BASE_HIGH,
+        gcs_local_base: int = GCS_LOCAL_BASE,
+        gcs_remote_port: int = GCS_REMOTE_PORT,
+        offboard_rates_hz: Mapping[str, float] | None = None,
+        gcs_rates_hz: Mapping[str, float] | None = None,
+        params: Mapping[str, float] | None = None,
+        control_rate_hz: float = 250.0,
+        start_armed: bool = False,
+        offboard_fault: FaultInjector | None = None,
+        offboard_fault_out: FaultInjector | None = None,
+    ) -> None:
+        if not 0 <= instance <= 253:
+            raise ValueError("instance must be in 0..253 (sysid 1..254)")
+        if mass_kg <= 0 or max_thrust_N <= mass_kg * GRAVITY_M_S2:
+            raise ValueError("need mass_kg > 0 and max_thrust_N > weight")
+        self.instance = instance
+        self.sysid = instance + 1
+        self.mass_kg = float(mass_kg)
+        self.max_thrust_N = float(max_thrust_N)
+        self.max_tilt_rad = float(max_tilt_rad)
+        self.origin = (float(origin_lat_deg), float(origin_lon_deg), float(origin_alt_m))
+        self.start_ned_m = np.array(start_ned_m, dtype=float)
+        self.home_ned_m = self.start_ned_m.copy()
+        self.home_yaw_rad = 0.0
+        self.tap = tap
+        self.control_dt_s = 1.0 / float(control_rate_hz)
+
+        self._params = {p.name: float(p.default) for p in PARAM_SPECS}
+        self._params_version = 0  # bumped by set_param: compiled controllers re-read their gains
+        self._pv_gains: Array | None = None
+        self._pv_params_version = -1
+        self._params["MAV_SYS_ID"] = float(self.sysid)
+        for k, v in (params or {}).items():
+            if k not in self._params:
+                raise KeyError(f"unknown parameter {k}")
+            if not self.set_param(k, v):
+                raise ValueError(f"parameter {k}={v} is read-only or out of range")
+
+        for rates in (offboard_rates_hz or {}, gcs_rates_hz or {}):
+            unknown = set(rates) - set(STREAM_IDS)
+            if unknown:
+                raise KeyError(f"unknown streams {sorted(unknown)}")
+        onboard = dict(ONBOARD_RATES_HZ, **(offboard_rates_hz or {}))
+        normal = dict(NORMAL_RATES_HZ, **(gcs_rates_hz or {}))
+        remote = offboard_remote_port(instance, offboard_remote_base, offboard_remote_base_high)
+        self.offboard_link = Link(
+            "offboard", (host, offboard_local_base + instance), (host, remote), self.sysid, onboard
+        )
+        try:
+            self.gcs_link = Link("gcs", (host, gcs_local_base + instance), (host, gcs_remote_port), self.sysid, normal)
+        except OSError:
+            self.offboard_link.sock.close()
+            raise
+        self.links = (self.offboard_link, self.gcs_link)
+        self.offboard_link.fault = offboard_fault
+        self.offboard_link.fault_out = offboard_fault_out
+
+        # vehicle / flight state
+        self._t = 0.0
+        self._state: VehicleState | None = None
+        self.armed = False
+        self.nav_state = "AUTO_LOITER"
+        self._armed_t = 0.0
+        self._took_off = False
+        self._landed: bool | None = None  # land detector (None until the first state)
+        self._ground_since: float | None = None
+        self._landed_since: float | None = None
+        self._setpoint: Setpoint | None = None
+        self._hold_ned = self.start_ned_m.copy()
+        self._yaw_hold = 0.0
+        self._yaw_cmd: float | None = None
+        self._takeoff_z = self.start_ned_m[2] - self._params["MIS_TAKEOFF_ALT"]
+        self._auto_vel_sp = np.zeros(3)
+        self._vel_int = np.zeros(3)
+        self._att_q_int: Array | None = None
+        self._last_control_t: float | None = None
+        self._cmd: VehicleCommand = IDLE
+        self._thrust_fraction = 0.0
+        self._status_dirty = False
+        if start_armed:
+            self.armed, self._took_off, self._landed = True, True, False
+
+        # counters
+        self.rejected: dict[str, int] = {
+            k: 0
+            for k in (
+                "malformed",
+                "nonfinite",
+                "out_of_range",
+                "force",
+                "frame",
+                "incomplete",
+                "unsupported",
+                "other_target",
+                "oversized",
+                "rate_limited",
+            )
+        }
+        self.commands: dict[int, int] = {}
+        self.command_results: dict[int, int] = {}
+        self.messages_received = 0
+        self.handler_errors = 0
+        self.datagrams_sent = 0
+        self.send_errors = 0
+        self.offboard_loss_events = 0
+        self.last_setpoint_t: float | None = None
+        self.last_failsafe_t: float | None = None
+        self.mode_changes: list[tuple[float, str]] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        for link in self.links:
+            link.sock.close()
+
+    def __enter__(self) -> EmbeddedAutopilot:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def stats(self) -> dict:
+        return {
+            "t_s": self._t,
+            "nav_state": self.nav_state,
+            "armed": self.armed,
+            "landed": self.landed,
+            "setpoint_rate_hz": {lk.name: self.setpoint_rate_hz(lk.name) for lk in self.links},
+            "setpoints_accepted": {lk.name: lk.setpoints for lk in self.links},
+            "messages_received": {lk.name: lk.received for lk in self.links},
+            "rejected": dict(self.rejected),
+            "handler_errors": self.handler_errors,
+            "peers": {lk.name: len(lk.destinations(self._t)) - 1 for lk in self.links},
+            "peers_refused": {lk.name: lk.peers_refused for lk in self.links},
+            "max_peers": MAX_PEERS,
+            "receive_budget_hits": {lk.name: lk.budget_hits for lk in self.links},
+            "commands": dict(self.commands),
+            "command_results": dict(self.command_results),
+            "datagrams_sent": self.datagrams_sent,
+            "send_errors": self.send_errors,
+            "offboard_loss_events": self.offboard_loss_events,
+            "last_setpoint_t": self.last_setpoint_t,
+            "last_failsafe_t": self.last_failsafe_t,
+            "mode_changes": list(self.mode_changes),
+        }

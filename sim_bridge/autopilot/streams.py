@@ -1,0 +1,299 @@
+"""Telemetry: the streams, their default rates per link profile (PX4's onboard / normal) and the message builders
+(``Telemetry``)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_bridge.autopilot.frames import quat_to_euler
+from sim_bridge.vehicles import VehicleState
+
+STREAM_IDS: dict[str, int] = {
+    "HEARTBEAT": mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    "SYS_STATUS": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    "EXTENDED_SYS_STATE": mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    "LOCAL_POSITION_NED": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "ATTITUDE_QUATERNION": mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    "ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    "GLOBAL_POSITION_INT": mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+    "HOME_POSITION": mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+    "GPS_GLOBAL_ORIGIN": mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+    "BATTERY_STATUS": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
+    "VFR_HUD": mavlink.MAVLINK_MSG_ID_VFR_HUD,
+}
+
+STREAM_NAMES = {v: k for k, v in STREAM_IDS.items()}
+
+ONBOARD_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "ATTITUDE": 50.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "GPS_RAW_INT": 5.0,
+    "HOME_POSITION": 0.5,
+    "GPS_GLOBAL_ORIGIN": 1.0,
+    "BATTERY_STATUS": 0.5,
+    "VFR_HUD": 10.0,
+}
+
+NORMAL_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 1.0,
+    "LOCAL_POSITION_NED": 1.0,
+    "ATTITUDE_QUATERNION": 10.0,
+    "ATTITUDE": 15.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "GPS_RAW_INT": 1.0,
+    "HOME_POSITION": 0.5,
+    "GPS_GLOBAL_ORIGIN": 1.0,
+    "BATTERY_STATUS": 0.5,
+    "VFR_HUD": 4.0,
+}
+
+# messages REQUEST_MESSAGE can ask for, on top of the streams
+REQUESTABLE = set(STREAM_IDS.values()) | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
+
+STATELESS = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
+    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+}
+
+# SYS_STATUS sensor bits PX4 reports for a healthy quadrotor with GNSS (MAVSDK's health needs
+# GYRO, ACCEL, MAG and GPS present+healthy; PREARM_CHECK healthy = armable).
+SENSORS_PRESENT = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_AHRS
+    | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+
+PREARM_CHECK = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
+)
+
+FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV  # "1.16.0 dev"
+
+
+class Telemetry:
+    """EmbeddedAutopilot's streams (a mixin: its state lives in ``EmbeddedAutopilot.__init__``)."""
+
+    def _statustext(self, severity: int, text: str) -> None:
+        self._send_all(lambda: mavlink.MAVLink_statustext_message(severity, text.encode()[:50]))
+
+    # ------------------------------------------------------------------ telemetry
+    def send_telemetry(self, t_s: float, state: VehicleState | None = None) -> int:
+        """Send every stream that is due on each link; returns the number of messages sent."""
+        self._t = float(t_s)
+        if state is not None:
+            self._state = state
+        if self._state is None:
+            return 0
+        n = 0
+        for link in self.links:
+            for name, iv in link.interval_s.items():
+                if iv <= 0.0 or self._t < link.next_due[name]:
+                    continue
+                nd = link.next_due[name] + iv
+                link.next_due[name] = nd if nd > self._t else self._t + iv
+                self._send(link, self._build(STREAM_IDS[name]))
+                n += 1
+        self._release_out()
+        return n
+
+    def _build(self, msg_id: int):
+        return self._builders[msg_id](self)
+
+    def _time_boot_ms(self) -> int:
+        return int(self._t * 1000.0) & 0xFFFFFFFF
+
+    def _msg_heartbeat(self):
+        status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, self.base_mode, self.custom_mode, status, 3
+        )
+
+    def _msg_sys_status(self):
+        health = SENSORS_PRESENT | (PREARM_CHECK if self._armable() else 0)
+        return mavlink.MAVLink_sys_status_message(
+            SENSORS_PRESENT | PREARM_CHECK,
+            SENSORS_PRESENT | PREARM_CHECK,
+            health,
+            100,
+            16200,
+            -1,
+            100,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+        )
+
+    def _msg_extended_sys_state(self):
+        if self.landed:
+            ls = mavlink.MAV_LANDED_STATE_ON_GROUND
+        elif self.armed and self.nav_state == "AUTO_TAKEOFF":
+            ls = mavlink.MAV_LANDED_STATE_TAKEOFF
+        elif self.armed and self.nav_state == "AUTO_LAND":
+            ls = mavlink.MAV_LANDED_STATE_LANDING
+        else:
+            ls = mavlink.MAV_LANDED_STATE_IN_AIR
+        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, ls)
+
+    def _msg_local_position_ned(self):
+        s = self._state
+        p = s.position_m - self.start_ned_m
+        v = s.velocity_m_s
+        return mavlink.MAVLink_local_position_ned_message(self._time_boot_ms(), *map(float, p), *map(float, v))
+
+    def _msg_attitude_quaternion(self):
+        s = self._state
+        return mavlink.MAVLink_attitude_quaternion_message(
+            self._time_boot_ms(), *map(float, s.quat_wxyz), *map(float, s.omega_rad_s)
+        )
+
+    def _msg_attitude(self):
+        s = self._state
+        return mavlink.MAVLink_attitude_message(
+            self._time_boot_ms(), *quat_to_euler(s.quat_wxyz), *map(float, s.omega_rad_s)
+        )
+
+    def _msg_global_position_int(self):
+        s = self._state
+        lat, lon, alt = self.geodetic(s.position_m)
+        v = s.velocity_m_s
+        hdg = int(round(math.degrees(quat_to_euler(s.quat_wxyz)[2]) * 100.0)) % 36000
+
+        def cms(x: float) -> int:
+            return max(-32767, min(32767, int(round(x * 100.0))))
+
+        return mavlink.MAVLink_global_position_int_message(
+            self._time_boot_ms(),
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000.0)),
+            int(round((self.home_ned_m[2] - s.position_m[2]) * 1000.0)),
+            cms(v[0]),
+            cms(v[1]),
+            cms(v[2]),
+            hdg,
+        )
+
+    def _msg_gps_raw_int(self):
+        s = self._state
+        lat, lon, alt = self.geodetic(s.position_m)
+        v = s.velocity_m_s
+        gs = float(np.hypot(v[0], v[1]))
+        cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100.0)) % 36000 if gs > 0.2 else 65535
+        return mavlink.MAVLink_gps_raw_int_message(
+            int(self._t * 1e6),
+            mavlink.GPS_FIX_TYPE_RTK_FIXED,
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000.0)),
+            50,
+            80,
+            min(int(round(gs * 100.0)), 65534),
+            cog,
+            16,
+        )
+
+    def _msg_home_position(self):
+        lat, lon, alt = self.geodetic(self.home_ned_m)
+        h = self.home_ned_m - self.start_ned_m
+        c, sn = math.cos(self.home_yaw_rad / 2.0), math.sin(self.home_yaw_rad / 2.0)
+        return mavlink.MAVLink_home_position_message(
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000.0)),
+            *map(float, h),
+            [c, 0.0, 0.0, sn],
+            0.0,
+            0.0,
+            0.0,
+            int(self._t * 1e6),
+        )
+
+    def _msg_gps_global_origin(self):
+        lat, lon, alt = self.geodetic(self.start_ned_m)
+        return mavlink.MAVLink_gps_global_origin_message(
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)), int(self._t * 1e6)
+        )
+
+    def _msg_battery_status(self):
+        cells = [4050] * 4 + [65535] * 6
+        return mavlink.MAVLink_battery_status_message(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, 100
+        )
+
+    def _msg_vfr_hud(self):
+        s = self._state
+        v = s.velocity_m_s
+        gs = float(np.hypot(v[0], v[1]))
+        hdg = int(round(math.degrees(quat_to_euler(s.quat_wxyz)[2]))) % 360
+        alt = self.geodetic(s.position_m)[2]
+        thr = int(round(100.0 * self._thrust_fraction)) if self.armed else 0
+        return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, max(0, min(100, thr)), alt, -float(v[2]))
+
+    def _msg_autopilot_version(self):
+        return mavlink.MAVLink_autopilot_version_message(
+            CAPABILITIES,
+            FLIGHT_SW_VERSION,
+            0,
+            0,
+            0,
+            list(b"towline\0"),
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
+            0x70_0000_0000 + self.sysid,
+        )
+
+    _builders: dict[int, Callable] = {
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT: _msg_heartbeat,
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS: _msg_sys_status,
+        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _msg_extended_sys_state,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _msg_local_position_ned,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: _msg_attitude_quaternion,
+        mavlink.MAVLINK_MSG_ID_ATTITUDE: _msg_attitude,
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _msg_global_position_int,
+        mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _msg_gps_raw_int,
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION: _msg_home_position,
+        mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _msg_gps_global_origin,
+        mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: _msg_battery_status,
+        mavlink.MAVLINK_MSG_ID_VFR_HUD: _msg_vfr_hud,
+        mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _msg_autopilot_version,
+    }
