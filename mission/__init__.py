@@ -1,1 +1,2 @@
-"""What is flown: scenarios, gain design, the study runner, metrics, reports, the CLI."""
+"""What is flown: the shipped scenarios, gain design, the lockstep study and sweeps, the ``towline run`` launcher
+of the SITL processes, the ground-station monitor, metrics, traces, reports and the ``towline`` CLI."""

@@ -1,1 +1,2 @@
-"""Physics: the payload rigid body (and, later, cables and vehicles)."""
+"""Physics: the payload rigid body, the towing multibody system (cables, point-mass UAVs, the winch leader's
+body) and the JSBSim multirotors."""
