@@ -13,7 +13,7 @@ cable, which the thrust nearly lines up with, passes it to the payload as a tens
 Every follower lock-in detects every f_k in the payload's world acceleration (the estimator's
 ``R f + g e3``, one sample per new IMU message) over a sliding window (Hann, linear trend removed).
 A tone weaker than ``detect_fraction`` of its expected amplitude for ``lost_after_s`` of clean
-windows means leader k no longer flies its law; the follower then holds (``agents.agent``). A window
+windows means leader k no longer flies its law; the follower then holds (``agents.process.mission``). A window
 is clean when two guard frequencies above the tones (``GUARD_OFFSETS_HZ`` past the highest; no tone
 leaks there) read below the threshold too: a reference step or the swing after a fault shakes the
 payload broadband (measured in the 13-agent run: up to 0.19 m/s^2 at every frequency from 3.5 to

@@ -21,10 +21,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from agents.agent import AgentLaw  # noqa: E402
 from agents.estimation import PayloadEstimator  # noqa: E402
 from agents.laws.setup import agent_layout  # noqa: E402
 from agents.payload_stream import ImuSample, OdometrySample  # noqa: E402
+from agents.uav_law import AgentLaw  # noqa: E402
 from mission.catalog import load_scenario  # noqa: E402
 
 

@@ -123,9 +123,12 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
     import numpy as np
     from pymavlink.dialects.v20 import common as mavlink2
 
-    from agents.agent import OFFBOARD_AFTER_SETPOINTS, AgentLaw, AgentStats, limit_accel
     from agents.estimation import PayloadEstimator
+    from agents.limits import limit_accel
     from agents.payload_stream import PayloadStreamReceiver
+    from agents.process.options import AgentStats
+    from agents.process.telemetry import OFFBOARD_AFTER_SETPOINTS
+    from agents.uav_law import AgentLaw
     from mission.catalog import load_scenario
     from mission.sitl_summary import sitl_summary
     from sim_bridge.server import ServerOptions, SimServer
@@ -212,7 +215,7 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
 
 
 def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard_after, np, mavlink2) -> None:
-    """One control tick of agent i, as agents.agent._mission_loop does it, on the simulation clock."""
+    """One control tick of agent i, as agents.process.mission does it, on the simulation clock."""
     rx, est, law, stats = a["rx"], a["est"], a["law"], a["stats"]
     ap = srv.autopilots[i]
     if rx.fault is not None:

@@ -16,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from towline import wiring
 from towline.scenario import ScenarioError
 
 log = logging.getLogger("towline")
@@ -114,7 +115,7 @@ def payload_stream_port(url: str) -> int:
     port = _port_or_none(rest.rpartition(":")[2]) if sep and scheme == "udp" and ":" in rest else None
     if port is None:
         raise ScenarioError("--payload-stream", "url", f"{url!r}: expected udp://:PORT with a port 1..65535 "
-                                                       "(default udp://:14650)")  # fmt: skip
+                                                       f"(default udp://:{wiring.PAYLOAD_STREAM_PORT})")  # fmt: skip
     return port
 
 
@@ -460,7 +461,8 @@ def cmd_agent(args) -> int:
     command_key = load_key(args.command_key) if args.command_key else None
     import asyncio
 
-    from agents.agent import AgentOptions, run_agent
+    from agents.process.main import run_agent
+    from agents.process.options import AgentOptions
 
     opts = AgentOptions(
         uav=args.uav,
@@ -475,7 +477,7 @@ def cmd_agent(args) -> int:
         command_key=command_key,
         command_port=args.command_port,
         payload_fault=faults.get("payload"),
-        monitor_dest=("127.255.255.255", args.monitor_port),
+        monitor_dest=(wiring.BROADCAST_ADDR, args.monitor_port),
         local_origin_m=_three(args.local_origin, "--local-origin") if args.local_origin else None,
     )
     if args.lift_start is not None:  # a ground start without towline run's mission file
@@ -744,8 +746,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", required=True, metavar="SCENARIO")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--uav", type=int, required=True, metavar="N", help="this UAV's index (0-based)")
-    p.add_argument("--vehicle", metavar="URL", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+N)")
-    p.add_argument("--payload-stream", metavar="URL", default="udp://:14650", help="payload stream (udp://:PORT)")
+    p.add_argument(
+        "--vehicle", metavar="URL", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+N, 14700+N from N = 10)"
+    )
+    p.add_argument(
+        "--payload-stream",
+        metavar="URL",
+        default=f"udp://:{wiring.PAYLOAD_STREAM_PORT}",
+        help="payload stream (udp://:PORT)",
+    )
     p.add_argument("--key", required=True, metavar="FILE", help="the payload stream's signing key")
     p.add_argument("--mission-start", type=_finite, default=3.0, metavar="S", help="mission start on the stream clock")
     p.add_argument("--mission-end", type=_finite, metavar="S", help="mission end on the stream clock")
@@ -763,8 +772,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
     )
-    p.add_argument("--command-port", type=_port, default=14652, metavar="PORT", help="the command link's UDP port")
-    p.add_argument("--monitor-port", type=_port, default=14651, metavar="PORT", help="the monitoring bus's UDP port")
+    p.add_argument(
+        "--command-port", type=_port, default=wiring.COMMAND_PORT, metavar="PORT", help="the command link's UDP port"
+    )
+    p.add_argument(
+        "--monitor-port", type=_port, default=wiring.MONITOR_PORT, metavar="PORT", help="the monitoring bus's UDP port"
+    )
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="network faults on the received payload stream, e.g. drop=0.05,delay_ms=20,jitter_ms=5 "
                         "(keys drop, delay_ms, jitter_ms, seed)")  # fmt: skip
@@ -784,8 +797,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="activate S seconds from now (the clock read from the monitoring bus)",
     )
-    p.add_argument("--dest", default="127.255.255.255:14652", metavar="HOST:PORT", help="where the leaders listen")
-    p.add_argument("--bus-port", type=_port, default=14651, help="the monitoring bus port (for --in)")
+    p.add_argument(
+        "--dest",
+        default=f"{wiring.BROADCAST_ADDR}:{wiring.COMMAND_PORT}",
+        metavar="HOST:PORT",
+        help="where the leaders listen",
+    )
+    p.add_argument("--bus-port", type=_port, default=wiring.MONITOR_PORT, help="the monitoring bus port (for --in)")
     p.add_argument("--expect", type=_count, metavar="N", help="wait for N leaders' answers (default: 2 s)")
     p.set_defaults(func=cmd_reference)
 
@@ -830,7 +848,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("monitor", help="live terminal ground-station view of a run or of any PX4 fleet")
     p.add_argument("--connect", metavar="URL", help="a MAVLink GCS connection, e.g. udpin:0.0.0.0:14550")
-    p.add_argument("--bus-port", type=_port, default=14651, help="the monitoring bus port (default 14651)")
+    p.add_argument(
+        "--bus-port",
+        type=_port,
+        default=wiring.MONITOR_PORT,
+        help=f"the monitoring bus port (default {wiring.MONITOR_PORT})",
+    )
     p.add_argument("--no-bus", action="store_true", help="do not listen to the monitoring bus")
     p.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds and print the last view")
     p.set_defaults(func=cmd_monitor)

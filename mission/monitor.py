@@ -40,7 +40,6 @@ PX4_MODES = {
     (1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (4, 1): "READY", (4, 2): "TAKEOFF", (4, 3): "HOLD",
     (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND", (6, 0): "OFFBOARD",
 }  # fmt: skip
-AGENT_COMPID = ONBOARD_COMPID  # 191: what the agents publish as (towline.wiring)
 
 
 def _finite(*xs) -> bool:
@@ -120,7 +119,7 @@ class MonitorState:
                     self.vehicle(int(name[1:3]) + 1).position_m = vec  # v{i:02d}_pos (sim_bridge.monitor_bus)
                 else:
                     self.unexpected_source += 1
-            elif comp == AGENT_COMPID and 1 <= src < SERVER_SYSID and name in ("est_mrp", "est_pos"):
+            elif comp == ONBOARD_COMPID and 1 <= src < SERVER_SYSID and name in ("est_mrp", "est_pos"):
                 self.estimates.setdefault(src, {})[name] = vec
             else:
                 self.unexpected_source += 1

@@ -7,7 +7,7 @@ are ready the launcher fixes the mission start on the shared (stream) clock, two
 seconds ahead, in ``mission.json``; every agent starts its observer and offboard
 control there; at the end of the mission the agents hand back to hold and exit (or, with
 ``scenario.finish = "land"``, land together from ``mission_end_s`` on, disarm and exit:
-``agents.landing``), and the launcher stops the server.  Everything is torn down on success, failure or Ctrl-C:
+``agents.process.landing``), and the launcher stops the server.  Everything is torn down on success, failure or Ctrl-C:
 each child runs in its own process group and is terminated, then killed.
 
 Interruptions (issue 7): SIGTERM is handled like Ctrl-C (SIGINT).  Either one stops the run
@@ -20,12 +20,12 @@ partial summary too, with ``failed`` saying why, before the error is raised.  A 
 run's summary says ``"partial": false``.
 
 Failures and orphans (issue 15): an agent that ends before the mission's end for any reason but the plan
-(``PLANNED_EXITS``: "vehicle link lost", "geofence", a crash...) fails the run: ``sitl.agent_failures`` says
-which, why and when (mission time), ``failed`` and ``"partial": true`` are set and :class:`RunFailed` is raised
-(``towline run`` exits 1).  An agent killed from outside (a signal: ``kill -9``) is listed the same way, but the
-run goes on and succeeds if the others fly the mission to its end: that is the fault the fleet's failsafes are
-for (its vehicle holds; followers detect a lost leader).  Every child gets SIGTERM from the kernel if the
-launcher dies without tearing down (``towline.lifeline``), so none outlives it.
+(not in ``towline.exit_reason.PLANNED``: "vehicle link lost", "geofence", a crash...) fails the run:
+``sitl.agent_failures`` says which, why and when (mission time), ``failed`` and ``"partial": true`` are set
+and :class:`RunFailed` is raised (``towline run`` exits 1).  An agent killed from outside (a signal: ``kill -9``)
+is listed the same way, but the run goes on and succeeds if the others fly the mission to its end: that is the
+fault the fleet's failsafes are for (its vehicle holds; followers detect a lost leader).  Every child gets
+SIGTERM from the kernel if the launcher dies without tearing down (``towline.lifeline``), so none outlives it.
 """
 
 from __future__ import annotations
@@ -46,13 +46,16 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from agents.laws.setup import leader_agents
-from mission.monitor import AGENT_COMPID, SERVER_SYSID, bus_socket
+from mission.monitor import bus_socket
 from sim_bridge.server import check_simulable, load_truth
+from towline import wiring
+from towline.exit_reason import PLANNED, ExitReason
 from towline.jsonfile import write_json_atomic
 from towline.keys import write_key
 from towline.lifeline import die_with_parent
 from towline.mavlink_signing import decode_datagram
 from towline.scenario import Scenario, ScenarioError
+from towline.wiring import AUTOPILOT_COMPID, ONBOARD_COMPID, SERVER_SYSID, vehicle_port
 
 log = logging.getLogger(__name__)
 # On one machine the simulator is the truth and must keep real time; the agents (14 processes
@@ -67,14 +70,14 @@ class RunPorts:
     """Every UDP port of a run (loopback).  The defaults are DESIGN.md's; tests move the whole plan to
     free ports so a run never touches the standard SITL ports."""
 
-    payload_stream: int = 14650
-    monitor: int = 14651
-    command: int = 14652
-    gcs: int = 14550
-    offboard_local_base: int = 14580
-    offboard_remote_base: int = 14540
-    offboard_remote_high_base: int = 14700
-    gcs_local_base: int = 18570
+    payload_stream: int = wiring.PAYLOAD_STREAM_PORT
+    monitor: int = wiring.MONITOR_PORT
+    command: int = wiring.COMMAND_PORT
+    gcs: int = wiring.GCS_PORT
+    offboard_local_base: int = wiring.OFFBOARD_LOCAL_BASE
+    offboard_remote_base: int = wiring.VEHICLE_PORT_BASE
+    offboard_remote_high_base: int = wiring.VEHICLE_PORT_HIGH_BASE
+    gcs_local_base: int = wiring.GCS_LOCAL_BASE
 
     def server_options(self) -> dict:
         """``ServerOptions`` fields (``towline sim --ports``)."""
@@ -97,8 +100,6 @@ class RunPorts:
         check_port_plan(sc, sc.agents.n_agents, ports)
 
     def agent_args(self, uav: int) -> list[str]:
-        from agents.agent import vehicle_port
-
         port = vehicle_port(uav, self.offboard_remote_base, self.offboard_remote_high_base)
         return ["--vehicle", f"udpin://0.0.0.0:{port}", "--payload-stream", f"udp://:{self.payload_stream}",
                 "--command-port", str(self.command), "--monitor-port", str(self.monitor)]  # fmt: skip
@@ -162,8 +163,8 @@ class BusRecorder:
             if m.get_type() != "DEBUG_VECT":
                 continue
             src, comp = m.get_srcSystem(), m.get_srcComponent()
-            server = src == SERVER_SYSID and comp == 1
-            if not (server or comp == AGENT_COMPID):
+            server = src == SERVER_SYSID and comp == AUTOPILOT_COMPID
+            if not (server or comp == ONBOARD_COMPID):
                 c["unexpected_source"] += 1
                 continue
             t = m.time_usec * 1e-6
@@ -196,7 +197,7 @@ class MonitorLogger(threading.Thread):
     """The logger: everything on the monitoring bus (the agents' published estimates, the
     server's health) into memory (a :class:`BusRecorder`), written to ``monitor.npz``."""
 
-    def __init__(self, port: int = 14651):
+    def __init__(self, port: int = wiring.MONITOR_PORT):
         super().__init__(daemon=True)
         self.sock = bus_socket(port)
         self.sock.settimeout(0.2)
@@ -322,10 +323,9 @@ class RunFailed(RuntimeError):
     issue 15); its summary (``exc.summary``, also in summary.json) says which agents, why and when."""
 
 
-# How an agent's mission ends by the plan (agents.agent's exit_reason): anything else before the mission's
-# end -- "vehicle link lost", "geofence", a failed ground start, no autopilot, a crash -- is a failure.
-PLANNED_EXITS = ("mission complete", "landed")
-PLANNED_EXIT_PREFIXES = ("leader lost: uav ",)  # a follower that held to the end after a leader's loss
+# How an agent's mission ends by the plan (towline.exit_reason.PLANNED: the mission complete, landed, or a
+# follower that held to the end after a leader's loss): anything else before the mission's end -- "vehicle link
+# lost", "geofence", a failed ground start, no autopilot, a crash -- is a failure.
 
 
 def agent_outcomes(sc: Scenario, out: Path, exit_at: dict[str, float],
@@ -348,7 +348,7 @@ def agent_outcomes(sc: Scenario, out: Path, exit_at: dict[str, float],
         except (OSError, ValueError, AttributeError):
             reason = None
         code = codes.get(name)
-        planned = code == 0 and (reason in PLANNED_EXITS or str(reason).startswith(PLANNED_EXIT_PREFIXES))
+        planned = code == 0 and isinstance(reason, str) and ExitReason.of(reason) in PLANNED
         if planned or (code is None and running_ok):
             continue
         if code is None:
@@ -449,7 +449,6 @@ def _start_px4(sc: Scenario, opts: RunOptions, children: Children, n: int) -> No
 
 def _configure_px4(sc: Scenario, n: int) -> None:
     """The mission's parameters on every instance, over its offboard port before the agent binds it."""
-    from agents.agent import vehicle_port
     from mission.px4_sitl import mission_params, set_parameters
 
     params = mission_params(sc)
@@ -460,12 +459,12 @@ def _configure_px4(sc: Scenario, n: int) -> None:
 
 def mission_window(sc: Scenario, now_s: float, lead_in_s: float, duration_s: float) -> dict:
     """``mission.json`` on the stream clock, from ``now_s`` (all agents ready).  Airborne: the mission
-    (observers, laws) starts ``lead_in_s`` ahead.  Ground: the agents arm ``agents.ground.ARM_LEAD_S``
+    (observers, laws) starts ``lead_in_s`` ahead.  Ground: the agents arm ``agents.process.ground.ARM_LEAD_S``
     before the lift schedule starts at ``lift_start_s`` (that much further ahead), and the mission starts
     when the lift is complete (``agents.liftoff.lift_duration_s``: airborne, cables taut, settled)."""
     if sc.scenario.start == "ground":
-        from agents.ground import ARM_LEAD_S
         from agents.liftoff import lift_duration_s
+        from agents.process.ground import ARM_LEAD_S
 
         lift = now_s + lead_in_s + ARM_LEAD_S
         start = lift + lift_duration_s(sc)
@@ -481,9 +480,9 @@ def landing_bound_s(sc: Scenario) -> float:
     this only bounds how long the launcher waits for them."""
     if sc.scenario.finish != "land":
         return 0.0
-    from agents.agent import AgentOptions
-    from agents.landing import LANDING_TIMEOUT_S
     from agents.liftoff import landing_duration_s, landing_height_m
+    from agents.process.landing import LANDING_TIMEOUT_S
+    from agents.process.options import AgentOptions
 
     height = landing_height_m(sc.scenario.start_altitude_m + AgentOptions.geofence_m)
     return landing_duration_s(sc, height) + LANDING_TIMEOUT_S
@@ -530,7 +529,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
     children = Children(out / "logs")
     ports = opts.ports
     port_args = ["--ports", json.dumps(ports.server_options())] if ports is not None else []
-    logger = MonitorLogger(ports.monitor if ports is not None else 14651)
+    logger = MonitorLogger(ports.monitor if ports is not None else wiring.MONITOR_PORT)
     logger.start()
     mission_file = out / "mission.json"
     mission: dict | None = None
@@ -553,7 +552,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         origins = _local_origins(out / "sim_ready", n)
         for i in range(n):
             command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never
-            if origins is not None:  # exact, not GPS_GLOBAL_ORIGIN's ~1 cm steps (agents.agent.local_origin)
+            if origins is not None:  # exact, not GPS_GLOBAL_ORIGIN's ~1 cm steps (agents.process.origin.local_origin)
                 command += ["--local-origin=" + ",".join(repr(v) for v in origins[i])]  # '=': it may start with '-'
             if ports is not None:
                 command += ports.agent_args(i)

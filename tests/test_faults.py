@@ -240,7 +240,7 @@ def test_an_unanswered_or_refused_offboard_switch_does_not_stop_the_agent():
 
     from mavsdk.asyncio.plugins.offboard import OffboardError, OffboardResult
 
-    from agents.agent import _switch
+    from agents.process.vehicle import switch_offboard
 
     calls = []
 
@@ -252,7 +252,7 @@ def test_an_unanswered_or_refused_offboard_switch_does_not_stop_the_agent():
     async def attempt_until_switched():
         results = []
         while not results or not results[-1]:
-            results.append(await _switch(flaky, "start", 0))
+            results.append(await switch_offboard(flaky, "start", 0))
         return results
 
     assert asyncio.run(attempt_until_switched()) == [False, False, True] and len(calls) == 3

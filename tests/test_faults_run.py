@@ -101,7 +101,7 @@ def test_a_leader_killed_mid_mission_brings_the_followers_to_hold(tmp_path: Path
 def test_the_payload_stream_stops_for_two_seconds_and_resumes(tmp_path: Path):
     """The server stops the payload stream at mission t = 10 s for 2 s (fault injection): every agent
     notices within its stream timeout (0.5 s) and holds where it is, still carrying its cable's share of the
-    payload (agents.agent._loaded_hold, in offboard); when the stream resumes the mission goes on and the
+    payload (agents.uav_law.loaded_hold, in offboard); when the stream resumes the mission goes on and the
     payload still reaches the reference."""
     out = tmp_path / "run"
     sets = [a for o in OVERRIDES for a in ("--set", o)]

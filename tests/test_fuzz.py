@@ -271,8 +271,8 @@ def _replay_model(rx: PayloadStreamReceiver, actions) -> None:
 @pytest.fixture(scope="module")
 def agent_chain():
     """A leader's and a follower's laws as the agent process runs them (compiled once)."""
-    from agents.agent import AgentLaw
     from agents.laws.setup import agent_layout
+    from agents.uav_law import AgentLaw
     from mission.catalog import load_scenario
 
     sc = load_scenario("ch5_three_leaders_ten_followers", ["agents.n_followers=3"])
@@ -299,8 +299,8 @@ def test_extreme_but_accepted_stream_never_gives_a_non_finite_setpoint(agent_cha
     # Why: the receiver's bounds are what stands between the wire and the laws. Anything it
     # accepts, however extreme, must give a finite acceleration setpoint after the agent's own
     # chain (estimator -> laws -> limit_accel), for a leader and for a follower.
-    from agents.agent import limit_accel
     from agents.estimation import PayloadEstimator
+    from agents.limits import limit_accel
 
     sc, laws = agent_chain
     n = math.sqrt(sum(x * x for x in q))

@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 from sitl_helpers import free_port_bases, free_udp_port
 
-from agents.agent import AgentOptions
-from agents.ground import _preflight
 from agents.liftoff import phase_times
 from agents.payload_stream import PayloadStreamReceiver
+from agents.process.ground import preflight
+from agents.process.options import AgentOptions
+from agents.process.telemetry import PositionVelocity, VehicleTelemetry
 from mission.catalog import load_scenario
 from mission.run import RunOptions, RunPorts, run
 from sim_bridge.payload_imu import PayloadImuNode
@@ -108,14 +109,15 @@ class _Stream:
 def _run_preflight(stream_key: bytes, agent_key: bytes, **motion) -> dict | str:
     stream = _Stream(stream_key)
     rx = PayloadStreamReceiver(agent_key, port=stream.port)
-    own = {"pv": (np.zeros(3), np.zeros(3), time.monotonic()), "origin": np.zeros(3), "armed": False, "in_air": False}
+    own = VehicleTelemetry(PositionVelocity(np.zeros(3), np.zeros(3), time.monotonic()), np.zeros(3), armed=False,
+                           in_air=False)  # fmt: skip
     opts = AgentOptions(uav=0, preflight_timeout_s=2.0)
 
     async def main():
-        task = asyncio.create_task(_preflight(opts, rx, own, 0.01))
+        task = asyncio.create_task(preflight(opts, rx, own, 0.01))
         while not task.done():
             await asyncio.to_thread(stream.send, 0.1, **motion)
-            own["pv"] = (np.zeros(3), np.zeros(3), time.monotonic())
+            own.pv = PositionVelocity(np.zeros(3), np.zeros(3), time.monotonic())
         return task.result()
 
     try:

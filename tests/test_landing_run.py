@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from sitl_helpers import free_run_ports, processes_naming
 
-from agents.ground import LIFT_STREAM_LOSS_S
-from agents.landing import DISARM_WAIT_S
 from agents.liftoff import CLIMB_SPEED_M_S, DISC_MARGIN_M, landing_duration_s
+from agents.process.ground import LIFT_STREAM_LOSS_S
+from agents.process.landing import DISARM_WAIT_S
 from mission.catalog import load_scenario
 from mission.run import RunFailed, RunOptions, RunPorts, run
 

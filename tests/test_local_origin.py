@@ -1,4 +1,4 @@
-"""Where an agent puts its vehicle's local frame in the shared one (agents.agent.local_origin).
+"""Where an agent puts its vehicle's local frame in the shared one (agents.process.origin.local_origin).
 
 GPS_GLOBAL_ORIGIN (the vehicle's estimator origin, which LOCAL_POSITION_NED is relative to) carries latitude and
 longitude in 1e-7 deg, so the origin an agent derives from it is off by up to half a step (~5.6 mm north, ~3.4 mm
@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from agents.agent import LOCAL_ORIGIN_TOLERANCE_M, local_origin, origin_failure
+from agents.process.origin import LOCAL_ORIGIN_TOLERANCE_M, local_origin, origin_failure
 from towline.geo import EARTH_RADIUS_M, geodetic_from_ned, ned_from_geodetic
 
 ORIGIN = (52.0, 4.37, 0.0)  # the shipped scenarios' shared origin
@@ -82,7 +82,7 @@ def test_the_loops_cpu_split_is_sampled_and_weighted():
     # tick reads no clock and changes nothing.
     import time
 
-    from agents.agent import CPU_PARTS, CPU_SAMPLE_EVERY, AgentStats
+    from agents.process.options import CPU_PARTS, CPU_SAMPLE_EVERY, AgentStats
 
     st = AgentStats()
     assert st.charge("laws", None) is None and st.cpu_s == dict.fromkeys(CPU_PARTS, 0.0)

@@ -84,7 +84,7 @@ def test_sitl_run_converges_and_cleans_up(run_dir):
 
 
 def test_each_agent_places_its_vehicle_at_its_true_spawn_point(run_dir):
-    """towline run passes each agent its vehicle's LOCAL_NED origin from the server (agents.agent.local_origin):
+    """towline run passes each agent its vehicle's LOCAL_NED origin from the server (agents.process.origin):
     the truth's first position of that vehicle to float precision (the airborne start spawns it there), and
     within GPS_GLOBAL_ORIGIN's degE7 half step (<= 6.6 mm here, tests/test_local_origin.py) of the origin the
     autopilot reports."""

@@ -107,7 +107,7 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "duration_s": _f(20.0, 0.0, 3600.0, lo_open=True),
         "seed": _i(1, 0, 2**32 - 1),
         "start": _s("airborne", "airborne", "ground"),
-        "finish": _s("hold", "hold", "land"),  # after the mission: hover in hold, or land (agents.landing)
+        "finish": _s("hold", "hold", "land"),  # after the mission: hover in hold, or land (agents.process.landing)
         "start_altitude_m": _f(5.0, 0.5, 1000.0),
         "origin_lat_deg": _f(52.0, -89.0, 89.0),
         "origin_lon_deg": _f(4.37, -180.0, 180.0),

@@ -1,0 +1,90 @@
+"""The mission's failsafes as one state machine, pure (no clock, no I/O): the caller passes the times.
+
+Payload-stream loss: a stream whose newest pose is older than ``stream_timeout_s`` is lost.  Flying offboard,
+the vehicle then holds (``Action.ENTER_HOLD``: the caller holds with its cable's share of the load, a loaded
+hold, or hands over to the autopilot's hold and reports which with ``held``); a stop the vehicle did not
+confirm is asked again next tick.  A returning stream must be healthy for ``stream_resume_s`` before the
+vehicle leaves the hold: its first samples may pair a fresh IMU with a stale pose, and a flapping stream must
+not flap the vehicle.  Then the mission goes on from where the laws left it (a stream's loaded hold ends).
+
+Leader loss (followers, ``agents.liveness``): once declared (``lose_leader``) the follower holds, loaded, to the
+end of the mission, through any later stream loss.
+
+A hold is loaded when the agent flies it itself (``loaded``: its hold setpoint, acceleration with the cable's
+share fed forward); otherwise the autopilot holds, or nothing is held yet."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+class Stream(Enum):
+    HEALTHY = "healthy"
+    LOST = "lost"  # lost, not held (not flying offboard, or the hold's stop not confirmed yet)
+    HELD = "held"  # lost, the vehicle holds
+    RESUMING = "resuming"  # back, healthy for less than stream_resume_s: still holding
+
+
+class Hold(Enum):
+    NONE = "none"
+    STREAM_LOADED = "stream, loaded"  # the agent's loaded hold for a stream loss (ends when the stream is back)
+    AUTOPILOT = "autopilot"  # the autopilot's hold (offboard stopped) for a stream loss
+    LEADER_LOADED = "leader, loaded"  # the agent's loaded hold after a leader loss (to the end)
+
+
+class Action(Enum):
+    FLY = "fly"  # the stream is healthy: the mission's step (a lost leader's hold included: ``leader_lost``)
+    ENTER_HOLD = "enter hold"  # the stream is lost while flying offboard: hold now, then ``held``
+    HOLD = "hold"  # the stream is lost or resuming: fly the loaded hold if there is one, else wait
+
+
+@dataclass
+class Failsafe:
+    stream_timeout_s: float
+    stream_resume_s: float
+    stream: Stream = Stream.HEALTHY
+    hold: Hold = Hold.NONE
+    healthy_since_s: float | None = None
+    leader_lost: int | None = None  # the lost leader's UAV index, once declared
+
+    @property
+    def loaded(self) -> bool:
+        """The agent flies a hold setpoint of its own (a stream's or a leader's loaded hold)."""
+        return self.hold in (Hold.STREAM_LOADED, Hold.LEADER_LOADED)
+
+    def stream_ok(self, now_s: float, pose_arrival_s: float | None) -> bool:
+        """Whether a stream whose newest pose arrived at ``pose_arrival_s`` (None: none) is healthy at ``now_s``."""
+        return pose_arrival_s is not None and now_s - pose_arrival_s < self.stream_timeout_s
+
+    def step(self, now_s: float, pose_arrival_s: float | None, offboard: bool) -> Action:
+        """One tick at ``now_s``; ``offboard``: the agent flies the vehicle offboard."""
+        if not self.stream_ok(now_s, pose_arrival_s):
+            self.healthy_since_s = None
+            if self.stream in (Stream.HELD, Stream.RESUMING):
+                self.stream = Stream.HELD
+                return Action.HOLD
+            self.stream = Stream.LOST
+            return Action.ENTER_HOLD if offboard else Action.HOLD
+        if self.healthy_since_s is None:
+            self.healthy_since_s = now_s
+        if self.stream in (Stream.HELD, Stream.RESUMING):
+            if now_s - self.healthy_since_s < self.stream_resume_s:
+                self.stream = Stream.RESUMING
+                return Action.HOLD
+            if self.hold in (Hold.STREAM_LOADED, Hold.AUTOPILOT):
+                self.hold = Hold.NONE  # the stream is back: the mission goes on from where the laws left it
+        self.stream = Stream.HEALTHY
+        return Action.FLY
+
+    def held(self, loaded: bool) -> None:
+        """The caller held after ``Action.ENTER_HOLD``: ``loaded`` (its own hold setpoint: a new stream hold, or
+        the leader loss's going on) or the autopilot's (offboard stopped and confirmed)."""
+        if self.hold is not Hold.LEADER_LOADED:
+            self.hold = Hold.STREAM_LOADED if loaded else Hold.AUTOPILOT
+        self.stream = Stream.HELD
+
+    def lose_leader(self, uav: int) -> None:
+        """A leader's loss is declared: a loaded hold to the end."""
+        self.leader_lost = uav
+        self.hold = Hold.LEADER_LOADED
