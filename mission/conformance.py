@@ -61,6 +61,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mission.netns import Netns
 from towline.attitude import quat_to_dcm
+from towline.wiring import AUTOPILOT_COMPID, ONBOARD_COMPID, vehicle_port, vehicle_sysid
 
 log = logging.getLogger(__name__)
 
@@ -72,9 +73,9 @@ SETTLE_S = 3.0  # after the load ramp, before the step
 RECOVER_S = 4.0
 SETTLED_M, SETTLED_M_S, SETTLED_FOR_S, SETTLE_MAX_S = 0.05, 0.05, 1.0, 15.0
 CLIMB_RATE_M_S = 1.0
-OFFBOARD_PORT = 14540  # instance 0's offboard link (PX4 px4-rc.mavlink; EmbeddedAutopilot's default)
-SYSID = 1
-CLIENT_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER, the agents' component
+OFFBOARD_PORT = vehicle_port(0)  # instance 0's offboard link (PX4 px4-rc.mavlink; EmbeddedAutopilot's default)
+SYSID = vehicle_sysid(0)
+CLIENT_COMPID = ONBOARD_COMPID  # the agents' component
 
 # SET_POSITION_TARGET_LOCAL_NED type masks (bits set = ignored): what MAVSDK sends for the agents' calls
 MASK_POSITION = 2552  # set_position_ned: x y z, yaw
@@ -216,7 +217,7 @@ class OffboardClient:
             m = self.conn.recv_match(blocking=False)
             if m is None:
                 return
-            if m.get_srcSystem() != SYSID or m.get_srcComponent() != 1:
+            if m.get_srcSystem() != SYSID or m.get_srcComponent() != AUTOPILOT_COMPID:
                 continue
             kind = m.get_type()
             if kind == "HEARTBEAT":
@@ -239,12 +240,12 @@ class OffboardClient:
 
     def command(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
-        self.conn.mav.command_long_send(SYSID, 1, command, 0, *p)
+        self.conn.mav.command_long_send(SYSID, AUTOPILOT_COMPID, command, 0, *p)
 
     def send_setpoint(self, t_s: float, sp: Setpoint) -> None:
         self.conn.mav.set_position_target_local_ned_send(
-            int(t_s * 1e3) & 0xFFFFFFFF, SYSID, 1, mavlink2.MAV_FRAME_LOCAL_NED, sp.type_mask, *sp.position_m,
-            *sp.velocity_m_s, *sp.accel_m_s2, sp.yaw_rad, 0.0,
+            int(t_s * 1e3) & 0xFFFFFFFF, SYSID, AUTOPILOT_COMPID, mavlink2.MAV_FRAME_LOCAL_NED, sp.type_mask,
+            *sp.position_m, *sp.velocity_m_s, *sp.accel_m_s2, sp.yaw_rad, 0.0,
         )  # fmt: skip
 
     def close(self) -> None:
