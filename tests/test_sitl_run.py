@@ -79,7 +79,10 @@ def test_sitl_run_converges_and_cleans_up(run_dir):
     assert sitl["agents_reporting"] == 6
     assert_setpoint_loop_ran(s["sitl"])
     assert sitl["payload_packets_rejected"] == 0
-    assert sitl["payload_stream_rate_hz"] >= 240.0  # HIGHRES_IMU is sent at 250 Hz
+    # HIGHRES_IMU is sent at 250 Hz of simulation time and counted per wall second: a server that fell behind
+    # real time on a loaded host (its realtime_factor; 227 Hz on a CI host) delivers that much less.  4 %: the
+    # median of one-second windows against the run's mean pace, one packet of window edge each
+    assert sitl["payload_stream_rate_hz"] >= 0.96 * 250.0 * sitl["realtime_factor"], sitl
     assert not processes_naming(run_dir)
 
 

@@ -43,7 +43,10 @@ def test_a_spoofing_flood_changes_nothing_and_is_counted(tmp_path: Path):
     assert s["payload"]["settling_time_s"] is not None
     assert_setpoint_loop_ran(s["sitl"])
     # the forged future timestamps did not lock the genuine stream out: its full rate was accepted
-    assert sitl["payload_stream_rate_hz"] >= 240.0
+    # HIGHRES_IMU is sent at 250 Hz of simulation time and counted per wall second: a server that fell behind
+    # real time on a loaded host (its realtime_factor; 227 Hz on a CI host) delivers that much less.  4 %: the
+    # median of one-second windows against the run's mean pace, one packet of window edge each
+    assert sitl["payload_stream_rate_hz"] >= 0.96 * 250.0 * sitl["realtime_factor"], sitl
     # every agent receives every forged datagram (broadcast); each is dropped and counted at least once
     # (a random datagram can hold several malformed pieces); 5 % slack for datagrams the kernel dropped
     # from a full socket buffer while an agent was descheduled
