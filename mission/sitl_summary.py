@@ -321,6 +321,9 @@ def landing_summary(sc: Scenario, truth, mission: dict, agents: list, autopilots
     touch = np.flatnonzero(rim_z >= ground_z - 0.005)  # 5 mm: the first contact (the stiff ground's penetration)
     vz = x[:, 12]  # CoG velocity, world NED: down is positive
     desc = (ta >= phases["descend"][0]) & (ta < phases["descend"][1]) if phases else np.zeros(ta.size, bool)
+    # carried: the descent until the payload's rim first touched the ground (its last ~0.7 s on PX4 may rest on
+    # the ground already; the cables then go slack, which the touchdown speed, not the carry, is judged by)
+    carried = desc & (ta < ta[touch[0]]) if touch.size else desc
     disarmed = [p.get("disarmed_at_s") if p else None for p in plans]
     landed = [bool(ap.get("landed")) for ap in autopilots]
     off = [not ap.get("armed", True) for ap in autopilots]
@@ -332,7 +335,7 @@ def landing_summary(sc: Scenario, truth, mission: dict, agents: list, autopilots
         "touchdown_s": float(ta[touch[0]] - start) if touch.size else None,
         "touchdown_speed_m_s": float(vz[touch[0]]) if touch.size else None,
         "max_descent_speed_m_s": float(vz[desc].max()) if desc.any() else None,
-        "min_tension_descent_N": float(truth["tension"][after][desc].min()) if desc.any() else None,
+        "min_tension_descent_N": float(truth["tension"][after][carried].min()) if carried.any() else None,
         "final_vehicle_altitude_max_m": float(-truth["vehicle_pos"][-1, :, 2].min()),
         "vehicles_landed": landed,
         "vehicles_disarmed": off,

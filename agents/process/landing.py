@@ -13,7 +13,8 @@ autopilot's position loop.  A PX4 position loop that was last used before the mi
 hold, a ground start's lift) kept its velocity integrator through the acceleration-only mission (PX4 freezes
 it while the velocity setpoint is NaN): switched back to position setpoints it would add that stale load to
 the plan's feed-forward.  At the plan's end every vehicle stands on its landing spot; it then keeps coming
-down at ``TOUCHDOWN_SPEED_M_S`` and, standing, eases its thrust down towards idle: PX4's land detector
+down at ``TOUCHDOWN_SPEED_M_S`` (over the spot, the last ``NEAR_GROUND_M`` only damped sideways) and,
+standing, eases its thrust down towards idle: PX4's land detector
 reads that as landed (``LNDMC_TRIG_TIME``), and PX4 disarms by itself ``COM_DISARM_LAND`` later;
 if it has not after ``DISARM_WAIT_S`` on the ground, the agent disarms it (accepted once landed).
 
@@ -56,6 +57,15 @@ LAND_KD_S = 8.0
 # landed" needs it below MPC_THR_MIN + 0.3 (MPC_THR_HOVER - MPC_THR_MIN)), not merely below the weight
 TOUCHDOWN_SPEED_M_S = 0.3
 STANDING_M = 0.15  # the spot is the attachment points' plane; a JSBSim quad's origin rests 5 cm above the ground
+# the last NEAR_GROUND_M above the spot: no more chasing the spot sideways, only the horizontal velocity damped
+# (the vehicle lands where it is).  On PX4 a vehicle dragged off its plan by its cable touched down 14 cm from its
+# spot, and the position loop's 1.6-2.7 m/s^2 sideways then tipped it on the ground to 45 deg for seconds: never
+# landed (PX4's land detector wants it level, still and near idle thrust).  As high as the worst gap seen
+# between PX4's height estimate and the truth near the ground (a 36 cm excursion of EKF2 after the release)
+NEAR_GROUND_M = 0.4
+# standing also when told to come down and not coming down for STILL_S that near the ground: PX4's height
+# estimate was 5-16 cm off on the ground (above), so the spot's height alone did not always say so
+STILL_S = 0.5
 IDLE_RAMP_S = 1.0
 DISARM_WAIT_S = 5.0  # PX4: LNDMC_TRIG_TIME (1 s) + COM_DISARM_LAND (2 s) after touchdown, plus margin
 LANDING_TIMEOUT_S = 10.0  # from the plan's end: landed and disarmed by then, or the landing failed
@@ -73,6 +83,7 @@ class _Landing:
     on_spot_wall_s: float | None = None  # wall clock: the stream may stop once the payload is down
     landed_wall_s: float | None = None
     standing_wall_s: float | None = None
+    still_wall_s: float | None = None  # near the ground and not coming down since (wall clock)
 
 
 class _Setpoints:
@@ -224,9 +235,17 @@ async def _touchdown(ctx: AgentContext, ld: _Landing, pos, vel, now: float) -> n
     """After the plan: over the spot, coming down until standing, then the thrust eased towards idle; the
     autopilot's land detector and disarm, or the agent's disarm ``DISARM_WAIT_S`` after landing."""
     g, spot, landing = ctx.g_m_s2, ld.plan.spot_m, ctx.stats.landing
-    a = track_accel(np.zeros(3), spot, np.zeros(3), pos, vel, LAND_KP_S2, LAND_KD_S)  # over the spot ...
+    near = spot[2] - pos[2] < NEAR_GROUND_M
+    if near:  # near the ground: the horizontal velocity damped, the spot no longer chased
+        a = np.array([-LAND_KD_S * vel[0], -LAND_KD_S * vel[1], 0.0])
+    else:  # over the spot ...
+        a = track_accel(np.zeros(3), spot, np.zeros(3), pos, vel, LAND_KP_S2, LAND_KD_S)
     a[2] = LAND_KD_S * (TOUCHDOWN_SPEED_M_S - vel[2])  # ... coming down (or pressing down) at the speed
-    standing = abs(pos[2] - spot[2]) < STANDING_M and abs(vel[2]) < 0.1
+    still = near and abs(vel[2]) < 0.1
+    ld.still_wall_s = (ld.still_wall_s or now) if still else None
+    standing = (abs(pos[2] - spot[2]) < STANDING_M and abs(vel[2]) < 0.1) or (
+        ld.still_wall_s is not None and now - ld.still_wall_s >= STILL_S
+    )
     ld.standing_wall_s = (ld.standing_wall_s or now) if standing else None
     if ld.standing_wall_s is not None:  # on the ground: ease the thrust down towards idle
         u = min(1.0, (now - ld.standing_wall_s) / IDLE_RAMP_S)
