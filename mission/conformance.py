@@ -381,9 +381,10 @@ class Px4Loop:
             mission_params,
             prepare_instances,
         )
-        from sim_bridge.px4_hil import HIL_PORT_BASE, HilNoise, Px4HilLink
+        from sim_bridge.px4_hil import HilNoise, Px4HilLink
         from towline.geo import geodetic_from_ned
         from towline.geomagnetic import earth_field_ned_gauss
+        from towline.wiring import HIL_PORT_BASE
 
         self.dt = sc.rates.physics_dt_s
         self.vehicle = vehicle

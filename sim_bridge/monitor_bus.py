@@ -15,8 +15,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-MONITOR_PORT = 14651
-SERVER_SYSID = 250
+from towline.wiring import BROADCAST_ADDR, MONITOR_PORT, SERVER_SYSID
 
 
 class _Sink:
@@ -35,7 +34,7 @@ class _Sink:
 class MonitorPublisher:
     def __init__(
         self,
-        dest: tuple[str, int] = ("127.255.255.255", MONITOR_PORT),
+        dest: tuple[str, int] = (BROADCAST_ADDR, MONITOR_PORT),
         sysid: int = SERVER_SYSID,
         rate_hz: float = 20.0,
         tap: Callable[[bytes], None] | None = None,

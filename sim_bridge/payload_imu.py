@@ -44,13 +44,13 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from towline.attitude import quat_multiply, quat_to_dcm
 from towline.mavlink_signing import TIMESTAMP_MAX, signing_mavlink, unix_to_signing_timestamp
+from towline.wiring import BROADCAST_ADDR, PAYLOAD_STREAM_PORT
 
 logger = logging.getLogger(__name__)
 
 G_M_S2 = 9.81
 PAYLOAD_SYSID = 100
 PAYLOAD_COMPID = mavlink2.MAV_COMP_ID_IMU  # 200
-PAYLOAD_STREAM_PORT = 14650
 DEFAULT_MAG_FIELD_GAUSS = (0.18, 0.0, 0.45)  # mid-latitude field, NED
 
 HIGHRES_IMU_FIELDS_UPDATED = (
@@ -174,7 +174,7 @@ class PayloadImuNode:
         key: bytes | None,
         sysid: int = PAYLOAD_SYSID,
         compid: int = PAYLOAD_COMPID,
-        dest: tuple[str, int] = ("127.255.255.255", PAYLOAD_STREAM_PORT),
+        dest: tuple[str, int] = (BROADCAST_ADDR, PAYLOAD_STREAM_PORT),
         noise: ImuNoise = ImuNoise(),  # noqa: B008 - frozen, immutable default
         seed: int = 0,
         imu_rate_hz: float = 250.0,

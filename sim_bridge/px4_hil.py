@@ -53,7 +53,6 @@ from towline.geo import geodetic_from_ned
 
 log = logging.getLogger(__name__)
 
-HIL_PORT_BASE = 4560  # px4-rc.simulator: simulator_mavlink start -c $((4560+px4_instance))
 SIM_COMPID = mavlink2.MAV_COMP_ID_IMU  # the simulator's frames: sysid of the vehicle, this compid
 
 # HIL_SENSOR fields_updated groups (PX4 SimulatorMavlink SensorSource): a group counts only when all its bits are set

@@ -50,6 +50,17 @@ from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 from towline.winch_geometry import leader_body_from_scenario
 from towline.winch_link import BODY_MAX_FORCE_N, TORQUE_SCALE_NM
+from towline.wiring import (
+    BROADCAST_ADDR,
+    GCS_LOCAL_BASE,
+    GCS_PORT,
+    HIL_PORT_BASE,
+    MONITOR_PORT,
+    OFFBOARD_LOCAL_BASE,
+    PAYLOAD_STREAM_PORT,
+    VEHICLE_PORT_BASE,
+    VEHICLE_PORT_HIGH_BASE,
+)
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -84,13 +95,13 @@ class ServerOptions:
     out_dir: Path | None = None
     duration_s: float | None = None  # None: until SIGINT/SIGTERM
     realtime: bool = True
-    payload_stream_dest: tuple[str, int] = ("127.255.255.255", 14650)
-    monitor_dest: tuple[str, int] = ("127.255.255.255", 14651)
-    gcs_port: int = 14550
-    offboard_local_base: int = 14580
-    offboard_remote_base: int = 14540
-    offboard_remote_high_base: int = 14700
-    gcs_local_base: int = 18570
+    payload_stream_dest: tuple[str, int] = (BROADCAST_ADDR, PAYLOAD_STREAM_PORT)
+    monitor_dest: tuple[str, int] = (BROADCAST_ADDR, MONITOR_PORT)
+    gcs_port: int = GCS_PORT
+    offboard_local_base: int = OFFBOARD_LOCAL_BASE
+    offboard_remote_base: int = VEHICLE_PORT_BASE
+    offboard_remote_high_base: int = VEHICLE_PORT_HIGH_BASE
+    gcs_local_base: int = GCS_LOCAL_BASE
     autopilot_rate_hz: float = 100.0  # PX4 runs its position controller at the estimator rate (EKF2: 100 Hz)
     command_delay_s: float = PX4_PIPELINE_DELAY_S  # the embedded autopilot's command to its motors, as PX4's
     truth_rate_hz: float = 100.0
@@ -102,7 +113,7 @@ class ServerOptions:
     sensor_noise: bool = True  # False: the payload IMU node reports the truth (no noise, bias or latency)
     mission_file: Path | None = None
     # --- PX4 mode (autopilot "px4") ---
-    hil_port_base: int = 4560  # PX4 instance i connects to 127.0.0.1:hil_port_base+i (PX4 fixes 4560)
+    hil_port_base: int = HIL_PORT_BASE  # PX4 instance i connects to 127.0.0.1:hil_port_base+i (PX4 fixes 4560)
     hil_sensor_rate_hz: float = 250.0  # HIL_SENSOR rate (PX4 sets IMU_INTEG_RATE 250); a multiple of 1/dt
     lockstep_timeout_s: float = 1.0  # wall seconds to wait for a HIL_ACTUATOR_CONTROLS before holding the last
     hil_noise: object | None = None  # sim_bridge.px4_hil.HilNoise; None: its defaults
