@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from towline import wiring
+from towline.jsonfile import OutputWriteError, is_output_error, write_json_atomic
 from towline.scenario import ScenarioError
 
 log = logging.getLogger("towline")
@@ -208,8 +209,15 @@ def cmd_study(args) -> int:
     summary = summarize(res, bench, ideal)
     if sc.towed:
         summary["feasibility"] = issues
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    write_trace(out / "trace.npz", res, bench)
+    # the trace first, the summary last: a summary.json says whether its trace.npz is whole (issue 15, class 9)
+    try:
+        write_trace(out / "trace.npz", res, bench)
+    except OutputWriteError as exc:
+        summary["incomplete"] = {"trace.npz": exc.strerror}
+        write_json_atomic(out / "summary.json", summary, indent=2)  # may fail too: main says so, one line
+        print(f"towline: error: {exc}; the summary is in {out / 'summary.json'}", file=sys.stderr)
+        return 1
+    write_json_atomic(out / "summary.json", summary, indent=2)
     _print_summary(summary, out)
     return 0
 
@@ -961,6 +969,12 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # the reader (e.g. `| head`) went away: not an error of ours
         sys.stderr.close()
         return 0
+    except OSError as exc:  # the output device (full, over a limit, read-only): one line, what was complete kept
+        if not is_output_error(exc):
+            raise
+        what = exc if isinstance(exc, OutputWriteError) else f"{exc.filename or 'output'}: {exc.strerror}"
+        print(f"towline: error: {what}", file=sys.stderr)
+        return 1
     except RuntimeError as exc:
         if type(exc).__name__ != "Px4SetupError":  # mission.px4_sitl: a PX4 instance refused the setup, one line
             raise

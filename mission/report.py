@@ -49,6 +49,7 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from mission.trace import read_trace  # noqa: E402
 from towline.attitude import quat_to_dcm  # noqa: E402
+from towline.jsonfile import write_atomic  # noqa: E402
 from towline.scenario import ScenarioError  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -214,8 +215,8 @@ def _style_legend(fig, with_bench: bool, with_ref: bool) -> None:
 
 
 def _save(fig, path: Path) -> Path:
-    try:
-        fig.savefig(path, dpi=DPI)
+    try:  # whole or not at all: a full disk leaves the figures before this one, not half of this one
+        write_atomic(path, lambda f: fig.savefig(f, dpi=DPI, format=Path(path).suffix.lstrip(".") or "png"))
     finally:
         plt.close(fig)
     log.debug("wrote %s", path)

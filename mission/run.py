@@ -50,7 +50,7 @@ from mission.monitor import bus_socket
 from sim_bridge.server import check_simulable, load_truth
 from towline import wiring
 from towline.exit_reason import PLANNED, ExitReason
-from towline.jsonfile import write_json_atomic
+from towline.jsonfile import OutputWriteError, write_atomic, write_json_atomic
 from towline.keys import write_key
 from towline.lifeline import die_with_parent
 from towline.mavlink_signing import decode_datagram
@@ -231,9 +231,8 @@ class MonitorLogger(threading.Thread):
         if not self.rows:
             return
         t, sysid, name, x, y, z = zip(*self.rows, strict=True)
-        np.savez_compressed(
-            path, t_s=np.array(t), sysid=np.array(sysid), name=np.array(name), xyz=np.stack([x, y, z], -1)
-        )
+        arrays = {"t_s": np.array(t), "sysid": np.array(sysid), "name": np.array(name), "xyz": np.stack([x, y, z], -1)}
+        write_atomic(path, lambda f: np.savez_compressed(f, **arrays))  # whole or not at all (OutputWriteError)
 
 
 class Children:
@@ -609,7 +608,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         interrupted = exc if isinstance(exc, RunInterrupted) else None
         if interrupted is not None:
             log.warning("%s: stopping the run; writing a partial summary", interrupted)
-        _teardown(children, logger, out)
+        refused = _teardown(children, logger, out)
         summary = _partial_summary(sc, out, mission, str(interrupted) if interrupted else None,
                                    None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
         summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
@@ -619,6 +618,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
                 summary.pop("failed", None)  # the interruption ended the run (interrupted_by)
             else:
                 summary["failed"] = f"{type(exc).__name__}: {exc}"
+        _mark_incomplete(out, summary, refused)
         _add_px4_view(summary, opts, out, n)
         _write_summary(out, summary)
         exc.summary = summary
@@ -633,7 +633,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
             log.warning("no partial summary: %s: %s", type(inner).__name__, inner)
         raise
     _set_handlers(_during_teardown)
-    _teardown(children, logger, out)
+    refused = _teardown(children, logger, out)
     try:
         summary = sitl_summary(sc, out, mission)
     except Exception as exc:  # noqa: BLE001 - e.g. every agent gone before the mission start: say so, exit 1
@@ -641,6 +641,9 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
     summary.setdefault("partial", False)
     summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
     failed = _judge_agents(sc, out, summary, exit_at) or summary.get("failed")
+    cut_short = _mark_incomplete(out, summary, refused)
+    if cut_short and not failed:
+        failed = summary["failed"] = cut_short
     _add_px4_view(summary, opts, out, n)
     _write_summary(out, summary)
     if failed:
@@ -664,13 +667,38 @@ def _add_px4_view(summary: dict, opts: RunOptions, out: Path, n: int) -> None:
     fill_landing(summary)
 
 
-def _teardown(children: Children, logger: MonitorLogger, out: Path) -> None:
+def _teardown(children: Children, logger: MonitorLogger, out: Path) -> dict[str, str]:
+    """Every child stopped, the monitoring log and the agents' exit codes saved; what the output device refused
+    (file -> why; issue 15, class 9), each writer stopped in turn, none taking the others down."""
     # how each agent ended before the teardown: 0, an error code, or -N killed by signal N
     codes = {name: p.poll() for name, p in children.procs.items() if name.startswith("agent_")}
     children.terminate()
     logger.stop()
-    logger.save(out / "monitor.npz")
-    (out / "agents" / "exit_codes.json").write_text(json.dumps(codes, indent=2) + "\n")
+    refused = {}
+    for name, write in (("monitor.npz", lambda: logger.save(out / "monitor.npz")),
+                        ("agents/exit_codes.json", lambda: write_json_atomic(out / "agents" / "exit_codes.json",
+                                                                             codes, indent=2))):  # fmt: skip
+        try:
+            write()
+        except OutputWriteError as exc:
+            log.error("%s", exc)
+            refused[name] = exc.strerror
+    return refused
+
+
+def _mark_incomplete(out: Path, summary: dict, refused: dict[str, str]) -> str | None:
+    """``summary["incomplete"]``: the files the output device refused, the launcher's (``refused``) and the
+    server's (its sim_stats.json); the run's failure if there are any (a run whose record is cut short is not a
+    run that went as planned)."""
+    try:
+        server = json.loads((out / "sim" / "sim_stats.json").read_text()).get("incomplete") or {}
+    except (OSError, ValueError, AttributeError):
+        server = {}
+    incomplete = {**{f"sim/{k}": v for k, v in server.items()}, **refused}
+    summary["incomplete"] = incomplete
+    if not incomplete:
+        return None
+    return "output incomplete (" + ", ".join(f"{k}: {v}" for k, v in incomplete.items()) + ")"
 
 
 def _write_summary(out: Path, summary: dict) -> None:

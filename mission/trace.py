@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from mission.lockstep import StudyResult, TowingSeries
+from towline.jsonfile import write_atomic
 
 TRACE_VERSION = 1
 
@@ -79,7 +80,8 @@ def write_trace(path: Path, res: StudyResult, bench: StudyResult | None = None, 
         meta["leader_rows"] = [int(i) for i in lay.leader_rows]
         meta["follower_rows"] = [int(i) for i in lay.follower_rows]
     meta["payload_radius_m"] = sc.payload.radius_m
-    np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
+    # whole or not at all: a full disk once left a truncated trace beside a complete summary (issue 15, class 9)
+    write_atomic(path, lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays))
 
 
 def read_trace(path: Path) -> tuple[dict, dict[str, np.ndarray]]:

@@ -45,7 +45,7 @@ from sim_bridge.vehicles import IDLE, PointVehicle, VehicleCommand
 from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.cables import hover_attachment_forces, mu_for_cable_angle
 from towline.faults import FaultInjector, FaultSpec, stream_seed
-from towline.jsonfile import write_json_atomic
+from towline.jsonfile import OutputWriteError, write_atomic, write_json_atomic
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 from towline.winch_geometry import leader_body_from_scenario
@@ -282,7 +282,7 @@ def load_truth(sim_dir: Path) -> dict[str, np.ndarray]:
         with np.load(whole) as z:
             return {k: z[k] for k in z.files}
     parts = []
-    for f in sorted((sim_dir / "truth.d").glob("[0-9]*[0-9].npz")):  # not the *.tmp.npz of a write cut short
+    for f in sorted((sim_dir / "truth.d").glob("[0-9]*[0-9].npz")):  # not the *.npz.tmp of a write cut short
         try:
             with np.load(f) as z:
                 parts.append({k: z[k] for k in z.files})
@@ -343,6 +343,7 @@ class SimServer:
         self._truth: dict[str, list] = {k: [] for k in TRUTH_KEYS + (WINCH_TRUTH_KEYS if self.winch else ())}
         self._truth_flushed = 0  # rows already in truth.d/
         self._truth_chunks = 0
+        self._incomplete: dict[str, str] = {}  # output file -> why the device refused it (issue 15, class 9)
         self._flusher: threading.Thread | None = None
 
     # --- construction -------------------------------------------------------------------
@@ -928,10 +929,9 @@ class SimServer:
         def write() -> None:
             try:
                 path.parent.mkdir(exist_ok=True)
-                tmp = path.with_suffix(".tmp.npz")
-                np.savez(tmp, **{k: np.array(v) for k, v in rows.items()})
-                tmp.replace(path)
-            except OSError as e:
+                write_atomic(path, lambda f: np.savez(f, **{k: np.array(v) for k, v in rows.items()}))
+            except OSError as e:  # a kill now would lose these rows; truth.npz at the close may still hold them
+                self._incomplete["truth.d"] = e.strerror or str(e)
                 log.warning("truth chunk %s not written: %s", path, e)
 
         self._flusher = threading.Thread(target=write, name="truth-flush", daemon=True)
@@ -945,6 +945,10 @@ class SimServer:
         self.monitor.close()
         if self.imu is not None:
             self.imu.close()
+        if self.tlog is not None:  # first, so that its fate is in the statistics
+            self.tlog.close()
+            if self.tlog.error is not None:
+                self._incomplete["telemetry.tlog"] = self.tlog.error
         out = self.opts.out_dir
         if out is not None:
             T = self._truth
@@ -954,10 +958,14 @@ class SimServer:
                 self._flush_truth_chunk()  # the tail first: cheap, so a kill during the big write loses nothing
                 if self._flusher is not None:
                     self._flusher.join()
-                tmp = out / "truth.tmp.npz"
-                np.savez_compressed(tmp, **{k: np.array(v) for k, v in T.items()})
-                tmp.replace(out / "truth.npz")
-                shutil.rmtree(out / "truth.d", ignore_errors=True)
+                try:  # whole or not at all; refused (disk full): the chunks stay, load_truth reads them
+                    arrays = {k: np.array(v) for k, v in T.items()}
+                    write_atomic(out / "truth.npz", lambda f: np.savez_compressed(f, **arrays))
+                    shutil.rmtree(out / "truth.d", ignore_errors=True)
+                    self._incomplete.pop("truth.d", None)  # the whole truth is written: the chunks do not matter
+                except OutputWriteError as e:
+                    self._incomplete["truth.npz"] = e.strerror
+                    log.error("%s: the truth is left in %s", e, out / "truth.d")
             summary = self.stats.summary()
             summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
             summary["autopilots"] = [
@@ -971,6 +979,9 @@ class SimServer:
                 summary["px4_hil"] = [dict(lk.counters) for lk in self.hil_links]
             else:  # each vehicle's autopilot: modes flown, failsafes, what it rejected
                 summary["autopilots"] = [ap.stats() for ap in self.autopilots]
-            (out / "sim_stats.json").write_text(json.dumps(summary, indent=2) + "\n")
-        if self.tlog is not None:
-            self.tlog.close()
+            # what the output device refused (issue 15, class 9): the launcher fails the run on it
+            summary["incomplete"] = dict(self._incomplete)
+            try:
+                write_json_atomic(out / "sim_stats.json", summary, indent=2)
+            except OutputWriteError as e:
+                log.error("%s", e)

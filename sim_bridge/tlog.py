@@ -1,14 +1,22 @@
 """The run's MAVLink telemetry log (``telemetry.tlog``), in the format MAVProxy writes and
 pymavlink's tools read (``mavlogdump.py``): each record is the 8-byte big-endian
 microseconds-since-Unix-epoch timestamp followed by the raw MAVLink frame(s) of one
-datagram.  Flushed at least once a second so a crash loses at most that much."""
+datagram.  Flushed at least once a second so a crash loses at most that much.
+
+A write the device refuses (disk full, a file-size limit) stops the log, never the run: the vehicles are flying.
+What was flushed before stays (whole records up to the last flush, at most the partial record of the failed
+buffer after them: pymavlink's readers stop there), ``error`` says why, and the server's statistics carry it
+(issue 15, class 9)."""
 
 from __future__ import annotations
 
+import logging
 import struct
 import threading
 import time
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 
 class TlogWriter:
@@ -20,6 +28,7 @@ class TlogWriter:
         self._last_flush = time.monotonic()
         self.records = 0
         self.bytes = 0
+        self.error: str | None = None  # why the log stopped early (the device refused a write), else None
 
     def write(self, datagram: bytes, wall_time_s: float | None = None) -> None:
         """Record one datagram (sent or received) with its wall-clock time."""
@@ -27,25 +36,47 @@ class TlogWriter:
         with self._lock:
             if self._fh.closed:
                 return
-            self._fh.write(struct.pack(">Q", t_us))
-            self._fh.write(datagram)
-            self.records += 1
-            self.bytes += len(datagram) + 8
-            now = time.monotonic()
-            if now - self._last_flush >= self._flush_interval_s:
-                self._fh.flush()
-                self._last_flush = now
+            try:
+                self._fh.write(struct.pack(">Q", t_us))
+                self._fh.write(datagram)
+                self.records += 1
+                self.bytes += len(datagram) + 8
+                now = time.monotonic()
+                if now - self._last_flush >= self._flush_interval_s:
+                    self._fh.flush()
+                    self._last_flush = now
+            except OSError as exc:
+                self._stop(exc)
 
     def flush(self) -> None:
         with self._lock:
             if not self._fh.closed:
-                self._fh.flush()
+                try:
+                    self._fh.flush()
+                except OSError as exc:
+                    self._stop(exc)
 
     def close(self) -> None:
         with self._lock:
             if not self._fh.closed:
-                self._fh.flush()
-                self._fh.close()
+                try:
+                    self._fh.flush()
+                except OSError as exc:
+                    self._stop(exc)
+                self._close_quietly()
+
+    def _stop(self, exc: OSError) -> None:
+        """The device refused a write: the log ends here (once, loudly), the caller goes on."""
+        self.error = exc.strerror or str(exc)
+        log.error("telemetry log %s stopped after %d records: %s (the run goes on without it)", self.path,
+                  self.records, self.error)  # fmt: skip
+        self._close_quietly()
+
+    def _close_quietly(self) -> None:
+        try:
+            self._fh.close()  # flushes what is buffered: refused again, and nothing more to do about it
+        except OSError:
+            pass
 
     def __enter__(self) -> TlogWriter:
         return self
