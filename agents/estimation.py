@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from agents.laws.towing import _mv  # the compiled 3x3 matrix-vector product the cable law's kernels use
+from agents.laws.towing import mat_vec3  # the compiled 3x3 matrix-vector product the cable law's kernels use
 from towline.measurement import PayloadMeasurement
 from towline.payload import GRAVITY_M_S2
 
@@ -183,10 +183,10 @@ def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, at
         return False
     qn = math.sqrt(q_in[0] * q_in[0] + q_in[1] * q_in[1] + q_in[2] * q_in[2] + q_in[3] * q_in[3])
     q_o = q_in / qn
-    v_o = _mv(_qdcm(q_o), v_body)
+    v_o = mat_vec3(_qdcm(q_o), v_body)
     if has_imu:
         q = _qmul(q_o, _qexp(gyro * dt))  # R = R_o exp(hat(gyro) dt)
-        a = _mv(_qdcm(q), accel)  # the specific force is measured now: rotated with the attitude now
+        a = mat_vec3(_qdcm(q), accel)  # the specific force is measured now: rotated with the attitude now
         a[2] += g
         omega = gyro.copy()
         if att_tau > 0.0:  # the attitude filter: the gyro between calls, each new pose blended in

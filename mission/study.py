@@ -22,12 +22,12 @@ from numpy.typing import NDArray
 
 from agents.laws import consensus, wrench
 from agents.laws.consensus import (
-    _mrp_velocity_rk4,
     geometric_inputs_kernel,
     geometric_step_kernel,
     jt_rows_kernel,
     leader_inputs,
     mrp_acceleration_step_kernel,
+    mrp_velocity_rk4,
     ndi_velocity_rk4_kernel,
 )
 from agents.laws.setup import LawSet, build_laws, initial_guesses, payload_model, reference_at
@@ -272,7 +272,7 @@ def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, e
                 E[:] = E_new
                 est[:] = er_new
             elif family == 2:
-                est[:] = _mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
+                est[:] = mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
             else:
                 est[:] = ndi_velocity_rk4_kernel(est, g1, g2, k_sum, zeta_sum, q_dot, dt_c)
         # the leader(s): its true error in its family's coordinates (consensus.leader_inputs)
@@ -405,7 +405,7 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
         g1[:, :3] = f.gamma_r
         g2, e1, e2 = one, one, one
     elif family == 2 and f is not None:
-        g1, g2, _, _, e1, e2 = f._kernel_gains(n_f)
+        g1, g2, _, _, e1, e2 = f.kernel_gains(n_f)
     elif family == 3 and f is not None:
         g1, g2, e1, e2 = gain_rows(f.gamma_nu, n_f), gain_rows(f.gamma_e, n_f), one, one
     else:

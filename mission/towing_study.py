@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from agents.laws import consensus, wrench
 from agents.laws import towing as agents_towing
-from agents.laws.consensus import Reference, _mrp_velocity_rk4, mrp_acceleration_step_kernel
+from agents.laws.consensus import Reference, mrp_acceleration_step_kernel, mrp_velocity_rk4
 from agents.laws.setup import (
     agent_layout,
     believed,
@@ -32,7 +32,7 @@ from agents.laws.setup import (
     payload_model,
     reference_at,
 )
-from agents.laws.towing import CableAgents, DesiredMotion, _cable_commands_kernel, cable_commands
+from agents.laws.towing import CableAgents, DesiredMotion, cable_commands, cable_commands_kernel
 from agents.laws.winch import WinchLeaderLaw, build_winch_leader
 from agents.laws.wrench import attachment_forces_kernel
 from mission import lockstep
@@ -48,7 +48,7 @@ from mission.lockstep import (
     stack_states,
 )
 from sim_bridge.physics import towing
-from sim_bridge.physics.towing import _rk4 as _physics_rk4
+from sim_bridge.physics.towing import towing_rk4_step
 from towline.attitude import cross
 from towline.payload import E3
 from towline.scenario import Scenario, from_dict
@@ -366,7 +366,7 @@ def _towing_loop(k0, k1, family, centralized, n_sub, dt, dt_c, x, accel, accel_p
                 mrp_acceleration_step_kernel(est, g1, k_sum, zeta_sum, epsilon, Xi, Xi_inv, nu, accel, dt_c, new_est)
                 est[:] = new_est
             else:
-                est[:] = _mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
+                est[:] = mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
         for j in range(3):
             e_l[j] = sigma[j] - ref_sigma[k, j]
             e_l[3 + j] = x[4 + j] - ref_r[k, j]
@@ -385,7 +385,7 @@ def _towing_loop(k0, k1, family, centralized, n_sub, dt, dt_c, x, accel, accel_p
                     ndd[i, j] = (accel[j] - accel_prev[j]) / dt_c if k > 1 else 0.0
         uav_pos = x[13 : 13 + 3 * n_uav].reshape((n_uav, 3))
         uav_vel = x[13 + 3 * n_uav : 13 + 6 * n_uav].reshape((n_uav, 3))
-        _cable_commands_kernel(R, sigma, nu, x[4:7].copy(), e_rows, rate_rows, uav_pos.copy(), uav_vel.copy(),
+        cable_commands_kernel(R, sigma, nu, x[4:7].copy(), e_rows, rate_rows, uav_pos.copy(), uav_vel.copy(),
                                not centralized, nd, ndd, ca_zeta, ca_K, ca_zeta_sum, ca_k_sum, ca_D, ca_pc, ca_P,
                                ca_inertia, ca_m, ca_l, ca_scal, out, L)  # fmt: skip
         for i in range(n_c):
@@ -436,7 +436,7 @@ def _towing_loop(k0, k1, family, centralized, n_sub, dt, dt_c, x, accel, accel_p
         o_uav_force[k] = out[9]
         o_tension[k] = tension
         if k + 1 < N:
-            y, xdot, ten, _, _, status = _physics_rk4(x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo,
+            y, xdot, ten, _, _, status = towing_rk4_step(x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo,
                                                       out[9].copy(), zero3, zero3, zero3, dt, n_sub, proj_tol,
                                                       proj_iter)  # fmt: skip
             if status != 0:
@@ -484,7 +484,7 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
     ref_sigma, _, ref_r = references(sc, t_s)
     one = np.ones((max(n_f, 1), 6))
     if n_f and family == 2:
-        g1, g2, _, _, e1, e2 = obs._kernel_gains(n_f)
+        g1, g2, _, _, e1, e2 = obs.kernel_gains(n_f)
     elif n_f:
         g1, g2, e1, e2 = gain_rows(obs.gamma, n_f), one, one, one
     else:
@@ -500,7 +500,7 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
         "uav_force": np.empty((n_steps, n_c, 3)), "tension": np.empty((n_steps, n_c)),
         "cable_err_deg": np.empty((n_steps, n_c)), "leader_uav_force": np.zeros((n_steps, n_l, 3)),
     }  # fmt: skip
-    p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo = spec._kernel_args
+    p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo = spec.kernel_args
     args = (family, sc.cables.law == "centralized", n_sub, dt, dt_c, x, np.zeros(6), np.zeros(6), np.zeros(n_c),
             q_prev, est, ref_sigma, ref_r, lead, foll, P, D_lead, n_c, np.ascontiguousarray(model.mass_tensor),
             np.ascontiguousarray(ca.zeta), np.ascontiguousarray(ca.K), g1, g2, e1, e2,

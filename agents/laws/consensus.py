@@ -71,7 +71,7 @@ def _rk4_held(f, x: Array, dt: float) -> Array:
 
 
 @njit(cache=True)
-def _mrp_velocity_rk4(x, Xi, nu, g_nu, g_e, k_sum, zeta_sum, e_nu, e_e, dt):
+def mrp_velocity_rk4(x, Xi, nu, g_nu, g_e, k_sum, zeta_sum, e_nu, e_e, dt):
     """RK4 over ``dt`` of Props 4-1.1/4-2.1 for each row of ``x`` (n, 12) = [nu_hat, e_hat], the measurement
     (``Xi`` (3, 3) = Xi(sigma), ``nu`` (6,)) held.  With it held the law is linear, x_dot = A x + c:
 
@@ -259,7 +259,7 @@ class MrpVelocityObserver:
         e_hat_dot = j_apply(meas.Xi, nu_hat + self.gamma_e * d_nu + self.epsilon_e * nu)
         return np.concatenate([nu_hat_dot, e_hat_dot], axis=-1)
 
-    def _kernel_gains(self, n: int) -> tuple:
+    def kernel_gains(self, n: int) -> tuple:
         """The gains as the kernel takes them, (n, 6) contiguous rows, built once per n (the dataclass is
         frozen: the cache lives in the instance dict)."""
         cache = self.__dict__.setdefault("_kernel_cache", {})
@@ -274,9 +274,9 @@ class MrpVelocityObserver:
 
     def step(self, x: Array, meas: PayloadMeasurement, dt: float) -> Array:
         """Classical RK4 over the held measurement (a test checks it equals RK4 on ``rate``), compiled:
-        ``_mrp_velocity_rk4`` (one follower's step is a few hundred flops; numpy glue cost ~50 us)."""
+        ``mrp_velocity_rk4`` (one follower's step is a few hundred flops; numpy glue cost ~50 us)."""
         xs = np.ascontiguousarray(np.atleast_2d(x), dtype=float)
-        out = _mrp_velocity_rk4(xs, meas.Xi, meas.nu, *self._kernel_gains(xs.shape[0]), float(dt))
+        out = mrp_velocity_rk4(xs, meas.Xi, meas.nu, *self.kernel_gains(xs.shape[0]), float(dt))
         return out.reshape(np.shape(x))
 
     def control_inputs(self, x: Array, meas: PayloadMeasurement) -> ControlInputs:
@@ -351,7 +351,7 @@ def leader_inputs(family: str, meas: PayloadMeasurement, ref: Reference) -> tupl
 
 # --- compiled forms for the lockstep study's closed loop (mission.study) ----------------------------
 # Each is its observer's ``step`` / ``control_inputs`` for every follower at once, from the measurement's
-# parts, without Python in between (``MrpVelocityObserver.step`` already is ``_mrp_velocity_rk4``);
+# parts, without Python in between (``MrpVelocityObserver.step`` already is ``mrp_velocity_rk4``);
 # tests/test_study_compiled.py checks each against the observer's own method to 1e-12.
 
 

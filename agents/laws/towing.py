@@ -84,9 +84,9 @@ def cable_kinematics(
 
 @njit(cache=True)
 def _cable_kinematics_kernel(R, r_o, v_o, omega_o, attach, r_uav, v_uav, eta, eta_dot, omega, L):
-    w_world = _mv(R, omega_o)
+    w_world = mat_vec3(R, omega_o)
     for i in range(attach.shape[0]):
-        p_w = _mv(R, attach[i])
+        p_w = mat_vec3(R, attach[i])
         d = r_uav[i] - (r_o + p_w)
         Li = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
         e = d / Li
@@ -121,7 +121,7 @@ def desired_motion(
 
 
 @njit(cache=True)
-def _mv(A, x):
+def mat_vec3(A, x):
     return np.array(
         [
             A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
@@ -203,7 +203,7 @@ def _xi_rate(s, sd, sdd):
 def _desired_motion_kernel(sigma, nu, e, zeta_sum, k_sum, nd, ndd):
     Om = nu[:3]
     Xi = _xi(sigma)
-    sig_dot = _mv(Xi, Om)
+    sig_dot = mat_vec3(Xi, Om)
     Xi_d = _xi_rate(sigma, sig_dot, None)
     for i in range(e.shape[0]):
         es = e[i, :3]
@@ -221,32 +221,32 @@ def _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, i
                               n_pts, mu, h, h_d, h_dd):  # fmt: skip
     Om = nu[:3]
     Xi = _xi(sigma)
-    sig_dot = _mv(Xi, Om)
+    sig_dot = mat_vec3(Xi, Om)
     Xi_d = _xi_rate(sigma, sig_dot, None)
     Wh = _hat(Om)
     Rd = R @ Wh
     WW = Wh @ Wh
-    IOm = _mv(inertia, Om)
+    IOm = mat_vec3(inertia, Om)
     C = _cross(Om, IOm)
     for i in range(e.shape[0]):
         Om_d, Om_dd = nd[i, :3], ndd[i, :3]
-        sig_dd = _mv(Xi_d, Om) + _mv(Xi, Om_d)
+        sig_dd = mat_vec3(Xi_d, Om) + mat_vec3(Xi, Om_d)
         Xi_dd = _xi_rate(sigma, sig_dot, sig_dd)
         es, er = e[i, :3], e[i, 3:]
         # J^T e and its derivatives along the motion (e_dot = J nu, e_ddot = J_dot nu + J nu_dot)
         jte_s = _mtv(Xi, es)
         jte_d_s = _mtv(Xi_d, es) + _mtv(Xi, sig_dot)
         jte_dd_s = _mtv(Xi_dd, es) + 2.0 * _mtv(Xi_d, sig_dot) + _mtv(Xi, sig_dd)
-        C_d = _cross(Om_d, IOm) + _cross(Om, _mv(inertia, Om_d))
-        C_dd = _cross(Om_dd, IOm) + 2.0 * _cross(Om_d, _mv(inertia, Om_d)) + _cross(Om, _mv(inertia, Om_dd))
+        C_d = _cross(Om_d, IOm) + _cross(Om, mat_vec3(inertia, Om_d))
+        C_dd = _cross(Om_dd, IOm) + 2.0 * _cross(Om_d, mat_vec3(inertia, Om_d)) + _cross(Om, mat_vec3(inertia, Om_dd))
         z, k, r6 = zeta[i], K[i], rate6[i]
         # w = (C + G)/n - M (zeta rate + K J^T e), M = blkdiag(I, m 1)
-        tau = C / n_agents - _mv(inertia, z[:3] * r6[:3] + k[:3] * jte_s)
+        tau = C / n_agents - mat_vec3(inertia, z[:3] * r6[:3] + k[:3] * jte_s)
         f = -mass * (z[3:] * r6[3:] + k[3:] * er)
         f[2] -= mass * gravity / n_agents
-        tau_d = C_d / n_agents - _mv(inertia, z[:3] * Om_d + k[:3] * jte_d_s)
+        tau_d = C_d / n_agents - mat_vec3(inertia, z[:3] * Om_d + k[:3] * jte_d_s)
         f_d = -mass * (z[3:] * nd[i, 3:] + k[3:] * nu[3:])
-        tau_dd = C_dd / n_agents - _mv(inertia, z[:3] * Om_dd + k[:3] * jte_dd_s)
+        tau_dd = C_dd / n_agents - mat_vec3(inertia, z[:3] * Om_dd + k[:3] * jte_dd_s)
         f_dd = -mass * (z[3:] * ndd[i, 3:] + k[3:] * nd[i, 3:])
         Rdd = R @ (WW + _hat(Om_d))
         RTf = _mtv(R, f)
@@ -256,9 +256,9 @@ def _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, i
         b = mu * pc[i] + n_pts * (_dmv(Di, 0, tau) + _dmv(Di, 3, RTf))
         b_d = n_pts * (_dmv(Di, 0, tau_d) + _dmv(Di, 3, RTf_d))
         b_dd = n_pts * (_dmv(Di, 0, tau_dd) + _dmv(Di, 3, RTf_dd))
-        h[i] = _mv(R, b)
-        h_d[i] = _mv(Rd, b) + _mv(R, b_d)
-        h_dd[i] = _mv(Rdd, b) + 2.0 * _mv(Rd, b_d) + _mv(R, b_dd)
+        h[i] = mat_vec3(R, b)
+        h_d[i] = mat_vec3(Rd, b) + mat_vec3(R, b_d)
+        h_dd[i] = mat_vec3(Rdd, b) + 2.0 * mat_vec3(Rd, b_d) + mat_vec3(R, b_dd)
 
 
 def desired_force_derivatives(
@@ -365,8 +365,8 @@ def _uav_force_kernel(eta, w, eta_d, w_d, w_dot_d, h, m, l, R, omega_o, omega_do
         direction = -m[i] * l[i] * _cross(e, varpi)
         # R hat(Om)^2 p - R hat(p) Om_dot = R (Om x (Om x p)) + R (Om_dot x p)
         p = attach[i]
-        centripetal = _mv(R, _cross(omega_o, _cross(omega_o, p)))
-        tangential = _mv(R, _cross(omega_dot_o[i], p))
+        centripetal = mat_vec3(R, _cross(omega_o, _cross(omega_o, p)))
+        tangential = mat_vec3(R, _cross(omega_dot_o[i], p))
         w2 = wi[0] * wi[0] + wi[1] * wi[1] + wi[2] * wi[2]
         cancel = m[i] * (accel_o[i] + centripetal + tangential - l[i] * w2 * e)
         cancel[2] -= m[i] * g
@@ -430,7 +430,7 @@ def cable_commands(
 
     The steps are ``desired_motion``, ``desired_force_derivatives``, ``cable_reference``,
     ``cable_kinematics`` and ``uav_force``, their kernels called in turn inside one compiled
-    call (``_cable_commands_kernel``): called one by one from Python, their argument
+    call (``cable_commands_kernel``): called one by one from Python, their argument
     conversions and dispatch were most of an agent's laws time per tick."""
     e = np.ascontiguousarray(e_rows, dtype=float)
     n = e.shape[0]
@@ -444,7 +444,7 @@ def cable_commands(
     D, pc, P, inertia, scalars = ca.kernel_constants
     out = np.empty((10, n, 3))
     L = np.empty(n)
-    _cable_commands_kernel(
+    cable_commands_kernel(
         np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(sigma, dtype=float),
         np.ascontiguousarray(nu, dtype=float), np.ascontiguousarray(position_m, dtype=float), e, rate,
         np.ascontiguousarray(uav_pos, dtype=float), np.ascontiguousarray(uav_vel, dtype=float), true_motion is None,
@@ -457,7 +457,7 @@ def cable_commands(
 
 
 @njit(cache=True)
-def _cable_commands_kernel(R, sigma, nu, r_o, e, rate6, uav_pos, uav_vel, compute_motion, nd, ndd, zeta, K, zeta_sum,
+def cable_commands_kernel(R, sigma, nu, r_o, e, rate6, uav_pos, uav_vel, compute_motion, nd, ndd, zeta, K, zeta_sum,
                            k_sum, D, pc, P, inertia, m_uav, l_cable, scalars, out, L):  # fmt: skip
     """``cable_commands``' five steps: ``scalars`` = (mass, gravity, n_agents, n_points, mu, k_p, k_d); ``out``
     (10, n, 3) receives h, h_dot, h_ddot, eta_des, w_des, w_dot_des, eta, eta_dot, omega, F; ``nd``, ``ndd``

@@ -168,7 +168,7 @@ class TowingSpec:
         return float(self.payload.gravity_m_s2)
 
     @cached_property
-    def _kernel_args(self) -> tuple:
+    def kernel_args(self) -> tuple:
         """The parameters as the compiled kernels take them (built once per spec)."""
         Io = np.ascontiguousarray(self.payload.inertia_kgm2, dtype=np.float64)
         mats = np.zeros((6, 3, 3))
@@ -667,7 +667,9 @@ def _workspace(n):
 
 
 @_kernel
-def _rk4(x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w, dt, n_sub, tol, max_iter):
+def towing_rk4_step(
+    x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w, dt, n_sub, tol, max_iter
+):
     """n_sub RK4 steps of dt with held inputs, each followed (rigid) by the projections.
 
     Returns (new state, x_dot at the new state, tensions (N) at the new state, max length error (m),
@@ -872,8 +874,8 @@ def step(
     """
     x = _check_state(spec, x)
     f_u, f_l, tau_l, t_w, clipped = _inputs(spec, uav_force_N, leader_force_N, leader_torque_Nm, winch_tension_N)
-    p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo = spec._kernel_args
-    y, xdot, tension, err, iters, status = _rk4(
+    p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo = spec.kernel_args
+    y, xdot, tension, err, iters, status = towing_rk4_step(
         x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
         float(dt_s), int(n_sub), float(spec.projection_tol), PROJECTION_MAX_ITER,
     )  # fmt: skip
@@ -907,7 +909,7 @@ def derivative(
     """
     x = _check_state(spec, x)
     f_u, f_l, tau_l, t_w, _ = _inputs(spec, uav_force_N, leader_force_N, leader_torque_Nm, winch_tension_N)
-    out, tension, status = _derivative_once(x, *spec._kernel_args, f_u, f_l, tau_l, t_w)
+    out, tension, status = _derivative_once(x, *spec.kernel_args, f_u, f_l, tau_l, t_w)
     _raise_status(status)
     return out, tension
 
@@ -924,7 +926,7 @@ def project(spec: TowingSpec, x: Array) -> tuple[Array, float, int]:
             if sl is not None:
                 x[sl] /= np.linalg.norm(x[sl])
         return x, 0.0, 0
-    p_o, m_u, l_c, mats, scal, *_ = spec._kernel_args
+    p_o, m_u, l_c, mats, scal, *_ = spec.kernel_args
     y, err, it, status = _project_once(x, p_o, m_u, l_c, mats, scal[0], spec.projection_tol, PROJECTION_MAX_ITER)
     _raise_status(status)
     L = layout(spec)
@@ -1004,7 +1006,7 @@ def cable_forces_elastic(
     x[10:13] = payload_v
     x[13 : 13 + 3 * n] = np.asarray(uav_pos, dtype=np.float64).reshape(3 * n)
     x[13 + 3 * n :] = np.asarray(uav_vel, dtype=np.float64).reshape(3 * n)
-    p_o, _, l_c, *_ = spec._kernel_args
+    p_o, _, l_c, *_ = spec.kernel_args
     tension, eta = _elastic_once(x, p_o, l_c, float(spec.stiffness_N_m), float(spec.damping_N_s_m))
     f_payload = tension[:, None] * eta
     return -f_payload, f_payload, tension
