@@ -54,6 +54,7 @@ from towline.jsonfile import OutputWriteError, write_atomic, write_json_atomic
 from towline.keys import write_key
 from towline.lifeline import die_with_parent
 from towline.mavlink_signing import decode_datagram
+from towline.mission_window import MissionWindow, write_mission_window
 from towline.scenario import Scenario, ScenarioError
 from towline.wiring import AUTOPILOT_COMPID, ONBOARD_COMPID, SERVER_SYSID, vehicle_port
 
@@ -456,7 +457,7 @@ def _configure_px4(sc: Scenario, n: int) -> None:
         log.info("PX4 instance %d (sysid %d): %d parameters set", i, i + 1, len(params))
 
 
-def mission_window(sc: Scenario, now_s: float, lead_in_s: float, duration_s: float) -> dict:
+def mission_window(sc: Scenario, now_s: float, lead_in_s: float, duration_s: float) -> MissionWindow:
     """``mission.json`` on the stream clock, from ``now_s`` (all agents ready).  Airborne: the mission
     (observers, laws) starts ``lead_in_s`` ahead.  Ground: the agents arm ``agents.process.ground.ARM_LEAD_S``
     before the lift schedule starts at ``lift_start_s`` (that much further ahead), and the mission starts
@@ -467,9 +468,9 @@ def mission_window(sc: Scenario, now_s: float, lead_in_s: float, duration_s: flo
 
         lift = now_s + lead_in_s + ARM_LEAD_S
         start = lift + lift_duration_s(sc)
-        return {"lift_start_s": lift, "mission_start_s": start, "mission_end_s": start + duration_s}
+        return MissionWindow(start, start + duration_s, lift)
     start = now_s + lead_in_s
-    return {"mission_start_s": start, "mission_end_s": start + duration_s}
+    return MissionWindow(start, start + duration_s)
 
 
 def landing_bound_s(sc: Scenario) -> float:
@@ -567,9 +568,10 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
             return all((out / "agents" / f"uav_{i:02d}.ready").exists() for i in range(n))
 
         _wait_for(all_ready, opts.ready_timeout_s, f"{n} agents to connect", children)
-        mission = mission_window(sc, logger.sim_time_s, opts.lead_in_s, duration)
+        window = mission_window(sc, logger.sim_time_s, opts.lead_in_s, duration)
+        mission = window.to_dict()  # the summary's and the launcher's view (towline.mission_window: the keys)
         start = mission["mission_start_s"]
-        write_json_atomic(mission_file, mission)
+        write_mission_window(mission_file, window)
         log.info(
             "%d agents ready after %.1f s; mission from t = %.1f s for %.1f s",
             n,

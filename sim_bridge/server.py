@@ -23,7 +23,6 @@ chunks, and :func:`load_truth` reads either.
 from __future__ import annotations
 
 import gc
-import json
 import logging
 import math
 import shutil
@@ -46,6 +45,7 @@ from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.cables import hover_attachment_forces, mu_for_cable_angle
 from towline.faults import FaultInjector, FaultSpec, stream_seed
 from towline.jsonfile import OutputWriteError, write_atomic, write_json_atomic
+from towline.mission_window import read_mission_window
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
 from towline.winch_geometry import leader_body_from_scenario
@@ -657,9 +657,10 @@ class SimServer:
     def _mission_start(self) -> float | None:
         """The mission start (sim clock) from ``ServerOptions.mission_file``, None while it is not there."""
         try:
-            return float(json.loads(self.opts.mission_file.read_text())["mission_start_s"])
-        except (OSError, ValueError, KeyError, TypeError):
+            w = read_mission_window(self.opts.mission_file)
+        except ValueError:  # not ours to judge: the agents refuse it; the server keeps holding
             return None
+        return None if w is None else w.mission_start_s
 
     def _place_outages(self) -> bool:
         """Read the mission start from ``ServerOptions.mission_file`` and put the outages on the sim clock;

@@ -23,7 +23,7 @@ import numpy as np
 
 from agents.liftoff import GROUND_CLEARANCE_M, LiftPlanner, hover_formation, reference_clearance_m
 from agents.process.context import AgentContext, Ticker
-from agents.process.options import AgentOptions, read_mission_window
+from agents.process.options import AgentOptions, take_mission_window
 from agents.process.telemetry import OFFBOARD_AFTER_SETPOINTS, VehicleTelemetry, position_lost
 from towline.exit_reason import ExitReason
 
@@ -114,7 +114,7 @@ def _payload_at_rest(samples: list) -> dict | str:
 
 def _lift_start_known(opts: AgentOptions) -> bool:
     """The lift's start, from ``opts`` or (once the launcher wrote it) ``opts.mission_file``."""
-    return opts.lift_start_s is not None or (read_mission_window(opts) and opts.lift_start_s is not None)
+    return opts.lift_start_s is not None or (take_mission_window(opts) and opts.lift_start_s is not None)
 
 
 @dataclass

@@ -25,7 +25,7 @@ from agents.limits import limit_accel
 from agents.liveness import LivenessDetector, LivenessPlan, leader_tone, liveness_plan
 from agents.process.context import AgentContext, Ticker
 from agents.process.failsafe import Action, Failsafe, Stream
-from agents.process.options import CPU_PARTS, CPU_SAMPLE_EVERY, read_mission_window
+from agents.process.options import CPU_PARTS, CPU_SAMPLE_EVERY, take_mission_window
 from agents.process.telemetry import OFFBOARD_AFTER_SETPOINTS, position_lost
 from agents.uav_law import AgentLaw, hold_accel, loaded_hold
 from towline.exit_reason import ExitReason
@@ -65,7 +65,7 @@ def _begin(ctx: AgentContext) -> _Mission:
     if tone_k is not None:
         ctx.stats.liveness = {"tone_hz": plan.frequencies_hz[tone_k], "tone_force_N": plan.tone_force_N}
     fs = Failsafe(ctx.opts.stream_timeout_s, ctx.opts.stream_resume_s)
-    have_window = read_mission_window(ctx.opts)
+    have_window = take_mission_window(ctx.opts)
     # after a ground start the vehicle already flies offboard at the hover formation, and the preflight said ready
     return _Mission(fs, plan, tone_k, watch, have_window, ready=ctx.vehicle.offboard, last_rate_s=time.monotonic())
 
@@ -170,7 +170,7 @@ def _window(ctx: AgentContext, m: _Mission, t_sim_s: float) -> bool:
         opts.ready_file.write_text(json.dumps({"t_sim_s": t_sim_s}))
         m.ready = True
     if not m.have_window:
-        m.have_window = read_mission_window(opts)
+        m.have_window = take_mission_window(opts)
     return m.have_window
 
 

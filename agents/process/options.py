@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import gc
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from towline.faults import FaultSpec
+from towline.mission_window import read_mission_window
 from towline.wiring import BROADCAST_ADDR, COMMAND_PORT, MONITOR_PORT, PAYLOAD_STREAM_PORT
 
 CPU_PARTS = ("receive", "estimate", "laws", "setpoint", "monitor")  # the control loop's parts (AgentStats.cpu_s)
@@ -118,16 +118,14 @@ class AgentStats:
         }
 
 
-def read_mission_window(opts: AgentOptions) -> bool:
+def take_mission_window(opts: AgentOptions) -> bool:
     """Take the mission window from ``opts.mission_file`` once the launcher wrote it."""
     if opts.mission_file is None:
         return True
-    try:
-        d = json.loads(opts.mission_file.read_text())
-    except (OSError, ValueError):
+    w = read_mission_window(opts.mission_file)
+    if w is None:
         return False
-    opts.mission_start_s = float(d["mission_start_s"])
-    opts.mission_end_s = float(d["mission_end_s"]) if d.get("mission_end_s") is not None else None
-    if d.get("lift_start_s") is not None:  # ground starts
-        opts.lift_start_s = float(d["lift_start_s"])
+    opts.mission_start_s, opts.mission_end_s = w.mission_start_s, w.mission_end_s
+    if w.lift_start_s is not None:  # ground starts
+        opts.lift_start_s = w.lift_start_s
     return True
