@@ -152,6 +152,7 @@ class Px4HilLink:
         self._tap = tap
         self._rng = np.random.default_rng([int(seed), self.index])
         self._frames = _Frames()
+        self._last_vel: tuple[float, np.ndarray] | None = None  # (t_s, velocity) at the last HIL_SENSOR
         self._mav = mavlink2.MAVLink(self._frames, srcSystem=self.index + 1, srcComponent=SIM_COMPID)
         self._parser = self._new_parser()
         self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -223,6 +224,7 @@ class Px4HilLink:
         self._close_connection()
         self.lockstep = self.awaiting = self.armed = False
         self.controls[:] = 0.0  # PX4 gone: its motors stop
+        self._last_vel = None  # the next PX4's first sample: no mean over the gap
         self.counters["disconnects"] += 1
         log.warning("PX4 instance %d on port %d disconnected (%s): motors off, listening again", self.index,
                     self.port, why)  # fmt: skip
@@ -330,7 +332,16 @@ class Px4HilLink:
         q = np.asarray(state.quat_wxyz, dtype=float)
         R = quat_to_dcm(q)
         pos, vel = np.asarray(state.position_m, dtype=float), np.asarray(state.velocity_m_s, dtype=float)
+        # the accelerometer as a delta-velocity IMU gives it (and PX4's EKF2 integrates it): the mean acceleration
+        # since the last HIL_SENSOR, not the last physics step's.  A taut cable at its unstretched length chatters
+        # step to step (period 2 at a 2 ms physics step: the truth's tension alternated 4.4 / 5.1 N); sampling
+        # every other step always caught the same phase, a steady bias that EKF2 integrated into a 0.3 m/s
+        # vertical velocity error against GNSS for 8 s and a 36 cm height error, on the vehicle left dragging at
+        # a landing's release (tests/test_px4_sitl.py::test_px4_lands_the_formation)
         acc = np.asarray(state.accel_m_s2, dtype=float)
+        if self._last_vel is not None and t_s > self._last_vel[0]:
+            acc = (vel - self._last_vel[1]) / (t_s - self._last_vel[0])
+        self._last_vel = (t_s, vel.copy())
         f_body = R.T @ (acc - np.array([0.0, 0.0, self.g]))
         n = rng.standard_normal(10)
         a = f_body + nz.accel_m_s2 * n[0:3]
