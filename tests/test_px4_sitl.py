@@ -158,10 +158,12 @@ def test_two_runs_side_by_side_each_get_their_own_px4_lock(build, tmp_path):
 
 @pytest.fixture(scope="module")
 def mission(tmp_path_factory):
-    """ch5_three_leaders_6dof on three PX4 instances: ground start, lift, the 40 s mission (as a user runs it)."""
+    """ch5_three_leaders_6dof on three PX4 instances as a user flies it: the 40 s mission, then the landing
+    (``--set scenario.finish=land``).  One flight for both (each PX4 flight costs about two minutes of CI): the
+    mission's figures are over the mission window (mission.json), the landing's after its end."""
     build = require_px4()
     out = tmp_path_factory.mktemp("px4") / "run"
-    s = run_px4(build, "ch5_three_leaders_6dof", out, 40.0)
+    s = run_px4(build, "ch5_three_leaders_6dof", out, 40.0, "--set", "scenario.finish=land")
     return s, out
 
 
@@ -228,18 +230,15 @@ def test_px4_build_is_found_for_ci():
 
 
 @pytest.mark.px4
-def test_px4_lands_the_formation(tmp_path):
-    """``--set scenario.finish=land`` on PX4: after a 16 s mission (the shaped move done by 10 s) the formation
-    puts the payload down and lands beside it; every PX4 reports itself landed (its land detector) and
-    disarmed (the agent disarms DISARM_WAIT_S after PX4 saw it landed: COM_DISARM_LAND is off, see
-    mission.px4_sitl), every agent exits 'landed'.  Bounds as for the embedded autopilot
-    (tests/test_landing_run.py); measured on PX4: touchdown 0.05 m/s, >= 8 N of cable while descending, the
-    payload level to 0.004 deg."""
+def test_px4_lands_the_formation(mission):
+    """``--set scenario.finish=land`` on PX4: after the mission the formation puts the payload down and lands
+    beside it; every PX4 reports itself landed (its land detector) and disarmed (the agent disarms
+    DISARM_WAIT_S after PX4 saw it landed: COM_DISARM_LAND is off, see mission.px4_sitl), every agent exits
+    'landed'.  Bounds as for the embedded autopilot (tests/test_landing_run.py); measured on PX4: touchdown
+    0.10-0.13 m/s, >= 8.2 N of cable while descending, the payload level to 0.004 deg."""
     from agents.liftoff import CLIMB_SPEED_M_S
 
-    build = require_px4()
-    out = tmp_path / "run"
-    s = run_px4(build, "ch5_three_leaders_6dof", out, 16.0, "--set", "scenario.finish=land")
+    s, out = mission
     assert s["_returncode"] == 0, s["_output"]
     assert s["sitl"]["agent_exit_reasons"] == ["landed"] * 3, s["sitl"]["agent_exit_reasons"]
     g = s["landing"]
