@@ -235,7 +235,7 @@ def test_px4_lands_the_formation(mission):
     beside it; every PX4 reports itself landed (its land detector) and disarmed (the agent disarms
     DISARM_WAIT_S after PX4 saw it landed: COM_DISARM_LAND is off, see mission.px4_sitl), every agent exits
     'landed'.  Bounds as for the embedded autopilot (tests/test_landing_run.py); measured on PX4: touchdown
-    0.10-0.13 m/s, >= 8.2 N of cable while descending, the payload level to 0.004 deg."""
+    0.02-0.13 m/s, >= 8.2 N of cable while descending, the payload level to 0.004 deg."""
     from agents.liftoff import CLIMB_SPEED_M_S
 
     s, out = mission
