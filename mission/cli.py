@@ -543,6 +543,7 @@ def cmd_run(args) -> int:
         ready_timeout_s=args.ready_timeout,
         px4_build=build,
         faults=[f.text() for f in faults.values()],
+        strict=args.strict,
         stream_outages=outages,
         sensor_noise=not args.no_sensor_noise,
         ports=ports,
@@ -836,6 +837,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="fault injection: stop the payload stream at mission time T for D seconds (repeatable)",
     )
     p.add_argument("--no-sensor-noise", action="store_true", help="the payload IMU reports the truth (experiments)")
+    p.add_argument("--strict", action="store_true",
+                   help="fail (exit 1) if any agent ends before the mission's end, one killed from outside "
+                        "included (default: a killed agent is a fault the fleet absorbs)")  # fmt: skip
     p.add_argument(
         "--ready-timeout",
         type=_seconds,

@@ -121,6 +121,7 @@ class RunOptions:
     px4_build: object | None = None  # mission.px4_sitl.Px4Build with autopilot "px4"
     ports: RunPorts | None = None  # None: the standard ports (DESIGN.md)
     faults: list[str] = field(default_factory=list)  # --fault specs (towline.faults text), per stream
+    strict: bool = False  # --strict: an agent killed from outside fails the run too (CI, acceptance runs)
 
 
 class BusRecorder:
@@ -364,16 +365,17 @@ def agent_outcomes(sc: Scenario, out: Path, exit_at: dict[str, float],
     return failures, own
 
 
-def _judge_agents(sc: Scenario, out: Path, summary: dict, exit_at: dict[str, float],
-                  running_ok: bool = False) -> str | None:  # fmt: skip
+def judge_agents(sc: Scenario, out: Path, summary: dict, exit_at: dict[str, float],
+                  running_ok: bool = False, strict: bool = False) -> str | None:  # fmt: skip
     """Put the agents' failures into ``summary`` (``sitl.agent_failures``, ``sitl.agents_failed``); returns what
     failed the run (also ``summary["failed"]``, with ``partial`` true), or None.  Agents killed from outside are
-    failures of the fleet, not of the run, unless no agent flew the mission to its end."""
+    failures of the fleet, not of the run, unless no agent flew the mission to its end or ``strict``
+    (``towline run --strict``: every agent must end by the plan)."""
     failures, own = agent_outcomes(sc, out, exit_at, running_ok)
     sitl = summary.setdefault("sitl", {})
     sitl["agent_failures"] = failures
     sitl["agents_failed"] = sorted({f["uav"] for f in failures} | set(sitl.get("agents_failed") or ()))
-    if not failures or not (own or len(failures) == sc.agents.n_agents):
+    if not failures or not (own or strict or len(failures) == sc.agents.n_agents):
         return None
     at = [f"uav {f['uav']}: {f['reason']}" + (f" at {f['at_s']:.1f} s" if f["at_s"] is not None else "")
           for f in failures]  # fmt: skip
@@ -615,7 +617,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
                                    None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
         summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
         if mission is not None:  # who had already given up (agents the teardown stopped had not)
-            _judge_agents(sc, out, summary, exit_at, running_ok=True)
+            judge_agents(sc, out, summary, exit_at, running_ok=True)
             if interrupted:
                 summary.pop("failed", None)  # the interruption ended the run (interrupted_by)
             else:
@@ -642,7 +644,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         summary = _partial_summary(sc, out, mission, None, f"{type(exc).__name__}: {exc}")
     summary.setdefault("partial", False)
     summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
-    failed = _judge_agents(sc, out, summary, exit_at) or summary.get("failed")
+    failed = judge_agents(sc, out, summary, exit_at, strict=opts.strict) or summary.get("failed")
     cut_short = _mark_incomplete(out, summary, refused)
     if cut_short and not failed:
         failed = summary["failed"] = cut_short

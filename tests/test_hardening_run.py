@@ -23,7 +23,7 @@ import pytest
 from sitl_helpers import agent_pids, free_run_ports, processes_naming
 
 from mission.catalog import load_scenario
-from mission.run import agent_outcomes
+from mission.run import judge_agents, agent_outcomes
 
 SCENARIO = "ch5_three_leaders"
 
@@ -153,6 +153,24 @@ def test_what_counts_as_an_agent_failure(tmp_path, endings, failed_uavs, own):
         assert f["reason"] and f["at_s"] == (2.5 if f["uav"] == 1 else None)
     if failed_uavs == [1] and endings[1][0] == -signal.SIGKILL:
         assert failures[0]["reason"] == "killed by SIGKILL"
+
+
+@pytest.mark.parametrize("strict", [False, True])
+def test_a_killed_agent_fails_the_run_only_when_strict(tmp_path, strict):
+    """kill -9 of one agent: by default a fault the fleet absorbs (listed, the run not failed); with
+    ``towline run --strict`` the run fails on it, naming it.  An agent that gave up on its own fails it either
+    way."""
+    sc = load_scenario(SCENARIO, sitl=True)
+    killed = _outcome_dir(tmp_path / "k", [(0, "mission complete"), (-signal.SIGKILL, None), (0, "mission complete")])
+    summary: dict = {}
+    failed = judge_agents(sc, killed, summary, {"agent_01": 2.5}, strict=strict)
+    assert summary["sitl"]["agents_failed"] == [1]
+    if strict:
+        assert failed is not None and "uav 1: killed by SIGKILL at 2.5 s" in failed and summary["partial"] is True
+    else:
+        assert failed is None and "failed" not in summary
+    gave_up = _outcome_dir(tmp_path / "g", [(0, "mission complete"), (0, "geofence"), (0, "mission complete")])
+    assert judge_agents(sc, gave_up, {}, {}, strict=strict) is not None
 
 
 @pytest.mark.sitl
