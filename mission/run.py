@@ -23,7 +23,8 @@ Failures and orphans (issue 15): an agent that ends before the mission's end for
 (not in ``towline.exit_reason.PLANNED``: "vehicle link lost", "geofence", a crash...) fails the run:
 ``sitl.agent_failures`` says which, why and when (mission time), ``failed`` and ``"partial": true`` are set
 and :class:`RunFailed` is raised (``towline run`` exits 1).  An agent killed from outside (a signal: ``kill -9``)
-is listed the same way, but the run goes on and succeeds if the others fly the mission to its end: that is the
+is listed the same way, but the run goes on and succeeds if the others fly the mission to its end (unless
+``towline run --strict``, which fails it too): that is the
 fault the fleet's failsafes are for (its vehicle holds; followers detect a lost leader).  Every child gets
 SIGTERM from the kernel if the launcher dies without tearing down (``towline.lifeline``), so none outlives it.
 """

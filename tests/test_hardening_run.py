@@ -23,7 +23,7 @@ import pytest
 from sitl_helpers import agent_pids, free_run_ports, processes_naming
 
 from mission.catalog import load_scenario
-from mission.run import judge_agents, agent_outcomes
+from mission.run import agent_outcomes, judge_agents
 
 SCENARIO = "ch5_three_leaders"
 
