@@ -84,15 +84,15 @@ def _kill_on_px4(build, victim: int, t_mission_s: float, duration_s: float, out)
 
 def test_a_follower_killed_on_px4_is_held_by_px4(tmp_path):
     """kill -9 of a follower's agent at mission t = 12 s: its PX4 sees the offboard setpoints stop and fails
-    safe to hold (COM_OF_LOSS_T, COM_OBL_RC_ACT) -- PX4's own log says so, and no other PX4 fails safe.
+    safe to hold (COM_OF_LOSS_T, COM_OBL_RC_ACT) -- PX4's own log says so, and no other PX4 fails safe -- and
+    the payload stays bounded, the held vehicle an anchor the others fly around (as on the embedded autopilot,
+    tests/test_faults_run.py: 0.5 m / 15 deg).
 
-    What the payload does next is not asserted, because on PX4 it is not one thing: PX4's hold does not carry the
-    cable's share the way the agents' loaded hold does (MPC_USE_HTE is off, so it holds with the vehicle's own
-    hover thrust and its integrator).  With the mission's 0.3 s offboard-loss time (MISSION_OFFBOARD_LOSS_S) two
-    runs kept the payload 0.18 m / 3.2-3.5 deg from the reference, and a third, on a quiet CI-like machine, lost
-    the formation 4-5 s after the kill (the dead follower's cable went slack, then the others', 2.9 m / 39 deg;
-    with PX4's 1 s, one of two runs lost it too).  The issue's closing note says so; the embedded autopilot's
-    bound is tests/test_faults_run.py's."""
+    Measured, four runs: 0.16-0.20 m / 3.3-3.8 deg from the reference 12 s after the kill, no cable slack
+    (>= 0.36 N).  Before the HIL accelerometer gave PX4 the mean over its sensor interval
+    (sim_bridge.px4_hil.Px4HilLink.send_sensors), one of three runs lost the formation 4-5 s after the kill
+    (2.9 m / 39 deg), the two others 0.18 m / 3.2-3.5 deg.  0.5 m / 10 deg: 2.5x the worst measured, far below
+    the loss."""
     from agents.laws.setup import agent_layout
 
     build = require_px4()
@@ -107,6 +107,8 @@ def test_a_follower_killed_on_px4_is_held_by_px4(tmp_path):
     assert t_kill < fs[0]["t_s"] < t_kill + 3.0  # COM_OF_LOSS_T after the last setpoint, on PX4's clock
     assert fs[0]["mode"] == "AUTO_LOITER", fs  # COM_OBL_RC_ACT 5: hold
     assert all(not px4[i]["failsafes"] for i in px4 if i != victim), s["px4"]["unhappy"]
+    assert s["payload"]["final_position_error_m"] < 0.5, s["payload"]
+    assert s["payload"]["final_attitude_error_deg"] < 10.0, s["payload"]
 
 
 def test_a_leader_killed_on_px4_is_noticed_by_the_followers(tmp_path):
