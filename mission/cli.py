@@ -12,127 +12,17 @@ import logging
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
+from mission import cli_args as ca
+from mission import cli_summary
 from towline import wiring
 from towline.jsonfile import OutputWriteError, is_output_error, write_json_atomic
 from towline.scenario import ScenarioError
 
 log = logging.getLogger("towline")
 PX4_DEFAULTS = ("scenario.start=ground",)  # with --autopilot px4, before the user's --set (which win)
-
-
-# --- argument checks (issue 7): one line naming the argument and what is allowed, exit 2 -------
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with its error as one line (the CLI contract): ``towline: error: PROG: MESSAGE``."""
-
-    def error(self, message: str):
-        self.exit(2, f"towline: error: {self.prog}: {message} (see {self.prog} --help)\n")
-
-
-def _arg(parse, ok, expected: str):
-    """An argparse type: ``parse(text)`` that must satisfy ``ok``, else "expected EXPECTED, got 'TEXT'"."""
-
-    def check(text: str):
-        try:
-            x = parse(text)
-        except ValueError:
-            x = None
-        if x is None or not ok(x):
-            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
-        return x
-
-    return check
-
-
-def _positive(what: str):
-    return _arg(float, lambda x: math.isfinite(x) and x > 0.0, f"{what} > 0")
-
-
-_seconds = _positive("a number of seconds")
-_finite = _arg(float, math.isfinite, "a finite number")
-_count = _arg(int, lambda n: n >= 1, "a whole number >= 1")
-_port = _arg(int, lambda n: 1 <= n <= 65535, "a UDP port 1..65535")
-
-
-_MAVSDK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "serial")
-_PYMAVLINK_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
-
-
-def _check_host_port(option: str, url: str, rest: str, allowed: str) -> None:
-    host, sep, port = rest.rpartition(":")
-    if not sep or not host or _port_or_none(port) is None:
-        raise ScenarioError(option, "url", f"{url!r} needs HOST:PORT with a port 1..65535; allowed: {allowed}")
-
-
-def _port_or_none(text: str) -> int | None:
-    try:
-        p = int(text)
-    except ValueError:
-        return None
-    return p if 1 <= p <= 65535 else None
-
-
-def check_vehicle_url(url: str) -> str:
-    """A MAVSDK connection URL: ``udpin://HOST:PORT``, ``udpout://``, ``tcpin://``, ``tcpout://``
-    or ``serial://DEVICE[:BAUD]``."""
-    allowed = "udpin://0.0.0.0:14540, udpout://HOST:PORT, tcpin://, tcpout://, serial:///dev/ttyUSB0:921600"
-    scheme, sep, rest = url.partition("://")
-    if not sep or scheme not in _MAVSDK_SCHEMES:
-        raise ScenarioError("--vehicle", "url", f"{url!r}: scheme must be one of {', '.join(_MAVSDK_SCHEMES)} "
-                                                f"(e.g. {allowed})")  # fmt: skip
-    if scheme == "serial":
-        if not rest:
-            raise ScenarioError("--vehicle", "url", f"{url!r}: serial:// needs a device, e.g. serial:///dev/ttyUSB0")
-    else:
-        _check_host_port("--vehicle", url, rest, allowed)
-    return url
-
-
-def check_connect_url(url: str) -> str:
-    """A pymavlink connection string: ``udpin:HOST:PORT`` (``udpout``, ``udp``, ``udpbcast``,
-    ``tcp``, ``tcpin``) or a serial device path."""
-    allowed = "udpin:0.0.0.0:14550, udpout:HOST:PORT, tcp:HOST:PORT, or a serial device such as /dev/ttyUSB0"
-    if url.upper().startswith("COM"):  # a Windows serial port: nothing to check here
-        return url
-    if url.startswith("/"):  # a serial device, optionally DEVICE,BAUD
-        if not Path(url.split(",")[0]).exists():
-            raise ScenarioError("--connect", "url", f"{url!r}: no such serial device; allowed: {allowed}")
-        return url
-    scheme, sep, rest = url.partition(":")
-    if not sep or scheme not in _PYMAVLINK_SCHEMES:
-        raise ScenarioError("--connect", "url", f"{url!r}: expected one of {allowed}")
-    _check_host_port("--connect", url, rest, allowed)
-    return url
-
-
-def payload_stream_port(url: str) -> int:
-    """``udp://:PORT`` (or ``udp://HOST:PORT``; receivers bind every address) -> PORT."""
-    scheme, sep, rest = url.partition("://")
-    port = _port_or_none(rest.rpartition(":")[2]) if sep and scheme == "udp" and ":" in rest else None
-    if port is None:
-        raise ScenarioError("--payload-stream", "url", f"{url!r}: expected udp://:PORT with a port 1..65535 "
-                                                       f"(default udp://:{wiring.PAYLOAD_STREAM_PORT})")  # fmt: skip
-    return port
-
-
-def _faults(texts: list[str], allowed_streams: tuple[str, ...], where: str, autopilot: str = "embedded"):
-    """Parse --fault arguments; a stream this command does not apply is an error naming who does."""
-    from towline.faults import parse_fault_specs
-
-    specs = parse_fault_specs(texts)
-    if autopilot != "embedded" and "vehicle" in specs:
-        raise ScenarioError("--fault", "stream", "vehicle: faults act on the embedded autopilot's links; "
-                                                 "with --autopilot px4 use payload: faults")  # fmt: skip
-    for name in specs:
-        if name not in allowed_streams:
-            raise ScenarioError("--fault", "stream", f"{name!r} faults are not applied by {where}; "
-                                                     f"allowed here: {', '.join(allowed_streams)}")  # fmt: skip
-    return specs
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -151,21 +41,6 @@ def _load(args, extra: list[str] = (), sitl: bool = False):
     from mission.catalog import load_scenario
 
     return load_scenario(args.scenario, list(args.overrides) + list(extra), sitl)
-
-
-def _check_out(out: Path) -> Path:
-    """--out must be (or be creatable as) a directory: say so before anything is printed or started."""
-    p = out
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    if not p.is_dir():
-        raise ScenarioError(str(out), "--out", f"{p} is not a directory; give a directory to write into")
-    try:  # writable? (a read-only mount, no permission): found out now, not after the work (issue 15)
-        tempfile.TemporaryFile(dir=p).close()
-    except OSError as exc:
-        raise ScenarioError(str(out), "--out", f"{p} is not writable ({exc.strerror}); give a directory to "
-                                               "write into") from None  # fmt: skip
-    return out
 
 
 def _feasibility(sc) -> list[str]:
@@ -192,7 +67,9 @@ def cmd_study(args) -> int:
     sc = _load(args, extra)
     if sc.free_flight:
         raise ScenarioError(sc.source, "payload.present", "a study needs a payload; fly free_flight with towline sim")
-    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = ca.check_out(
+        Path(args.out) if args.out else Path("runs") / f"{sc.name}-study-{time.strftime('%Y%m%d-%H%M%S')}"
+    )
     issues = _feasibility(sc)
     out.mkdir(parents=True, exist_ok=True)
     from mission.metrics import summarize  # the heavy modules only once every input is known good
@@ -218,97 +95,8 @@ def cmd_study(args) -> int:
         print(f"towline: error: {exc}; the summary is in {out / 'summary.json'}", file=sys.stderr)
         return 1
     write_json_atomic(out / "summary.json", summary, indent=2)
-    _print_summary(summary, out)
+    cli_summary.print_summary(summary, out)
     return 0
-
-
-def _print_summary(s: dict, out: Path) -> None:
-    p, lead, tim = s["payload"], s["leader"], s["timing"]
-
-    def g(x, fmt):
-        return "n/a" if x is None else format(x, fmt)
-
-    print(
-        f"{s['scenario']} ({s['mode']}, {s['n_leaders']} leader(s), {s['n_followers']} followers, "
-        f"{s['duration_s']:.1f} s)"
-    )
-    print(
-        f"  payload: final position error {g(p['final_position_error_m'], '.3g')} m, attitude error "
-        f"{g(p['final_attitude_error_deg'], '.3g')} deg, settling {g(p['settling_time_s'], '.2f')} s after the step"
-    )
-    print(
-        f"  leader: force RMS {g(lead['force_rms_N'], '.3f')} N (feedback {g(lead['feedback_force_rms_N'], '.3f')} N), "
-        f"torque RMS {g(lead['torque_rms_Nm'], '.3f')} N m"
-    )
-    gs = s.get("ground_start")
-    if gs:
-        print(
-            f"  ground start: off the ground {g(gs['liftoff_s'], '.1f')} s into the lift; at the mission start "
-            f"{g(gs['hover_position_error_m'], '.3f')} m from the hover pose, tilt {g(gs['hover_tilt_deg'], '.2f')} "
-            f"deg, yaw {g(gs['hover_yaw_deg'], '.2f')} deg, cables >= {g(gs['min_tension_N'], '.1f')} N"
-        )
-    ld = s.get("landing")
-    if ld and "vehicles_landed" in ld:
-        n = len(ld["vehicles_landed"])
-        print(
-            f"  landing: payload {'on the ground' if ld['payload_on_ground'] else 'NOT on the ground'} "
-            f"({g(ld['final_payload_height_m'], '.3f')} m, tilt {g(ld['final_payload_tilt_deg'], '.1f')} deg), "
-            f"touchdown at {g(ld['touchdown_speed_m_s'], '.2f')} m/s; "
-            f"vehicles landed {sum(ld['vehicles_landed'])}/{n}, "
-            f"disarmed {sum(ld['vehicles_disarmed'])}/{n}"
-            + (f" ({ld['vehicle_state_from']})" if ld.get("vehicle_state_from") else "")
-        )
-    if "amplification" in s:
-        a = s["amplification"]
-        print(
-            f"  amplification vs leader alone: force RMS x{g(a['force_rms'], '.2f')}, feedback force RMS "
-            f"x{g(a['feedback_force_rms'], '.2f')}, torque RMS x{g(a['torque_rms'], '.2f')}"
-        )
-    c = s.get("consensus") or {}
-    if c:
-        print(
-            f"  consensus: disagreement {g(c['disagreement_initial'], '.3g')} -> {g(c['disagreement_final'], '.3g')}, "
-            f"1 % after {g(c['time_to_1pct_disagreement_s'], '.2f')} s, decay rate "
-            f"{g(c['disagreement_decay_rate_per_s'], '.2f')}/s"
-        )
-    cab = s.get("cables") or {}
-    if cab.get("min_tension_N") is not None:
-        print(
-            f"  cables: tension {cab['min_tension_N']:.2f} .. {cab['max_tension_N']:.2f} N, direction error "
-            f"{g(cab['final_direction_error_deg'], '.2g')} deg at the end, below 1 deg "
-            f"{g(cab['direction_settling_time_s'], '.2f')} s after the step"
-        )
-    if "ideal_wrench" in s:
-        iw = s["ideal_wrench"]
-        print(
-            f"  vs the ideal wrench at the CoG: largest deviation {g(iw['max_position_deviation_m'], '.3g')} m, "
-            f"{g(iw['max_attitude_deviation_deg'], '.3g')} deg after the step"
-        )
-    print(f"  timing: {tim['wall_s']:.2f} s wall, {tim['realtime_factor']:.1f}x real time")
-    if s["mode"] == "sitl":
-        sitl = s["sitl"]
-        print(
-            f"  sitl: setpoints {g(sitl['setpoint_rate_hz_p50'], '.0f')} Hz p50"
-            f" (min {g(sitl['setpoint_rate_hz_min'], '.0f')}),"
-            f" stream packets rejected {sitl['payload_packets_rejected']}, dropped {sitl['payload_packets_dropped']},"
-            f" agent loop latency p50 {g(sitl['agent_loop_latency_ms_p50'], '.1f')} ms, server step lag p99"
-            f" {g(sitl['step_lag_ms_p99'], '.1f')} ms"
-        )
-        px4 = s.get("px4")
-        if px4 is not None:
-            if "error" in px4:
-                print(f"  px4: ULogs not read ({px4['error']})")
-            else:
-                n = len(px4["instances"])
-                mood = (
-                    "unhappy" if px4["unhappy"] else "no failsafe, no EKF2 validity loss, no unexpected reset in flight"
-                )
-                print(f"  px4 ({n} instance(s), their ULogs under {out}/px4/I/log): {mood}")
-                for line in px4["unhappy"][:12]:
-                    print(f"    {line}")
-        print(f"  wrote {out}/summary.json, {out}/sim/telemetry.tlog, {out}/sim/truth.npz and logs in {out}/logs")
-    else:
-        print(f"  wrote {out}/summary.json and {out}/trace.npz (towline report {out})")
 
 
 def cmd_gains(args) -> int:
@@ -318,24 +106,6 @@ def cmd_gains(args) -> int:
     d = design(sc)
     print(json.dumps(d.as_json(), indent=2) if args.json else format_design(d, sc))
     return 0
-
-
-def _three(text: str, flag: str, what: str = "three finite numbers N,E,D") -> list[float]:
-    """``N,E,D`` (or X,Y,Z) of a command-line flag: three finite numbers, or a ScenarioError naming ``flag``."""
-    try:
-        v = [float(x) for x in text.split(",")]
-    except ValueError:
-        v = []
-    if len(v) != 3 or not all(math.isfinite(a) for a in v):
-        raise ScenarioError(flag, flag.lstrip("-"), f"expected {what}, got {text!r}")
-    return v
-
-
-def _axis(text: str):
-    v = _three(text, "--axis", "three comma-separated numbers, not all zero")
-    if not any(v):
-        raise ScenarioError("--axis", "axis", f"expected three comma-separated numbers, not all zero, got {text!r}")
-    return v
 
 
 def cmd_ikp(args) -> int:
@@ -354,7 +124,7 @@ def cmd_ikp(args) -> int:
         geom, dz = default_geometry_6_2_5(args.mass_kg), 1.5 if args.dz is None else args.dz
     if not (dz > 0):
         raise ScenarioError("--dz", "dz", "the payload hangs below the leader: dz must be > 0 m")
-    R = axis_angle_to_dcm(np.array(_axis(args.axis)), np.radians(args.angle_deg))
+    R = axis_angle_to_dcm(np.array(ca.axis(args.axis)), np.radians(args.angle_deg))
     sol = solve_ikp(geom, R, dz)
     print(json.dumps(as_json(sol), indent=2) if args.json else format_solution(sol))
     return 0 if sol.converged else 1
@@ -382,12 +152,12 @@ def cmd_sim(args) -> int:
         extra = extra or ["vehicles.model=jsbsim"]
     sc = _load(args, extra, sitl=True)
     # every user input is checked before anything is printed or started
-    faults = _faults(
+    faults = ca.faults(
         args.fault, ("vehicle",), "towline sim (payload: faults are applied by each agent)", args.autopilot
     )
-    outages = tuple(_outage(x) for x in args.stream_outage)
+    outages = tuple(ca.outage(x) for x in args.stream_outage)
     key = load_key(args.key) if args.key else None
-    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = ca.check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-sim-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
     if key is None:
         log.warning("no --key: the payload stream is sent unsigned (agents will reject it)")
@@ -404,7 +174,7 @@ def cmd_sim(args) -> int:
         stream_outages=outages,
         mission_file=Path(args.mission_file) if args.mission_file else None,
         sensor_noise=not args.no_sensor_noise,
-        **_port_plan(args.ports),
+        **ca.port_plan(args.ports),
     )
     if sc.agents.leader_kind == "winch":  # issue 5: the leader body hovers where its law's IKP puts it
         from mission.towing_study import winch_start
@@ -424,34 +194,6 @@ def cmd_sim(args) -> int:
     return 0
 
 
-def _port_plan(text: str | None) -> dict:
-    """``--ports`` (towline run with a moved port plan, mission.run.RunPorts): ServerOptions fields as JSON."""
-    if not text:
-        return {}
-    from mission.run import RunPorts
-
-    names = set(RunPorts().server_options())  # the ServerOptions fields towline run moves
-
-    def port_ok(v) -> bool:
-        return isinstance(v, int) and not isinstance(v, bool) and 0 < v < 65536
-
-    try:
-        plan = json.loads(text)
-        if not isinstance(plan, dict):
-            raise TypeError
-        bad = [k for k, v in plan.items() if k not in names or not (
-            port_ok(v) if not k.endswith("_dest") else
-            isinstance(v, list) and len(v) == 2 and isinstance(v[0], str) and port_ok(v[1]))]  # fmt: skip
-        bad += [f"{k} (missing)" for k in sorted(names - set(plan))]
-    except (ValueError, TypeError, AttributeError):
-        bad = ["(not a JSON object)"]
-    if bad:
-        raise ScenarioError("--ports", "ports", f"bad {', '.join(map(str, bad))}; expected a JSON object with every "
-                                                f"one of {', '.join(sorted(names))}: ports 1..65535, the *_dest "
-                                                "ones [HOST, PORT]")  # fmt: skip
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in plan.items()}
-
-
 def cmd_agent(args) -> int:
     from towline.keys import load_signing_key as load_key  # refuses others-readable and one-byte keys
 
@@ -461,10 +203,10 @@ def cmd_agent(args) -> int:
     if not 0 <= args.uav < sc.agents.n_agents:
         raise ScenarioError(sc.source, "--uav", f"got {args.uav}; must be 0..{sc.agents.n_agents - 1} "
                                                 f"({sc.agents.n_agents} UAVs in {sc.name})")  # fmt: skip
-    port = payload_stream_port(args.payload_stream)
+    port = ca.payload_stream_port(args.payload_stream)
     if args.vehicle is not None:
-        check_vehicle_url(args.vehicle)
-    faults = _faults(args.fault, ("payload",), "an agent (vehicle: faults are applied by the server)")
+        ca.check_vehicle_url(args.vehicle)
+    faults = ca.faults(args.fault, ("payload",), "an agent (vehicle: faults are applied by the server)")
     key = load_key(args.key)
     command_key = load_key(args.command_key) if args.command_key else None
     import asyncio
@@ -486,7 +228,7 @@ def cmd_agent(args) -> int:
         command_port=args.command_port,
         payload_fault=faults.get("payload"),
         monitor_dest=(wiring.BROADCAST_ADDR, args.monitor_port),
-        local_origin_m=_three(args.local_origin, "--local-origin") if args.local_origin else None,
+        local_origin_m=ca.three_floats(args.local_origin, "--local-origin") if args.local_origin else None,
     )
     if args.lift_start is not None:  # a ground start without towline run's mission file
         from agents.liftoff import lift_duration_s
@@ -511,9 +253,9 @@ def cmd_run(args) -> int:
     elif args.px4 is not None:
         log.warning("--px4 is only used with --autopilot px4")
     sc = _load(args, vehicle, sitl=True)
-    faults = _faults(args.fault, ("payload", "vehicle"), "towline run", args.autopilot)
-    outages = [_outage(x) for x in args.stream_outage]
-    ports = _run_ports(args.ports)
+    faults = ca.faults(args.fault, ("payload", "vehicle"), "towline run", args.autopilot)
+    outages = [ca.outage(x) for x in args.stream_outage]
+    ports = ca.run_ports(args.ports)
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     if args.autopilot == "px4" and sc.agents.leader_kind == "winch":
@@ -529,7 +271,7 @@ def cmd_run(args) -> int:
         log.warning("the winch leader with followers in SITL: the payload pose's noise keeps it wandering "
                     "2-3 deg / 3-5 cm about the reference (only the leader's 1/n of the gain holds it; "
                     "docs/winch-leader-sitl.md)")  # fmt: skip
-    out = _check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = ca.check_out(Path(args.out) if args.out else Path("runs") / f"{sc.name}-run-{time.strftime('%Y%m%d-%H%M%S')}")
     _feasibility(sc)
     from mission.run import RunOptions, run
 
@@ -553,77 +295,29 @@ def cmd_run(args) -> int:
     try:
         s = run(sc, opts)
     except RunInterrupted as exc:  # SIGINT / SIGTERM: torn down, partial summary written
-        print(f"towline: {exc}: run stopped after {_fmt_s(exc.summary.get('interrupted_at_s'))} of mission; "
+        print(f"towline: {exc}: run stopped after {cli_summary.fmt_s(exc.summary.get('interrupted_at_s'))} of mission; "
               f"partial summary in {out / 'summary.json'}", file=sys.stderr)  # fmt: skip
         return 128 + exc.signum
     except (RuntimeError, TimeoutError) as exc:  # a child failed or never came up: its log says why
         print(f"towline: error: run failed: {exc} (partial summary in {out / 'summary.json'})", file=sys.stderr)
         return 1
-    _print_summary(s, out)
+    cli_summary.print_summary(s, out)
     return 0
 
 
-def _run_ports(text: str | None):
-    """``towline run --ports JSON``: the run's whole port plan moved (``mission.run.RunPorts`` fields), so a
-    test or a second run on one machine never touches the standard SITL ports."""
-    if text is None:
-        return None
-    from dataclasses import fields
-
-    from mission.run import RunPorts
-
-    names = [f.name for f in fields(RunPorts)]
-    try:
-        d = json.loads(text)
-        if not isinstance(d, dict):
-            raise TypeError
-        bad = [k for k in d if k not in names or not isinstance(d[k], int) or isinstance(d[k], bool)
-               or not 0 < d[k] < 65536]  # fmt: skip
-        bad += [f"{k} (missing: a partial plan would put the rest on the standard ports)" for k in names if k not in d]
-    except (ValueError, TypeError, AttributeError):
-        bad = ["(not a JSON object)"]
-    if bad:
-        raise ScenarioError("--ports", "ports", f"bad {', '.join(map(str, bad))}; expected a JSON object of ports "
-                                                f"1..65535 with every key of {', '.join(names)}")  # fmt: skip
-    return RunPorts(**d)
-
-
-def _fmt_s(x) -> str:
-    return "n/a" if x is None else f"{x:.1f} s"
-
-
-def _outage(text: str) -> tuple[float, float]:
-    """``T:D`` -> (T, D), mission seconds."""
-    try:
-        a, d = (float(v) for v in text.split(":"))
-    except ValueError:
-        a = d = float("nan")
-    if not (a >= 0.0 and d > 0.0):
-        raise ScenarioError("--stream-outage", "stream-outage", f"expected T:D with T >= 0 and D > 0 s, got {text!r}")
-    return a, d
-
-
-def _host_port(text: str, what: str) -> tuple[str, int]:
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ScenarioError(what, what.lstrip("-"), f"expected HOST:PORT, e.g. 127.255.255.255:14652, got {text!r}")
-    return host, int(port)
-
-
 def cmd_reference(args) -> int:
-    import math
 
     from mission.gcs import send_reference_change, stream_time_from_bus
     from towline.commands import DENY_REASONS, reference_change_from_params
     from towline.keys import load_signing_key as load_key  # refuses others-readable and one-byte keys
 
-    position = _three(args.position, "--position")
+    position = ca.three_floats(args.position, "--position")
     if not -180.0 <= args.angle_deg <= 180.0:
         raise ScenarioError("--angle-deg", "angle-deg", f"must be in -180..180, got {args.angle_deg}")
-    axis = _axis(args.axis)
+    axis = ca.axis(args.axis)
     n = math.sqrt(sum(a * a for a in axis))
     rv = [a / n * math.radians(args.angle_deg) for a in axis]
-    dest = _host_port(args.dest, "--dest")
+    dest = ca.host_port(args.dest, "--dest")
     key = load_key(args.key)
     try:
         t_act = args.at if args.at is not None else stream_time_from_bus(args.bus_port) + args.in_s
@@ -646,7 +340,7 @@ def cmd_reference(args) -> int:
 
 def cmd_monitor(args) -> int:
     if args.connect is not None:
-        check_connect_url(args.connect)
+        ca.check_connect_url(args.connect)
     from mission.monitor import run_monitor
 
     run_monitor(args.connect, None if args.no_bus else args.bus_port, args.duration)
@@ -665,7 +359,7 @@ def cmd_sweep(args) -> int:
             raise ScenarioError("--seed-list", "seed-list", problem) from None
     spec = build_spec(args.scenario, args.overrides, args.grid, args.random, args.samples, args.sample_seed,
                       args.seeds, seed_list, True if args.benchmark else None, args.duration, args.file)  # fmt: skip
-    out = _check_out(Path(args.out) if args.out else default_out(spec))
+    out = ca.check_out(Path(args.out) if args.out else default_out(spec))
     from mission.sweep import expand, run_sweep  # the heavy modules only once every input is known good
     from mission.sweep_engines import make_engine
 
@@ -697,13 +391,13 @@ def cmd_report(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="towline", description="Cooperative aerial towing: studies, SITL runs, reports")
+    ap = ca.Parser(prog="towline", description="Cooperative aerial towing: studies, SITL runs, reports")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("study", help="in-process lockstep study of a scenario, as fast as possible")
     _scenario_args(p)
-    p.add_argument("--duration", type=_seconds, metavar="S", help="simulated seconds (scenario.duration_s)")
+    p.add_argument("--duration", type=ca.seconds, metavar="S", help="simulated seconds (scenario.duration_s)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-study-TIME)")
     p.add_argument("--seed", type=int, metavar="N", help="seed of the followers' initial estimates")
     p.add_argument("--benchmark", action="store_true", help="also run the leader alone with the full gains")
@@ -716,12 +410,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_gains)
 
     p = sub.add_parser("ikp", help="solve the inverse kinematics problem of the chapter 6 leader (Prop 6-2.1)")
-    p.add_argument("--angle-deg", type=_finite, required=True, help="desired payload rotation angle")
+    p.add_argument("--angle-deg", type=ca.finite, required=True, help="desired payload rotation angle")
     p.add_argument("--axis", required=True, metavar="X,Y,Z", help="rotation axis, e.g. 3,2,1")
-    p.add_argument("--dz", type=_finite, metavar="M", help="vertical distance leader -> payload (default 1.5 m)")
+    p.add_argument("--dz", type=ca.finite, metavar="M", help="vertical distance leader -> payload (default 1.5 m)")
     p.add_argument(
         "--mass-kg",
-        type=_positive("a mass in kg"),
+        type=ca.positive("a mass in kg"),
         default=10.0,
         help="payload mass for the 6-2-5 geometry (default 10)",
     )
@@ -736,7 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
                    help="embedded: PX4-compatible autopilot inside; px4: be PX4's simulator (TCP 4560+i)")  # fmt: skip
     p.add_argument("--key", metavar="FILE", help="MAVLink signing key for the payload stream (towline keygen)")
-    p.add_argument("--duration", type=_seconds, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
+    p.add_argument("--duration", type=ca.seconds, metavar="S", help="stop after S simulated seconds (default: Ctrl-C)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-sim-TIME)")
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--fault", action="append", default=[], metavar="vehicle:SPEC",
@@ -765,9 +459,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="payload stream (udp://:PORT)",
     )
     p.add_argument("--key", required=True, metavar="FILE", help="the payload stream's signing key")
-    p.add_argument("--mission-start", type=_finite, default=3.0, metavar="S", help="mission start on the stream clock")
-    p.add_argument("--mission-end", type=_finite, metavar="S", help="mission end on the stream clock")
-    p.add_argument("--lift-start", type=_finite, metavar="S",
+    p.add_argument(
+        "--mission-start", type=ca.finite, default=3.0, metavar="S", help="mission start on the stream clock"
+    )
+    p.add_argument("--mission-end", type=ca.finite, metavar="S", help="mission end on the stream clock")
+    p.add_argument("--lift-start", type=ca.finite, metavar="S",
                    help="ground start: the lift's start on the stream clock (the mission follows it)")  # fmt: skip
     p.add_argument("--mission-file", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)
@@ -782,10 +478,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
     )
     p.add_argument(
-        "--command-port", type=_port, default=wiring.COMMAND_PORT, metavar="PORT", help="the command link's UDP port"
+        "--command-port",
+        type=ca.port,
+        default=wiring.COMMAND_PORT,
+        metavar="PORT",
+        help="the command link's UDP port",
     )
     p.add_argument(
-        "--monitor-port", type=_port, default=wiring.MONITOR_PORT, metavar="PORT", help="the monitoring bus's UDP port"
+        "--monitor-port",
+        type=ca.port,
+        default=wiring.MONITOR_PORT,
+        metavar="PORT",
+        help="the monitoring bus's UDP port",
     )
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="network faults on the received payload stream, e.g. drop=0.05,delay_ms=20,jitter_ms=5 "
@@ -796,13 +500,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", required=True, metavar="FILE", help="the GCS command link's signing key (gcs.key of a run)")
     p.add_argument("--position", required=True, metavar="N,E,D", help="new payload position, m, from the start pose")
     p.add_argument("--axis", default="0,0,1", metavar="X,Y,Z", help="rotation axis of the new attitude (NED)")
-    p.add_argument("--angle-deg", type=_finite, default=0.0, metavar="A", help="rotation angle, -180..180 deg")
+    p.add_argument("--angle-deg", type=ca.finite, default=0.0, metavar="A", help="rotation angle, -180..180 deg")
     when = p.add_mutually_exclusive_group(required=True)
-    when.add_argument("--at", type=_finite, metavar="T", help="activation time on the shared stream clock, s")
+    when.add_argument("--at", type=ca.finite, metavar="T", help="activation time on the shared stream clock, s")
     when.add_argument(
         "--in",
         dest="in_s",
-        type=_seconds,
+        type=ca.seconds,
         metavar="S",
         help="activate S seconds from now (the clock read from the monitoring bus)",
     )
@@ -812,13 +516,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="HOST:PORT",
         help="where the leaders listen",
     )
-    p.add_argument("--bus-port", type=_port, default=wiring.MONITOR_PORT, help="the monitoring bus port (for --in)")
-    p.add_argument("--expect", type=_count, metavar="N", help="wait for N leaders' answers (default: 2 s)")
+    p.add_argument("--bus-port", type=ca.port, default=wiring.MONITOR_PORT, help="the monitoring bus port (for --in)")
+    p.add_argument("--expect", type=ca.count, metavar="N", help="wait for N leaders' answers (default: 2 s)")
     p.set_defaults(func=cmd_reference)
 
     p = sub.add_parser("run", help="the full SITL run: server, one agent process per UAV, logger; real time")
     _scenario_args(p)
-    p.add_argument("--duration", type=_seconds, metavar="S", help="mission seconds (scenario.duration_s)")
+    p.add_argument("--duration", type=ca.seconds, metavar="S", help="mission seconds (scenario.duration_s)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/SCENARIO-run-TIME)")
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
     p.add_argument("--autopilot", choices=("embedded", "px4"), default="embedded",
@@ -842,7 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "included (default: a killed agent is a fault the fleet absorbs)")  # fmt: skip
     p.add_argument(
         "--ready-timeout",
-        type=_seconds,
+        type=ca.seconds,
         default=90.0,
         metavar="S",
         help="seconds to wait for the server and for every agent to be ready (default 90)",
@@ -862,12 +566,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", metavar="URL", help="a MAVLink GCS connection, e.g. udpin:0.0.0.0:14550")
     p.add_argument(
         "--bus-port",
-        type=_port,
+        type=ca.port,
         default=wiring.MONITOR_PORT,
         help=f"the monitoring bus port (default {wiring.MONITOR_PORT})",
     )
     p.add_argument("--no-bus", action="store_true", help="do not listen to the monitoring bus")
-    p.add_argument("--duration", type=_seconds, metavar="S", help="stop after S seconds and print the last view")
+    p.add_argument("--duration", type=ca.seconds, metavar="S", help="stop after S seconds and print the last view")
     p.set_defaults(func=cmd_monitor)
 
     p = sub.add_parser("sweep", help="many studies of a scenario over a grid / random samples of fields and seeds")
@@ -903,19 +607,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--samples",
-        type=_arg(int, lambda n: n >= 0, "a whole number >= 0"),
+        type=ca.arg_type(int, lambda n: n >= 0, "a whole number >= 0"),
         metavar="N",
         help="random draws, each run at every grid point",
     )
     p.add_argument(
         "--sample-seed",
-        type=_arg(int, lambda n: n >= 0, "a whole number >= 0"),
+        type=ca.arg_type(int, lambda n: n >= 0, "a whole number >= 0"),
         metavar="N",
         help="seed of the random draws (default 0; the same seed draws the same samples)",
     )
     p.add_argument(
         "--seeds",
-        type=_count,
+        type=ca.count,
         metavar="N",
         help="N seeds per setting: the scenario's seed and the N-1 after it (default: its seed)",
     )
@@ -926,12 +630,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="a sweep file: scenario, set, seeds (a count) or seed_list, samples, sample_seed, benchmark, "
         "duration_s, [grid] KEY = [V1, V2], [random] KEY = {dist = 'uniform', low = 1, high = 5}",
     )
-    p.add_argument("--duration", type=_seconds, metavar="S", help="simulated seconds of every run")
+    p.add_argument("--duration", type=ca.seconds, metavar="S", help="simulated seconds of every run")
     p.add_argument("--benchmark", action="store_true", help="each run also flies the leader alone (amplification.*)")
     p.add_argument(
         "--out", metavar="DIR", help="output directory (default runs/SCENARIO-sweep-HASH: the same sweep resumes there)"
     )
-    p.add_argument("--workers", type=_count, metavar="N", help="local pool size (default: one per core)")
+    p.add_argument("--workers", type=ca.count, metavar="N", help="local pool size (default: one per core)")
     p.add_argument(
         "--cluster",
         metavar="ADDRESS",
