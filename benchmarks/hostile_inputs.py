@@ -8,7 +8,7 @@ end and prints one row: what was sent, the run's exit code, the real-time factor
 server, what the autopilots counted (refusals, oversized datagrams, rate-limited parameter lists, receive-budget
 cuts, refused peers, stalls), the payload's final position and attitude errors, and whether nothing was lost
 (summary.json, the truth, the tlog, the monitor log and every agent's statistics on disk).  The input cases
-(classes 6-10, 13) try a bad input on the CLI and print its exit code and its one line.
+(classes 6-10, 13; class 9 under a file-size limit) try a bad input on the CLI and print its exit code and its one line.
 
 Live cases: ``baseline`` (nothing), ``c1`` absurd-but-finite setpoints (SET_POSITION_TARGET_LOCAL_NED afx = 1e38
 with type_mask 2048, vx = 1e5, x = 1e7, yaw_rate = 1e30; SET_ATTITUDE_TARGET thrust 5, q x 1e19) to every vehicle
@@ -309,6 +309,20 @@ def live_case(name: str, args, root: Path) -> dict:
 
 
 # ------------------------------------------------------------------------------------------- input cases
+def _file_size_limit(limit_bytes: int | None = None):
+    """A child's preexec: no file past ``limit_bytes`` (SIGXFSZ ignored, so the write fails with EFBIG)."""
+    if limit_bytes is None:
+        return None
+
+    def limit() -> None:
+        import resource
+
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return limit
+
+
 def input_cases(root: Path) -> list[dict]:
     d = root / "inputs"
     d.mkdir(parents=True, exist_ok=True)
@@ -323,6 +337,10 @@ def input_cases(root: Path) -> list[dict]:
         ("7 degenerate physics", ["study", SCENARIO, "--set", "payload.gravity_m_s2=0"]),
         ("7 degenerate physics", ["study", SCENARIO, "--set", "cables.length_m=1e-300"]),
         ("8 short duration", ["study", SCENARIO, "--duration", "2", "--quiet"]),
+        # class 9: a device that refuses writes past a size (RLIMIT_FSIZE: EFBIG, as a full disk's ENOSPC)
+        ("9 disk full (50 kB)", ["study", "ch2_full_actuation", "--duration", "2", "--quiet"], 50_000),
+        ("9 disk full (500 B)", ["study", "ch2_full_actuation", "--duration", "1", "--quiet"], 500),
+        ("9 disk full (400 kB)", ["run", SCENARIO, "--duration", "4"], 400_000),
         ("10 special files", ["sim", "free_flight", "--key", str(fifo), "--duration", "1"]),
         ("10 special files", ["study", str(d)]),
         ("13 smaller", ["study", SCENARIO, "--set", "scenario.name=/abs/path"]),
@@ -330,11 +348,11 @@ def input_cases(root: Path) -> list[dict]:
         ("13 smaller", ["run", SCENARIO, "--ports", '{"payload_stream": 30001}']),
     ]
     rows = []
-    for k, (cls, argv) in enumerate(cases):
+    for k, (cls, argv, *limit) in enumerate(cases):
         out = d / f"out{k}"
         t0 = time.monotonic()
         p = subprocess.run([sys.executable, "-m", "mission.cli", *argv, "--out", str(out)], capture_output=True,
-                           text=True, timeout=300, cwd=REPO)  # fmt: skip
+                           text=True, timeout=300, cwd=REPO, preexec_fn=_file_size_limit(*limit))  # fmt: skip
         last = (p.stderr.strip().splitlines() or [""])[-1]
         rows.append({"class": cls, "sent": " ".join(argv), "rc": p.returncode, "wall_s": time.monotonic() - t0,
                      "traceback": "Traceback" in p.stderr, "said": last[:160],
