@@ -401,8 +401,10 @@ def main() -> int:
         )
         print(f"    counted: {r['counted']}")
     if inputs:
-        print("\ninput cases (one line and exit 2 expected; a study of any duration exits 0; class 9: exit 1, what was"
-              " complete kept):")
+        print(
+            "\ninput cases (one line and exit 2 expected; a study of any duration exits 0; class 9: exit 1, what was"
+            " complete kept):"
+        )
         for r in inputs:
             print(
                 f"- class {r['class']}: towline {r['sent']}\n    exit {r['rc']}"
