@@ -8,7 +8,7 @@ end and prints one row: what was sent, the run's exit code, the real-time factor
 server, what the autopilots counted (refusals, oversized datagrams, rate-limited parameter lists, receive-budget
 cuts, refused peers, stalls), the payload's final position and attitude errors, and whether nothing was lost
 (summary.json, the truth, the tlog, the monitor log and every agent's statistics on disk).  The input cases
-(classes 6-10, 13; class 9 under a file-size limit) try a bad input on the CLI and print its exit code and its one line.
+(classes 6-11, 13; class 9 under a file-size limit) try a bad input on the CLI and print its exit code and its one line.
 
 Live cases: ``baseline`` (nothing), ``c1`` absurd-but-finite setpoints (SET_POSITION_TARGET_LOCAL_NED afx = 1e38
 with type_mask 2048, vx = 1e5, x = 1e7, yaw_rate = 1e30; SET_ATTITUDE_TARGET thrust 5, q x 1e19) to every vehicle
@@ -347,11 +347,26 @@ def input_cases(root: Path) -> list[dict]:
         ("13 smaller", ["sim", "free_flight", "--key", str(zero), "--duration", "1"]),
         ("13 smaller", ["run", SCENARIO, "--ports", '{"payload_stream": 30001}']),
     ]
+    # class 11: towline report on a study directory made odd (a summary that is no summary, a file named figures)
+    base = d / "report_base"
+    subprocess.run([sys.executable, "-m", "mission.cli", "study", "ch2_full_actuation", "--duration", "1", "--quiet",
+                    "--out", str(base)], capture_output=True, text=True, timeout=300, cwd=REPO, check=True)  # fmt: skip
+    for name, summary, figures_file in (("report_array", "[1,2,3]", False), ("report_null", "null", False),
+                                        ("report_figures", None, True)):  # fmt: skip
+        odd = d / name
+        odd.mkdir(exist_ok=True)
+        (odd / "trace.npz").write_bytes((base / "trace.npz").read_bytes())
+        (odd / "summary.json").write_text(summary if summary is not None else (base / "summary.json").read_text())
+        if figures_file:
+            (odd / "figures").write_text("not a directory\n")
+    cases += [("11 report on odd inputs", ["report", str(d / n)]) for n in ("report_array", "report_null",
+                                                                             "report_figures")]  # fmt: skip
     rows = []
     for k, (cls, argv, *limit) in enumerate(cases):
         out = d / f"out{k}"
         t0 = time.monotonic()
-        p = subprocess.run([sys.executable, "-m", "mission.cli", *argv, "--out", str(out)], capture_output=True,
+        where = [] if argv[0] == "report" else ["--out", str(out)]  # a report writes into the directory it reads
+        p = subprocess.run([sys.executable, "-m", "mission.cli", *argv, *where], capture_output=True,
                            text=True, timeout=300, cwd=REPO, preexec_fn=_file_size_limit(*limit))  # fmt: skip
         last = (p.stderr.strip().splitlines() or [""])[-1]
         rows.append({"class": cls, "sent": " ".join(argv), "rc": p.returncode, "wall_s": time.monotonic() - t0,
