@@ -48,7 +48,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from agents.laws.setup import leader_agents
 from mission.monitor import bus_socket
-from sim_bridge.server import check_simulable, load_truth
+from sim_bridge.server import check_simulable
+from sim_bridge.truth_log import load_truth
 from towline import wiring
 from towline.exit_reason import PLANNED, ExitReason
 from towline.jsonfile import OutputWriteError, write_atomic, write_json_atomic

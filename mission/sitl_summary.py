@@ -19,7 +19,7 @@ from agents.laws.setup import agent_layout, leader_agents, reference_at
 from mission.lockstep import StudyResult, TowingSeries
 from mission.metrics import summarize
 from mission.trace import write_trace
-from sim_bridge.server import load_truth
+from sim_bridge.truth_log import load_truth
 from towline.attitude import mrp_to_dcm, quat_to_dcm, quat_to_mrp
 from towline.commands import ReferenceChange
 from towline.measurement import continuous_quat

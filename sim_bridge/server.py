@@ -13,11 +13,8 @@ MAVLink datagram it sends or receives goes into the run's ``telemetry.tlog``; th
 is logged to ``truth.npz``; statistics to ``sim_stats.json``.  SIGINT/SIGTERM stop it
 cleanly with everything flushed.
 
-Nothing lost (issue 7): the truth is also flushed as it goes, one uncompressed chunk
-``truth.d/NNNNN.npz`` of the rows since the last one at every statistics interval (written by
-a background thread, off the real-time loop); at the end ``truth.npz`` is written whole (to a
-temporary name, then renamed) and the chunks removed. A server killed before that leaves the
-chunks, and :func:`load_truth` reads either.
+Nothing lost (issue 7): the truth is also flushed as it goes, in chunks a killed server leaves behind
+(``sim_bridge.truth_log``: ``TruthLog``, and ``load_truth`` that reads either).
 """
 
 from __future__ import annotations
@@ -25,11 +22,9 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import shutil
 import signal
 import threading
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,11 +35,12 @@ from sim_bridge.command_pipeline import PX4_PIPELINE_DELAY_S
 from sim_bridge.monitor_bus import MonitorPublisher
 from sim_bridge.physics import rigid_body, towing
 from sim_bridge.tlog import TlogWriter
+from sim_bridge.truth_log import TRUTH_KEYS, WINCH_TRUTH_KEYS, TruthLog
 from sim_bridge.vehicles import IDLE, PointVehicle, VehicleCommand
 from towline.attitude import quat_to_dcm, quat_to_mrp
 from towline.cables import hover_attachment_forces, mu_for_cable_angle
 from towline.faults import FaultInjector, FaultSpec, stream_seed
-from towline.jsonfile import OutputWriteError, write_atomic, write_json_atomic
+from towline.jsonfile import OutputWriteError, write_json_atomic
 from towline.mission_window import read_mission_window
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario, ScenarioError
@@ -267,32 +263,6 @@ def check_simulable(sc: Scenario) -> None:
         )
 
 
-TRUTH_KEYS = ("t_s", "payload", "vehicle_pos", "vehicle_quat", "tension", "force")
-# the winch leader adds: its body state (13,) and its three cables' applied tensions (N) and lengths (m)
-WINCH_TRUTH_KEYS = ("leader_body", "winch_tension", "winch_length")
-
-
-def load_truth(sim_dir: Path) -> dict[str, np.ndarray]:
-    """The server's truth log from ``sim_dir``: ``truth.npz``, or (a server killed before it
-    wrote that) its flushed chunks ``truth.d/*.npz`` concatenated. Raises FileNotFoundError if
-    neither is there."""
-    sim_dir = Path(sim_dir)
-    whole = sim_dir / "truth.npz"
-    if whole.exists():
-        with np.load(whole) as z:
-            return {k: z[k] for k in z.files}
-    parts = []
-    for f in sorted((sim_dir / "truth.d").glob("[0-9]*[0-9].npz")):  # not the *.npz.tmp of a write cut short
-        try:
-            with np.load(f) as z:
-                parts.append({k: z[k] for k in z.files})
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:  # damaged: skip it, keep the rest
-            log.warning("%s: unreadable truth chunk (%s): skipped", f, e)
-    if not parts:
-        raise FileNotFoundError(2, "no truth recorded (neither truth.npz nor truth.d/)", str(whole))
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
 class SimServer:
     """Build from a scenario; ``run()`` until the duration or a stop signal."""
 
@@ -340,11 +310,8 @@ class SimServer:
             noise = ImuNoise() if opts.sensor_noise else ImuNoise.none()
             self.imu = PayloadImuNode(opts.key, dest=opts.payload_stream_dest, noise=noise, seed=sc.scenario.seed,
                                       tap=tap)  # fmt: skip
-        self._truth: dict[str, list] = {k: [] for k in TRUTH_KEYS + (WINCH_TRUTH_KEYS if self.winch else ())}
-        self._truth_flushed = 0  # rows already in truth.d/
-        self._truth_chunks = 0
+        self.truth = TruthLog(opts.out_dir, TRUTH_KEYS + (WINCH_TRUTH_KEYS if self.winch else ()))
         self._incomplete: dict[str, str] = {}  # output file -> why the device refused it (issue 15, class 9)
-        self._flusher: threading.Thread | None = None
 
     # --- construction -------------------------------------------------------------------
 
@@ -742,17 +709,17 @@ class SimServer:
         every = max(1, int(round(1.0 / (self.dt * self.opts.truth_rate_hz))))
         if k % every:
             return
-        T = self._truth
-        T["t_s"].append(t)
-        T["payload"].append(self.payload_x.copy() if self.payload_x is not None else np.zeros(13))
-        T["vehicle_pos"].append(np.array([s.position_m for s in states]))
-        T["vehicle_quat"].append(np.array([s.quat_wxyz for s in states]))
-        T["tension"].append(np.zeros(len(states)) if tension is None else tension.copy())
-        T["force"].append(np.array([c.force_N if c.motors_on else np.zeros(3) for c in self.commands]))
+        self.truth.append(
+            t_s=t,
+            payload=self.payload_x.copy() if self.payload_x is not None else np.zeros(13),
+            vehicle_pos=np.array([s.position_m for s in states]),
+            vehicle_quat=np.array([s.quat_wxyz for s in states]),
+            tension=np.zeros(len(states)) if tension is None else tension.copy(),
+            force=np.array([c.force_N if c.motors_on else np.zeros(3) for c in self.commands]),
+        )
         if self.leader is not None:
-            T["leader_body"].append(self.vehicles[0].x.copy())
-            T["winch_tension"].append(self._winch_applied.copy())
-            T["winch_length"].append(self._winch_length.copy())
+            self.truth.append(leader_body=self.vehicles[0].x.copy(), winch_tension=self._winch_applied.copy(),
+                              winch_length=self._winch_length.copy())  # fmt: skip
         payload = None
         if self.payload_x is not None:
             x = self.payload_x
@@ -882,7 +849,7 @@ class SimServer:
                             0.0,
                         )
                     self._report_refusals()
-                    self._flush_truth_chunk()
+                    self.truth.flush_chunk()
                     gc.collect(0)
         finally:
             if gc_was_enabled:
@@ -912,32 +879,6 @@ class SimServer:
             log.warning("autopilots refused in the last %.0f s: %s", self.opts.stats_interval_s,
                         ", ".join(f"{k} {v}" for k, v in sorted(grew.items())))  # fmt: skip
 
-    def _flush_truth_chunk(self) -> None:
-        """Hand the truth rows since the last chunk to a writer thread (a previous write still
-        running is waited for: never two at once)."""
-        out = self.opts.out_dir
-        T = self._truth
-        n = len(T["t_s"])
-        if out is None or n == self._truth_flushed:
-            return
-        rows = {k: v[self._truth_flushed : n] for k, v in T.items()}  # list slices: cheap, the loop goes on
-        self._truth_flushed = n
-        path = out / "truth.d" / f"{self._truth_chunks:05d}.npz"
-        self._truth_chunks += 1
-        if self._flusher is not None:
-            self._flusher.join()
-
-        def write() -> None:
-            try:
-                path.parent.mkdir(exist_ok=True)
-                write_atomic(path, lambda f: np.savez(f, **{k: np.array(v) for k, v in rows.items()}))
-            except OSError as e:  # a kill now would lose these rows; truth.npz at the close may still hold them
-                self._incomplete["truth.d"] = e.strerror or str(e)
-                log.warning("truth chunk %s not written: %s", path, e)
-
-        self._flusher = threading.Thread(target=write, name="truth-flush", daemon=True)
-        self._flusher.start()
-
     def close(self) -> None:
         for ap in getattr(self, "autopilots", []):
             ap.close()
@@ -950,23 +891,10 @@ class SimServer:
             self.tlog.close()
             if self.tlog.error is not None:
                 self._incomplete["telemetry.tlog"] = self.tlog.error
+        self.truth.close()
+        self._incomplete.update(self.truth.incomplete)
         out = self.opts.out_dir
         if out is not None:
-            T = self._truth
-            if self._flusher is not None:
-                self._flusher.join()
-            if T["t_s"]:
-                self._flush_truth_chunk()  # the tail first: cheap, so a kill during the big write loses nothing
-                if self._flusher is not None:
-                    self._flusher.join()
-                try:  # whole or not at all; refused (disk full): the chunks stay, load_truth reads them
-                    arrays = {k: np.array(v) for k, v in T.items()}
-                    write_atomic(out / "truth.npz", lambda f: np.savez_compressed(f, **arrays))
-                    shutil.rmtree(out / "truth.d", ignore_errors=True)
-                    self._incomplete.pop("truth.d", None)  # the whole truth is written: the chunks do not matter
-                except OutputWriteError as e:
-                    self._incomplete["truth.npz"] = e.strerror
-                    log.error("%s: the truth is left in %s", e, out / "truth.d")
             summary = self.stats.summary()
             summary["imu_sent"] = dict(self.imu.counters) if self.imu is not None else {}
             summary["autopilots"] = [

@@ -21,7 +21,8 @@ from sitl_helpers import free_port_bases, free_udp_port, processes_naming
 
 from mission.catalog import load_scenario
 from mission.run import Children, _partial_summary
-from sim_bridge.server import TRUTH_KEYS, ServerOptions, SimServer, load_truth
+from sim_bridge.server import ServerOptions, SimServer
+from sim_bridge.truth_log import TRUTH_KEYS, load_truth
 from towline.keys import generate_key
 
 
@@ -41,16 +42,9 @@ def _server(out, duration_s, realtime: bool = False):
 @pytest.mark.sitl
 def test_truth_chunks_while_running_equal_the_final_truth(tmp_path):
     srv = _server(tmp_path / "sim", 2.0)
-    chunks_seen = []
-    flush = srv._flush_truth_chunk
-
-    def spy():
-        flush()
-        chunks_seen.append(srv._truth_flushed)
-
-    srv._flush_truth_chunk = spy
     srv.run()
-    assert len(chunks_seen) >= 3 and chunks_seen == sorted(chunks_seen)  # flushed during the run, in order
+    ends = srv.truth.chunk_ends  # the row count at every chunk handed to the writer
+    assert len(ends) >= 3 and ends == sorted(ends) and ends[0] < 0.5 * len(srv.truth)  # during the run, in order
     assert (tmp_path / "sim" / "truth.npz").exists() and not (tmp_path / "sim" / "truth.d").exists()
     whole = load_truth(tmp_path / "sim")
     assert set(whole) == set(TRUTH_KEYS) and whole["t_s"].size == pytest.approx(200, abs=2)  # 2 s at 100 Hz
@@ -62,11 +56,11 @@ def test_a_killed_server_leaves_chunks_that_load_truth_reads(tmp_path):
     srv = _server(tmp_path / "sim", 2.0)
     srv.close = lambda: None  # what SIGKILL does to the final write
     srv.run()
-    srv._flusher.join()
+    srv.truth.wait()
     sim = tmp_path / "sim"
     assert not (sim / "truth.npz").exists() and list((sim / "truth.d").glob("*.npz"))
     got = load_truth(sim)
-    T = srv._truth
+    T = srv.truth.rows
     n = got["t_s"].size
     assert 0.5 * len(T["t_s"]) <= n <= len(T["t_s"])  # everything up to the last statistics interval
     for k in TRUTH_KEYS:
@@ -95,7 +89,7 @@ def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
         srv.close = lambda: None  # only the flushed chunks remain
     srv.run()
     if killed:
-        srv._flusher.join()
+        srv.truth.wait()
     sc = srv.sc
     mission = {"mission_start_s": 3.0, "mission_end_s": 23.0}
     s = _partial_summary(sc, out, mission, "SIGTERM", None)

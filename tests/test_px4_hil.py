@@ -471,7 +471,7 @@ def test_towing_scenario_rests_on_the_ground_until_px4_flies(make_server):
     srv.stop()
     for c in clients:
         c.close()
-    truth = srv.server._truth
+    truth = srv.server.truth.rows
     settled = np.array(truth["t_s"]) >= 0.5  # after the first contact (it starts touching, at z = 0)
     x = np.array(truth["payload"])[settled]
     assert np.all(np.isfinite(x))

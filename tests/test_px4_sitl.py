@@ -203,7 +203,7 @@ def test_px4s_estimate_agrees_with_the_truth(mission):
     budget (EKF2 on RTK-grade GNSS, measured ~1-3 cm); a wrong origin or clock would be off by metres."""
     from pyulog import ULog
 
-    from sim_bridge.server import load_truth
+    from sim_bridge.truth_log import load_truth
 
     s, out = mission
     truth = load_truth(out / "sim")

@@ -93,7 +93,7 @@ def test_each_agent_places_its_vehicle_at_its_true_spawn_point(run_dir):
     autopilot reports."""
     import numpy as np
 
-    from sim_bridge.server import load_truth
+    from sim_bridge.truth_log import load_truth
 
     first = load_truth(run_dir / "sim")["vehicle_pos"][0]
     for uav in range(6):
