@@ -117,8 +117,12 @@ def test_both_autopilots_give_the_acceleration_asked_for(flights, name):
     2 m/s^2 (the truth's acceleration plus the model's linear drag, 0.1 N s/m, JsbsimVehicle's default) and
     tilts by atan(2 / (g + load / m)) -- the a = F/m + g e3 contract, which PX4 keeps only with
     MPC_ACC_DECOUPLE = 0 (its default 1 would tilt the loaded vehicle by atan(2 / g), twice as far).
-    Tolerances: 2 % of the acceleration and 0.1 deg -- PX4 flies on EKF2's attitude and HIL_SENSOR's noisy
-    accelerometer (measured: 2.003-2.006 m/s^2, 0.015 deg above the closed form; the embedded autopilot 2.000)."""
+    Tolerances: 2 % of the acceleration and 0.2 deg of tilt.  PX4 flies on EKF2's attitude and HIL_SENSOR's noisy
+    accelerometer, and the window is the second after the step (from 0.5 s on): measured 2.003-2.006 m/s^2 and,
+    on the unloaded step, 0.015 deg above to 0.12 deg below the closed form (a fresh-clone CI run: PX4's own
+    estimate 11.45 deg, 0.07 deg short of what it was asked, the truth 0.05 deg below its estimate); the embedded
+    autopilot 2.000 m/s^2 on the closed form.  0.2 deg still tells the contract from MPC_ACC_DECOUPLE = 1's, which
+    differs by 5.7 deg on the loaded step."""
     seq = sequences_named([name])[0]
     want_tilt = math.degrees(math.atan2(seq.step[0], 9.81 + seq.load_N / 1.0))
     for f in flights:
@@ -126,7 +130,7 @@ def test_both_autopilots_give_the_acceleration_asked_for(flights, name):
         a_north = float(np.mean(s["acc"][:, 0] + 0.1 * s["vel"][:, 0]))
         tilt = float(np.mean([math.degrees(math.acos(quat_to_dcm(q)[2, 2])) for q in s["quat"]]))
         assert a_north == pytest.approx(seq.step[0], rel=0.02), (f.autopilot, a_north)
-        assert tilt == pytest.approx(want_tilt, abs=0.1), (f.autopilot, tilt, want_tilt)
+        assert tilt == pytest.approx(want_tilt, abs=0.2), (f.autopilot, tilt, want_tilt)
 
 
 @pytest.mark.px4
