@@ -87,14 +87,16 @@ def cmd_study(args) -> int:
     if sc.towed:
         summary["feasibility"] = issues
     # the trace first, the summary last: a summary.json says whether its trace.npz is whole (issue 15, class 9)
+    refused = None
     try:
         write_trace(out / "trace.npz", res, bench)
     except OutputWriteError as exc:
+        refused = exc
         summary["incomplete"] = {"trace.npz": exc.strerror}
-        write_json_atomic(out / "summary.json", summary, indent=2)  # may fail too: main says so, one line
-        print(f"towline: error: {exc}; the summary is in {out / 'summary.json'}", file=sys.stderr)
+    write_json_atomic(out / "summary.json", summary, indent=2)  # refused too: main says so, one line
+    if refused is not None:
+        print(f"towline: error: {refused}; the summary is in {out / 'summary.json'}", file=sys.stderr)
         return 1
-    write_json_atomic(out / "summary.json", summary, indent=2)
     cli_summary.print_summary(summary, out)
     return 0
 

@@ -368,7 +368,7 @@ def agent_outcomes(sc: Scenario, out: Path, exit_at: dict[str, float],
 
 
 def judge_agents(sc: Scenario, out: Path, summary: dict, exit_at: dict[str, float],
-                  running_ok: bool = False, strict: bool = False) -> str | None:  # fmt: skip
+                 running_ok: bool = False, strict: bool = False) -> str | None:  # fmt: skip
     """Put the agents' failures into ``summary`` (``sitl.agent_failures``, ``sitl.agents_failed``); returns what
     failed the run (also ``summary["failed"]``, with ``partial`` true), or None.  Agents killed from outside are
     failures of the fleet, not of the run, unless no agent flew the mission to its end or ``strict``
@@ -574,7 +574,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         _wait_for(all_ready, opts.ready_timeout_s, f"{n} agents to connect", children)
         window = mission_window(sc, logger.sim_time_s, opts.lead_in_s, duration)
         mission = window.to_dict()  # the summary's and the launcher's view (towline.mission_window: the keys)
-        start = mission["mission_start_s"]
+        start = window.mission_start_s
         write_mission_window(mission_file, window)
         log.info(
             "%d agents ready after %.1f s; mission from t = %.1f s for %.1f s",
@@ -696,10 +696,9 @@ def _mark_incomplete(out: Path, summary: dict, refused: dict[str, str]) -> str |
     """``summary["incomplete"]``: the files the output device refused, the launcher's (``refused``) and the
     server's (its sim_stats.json); the run's failure if there are any (a run whose record is cut short is not a
     run that went as planned)."""
-    try:
-        server = json.loads((out / "sim" / "sim_stats.json").read_text()).get("incomplete") or {}
-    except (OSError, ValueError, AttributeError):
-        server = {}
+    from mission.sitl_summary import read_stats_json
+
+    server = (read_stats_json(out / "sim" / "sim_stats.json") or {}).get("incomplete") or {}
     incomplete = {**{f"sim/{k}": v for k, v in server.items()}, **refused}
     summary["incomplete"] = incomplete
     if not incomplete:

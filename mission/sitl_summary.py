@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 START_POSE_TOLERANCE_M = 0.2
 
 
-def _read_json(path: Path) -> dict | None:
+def read_stats_json(path: Path) -> dict | None:
     """A statistics file, or None if it is missing or unreadable (a process killed while writing)."""
     try:
         return json.loads(path.read_text())
@@ -119,8 +119,8 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         s["ground_start"] = ground_start_summary(sc, truth, mission, origin)
     s["cables"]["final_direction_error_deg"] = None
     s["cables"]["direction_settling_time_s"] = None
-    sim_stats = _read_json(out / "sim" / "sim_stats.json") or {}  # a killed server wrote none
-    agents = [_read_json(out / "agents" / f"uav_{i:02d}.json") for i in range(sc.agents.n_agents)]
+    sim_stats = read_stats_json(out / "sim" / "sim_stats.json") or {}  # a killed server wrote none
+    agents = [read_stats_json(out / "agents" / f"uav_{i:02d}.json") for i in range(sc.agents.n_agents)]
     ok = [a for a in agents if a]
     streams = [a["payload_stream"] for a in ok]
 
@@ -249,7 +249,7 @@ def _reference_changes(out: Path, leaders, mission_start_s: float) -> tuple[list
     accepted the same ones (one broadcast command to all: they should)."""
     seen = []
     for uav in leaders:
-        stats = _read_json(out / "agents" / f"uav_{int(uav):02d}.json")
+        stats = read_stats_json(out / "agents" / f"uav_{int(uav):02d}.json")
         if stats is not None:
             seen.append(stats.get("reference_changes") or [])
     if not seen:

@@ -50,20 +50,19 @@ class TlogWriter:
 
     def flush(self) -> None:
         with self._lock:
-            if not self._fh.closed:
-                try:
-                    self._fh.flush()
-                except OSError as exc:
-                    self._stop(exc)
+            self._flush()
 
     def close(self) -> None:
         with self._lock:
-            if not self._fh.closed:
-                try:
-                    self._fh.flush()
-                except OSError as exc:
-                    self._stop(exc)
-                self._close_quietly()
+            self._flush()
+            self._close_quietly()
+
+    def _flush(self) -> None:
+        if not self._fh.closed:
+            try:
+                self._fh.flush()
+            except OSError as exc:
+                self._stop(exc)
 
     def _stop(self, exc: OSError) -> None:
         """The device refused a write: the log ends here (once, loudly), the caller goes on."""
