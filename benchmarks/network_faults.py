@@ -131,7 +131,8 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
     from agents.uav_law import AgentLaw
     from mission.catalog import load_scenario
     from mission.sitl_summary import sitl_summary
-    from sim_bridge.server import ServerOptions, SimServer
+    from sim_bridge.server import SimServer
+    from sim_bridge.server_options import ServerOptions
     from towline.faults import FaultInjector, FaultSpec, stream_seed
     from towline.keys import generate_key
     from towline.payload import E3
@@ -256,7 +257,7 @@ def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard
     if not a["started"]:
         law.start(meas)
         a["started"] = True
-    st = srv.vehicles[i].state()
+    st = srv.world.vehicles[i].state()
     F, e = law.force(t_mission, meas, 1.0 / sc.sitl.control_rate_hz, st.position_m, st.velocity_m_s)
     acc = limit_accel(F / m + g * E3, g, sc.vehicles.max_thrust_N / m, sc.vehicles.max_tilt_deg)
     if not np.all(np.isfinite(acc)):

@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 from mission.catalog import load_scenario
-from sim_bridge.server import ServerOptions, SimServer
+from sim_bridge.server import SimServer
+from sim_bridge.server_options import ServerOptions
 
 HOST = "127.0.0.1"
 
@@ -87,7 +88,7 @@ def measure(name: str, seconds: float) -> dict:
             proc.join(timeout=5.0)
             if proc.is_alive():
                 proc.terminate()
-        st["hil"] = [dict(lk.counters) for lk in srv.hil_links]
+        st["hil"] = srv.hil.counters()
     st["n_vehicles"] = n
     st["dt_ms"] = sc.rates.physics_dt_s * 1e3
     st["cost_us_p50"] = statistics.median(costs) * 1e6

@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 from mission.catalog import load_scenario
-from sim_bridge.server import ServerOptions, SimServer
+from sim_bridge.server import SimServer
+from sim_bridge.server_options import ServerOptions
 from towline.keys import generate_key
 
 
@@ -38,7 +39,7 @@ def measure(name: str, vehicle: str, seconds: float, realtime: bool) -> dict:
 
         srv.step = timed
         st = srv.run()
-    st["n_vehicles"] = len(srv.vehicles)
+    st["n_vehicles"] = len(srv.world.vehicles)
     st["dt_ms"] = sc.rates.physics_dt_s * 1e3
     st["cost_us_p50"] = statistics.median(costs) * 1e6
     return st

@@ -163,7 +163,8 @@ def cmd_sim(args) -> int:
     _feasibility(sc)
     if key is None:
         log.warning("no --key: the payload stream is sent unsigned (agents will reject it)")
-    from sim_bridge.server import ServerOptions, SimServer
+    from sim_bridge.server import SimServer
+    from sim_bridge.server_options import ServerOptions
 
     opts = ServerOptions(
         vehicle=sc.vehicles.model,
@@ -186,7 +187,7 @@ def cmd_sim(args) -> int:
         raise ScenarioError("--stream-outage", "stream-outage", "needs --mission-file (towline run passes it)")
     server = SimServer(sc, opts)
     server.install_signal_handlers()
-    log.info("%s: serving %d vehicle(s); Ctrl-C stops", sc.name, len(server.vehicles))
+    log.info("%s: serving %d vehicle(s); Ctrl-C stops", sc.name, len(server.world.vehicles))
     stats = server.run()
     print(
         f"{sc.name}: {stats['sim_time_s']:.1f} s simulated in {stats['wall_s']:.1f} s, real-time factor "
@@ -266,7 +267,7 @@ def cmd_run(args) -> int:
                             "which PX4 dropped in v1.14, "
                             "and PX4 has no airframe for a fully actuated body; use the embedded autopilot "
                             "(docs/winch-leader-sitl.md)")  # fmt: skip
-    from sim_bridge.server import check_simulable
+    from sim_bridge.server_options import check_simulable
 
     check_simulable(sc)  # what the server cannot fly yet (e.g. a winch leader on the ground), said before --out
     if sc.agents.leader_kind == "winch" and sc.agents.n_followers:

@@ -1,7 +1,7 @@
 """Conformance of the embedded autopilot with PX4 v1.16: one vehicle, the same setpoints, both autopilots.
 
 One JSBSim multirotor -- the vehicle of ``ch5_three_leaders_6dof`` (1 kg, 30 N, inertia 0.062 / 0.062 / 0.125
-kg m^2), built as the server builds it in PX4 mode (``sim_bridge.server.SimServer._make_vehicle`` with
+kg m^2), built as the server builds it in PX4 mode (``sim_bridge.world.World.make_vehicle`` with
 ``_px4_airframe``: PX4's none_iris rotor positions and moment ratio) for *both* autopilots -- takes off from
 the ground and flies a list of setpoint sequences (:data:`SEQUENCES`) twice:
 
@@ -267,7 +267,7 @@ def make_vehicle(sc, position_m=(0.0, 0.0, 0.0)):
     PX4's none_iris rotor positions and moment ratio), for both autopilots: the same airframe under each."""
     from sim_bridge.physics.jsbsim_vehicle import JsbsimVehicle
     from sim_bridge.px4_hil import PX4_IRIS_ROTOR_KM_M, PX4_IRIS_ROTOR_XY_M
-    from sim_bridge.server import JSBSIM_DT_S
+    from sim_bridge.server_options import JSBSIM_DT_S
 
     v, s, dt = sc.vehicles, sc.scenario, sc.rates.physics_dt_s
     return JsbsimVehicle(
@@ -298,7 +298,7 @@ class EmbeddedLoop:
                  command_delay_s: float | None = None):  # fmt: skip
         from sim_bridge.autopilot import EmbeddedAutopilot
         from sim_bridge.command_pipeline import CommandPipeline
-        from sim_bridge.server import AGENT_LINK_RATES_HZ, ServerOptions, embedded_autopilot_params
+        from sim_bridge.server_options import AGENT_LINK_RATES_HZ, ServerOptions, embedded_autopilot_params
         from sim_bridge.vehicles import IDLE
 
         o = ServerOptions(vehicle="jsbsim")

@@ -48,7 +48,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from agents.laws.setup import leader_agents
 from mission.monitor import bus_socket
-from sim_bridge.server import check_simulable
+from sim_bridge.server_options import check_simulable
 from sim_bridge.truth_log import load_truth
 from towline import wiring
 from towline.exit_reason import PLANNED, ExitReason
@@ -93,9 +93,9 @@ class RunPorts:
         }  # fmt: skip
 
     def check(self, sc: Scenario) -> None:
-        """The whole plan for the scenario's vehicles, before anything starts (``sim_bridge.server.port_plan``):
+        """The whole plan for the scenario's vehicles, before anything starts (``sim_bridge.ports.port_plan``):
         a ScenarioError naming the collision and the most vehicles the plan allows."""
-        from sim_bridge.server import check_port_plan
+        from sim_bridge.ports import check_port_plan
 
         o = self.server_options()
         ports = {k: v for k, v in o.items() if not k.endswith("_dest") and k != "gcs_port"}

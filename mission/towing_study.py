@@ -255,11 +255,11 @@ def hover_forces(sc: Scenario) -> tuple[Array, Array]:
 
 
 def winch_start(sc: Scenario):
-    """The SITL server's airborne start of a winch-leader scenario (``sim_bridge.server.WinchStart``): the
+    """The SITL server's airborne start of a winch-leader scenario (``sim_bridge.server_options.WinchStart``): the
     leader's state and hover command from its law (the IKP at 0 deg) and the followers' cable forces on the
     payload at the laws' equilibrium (``hover_forces``: F_i + m_i g e3), which together hold the payload."""
     from agents.laws.winch import hover_command
-    from sim_bridge.server import WinchStart
+    from sim_bridge.server_options import WinchStart
 
     x, c = hover_command(build_winch_leader(sc))
     F, _ = hover_forces(sc)

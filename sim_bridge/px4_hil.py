@@ -50,6 +50,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sim_bridge.payload_imu import pressure_altitude_m, standard_atmosphere
 from towline.attitude import quat_to_dcm
 from towline.geo import geodetic_from_ned
+from towline.scenario import Scenario, ScenarioError
 
 log = logging.getLogger(__name__)
 
@@ -461,3 +462,71 @@ def wait_for_connections(
         except InterruptedError:
             pass
     return False
+
+
+# --- the server's PX4 instances (issue 6): one link per vehicle, lockstep over all of them --------------------
+
+PX4_AIRFRAME = {"rotor_positions_m": PX4_IRIS_ROTOR_XY_M, "rotor_km_m": PX4_IRIS_ROTOR_KM_M}  # JsbsimVehicle's
+
+
+def hil_sensor_every(sc: Scenario, vehicle: str, hil_sensor_rate_hz: float) -> int:
+    """Physics steps per HIL_SENSOR, after checking that PX4 can fly the scenario (JSBSim rotors, a ground start,
+    a sensor period that is a whole number of steps); a ScenarioError naming the key otherwise."""
+    dt = sc.rates.physics_dt_s
+    if vehicle != "jsbsim":
+        raise ScenarioError(sc.source, "vehicles.model", "PX4 flies rotors: 'jsbsim' (--vehicle jsbsim)")
+    if sc.scenario.start != "ground":
+        raise ScenarioError(sc.source, "scenario.start", "PX4 boots disarmed on the ground: 'ground'")
+    steps = 1.0 / (hil_sensor_rate_hz * dt)
+    if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+        raise ScenarioError(
+            sc.source, "rates.physics_dt_s",
+            f"the HIL sensor period 1/{hil_sensor_rate_hz:g} s must be a multiple of the step {dt:g} s",
+        )  # fmt: skip
+    return int(round(steps))
+
+
+class Px4HilFleet:
+    """The server as the simulator of ``len(start_positions)`` PX4 instances: instance i connects to TCP
+    ``port_base + i`` (``Px4HilLink``), each with its home's WMM field.  ``exchange(k, t, states)`` is a lockstep
+    step's sensor half (HIL_SENSOR at t every ``every``-th step, then every PX4's HIL_ACTUATOR_CONTROLS);
+    ``controls[i]`` are vehicle i's motor commands in [0, 1] afterwards."""
+
+    def __init__(self, start_positions, origin: tuple[float, float, float], every: int, *, port_base: int, noise,
+                 seed: int, gravity_m_s2: float, mag_year: float | None, timeout_s: float, tap=None):  # fmt: skip
+        from towline.geomagnetic import earth_field_ned_gauss
+
+        self.every, self.timeout_s = every, timeout_s
+        self.links: list[Px4HilLink] = []
+        try:
+            for i, pos in enumerate(start_positions):
+                lat, lon, alt = geodetic_from_ned(pos, origin)
+                field_ned = earth_field_ned_gauss(lat, lon, alt, mag_year)
+                self.links.append(Px4HilLink(i, port_base + i, origin, field_ned, noise=noise, seed=seed,
+                                             gravity_m_s2=gravity_m_s2, tap=tap))  # fmt: skip
+        except OSError:
+            self.close()
+            raise
+        log.info("PX4 HIL: listening on TCP 127.0.0.1:%d..%d", port_base, port_base + len(self.links) - 1)
+
+    def exchange(self, k: int, t: float, states) -> None:
+        for lk in self.links:
+            lk.poll()
+        if k > 0 and k % self.every == 0:  # PX4's clock is the sensor time: > 0, strictly increasing
+            for lk, st in zip(self.links, states, strict=True):
+                lk.send_sensors(t, st)
+            wait_for_actuators(self.links, self.timeout_s)
+
+    @property
+    def controls(self) -> list:
+        return [lk.controls for lk in self.links]
+
+    def wait_for_connections(self, should_stop: Callable[[], bool]) -> bool:
+        return wait_for_connections(self.links, should_stop)
+
+    def counters(self) -> list[dict]:
+        return [dict(lk.counters) for lk in self.links]
+
+    def close(self) -> None:
+        for lk in self.links:
+            lk.close()

@@ -25,7 +25,7 @@ from mission.catalog import load_scenario
 from mission.metrics import summarize
 from mission.run import RunPorts
 from mission.study import run_study
-from sim_bridge.server import max_vehicles, port_plan
+from sim_bridge.ports import max_vehicles, port_plan
 from towline.keys import KeyFileError, load_key, load_signing_key, write_key
 from towline.scenario import ScenarioError
 

@@ -21,7 +21,8 @@ from sitl_helpers import free_port_bases, free_udp_port, processes_naming
 
 from mission.catalog import load_scenario
 from mission.run import Children, _partial_summary
-from sim_bridge.server import ServerOptions, SimServer
+from sim_bridge.server import SimServer
+from sim_bridge.server_options import ServerOptions
 from sim_bridge.truth_log import TRUTH_KEYS, load_truth
 from towline.keys import generate_key
 

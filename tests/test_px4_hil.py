@@ -34,7 +34,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl_helpers import free_udp_port
 
 from mission.catalog import load_scenario
-from sim_bridge.server import ServerOptions, SimServer
+from sim_bridge.server import SimServer
+from sim_bridge.server_options import ServerOptions
 from towline.attitude import quat_to_dcm
 
 HOST = "127.0.0.1"
@@ -503,7 +504,7 @@ def test_bad_packets_and_disconnects_do_not_stop_the_server(make_server):
     assert c2.next_sensor().time_usec > s.time_usec
     srv.stop()
     c2.close()
-    counters = srv.server.hil_links[0].counters
+    counters = srv.server.hil.links[0].counters
     assert counters["bad_packets"] >= 1
     assert counters["disconnects"] == 1 and counters["connects"] == 2
 

@@ -10,7 +10,7 @@ import time
 import pytest
 from test_nothing_lost import _server
 
-from sim_bridge.server import MAX_CATCH_UP_S
+from sim_bridge.pacing import MAX_CATCH_UP_S
 
 pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
 

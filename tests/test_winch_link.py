@@ -17,7 +17,8 @@ from sitl_helpers import free_port_bases, free_udp_port, udp_port_free
 from mission.catalog import load_scenario
 from mission.towing_study import winch_start
 from sim_bridge.autopilot import MASK_ACCELERATION
-from sim_bridge.server import ServerOptions, SimServer
+from sim_bridge.server import SimServer
+from sim_bridge.server_options import ServerOptions
 from sim_bridge.vehicles import GRAVITY_M_S2, VehicleState
 from sim_bridge.winch_autopilot import HoldGains, WinchLeaderAutopilot
 from towline.winch_link import (
@@ -215,16 +216,16 @@ def test_the_servers_airborne_start_is_an_equilibrium(name):
         offboard_remote_base=b + 20, offboard_remote_high_base=b + 20, gcs_local_base=b + 40,
     )  # fmt: skip
     srv = SimServer(sc, opts)
-    assert len(srv.vehicles) == n
+    assert len(srv.world.vehicles) == n
     try:
         srv.prepare()
-        x0, l0 = srv.payload_x.copy(), srv.vehicles[0].x.copy()
+        x0, l0 = srv.world.payload_x.copy(), srv.world.vehicles[0].x.copy()
         for k in range(int(round(3.0 / srv.dt))):
             srv.step(k)
-        assert np.abs(srv.payload_x[4:7] - x0[4:7]).max() < 5e-3
-        assert np.abs(srv.payload_x[:4] - x0[:4]).max() < 1e-3
-        assert np.abs(srv.vehicles[0].x[4:7] - l0[4:7]).max() < 5e-3
-        np.testing.assert_allclose(srv._winch_applied, ws.tension_N, atol=0.1)
+        assert np.abs(srv.world.payload_x[4:7] - x0[4:7]).max() < 5e-3
+        assert np.abs(srv.world.payload_x[:4] - x0[:4]).max() < 1e-3
+        assert np.abs(srv.world.vehicles[0].x[4:7] - l0[4:7]).max() < 5e-3
+        np.testing.assert_allclose(srv.winch_applied, ws.tension_N, atol=0.1)
         assert {ap.nav_state for ap in srv.autopilots} == {"AUTO_LOITER"}
     finally:
         srv.close()

@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 # as a companion computer does: PX4's "onboard" profile sends ATTITUDE at 100 Hz (the embedded autopilot 50) and
 # ATTITUDE_QUATERNION and GLOBAL_POSITION_INT at 50 Hz, ~210 messages a second in all, which the autopilot packs
 # and this process's MAVSDK parses for nothing (towline run's embedded autopilots start the agents' links trimmed
-# already, sim_bridge.server.AGENT_LINK_RATES_HZ). Every message costs the agent a wake-up of MAVSDK's threads
+# already, sim_bridge.server_options.AGENT_LINK_RATES_HZ). Every message costs the agent a wake-up of MAVSDK's threads
 # (measured with perf, 13 agents on two cores: a fifth of an agent's CPU is MAVSDK's receive and callback
 # threads). Kept: LOCAL_POSITION_NED (the loop's own position, 50 Hz), HEARTBEAT, SYS_STATUS, HOME_POSITION;
 # GLOBAL_POSITION_INT at 1 Hz for the heading (read once, by the ground start), GPS_RAW_INT at 1 Hz,
