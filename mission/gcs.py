@@ -13,8 +13,8 @@ import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from mission.bus_log import BusRecorder
 from mission.monitor import bus_socket
-from mission.run import BusRecorder
 from towline.commands import DENY_REASONS, REFERENCE_COMMAND, ReferenceChange
 from towline.mavlink_signing import SignatureVerifier, Verdict, signing_mavlink, split_frames
 from towline.wiring import MONITOR_PORT, ONBOARD_COMPID
@@ -24,7 +24,7 @@ GCS_SYSID = 255  # QGroundControl's default system id
 
 def stream_time_from_bus(port: int = MONITOR_PORT, timeout_s: float = 5.0) -> float:
     """The current shared (stream) clock, read from the server's messages on the monitoring bus through
-    the run logger's checks (``mission.run.BusRecorder``: the server's ids, finite values, a plausible
+    the run logger's checks (``mission.bus_log.BusRecorder``: the server's ids, finite values, a plausible
     clock — the bus is unsigned)."""
     sock = bus_socket(port)
     sock.settimeout(0.2)

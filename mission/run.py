@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import signal
 import subprocess
@@ -43,22 +42,18 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-from pymavlink.dialects.v20 import common as mavlink2
-
 from agents.laws.setup import leader_agents
-from mission.monitor import bus_socket
+from mission.bus_log import MonitorLogger
 from sim_bridge.server_options import check_simulable
 from sim_bridge.truth_log import load_truth
 from towline import wiring
 from towline.exit_reason import PLANNED, ExitReason
-from towline.jsonfile import OutputWriteError, write_atomic, write_json_atomic
+from towline.jsonfile import OutputWriteError, write_json_atomic
 from towline.keys import write_key
 from towline.lifeline import die_with_parent
-from towline.mavlink_signing import decode_datagram
 from towline.mission_window import MissionWindow, write_mission_window
 from towline.scenario import Scenario, ScenarioError
-from towline.wiring import AUTOPILOT_COMPID, ONBOARD_COMPID, SERVER_SYSID, vehicle_port
+from towline.wiring import vehicle_port
 
 log = logging.getLogger(__name__)
 # On one machine the simulator is the truth and must keep real time; the agents (14 processes
@@ -124,119 +119,6 @@ class RunOptions:
     ports: RunPorts | None = None  # None: the standard ports (DESIGN.md)
     faults: list[str] = field(default_factory=list)  # --fault specs (towline.faults text), per stream
     strict: bool = False  # --strict: an agent killed from outside fails the run too (CI, acceptance runs)
-
-
-class BusRecorder:
-    """What the logger keeps of the monitoring bus: the agents' published estimates and the
-    server's clock and health (DEBUG_VECT rows ``(t_s, sysid, name, x, y, z)``), in memory.
-
-    The bus is unsigned (DESIGN.md: informational), so each datagram is checked, not trusted;
-    a drop is counted once in ``counters``: ``malformed`` (not whole MAVLink frames), ``nonfinite``
-    (NaN/inf in a row or its time), ``unexpected_source`` (not the server, sysid 250 / compid 1,
-    nor an agent, compid 191), ``implausible_time`` (a server clock that runs ahead of the wall
-    clock: the launcher fixes the mission start from it, so a forged far-future time would
-    postpone the mission without end).
-
-    ``late_join``: a reader that joins a running server (``towline reference --in``) cannot start its
-    clock at zero; it takes the server's first reading as a candidate and accepts the clock once a
-    second reading agrees with it (not behind, not ahead faster than ``MAX_CLOCK_RATE``), so one
-    forged datagram cannot set it.
-    """
-
-    MAX_CLOCK_RATE = 2.0  # server seconds per wall second accepted (it runs at <= 1x real time)
-    CLOCK_SLACK_S = 1.0
-
-    def __init__(self, late_join: bool = False) -> None:
-        self.late_join = late_join
-        self._candidate: tuple[float, float] | None = None  # late join: (server time, wall) to be confirmed
-        self.mav = mavlink2.MAVLink(None)
-        self.mav.robust_parsing = True
-        self.rows: list[tuple[float, int, str, float, float, float]] = []
-        self.sim_time_s = 0.0
-        self._clock_wall_s: float | None = None
-        self.counters = {"datagrams": 0, "rows": 0, "malformed": 0, "nonfinite": 0, "unexpected_source": 0,
-                         "implausible_time": 0}  # fmt: skip
-
-    def handle(self, data: bytes, wall_s: float) -> None:
-        """One datagram read at ``wall_s`` (``time.monotonic()``)."""
-        c = self.counters
-        c["datagrams"] += 1
-        msgs, problems = decode_datagram(self.mav, data)
-        c["malformed"] += len(problems)
-        for m in msgs:
-            if m.get_type() != "DEBUG_VECT":
-                continue
-            src, comp = m.get_srcSystem(), m.get_srcComponent()
-            server = src == SERVER_SYSID and comp == AUTOPILOT_COMPID
-            if not (server or comp == ONBOARD_COMPID):
-                c["unexpected_source"] += 1
-                continue
-            t = m.time_usec * 1e-6
-            if not all(math.isfinite(v) for v in (m.x, m.y, m.z)):
-                c["nonfinite"] += 1
-                continue
-            if server and self.late_join and self._clock_wall_s is None:
-                cand, self._candidate = self._candidate, (t, wall_s)
-                if cand is None:
-                    continue
-                if not 0.0 <= t - cand[0] <= self.MAX_CLOCK_RATE * (wall_s - cand[1]) + self.CLOCK_SLACK_S:
-                    c["implausible_time"] += 1
-                    continue
-                self.sim_time_s, self._clock_wall_s = t, wall_s
-            if server:
-                if self._clock_wall_s is None:
-                    self._clock_wall_s = wall_s
-                ahead = t - self.sim_time_s
-                if ahead > self.MAX_CLOCK_RATE * (wall_s - self._clock_wall_s) + self.CLOCK_SLACK_S:
-                    c["implausible_time"] += 1
-                    continue
-                if ahead > 0.0:
-                    self.sim_time_s, self._clock_wall_s = t, wall_s
-            name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
-            self.rows.append((t, src, name.rstrip("\x00"), m.x, m.y, m.z))
-            c["rows"] += 1
-
-
-class MonitorLogger(threading.Thread):
-    """The logger: everything on the monitoring bus (the agents' published estimates, the
-    server's health) into memory (a :class:`BusRecorder`), written to ``monitor.npz``."""
-
-    def __init__(self, port: int = wiring.MONITOR_PORT):
-        super().__init__(daemon=True)
-        self.sock = bus_socket(port)
-        self.sock.settimeout(0.2)
-        self.recorder = BusRecorder()
-        self._halt = threading.Event()
-
-    @property
-    def rows(self) -> list:
-        return self.recorder.rows
-
-    @property
-    def sim_time_s(self) -> float:
-        return self.recorder.sim_time_s
-
-    def run(self) -> None:
-        while not self._halt.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            self.recorder.handle(data, time.monotonic())
-
-    def stop(self) -> None:
-        self._halt.set()
-        self.join(timeout=2.0)
-        self.sock.close()
-
-    def save(self, path: Path) -> None:
-        if not self.rows:
-            return
-        t, sysid, name, x, y, z = zip(*self.rows, strict=True)
-        arrays = {"t_s": np.array(t), "sysid": np.array(sysid), "name": np.array(name), "xyz": np.stack([x, y, z], -1)}
-        write_atomic(path, lambda f: np.savez_compressed(f, **arrays))  # whole or not at all (OutputWriteError)
 
 
 class Children:
@@ -409,7 +291,7 @@ def _set_handlers(handler) -> dict:
     return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
 
 
-def _partial_summary(sc: Scenario, out: Path, mission: dict | None, interrupted_by: str | None,
+def partial_summary(sc: Scenario, out: Path, mission: dict | None, interrupted_by: str | None,
                      failed: str | None) -> dict:  # fmt: skip
     """summary.json of a run that did not finish: the metrics over what was recorded, if anything."""
     from mission.sitl_summary import sitl_summary
@@ -504,9 +386,64 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
             signal.signal(sig, h)
 
 
-def _run(sc: Scenario, opts: RunOptions) -> dict:
-    from mission.sitl_summary import sitl_summary
+@dataclass
+class _Progress:
+    """How far a run got, for its summary whatever ends it: the mission window once written, and when each agent
+    was seen gone (agent name -> mission time, s)."""
 
+    mission: dict | None = None
+    exit_at: dict[str, float] = field(default_factory=dict)
+
+
+def _run(sc: Scenario, opts: RunOptions) -> dict:
+    out = opts.out
+    key_path, gcs_key_path = _prepare_out(sc, opts)
+    children = Children(out / "logs")
+    logger = MonitorLogger(opts.ports.monitor if opts.ports is not None else wiring.MONITOR_PORT)
+    logger.start()
+    progress = _Progress()
+    t0 = time.monotonic()
+    try:
+        _start_processes(sc, opts, children, logger, key_path, gcs_key_path)
+        progress.mission = _start_mission(sc, opts, logger, t0)
+        _watch_agents(sc, opts, children, logger, progress)
+    except (RunInterrupted, RuntimeError, TimeoutError) as exc:
+        _set_handlers(_during_teardown)
+        interrupted = exc if isinstance(exc, RunInterrupted) else None
+        if interrupted is not None:
+            log.warning("%s: stopping the run; writing a partial summary", interrupted)
+        refused = _teardown(children, logger, out)
+        summary = partial_summary(sc, out, progress.mission, str(interrupted) if interrupted else None,
+                                   None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
+        summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
+        if progress.mission is not None:  # who had already given up (agents the teardown stopped had not)
+            judge_agents(sc, out, summary, progress.exit_at, running_ok=True)
+            if interrupted:
+                summary.pop("failed", None)  # the interruption ended the run (interrupted_by)
+            else:
+                summary["failed"] = f"{type(exc).__name__}: {exc}"
+        _mark_incomplete(out, summary, refused)
+        _add_px4_view(summary, opts, out, sc.agents.n_agents)
+        _write_summary(out, summary)
+        exc.summary = summary
+        raise
+    except BaseException as exc:  # a bug of ours (or KeyboardInterrupt outside the handlers): still a summary
+        _set_handlers(_during_teardown)
+        _teardown(children, logger, out)
+        try:
+            summary = partial_summary(sc, out, progress.mission, None, f"{type(exc).__name__}: {exc}")
+            _write_summary(out, summary)
+        except Exception as inner:  # noqa: BLE001 - the original error is what must surface
+            log.warning("no partial summary: %s: %s", type(inner).__name__, inner)
+        raise
+    _set_handlers(_during_teardown)
+    refused = _teardown(children, logger, out)
+    return _finish(sc, opts, logger, progress, refused)
+
+
+def _prepare_out(sc: Scenario, opts: RunOptions) -> tuple[Path, Path]:
+    """Before any process: the scenario and the port plan checked, ``--out``'s folders made, the stale readiness
+    and mission files of an earlier run in it removed, the payload and GCS keys there (made if missing)."""
     out = opts.out
     if opts.autopilot != "px4":  # PX4 instances bring their own ports (mission.px4_sitl)
         (opts.ports or RunPorts()).check(sc)
@@ -521,136 +458,119 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
     gcs_key_path = out / "gcs.key"  # the GCS -> leaders command link (towline reference --key)
     if not gcs_key_path.exists():
         write_key(gcs_key_path)
-    n = sc.agents.n_agents
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     check_simulable(sc)  # before any process starts
-    duration = opts.duration_s if opts.duration_s is not None else sc.scenario.duration_s
+    return key_path, gcs_key_path
+
+
+def _start_processes(sc: Scenario, opts: RunOptions, children: Children, logger: MonitorLogger, key_path: Path,
+                     gcs_key_path: Path) -> None:  # fmt: skip
+    """The server (and PX4 per vehicle), then every agent, each once the previous is ready."""
+    out, n = opts.out, sc.agents.n_agents
     sets = [a for o in opts.overrides for a in ("--set", o)]
     agent_faults = [a for f in opts.faults if f.startswith("payload:") for a in ("--fault", f)]
     sim_faults = [a for f in opts.faults if f.startswith("vehicle:") for a in ("--fault", f)]
     py = [sys.executable, "-m", "mission.cli"]
-    children = Children(out / "logs")
     ports = opts.ports
     port_args = ["--ports", json.dumps(ports.server_options())] if ports is not None else []
-    logger = MonitorLogger(ports.monitor if ports is not None else wiring.MONITOR_PORT)
-    logger.start()
     mission_file = out / "mission.json"
-    mission: dict | None = None
-    exit_at: dict[str, float] = {}  # agent name -> mission time it was seen gone
-    t0 = time.monotonic()
-    try:
+    children.start(
+        "sim", py + ["sim", opts.scenario_arg, *sets, "--vehicle", opts.vehicle, "--key", str(key_path),
+                     "--autopilot", opts.autopilot, "--out", str(out / "sim"),
+                     "--ready-file", str(out / "sim_ready"), "--mission-file", str(mission_file), *port_args,
+                     *[a for t, d in opts.stream_outages for a in ("--stream-outage", f"{t}:{d}")],
+                     *([] if opts.sensor_noise else ["--no-sensor-noise"]), *sim_faults],
+    )  # fmt: skip
+    if opts.autopilot == "px4":  # PX4 per vehicle: they connect to the server, whose clock then starts
+        _start_px4(sc, opts, children, n)
+    _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
+    if opts.autopilot == "px4":
+        _configure_px4(sc, n)
+    leaders = set(leader_agents(sc))  # the winch leader too: it takes live changes as UAV leaders do
+    origins = _local_origins(out / "sim_ready", n)
+    for i in range(n):
+        command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never
+        if origins is not None:  # exact, not GPS_GLOBAL_ORIGIN's ~1 cm steps (agents.process.origin.local_origin)
+            command += ["--local-origin=" + ",".join(repr(v) for v in origins[i])]  # '=': it may start with '-'
+        if ports is not None:
+            command += ports.agent_args(i)
         children.start(
-            "sim", py + ["sim", opts.scenario_arg, *sets, "--vehicle", opts.vehicle, "--key", str(key_path),
-                         "--autopilot", opts.autopilot, "--out", str(out / "sim"),
-                         "--ready-file", str(out / "sim_ready"), "--mission-file", str(mission_file), *port_args,
-                         *[a for t, d in opts.stream_outages for a in ("--stream-outage", f"{t}:{d}")],
-                         *([] if opts.sensor_noise else ["--no-sensor-noise"]), *sim_faults],
+            f"agent_{i:02d}",
+            py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
+                  "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
+                  "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults],
+            nice=AGENT_NICE,
         )  # fmt: skip
-        if opts.autopilot == "px4":  # PX4 per vehicle: they connect to the server, whose clock then starts
-            _start_px4(sc, opts, children, n)
-        _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
-        if opts.autopilot == "px4":
-            _configure_px4(sc, n)
-        leaders = set(leader_agents(sc))  # the winch leader too: it takes live changes as UAV leaders do
-        origins = _local_origins(out / "sim_ready", n)
-        for i in range(n):
-            command = ["--command-key", str(gcs_key_path)] if i in leaders else []  # followers: never
-            if origins is not None:  # exact, not GPS_GLOBAL_ORIGIN's ~1 cm steps (agents.process.origin.local_origin)
-                command += ["--local-origin=" + ",".join(repr(v) for v in origins[i])]  # '=': it may start with '-'
-            if ports is not None:
-                command += ports.agent_args(i)
-            children.start(
-                f"agent_{i:02d}",
-                py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
-                      "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
-                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults],
-                nice=AGENT_NICE,
-            )  # fmt: skip
 
-        def all_ready():
-            return all((out / "agents" / f"uav_{i:02d}.ready").exists() for i in range(n))
+    def all_ready():
+        return all((out / "agents" / f"uav_{i:02d}.ready").exists() for i in range(n))
 
-        _wait_for(all_ready, opts.ready_timeout_s, f"{n} agents to connect", children)
-        window = mission_window(sc, logger.sim_time_s, opts.lead_in_s, duration)
-        mission = window.to_dict()  # the summary's and the launcher's view (towline.mission_window: the keys)
-        start = window.mission_start_s
-        write_mission_window(mission_file, window)
-        log.info(
-            "%d agents ready after %.1f s; mission from t = %.1f s for %.1f s",
-            n,
-            time.monotonic() - t0,
-            start,
-            duration,
-        )
-        agents = {name: p for name, p in children.procs.items() if name.startswith("agent_")}
-        # the end on the stream clock, not the wall's: lockstepped PX4s may run the simulation below real time
-        # (six on two cores: a real-time factor of 0.5-0.9), and a wall deadline then cut their missions short;
-        # a clock that stands still for CLOCK_STALL_S of wall time (a stuck server) ends the wait as well
-        end_s = mission["mission_end_s"] + landing_bound_s(sc) + 30.0
-        clock_seen = (logger.sim_time_s, time.monotonic())
+    _wait_for(all_ready, opts.ready_timeout_s, f"{n} agents to connect", children)
 
-        def clock_runs() -> bool:
-            nonlocal clock_seen
-            if logger.sim_time_s > clock_seen[0]:
-                clock_seen = (logger.sim_time_s, time.monotonic())
-            return logger.sim_time_s < end_s and time.monotonic() - clock_seen[1] < CLOCK_STALL_S
 
-        def note_exits() -> None:  # when each agent left, on the mission clock (the bus's server time)
-            for name, p in agents.items():
-                if name not in exit_at and p.poll() is not None:
-                    exit_at[name] = round(logger.sim_time_s - start, 2)
-                    log.log(logging.INFO if logger.sim_time_s >= mission["mission_end_s"] else logging.WARNING,
-                            "%s exited at mission t = %.1f s", name, exit_at[name])  # fmt: skip
+def _start_mission(sc: Scenario, opts: RunOptions, logger: MonitorLogger, t0: float) -> dict:
+    """The mission window on the server's clock, written for the agents and the server; its dict returned (the
+    summary's and the launcher's view: towline.mission_window has the keys)."""
+    duration = opts.duration_s if opts.duration_s is not None else sc.scenario.duration_s
+    window = mission_window(sc, logger.sim_time_s, opts.lead_in_s, duration)
+    write_mission_window(opts.out / "mission.json", window)
+    log.info("%d agents ready after %.1f s; mission from t = %.1f s for %.1f s", sc.agents.n_agents,
+             time.monotonic() - t0, window.mission_start_s, duration)  # fmt: skip
+    return window.to_dict()
 
-        while any(p.poll() is None for p in agents.values()) and clock_runs():
-            if children.procs["sim"].poll() is not None:
-                raise RuntimeError(f"the simulation server exited early (see {out / 'logs' / 'sim.log'})")
-            note_exits()
-            time.sleep(0.2)
+
+def _watch_agents(sc: Scenario, opts: RunOptions, children: Children, logger: MonitorLogger,
+                  progress: _Progress) -> None:  # fmt: skip
+    """Until every agent has exited or the mission and its landing are over (on the stream clock), noting when
+    each agent left; a server that exits early is a RuntimeError."""
+    mission, exit_at = progress.mission, progress.exit_at
+    start = mission["mission_start_s"]
+    agents = {name: p for name, p in children.procs.items() if name.startswith("agent_")}
+    # the end on the stream clock, not the wall's: lockstepped PX4s may run the simulation below real time
+    # (six on two cores: a real-time factor of 0.5-0.9), and a wall deadline then cut their missions short;
+    # a clock that stands still for CLOCK_STALL_S of wall time (a stuck server) ends the wait as well
+    end_s = mission["mission_end_s"] + landing_bound_s(sc) + 30.0
+    clock_seen = (logger.sim_time_s, time.monotonic())
+
+    def clock_runs() -> bool:
+        nonlocal clock_seen
+        if logger.sim_time_s > clock_seen[0]:
+            clock_seen = (logger.sim_time_s, time.monotonic())
+        return logger.sim_time_s < end_s and time.monotonic() - clock_seen[1] < CLOCK_STALL_S
+
+    def note_exits() -> None:  # when each agent left, on the mission clock (the bus's server time)
+        for name, p in agents.items():
+            if name not in exit_at and p.poll() is not None:
+                exit_at[name] = round(logger.sim_time_s - start, 2)
+                log.log(logging.INFO if logger.sim_time_s >= mission["mission_end_s"] else logging.WARNING,
+                        "%s exited at mission t = %.1f s", name, exit_at[name])  # fmt: skip
+
+    while any(p.poll() is None for p in agents.values()) and clock_runs():
+        if children.procs["sim"].poll() is not None:
+            raise RuntimeError(f"the simulation server exited early (see {opts.out / 'logs' / 'sim.log'})")
         note_exits()
-    except (RunInterrupted, RuntimeError, TimeoutError) as exc:
-        _set_handlers(_during_teardown)
-        interrupted = exc if isinstance(exc, RunInterrupted) else None
-        if interrupted is not None:
-            log.warning("%s: stopping the run; writing a partial summary", interrupted)
-        refused = _teardown(children, logger, out)
-        summary = _partial_summary(sc, out, mission, str(interrupted) if interrupted else None,
-                                   None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
-        summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
-        if mission is not None:  # who had already given up (agents the teardown stopped had not)
-            judge_agents(sc, out, summary, exit_at, running_ok=True)
-            if interrupted:
-                summary.pop("failed", None)  # the interruption ended the run (interrupted_by)
-            else:
-                summary["failed"] = f"{type(exc).__name__}: {exc}"
-        _mark_incomplete(out, summary, refused)
-        _add_px4_view(summary, opts, out, n)
-        _write_summary(out, summary)
-        exc.summary = summary
-        raise
-    except BaseException as exc:  # a bug of ours (or KeyboardInterrupt outside the handlers): still a summary
-        _set_handlers(_during_teardown)
-        _teardown(children, logger, out)
-        try:
-            summary = _partial_summary(sc, out, mission, None, f"{type(exc).__name__}: {exc}")
-            _write_summary(out, summary)
-        except Exception as inner:  # noqa: BLE001 - the original error is what must surface
-            log.warning("no partial summary: %s: %s", type(inner).__name__, inner)
-        raise
-    _set_handlers(_during_teardown)
-    refused = _teardown(children, logger, out)
+        time.sleep(0.2)
+    note_exits()
+
+
+def _finish(sc: Scenario, opts: RunOptions, logger: MonitorLogger, progress: _Progress,
+            refused: dict[str, str]) -> dict:  # fmt: skip
+    """The summary of a run that went its course: judged, written, and a RunFailed if it failed."""
+    from mission.sitl_summary import sitl_summary
+
+    out = opts.out
     try:
-        summary = sitl_summary(sc, out, mission)
+        summary = sitl_summary(sc, out, progress.mission)
     except Exception as exc:  # noqa: BLE001 - e.g. every agent gone before the mission start: say so, exit 1
-        summary = _partial_summary(sc, out, mission, None, f"{type(exc).__name__}: {exc}")
+        summary = partial_summary(sc, out, progress.mission, None, f"{type(exc).__name__}: {exc}")
     summary.setdefault("partial", False)
     summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
-    failed = judge_agents(sc, out, summary, exit_at, strict=opts.strict) or summary.get("failed")
+    failed = judge_agents(sc, out, summary, progress.exit_at, strict=opts.strict) or summary.get("failed")
     cut_short = _mark_incomplete(out, summary, refused)
     if cut_short and not failed:
         failed = summary["failed"] = cut_short
-    _add_px4_view(summary, opts, out, n)
+    _add_px4_view(summary, opts, out, sc.agents.n_agents)
     _write_summary(out, summary)
     if failed:
         exc = RunFailed(failed)

@@ -32,8 +32,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl_helpers import free_port_bases, make_autopilot, make_vehicle
 
 from agents.payload_stream import PayloadStreamReceiver
+from mission.bus_log import BusRecorder
 from mission.monitor import MonitorState, render
-from mission.run import BusRecorder
 from sim_bridge.autopilot import MASK_ACCELERATION, MASK_POSITION, MASK_VELOCITY
 from towline.mavlink_signing import HEADER_LEN_V2, TIMESTAMP_TICKS_PER_S, split_frames
 from towline.payload import E3

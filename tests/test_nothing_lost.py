@@ -20,7 +20,7 @@ import pytest
 from sitl_helpers import free_port_bases, free_udp_port, processes_naming
 
 from mission.catalog import load_scenario
-from mission.run import Children, _partial_summary
+from mission.run import Children, partial_summary
 from sim_bridge.server import SimServer
 from sim_bridge.server_options import ServerOptions
 from sim_bridge.truth_log import TRUTH_KEYS, load_truth
@@ -82,7 +82,7 @@ def test_no_truth_at_all_is_a_clear_error(tmp_path):
 
 @pytest.mark.parametrize("killed", [False, True], ids=["server-stopped", "server-killed"])
 @pytest.mark.sitl
-def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
+def testpartial_summary_of_an_interrupted_mission(tmp_path, killed):
     # 6 s of simulation, a mission scheduled from 3 s to 23 s: interrupted 3 s into it
     out = tmp_path / "run"
     srv = _server(out / "sim", 6.0)
@@ -93,7 +93,7 @@ def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
         srv.truth.wait()
     sc = srv.sc
     mission = {"mission_start_s": 3.0, "mission_end_s": 23.0}
-    s = _partial_summary(sc, out, mission, "SIGTERM", None)
+    s = partial_summary(sc, out, mission, "SIGTERM", None)
     assert s["partial"] is True and s["interrupted_by"] == "SIGTERM" and s["mode"] == "sitl"
     t_last = float(load_truth(out / "sim")["t_s"][-1])
     assert s["interrupted_at_s"] == pytest.approx(t_last - 3.0)
@@ -107,12 +107,12 @@ def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
             assert ap.handler_errors == 0
 
 
-def test_partial_summary_before_the_mission_and_without_any_truth(tmp_path):
+def testpartial_summary_before_the_mission_and_without_any_truth(tmp_path):
     sc = load_scenario("ch5_three_leaders")
-    s = _partial_summary(sc, tmp_path, None, "SIGINT", None)
+    s = partial_summary(sc, tmp_path, None, "SIGINT", None)
     assert s == {"scenario": "ch5_three_leaders", "mode": "sitl", "partial": True, "interrupted_by": "SIGINT",
                  "interrupted_at_s": None}  # fmt: skip
-    s = _partial_summary(sc, tmp_path, {"mission_start_s": 3.0, "mission_end_s": 9.0}, None, "RuntimeError: boom")
+    s = partial_summary(sc, tmp_path, {"mission_start_s": 3.0, "mission_end_s": 9.0}, None, "RuntimeError: boom")
     assert s["partial"] is True and s["failed"] == "RuntimeError: boom" and "metrics_error" in s
     assert s["interrupted_at_s"] is None
 

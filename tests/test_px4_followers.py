@@ -53,8 +53,8 @@ def _kill_on_px4(build, victim: int, t_mission_s: float, duration_s: float, out)
     import signal
     import time
 
+    from mission.bus_log import BusRecorder
     from mission.netns import Netns
-    from mission.run import BusRecorder
 
     with Netns(f"tl-kill-{os.getpid()}") as ns:
         proc = start_px4_run(ns, build, "ch5_three_leaders_6dof", out, duration_s, *FOLLOWER_ARGS)
