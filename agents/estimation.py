@@ -127,7 +127,7 @@ _ZERO3.flags.writeable = False  # as the stream's sample arrays are: the same co
 
 
 @njit(cache=True)
-def _qmul(p, q):
+def qmul(p, q):
     """``towline.attitude.quat_multiply`` for one pair, compiled."""
     return np.array([
         p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3],
@@ -138,7 +138,7 @@ def _qmul(p, q):
 
 
 @njit(cache=True)
-def _qexp(phi):
+def qexp(phi):
     """``towline.attitude.quat_exp``, compiled (the same small-angle series)."""
     th = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
     k = 0.5 - th * th / 48.0 if th < 1e-4 else math.sin(0.5 * th) / th
@@ -146,7 +146,7 @@ def _qexp(phi):
 
 
 @njit(cache=True)
-def _qlog(q):
+def qlog(q):
     """``towline.attitude.quat_log``, compiled (the short way round, the same series)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     if w < 0.0:
@@ -157,7 +157,7 @@ def _qlog(q):
 
 
 @njit(cache=True)
-def _qdcm(q):
+def qdcm(q):
     """``towline.attitude.quat_to_dcm`` for one quaternion, compiled."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     return np.array([
@@ -183,10 +183,10 @@ def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, at
         return False
     qn = math.sqrt(q_in[0] * q_in[0] + q_in[1] * q_in[1] + q_in[2] * q_in[2] + q_in[3] * q_in[3])
     q_o = q_in / qn
-    v_o = mat_vec3(_qdcm(q_o), v_body)
+    v_o = mat_vec3(qdcm(q_o), v_body)
     if has_imu:
-        q = _qmul(q_o, _qexp(gyro * dt))  # R = R_o exp(hat(gyro) dt)
-        a = mat_vec3(_qdcm(q), accel)  # the specific force is measured now: rotated with the attitude now
+        q = qmul(q_o, qexp(gyro * dt))  # R = R_o exp(hat(gyro) dt)
+        a = mat_vec3(qdcm(q), accel)  # the specific force is measured now: rotated with the attitude now
         a[2] += g
         omega = gyro.copy()
         if att_tau > 0.0:  # the attitude filter: the gyro between calls, each new pose blended in
@@ -194,12 +194,12 @@ def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, at
                 S[_QF : _QF + 4] = q
                 S[_QF_T], S[_QF_ODOM_T], S[_QF_SET] = t, t_o, 1.0
             else:
-                q_f = _qmul(S[_QF : _QF + 4], _qexp(gyro * (t - S[_QF_T])))
+                q_f = qmul(S[_QF : _QF + 4], qexp(gyro * (t - S[_QF_T])))
                 S[_QF_T] = t
                 if t_o > S[_QF_ODOM_T]:
                     k = 1.0 - math.exp(-(t_o - S[_QF_ODOM_T]) / att_tau)
                     conj = np.array([q_f[0], -q_f[1], -q_f[2], -q_f[3]])
-                    q_f = _qmul(q_f, _qexp(k * _qlog(_qmul(conj, q))))  # along q_f^-1 q, body axes
+                    q_f = qmul(q_f, qexp(k * qlog(qmul(conj, q))))  # along q_f^-1 q, body axes
                     S[_QF_ODOM_T] = t_o
                 q = q_f / math.sqrt(q_f[0] * q_f[0] + q_f[1] * q_f[1] + q_f[2] * q_f[2] + q_f[3] * q_f[3])
                 S[_QF : _QF + 4] = q
@@ -237,7 +237,7 @@ def _estimate(t_o, q_in, v_body, r_o, w_odom, has_imu, t_imu, gyro, accel, g, at
             r, v = r_f, v_f
     out[0] = t
     out[1:4] = q[1:] / (1.0 + q[0])  # quat_to_mrp
-    out[4:13] = _qdcm(q).ravel()
+    out[4:13] = qdcm(q).ravel()
     out[13:16] = omega
     out[16:19] = r
     out[19:22] = v

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from sim_bridge.physics.jsbsim_vehicle import JsbsimVehicle, _control
+from sim_bridge.physics.jsbsim_vehicle import JsbsimVehicle, rate_control
 from sim_bridge.vehicles import VehicleCommand
 
 DT = 0.001
@@ -55,7 +55,7 @@ def split(v: JsbsimVehicle, steps: int) -> tuple[float, float, float]:
     t_run = (time.perf_counter() - t0) / steps
     t0 = time.perf_counter()
     for _ in range(steps):
-        _control(p, s, *meas)
+        rate_control(p, s, *meas)
     t_kernel = (time.perf_counter() - t0) / steps
     t0 = time.perf_counter()
     for _ in range(steps):

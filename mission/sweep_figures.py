@@ -67,7 +67,7 @@ def _log_scale(y: np.ndarray) -> bool:
     return bool(y.size) and bool(np.all(y > 0)) and y.max() / y.min() > 100.0
 
 
-def _panel(ax, rows: list[dict], field: str, metric: str, spec: SweepSpec) -> None:
+def metric_panel(ax, rows: list[dict], field: str, metric: str, spec: SweepSpec) -> None:
     col = PARAM_PREFIX + field if field != "seed" else "seed"
     ok = [r for r in rows if r["status"] == "ok"]
     failed = [r for r in rows if r["status"] == "failed"]
@@ -142,7 +142,7 @@ def sweep_figures(rows: list[dict], spec: SweepSpec, directory: Path, metrics=()
         nrow = math.ceil(len(ms) / ncol)
         fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow), squeeze=False)
         for ax, m in zip(axes.flat, ms, strict=False):
-            _panel(ax, rows, f, m, spec)
+            metric_panel(ax, rows, f, m, spec)
         for ax in list(axes.flat)[len(ms) :]:
             ax.set_visible(False)
         seeds = len(spec.seeds) or 1

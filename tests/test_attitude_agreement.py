@@ -40,17 +40,17 @@ def _rotvecs() -> list[np.ndarray]:
 @pytest.mark.parametrize("q", list(_quats(50)))
 def test_the_estimators_quaternion_kernels_are_the_reference(q):
     p = _quats(1)[0]
-    np.testing.assert_allclose(estimation._qmul(p, q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
-    np.testing.assert_allclose(estimation._qdcm(q), attitude.quat_to_dcm(q), atol=TOL, rtol=0)
-    np.testing.assert_allclose(estimation._qlog(q), attitude.quat_log(q), atol=TOL, rtol=0)
+    np.testing.assert_allclose(estimation.qmul(p, q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
+    np.testing.assert_allclose(estimation.qdcm(q), attitude.quat_to_dcm(q), atol=TOL, rtol=0)
+    np.testing.assert_allclose(estimation.qlog(q), attitude.quat_log(q), atol=TOL, rtol=0)
 
 
 @pytest.mark.parametrize("phi", _rotvecs())
 def test_the_exponentials_are_the_reference(phi):
     """quat_exp (estimator) and so3_exp (geometric observer) of the same vector: the same rotation."""
-    np.testing.assert_allclose(estimation._qexp(phi), attitude.quat_exp(phi), atol=TOL, rtol=0)
+    np.testing.assert_allclose(estimation.qexp(phi), attitude.quat_exp(phi), atol=TOL, rtol=0)
     R = np.empty((3, 3))
-    consensus._so3_exp_into(phi, R)
+    consensus.so3_exp_into(phi, R)
     np.testing.assert_allclose(R, attitude.so3_exp(phi), atol=TOL, rtol=0)
     np.testing.assert_allclose(R, attitude.quat_to_dcm(attitude.quat_exp(phi)), atol=TOL, rtol=0)
 
@@ -81,8 +81,8 @@ def test_the_physics_rotation_and_quaternion_rate_are_the_reference():
 def test_the_jsbsim_bridges_quaternions_are_the_reference():
     for q in _quats():
         p = _quats(1)[0]
-        np.testing.assert_allclose(jsbsim_vehicle._qmul(*p, *q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
-        back = np.array(jsbsim_vehicle._quat_from_dcm(*attitude.quat_to_dcm(q).ravel()))
+        np.testing.assert_allclose(jsbsim_vehicle.qmul_scalars(*p, *q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
+        back = np.array(jsbsim_vehicle.quat_from_dcm_scalars(*attitude.quat_to_dcm(q).ravel()))
         np.testing.assert_allclose(back * np.sign(back[0] * q[0] or 1.0), q, atol=TOL, rtol=0)  # q and -q: one R
     for phi, theta, psi in RNG.uniform(-1.4, 1.4, size=(50, 3)) * (1.0, 1.0, 2.2):
         q = np.array(jsbsim_vehicle.quat_from_euler(phi, theta, psi))

@@ -263,7 +263,7 @@ def test_observer_gain_constraint_4_5():
 def test_velocity_observer_step_is_rk4_of_its_rate():
     """The observer's discrete step (through its linear form) equals classical RK4 on the
     law's rate with the measurement held (1e-12: the same arithmetic, reordered)."""
-    from agents.laws.consensus import _rk4_held
+    from agents.laws.consensus import rk4_held
 
     for extra in ([], ["agents.follower_actuation=wrench", "law.epsilon_nu=0.01", "law.epsilon_e=0.02"]):
         sc = scenario_for("mrp_velocity", extra=extra)
@@ -272,5 +272,5 @@ def test_velocity_observer_step_is_rk4_of_its_rate():
         q, r, om, v = random_state(rng)
         meas = meas_of(q, r, om, v)
         x = rng.standard_normal((sc.agents.n_followers, 12))
-        expected = _rk4_held(lambda s, obs=obs, meas=meas: obs.rate(s, meas), x, 0.01)
+        expected = rk4_held(lambda s, obs=obs, meas=meas: obs.rate(s, meas), x, 0.01)
         np.testing.assert_allclose(obs.step(x, meas, 0.01), expected, rtol=1e-12, atol=1e-12)

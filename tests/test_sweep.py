@@ -289,12 +289,12 @@ def test_figure_means_over_seeds(tmp_path):
     """The figure's line is the mean over seeds of the table's values (read back from the plot)."""
     import matplotlib.pyplot as plt
 
-    from mission.sweep_figures import _panel
+    from mission.sweep_figures import metric_panel
 
     spec = build_spec(SCENARIO, grid=["law.k_sum=1,2.53"], n_seeds=2, duration_s=SHORT)
     rows = [run_one(t) for t in expand(spec)]
     fig, ax = plt.subplots()
-    _panel(ax, rows, "law.k_sum", "consensus.disagreement_final", spec)
+    metric_panel(ax, rows, "law.k_sum", "consensus.disagreement_final", spec)
     (line,) = [ln for ln in ax.get_lines() if ln.get_linestyle() == "-"]
     want = [np.mean([r["consensus.disagreement_final"] for r in rows if r[PARAM_PREFIX + "law.k_sum"] == k])
             for k in (1, 2.53)]  # fmt: skip

@@ -62,7 +62,7 @@ def _zoh_first_order(x: Array, rate: Array, u: Array, dt: float) -> Array:
     return a * x + (1.0 - a) / rate * u
 
 
-def _rk4_held(f, x: Array, dt: float) -> Array:
+def rk4_held(f, x: Array, dt: float) -> Array:
     k1 = f(x)
     k2 = f(x + 0.5 * dt * k1)
     k3 = f(x + 0.5 * dt * k2)
@@ -315,7 +315,7 @@ class NdiVelocityObserver:
         )
 
     def step(self, x: Array, meas: PayloadMeasurement, dt: float) -> Array:
-        return _rk4_held(lambda s: self.rate(s, meas), x, dt)
+        return rk4_held(lambda s: self.rate(s, meas), x, dt)
 
     def control_inputs(self, x: Array, meas: PayloadMeasurement) -> ControlInputs:
         return ControlInputs(x[..., 6:], x[..., :6])
@@ -387,7 +387,7 @@ def jt_rows_kernel(Xi, e6, out):
 
 
 @njit(cache=True)
-def _so3_exp_into(phi, out):
+def so3_exp_into(phi, out):
     """``towline.attitude.so3_exp`` of one vector (its small-angle branch included)."""
     th = np.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
     if th < 1e-6:
@@ -444,12 +444,12 @@ def geometric_step_kernel(E, e_r, gamma_R, k_sum, zeta_sum, gamma_r, K_r_sum, be
         _geometric_spin(Ei, omega, y_R, gamma_R, k_sum, k1)
         for j in range(3):
             phi[j] = dt * k1[j]
-        _so3_exp_into(phi, X)
+        so3_exp_into(phi, X)
         _mm3_into(Ei, X, EX)
         _geometric_spin(EX, omega, y_R, gamma_R, k_sum, k2)
         for j in range(3):
             phi[j] = 0.5 * dt * (k1[j] + k2[j])
-        _so3_exp_into(phi, X)
+        so3_exp_into(phi, X)
         _mm3_into(Ei, X, E_out[i])
         for j in range(3):
             u = nu[3 + j] + gamma_r[i, j] * y_r[j]

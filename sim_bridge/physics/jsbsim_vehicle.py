@@ -141,7 +141,7 @@ class InnerLoopGains:
 
 
 @njit(cache=True)
-def _qmul(aw, ax, ay, az, bw, bx, by, bz):
+def qmul_scalars(aw, ax, ay, az, bw, bx, by, bz):
     return (
         aw * bw - ax * bx - ay * by - az * bz,
         aw * bx + ax * bw + ay * bz - az * by,
@@ -165,7 +165,7 @@ def quat_from_euler(phi, theta, psi):
 
 
 @njit(cache=True)
-def _quat_from_dcm(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+def quat_from_dcm_scalars(r00, r01, r02, r10, r11, r12, r20, r21, r22):
     tr = r00 + r11 + r22
     if tr > 0.0:
         t = math.sqrt(tr + 1.0) * 2.0
@@ -192,7 +192,7 @@ def _attitude_from_thrust_axis(zx, zy, zz, yaw):
     n = math.sqrt(bxx * bxx + bxy * bxy + bxz * bxz)
     bxx, bxy, bxz = bxx / n, bxy / n, bxz / n
     byx, byy, byz = zy * bxz - zz * bxy, zz * bxx - zx * bxz, zx * bxy - zy * bxx  # body_z x body_x
-    return _quat_from_dcm(bxx, byx, zx, bxy, byy, zy, bxz, byz, zz)
+    return quat_from_dcm_scalars(bxx, byx, zx, bxy, byy, zy, bxz, byz, zz)
 
 
 @njit(cache=True)
@@ -208,11 +208,11 @@ def _attitude_control(p, qw, qx, qy, qz, dw, dx, dy, dz):
     if n < 1e-9:
         rdw, rdx, rdy, rdz = dw, dx, dy, dz
     else:
-        rdw, rdx, rdy, rdz = _qmul(rw / n, cx / n, cy / n, cz / n, qw, qx, qy, qz)
+        rdw, rdx, rdy, rdz = qmul_scalars(rw / n, cx / n, cy / n, cz / n, qw, qx, qy, qz)
         if abs(rdx) > 1.0 - 1e-5 or abs(rdy) > 1.0 - 1e-5:
             rdw, rdx, rdy, rdz = dw, dx, dy, dz
     # blend in the yaw part with the yaw weight
-    mw, mx, my, mz = _qmul(rdw, -rdx, -rdy, -rdz, dw, dx, dy, dz)
+    mw, mx, my, mz = qmul_scalars(rdw, -rdx, -rdy, -rdz, dw, dx, dy, dz)
     if mw < 0.0:
         mw, mz = -mw, -mz
     mw = min(max(mw, -1.0), 1.0)
@@ -220,8 +220,8 @@ def _attitude_control(p, qw, qx, qy, qz, dw, dx, dy, dz):
     yw = p[P_YAWW]
     a = yw * math.acos(mw)
     b = yw * math.asin(mz)
-    fw, fx, fy, fz = _qmul(rdw, rdx, rdy, rdz, math.cos(a), 0.0, 0.0, math.sin(b))
-    ew, ex, ey, ez = _qmul(qw, -qx, -qy, -qz, fw, fx, fy, fz)
+    fw, fx, fy, fz = qmul_scalars(rdw, rdx, rdy, rdz, math.cos(a), 0.0, 0.0, math.sin(b))
+    ew, ex, ey, ez = qmul_scalars(qw, -qx, -qy, -qz, fw, fx, fy, fz)
     if ew < 0.0:
         ex, ey, ez = -ex, -ey, -ez
     kz = p[P_KATT + 2] / yw if yw > 1e-4 else p[P_KATT + 2]
@@ -262,7 +262,7 @@ def _mix(p, coll, tl, tm, tn):
 
 
 @njit(cache=True)
-def _control(p, s, phi, theta, psi, wx, wy, wz):
+def rate_control(p, s, phi, theta, psi, wx, wy, wz):
     """One inner-loop update at the JSBSim rate: measurements in, rotor thrusts (lbf) into s[S_OUT:S_OUT+4]."""
     qw, qx, qy, qz = quat_from_euler(phi, theta, psi)
     dt = p[P_DT]
@@ -597,7 +597,7 @@ class JsbsimVehicle:
         s = self._s
         if self._warm:
             s[S_WARM] = 1.0
-        _control(self._p, s, *self._meas)
+        rate_control(self._p, s, *self._meas)
         sr = self._set_rotor
         sr[0](s[S_OUT])
         sr[1](s[S_OUT + 1])
