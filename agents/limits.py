@@ -36,3 +36,13 @@ def track_accel(accel_ff, pos_sp, vel_sp, pos, vel, kp, kd) -> np.ndarray:
     the landing): a position setpoint would engage the autopilot's velocity integrator, frozen since before the
     mission with a share of the cable load in it, on top of the feed-forward."""
     return accel_ff + kp * (np.asarray(pos_sp) - pos) + kd * (np.asarray(vel_sp) - vel)
+
+
+def force_setpoint(F: np.ndarray, mass_kg: float, g: float, max_thrust_accel: float, max_tilt_deg: float) -> np.ndarray:
+    """The acceleration setpoint that flies the laws' force ``F`` (N, shared NED, gravity excluded) on a UAV of
+    ``mass_kg``: ``a = F / m + g e3`` within ``limit_accel``, and never NaN or inf (a zero acceleration setpoint,
+    the autopilot's hover, instead: bounded by ``limit_accel``, only a non-finite force gives a non-finite a)."""
+    a = limit_accel(F / mass_kg + g * E3, g, max_thrust_accel, max_tilt_deg)
+    if not math.isfinite(a[0] + a[1] + a[2]):
+        return np.zeros(3)
+    return a

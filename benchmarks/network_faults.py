@@ -124,9 +124,10 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
     from pymavlink.dialects.v20 import common as mavlink2
 
     from agents.estimation import PayloadEstimator
-    from agents.limits import limit_accel
+    from agents.limits import force_setpoint
     from agents.payload_stream import PayloadStreamReceiver
-    from agents.process.options import AgentStats
+    from agents.process.failsafe import Failsafe
+    from agents.process.options import AgentOptions, AgentStats
     from agents.process.telemetry import OFFBOARD_AFTER_SETPOINTS
     from agents.uav_law import AgentLaw
     from mission.catalog import load_scenario
@@ -135,7 +136,6 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
     from sim_bridge.server_options import ServerOptions
     from towline.faults import FaultInjector, FaultSpec, stream_seed
     from towline.keys import generate_key
-    from towline.payload import E3
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from sitl_helpers import free_port_bases, free_udp_port
@@ -162,8 +162,10 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
         law = AgentLaw(sc, i)
         law.warm_up()
         fault = FaultInjector(spec, stream_seed(spec, sc.scenario.seed, i)) if spec.active else None
+        defaults = AgentOptions(uav=i)  # the agent's stream timeout, as agents.process.mission judges it
         agents.append({
-            "law": law, "est": PayloadEstimator(gravity_m_s2=g), "stats": AgentStats(), "offboard": False,
+            "failsafe": Failsafe(defaults.stream_timeout_s, defaults.stream_resume_s), "law": law,
+            "est": PayloadEstimator(gravity_m_s2=g), "stats": AgentStats(), "offboard": False,
             "rx": PayloadStreamReceiver(key, port=0, bind_addr="127.0.0.1", fault=fault), "started": False,
             "mav": mavlink2.MAVLink(None, srcSystem=i + 1, srcComponent=191), "last_rate": 0.0, "last_mon": -1.0,
         })  # fmt: skip
@@ -190,7 +192,7 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
             srv.step(k)
             if k % ctrl_every == 0:
                 for i, a in enumerate(agents):
-                    _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, OFFBOARD_AFTER_SETPOINTS,
+                    _agent_tick(a, i, t, srv, mission, rows, g, m, sc, force_setpoint, OFFBOARD_AFTER_SETPOINTS,
                                 np, mavlink2)  # fmt: skip
             k += 1
     finally:
@@ -215,8 +217,12 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
     return _row_from(out, drop, delay_ms, jitter, time.perf_counter() - wall0, 0, "in-process", s)
 
 
-def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard_after, np, mavlink2) -> None:
-    """One control tick of agent i, as agents.process.mission does it, on the simulation clock."""
+def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, force_setpoint, offboard_after, np, mavlink2) -> None:
+    """One control tick of agent i on the simulation clock: the agent's estimator, stream-loss rule
+    (``Failsafe.stream_ok``), law (``AgentLaw``) and setpoint limits (``force_setpoint``), as
+    agents.process.mission composes them; what differs: a lost stream hands over to the autopilot's hold for
+    good (the process flies a loaded hold and resumes once the stream is back), and the vehicle's state is read
+    directly, not from its telemetry."""
     rx, est, law, stats = a["rx"], a["est"], a["law"], a["stats"]
     ap = srv.autopilots[i]
     if rx.fault is not None:
@@ -225,7 +231,7 @@ def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard
     if imu is not None:
         est.update_imu_derivative(imu.time_usec * 1e-6, np.asarray(imu.gyro_rad_s))
     meas = est.measurement(odom, imu)
-    stream_ok = meas is not None and odom is not None and t - odom.arrival_s < 0.5
+    stream_ok = meas is not None and a["failsafe"].stream_ok(t, odom.arrival_s if odom is not None else None)
 
     def send(msg) -> None:  # what reaching the autopilot's socket means: its fault layer first (poll releases)
         data = msg.pack(a["mav"])
@@ -259,9 +265,7 @@ def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, limit_accel, E3, offboard
         a["started"] = True
     st = srv.world.vehicles[i].state()
     F, e = law.force(t_mission, meas, 1.0 / sc.sitl.control_rate_hz, st.position_m, st.velocity_m_s)
-    acc = limit_accel(F / m + g * E3, g, sc.vehicles.max_thrust_N / m, sc.vehicles.max_tilt_deg)
-    if not np.all(np.isfinite(acc)):
-        acc = np.zeros(3)
+    acc = force_setpoint(F, m, g, sc.vehicles.max_thrust_N / m, sc.vehicles.max_tilt_deg)
     send(mavlink2.MAVLink_set_position_target_local_ned_message(0, i + 1, 1, 1, 3135, 0, 0, 0, 0, 0, 0,
                                                                 *map(float, acc), 0, 0))  # fmt: skip
     stats.setpoints += 1

@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agents.limits import limit_accel
+from agents.limits import force_setpoint
 from agents.liveness import LivenessDetector, LivenessPlan, leader_tone, liveness_plan
 from agents.process.context import AgentContext, Ticker
 from agents.process.failsafe import Action, Failsafe, Stream
@@ -29,7 +29,6 @@ from agents.process.options import CPU_PARTS, CPU_SAMPLE_EVERY, take_mission_win
 from agents.process.telemetry import OFFBOARD_AFTER_SETPOINTS, position_lost
 from agents.uav_law import AgentLaw, hold_accel, loaded_hold
 from towline.exit_reason import ExitReason
-from towline.payload import E3
 
 log = logging.getLogger(__name__)
 
@@ -232,10 +231,7 @@ async def _fly_laws(ctx: AgentContext, m: _Mission, meas, samples, state, now: f
     c0 = stats.charge("laws", c0)
     if F is None:
         return e
-    g = ctx.g_m_s2
-    a = limit_accel(F / ctx.mass_kg + g * E3, g, ctx.max_thrust_accel, ctx.opts.max_tilt_deg)
-    if not math.isfinite(a[0] + a[1] + a[2]):  # (bounded by limit_accel: only a NaN or inf is not finite)
-        a = np.array([0.0, 0.0, 0.0])  # never send NaN: a zero acceleration setpoint is a hover
+    a = force_setpoint(F, ctx.mass_kg, ctx.g_m_s2, ctx.max_thrust_accel, ctx.opts.max_tilt_deg)  # never NaN
     ctx.vehicle.send_acceleration(a)
     if law.actuators is not None:  # the winch leader: torque and tensions, same tick
         ctx.vehicle.send_actuators(*law.actuators)
