@@ -41,6 +41,30 @@ def read_stats_json(path: Path) -> dict | None:
 
 def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     truth = load_truth(out / "sim")
+    res, origin, changes, leaders_agree = _mission_result(sc, out, truth, mission)
+    write_trace(out / "trace.npz", res, mode="sitl")  # towline report reads a run as it reads a study
+    s = summarize(res)
+    s["mode"] = "sitl"
+    s["mission_start_s"] = mission["mission_start_s"]
+    if mission.get("lift_start_s") is not None:
+        s["ground_start"] = ground_start_summary(sc, truth, mission, origin)
+    s["cables"]["final_direction_error_deg"] = None
+    s["cables"]["direction_settling_time_s"] = None
+    sim_stats = read_stats_json(out / "sim" / "sim_stats.json") or {}  # a killed server wrote none
+    agents = [read_stats_json(out / "agents" / f"uav_{i:02d}.json") for i in range(sc.agents.n_agents)]
+    s["sitl"] = _sitl_section(sc, out, truth, mission["mission_start_s"], sim_stats, agents)
+    if sc.scenario.finish == "land":
+        s["landing"] = landing_summary(sc, truth, mission, agents, sim_stats.get("autopilots") or [])
+    s["timing"] = {"wall_s": sim_stats.get("wall_s"), "realtime_factor": sim_stats.get("realtime_factor")}
+    # live GCS changes (towline reference): the metrics above are against the reference the leaders flew
+    s["reference_changes"] = [c.as_json() for c in changes]
+    s["reference_changes_leaders_agree"] = leaders_agree
+    return s
+
+
+def _mission_result(sc: Scenario, out: Path, truth: dict, mission: dict):
+    """The mission window of the truth as a study's result (the same metrics and trace as a study): (the
+    StudyResult, the references' origin (3,) shared NED, the leaders' reference changes, whether they agree)."""
     t_all = truth["t_s"]
     start, end = mission["mission_start_s"], mission["mission_end_s"]
     sel = (t_all >= start) & (t_all <= end + 1e-9)
@@ -75,27 +99,13 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     winch = "winch_tension" in truth  # the chapter 6 leader body is vehicle 0, before the single-cable vehicles
     pos = truth["vehicle_pos"][sel][:, 1:] if winch else truth["vehicle_pos"][sel]
     R = quat_to_dcm(q)
-    pw = np.einsum("tij,nj->tni", R, P) + x[:, None, 4:7]
-    d = pos - pw
-    eta = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    cable_force = truth["tension"][sel][..., None] * eta  # on the payload, world
+    d = pos - (np.einsum("tij,nj->tni", R, P) + x[:, None, 4:7])
+    cable_force = truth["tension"][sel][..., None] * (d / np.linalg.norm(d, axis=-1, keepdims=True))  # on the payload
     lr = lay.leader_rows
     fl = cable_force[:, lr]
     body = np.einsum("tji,tnj->tni", R, fl)  # R^T f
     lw = np.concatenate([np.cross(P[lr][None], body), fl], axis=-1)
-    n_f = lay.follower_rows.size
-    est = np.full((t.size, n_f, 6), np.nan)
-    mon_path = out / "monitor.npz"
-    if mon_path.exists() and n_f:
-        mon = np.load(mon_path)
-        for j, row in enumerate(lay.follower_rows):
-            sysid = int(row) + (2 if winch else 1)  # the winch leader is vehicle 0 (sysid 1), before the cables
-            for part, name in ((slice(0, 3), "est_mrp"), (slice(3, 6), "est_pos")):
-                m = (mon["sysid"] == sysid) & (mon["name"] == name)
-                if m.sum() >= 2:
-                    tm = mon["t_s"][m] - start
-                    for c in range(3):
-                        est[:, j, part.start + c] = np.interp(t, tm, mon["xyz"][m][:, c], left=np.nan)
+    est = _follower_estimates(out / "monitor.npz", lay.follower_rows, t, start, winch)
     e_l = np.concatenate([mrp - ref[:, :3], x[:, 4:7] - ref[:, 3:]], axis=-1)
     towed = TowingSeries(
         tension=truth["tension"][sel], uav_pos=pos, leader_uav_force=truth["force"][sel][:, lr],
@@ -111,16 +121,30 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         estimates=est, follower_command=cable_force[:, lay.follower_rows],
         wall_s=0.0, towing=towed,
     )  # fmt: skip
-    write_trace(out / "trace.npz", res, mode="sitl")  # towline report reads a run as it reads a study
-    s = summarize(res)
-    s["mode"] = "sitl"
-    s["mission_start_s"] = start
-    if mission.get("lift_start_s") is not None:
-        s["ground_start"] = ground_start_summary(sc, truth, mission, origin)
-    s["cables"]["final_direction_error_deg"] = None
-    s["cables"]["direction_settling_time_s"] = None
-    sim_stats = read_stats_json(out / "sim" / "sim_stats.json") or {}  # a killed server wrote none
-    agents = [read_stats_json(out / "agents" / f"uav_{i:02d}.json") for i in range(sc.agents.n_agents)]
+    return res, origin, changes, leaders_agree
+
+
+def _follower_estimates(mon_path: Path, follower_rows, t, start: float, winch: bool) -> np.ndarray:
+    """The followers' published estimates (``est_mrp``, ``est_pos`` on the monitoring bus, ``monitor.npz``) on
+    the mission's times ``t``: (len(t), n_f, 6), NaN where a follower published nothing (yet)."""
+    est = np.full((t.size, follower_rows.size, 6), np.nan)
+    if not mon_path.exists() or not follower_rows.size:
+        return est
+    mon = np.load(mon_path)
+    for j, row in enumerate(follower_rows):
+        sysid = int(row) + (2 if winch else 1)  # the winch leader is vehicle 0 (sysid 1), before the cables
+        for part, name in ((slice(0, 3), "est_mrp"), (slice(3, 6), "est_pos")):
+            m = (mon["sysid"] == sysid) & (mon["name"] == name)
+            if m.sum() >= 2:
+                tm = mon["t_s"][m] - start
+                for c in range(3):
+                    est[:, j, part.start + c] = np.interp(t, tm, mon["xyz"][m][:, c], left=np.nan)
+    return est
+
+
+def _sitl_section(sc: Scenario, out: Path, truth: dict, start: float, sim_stats: dict, agents: list) -> dict:
+    """``summary["sitl"]``: what the run's processes measured (stream, setpoints, latencies, the server's pace),
+    what a fault did to the fleet, the start pose, leader liveness."""
     ok = [a for a in agents if a]
     streams = [a["payload_stream"] for a in ok]
 
@@ -128,15 +152,12 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
         return int(sum(st.get(key, 0) for st in streams))
 
     rejected_keys = ("unsigned", "bad_signature", "replayed", "malformed", "unexpected_source")
-    s["sitl"] = {
+    rates = [a["payload_stream_rate_hz"] for a in ok if a.get("payload_stream_rate_hz")]
+    sitl = {
         "agents_reporting": len(ok),
         "setpoint_rate_hz_p50": float(np.median([a["setpoint_rate_hz_p50"] for a in ok])) if ok else None,
         "setpoint_rate_hz_min": float(min(a["setpoint_rate_hz_min"] for a in ok)) if ok else None,
-        "payload_stream_rate_hz": (
-            float(np.median(rates))
-            if (rates := [a["payload_stream_rate_hz"] for a in ok if a.get("payload_stream_rate_hz")])
-            else None
-        ),  # HIGHRES_IMU as the agents' receivers measured it
+        "payload_stream_rate_hz": float(np.median(rates)) if rates else None,  # HIGHRES_IMU, as the agents measured
         "payload_packets_dropped": total("dropped"),
         "payload_packets_rejected": int(sum(total(k) for k in rejected_keys)),
         "payload_packets_late": total("late"),
@@ -150,48 +171,44 @@ def sitl_summary(sc: Scenario, out: Path, mission: dict) -> dict:
     # agents that died (killed, crashed) and the vehicles' failsafes: what a fault did to the fleet
     codes_path = out / "agents" / "exit_codes.json"
     codes = json.loads(codes_path.read_text()) if codes_path.exists() else {}
-    s["sitl"]["agents_failed"] = sorted(
-        int(name.split("_")[1]) for name, c in codes.items() if c is not None and c != 0
-    )
-    s["sitl"]["agent_exit_codes"] = [codes.get(f"agent_{i:02d}") for i in range(sc.agents.n_agents)]
+    sitl["agents_failed"] = sorted(int(name.split("_")[1]) for name, c in codes.items() if c is not None and c != 0)
+    sitl["agent_exit_codes"] = [codes.get(f"agent_{i:02d}") for i in range(sc.agents.n_agents)]
     aps = sim_stats.get("autopilots") or []
-    s["sitl"]["vehicle_failsafes"] = {
+    sitl["vehicle_failsafes"] = {
         str(i): ap["mode_changes"] for i, ap in enumerate(aps) if ap.get("offboard_loss_events")
     }
-    s["sitl"].update(vehicle_refusals(aps))
-    # issue 15, class 12: did the mission start from the pose the run was set up in (airborne: the payload
-    # hanging where it started; the server holds it there until the mission starts)
+    sitl.update(vehicle_refusals(aps))
+    sitl.update(_start_pose(sc, truth, start, sim_stats))
+    sitl["stall_count"] = sim_stats.get("stall_count")
+    sitl["stall_max_ms"] = sim_stats.get("stall_max_ms")
+    # leader liveness (agents.liveness): which follower declared which leader lost, and the weakest any
+    # follower heard a tone relative to its detection threshold (the false-alarm margin of the run)
+    heard = {i: a["liveness"] for i, a in enumerate(agents) if a and (a.get("liveness") or {}).get("frequencies_hz")}
+    sitl["leader_lost"] = {
+        str(i): lv["lost_leader_uav"] for i, lv in heard.items() if lv["lost_leader_uav"] is not None
+    }
+    margins = [
+        min(lv["amplitude_min_m_s2"]) / lv["threshold_m_s2"] for lv in heard.values() if lv["amplitude_min_m_s2"]
+    ]
+    sitl["liveness_margin_min"] = float(min(margins)) if margins else None
+    return sitl
+
+
+def _start_pose(sc: Scenario, truth: dict, start: float, sim_stats: dict) -> dict:
+    """Issue 15, class 12: did the mission start from the pose the run was set up in (airborne: the payload
+    hanging where it started; the server holds it there until the mission starts)."""
+    t_all = truth["t_s"]
     k0 = min(int(np.searchsorted(t_all, start)), t_all.size - 1)
-    s["sitl"]["start_pose_error_m"] = (float(np.linalg.norm(truth["payload"][k0, 4:7] - truth["payload"][0, 4:7]))
-                                       if sc.scenario.start == "airborne" else None)  # fmt: skip
-    s["sitl"]["held_until_s"] = sim_stats.get("pinned_until_s")
-    err = s["sitl"]["start_pose_error_m"]
-    s["sitl"]["started_as_planned"] = None if err is None else bool(err <= START_POSE_TOLERANCE_M)
+    err = (float(np.linalg.norm(truth["payload"][k0, 4:7] - truth["payload"][0, 4:7]))
+           if sc.scenario.start == "airborne" else None)  # fmt: skip
     if err is not None and err > START_POSE_TOLERANCE_M:
         log.warning(
             "the mission did not start as planned: the payload was %.2f m from where the run set it up "
             "(the vehicles held in the autopilots' hold while the agents connected)",
             err,
         )
-    s["sitl"]["stall_count"] = sim_stats.get("stall_count")
-    s["sitl"]["stall_max_ms"] = sim_stats.get("stall_max_ms")
-    # leader liveness (agents.liveness): which follower declared which leader lost, and the weakest any
-    # follower heard a tone relative to its detection threshold (the false-alarm margin of the run)
-    heard = {i: a["liveness"] for i, a in enumerate(agents) if a and (a.get("liveness") or {}).get("frequencies_hz")}
-    s["sitl"]["leader_lost"] = {
-        str(i): lv["lost_leader_uav"] for i, lv in heard.items() if lv["lost_leader_uav"] is not None
-    }
-    margins = [
-        min(lv["amplitude_min_m_s2"]) / lv["threshold_m_s2"] for lv in heard.values() if lv["amplitude_min_m_s2"]
-    ]
-    s["sitl"]["liveness_margin_min"] = float(min(margins)) if margins else None
-    if sc.scenario.finish == "land":
-        s["landing"] = landing_summary(sc, truth, mission, agents, aps)
-    s["timing"] = {"wall_s": sim_stats.get("wall_s"), "realtime_factor": sim_stats.get("realtime_factor")}
-    # live GCS changes (towline reference): the metrics above are against the reference the leaders flew
-    s["reference_changes"] = [c.as_json() for c in changes]
-    s["reference_changes_leaders_agree"] = leaders_agree
-    return s
+    return {"start_pose_error_m": err, "held_until_s": sim_stats.get("pinned_until_s"),
+            "started_as_planned": None if err is None else bool(err <= START_POSE_TOLERANCE_M)}  # fmt: skip
 
 
 def vehicle_refusals(autopilots: list) -> dict:
