@@ -17,7 +17,8 @@ import time
 
 import numpy as np
 
-from sim_bridge.physics.jsbsim_vehicle import JsbsimVehicle, rate_control
+from sim_bridge.physics.inner_loops import rate_control
+from sim_bridge.physics.jsbsim_vehicle import JsbsimVehicle
 from sim_bridge.vehicles import VehicleCommand
 
 DT = 0.001

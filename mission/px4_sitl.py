@@ -249,14 +249,14 @@ def torque_authority_rad_s2(rotor_xy_m, rotor_km_m: float, rotor_max_thrust_N: f
 
 def inner_loop_params(sc: Scenario) -> dict[str, tuple[float, int]]:
     """PX4's attitude and rate gains that give the scenario's vehicle the inner loops of the embedded autopilot
-    (``sim_bridge.physics.jsbsim_vehicle.InnerLoopGains``: attitude P 14 / 14 / 2.8 rad/s per rad, rate loop
+    (``sim_bridge.physics.inner_loops.InnerLoopGains``: attitude P 14 / 14 / 2.8 rad/s per rad, rate loop
     60 / 60 / 20 rad/s with the D zero on the motor pole).  PX4's defaults are tuned for the iris (1.5 kg, half
     this vehicle's inertia): on this vehicle they give a rate loop of ~7.5 rad/s (0.15 x 52 rad/s^2 per unit
     torque), an attitude response lagging its setpoint by 150-250 ms (ULog), and the cable law's 5 rad/s
     direction loop on top of it diverges within 1-2 s of the mission start.  PX4's rate controller is
     ``K (P e + I int e - D de/dt)`` in normalised torque (mc_rate_control), so ``K P = rate_p / authority``;
     MC_*RATE_K carries the factor PX4's MC_*RATE_P range (<= 0.5 to 0.6) cannot."""
-    from sim_bridge.physics.jsbsim_vehicle import InnerLoopGains
+    from sim_bridge.physics.inner_loops import InnerLoopGains
     from sim_bridge.px4_hil import PX4_IRIS_ROTOR_KM_M, PX4_IRIS_ROTOR_XY_M
 
     v, g = sc.vehicles, InnerLoopGains()

@@ -1,6 +1,6 @@
 """The compiled attitude math exists where the kernels need it -- the payload estimator (agents/estimation.py),
 the cable law (agents/laws/towing.py), the consensus observers (agents/laws/consensus.py), the towing physics
-(sim_bridge/physics/towing.py) and the JSBSim bridge (sim_bridge/physics/jsbsim_vehicle.py) -- beside the one
+(sim_bridge/physics/towing.py) and the JSBSim bridge's inner loops (sim_bridge/physics/inner_loops.py) -- beside the one
 reference, towline.attitude (itself tested against the thesis' identities in tests/test_attitude.py).  Every copy
 must agree with the reference on the same inputs (issue 17): random quaternions, rotation vectors (large, small
 and within the small-angle series) and MRPs.
@@ -18,7 +18,7 @@ import pytest
 from agents import estimation
 from agents.laws import consensus
 from agents.laws import towing as law_towing
-from sim_bridge.physics import jsbsim_vehicle
+from sim_bridge.physics import inner_loops
 from sim_bridge.physics import towing as physics_towing
 from towline import attitude
 
@@ -81,11 +81,11 @@ def test_the_physics_rotation_and_quaternion_rate_are_the_reference():
 def test_the_jsbsim_bridges_quaternions_are_the_reference():
     for q in _quats():
         p = _quats(1)[0]
-        np.testing.assert_allclose(jsbsim_vehicle.qmul_scalars(*p, *q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
-        back = np.array(jsbsim_vehicle.quat_from_dcm_scalars(*attitude.quat_to_dcm(q).ravel()))
+        np.testing.assert_allclose(inner_loops.qmul_scalars(*p, *q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
+        back = np.array(inner_loops.quat_from_dcm_scalars(*attitude.quat_to_dcm(q).ravel()))
         np.testing.assert_allclose(back * np.sign(back[0] * q[0] or 1.0), q, atol=TOL, rtol=0)  # q and -q: one R
     for phi, theta, psi in RNG.uniform(-1.4, 1.4, size=(50, 3)) * (1.0, 1.0, 2.2):
-        q = np.array(jsbsim_vehicle.quat_from_euler(phi, theta, psi))
+        q = np.array(inner_loops.quat_from_euler(phi, theta, psi))
         qz = attitude.quat_exp([0.0, 0.0, psi])
         qy = attitude.quat_exp([0.0, theta, 0.0])
         qx = attitude.quat_exp([phi, 0.0, 0.0])

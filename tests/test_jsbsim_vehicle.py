@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sim_bridge.physics.inner_loops import InnerLoopGains
 from sim_bridge.physics.jsbsim_vehicle import (
     FT,
     GEAR_HEIGHT_M,
     LBF,
     SLUG_FT2,
-    InnerLoopGains,
     JsbsimVehicle,
 )
 from sim_bridge.vehicles import PointVehicle, VehicleCommand, limit_force

@@ -55,7 +55,7 @@ def test_inner_loop_params_give_the_embedded_loops_on_the_scenario_vehicle():
     the embedded autopilot's rate gain (60 / 60 / 20 rad/s), the D term the motor pole's cancellation (20 ms),
     the attitude P its attitude gain; every value inside PX4's parameter ranges (MC_*RATE_K 0.01-5,
     MC_*RATE_P 0.01-0.6 roll/pitch, <= 0.6 yaw)."""
-    from sim_bridge.physics.jsbsim_vehicle import InnerLoopGains
+    from sim_bridge.physics.inner_loops import InnerLoopGains
     from sim_bridge.px4_hil import PX4_IRIS_ROTOR_KM_M, PX4_IRIS_ROTOR_XY_M
 
     sc = load_scenario("ch5_three_leaders_6dof", sitl=True)
