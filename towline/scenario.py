@@ -616,6 +616,14 @@ def _check_inertia(source: str, key: str, inertia) -> None:
 
 
 def _cross_checks(sc: Scenario) -> None:
+    """The checks that involve more than one key, each a ScenarioError naming the key to change."""
+    _check_vehicles_and_rates(sc)
+    _check_agents(sc)
+    _check_towing(sc)
+    _check_followers(sc)
+
+
+def _check_vehicles_and_rates(sc: Scenario) -> None:
     src = sc.source
     r = sc.rates
     _check_inertia(src, "payload.inertia_kgm2", sc.payload.inertia_kgm2)
@@ -634,6 +642,10 @@ def _cross_checks(sc: Scenario) -> None:
                 src, key, f"the physics rate ({1.0 / r.physics_dt_s:g} Hz) must be an integer multiple of the {what} "
                 f"({rate:g} Hz)",
             )  # fmt: skip
+
+
+def _check_agents(sc: Scenario) -> None:
+    src = sc.source
     a = sc.agents
     if a.follower_actuation == "force" and 0 < a.n_followers < 3 and a.leader_kind != "uav":
         raise ScenarioError(
@@ -681,6 +693,10 @@ def _cross_checks(sc: Scenario) -> None:
                 raise ScenarioError(src, "agents.leader_slots", f"needs {a.n_leaders} distinct slot indices")
             if min(a.leader_slots) < 0 or max(a.leader_slots) >= n:
                 raise ScenarioError(src, "agents.leader_slots", f"slot indices must be in 0..{n - 1}")
+
+
+def _check_towing(sc: Scenario) -> None:
+    src, a = sc.source, sc.agents
     if sc.towed:
         if sc.law.family not in ("mrp_velocity", "mrp_acceleration"):
             raise ScenarioError(
@@ -703,6 +719,10 @@ def _cross_checks(sc: Scenario) -> None:
                 src, "liveness.tone_spacing_hz", f"tones closer than 2 / liveness.window_s ({2.0 / lv.window_s:g} Hz) "
                 "leak into each other's lock-in (the Hann window's main lobe)",
             )  # fmt: skip
+
+
+def _check_followers(sc: Scenario) -> None:
+    src = sc.source
     f = sc.followers
     if f.init_angle_min_deg > f.init_angle_max_deg:
         raise ScenarioError(src, "followers.init_angle_min_deg", "must not exceed followers.init_angle_max_deg")
