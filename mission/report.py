@@ -123,14 +123,10 @@ def _title(meta: dict, what: str, index: int | None) -> str:
 # figures 1 and 2: attitude and translation, 2 x 3 panels
 
 
-def _motion_figure(meta: dict, run: TraceRun, bench: TraceRun | None, kind: str) -> plt.Figure:
-    att = kind == "attitude"
-    sl = slice(0, 3) if att else slice(3, 6)
-    step = meta.get("step_time_s")
+def _motion_labels(meta: dict, run: TraceRun, att: bool) -> dict[str, tuple[str, str]]:
+    """The six panels' (title, unit) of the attitude or the translation figure."""
     geometric = meta.get("law_family") == "geometric_acceleration"
     if att:
-        rate, pose, ref = run.omega, run.mrp, run.ref_mrp
-        b_rate, b_pose = (bench.omega, bench.mrp) if bench else (None, None)
         labels = {
             "rate": ("(a) payload angular velocity $\\Omega$ (body)", "rad/s"),
             "pose": ("(b) payload MRPs $\\sigma$", "MRP (-)"),
@@ -144,8 +140,6 @@ def _motion_figure(meta: dict, run: TraceRun, bench: TraceRun | None, kind: str)
             "dis": ("(f) disagreement $e_i - \\overline{e_j}$ [0:3]", "MRP (-)"),
         }
     else:
-        rate, pose, ref = run.velocity, run.position, run.ref_position
-        b_rate, b_pose = (bench.velocity, bench.position) if bench else (None, None)
         labels = {
             "rate": ("(a) payload velocity $v$ (world NED)", "m/s"),
             "pose": ("(b) payload position $r$ (world NED)", "m"),
@@ -156,7 +150,19 @@ def _motion_figure(meta: dict, run: TraceRun, bench: TraceRun | None, kind: str)
         }
     if run.n_leaders > 1:
         labels["effort"] = (labels["effort"][0] + f", sum of {run.n_leaders} leaders", labels["effort"][1])
+    return labels
 
+
+def _motion_figure(meta: dict, run: TraceRun, bench: TraceRun | None, kind: str) -> plt.Figure:
+    att = kind == "attitude"
+    sl = slice(0, 3) if att else slice(3, 6)
+    labels = _motion_labels(meta, run, att)
+    if att:
+        rate, pose, ref = run.omega, run.mrp, run.ref_mrp
+        b_rate, b_pose = (bench.omega, bench.mrp) if bench else (None, None)
+    else:
+        rate, pose, ref = run.velocity, run.position, run.ref_position
+        b_rate, b_pose = (bench.velocity, bench.position) if bench else (None, None)
     fig, axes = plt.subplots(2, 3, figsize=(16, 8.6), sharex=True)
     ax = axes.ravel()
     t = run.t
@@ -183,27 +189,14 @@ def _motion_figure(meta: dict, run: TraceRun, bench: TraceRun | None, kind: str)
     if bench is not None and bench.error6 is not None:
         plot_xyz(ax[3], bt, bench.error6[:, sl], ls="--", lw=1.0, label=False)
 
-    mean_err = run.mean_estimation_error()
-    dis = run.disagreement_components()
-    if mean_err is None:
-        no_data(ax[4], "no followers")
-        no_data(ax[5], "no followers")
-    else:
-        plot_xyz(ax[4], t, mean_err[:, sl])
-        symlog(ax[4], mean_err[:, sl])
-        n_f = dis.shape[1]
-        lw = 0.6 if n_f > 3 else 1.0
-        for i in range(n_f):
-            plot_xyz(ax[5], t, dis[:, i, sl], lw=lw, alpha=0.8, label=i == 0)
-        symlog(ax[5], dis[..., sl])
-        ax[5].set_title(labels["dis"][0] + f", {n_f} followers", fontsize=10)
+    _follower_panels(ax[4], ax[5], run, sl, labels["dis"][0])
 
     for a, key in zip(ax, ("rate", "pose", "effort", "error", "mean", "dis"), strict=True):
         if not a.get_title():
             a.set_title(labels[key][0], fontsize=10)
         a.set_ylabel(labels[key][1])
         a.grid(True, lw=0.4, alpha=0.5)
-        mark_step(a, step)
+        mark_step(a, meta.get("step_time_s"))
     for a in axes[1]:
         a.set_xlabel("time (s)")
     if t is not None and t.size:
@@ -213,6 +206,24 @@ def _motion_figure(meta: dict, run: TraceRun, bench: TraceRun | None, kind: str)
     style_legend(fig, bench is not None, True)
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     return fig
+
+
+def _follower_panels(ax_mean, ax_dis, run: TraceRun, sl: slice, dis_title: str) -> None:
+    """Panels (e) and (f): the followers' mean estimation error and their disagreement, symmetric log y."""
+    mean_err = run.mean_estimation_error()
+    dis = run.disagreement_components()
+    if mean_err is None:
+        no_data(ax_mean, "no followers")
+        no_data(ax_dis, "no followers")
+        return
+    plot_xyz(ax_mean, run.t, mean_err[:, sl])
+    symlog(ax_mean, mean_err[:, sl])
+    n_f = dis.shape[1]
+    lw = 0.6 if n_f > 3 else 1.0
+    for i in range(n_f):
+        plot_xyz(ax_dis, run.t, dis[:, i, sl], lw=lw, alpha=0.8, label=i == 0)
+    symlog(ax_dis, dis[..., sl])
+    ax_dis.set_title(dis_title + f", {n_f} followers", fontsize=10)
 
 
 def _effort_scale(ax, main: np.ndarray, bench: np.ndarray, ratio: float = 3.0) -> None:

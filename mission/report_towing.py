@@ -126,91 +126,107 @@ def _has_rows(series: np.ndarray | None, ndim: int) -> bool:
     return series is not None and series.ndim == ndim and series.shape[1] > 0
 
 
-def towing_figure(meta: dict, run: TraceRun, bench: TraceRun | None, tow: Towing, b_tow: Towing | None) -> plt.Figure:
-    winch = meta.get("leader_kind") == "winch"
-    step = meta.get("step_time_s")
-    t = run.t
-    bt = bench.t if bench else None
-    singles = _has_rows(tow.cable_err, 2) or _has_rows(tow.tension, 2)
+class _Panels:
+    """The towing figure's panels, each ``panel(ax) -> (title, unit)``, on one run, its benchmark and their
+    towing series."""
 
-    def pose_panel(a, main, b_main, ref, title, unit):
-        plot_xyz(a, t, main)
-        plot_xyz(a, bt, b_main, ls="--", lw=1.0, label=False)
+    def __init__(self, run: TraceRun, bench: TraceRun | None, tow: Towing, b_tow: Towing | None, winch: bool):
+        self.run, self.bench, self.tow, self.b_tow, self.winch = run, bench, tow, b_tow, winch
+        self.t = run.t
+        self.bt = bench.t if bench else None
+
+    def chosen(self) -> list:
+        singles = _has_rows(self.tow.cable_err, 2) or _has_rows(self.tow.tension, 2)
+        panels = [self.mrp, self.position]
+        if singles:
+            panels.append(self.cable_error)
+        panels.append(self.leader_force)
+        if singles:
+            panels.append(self.tension)
+        if self.winch:
+            panels += [self.winch_tension, self.winch_length]
+        return panels
+
+    def _pose(self, a, main, b_main, ref, title, unit):
+        plot_xyz(a, self.t, main)
+        plot_xyz(a, self.bt, b_main, ls="--", lw=1.0, label=False)
         if ref is not None:
             for j in range(3):
-                a.plot(t, ref[:, j], ls="--", lw=1.0, color="k")
+                a.plot(self.t, ref[:, j], ls="--", lw=1.0, color="k")
         return title, unit
 
-    def mrp_panel(a):
-        return pose_panel(a, run.mrp, bench.mrp if bench else None, run.ref_mrp, "payload MRPs $\\sigma$", "MRP (-)")
+    def mrp(self, a):
+        run, bench = self.run, self.bench
+        return self._pose(a, run.mrp, bench.mrp if bench else None, run.ref_mrp, "payload MRPs $\\sigma$", "MRP (-)")
 
-    def position_panel(a):
+    def position(self, a):
+        run, bench = self.run, self.bench
         b_pos = bench.position if bench else None
-        return pose_panel(a, run.position, b_pos, run.ref_position, "payload position $r$ (world NED)", "m")
+        return self._pose(a, run.position, b_pos, run.ref_position, "payload position $r$ (world NED)", "m")
 
-    def cable_error_panel(a):
+    def cable_error(self, a):
+        tow = self.tow
         title = "cable direction error $\\angle(\\eta_i, \\eta_{des,i})$ (5-21), log y"
         if not _has_rows(tow.cable_err, 2):
             no_data(a, "no cable direction errors")
             return title, "deg"
         for row in _draw_order(tow):
-            a.semilogy(t, positive(tow.cable_err[:, row]), **tow.row_style(row))
+            a.semilogy(self.t, positive(tow.cable_err[:, row]), **tow.row_style(row))
         log_floor(a, decades=6.0)
         return title, "deg"
 
-    def leader_force_panel(a):
+    def leader_force(self, a):
         title = "leader UAV force norm $\\|F\\|$ (on the UAV body, without gravity)"
-        lf = tow.leader_force
+        lf, b_tow = self.tow.leader_force, self.b_tow
         if not _has_rows(lf, 3):
             no_data(a, "no leader UAV force")
             return title, "N"
         blf = b_tow.leader_force if b_tow else None
         for j in range(lf.shape[1]):
-            c = WINCH_LEADER_COLOR if winch else LEADER_COLORS[j % len(LEADER_COLORS)]
-            a.plot(t, np.linalg.norm(lf[:, j], axis=-1), color=c, lw=1.3)
+            c = WINCH_LEADER_COLOR if self.winch else LEADER_COLORS[j % len(LEADER_COLORS)]
+            a.plot(self.t, np.linalg.norm(lf[:, j], axis=-1), color=c, lw=1.3)
             if _has_rows(blf, 3) and blf.shape[1] > j:
                 a.plot(b_tow.t, np.linalg.norm(blf[:, j], axis=-1), color=c, lw=1.0, ls="--")
         return title, "N"
 
-    def tension_panel(a):
+    def tension(self, a):
+        tow = self.tow
         title = "single-cable tensions (rigid cables: < 0 = pushing)"
         if not _has_rows(tow.tension, 2):
             no_data(a, "no single-cable tensions")
             return title, "N"
         for row in _draw_order(tow):
-            a.plot(t, tow.tension[:, row], **tow.row_style(row))
-        _mark_negative(a, t, tow.tension, "pushing", tow)
+            a.plot(self.t, tow.tension[:, row], **tow.row_style(row))
+        _mark_negative(a, self.t, tow.tension, "pushing", tow)
         return title, "N"
 
-    def winch_panel(a, series, b_series, title, unit):
+    def _winch(self, a, series, b_series, title, unit):
         if not _has_rows(series, 2):
             no_data(a, "no winch series")
             return title, unit
         for i in range(series.shape[1]):
             c = WINCH_COLORS[i % len(WINCH_COLORS)]
-            a.plot(t, series[:, i], color=c, lw=1.3)
+            a.plot(self.t, series[:, i], color=c, lw=1.3)
             if _has_rows(b_series, 2) and b_series.shape[1] > i:
-                a.plot(b_tow.t, b_series[:, i], color=c, lw=1.0, ls="--")
+                a.plot(self.b_tow.t, b_series[:, i], color=c, lw=1.0, ls="--")
         a.axhline(0.0, color="k", lw=0.7, zorder=0)
         return title, unit
 
-    def winch_tension_panel(a):
-        b_series = b_tow.winch_tension if b_tow else None
-        return winch_panel(a, tow.winch_tension, b_series, "winch cable tensions $\\lambda_i$ (applied, >= 0)", "N")
+    def winch_tension(self, a):
+        b_series = self.b_tow.winch_tension if self.b_tow else None
+        title = "winch cable tensions $\\lambda_i$ (applied, >= 0)"
+        return self._winch(a, self.tow.winch_tension, b_series, title, "N")
 
-    def winch_length_panel(a):
-        b_series = b_tow.winch_length_error if b_tow else None
+    def winch_length(self, a):
+        b_series = self.b_tow.winch_length_error if self.b_tow else None
         title = "winch cable length error $\\|\\rho_i\\| - l_{i,des}$"
-        return winch_panel(a, tow.winch_length_error, b_series, title, "m")
+        return self._winch(a, self.tow.winch_length_error, b_series, title, "m")
 
-    panels = [mrp_panel, position_panel]
-    if singles:
-        panels.append(cable_error_panel)
-    panels.append(leader_force_panel)
-    if singles:
-        panels.append(tension_panel)
-    if winch:
-        panels += [winch_tension_panel, winch_length_panel]
+
+def towing_figure(meta: dict, run: TraceRun, bench: TraceRun | None, tow: Towing, b_tow: Towing | None) -> plt.Figure:
+    winch = meta.get("leader_kind") == "winch"
+    t = run.t
+    panels = _Panels(run, bench, tow, b_tow, winch).chosen()
     ncols = 3 if len(panels) + 1 <= 6 else 4
     fig, axes = plt.subplots(2, ncols, figsize=(5.2 * ncols, 8.8), sharex=True)
     ax = axes.ravel()
@@ -219,20 +235,26 @@ def towing_figure(meta: dict, run: TraceRun, bench: TraceRun | None, tow: Towing
         a.set_title(f"({chr(ord('a') + n)}) {title}", fontsize=10)
         a.set_ylabel(unit)
         a.grid(True, which="major", lw=0.4, alpha=0.5)
-        mark_step(a, step)
+        mark_step(a, meta.get("step_time_s"))
     for a in axes[1]:
         a.set_xlabel("time (s)")
         a.xaxis.set_tick_params(labelbottom=True)
     if t is not None and t.size:
         ax[0].set_xlim(float(t[0]), float(t[-1]))
-
     # the next panel holds the legend and a few numbers; any further ones stay empty
-    key = ax[len(panels)]
     for a in ax[len(panels) :]:
         a.axis("off")
+    _towing_key(ax[len(panels)], meta, bench is not None, tow, b_tow, winch)
+    fig.suptitle(_towing_title(meta, "towing", 0), fontsize=12)
+    fig.tight_layout()
+    return fig
+
+
+def _towing_key(key, meta: dict, with_bench: bool, tow: Towing, b_tow: Towing | None, winch: bool) -> None:
+    """The legend panel: what the colours and line styles are, and the run's numbers."""
     handles = [Line2D([], [], color=c, lw=1.5, label=f"{n} component") for c, n in zip(XYZ_COLORS, XYZ, strict=True)]
     handles.append(Line2D([], [], color="0.3", lw=1.3, label="towing run"))
-    if bench is not None:
+    if with_bench:
         handles.append(Line2D([], [], color="0.3", lw=1.0, ls="--", label="benchmark (leader(s) alone)"))
     handles.append(Line2D([], [], color="k", lw=1.0, ls="--", label="reference"))
     handles.append(Line2D([], [], **STEP_LINE, label="reference step"))
@@ -244,9 +266,6 @@ def towing_figure(meta: dict, run: TraceRun, bench: TraceRun | None, tow: Towing
     text = _towing_text(meta, tow, b_tow)
     if text:
         key.text(0.0, 0.0, text, transform=key.transAxes, ha="left", va="bottom", fontsize=8.5, family="monospace")
-    fig.suptitle(_towing_title(meta, "towing", 0), fontsize=12)
-    fig.tight_layout()
-    return fig
 
 
 def _draw_order(tow: Towing) -> list[int]:
