@@ -5,11 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def g(x, fmt: str) -> str:
+    """``x`` formatted, or "n/a" when nothing was measured (None)."""
+    return "n/a" if x is None else format(x, fmt)
+
+
 def print_summary(s: dict, out: Path) -> None:
     p, lead, tim = s["payload"], s["leader"], s["timing"]
-
-    def g(x, fmt):
-        return "n/a" if x is None else format(x, fmt)
 
     print(
         f"{s['scenario']} ({s['mode']}, {s['n_leaders']} leader(s), {s['n_followers']} followers, "
@@ -69,29 +71,33 @@ def print_summary(s: dict, out: Path) -> None:
         )
     print(f"  timing: {tim['wall_s']:.2f} s wall, {tim['realtime_factor']:.1f}x real time")
     if s["mode"] == "sitl":
-        sitl = s["sitl"]
-        print(
-            f"  sitl: setpoints {g(sitl['setpoint_rate_hz_p50'], '.0f')} Hz p50"
-            f" (min {g(sitl['setpoint_rate_hz_min'], '.0f')}),"
-            f" stream packets rejected {sitl['payload_packets_rejected']}, dropped {sitl['payload_packets_dropped']},"
-            f" agent loop latency p50 {g(sitl['agent_loop_latency_ms_p50'], '.1f')} ms, server step lag p99"
-            f" {g(sitl['step_lag_ms_p99'], '.1f')} ms"
-        )
-        px4 = s.get("px4")
-        if px4 is not None:
-            if "error" in px4:
-                print(f"  px4: ULogs not read ({px4['error']})")
-            else:
-                n = len(px4["instances"])
-                mood = (
-                    "unhappy" if px4["unhappy"] else "no failsafe, no EKF2 validity loss, no unexpected reset in flight"
-                )
-                print(f"  px4 ({n} instance(s), their ULogs under {out}/px4/I/log): {mood}")
-                for line in px4["unhappy"][:12]:
-                    print(f"    {line}")
-        print(f"  wrote {out}/summary.json, {out}/sim/telemetry.tlog, {out}/sim/truth.npz and logs in {out}/logs")
+        _print_sitl(s, out)
     else:
         print(f"  wrote {out}/summary.json and {out}/trace.npz (towline report {out})")
+
+
+def _print_sitl(s: dict, out: Path) -> None:
+    """The SITL lines of ``print_summary``: the processes' figures, PX4's account, the files written."""
+
+    sitl = s["sitl"]
+    print(
+        f"  sitl: setpoints {g(sitl['setpoint_rate_hz_p50'], '.0f')} Hz p50"
+        f" (min {g(sitl['setpoint_rate_hz_min'], '.0f')}),"
+        f" stream packets rejected {sitl['payload_packets_rejected']}, dropped {sitl['payload_packets_dropped']},"
+        f" agent loop latency p50 {g(sitl['agent_loop_latency_ms_p50'], '.1f')} ms, server step lag p99"
+        f" {g(sitl['step_lag_ms_p99'], '.1f')} ms"
+    )
+    px4 = s.get("px4")
+    if px4 is not None:
+        if "error" in px4:
+            print(f"  px4: ULogs not read ({px4['error']})")
+        else:
+            n = len(px4["instances"])
+            mood = "unhappy" if px4["unhappy"] else "no failsafe, no EKF2 validity loss, no unexpected reset in flight"
+            print(f"  px4 ({n} instance(s), their ULogs under {out}/px4/I/log): {mood}")
+            for line in px4["unhappy"][:12]:
+                print(f"    {line}")
+    print(f"  wrote {out}/summary.json, {out}/sim/telemetry.tlog, {out}/sim/truth.npz and logs in {out}/logs")
 
 
 def fmt_s(x) -> str:
