@@ -123,18 +123,13 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
     import numpy as np
     from pymavlink.dialects.v20 import common as mavlink2
 
-    from agents.estimation import PayloadEstimator
     from agents.limits import force_setpoint
-    from agents.payload_stream import PayloadStreamReceiver
-    from agents.process.failsafe import Failsafe
-    from agents.process.options import AgentOptions, AgentStats
     from agents.process.telemetry import OFFBOARD_AFTER_SETPOINTS
-    from agents.uav_law import AgentLaw
     from mission.catalog import load_scenario
     from mission.sitl_summary import sitl_summary
     from sim_bridge.server import SimServer
     from sim_bridge.server_options import ServerOptions
-    from towline.faults import FaultInjector, FaultSpec, stream_seed
+    from towline.faults import FaultSpec
     from towline.keys import generate_key
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -155,20 +150,8 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
         offboard_remote_base=b["offboard_remote_base"], offboard_remote_high_base=b["offboard_remote_base_high"],
         gcs_local_base=b["gcs_local_base"], vehicle_fault=vspec,
     ))  # fmt: skip
-    n = sc.agents.n_agents
     g, m = sc.payload.gravity_m_s2, sc.vehicles.mass_kg
-    agents = []
-    for i in range(n):
-        law = AgentLaw(sc, i)
-        law.warm_up()
-        fault = FaultInjector(spec, stream_seed(spec, sc.scenario.seed, i)) if spec.active else None
-        defaults = AgentOptions(uav=i)  # the agent's stream timeout, as agents.process.mission judges it
-        agents.append({
-            "failsafe": Failsafe(defaults.stream_timeout_s, defaults.stream_resume_s), "law": law,
-            "est": PayloadEstimator(gravity_m_s2=g), "stats": AgentStats(), "offboard": False,
-            "rx": PayloadStreamReceiver(key, port=0, bind_addr="127.0.0.1", fault=fault), "started": False,
-            "mav": mavlink2.MAVLink(None, srcSystem=i + 1, srcComponent=191), "last_rate": 0.0, "last_mon": -1.0,
-        })  # fmt: skip
+    agents = _in_process_agents(sc, key, spec)
     clock = {"t": 0.0}
     tlog_tap = srv.imu.tap
 
@@ -196,25 +179,59 @@ def run_cell_in_process(args, drop: float, delay_ms: float, out: Path) -> dict:
                                 np, mavlink2)  # fmt: skip
             k += 1
     finally:
-        srv.stats.steps, srv.stats.sim_time_s = k, k * dt
-        srv.stats.wall_s = time.perf_counter() - wall0
-        srv.stats.lags_ms = [np.zeros(1)]
-        srv.close()
-        for i, a in enumerate(agents):
-            a["stats"].exit_reason = a["stats"].exit_reason or "mission complete"
-            (out / "agents").mkdir(parents=True, exist_ok=True)
-            summary = a["stats"].summary(dict(a["rx"].counters))
-            (out / "agents" / f"uav_{i:02d}.json").write_text(json.dumps(summary, indent=2) + "\n")
-            a["rx"].close()
-    if rows:
-        t_, sysid, name, x, y, z = zip(*rows, strict=True)
-        np.savez_compressed(out / "monitor.npz", t_s=np.array(t_), sysid=np.array(sysid), name=np.array(name),
-                            xyz=np.stack([x, y, z], -1))  # fmt: skip
+        _close_in_process(srv, agents, rows, out, k, time.perf_counter() - wall0)
     s = sitl_summary(sc, out, mission)
     s["partial"] = False
     s["path"] = "in-process lockstep"
     (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
     return _row_from(out, drop, delay_ms, jitter, time.perf_counter() - wall0, 0, "in-process", s)
+
+
+def _in_process_agents(sc, key: bytes, spec) -> list[dict]:
+    """Each agent's law, estimator, statistics, failsafe and fault-injected stream receiver (private port)."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from agents.estimation import PayloadEstimator
+    from agents.payload_stream import PayloadStreamReceiver
+    from agents.process.failsafe import Failsafe
+    from agents.process.options import AgentOptions, AgentStats
+    from agents.uav_law import AgentLaw
+    from towline.faults import FaultInjector, stream_seed
+
+    g = sc.payload.gravity_m_s2
+    agents = []
+    for i in range(sc.agents.n_agents):
+        law = AgentLaw(sc, i)
+        law.warm_up()
+        fault = FaultInjector(spec, stream_seed(spec, sc.scenario.seed, i)) if spec.active else None
+        defaults = AgentOptions(uav=i)  # the agent's stream timeout, as agents.process.mission judges it
+        agents.append({
+            "failsafe": Failsafe(defaults.stream_timeout_s, defaults.stream_resume_s), "law": law,
+            "est": PayloadEstimator(gravity_m_s2=g), "stats": AgentStats(), "offboard": False,
+            "rx": PayloadStreamReceiver(key, port=0, bind_addr="127.0.0.1", fault=fault), "started": False,
+            "mav": mavlink2.MAVLink(None, srcSystem=i + 1, srcComponent=191), "last_rate": 0.0, "last_mon": -1.0,
+        })  # fmt: skip
+    return agents
+
+
+def _close_in_process(srv, agents: list[dict], rows: list, out: Path, k: int, wall_s: float) -> None:
+    """The server's books and files, each agent's statistics file and the monitoring bus's rows, as a run has them."""
+    import numpy as np
+
+    srv.stats.steps, srv.stats.sim_time_s = k, k * srv.dt
+    srv.stats.wall_s = wall_s
+    srv.stats.lags_ms = [np.zeros(1)]
+    srv.close()
+    for i, a in enumerate(agents):
+        a["stats"].exit_reason = a["stats"].exit_reason or "mission complete"
+        (out / "agents").mkdir(parents=True, exist_ok=True)
+        summary = a["stats"].summary(dict(a["rx"].counters))
+        (out / "agents" / f"uav_{i:02d}.json").write_text(json.dumps(summary, indent=2) + "\n")
+        a["rx"].close()
+    if rows:
+        t_, sysid, name, x, y, z = zip(*rows, strict=True)
+        np.savez_compressed(out / "monitor.npz", t_s=np.array(t_), sysid=np.array(sysid), name=np.array(name),
+                            xyz=np.stack([x, y, z], -1))  # fmt: skip
 
 
 def _agent_tick(a, i, t, srv, mission, rows, g, m, sc, force_setpoint, offboard_after, np, mavlink2) -> None:
