@@ -36,6 +36,17 @@ def vehicle_spacing(count: int) -> Array:
     return np.stack([np.zeros(count), east, np.zeros(count)], axis=-1)
 
 
+def ground_start_positions(attach_m: Array, cable_length_m: float) -> Array:
+    """Where a ground start lays the single-cable vehicles (n, 3): 0.6 cable lengths radially out from their
+    attachment points ``attach_m`` (n, 3) of the payload lying on the ground, on the ground, cables slack."""
+    radial = attach_m - attach_m.mean(axis=0)
+    radial[:, 2] = 0.0
+    radial /= np.linalg.norm(radial, axis=-1, keepdims=True)
+    pos = attach_m + 0.6 * cable_length_m * radial
+    pos[:, 2] = 0.0
+    return pos
+
+
 class World:
     """The bodies of a run as the scenario starts them: ``vehicles`` (the winch leader's body first when there is
     one), ``payload_x`` (13,) as ``rigid_body`` (None in free flight), the cables' ``spec``, each vehicle's
@@ -139,13 +150,8 @@ class World:
             vel = np.tile(x[10:13], (n, 1)) + np.cross(x[7:10], attach)
             self.hover_force = [lam[i] * eta[i] - sc.vehicles.mass_kg * g * E3 for i in range(n)]
             return pos, vel
-        radial = attach - attach.mean(axis=0)
-        radial[:, 2] = 0.0
-        radial /= np.linalg.norm(radial, axis=-1, keepdims=True)
-        pos = attach + 0.6 * c.length_m * radial
-        pos[:, 2] = 0.0
         self.hover_force = [np.array([0.0, 0.0, -sc.vehicles.mass_kg * g])] * n
-        return pos, np.zeros((n, 3))
+        return ground_start_positions(attach, c.length_m), np.zeros((n, 3))
 
     # --- the forces and the payload's step ------------------------------------------------
 

@@ -384,3 +384,23 @@ class SitlRunner:
                 steps += 1
             self.max_lag_s = max(self.max_lag_s, now - self.t)
             time.sleep(0.0005)
+
+
+def small_server(out, duration_s, realtime: bool = False):
+    """A SimServer of ch5_three_leaders (elastic cables, leaning outward) on free loopback ports, statistics every
+    0.5 s: the small server the truth-log and pacing tests run in this process."""
+    from mission.catalog import load_scenario
+    from sim_bridge.server import SimServer
+    from sim_bridge.server_options import ServerOptions
+    from towline.keys import generate_key
+
+    sc = load_scenario("ch5_three_leaders", ["cables.model=elastic", "cables.lean=outward"])
+    b = free_port_bases(3, start=47200)
+    opts = ServerOptions(
+        key=generate_key(), out_dir=out, duration_s=duration_s, realtime=realtime, stats_interval_s=0.5,
+        payload_stream_dest=("127.0.0.1", free_udp_port()), monitor_dest=("127.0.0.1", free_udp_port()),
+        gcs_port=free_udp_port(), offboard_local_base=b["offboard_local_base"],
+        offboard_remote_base=b["offboard_remote_base"], offboard_remote_high_base=b["offboard_remote_base_high"],
+        gcs_local_base=b["gcs_local_base"],
+    )  # fmt: skip
+    return SimServer(sc, opts)

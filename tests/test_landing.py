@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_liftoff import _server_starts
 
 from agents.liftoff import (
     CLIMB_SPEED_M_S,
@@ -23,6 +22,7 @@ from agents.liftoff import (
     phase_times,
 )
 from mission.catalog import load_scenario
+from sim_bridge.world import ground_start_positions
 from towline.payload import E3
 
 SCENARIOS = [
@@ -92,7 +92,9 @@ def test_landing_is_continuous_and_in_step(name, overrides):
             np.testing.assert_allclose(a.velocity_m_s, b.velocity_m_s, atol=1e-4, err_msg=name_)
         # it ends on the ground where a ground start begins (sim_bridge/server.py's layout), at rest, no load
         end = p.setpoint(p.duration_s + 5.0)
-        np.testing.assert_allclose(end.position_m, _server_starts(sc, f)[i], atol=1e-9)
+        np.testing.assert_allclose(
+            end.position_m, ground_start_positions(f.attach_ground_m, sc.cables.length_m)[i], atol=1e-9
+        )
         np.testing.assert_allclose(end.velocity_m_s, 0.0, atol=1e-12)
         np.testing.assert_allclose(end.accel_m_s2, 0.0, atol=1e-12)
 

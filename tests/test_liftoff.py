@@ -18,6 +18,7 @@ from agents.liftoff import (
     reference_clearance_m,
 )
 from mission.catalog import load_scenario
+from sim_bridge.world import ground_start_positions
 
 SCENARIOS = [
     ("ch5_three_leaders", ["scenario.start=ground"]),  # the [sitl] section: outward, 10 kg
@@ -27,21 +28,10 @@ SCENARIOS = [
 ]
 
 
-def _server_starts(sc, f):
-    """Where the simulation server lays the vehicles of a ground start (sim_bridge/server.py): 0.6 cable
-    lengths radially out from their attachment points, on the ground."""
-    radial = f.attach_ground_m - f.attach_ground_m.mean(axis=0)
-    radial[:, 2] = 0.0
-    radial /= np.linalg.norm(radial, axis=-1, keepdims=True)
-    pos = f.attach_ground_m + 0.6 * sc.cables.length_m * radial
-    pos[:, 2] = 0.0
-    return pos
-
-
 def _plans(name, overrides):
     sc = load_scenario(name, overrides, sitl=True)
     f = hover_formation(sc)
-    starts = _server_starts(sc, f)
+    starts = ground_start_positions(f.attach_ground_m, sc.cables.length_m)  # the server's layout
     return sc, f, [LiftPlanner(sc, i, starts[i], f) for i in range(sc.agents.n_agents)]
 
 

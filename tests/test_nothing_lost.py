@@ -17,32 +17,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sitl_helpers import free_port_bases, free_udp_port, processes_naming
+from sitl_helpers import processes_naming, small_server
 
 from mission.catalog import load_scenario
 from mission.run import Children, partial_summary
-from sim_bridge.server import SimServer
-from sim_bridge.server_options import ServerOptions
 from sim_bridge.truth_log import TRUTH_KEYS, load_truth
-from towline.keys import generate_key
-
-
-def _server(out, duration_s, realtime: bool = False):
-    sc = load_scenario("ch5_three_leaders", ["cables.model=elastic", "cables.lean=outward"])
-    b = free_port_bases(3, start=47200)
-    opts = ServerOptions(
-        key=generate_key(), out_dir=out, duration_s=duration_s, realtime=realtime, stats_interval_s=0.5,
-        payload_stream_dest=("127.0.0.1", free_udp_port()), monitor_dest=("127.0.0.1", free_udp_port()),
-        gcs_port=free_udp_port(), offboard_local_base=b["offboard_local_base"],
-        offboard_remote_base=b["offboard_remote_base"], offboard_remote_high_base=b["offboard_remote_base_high"],
-        gcs_local_base=b["gcs_local_base"],
-    )  # fmt: skip
-    return SimServer(sc, opts)
 
 
 @pytest.mark.sitl
 def test_truth_chunks_while_running_equal_the_final_truth(tmp_path):
-    srv = _server(tmp_path / "sim", 2.0)
+    srv = small_server(tmp_path / "sim", 2.0)
     srv.run()
     ends = srv.truth.chunk_ends  # the row count at every chunk handed to the writer
     assert len(ends) >= 3 and ends == sorted(ends) and ends[0] < 0.5 * len(srv.truth)  # during the run, in order
@@ -54,7 +38,7 @@ def test_truth_chunks_while_running_equal_the_final_truth(tmp_path):
 @pytest.mark.sitl
 def test_a_killed_server_leaves_chunks_that_load_truth_reads(tmp_path):
     # the server is "killed" after the loop: close() never runs, only the chunks flushed so far exist
-    srv = _server(tmp_path / "sim", 2.0)
+    srv = small_server(tmp_path / "sim", 2.0)
     srv.close = lambda: None  # what SIGKILL does to the final write
     srv.run()
     srv.truth.wait()
@@ -85,7 +69,7 @@ def test_no_truth_at_all_is_a_clear_error(tmp_path):
 def testpartial_summary_of_an_interrupted_mission(tmp_path, killed):
     # 6 s of simulation, a mission scheduled from 3 s to 23 s: interrupted 3 s into it
     out = tmp_path / "run"
-    srv = _server(out / "sim", 6.0)
+    srv = small_server(out / "sim", 6.0)
     if killed:
         srv.close = lambda: None  # only the flushed chunks remain
     srv.run()

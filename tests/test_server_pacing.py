@@ -8,7 +8,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from test_nothing_lost import _server
+from sitl_helpers import small_server
 
 from sim_bridge.pacing import MAX_CATCH_UP_S
 
@@ -18,7 +18,7 @@ STALL_S = 0.2
 
 
 def test_a_stalled_server_runs_slower_rather_than_bursting(tmp_path):
-    srv = _server(tmp_path / "sim", 1.5, realtime=True)
+    srv = small_server(tmp_path / "sim", 1.5, realtime=True)
     dt = srv.dt
     k_stall = int(round(0.5 / dt))
     step = srv.step
