@@ -17,12 +17,10 @@ import logging
 import time
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
-from agents.laws import consensus, wrench
-from agents.laws import towing as agents_towing
-from agents.laws.consensus import Reference, mrp_acceleration_step_kernel, mrp_velocity_rk4
+from agents.laws.consensus import Reference
+from agents.laws.ikp import leader_reference
 from agents.laws.setup import (
     agent_layout,
     believed,
@@ -32,23 +30,20 @@ from agents.laws.setup import (
     payload_model,
     reference_at,
 )
-from agents.laws.towing import CableAgents, DesiredMotion, cable_commands, cable_commands_kernel
+from agents.laws.towing import CableAgents, DesiredMotion, cable_commands
 from agents.laws.winch import WinchLeaderLaw, build_winch_leader
-from agents.laws.wrench import attachment_forces_kernel
-from mission import lockstep
 from mission.lockstep import (
     CHUNKS,
     StudyResult,
     TowingSeries,
-    flush_if_kernels_changed,
     gain_rows,
     measure,
-    measure_into,
     references,
     stack_states,
 )
+from mission.towing_loop import TOWING_FAMILIES, towing_loop
 from sim_bridge.physics import towing
-from sim_bridge.physics.towing import towing_rk4_step
+from sim_bridge.physics.towing_kernels import raise_status
 from towline.attitude import cross
 from towline.payload import E3
 from towline.scenario import Scenario, from_dict
@@ -86,10 +81,20 @@ def hover_command(ca: CableAgents):
     return cable_commands(ca, np.eye(3), np.zeros(3), np.zeros(6), np.zeros(3), e, e, pos, np.zeros((n, 3)))
 
 
+def compiles(sc: Scenario, alone: bool = False) -> bool:
+    """Whether ``run_towing_study(compiled=True)`` runs the compiled loop (``mission.towing_loop``): UAV leaders
+    (chapter 5) or the winch leader with the geometric torque law (chapter 6), with MRP followers; the winch's
+    MRP torque law (B-95) and the other observer families run the Python loop."""
+    if build_laws(believed(sc), alone).family not in TOWING_FAMILIES:
+        return False
+    kind = sc.agents.leader_kind
+    return kind == "uav" or (kind == "winch" and sc.winch_leader.torque_law == "geometric")
+
+
 def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled: bool = True) -> StudyResult:
-    """``compiled``: UAV leaders (chapter 5) with MRP followers run ``_towing_loop``, the loop below in one
-    compiled function; the winch leader (chapter 6) and the other observer families run this Python loop."""
-    if compiled and sc.agents.leader_kind == "uav" and build_laws(believed(sc), alone).family in TOWING_FAMILIES:
+    """``compiled`` (where ``compiles``): the loop below in one compiled function (``mission.towing_loop``, through
+    the same laws' kernels); else this step-by-step Python loop."""
+    if compiled and compiles(sc, alone):
         return _run_towing_compiled(sc, alone, progress)
     laws = build_laws(believed(sc), alone)  # the agents' model (model_error); the physics below: the truth
     lay = agent_layout(sc, alone)
@@ -307,181 +312,18 @@ def ideal_wrench_scenario(sc: Scenario) -> Scenario:
     return from_dict(data, sc.source + " (ideal wrench)", default_name=sc.name)
 
 
-# --- the compiled loop (chapter 5: UAV leaders, MRP followers) ----------------------------------------
-
-TOWING_FAMILIES = {"mrp_acceleration": 0, "mrp_velocity": 2}  # estimate6 and rate6 without a conversion
+# --- the compiled loop's set-up (mission.towing_loop) --------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
-def _towing_loop(k0, k1, family, centralized, n_sub, dt, dt_c, x, accel, accel_prev, tension, q_prev, est,
-                 ref_sigma, ref_r, lead_rows, foll_rows, P, D_lead, n_c, M, Z, K, g1, g2, e1, e2, k_sum, zeta_sum,
-                 epsilon, ca_zeta, ca_K, ca_zeta_sum, ca_k_sum, ca_D, ca_pc, ca_P, ca_inertia, ca_m, ca_l, ca_scal,
-                 p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, proj_tol, proj_iter,
-                 o_state, o_mrp, o_lw, o_lfb, o_le, o_est, o_fc, o_uav_pos, o_uav_force, o_tension, o_err,
-                 o_luf):  # fmt: skip
-    """Steps k0..k1-1 of ``run_towing_study``'s loop for UAV leaders (the same order of operations; see it
-    for the why); state carried in ``x``, ``accel``, ``accel_prev``, ``tension``, ``q_prev``, ``est``.
-    Returns (-1, 0), or (k, status) when the physics reported ``status`` (sim_bridge.physics.towing) at k."""
-    n_l = lead_rows.shape[0]
-    n_f = foll_rows.shape[0]
-    N = o_state.shape[0]
-    q = np.empty(4)
-    sigma = np.empty(3)
-    R = np.empty((3, 3))
-    nu = np.empty(6)
-    Xi = np.empty((3, 3))
-    Xi_inv = np.empty((3, 3))
-    e_l = np.empty(6)
-    e_rows = np.zeros((n_c, 6))
-    rate_rows = np.zeros((n_c, 6))
-    nd = np.empty((n_c, 6))
-    ndd = np.empty((n_c, 6))
-    out = np.empty((10, n_c, 3))
-    L = np.empty(n_c)
-    new_est = np.empty(est.shape)
-    fb = np.empty((n_l, 6))
-    f_fb = np.empty((n_l, 3))
-    zero3 = np.zeros(3)
-    n_uav = m_u.shape[0]
-    for k in range(k0, k1):
-        measure_into(x, q_prev, k == 0, q, R, sigma, nu)  # lockstep.measure, as the chapter 2-4 loop reads it
-        sx, sy, sz = sigma[0], sigma[1], sigma[2]
-        ss = sx * sx + sy * sy + sz * sz
-        d = 1.0 - ss
-        Xi[0, 0] = 0.25 * (d + 2 * sx * sx)
-        Xi[0, 1] = 0.25 * (2 * (sx * sy - sz))
-        Xi[0, 2] = 0.25 * (2 * (sx * sz + sy))
-        Xi[1, 0] = 0.25 * (2 * (sx * sy + sz))
-        Xi[1, 1] = 0.25 * (d + 2 * sy * sy)
-        Xi[1, 2] = 0.25 * (2 * (sy * sz - sx))
-        Xi[2, 0] = 0.25 * (2 * (sx * sz - sy))
-        Xi[2, 1] = 0.25 * (2 * (sy * sz + sx))
-        Xi[2, 2] = 0.25 * (d + 2 * sz * sz)
-        c = 16.0 / (1.0 + ss) ** 2
-        for a in range(3):
-            for b in range(3):
-                Xi_inv[a, b] = c * Xi[b, a]
-        if k > 0 and n_f > 0:
-            if family == 0:
-                mrp_acceleration_step_kernel(est, g1, k_sum, zeta_sum, epsilon, Xi, Xi_inv, nu, accel, dt_c, new_est)
-                est[:] = new_est
-            else:
-                est[:] = mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
-        for j in range(3):
-            e_l[j] = sigma[j] - ref_sigma[k, j]
-            e_l[3 + j] = x[4 + j] - ref_r[k, j]
-        for i in range(n_l):
-            for j in range(6):
-                e_rows[lead_rows[i], j] = e_l[j]
-                rate_rows[lead_rows[i], j] = nu[j]
-        for i in range(n_f):
-            for j in range(6):
-                e_rows[foll_rows[i], j] = est[i, 6 + j] if family == 2 else est[i, j]
-                rate_rows[foll_rows[i], j] = est[i, j] if family == 2 else nu[j]
-        if centralized:  # Theorem 5-1.1: the true acceleration and its rate from the last two steps
-            for i in range(n_c):
-                for j in range(6):
-                    nd[i, j] = accel[j]
-                    ndd[i, j] = (accel[j] - accel_prev[j]) / dt_c if k > 1 else 0.0
-        uav_pos = x[13 : 13 + 3 * n_uav].reshape((n_uav, 3))
-        uav_vel = x[13 + 3 * n_uav : 13 + 6 * n_uav].reshape((n_uav, 3))
-        cable_commands_kernel(R, sigma, nu, x[4:7].copy(), e_rows, rate_rows, uav_pos.copy(), uav_vel.copy(),
-                               not centralized, nd, ndd, ca_zeta, ca_K, ca_zeta_sum, ca_k_sum, ca_D, ca_pc, ca_P,
-                               ca_inertia, ca_m, ca_l, ca_scal, out, L)  # fmt: skip
-        for i in range(n_c):
-            cs = out[6, i, 0] * out[3, i, 0] + out[6, i, 1] * out[3, i, 1] + out[6, i, 2] * out[3, i, 2]
-            o_err[k, i] = np.degrees(np.arccos(min(max(cs, -1.0), 1.0)))
-        for i in range(n_l):  # the leaders' effort: their cables' force on the payload, and its feedback part
-            r_ = lead_rows[i]
-            for j in range(3):
-                o_lw[k, i, 3 + j] = tension[r_] * out[6, r_, j]
-                o_luf[k, i, j] = out[9, r_, j]
-            fbody = R.T @ o_lw[k, i, 3:]
-            pa = P[r_]
-            o_lw[k, i, 0] = pa[1] * fbody[2] - pa[2] * fbody[1]
-            o_lw[k, i, 1] = pa[2] * fbody[0] - pa[0] * fbody[2]
-            o_lw[k, i, 2] = pa[0] * fbody[1] - pa[1] * fbody[0]
-        if n_l > 0:
-            u = np.empty((n_l, 6))
-            jt = np.empty(3)
-            for a in range(3):
-                jt[a] = e_l[0] * Xi[0, a] + e_l[1] * Xi[1, a] + e_l[2] * Xi[2, a]
-            for i in range(n_l):
-                r_ = lead_rows[i]
-                for j in range(3):
-                    u[i, j] = Z[r_, j] * nu[j] + K[r_, j] * jt[j]
-                    u[i, 3 + j] = Z[r_, 3 + j] * nu[3 + j] + K[r_, 3 + j] * e_l[3 + j]
-                for a in range(6):
-                    acc = 0.0
-                    for b in range(6):
-                        acc += u[i, b] * M[a, b]
-                    fb[i, a] = -acc
-            attachment_forces_kernel(D_lead, R, fb, float(n_c), f_fb)
-            for i in range(n_l):
-                fbody = R.T @ f_fb[i]
-                pa = P[lead_rows[i]]
-                o_lfb[k, i, 0] = pa[1] * fbody[2] - pa[2] * fbody[1]
-                o_lfb[k, i, 1] = pa[2] * fbody[0] - pa[0] * fbody[2]
-                o_lfb[k, i, 2] = pa[0] * fbody[1] - pa[1] * fbody[0]
-                for j in range(3):
-                    o_lfb[k, i, 3 + j] = f_fb[i, j]
-        for i in range(n_f):
-            for j in range(3):
-                o_fc[k, i, j] = tension[foll_rows[i]] * out[6, foll_rows[i], j]
-            o_est[k, i] = est[i]
-        o_state[k] = x[:13]
-        o_mrp[k] = sigma
-        o_le[k] = e_l
-        o_uav_pos[k] = uav_pos
-        o_uav_force[k] = out[9]
-        o_tension[k] = tension
-        if k + 1 < N:
-            y, xdot, ten, _, _, status = towing_rk4_step(x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo,
-                                                      out[9].copy(), zero3, zero3, zero3, dt, n_sub, proj_tol,
-                                                      proj_iter)  # fmt: skip
-            if status != 0:
-                return k, status
-            x[:] = y
-            for j in range(6):
-                accel_prev[j] = accel[j]
-                accel[j] = xdot[7 + j]
-            tension[:] = ten
-    return -1, 0
-
-
-def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
-    """``run_towing_study`` through ``_towing_loop``: the same set-up and outputs as the Python loop."""
+def _observer_args(sc: Scenario, alone: bool, x: Array, n_f: int) -> tuple[tuple, Array]:
+    """The followers' observer as ``towing_loop`` takes it (``obs``) and its initial state."""
     laws = build_laws(believed(sc), alone)
-    lay = agent_layout(sc, alone)
-    model = payload_model(sc, alone)
-    spec = towing_spec(sc, alone, None)
-    n_c = model.attachment_m.shape[0]
-    n_l = sc.agents.n_leaders
-    n_f = 0 if alone else sc.agents.n_followers
     obs = laws.observer
     family = TOWING_FAMILIES[laws.family]
-    P = np.ascontiguousarray(model.attachment_m, dtype=float)
-    dt = sc.rates.physics_dt_s
-    n_sub = sc.rates.physics_steps_per_control
-    dt_c = dt * n_sub
-    n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
-    ca = cable_agents(believed(sc), alone)
-    p = sc.payload
-    q0 = np.array([1.0, 0.0, 0.0, 0.0])
-    om0, v0 = np.array(p.initial_omega_rad_s), np.array(p.initial_velocity_m_s)
-    eta0 = hover_command(ca).reference.eta if n_c else np.zeros((0, 3))
-    uav_pos = P + ca.cable_length_m[:, None] * eta0
-    uav_vel = v0 + cross(om0, P)
-    x = towing.initial_state(spec, q0, np.zeros(3), om0, v0, uav_pos, uav_vel, None)
-    towing.warm_up()
-    t_s = np.arange(n_steps) * dt_c
-    width = 12 if family == 2 else 6
-    est = np.zeros((n_f, width))
-    q_prev = np.zeros(4)
+    est = np.zeros((n_f, 12 if family == 2 else 6))
     if n_f:
         meas, _ = measure(0.0, x[:13], np.zeros(6), None)
         est[:] = obs.init_state(meas, initial_guesses(sc, meas.position_m, meas.nu))
-    ref_sigma, _, ref_r = references(sc, t_s)
     one = np.ones((max(n_f, 1), 6))
     if n_f and family == 2:
         g1, g2, _, _, e1, e2 = obs.kernel_gains(n_f)
@@ -489,10 +331,54 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
         g1, g2, e1, e2 = gain_rows(obs.gamma, n_f), one, one, one
     else:
         g1 = g2 = e1 = e2 = one
-    lead = np.ascontiguousarray(lay.leader_rows, dtype=np.int64)
-    foll = np.ascontiguousarray(lay.follower_rows, dtype=np.int64)
-    D_lead = np.ascontiguousarray(model.distribution_body[lead]) if n_c else np.zeros((0, 3, 6))
-    ca_D, ca_pc, ca_P, ca_inertia, ca_scal = ca.kernel_constants
+    epsilon = float(getattr(obs, "epsilon", 0.0)) if family == 0 and n_f else 0.0
+    k_sum = np.ascontiguousarray(laws.k_sum, dtype=float)
+    zeta_sum = np.ascontiguousarray(laws.zeta_sum, dtype=float)
+    return (family, g1, g2, e1, e2, k_sum, zeta_sum, epsilon), est
+
+
+def _cable_args(sc: Scenario, alone: bool, lead: Array) -> tuple:
+    """The single cables' law constants and the UAV leaders' gains as ``towing_loop`` takes them (``cab``); with
+    no single cable (the winch leader alone) empty arrays of the same kinds, which the loop never reads."""
+    model = payload_model(sc, alone)
+    ca = cable_agents(believed(sc), alone)
+    P = np.ascontiguousarray(model.attachment_m, dtype=float)
+    if P.shape[0]:
+        D_lead = np.ascontiguousarray(model.distribution_body[lead])
+        constants = ca.kernel_constants
+        Z, K = np.ascontiguousarray(ca.zeta), np.ascontiguousarray(ca.K)
+        rows = (ca.zeta, ca.K, ca.zeta_sum, ca.k_sum)
+        per_uav = (ca.uav_mass_kg, ca.cable_length_m)
+    else:
+        D_lead, Z = np.zeros((0, 3, 6)), np.zeros((0, 6))
+        constants = (D_lead, np.zeros((0, 3)), np.zeros((0, 3)), np.eye(3), np.zeros(7))
+        K, rows, per_uav = Z, (Z, Z, np.zeros(6), np.zeros(6)), (np.zeros(0), np.zeros(0))
+    ca_D, ca_pc, ca_P, ca_inertia, ca_scal = constants
+    M = np.ascontiguousarray(model.mass_tensor)
+    return (sc.cables.law == "centralized", P, D_lead, M, Z, K, *rows, ca_D, ca_pc, ca_P, ca_inertia, *per_uav,
+            ca_scal)  # fmt: skip
+
+
+def _winch_args(winch: WinchLeaderLaw | None, ref_R: Array) -> tuple:
+    """The winch leader as ``towing_loop`` takes it (``winch``): its body, gains and the IKP solution of every
+    distinct reference (solved here, before the clock, as the Python loop's ``WinchLeaderLaw.ikp`` caches them)."""
+    n = ref_R.shape[0]
+    if winch is None:
+        z3, z33 = np.zeros((1, 3)), np.zeros((1, 3, 3))
+        return (False, np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(8), np.zeros(n, np.int64), z3, z3, z33, z3, z33)
+    index, sols = np.empty(n, np.int64), {}
+    for k in range(n):
+        sol = winch.ikp(ref_R[k])
+        index[k] = sols.setdefault(id(sol), (len(sols), sol))[0]
+    rows = [sol for _, sol in sols.values()]
+    R_l_des = np.array([leader_reference(sol, np.zeros(3))[1] for sol in rows])
+    return (True, np.ascontiguousarray(winch.body.attach_leader_m), np.ascontiguousarray(winch.body.attach_payload_m),
+            winch.kernel_gains, index, np.array([s.cable_lengths_m for s in rows]),
+            np.array([s.tensions_N for s in rows]), np.ascontiguousarray([s.cable_dirs for s in rows]),
+            np.array([s.offset_m for s in rows]), R_l_des)  # fmt: skip
+
+
+def _compiled_outputs(n_steps: int, n_l: int, n_f: int, n_c: int, width: int, winch: bool) -> dict[str, Array]:
     out = {
         "state": np.empty((n_steps, 13)), "mrp": np.empty((n_steps, 3)), "lw": np.zeros((n_steps, n_l, 6)),
         "lfb": np.zeros((n_steps, n_l, 6)), "le": np.empty((n_steps, 6)), "est": np.empty((n_steps, n_f, width)),
@@ -500,36 +386,60 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
         "uav_force": np.empty((n_steps, n_c, 3)), "tension": np.empty((n_steps, n_c)),
         "cable_err_deg": np.empty((n_steps, n_c)), "leader_uav_force": np.zeros((n_steps, n_l, 3)),
     }  # fmt: skip
-    p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo = spec.kernel_args
-    args = (family, sc.cables.law == "centralized", n_sub, dt, dt_c, x, np.zeros(6), np.zeros(6), np.zeros(n_c),
-            q_prev, est, ref_sigma, ref_r, lead, foll, P, D_lead, n_c, np.ascontiguousarray(model.mass_tensor),
-            np.ascontiguousarray(ca.zeta), np.ascontiguousarray(ca.K), g1, g2, e1, e2,
-            np.ascontiguousarray(laws.k_sum, dtype=float), np.ascontiguousarray(laws.zeta_sum, dtype=float),
-            float(getattr(obs, "epsilon", 0.0)) if family == 0 and n_f else 0.0,
-            ca.zeta, ca.K, ca.zeta_sum, ca.k_sum, ca_D, ca_pc, ca_P, ca_inertia, ca.uav_mass_kg, ca.cable_length_m,
-            ca_scal, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, float(spec.projection_tol),
-            towing.PROJECTION_MAX_ITER, out["state"], out["mrp"], out["lw"], out["lfb"], out["le"], out["est"],
-            out["fc"], out["uav_pos"], out["uav_force"], out["tension"], out["cable_err_deg"],
-            out["leader_uav_force"])  # fmt: skip
-    _towing_loop(0, 0, *args)  # compile or load from numba's cache before the clock starts
+    rows = n_steps if winch else 1  # without a winch leader the loop writes none of its series
+    out |= {"winch_tension": np.empty((rows, 3)), "winch_length_error": np.empty((rows, 3)),
+            "leader_body_pose": np.empty((rows, 7))}  # fmt: skip
+    return out
+
+
+def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
+    """``run_towing_study`` through ``towing_loop``: the same set-up and outputs as the Python loop."""
+    lay = agent_layout(sc, alone)
+    model = payload_model(sc, alone)
+    winch = build_winch_leader(sc, alone) if sc.agents.leader_kind == "winch" else None
+    spec = towing_spec(sc, alone, winch)
+    n_c = model.attachment_m.shape[0]
+    n_f = 0 if alone else sc.agents.n_followers
+    dt, n_sub = sc.rates.physics_dt_s, sc.rates.physics_steps_per_control
+    dt_c = dt * n_sub
+    n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
+    ca = cable_agents(believed(sc), alone)
+    p = sc.payload
+    om0, v0 = np.array(p.initial_omega_rad_s), np.array(p.initial_velocity_m_s)
+    eta0 = hover_command(ca).reference.eta if n_c else np.zeros((0, 3))
+    uav_pos = model.attachment_m + ca.cable_length_m[:, None] * eta0
+    uav_vel = v0 + cross(om0, model.attachment_m)
+    leader_state = winch.initial_state(v0) if winch is not None else None
+    x = towing.initial_state(spec, np.array([1.0, 0, 0, 0]), np.zeros(3), om0, v0, uav_pos, uav_vel, leader_state)
+    t_s = np.arange(n_steps) * dt_c
+    obs, est = _observer_args(sc, alone, x, n_f)
+    ref_sigma, ref_R, ref_r = references(sc, t_s)
+    lead = np.ascontiguousarray(lay.leader_rows, dtype=np.int64)
+    rows = (lead, np.ascontiguousarray(lay.follower_rows, dtype=np.int64))
+    n_l = sc.agents.n_leaders if (winch is not None or sc.agents.leader_kind == "uav") else 0
+    out = _compiled_outputs(n_steps, n_l, n_f, n_c, est.shape[1], winch is not None)
+    names = ("state", "mrp", "lw", "lfb", "le", "est", "fc", "uav_pos", "uav_force", "tension", "cable_err_deg",
+             "leader_uav_force", "winch_tension", "winch_length_error", "leader_body_pose")  # fmt: skip
+    phys = (n_sub, dt, *spec.kernel_args, float(spec.projection_tol), towing.PROJECTION_MAX_ITER)
+    args = (x, np.zeros(6), np.zeros(6), np.zeros(n_c), np.zeros(4), est, ref_sigma, ref_r, dt_c, rows, obs,
+            _cable_args(sc, alone, lead), _winch_args(winch, ref_R), phys, tuple(out[k] for k in names))  # fmt: skip
+    towing_loop(0, 0, *args)  # compile or load from numba's cache before the clock starts
     wall0 = time.perf_counter()
     bounds = np.linspace(0, n_steps, min(CHUNKS, n_steps) + 1).round().astype(int)
     for k0, k1 in zip(bounds[:-1], bounds[1:], strict=True):
-        _, status = _towing_loop(int(k0), int(k1), *args)
-        towing._raise_status(status)
+        _, status = towing_loop(int(k0), int(k1), *args)
+        raise_status(status)
         if progress:
             done = 100.0 * k1 / n_steps
             log.info("%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)", sc.name, " benchmark" * alone, done,
                      t_s[k1 - 1], sc.scenario.duration_s, time.perf_counter() - wall0)  # fmt: skip
-    est_out = obs.estimate6(out["est"]) if n_f else np.empty((n_steps, 0, 6))
+    est_out = build_laws(believed(sc), alone).observer.estimate6(out["est"]) if n_f else np.empty((n_steps, 0, 6))
     wall = time.perf_counter() - wall0
-    towed = TowingSeries(attach_m=model.attachment_m, **{k: out[k] for k in _SERIES})
+    winch_series = {k: out[k] for k in _WINCH_SERIES} if winch is not None else {}
+    towed = TowingSeries(attach_m=model.attachment_m, **{k: out[k] for k in _SERIES}, **winch_series)
     return StudyResult(
         scenario=sc, alone=alone, t_s=t_s, state=out["state"], mrp=out["mrp"],
         ref=np.concatenate([ref_sigma, ref_r], axis=-1), leader_wrench=out["lw"], leader_feedback=out["lfb"],
         leader_error6=out["le"], estimates=np.ascontiguousarray(est_out), follower_command=out["fc"], wall_s=wall,
         model=model, towing=towed,
     )  # fmt: skip
-
-
-flush_if_kernels_changed(_towing_loop, (consensus, wrench, agents_towing, towing, lockstep))

@@ -1,6 +1,6 @@
 """The compiled attitude math exists where the kernels need it -- the payload estimator (agents/estimation.py),
 the cable law (agents/laws/towing.py), the consensus observers (agents/laws/consensus.py), the towing physics
-(sim_bridge/physics/towing.py) and the JSBSim bridge (sim_bridge/physics/jsbsim_vehicle.py) -- beside the one
+(sim_bridge/physics/towing_kernels.py) and the JSBSim bridge (sim_bridge/physics/jsbsim_vehicle.py) -- beside the one
 reference, towline.attitude (itself tested against the thesis' identities in tests/test_attitude.py).  Every copy
 must agree with the reference on the same inputs (issue 17): random quaternions, rotation vectors (large, small
 and within the small-angle series) and MRPs.
@@ -18,8 +18,7 @@ import pytest
 from agents import estimation
 from agents.laws import consensus
 from agents.laws import towing as law_towing
-from sim_bridge.physics import jsbsim_vehicle
-from sim_bridge.physics import towing as physics_towing
+from sim_bridge.physics import jsbsim_vehicle, towing_kernels
 from towline import attitude
 
 TOL = 1e-12
@@ -70,10 +69,10 @@ def test_the_physics_rotation_and_quaternion_rate_are_the_reference():
     out = np.zeros(5)
     for q in _quats():
         scaled = np.concatenate([[9.0], q * 1.001])  # at an offset in the state, 0.1 % off the unit norm
-        physics_towing._quat_to_rot(scaled, 1, R)
+        towing_kernels.quat_to_rot(scaled, 1, R)
         np.testing.assert_allclose(R, attitude.quat_to_dcm(q), atol=TOL, rtol=0)
         om = RNG.normal(size=3)
-        physics_towing._quat_dot(np.concatenate([[0.0], q]), 1, om, out)
+        towing_kernels.quat_dot(np.concatenate([[0.0], q]), 1, om, out)
         np.testing.assert_allclose(out[1:], 0.5 * attitude.quat_multiply(q, np.concatenate([[0.0], om])),
                                    atol=TOL, rtol=0)  # fmt: skip
 

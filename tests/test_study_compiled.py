@@ -9,13 +9,16 @@ import pytest
 
 from agents.laws.consensus import (
     GeometricState,
+    Reference,
     geometric_inputs_kernel,
     geometric_step_kernel,
     jt_rows_kernel,
     mrp_acceleration_step_kernel,
     ndi_velocity_rk4_kernel,
 )
+from agents.laws.ikp import leader_reference
 from agents.laws.setup import build_laws, payload_model
+from agents.laws.winch import WINCH_KERNEL_ROWS, LeaderBodyState, build_winch_leader, winch_command_kernel
 from agents.laws.wrench import (
     ControlInputs,
     attachment_forces,
@@ -28,6 +31,7 @@ from agents.laws.wrench import (
 )
 from mission.catalog import load_scenario
 from mission.study import run_study
+from mission.towing_study import compiles
 from towline.attitude import axis_angle_to_dcm, dcm_to_mrp, dcm_to_mrp_batch, quat_to_dcm, quat_to_mrp, so3_exp
 from towline.measurement import PayloadMeasurement
 
@@ -217,9 +221,83 @@ def test_compiled_towing_study_is_the_python_loop(name, extra, alone):
             np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-10 * max(1.0, scale), err_msg=f)
 
 
-def test_the_winch_leader_keeps_the_python_loop():
-    """Chapter 6's winch leader (a law of its own, not compiled) runs the step-by-step loop either way."""
-    sc = load_scenario("ch6_single_leader", ["scenario.duration_s=0.2"])
+def winch_kernel_command(law, meas, x_l: np.ndarray, ref: Reference) -> dict:
+    """``winch_command_kernel`` on the inputs ``WinchLeaderLaw.command`` reads, its rows by name."""
+    sol = law.ikp(ref.R)
+    r_l_des, R_l_des = leader_reference(sol, ref.r)
+    out = np.empty((8, 3))
+    b = law.body
+    winch_command_kernel(meas.R, meas.position_m, meas.omega_rad_s, meas.velocity_m_s, x_l, b.attach_leader_m,
+                         b.attach_payload_m, sol.cable_lengths_m, sol.tensions_N, sol.cable_dirs, r_l_des, R_l_des,
+                         law.kernel_gains, out)  # fmt: skip
+    return dict(zip(WINCH_KERNEL_ROWS, out, strict=True))
+
+
+@pytest.mark.parametrize("name", ["ch6_single_leader", "ch6_single_leader_ten_followers"])
+def test_winch_kernel_is_the_winch_law(name):
+    """``winch_command_kernel`` (the study's compiled loop) against ``WinchLeaderLaw.command`` (the SITL winch
+    agent's law) on the same random payload measurements, leader states and references: every WinchCommand field
+    to 1e-12.  The leader's velocities are spread so that some winch commands come out negative (the clipped
+    branch of the wrenches) and some positive."""
+    rng = np.random.default_rng(18)
+    sc = load_scenario(name)
+    law = build_winch_leader(sc)
+    signs = set()
+    for _ in range(6):
+        ref_R = axis_angle_to_dcm(rng.normal(size=3), np.radians(rng.uniform(0.0, 30.0)))
+        ref = Reference(dcm_to_mrp(ref_R), ref_R, rng.normal(size=3))
+        meas = random_measurement(rng)
+        x_l = law.initial_state(rng.normal(size=3))
+        x_l[:4] = rng.normal(size=4)
+        x_l[:4] /= np.linalg.norm(x_l[:4])
+        x_l[4:7] += meas.position_m + 0.3 * rng.normal(size=3)
+        x_l[7:10] = rng.normal(size=3)
+        x_l[10:13] = meas.velocity_m_s + 2.0 * rng.normal(size=3)  # k_d |rho_dot| ~ 50 N against ~10-100 N
+        cmd = law.command(LeaderBodyState(x_l[:4], x_l[4:7], x_l[7:10], x_l[10:13]), meas, ref)
+        signs |= set(np.sign(cmd.tension_N))
+        got = winch_kernel_command(law, meas, x_l, ref)
+        close(got["force_N"], cmd.force_N)
+        close(got["torque_Nm"], cmd.torque_Nm)
+        close(got["tension_N"], cmd.tension_N)
+        close(np.concatenate([got["payload_torque"], got["payload_force"]]), cmd.payload_wrench)
+        close(np.concatenate([got["feedback_torque"], got["feedback_force"]]), cmd.payload_feedback_wrench)
+        close(got["length_error_m"], cmd.length_error_m)
+    assert {-1.0, 1.0} <= signs, "both sides of the winch's clipping exercised"
+
+
+@pytest.mark.parametrize(
+    "name, extra",
+    [
+        ("ch6_single_leader", []),
+        ("ch6_single_leader_ten_followers", []),
+        ("ch6_single_leader_ten_followers", ["law.family='mrp_acceleration'", "model_error.mass_scale=1.1"]),
+    ],
+)
+@pytest.mark.parametrize("alone", [False, True])
+def test_compiled_winch_study_is_the_python_loop(name, extra, alone):
+    """Chapter 6's winch leader through the compiled loop against the step-by-step Python loop (its per-agent
+    laws), as the chapter 5 studies above, the winch's own series included."""
+    sc = load_scenario(name, ["scenario.duration_s=1.2", "reference.step_time_s=0.4", *extra])
+    assert compiles(sc, alone)
+    a = run_study(sc, alone, progress=False, compiled=True)
+    b = run_study(sc, alone, progress=False, compiled=False)
+    series_a, series_b = a.towing.series(), b.towing.series()
+    assert series_a.keys() == series_b.keys() and "winch_tension" in series_b
+    pairs = [(f, getattr(a, f), getattr(b, f)) for f in SERIES] + [(f, series_a[f], series_b[f]) for f in series_b]
+    for f, x, y in pairs:
+        assert x.shape == y.shape, f
+        scale = float(np.max(np.abs(y))) if y.size else 1.0
+        # as for chapter 5 above (cable_err_deg: an arccos near 1, compared absolutely)
+        if f == "cable_err_deg":
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-6, err_msg=f)
+        else:
+            np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-10 * max(1.0, scale), err_msg=f)
+
+
+def test_the_winch_mrp_torque_law_keeps_the_python_loop():
+    """The winch's MRP torque law (B-95) has no kernel: ``compiles`` says so and the study runs the Python loop."""
+    sc = load_scenario("ch6_single_leader", ["scenario.duration_s=0.2", "winch_leader.torque_law='mrp'"])
+    assert not compiles(sc)
     a = run_study(sc, progress=False, compiled=True)
     b = run_study(sc, progress=False, compiled=False)
     np.testing.assert_array_equal(a.state, b.state)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from agents.laws.consensus import Reference
@@ -111,6 +112,59 @@ class WinchLeaderLaw:
         fb = f_cab - f_des
         feedback = np.concatenate([cross(p_o, fb @ R_o).sum(0), fb.sum(0)])
         return WinchCommand(force, torque, lam, wrench, feedback, L - sol.cable_lengths_m)
+
+    @property
+    def kernel_gains(self) -> Array:
+        """The gains as ``winch_command_kernel`` takes them: (8,) [k_p, k_d, K, k, zeta, beta,
+        m_l + the payload share (kg), g (m/s^2)]."""
+        m = self.body.mass_kg + self.payload_mass_share_kg
+        return np.array([self.k_p, self.k_d, self.K, self.k, self.zeta, self.beta, m, self.gravity_m_s2])
+
+
+WINCH_KERNEL_ROWS = ("force_N", "torque_Nm", "tension_N", "payload_torque", "payload_force", "feedback_torque",
+                     "feedback_force", "length_error_m")  # fmt: skip
+
+
+@njit(cache=True, error_model="numpy")
+def winch_command_kernel(R_o, r_o, omega_o, v_o, x_l, p_l, p_o, l_des, t_des, dirs_des, r_l_des, R_l_des, gains, out):
+    """``WinchLeaderLaw.command`` (6-14, 6-15, 6-16 geometric) compiled, for the lockstep study's loop; a test holds
+    the two equal (1e-12) on the same inputs.  Payload: ``R_o`` (3, 3) body -> world, ``r_o`` m world, ``omega_o``
+    rad/s body, ``v_o`` m/s world; the leader's own state ``x_l`` (13,) [q w x y z, r, Omega body, v]; the body's
+    cable points ``p_l``, ``p_o`` (3, 3) (``LeaderBodySpec``); the IKP solution of the reference: lengths
+    ``l_des`` (3,) m, tensions ``t_des`` (3,) N, directions ``dirs_des`` (3, 3) rows, world; ``r_l_des`` (3,),
+    ``R_l_des`` (3, 3) (``leader_reference``); ``gains`` (``kernel_gains``).  Writes ``out`` (8, 3), the rows
+    named by ``WINCH_KERNEL_ROWS``: WinchCommand's fields, its wrenches split in torque (body) and force (world)."""
+    k_p, k_d, K, k, zeta, beta, m, g = gains[0], gains[1], gains[2], gains[3], gains[4], gains[5], gains[6], gains[7]
+    w, qx, qy, qz = x_l[0], x_l[1], x_l[2], x_l[3]
+    R_l = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - w * qz), 2 * (qx * qz + w * qy)],
+                    [2 * (qx * qy + w * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - w * qx)],
+                    [2 * (qx * qz - w * qy), 2 * (qy * qz + w * qx), 1 - 2 * (qx * qx + qy * qy)]])  # fmt: skip
+    r_l, om_l, v_l = x_l[4:7], x_l[7:10], x_l[10:13]
+    wo, wl = R_o @ omega_o, R_l @ om_l  # the bodies' rates in world axes (winch_geometry)
+    out[:] = 0.0
+    static = np.zeros(3)
+    for j in range(3):
+        po_w, pl_w = R_o @ p_o[j], R_l @ p_l[j]
+        rho = (r_l + pl_w) - (r_o + po_w)  # 6-1
+        L = np.sqrt(rho[0] * rho[0] + rho[1] * rho[1] + rho[2] * rho[2])
+        rho_bar = rho / max(L, 1e-12)
+        rho_dot = (v_l + np.cross(wl, pl_w)) - (v_o + np.cross(wo, po_w))
+        lam = k_p * (L - l_des[j]) + t_des[j] + k_d * (rho_dot[0] * rho_bar[0] + rho_dot[1] * rho_bar[1]
+                                                       + rho_dot[2] * rho_bar[2])  # 6-14  # fmt: skip
+        out[2, j] = lam
+        out[7, j] = L - l_des[j]
+        f_cab = rho_bar * max(lam, 0.0)  # a winch cannot push
+        f_des = dirs_des[j] * t_des[j]
+        static += np.cross(p_l[j], R_l.T @ f_des)
+        out[3] += np.cross(p_o[j], R_o.T @ f_cab)
+        out[4] += f_cab
+        out[5] += np.cross(p_o[j], R_o.T @ (f_cab - f_des))
+        out[6] += f_cab - f_des
+    out[0] = -beta * v_l - K * (r_l - r_l_des)  # 6-15
+    out[0, 2] -= m * g
+    A = R_l_des.T @ R_l  # 6-16, geometric: P_a{R_l,des^T R_l}^V
+    att = 0.5 * np.array([A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1]])
+    out[1] = static - zeta * om_l - k * att
 
 
 class LeaderBodyState(NamedTuple):

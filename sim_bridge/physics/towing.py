@@ -54,718 +54,40 @@ timing excludes compilation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from functools import cached_property
+from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
-from towline.arrays import check_inertia, frozen_array
+from sim_bridge.physics.towing_kernels import (
+    derivative_once,
+    elastic_once,
+    project_once,
+    raise_status,
+    towing_rk4_step,
+)
+from sim_bridge.physics.towing_spec import (
+    BODY_STATE_SIZE,
+    CABLE_MODELS,
+    PROJECTION_MAX_ITER,
+    TowingLayout,
+    TowingSpec,
+    TowingState,
+    layout,
+    unpack,
+)
+from towline.arrays import frozen_array
 from towline.attitude import quat_to_dcm
 from towline.payload import PayloadModel
 from towline.winch_geometry import LeaderBodySpec, winch_geometry
 
 Array = NDArray[np.float64]
 
-BODY_STATE_SIZE = 13  # [q (4), r (3), Omega (3), v (3)], the layout of sim_bridge.physics.rigid_body
-CABLE_MODELS = ("rigid", "elastic")
-PROJECTION_MAX_ITER = 50  # Newton converges quadratically: 0-2 iterations are typical, 50 means "did not converge"
-
-# status codes returned by the kernels
-_OK = 0
-_SINGULAR = 1  # J M^-1 J^T not positive definite: a rigid cable of zero length
-_NONFINITE = 2  # the state became inf/NaN: the step is too large for the stiffness, or the inputs are not finite
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Specification
-# ----------------------------------------------------------------------------------------------------------------
-
-
-def _damping_matrix(d, name: str) -> Array:
-    d = np.asarray(d, dtype=np.float64)
-    if d.shape == (3,):
-        d = np.diag(d)
-    return frozen_array(d, (3, 3), name)
-
-
-def _no_damping() -> tuple:
-    return (np.zeros(3), np.zeros(3))
-
-
-@dataclass(frozen=True, eq=False)
-class TowingSpec:
-    """Parameters of the towing multibody system.
-
-    payload          the rigid payload; ``payload.attachment_m`` (n, 3) are where the n single-cable UAVs attach
-                     (n may be 0: a payload towed by the leader body alone)
-    uav_mass_kg      (n,) kg, the point-mass UAVs
-    cable_length_m   (n,) m, rigid length / elastic rest length
-    cable_model      ``"rigid"`` (App. C-3 constraints) or ``"elastic"`` (pull-only spring-dampers)
-    stiffness_N_m    elastic: spring constant of each cable, N/m
-    damping_N_s_m    elastic: damper, N s/m, acts only while taut
-    payload_damping  (Lambda_Omega, Lambda_r) of 6-13, each (3,) (a diagonal) or (3, 3), stored as read-only
-                     (3, 3): torque ``-Lambda_Omega Omega`` in body axes (N m), force ``-Lambda_r v`` in world axes (N)
-    leader           the chapter 6 leader body, or None
-    projection_tol   rigid: the coordinate projection is iterated until ``max_i | |d_i| - l_i | < tol`` (m)
-    """
-
-    payload: PayloadModel
-    uav_mass_kg: Array
-    cable_length_m: Array
-    cable_model: str = "rigid"
-    stiffness_N_m: float = 2e4
-    damping_N_s_m: float = 50.0
-    payload_damping: tuple = field(default_factory=_no_damping)
-    leader: LeaderBodySpec | None = None
-    projection_tol: float = 1e-10
-
-    def __post_init__(self) -> None:
-        p = np.asarray(self.payload.attachment_m, dtype=np.float64)
-        if p.ndim != 2 or p.shape[1] != 3:
-            raise ValueError(f"payload.attachment_m must have shape (n, 3), got {p.shape}")
-        n = p.shape[0]
-        object.__setattr__(self, "uav_mass_kg", frozen_array(self.uav_mass_kg, (n,), "uav_mass_kg"))
-        object.__setattr__(self, "cable_length_m", frozen_array(self.cable_length_m, (n,), "cable_length_m"))
-        if np.any(self.uav_mass_kg <= 0.0):
-            raise ValueError("uav_mass_kg must be positive")
-        if np.any(self.cable_length_m <= 0.0):
-            raise ValueError("cable_length_m must be positive")
-        if self.cable_model not in CABLE_MODELS:
-            raise ValueError(f"cable_model must be one of {CABLE_MODELS}, got {self.cable_model!r}")
-        if not (self.stiffness_N_m > 0.0 and np.isfinite(self.stiffness_N_m)):
-            raise ValueError(f"stiffness_N_m must be positive, got {self.stiffness_N_m}")
-        if not (self.damping_N_s_m >= 0.0 and np.isfinite(self.damping_N_s_m)):
-            raise ValueError(f"damping_N_s_m must be >= 0, got {self.damping_N_s_m}")
-        if not (self.projection_tol > 0.0):
-            raise ValueError(f"projection_tol must be positive, got {self.projection_tol}")
-        if len(self.payload_damping) != 2:
-            raise ValueError("payload_damping must be (Lambda_Omega, Lambda_r)")
-        object.__setattr__(
-            self,
-            "payload_damping",
-            (
-                _damping_matrix(self.payload_damping[0], "payload_damping[0] (Lambda_Omega)"),
-                _damping_matrix(self.payload_damping[1], "payload_damping[1] (Lambda_r)"),
-            ),
-        )
-        if not (self.payload.mass_kg > 0.0):
-            raise ValueError("payload mass_kg must be positive")
-        check_inertia(np.asarray(self.payload.inertia_kgm2, dtype=np.float64), "payload inertia_kgm2")
-
-    @property
-    def n(self) -> int:
-        """Number of single-cable UAVs."""
-        return int(self.uav_mass_kg.shape[0])
-
-    @property
-    def rigid(self) -> bool:
-        return self.cable_model == "rigid"
-
-    @property
-    def gravity_m_s2(self) -> float:
-        return float(self.payload.gravity_m_s2)
-
-    @cached_property
-    def kernel_args(self) -> tuple:
-        """The parameters as the compiled kernels take them (built once per spec)."""
-        Io = np.ascontiguousarray(self.payload.inertia_kgm2, dtype=np.float64)
-        mats = np.zeros((6, 3, 3))
-        mats[0] = Io
-        mats[1] = np.linalg.inv(Io)
-        mats[2] = self.payload_damping[0]
-        mats[3] = self.payload_damping[1]
-        wl = np.zeros((3, 3))
-        wo = np.zeros((3, 3))
-        ml = 1.0
-        if self.leader is not None:
-            mats[4] = self.leader.inertia_kgm2
-            mats[5] = np.linalg.inv(self.leader.inertia_kgm2)
-            wl[:] = self.leader.attach_leader_m
-            wo[:] = self.leader.attach_payload_m
-            ml = self.leader.mass_kg
-        else:
-            mats[4] = mats[5] = np.eye(3)
-        scal = np.array(
-            [self.payload.mass_kg, self.payload.gravity_m_s2, self.stiffness_N_m, self.damping_N_s_m, ml],
-            dtype=np.float64,
-        )
-        p = np.ascontiguousarray(self.payload.attachment_m, dtype=np.float64).reshape(self.n, 3)
-        return (
-            p,
-            np.ascontiguousarray(self.uav_mass_kg),
-            np.ascontiguousarray(self.cable_length_m),
-            mats,
-            scal,
-            self.rigid,
-            self.leader is not None,
-            wl,
-            wo,
-        )
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# State layout
-# ----------------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TowingLayout:
-    """Where each part lives in the flat state vector (see the module docstring)."""
-
-    n: int
-    has_leader: bool
-    size: int
-    payload: slice
-    payload_q: slice
-    payload_r: slice
-    payload_omega: slice
-    payload_v: slice
-    uav_pos: slice  # reshape (n, 3)
-    uav_vel: slice  # reshape (n, 3)
-    leader: slice | None
-    leader_q: slice | None
-    leader_r: slice | None
-    leader_omega: slice | None
-    leader_v: slice | None
-
-
-def layout(spec: TowingSpec) -> TowingLayout:
-    """Slices into the state of ``spec`` (and ``n``, ``size``)."""
-    n = spec.n
-    lo = BODY_STATE_SIZE + 6 * n
-    has = spec.leader is not None
-
-    def body(o):
-        return slice(o, o + 13), slice(o, o + 4), slice(o + 4, o + 7), slice(o + 7, o + 10), slice(o + 10, o + 13)
-
-    pl = body(0)
-    ll = body(lo) if has else (None,) * 5
-    return TowingLayout(
-        n=n,
-        has_leader=has,
-        size=lo + (BODY_STATE_SIZE if has else 0),
-        payload=pl[0],
-        payload_q=pl[1],
-        payload_r=pl[2],
-        payload_omega=pl[3],
-        payload_v=pl[4],
-        uav_pos=slice(13, 13 + 3 * n),
-        uav_vel=slice(13 + 3 * n, 13 + 6 * n),
-        leader=ll[0],
-        leader_q=ll[1],
-        leader_r=ll[2],
-        leader_omega=ll[3],
-        leader_v=ll[4],
-    )
-
-
-@dataclass(frozen=True)
-class TowingState:
-    """Named views into a flat state (writing into them writes the state). Leader fields are None without one."""
-
-    payload_q: Array  # (4,) w, x, y, z, payload body -> world
-    payload_r: Array  # (3,) m, CoG, world NED
-    payload_omega: Array  # (3,) rad/s, body
-    payload_v: Array  # (3,) m/s, CoG, world
-    uav_pos: Array  # (n, 3) m, world
-    uav_vel: Array  # (n, 3) m/s, world
-    leader_q: Array | None
-    leader_r: Array | None
-    leader_omega: Array | None
-    leader_v: Array | None
-
-
-def unpack(spec: TowingSpec, x: Array) -> TowingState:
-    """Named views of the flat state ``x`` of ``spec``."""
-    L = layout(spec)
-    if x.shape != (L.size,):
-        raise ValueError(f"state must have shape ({L.size},), got {x.shape}")
-    lead = (
-        (x[L.leader_q], x[L.leader_r], x[L.leader_omega], x[L.leader_v]) if L.has_leader else (None, None, None, None)
-    )
-    return TowingState(
-        x[L.payload_q],
-        x[L.payload_r],
-        x[L.payload_omega],
-        x[L.payload_v],
-        x[L.uav_pos].reshape(L.n, 3),
-        x[L.uav_vel].reshape(L.n, 3),
-        *lead,
-    )
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Compiled kernels
-# ----------------------------------------------------------------------------------------------------------------
-
-# numpy's floating-point error model: a diverging state becomes inf/NaN (reported as _NONFINITE) instead of raising
-# ZeroDivisionError from inside the kernel, and divisions need no zero checks
-_kernel = njit(cache=True, error_model="numpy")
-
-
-@_kernel
-def _quat_to_rot(x, o, R):
-    """R(q) of the quaternion at ``x[o:o+4]``, scaled by 1/|q|^2 so it stays orthogonal between normalisations."""
-    w, a, b, c = x[o], x[o + 1], x[o + 2], x[o + 3]
-    s = 2.0 / (w * w + a * a + b * b + c * c)
-    R[0, 0] = 1.0 - s * (b * b + c * c)
-    R[0, 1] = s * (a * b - w * c)
-    R[0, 2] = s * (a * c + w * b)
-    R[1, 0] = s * (a * b + w * c)
-    R[1, 1] = 1.0 - s * (a * a + c * c)
-    R[1, 2] = s * (b * c - w * a)
-    R[2, 0] = s * (a * c - w * b)
-    R[2, 1] = s * (b * c + w * a)
-    R[2, 2] = 1.0 - s * (a * a + b * b)
-
-
-@_kernel
-def _quat_dot(x, o, om, out):
-    """q_dot = q * (0, Omega) / 2 for the quaternion at ``x[o:o+4]``."""
-    w, a, b, c = x[o], x[o + 1], x[o + 2], x[o + 3]
-    out[o] = 0.5 * (-a * om[0] - b * om[1] - c * om[2])
-    out[o + 1] = 0.5 * (w * om[0] + b * om[2] - c * om[1])
-    out[o + 2] = 0.5 * (w * om[1] - a * om[2] + c * om[0])
-    out[o + 3] = 0.5 * (w * om[2] + a * om[1] - b * om[0])
-
-
-@_kernel
-def _normalise_quat(y, o):
-    qn = np.sqrt(y[o] * y[o] + y[o + 1] * y[o + 1] + y[o + 2] * y[o + 2] + y[o + 3] * y[o + 3])
-    for k in range(4):
-        y[o + k] /= qn
-
-
-@_kernel
-def _cross(a, b, out):
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-
-
-@_kernel
-def _chol_solve(A, b, n, sol):
-    """Solve A sol = b for SPD A (n, n) by Cholesky; A is overwritten by its factor. False if not SPD."""
-    for j in range(n):
-        d = A[j, j]
-        for k in range(j):
-            d -= A[j, k] * A[j, k]
-        if not d > 0.0:
-            return False
-        d = np.sqrt(d)
-        A[j, j] = d
-        for i in range(j + 1, n):
-            t = A[i, j]
-            for k in range(j):
-                t -= A[i, k] * A[j, k]
-            A[i, j] = t / d
-    for i in range(n):
-        t = b[i]
-        for k in range(i):
-            t -= A[i, k] * sol[k]
-        sol[i] = t / A[i, i]
-    for i in range(n - 1, -1, -1):
-        t = sol[i]
-        for k in range(i + 1, n):
-            t -= A[k, i] * sol[k]
-        sol[i] = t / A[i, i]
-    return True
-
-
-@_kernel
-def _cable_geometry(x, n, p_o, R, Rp, s):
-    """Lever arms ``Rp_i = R_o p_i`` (world) and ``s_i = r_o + R_o p_i - r_i`` (= -d_i, the C-4 vector)."""
-    for i in range(n):
-        for a in range(3):
-            Rp[i, a] = R[a, 0] * p_o[i, 0] + R[a, 1] * p_o[i, 1] + R[a, 2] * p_o[i, 2]
-            s[i, a] = x[4 + a] + Rp[i, a] - x[13 + 3 * i + a]
-
-
-@_kernel
-def _constraint_matrix(n, p_o, m_u, Io_inv, m_o, R, s, gb, hb, A):
-    """J M^-1 J^T of C-5 for the stacked constraints.  Row i of J is
-    ``[g_i^T (Omega_o), s_i^T (v_o), -s_i^T (v_i)]`` with ``g_i = p_i x (R_o^T s_i) = (-R_o p~_i)^T s_i``;
-    ``h_i = I_o^-1 g_i`` is the rotational part of ``M^-1 J_i^T``."""
-    for i in range(n):
-        t0 = R[0, 0] * s[i, 0] + R[1, 0] * s[i, 1] + R[2, 0] * s[i, 2]
-        t1 = R[0, 1] * s[i, 0] + R[1, 1] * s[i, 1] + R[2, 1] * s[i, 2]
-        t2 = R[0, 2] * s[i, 0] + R[1, 2] * s[i, 1] + R[2, 2] * s[i, 2]
-        gb[i, 0] = p_o[i, 1] * t2 - p_o[i, 2] * t1
-        gb[i, 1] = p_o[i, 2] * t0 - p_o[i, 0] * t2
-        gb[i, 2] = p_o[i, 0] * t1 - p_o[i, 1] * t0
-        for a in range(3):
-            hb[i, a] = Io_inv[a, 0] * gb[i, 0] + Io_inv[a, 1] * gb[i, 1] + Io_inv[a, 2] * gb[i, 2]
-    inv_mo = 1.0 / m_o
-    for i in range(n):
-        for j in range(i + 1):
-            v = (gb[i, 0] * hb[j, 0] + gb[i, 1] * hb[j, 1] + gb[i, 2] * hb[j, 2]) + inv_mo * (
-                s[i, 0] * s[j, 0] + s[i, 1] * s[j, 1] + s[i, 2] * s[j, 2]
-            )
-            if i == j:
-                v += (s[i, 0] * s[i, 0] + s[i, 1] * s[i, 1] + s[i, 2] * s[i, 2]) / m_u[i]
-            A[i, j] = v
-            A[j, i] = v
-
-
-@_kernel
-def _elastic_tensions(x, n, l_c, k, c, Rp, s, om_w, tension, eta):
-    """Pull-only spring-damper tensions (N) and directions eta_i (world, attachment point -> UAV)."""
-    for i in range(n):
-        L = np.sqrt(s[i, 0] * s[i, 0] + s[i, 1] * s[i, 1] + s[i, 2] * s[i, 2])
-        tension[i] = 0.0
-        for a in range(3):
-            eta[i, a] = 0.0
-        if L > l_c[i]:
-            for a in range(3):
-                eta[i, a] = -s[i, a] / L
-            # dL/dt = eta . (v_i - v_o - omega_w x R_o p_i)
-            ax = om_w[1] * Rp[i, 2] - om_w[2] * Rp[i, 1]
-            ay = om_w[2] * Rp[i, 0] - om_w[0] * Rp[i, 2]
-            az = om_w[0] * Rp[i, 1] - om_w[1] * Rp[i, 0]
-            vb = 13 + 3 * n + 3 * i
-            Ld = eta[i, 0] * (x[vb] - x[10] - ax)
-            Ld += eta[i, 1] * (x[vb + 1] - x[11] - ay)
-            Ld += eta[i, 2] * (x[vb + 2] - x[12] - az)
-            t = k * (L - l_c[i]) + c * Ld
-            tension[i] = t if t > 0.0 else 0.0
-
-
-@_kernel
-def _derivative(
-    x, n, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
-    out, tension, R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3,
-):  # fmt: skip
-    """x_dot of the whole system and the cable tensions (N) at ``x``; returns a status code.
-
-    v3 (8, 3) scratch rows: 0 payload generalized torque (body), 1 payload force (world), 2 leader torque (body),
-    3 leader force (world), 4 omega_world, 5..7 temporaries.
-    """
-    Io = mats[0]
-    Io_inv = mats[1]
-    lam_om = mats[2]
-    lam_r = mats[3]
-    m_o = scal[0]
-    g = scal[1]
-    _quat_to_rot(x, 0, R)
-    om = x[7:10]
-    tq = v3[0]
-    fo = v3[1]
-    # unconstrained payload terms (C-3 plus the 6-13 damping):
-    # torque -Omega x I Omega - Lambda_Omega Omega (body), force m g e3 - Lambda_r v (world)
-    for a in range(3):
-        v3[5, a] = Io[a, 0] * om[0] + Io[a, 1] * om[1] + Io[a, 2] * om[2]
-    _cross(om, v3[5], v3[6])
-    for a in range(3):
-        tq[a] = -v3[6, a] - (lam_om[a, 0] * om[0] + lam_om[a, 1] * om[1] + lam_om[a, 2] * om[2])
-        fo[a] = -(lam_r[a, 0] * x[10] + lam_r[a, 1] * x[11] + lam_r[a, 2] * x[12])
-    fo[2] += m_o * g
-
-    if has_leader:
-        lo = 13 + 6 * n
-        Il = mats[4]
-        Il_inv = mats[5]
-        m_l = scal[4]
-        _quat_to_rot(x, lo, Rl)
-        oml = x[lo + 7 : lo + 10]
-        tl = v3[2]
-        fl = v3[3]
-        for a in range(3):
-            v3[5, a] = Il[a, 0] * oml[0] + Il[a, 1] * oml[1] + Il[a, 2] * oml[2]
-        _cross(oml, v3[5], v3[6])
-        for a in range(3):
-            tl[a] = tau_l[a] - v3[6, a]
-            fl[a] = f_l[a]
-        fl[2] += m_l * g
-        for j in range(3):
-            if t_w[j] <= 0.0:
-                continue
-            # rho_j = (r_l + R_l p^l_j) - (r_o + R_o p^o_j) (6-1)
-            nr = 0.0
-            for a in range(3):
-                al = Rl[a, 0] * p_wl[j, 0] + Rl[a, 1] * p_wl[j, 1] + Rl[a, 2] * p_wl[j, 2]
-                ao = R[a, 0] * p_wo[j, 0] + R[a, 1] * p_wo[j, 1] + R[a, 2] * p_wo[j, 2]
-                v3[7, a] = x[lo + 4 + a] + al - x[4 + a] - ao
-                nr += v3[7, a] * v3[7, a]
-            nr = np.sqrt(nr)
-            if nr == 0.0:
-                continue
-            for a in range(3):
-                v3[7, a] *= t_w[j] / nr  # the force T_j rho_bar_j, world
-                fo[a] += v3[7, a]
-                fl[a] -= v3[7, a]
-            # torques p x (R^T f): + on the payload (6-13), - on the leader (6-12)
-            for a in range(3):
-                v3[5, a] = R[0, a] * v3[7, 0] + R[1, a] * v3[7, 1] + R[2, a] * v3[7, 2]
-            _cross(p_wo[j], v3[5], v3[6])
-            for a in range(3):
-                tq[a] += v3[6, a]
-                v3[5, a] = Rl[0, a] * v3[7, 0] + Rl[1, a] * v3[7, 1] + Rl[2, a] * v3[7, 2]
-            _cross(p_wl[j], v3[5], v3[6])
-            for a in range(3):
-                tl[a] -= v3[6, a]
-        _quat_dot(x, lo, oml, out)
-        for a in range(3):
-            out[lo + 4 + a] = x[lo + 10 + a]
-            out[lo + 7 + a] = Il_inv[a, 0] * tl[0] + Il_inv[a, 1] * tl[1] + Il_inv[a, 2] * tl[2]
-            out[lo + 10 + a] = fl[a] / m_l
-
-    # UAVs: unconstrained force m_i g e3 + F_i, kept in out's velocity slots until divided by m_i
-    pb = 13
-    vb = 13 + 3 * n
-    for i in range(n):
-        for a in range(3):
-            out[pb + 3 * i + a] = x[vb + 3 * i + a]
-            out[vb + 3 * i + a] = f_u[i, a]
-        out[vb + 3 * i + 2] += m_u[i] * g
-
-    om_w = v3[4]
-    for a in range(3):
-        om_w[a] = R[a, 0] * om[0] + R[a, 1] * om[1] + R[a, 2] * om[2]
-    if n > 0:
-        _cable_geometry(x, n, p_o, R, Rp, s)
-    status = _OK
-    if rigid and n > 0:
-        _constraint_matrix(n, p_o, m_u, Io_inv, m_o, R, s, gb, hb, A)
-        inv_mo = 1.0 / m_o
-        for i in range(n):
-            # b_i = J_dot_i nu (C-6) = |u_i|^2 + s_i . (omega x (omega x R p_i)), u_i = v_o + omega x R p_i - v_i
-            ax = om_w[1] * Rp[i, 2] - om_w[2] * Rp[i, 1]
-            ay = om_w[2] * Rp[i, 0] - om_w[0] * Rp[i, 2]
-            az = om_w[0] * Rp[i, 1] - om_w[1] * Rp[i, 0]
-            ux = x[10] + ax - x[vb + 3 * i]
-            uy = x[11] + ay - x[vb + 3 * i + 1]
-            uz = x[12] + az - x[vb + 3 * i + 2]
-            cx = om_w[1] * az - om_w[2] * ay
-            cy = om_w[2] * ax - om_w[0] * az
-            cz = om_w[0] * ay - om_w[1] * ax
-            b = ux * ux + uy * uy + uz * uz + s[i, 0] * cx + s[i, 1] * cy + s[i, 2] * cz
-            # (J M^-1 F)_i
-            jmf = hb[i, 0] * tq[0] + hb[i, 1] * tq[1] + hb[i, 2] * tq[2]
-            jmf += inv_mo * (s[i, 0] * fo[0] + s[i, 1] * fo[1] + s[i, 2] * fo[2])
-            jmf -= (s[i, 0] * out[vb + 3 * i] + s[i, 1] * out[vb + 3 * i + 1] + s[i, 2] * out[vb + 3 * i + 2]) / m_u[i]
-            rhs[i] = jmf + b
-        if not _chol_solve(A, rhs, n, lam):
-            status = _SINGULAR
-            for i in range(n):
-                lam[i] = 0.0
-        # constraint forces -J^T lambda: -g_i lam (torque), -s_i lam (payload force), +s_i lam (UAV i)
-        for i in range(n):
-            for a in range(3):
-                tq[a] -= gb[i, a] * lam[i]
-                fo[a] -= s[i, a] * lam[i]
-                out[vb + 3 * i + a] += s[i, a] * lam[i]
-            tension[i] = lam[i] * np.sqrt(s[i, 0] * s[i, 0] + s[i, 1] * s[i, 1] + s[i, 2] * s[i, 2])
-    elif n > 0:
-        _elastic_tensions(x, n, l_c, scal[2], scal[3], Rp, s, om_w, tension, eta)
-        for i in range(n):
-            for a in range(3):
-                v3[7, a] = tension[i] * eta[i, a]  # world force on the payload at p_i
-                fo[a] += v3[7, a]
-                out[vb + 3 * i + a] -= v3[7, a]
-            for a in range(3):
-                v3[5, a] = R[0, a] * v3[7, 0] + R[1, a] * v3[7, 1] + R[2, a] * v3[7, 2]
-            _cross(p_o[i], v3[5], v3[6])
-            for a in range(3):
-                tq[a] += v3[6, a]
-
-    for i in range(n):
-        for a in range(3):
-            out[vb + 3 * i + a] /= m_u[i]
-    _quat_dot(x, 0, om, out)
-    for a in range(3):
-        out[4 + a] = x[10 + a]
-        out[7 + a] = Io_inv[a, 0] * tq[0] + Io_inv[a, 1] * tq[1] + Io_inv[a, 2] * tq[2]
-        out[10 + a] = fo[a] / m_o
-    return status
-
-
-@_kernel
-def _max_length_error(x, n, p_o, l_c, R, Rp, s):
-    _quat_to_rot(x, 0, R)
-    _cable_geometry(x, n, p_o, R, Rp, s)
-    err = 0.0
-    for i in range(n):
-        e = abs(np.sqrt(s[i, 0] * s[i, 0] + s[i, 1] * s[i, 1] + s[i, 2] * s[i, 2]) - l_c[i])
-        if e > err:
-            err = e
-    return err
-
-
-@_kernel
-def _project(y, n, p_o, m_u, l_c, mats, m_o, tol, max_iter, R, Rp, s, gb, hb, A, rhs, mu):
-    """Coordinate projection (C-3), then the velocity projection, in place on ``y``.
-
-    Positions: Newton on D(X) = 0 with the minimum kinetic-energy-metric correction
-    ``dX = -M^-1 J^T (J M^-1 J^T)^-1 D``, iterated until max | |d_i| - l_i | < tol.  Velocities: one linear step
-    ``nu -= M^-1 J^T (J M^-1 J^T)^-1 J nu`` so that ``D_dot = J nu = 0``.
-    Returns (max length error after projection (m), iterations, status).
-    """
-    Io_inv = mats[1]
-    vb = 13 + 3 * n
-    it = 0
-    err = _max_length_error(y, n, p_o, l_c, R, Rp, s)
-    while err >= tol and it < max_iter:
-        _constraint_matrix(n, p_o, m_u, Io_inv, m_o, R, s, gb, hb, A)
-        for i in range(n):
-            rhs[i] = 0.5 * (s[i, 0] * s[i, 0] + s[i, 1] * s[i, 1] + s[i, 2] * s[i, 2] - l_c[i] * l_c[i])
-        if not _chol_solve(A, rhs, n, mu):
-            return err, it, _SINGULAR
-        d0 = 0.0
-        d1 = 0.0
-        d2 = 0.0
-        for i in range(n):
-            d0 -= hb[i, 0] * mu[i]
-            d1 -= hb[i, 1] * mu[i]
-            d2 -= hb[i, 2] * mu[i]
-            for a in range(3):
-                y[4 + a] -= s[i, a] * mu[i] / m_o
-                y[13 + 3 * i + a] += s[i, a] * mu[i] / m_u[i]
-        # R <- R exp(d theta~): q <- q * (1, d theta / 2), then normalise
-        w, a1, a2, a3 = y[0], y[1], y[2], y[3]
-        h0, h1, h2 = 0.5 * d0, 0.5 * d1, 0.5 * d2
-        y[0] = w - a1 * h0 - a2 * h1 - a3 * h2
-        y[1] = a1 + w * h0 + a2 * h2 - a3 * h1
-        y[2] = a2 + w * h1 - a1 * h2 + a3 * h0
-        y[3] = a3 + w * h2 + a1 * h1 - a2 * h0
-        _normalise_quat(y, 0)
-        it += 1
-        err = _max_length_error(y, n, p_o, l_c, R, Rp, s)
-    # velocities (R, s are those of the projected positions)
-    _constraint_matrix(n, p_o, m_u, Io_inv, m_o, R, s, gb, hb, A)
-    for i in range(n):
-        jn = gb[i, 0] * y[7] + gb[i, 1] * y[8] + gb[i, 2] * y[9]
-        for a in range(3):
-            jn += s[i, a] * (y[10 + a] - y[vb + 3 * i + a])
-        rhs[i] = jn
-    if not _chol_solve(A, rhs, n, mu):
-        return err, it, _SINGULAR
-    for i in range(n):
-        for a in range(3):
-            y[7 + a] -= hb[i, a] * mu[i]
-            y[10 + a] -= s[i, a] * mu[i] / m_o
-            y[vb + 3 * i + a] += s[i, a] * mu[i] / m_u[i]
-    return err, it, _OK
-
-
-@_kernel
-def _workspace(n):
-    return (
-        np.empty((3, 3)),
-        np.empty((3, 3)),
-        np.empty((n, 3)),
-        np.empty((n, 3)),
-        np.empty((n, 3)),
-        np.empty((n, 3)),
-        np.empty((n, n)),
-        np.empty(n),
-        np.empty(n),
-        np.empty((n, 3)),
-        np.empty((8, 3)),
-    )
-
-
-@_kernel
-def towing_rk4_step(
-    x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w, dt, n_sub, tol, max_iter
-):
-    """n_sub RK4 steps of dt with held inputs, each followed (rigid) by the projections.
-
-    Returns (new state, x_dot at the new state, tensions (N) at the new state, max length error (m),
-    max projection iterations over the substeps, status)."""
-    n = p_o.shape[0]
-    size = x.shape[0]
-    R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3 = _workspace(n)
-    tension = np.zeros(n)
-    k1 = np.empty(size)
-    k2 = np.empty(size)
-    k3 = np.empty(size)
-    k4 = np.empty(size)
-    tmp = np.empty(size)
-    y = x.copy()
-    lo = 13 + 6 * n
-    status = _OK
-    max_it = 0
-    err = 0.0
-    for _ in range(n_sub):
-        st = _derivative(y, n, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
-                         k1, tension, R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3)  # fmt: skip
-        status = max(status, st)
-        for i in range(size):
-            tmp[i] = y[i] + 0.5 * dt * k1[i]
-        st = _derivative(tmp, n, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
-                         k2, tension, R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3)  # fmt: skip
-        status = max(status, st)
-        for i in range(size):
-            tmp[i] = y[i] + 0.5 * dt * k2[i]
-        st = _derivative(tmp, n, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
-                         k3, tension, R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3)  # fmt: skip
-        status = max(status, st)
-        for i in range(size):
-            tmp[i] = y[i] + dt * k3[i]
-        st = _derivative(tmp, n, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
-                         k4, tension, R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3)  # fmt: skip
-        status = max(status, st)
-        for i in range(size):
-            y[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        _normalise_quat(y, 0)
-        if has_leader:
-            _normalise_quat(y, lo)
-        if rigid and n > 0:
-            err, it, st = _project(y, n, p_o, m_u, l_c, mats, scal[0], tol, max_iter, R, Rp, s, gb, hb, A, rhs, lam)
-            status = max(status, st)
-            max_it = max(max_it, it)
-    st = _derivative(y, n, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
-                     k1, tension, R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3)  # fmt: skip
-    status = max(status, st)
-    if n > 0:
-        err = _max_length_error(y, n, p_o, l_c, R, Rp, s)
-    for i in range(size):
-        if not np.isfinite(y[i]):
-            status = _NONFINITE
-            break
-    return y, k1, tension, err, max_it, status
-
-
-@_kernel
-def _derivative_once(x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w):
-    n = p_o.shape[0]
-    R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3 = _workspace(n)
-    out = np.empty(x.shape[0])
-    tension = np.zeros(n)
-    st = _derivative(x, n, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
-                     out, tension, R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3)  # fmt: skip
-    return out, tension, st
-
-
-@_kernel
-def _project_once(x, p_o, m_u, l_c, mats, m_o, tol, max_iter):
-    n = p_o.shape[0]
-    R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3 = _workspace(n)
-    y = x.copy()
-    _normalise_quat(y, 0)
-    err, it, st = _project(y, n, p_o, m_u, l_c, mats, m_o, tol, max_iter, R, Rp, s, gb, hb, A, rhs, lam)
-    return y, err, it, st
-
-
-@_kernel
-def _elastic_once(x, p_o, l_c, k, c):
-    n = p_o.shape[0]
-    R, Rl, Rp, s, gb, hb, A, rhs, lam, eta, v3 = _workspace(n)
-    _quat_to_rot(x, 0, R)
-    om_w = v3[4]
-    for a in range(3):
-        om_w[a] = R[a, 0] * x[7] + R[a, 1] * x[8] + R[a, 2] * x[9]
-    tension = np.zeros(n)
-    _cable_geometry(x, n, p_o, R, Rp, s)
-    _elastic_tensions(x, n, l_c, k, c, Rp, s, om_w, tension, eta)
-    return tension, eta.copy()
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Python API
-# ----------------------------------------------------------------------------------------------------------------
+__all__ = [  # the spec and layout live in towing_spec, the kernels in towing_kernels; importable from here too
+    "BODY_STATE_SIZE", "CABLE_MODELS", "PROJECTION_MAX_ITER", "StepResult", "TowingLayout", "TowingSpec",
+    "TowingState", "cable_forces_elastic", "derivative", "energy", "initial_state", "layout", "project", "step",
+    "towing_rk4_step", "unpack", "warm_up", "winch_cables",
+]  # fmt: skip
 
 
 @dataclass(slots=True)
@@ -846,13 +168,6 @@ def _inputs(spec: TowingSpec, uav_force_N, leader_force_N, leader_torque_Nm, win
     return f_u, f_l, tau_l, t_w, clipped
 
 
-def _raise_status(status: int) -> None:
-    if status == _NONFINITE:
-        raise FloatingPointError("towing physics diverged (non-finite state): reduce dt_s for stiff cables")
-    if status == _SINGULAR:
-        raise FloatingPointError("rigid cable constraints are singular (a cable of zero length)")
-
-
 def step(
     spec: TowingSpec,
     x: Array,
@@ -879,7 +194,7 @@ def step(
         x, p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo, f_u, f_l, tau_l, t_w,
         float(dt_s), int(n_sub), float(spec.projection_tol), PROJECTION_MAX_ITER,
     )  # fmt: skip
-    _raise_status(status)
+    raise_status(status)
     n = spec.n
     lo = BODY_STATE_SIZE + 6 * n
     return StepResult(
@@ -909,8 +224,8 @@ def derivative(
     """
     x = _check_state(spec, x)
     f_u, f_l, tau_l, t_w, _ = _inputs(spec, uav_force_N, leader_force_N, leader_torque_Nm, winch_tension_N)
-    out, tension, status = _derivative_once(x, *spec.kernel_args, f_u, f_l, tau_l, t_w)
-    _raise_status(status)
+    out, tension, status = derivative_once(x, *spec.kernel_args, f_u, f_l, tau_l, t_w)
+    raise_status(status)
     return out, tension
 
 
@@ -927,8 +242,8 @@ def project(spec: TowingSpec, x: Array) -> tuple[Array, float, int]:
                 x[sl] /= np.linalg.norm(x[sl])
         return x, 0.0, 0
     p_o, m_u, l_c, mats, scal, *_ = spec.kernel_args
-    y, err, it, status = _project_once(x, p_o, m_u, l_c, mats, scal[0], spec.projection_tol, PROJECTION_MAX_ITER)
-    _raise_status(status)
+    y, err, it, status = project_once(x, p_o, m_u, l_c, mats, scal[0], spec.projection_tol, PROJECTION_MAX_ITER)
+    raise_status(status)
     L = layout(spec)
     if L.has_leader:
         y[L.leader_q] /= np.linalg.norm(y[L.leader_q])
@@ -1007,7 +322,7 @@ def cable_forces_elastic(
     x[13 : 13 + 3 * n] = np.asarray(uav_pos, dtype=np.float64).reshape(3 * n)
     x[13 + 3 * n :] = np.asarray(uav_vel, dtype=np.float64).reshape(3 * n)
     p_o, _, l_c, *_ = spec.kernel_args
-    tension, eta = _elastic_once(x, p_o, l_c, float(spec.stiffness_N_m), float(spec.damping_N_s_m))
+    tension, eta = elastic_once(x, p_o, l_c, float(spec.stiffness_N_m), float(spec.damping_N_s_m))
     f_payload = tension[:, None] * eta
     return -f_payload, f_payload, tension
 
