@@ -35,7 +35,10 @@ from sim_bridge.physics.towing_kernels import towing_rk4_step
 
 TOWING_FAMILIES = {"mrp_acceleration": 0, "mrp_velocity": 2}  # estimate6 and rate6 without a conversion
 
-_jit = njit(cache=True, error_model="numpy")
+# The helpers are not cached on their own: numba would key each by this file's time stamp only and keep a copy of
+# the laws' kernels they call as they were compiled (``flush_if_kernels_changed`` guards ``towing_loop``, whose
+# cache holds them compiled in); without a cache they are compiled afresh whenever ``towing_loop`` is.
+_jit = njit(error_model="numpy")
 
 
 @_jit
@@ -174,7 +177,7 @@ def _winch_effort(k, x, lo, R, ref_r, winch, wout, o_lw, o_lfb, o_luf, o_wt, o_w
         o_pose[k, j] = x[lo + j]
 
 
-@_jit
+@njit(cache=True, error_model="numpy")
 def towing_loop(k0, k1, x, accel, accel_prev, tension, q_prev, est, ref_sigma, ref_r, dt_c, rows, obs, cab, winch,
                 phys, outs):  # fmt: skip
     """Steps k0..k1-1 of ``run_towing_study``'s loop (the same order of operations; see it for the why); state

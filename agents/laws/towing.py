@@ -132,6 +132,17 @@ def mat_vec3(A, x):
 
 
 @njit(cache=True)
+def _mm3(A, B):
+    """A @ B of two (3, 3) matrices written out: numba's ``@`` calls BLAS, whose per-call cost on 3 x 3 was most
+    of the cable law's time in a 13-cable study (measured: ~70 % of ``cable_commands_kernel``)."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return out
+
+
+@njit(cache=True)
 def _mtv(A, x):
     return np.array(
         [
@@ -216,49 +227,111 @@ def _desired_motion_kernel(sigma, nu, e, zeta_sum, k_sum, nd, ndd):
             ndd[i, 3 + j] = -zeta_sum[3 + j] * nd[i, 3 + j] - k_sum[3 + j] * nu[3 + j]
 
 
+@njit(cache=True, inline="always")
+def _tmv(A, x):
+    """A @ x of a (3, 3) matrix and a 3-vector (array or tuple), as a tuple: no heap array (see below)."""
+    return (A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
+            A[1, 0] * x[0] + A[1, 1] * x[1] + A[1, 2] * x[2],
+            A[2, 0] * x[0] + A[2, 1] * x[1] + A[2, 2] * x[2])  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _tmtv(A, x):
+    """A^T @ x, as ``_tmv``."""
+    return (A[0, 0] * x[0] + A[1, 0] * x[1] + A[2, 0] * x[2],
+            A[0, 1] * x[0] + A[1, 1] * x[1] + A[2, 1] * x[2],
+            A[0, 2] * x[0] + A[1, 2] * x[1] + A[2, 2] * x[2])  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _tdmv(D, off, x):
+    """D[:, off:off+3] @ x of a (3, 6) block, as ``_tmv`` (``_dmv``'s sums, in its order)."""
+    return (((0.0 + D[0, off] * x[0]) + D[0, off + 1] * x[1]) + D[0, off + 2] * x[2],
+            ((0.0 + D[1, off] * x[0]) + D[1, off + 1] * x[1]) + D[1, off + 2] * x[2],
+            ((0.0 + D[2, off] * x[0]) + D[2, off + 1] * x[1]) + D[2, off + 2] * x[2])  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _tcross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@njit(cache=True, inline="always")
+def _tadd(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+@njit(cache=True, inline="always")
+def _tsub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+@njit(cache=True, inline="always")
+def _tscale(c, a):
+    return (c * a[0], c * a[1], c * a[2])
+
+
+@njit(cache=True, inline="always")
+def _tgain(z, r, k, x, off):
+    """z[off+j] r[off+j] + k[off+j] x[j], j = 0..2: a row's zeta rate + K error."""
+    return (z[off] * r[off] + k[off] * x[0], z[off + 1] * r[off + 1] + k[off + 1] * x[1],
+            z[off + 2] * r[off + 2] + k[off + 2] * x[2])  # fmt: skip
+
+
 @njit(cache=True)
 def _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, inertia, mass, gravity, n_agents,
                               n_pts, mu, h, h_d, h_dd):  # fmt: skip
+    """``desired_force_derivatives``' arithmetic.  The per-agent 3-vectors are tuples (``_tmv`` ...), not arrays:
+    written with numpy-style temporaries it allocated ~100 small arrays per agent, which was most of a 13-cable
+    study's time (measured: 72 of 97 us per control step); the sums are the same, in the same order."""
     Om = nu[:3]
     Xi = _xi(sigma)
     sig_dot = mat_vec3(Xi, Om)
     Xi_d = _xi_rate(sigma, sig_dot, None)
     Wh = _hat(Om)
-    Rd = R @ Wh
-    WW = Wh @ Wh
-    IOm = mat_vec3(inertia, Om)
-    C = _cross(Om, IOm)
+    Rd = _mm3(R, Wh)
+    WW = _mm3(Wh, Wh)
+    IOm = _tmv(inertia, Om)
+    C = _tcross(Om, IOm)
     for i in range(e.shape[0]):
-        Om_d, Om_dd = nd[i, :3], ndd[i, :3]
-        sig_dd = mat_vec3(Xi_d, Om) + mat_vec3(Xi, Om_d)
-        Xi_dd = _xi_rate(sigma, sig_dot, sig_dd)
-        es, er = e[i, :3], e[i, 3:]
+        Om_d = (nd[i, 0], nd[i, 1], nd[i, 2])
+        Om_dd = (ndd[i, 0], ndd[i, 1], ndd[i, 2])
+        sig_dd = _tadd(_tmv(Xi_d, Om), _tmv(Xi, Om_d))
+        Xi_dd = _xi_rate(sigma, sig_dot, np.array(sig_dd))
+        es, er = (e[i, 0], e[i, 1], e[i, 2]), (e[i, 3], e[i, 4], e[i, 5])
         # J^T e and its derivatives along the motion (e_dot = J nu, e_ddot = J_dot nu + J nu_dot)
-        jte_s = _mtv(Xi, es)
-        jte_d_s = _mtv(Xi_d, es) + _mtv(Xi, sig_dot)
-        jte_dd_s = _mtv(Xi_dd, es) + 2.0 * _mtv(Xi_d, sig_dot) + _mtv(Xi, sig_dd)
-        C_d = _cross(Om_d, IOm) + _cross(Om, mat_vec3(inertia, Om_d))
-        C_dd = _cross(Om_dd, IOm) + 2.0 * _cross(Om_d, mat_vec3(inertia, Om_d)) + _cross(Om, mat_vec3(inertia, Om_dd))
+        jte_s = _tmtv(Xi, es)
+        jte_d_s = _tadd(_tmtv(Xi_d, es), _tmtv(Xi, sig_dot))
+        jte_dd_s = _tadd(_tadd(_tmtv(Xi_dd, es), _tscale(2.0, _tmtv(Xi_d, sig_dot))), _tmtv(Xi, sig_dd))
+        C_d = _tadd(_tcross(Om_d, IOm), _tcross(Om, _tmv(inertia, Om_d)))
+        C_dd = _tadd(_tadd(_tcross(Om_dd, IOm), _tscale(2.0, _tcross(Om_d, _tmv(inertia, Om_d)))),
+                     _tcross(Om, _tmv(inertia, Om_dd)))  # fmt: skip
         z, k, r6 = zeta[i], K[i], rate6[i]
         # w = (C + G)/n - M (zeta rate + K J^T e), M = blkdiag(I, m 1)
-        tau = C / n_agents - mat_vec3(inertia, z[:3] * r6[:3] + k[:3] * jte_s)
-        f = -mass * (z[3:] * r6[3:] + k[3:] * er)
-        f[2] -= mass * gravity / n_agents
-        tau_d = C_d / n_agents - mat_vec3(inertia, z[:3] * Om_d + k[:3] * jte_d_s)
-        f_d = -mass * (z[3:] * nd[i, 3:] + k[3:] * nu[3:])
-        tau_dd = C_dd / n_agents - mat_vec3(inertia, z[:3] * Om_dd + k[:3] * jte_dd_s)
-        f_dd = -mass * (z[3:] * ndd[i, 3:] + k[3:] * nd[i, 3:])
-        Rdd = R @ (WW + _hat(Om_d))
-        RTf = _mtv(R, f)
-        RTf_d = _mtv(Rd, f) + _mtv(R, f_d)
-        RTf_dd = _mtv(Rdd, f) + 2.0 * _mtv(Rd, f_d) + _mtv(R, f_dd)
+        tau = _tsub((C[0] / n_agents, C[1] / n_agents, C[2] / n_agents), _tmv(inertia, _tgain(z, r6, k, jte_s, 0)))
+        f = _tscale(-mass, _tgain(z, r6, k, er, 3))
+        f = (f[0], f[1], f[2] - mass * gravity / n_agents)
+        tau_d = _tsub((C_d[0] / n_agents, C_d[1] / n_agents, C_d[2] / n_agents),
+                      _tmv(inertia, _tgain(z, Om_d, k, jte_d_s, 0)))  # fmt: skip
+        f_d = _tscale(-mass, _tgain(z, nd[i], k, nu[3:], 3))
+        tau_dd = _tsub((C_dd[0] / n_agents, C_dd[1] / n_agents, C_dd[2] / n_agents),
+                       _tmv(inertia, _tgain(z, Om_dd, k, jte_dd_s, 0)))  # fmt: skip
+        f_dd = _tscale(-mass, _tgain(z, ndd[i], k, nd[i, 3:], 3))
+        Rdd = _mm3(R, WW + _hat(Om_d))
+        RTf = _tmtv(R, f)
+        RTf_d = _tadd(_tmtv(Rd, f), _tmtv(R, f_d))
+        RTf_dd = _tadd(_tadd(_tmtv(Rdd, f), _tscale(2.0, _tmtv(Rd, f_d))), _tmtv(R, f_dd))
         Di = D[i]
-        b = mu * pc[i] + n_pts * (_dmv(Di, 0, tau) + _dmv(Di, 3, RTf))
-        b_d = n_pts * (_dmv(Di, 0, tau_d) + _dmv(Di, 3, RTf_d))
-        b_dd = n_pts * (_dmv(Di, 0, tau_dd) + _dmv(Di, 3, RTf_dd))
-        h[i] = mat_vec3(R, b)
-        h_d[i] = mat_vec3(Rd, b) + mat_vec3(R, b_d)
-        h_dd[i] = mat_vec3(Rdd, b) + 2.0 * mat_vec3(Rd, b_d) + mat_vec3(R, b_dd)
+        b = _tadd(_tscale(mu, pc[i]), _tscale(n_pts, _tadd(_tdmv(Di, 0, tau), _tdmv(Di, 3, RTf))))
+        b_d = _tscale(n_pts, _tadd(_tdmv(Di, 0, tau_d), _tdmv(Di, 3, RTf_d)))
+        b_dd = _tscale(n_pts, _tadd(_tdmv(Di, 0, tau_dd), _tdmv(Di, 3, RTf_dd)))
+        hv = _tmv(R, b)
+        hv_d = _tadd(_tmv(Rd, b), _tmv(R, b_d))
+        hv_dd = _tadd(_tadd(_tmv(Rdd, b), _tscale(2.0, _tmv(Rd, b_d))), _tmv(R, b_dd))
+        for a in range(3):
+            h[i, a] = hv[a]
+            h_d[i, a] = hv_d[a]
+            h_dd[i, a] = hv_dd[a]
 
 
 def desired_force_derivatives(
