@@ -315,6 +315,12 @@ def ideal_wrench_scenario(sc: Scenario) -> Scenario:
 # --- the compiled loop's set-up (mission.towing_loop) --------------------------------------------------------------
 
 
+def _plain(a) -> Array:
+    """A writable C-contiguous float copy: the loop's arguments all of one array type (the scenario's frozen arrays
+    are read-only), so that one compiled signature of ``towing_loop`` serves every scenario."""
+    return np.array(a, dtype=float, order="C")
+
+
 def _observer_args(sc: Scenario, alone: bool, x: Array, n_f: int) -> tuple[tuple, Array]:
     """The followers' observer as ``towing_loop`` takes it (``obs``) and its initial state."""
     laws = build_laws(believed(sc), alone)
@@ -334,6 +340,7 @@ def _observer_args(sc: Scenario, alone: bool, x: Array, n_f: int) -> tuple[tuple
     epsilon = float(getattr(obs, "epsilon", 0.0)) if family == 0 and n_f else 0.0
     k_sum = np.ascontiguousarray(laws.k_sum, dtype=float)
     zeta_sum = np.ascontiguousarray(laws.zeta_sum, dtype=float)
+    g1, g2, e1, e2 = map(_plain, (g1, g2, e1, e2))
     return (family, g1, g2, e1, e2, k_sum, zeta_sum, epsilon), est
 
 
@@ -353,10 +360,8 @@ def _cable_args(sc: Scenario, alone: bool, lead: Array) -> tuple:
         D_lead, Z = np.zeros((0, 3, 6)), np.zeros((0, 6))
         constants = (D_lead, np.zeros((0, 3)), np.zeros((0, 3)), np.eye(3), np.zeros(7))
         K, rows, per_uav = Z, (Z, Z, np.zeros(6), np.zeros(6)), (np.zeros(0), np.zeros(0))
-    ca_D, ca_pc, ca_P, ca_inertia, ca_scal = constants
-    M = np.ascontiguousarray(model.mass_tensor)
-    return (sc.cables.law == "centralized", P, D_lead, M, Z, K, *rows, ca_D, ca_pc, ca_P, ca_inertia, *per_uav,
-            ca_scal)  # fmt: skip
+    arrays = (P, D_lead, model.mass_tensor, Z, K, *rows, *constants[:4], *per_uav, constants[4])
+    return (sc.cables.law == "centralized", *map(_plain, arrays))
 
 
 def _winch_args(winch: WinchLeaderLaw | None, ref_R: Array) -> tuple:
@@ -372,8 +377,8 @@ def _winch_args(winch: WinchLeaderLaw | None, ref_R: Array) -> tuple:
         index[k] = sols.setdefault(id(sol), (len(sols), sol))[0]
     rows = [sol for _, sol in sols.values()]
     R_l_des = np.array([leader_reference(sol, np.zeros(3))[1] for sol in rows])
-    return (True, np.ascontiguousarray(winch.body.attach_leader_m), np.ascontiguousarray(winch.body.attach_payload_m),
-            winch.kernel_gains, index, np.array([s.cable_lengths_m for s in rows]),
+    return (True, _plain(winch.body.attach_leader_m), _plain(winch.body.attach_payload_m), winch.kernel_gains, index,
+            np.array([s.cable_lengths_m for s in rows]),
             np.array([s.tensions_N for s in rows]), np.ascontiguousarray([s.cable_dirs for s in rows]),
             np.array([s.offset_m for s in rows]), R_l_des)  # fmt: skip
 
@@ -420,7 +425,9 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
     out = _compiled_outputs(n_steps, n_l, n_f, n_c, est.shape[1], winch is not None)
     names = ("state", "mrp", "lw", "lfb", "le", "est", "fc", "uav_pos", "uav_force", "tension", "cable_err_deg",
              "leader_uav_force", "winch_tension", "winch_length_error", "leader_body_pose")  # fmt: skip
-    phys = (n_sub, dt, *spec.kernel_args, float(spec.projection_tol), towing.PROJECTION_MAX_ITER)
+    p_o, m_u, l_c, mats, scal, rigid, has_leader, p_wl, p_wo = spec.kernel_args
+    phys = (n_sub, dt, *map(_plain, (p_o, m_u, l_c, mats, scal)), rigid, has_leader, _plain(p_wl), _plain(p_wo),
+            float(spec.projection_tol), towing.PROJECTION_MAX_ITER)  # fmt: skip
     args = (x, np.zeros(6), np.zeros(6), np.zeros(n_c), np.zeros(4), est, ref_sigma, ref_r, dt_c, rows, obs,
             _cable_args(sc, alone, lead), _winch_args(winch, ref_R), phys, tuple(out[k] for k in names))  # fmt: skip
     towing_loop(0, 0, *args)  # compile or load from numba's cache before the clock starts

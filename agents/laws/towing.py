@@ -84,15 +84,19 @@ def cable_kinematics(
 
 @njit(cache=True)
 def _cable_kinematics_kernel(R, r_o, v_o, omega_o, attach, r_uav, v_uav, eta, eta_dot, omega, L):
-    w_world = mat_vec3(R, omega_o)
+    w_world = _tmv(R, omega_o)
     for i in range(attach.shape[0]):
-        p_w = mat_vec3(R, attach[i])
-        d = r_uav[i] - (r_o + p_w)
+        p_w = _tmv(R, attach[i])
+        d = _tsub(r_uav[i], _tadd(r_o, p_w))
         Li = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-        e = d / Li
-        d_dot = v_uav[i] - (v_o + _cross(w_world, p_w))
-        ed = (d_dot - e * (e[0] * d_dot[0] + e[1] * d_dot[1] + e[2] * d_dot[2])) / Li
-        eta[i], eta_dot[i], omega[i], L[i] = e, ed, _cross(e, ed), Li
+        e = (d[0] / Li, d[1] / Li, d[2] / Li)
+        d_dot = _tsub(v_uav[i], _tadd(v_o, _tcross(w_world, p_w)))
+        dd = e[0] * d_dot[0] + e[1] * d_dot[1] + e[2] * d_dot[2]
+        ed = ((d_dot[0] - e[0] * dd) / Li, (d_dot[1] - e[1] * dd) / Li, (d_dot[2] - e[2] * dd) / Li)
+        om = _tcross(e, ed)
+        for a in range(3):
+            eta[i, a], eta_dot[i, a], omega[i, a] = e[a], ed[a], om[a]
+        L[i] = Li
 
 
 class DesiredMotion(NamedTuple):
@@ -140,6 +144,14 @@ def _mm3(A, B):
         for j in range(3):
             out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
     return out
+
+
+@njit(cache=True)
+def _mm3_into(A, B, out):
+    """``_mm3`` into ``out``."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
 
 
 @njit(cache=True)
@@ -211,15 +223,32 @@ def _xi_rate(s, sd, sdd):
 
 
 @njit(cache=True)
+def _xi_second_rate(s, sd, sdd, out):
+    """``_xi_rate(s, sd, sdd)`` (the second derivative's case) into ``out`` (3, 3), the same operations."""
+    a = -2.0 * (sd[0] * sd[0] + sd[1] * sd[1] + sd[2] * sd[2])
+    tr = a - 2.0 * (s[0] * sdd[0] + s[1] * sdd[1] + s[2] * sdd[2])
+    out[0, 0], out[0, 1], out[0, 2] = 2.0 * 0.0, 2.0 * -sdd[2], 2.0 * sdd[1]
+    out[1, 0], out[1, 1], out[1, 2] = 2.0 * sdd[2], 2.0 * 0.0, 2.0 * -sdd[0]
+    out[2, 0], out[2, 1], out[2, 2] = 2.0 * -sdd[1], 2.0 * sdd[0], 2.0 * 0.0
+    for i in range(3):
+        out[i, i] += tr
+        for j in range(3):
+            out[i, j] += 2.0 * (sdd[i] * s[j] + 2.0 * sd[i] * sd[j] + s[i] * sdd[j])
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = 0.25 * out[i, j]
+
+
+@njit(cache=True)
 def _desired_motion_kernel(sigma, nu, e, zeta_sum, k_sum, nd, ndd):
     Om = nu[:3]
     Xi = _xi(sigma)
     sig_dot = mat_vec3(Xi, Om)
     Xi_d = _xi_rate(sigma, sig_dot, None)
     for i in range(e.shape[0]):
-        es = e[i, :3]
-        jte = _mtv(Xi, es)
-        d_jte = _mtv(Xi_d, es) + _mtv(Xi, sig_dot)
+        es = (e[i, 0], e[i, 1], e[i, 2])
+        jte = _tmtv(Xi, es)
+        d_jte = _tadd(_tmtv(Xi_d, es), _tmtv(Xi, sig_dot))
         for j in range(3):
             nd[i, j] = -zeta_sum[j] * nu[j] - k_sum[j] * jte[j]
             nd[i, 3 + j] = -zeta_sum[3 + j] * nu[3 + j] - k_sum[3 + j] * e[i, 3 + j]
@@ -293,11 +322,12 @@ def _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, i
     WW = _mm3(Wh, Wh)
     IOm = _tmv(inertia, Om)
     C = _tcross(Om, IOm)
+    Xi_dd, WH, Rdd = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     for i in range(e.shape[0]):
         Om_d = (nd[i, 0], nd[i, 1], nd[i, 2])
         Om_dd = (ndd[i, 0], ndd[i, 1], ndd[i, 2])
         sig_dd = _tadd(_tmv(Xi_d, Om), _tmv(Xi, Om_d))
-        Xi_dd = _xi_rate(sigma, sig_dot, np.array(sig_dd))
+        _xi_second_rate(sigma, sig_dot, sig_dd, Xi_dd)
         es, er = (e[i, 0], e[i, 1], e[i, 2]), (e[i, 3], e[i, 4], e[i, 5])
         # J^T e and its derivatives along the motion (e_dot = J nu, e_ddot = J_dot nu + J nu_dot)
         jte_s = _tmtv(Xi, es)
@@ -317,7 +347,10 @@ def _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, i
         tau_dd = _tsub((C_dd[0] / n_agents, C_dd[1] / n_agents, C_dd[2] / n_agents),
                        _tmv(inertia, _tgain(z, Om_dd, k, jte_dd_s, 0)))  # fmt: skip
         f_dd = _tscale(-mass, _tgain(z, ndd[i], k, nd[i, 3:], 3))
-        Rdd = _mm3(R, WW + _hat(Om_d))
+        for a in range(3):  # R (hat(Om)^2 + hat(Om_dot)), as _mm3(R, WW + _hat(Om_d))
+            for b in range(3):
+                WH[a, b] = WW[a, b] + (0.0 if a == b else (Om_d[3 - a - b] if (b - a) % 3 == 2 else -Om_d[3 - a - b]))
+        _mm3_into(R, WH, Rdd)
         RTf = _tmtv(R, f)
         RTf_d = _tadd(_tmtv(Rd, f), _tmtv(R, f_d))
         RTf_dd = _tadd(_tadd(_tmtv(Rdd, f), _tscale(2.0, _tmtv(Rd, f_d))), _tmtv(R, f_dd))
@@ -390,12 +423,17 @@ def cable_reference(fd: ForceDerivatives) -> CableReference:
 @njit(cache=True)
 def _cable_reference_kernel(h, h_d, h_dd, eta, w, w_dot):
     for i in range(h.shape[0]):
-        hi = h[i]
+        hi = (h[i, 0], h[i, 1], h[i, 2])
         h2 = hi[0] * hi[0] + hi[1] * hi[1] + hi[2] * hi[2]
-        eta[i] = hi / np.sqrt(h2)
-        wi = _cross(hi, h_d[i]) / h2
-        w[i] = wi
-        w_dot[i] = (_cross(hi, h_dd[i]) - 2.0 * (hi[0] * h_d[i, 0] + hi[1] * h_d[i, 1] + hi[2] * h_d[i, 2]) * wi) / h2
+        sq = np.sqrt(h2)
+        c = _tcross(hi, h_d[i])
+        wi = (c[0] / h2, c[1] / h2, c[2] / h2)
+        c2 = _tcross(hi, h_dd[i])
+        s2 = 2.0 * (hi[0] * h_d[i, 0] + hi[1] * h_d[i, 1] + hi[2] * h_d[i, 2])
+        for a in range(3):
+            eta[i, a] = hi[a] / sq
+            w[i, a] = wi[a]
+            w_dot[i, a] = (c2[a] - s2 * wi[a]) / h2
 
 
 def uav_force(
@@ -432,18 +470,24 @@ def uav_force(
 def _uav_force_kernel(eta, w, eta_d, w_d, w_dot_d, h, m, l, R, omega_o, omega_dot_o, accel_o, attach, k_p, k_d,
                       g, out):  # fmt: skip
     for i in range(h.shape[0]):
-        e, wi = eta[i], w[i]
-        tension = e * (e[0] * h[i, 0] + e[1] * h[i, 1] + e[2] * h[i, 2])
-        varpi = w_dot_d[i] - k_d * (wi - w_d[i]) - k_p * _cross(eta_d[i], e) + _cross(e, _cross(w_d[i], _cross(wi, e)))
-        direction = -m[i] * l[i] * _cross(e, varpi)
+        e, wi = (eta[i, 0], eta[i, 1], eta[i, 2]), (w[i, 0], w[i, 1], w[i, 2])
+        te = e[0] * h[i, 0] + e[1] * h[i, 1] + e[2] * h[i, 2]
+        wd = w_d[i]
+        pd = _tsub(_tsub(w_dot_d[i], _tscale(k_d, _tsub(wi, wd))), _tscale(k_p, _tcross(eta_d[i], e)))
+        varpi = _tadd(pd, _tcross(e, _tcross(wd, _tcross(wi, e))))
+        direction = _tscale(-m[i] * l[i], _tcross(e, varpi))
         # R hat(Om)^2 p - R hat(p) Om_dot = R (Om x (Om x p)) + R (Om_dot x p)
         p = attach[i]
-        centripetal = mat_vec3(R, _cross(omega_o, _cross(omega_o, p)))
-        tangential = mat_vec3(R, _cross(omega_dot_o[i], p))
+        centripetal = _tmv(R, _tcross(omega_o, _tcross(omega_o, p)))
+        tangential = _tmv(R, _tcross(omega_dot_o[i], p))
         w2 = wi[0] * wi[0] + wi[1] * wi[1] + wi[2] * wi[2]
-        cancel = m[i] * (accel_o[i] + centripetal + tangential - l[i] * w2 * e)
-        cancel[2] -= m[i] * g
-        out[i] = tension + direction + cancel
+        lw2 = l[i] * w2
+        acc = accel_o[i]
+        for a in range(3):
+            cancel = m[i] * (((acc[a] + centripetal[a]) + tangential[a]) - lw2 * e[a])
+            if a == 2:
+                cancel -= m[i] * g
+            out[i, a] = (e[a] * te + direction[a]) + cancel
 
 
 @dataclass(frozen=True)
