@@ -5,7 +5,9 @@
 Runs each scenario's main run (no benchmark run) ``--repeat`` times in this process and prints the best
 and median figure: the machine is shared, the best run is the one least disturbed. ``--python`` also
 times each study through the step-by-step Python loop (``run_study(compiled=False)``, the loop before the
-compiled one) in the same process, for a before/after on the same machine and load.
+compiled one) in the same process, for a before/after on the same machine and load.  Every shipped scenario runs
+the compiled loop (chapter 6's winch leader too since issue 18; only its MRP torque law, B-95, keeps the Python
+loop: ``mission.towing_study.compiles``).
 Targets (issue 18, median, 2 cores): chapters 2-4 >= 100x, chapters 5-6 >= 50x. Scenarios without a
 payload (free_flight) have no study and are left out.
 """
@@ -52,7 +54,7 @@ def main() -> None:
         line = (f"{name:38s} {sc.agents.n_followers:9d} {sc.rates.control_rate_hz:7.0f} {sc.scenario.duration_s:6.1f} "
                 f"{max(r):7.1f} {med:8.1f} {'>=' + format(target(sc), '.0f'):>7s}"
                 f"{'' if med >= target(sc) else ' (below)'}")  # fmt: skip
-        if args.python:  # the winch leader (chapter 6) runs the Python loop either way
+        if args.python:
             line += f"  {statistics.median(rtf(sc, args.repeat, False)):8.1f}"
         print(line, flush=True)
     print(f"load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}")

@@ -92,65 +92,112 @@ def compiles(sc: Scenario, alone: bool = False) -> bool:
 
 
 def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled: bool = True) -> StudyResult:
-    """``compiled`` (where ``compiles``): the loop below in one compiled function (``mission.towing_loop``, through
-    the same laws' kernels); else this step-by-step Python loop."""
+    """``compiled`` (where ``compiles``): the loop of ``_run_towing_python`` in one compiled function
+    (``mission.towing_loop``, through the same laws' kernels); else that step-by-step Python loop."""
     if compiled and compiles(sc, alone):
         return _run_towing_compiled(sc, alone, progress)
+    return _run_towing_python(sc, alone, progress)
+
+
+def airborne_start(sc: Scenario, model, spec: towing.TowingSpec, ca: CableAgents, winch: WinchLeaderLaw | None):
+    """The studies' start (both loops): the payload ``model`` at the origin, level, with the scenario's twist, the
+    cables taut along the hover directions the laws agree on, the winch leader (if any) at its IKP pose over it."""
+    P = model.attachment_m
+    p = sc.payload
+    om0, v0 = np.array(p.initial_omega_rad_s), np.array(p.initial_velocity_m_s)
+    eta0 = hover_command(ca).reference.eta if P.shape[0] else np.zeros((0, 3))
+    uav_pos = P + ca.cable_length_m[:, None] * eta0
+    uav_vel = v0 + cross(om0, P)  # R = I: the points' velocity, cables not turning
+    leader_state = winch.initial_state(v0) if winch is not None else None
+    return towing.initial_state(spec, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), om0, v0, uav_pos, uav_vel,
+                                leader_state)  # fmt: skip
+
+
+def _python_outputs(n_steps: int, n_lw: int, n_f: int, n_c: int, winch: bool) -> dict[str, Array]:
+    out = {
+        "state": np.empty((n_steps, 13)), "mrp": np.empty((n_steps, 3)), "ref": np.empty((n_steps, 6)),
+        "lw": np.zeros((n_steps, n_lw, 6)), "lfb": np.zeros((n_steps, n_lw, 6)), "le": np.empty((n_steps, 6)),
+        "est": np.empty((n_steps, n_f, 6)), "fc": np.empty((n_steps, n_f, 3)), "uav_pos": np.empty((n_steps, n_c, 3)),
+        "uav_force": np.empty((n_steps, n_c, 3)), "tension": np.empty((n_steps, n_c)),
+        "cable_err_deg": np.empty((n_steps, n_c)), "leader_uav_force": np.zeros((n_steps, n_lw, 3)),
+    }  # fmt: skip
+    if winch:
+        out |= {k: np.empty((n_steps, 7 if k == "leader_body_pose" else 3)) for k in _WINCH_SERIES}
+    return out
+
+
+def _python_cables(sc, k, out, ca, lay, obs, est, meas, e_l, st, tension, accel, accel_prev, dt_c) -> Array:
+    """Every single cable's law at step k (the UAV leaders on the true error, the followers on their estimates),
+    the leaders' effort recorded; returns the UAV forces (n_c, 3) N world."""
+    model = ca.model
+    n_c = model.attachment_m.shape[0]
+    P, R = model.attachment_m, meas.R
+    uav_leaders = sc.agents.leader_kind == "uav"
+    e_rows = np.zeros((n_c, 6))
+    rate_rows = np.zeros((n_c, 6))
+    if uav_leaders:
+        e_rows[lay.leader_rows] = e_l
+        rate_rows[lay.leader_rows] = meas.nu
+    if est is not None:
+        e_rows[lay.follower_rows] = obs.estimate6(est)
+        rate_rows[lay.follower_rows] = obs.control_inputs(est, meas).rate6
+    true_motion = None
+    if sc.cables.law == "centralized":
+        # Theorem 5-1.1 reads the full state: the true payload acceleration, and its rate from the
+        # last two steps (the jerk along the true closed loop, one control period late)
+        nu_ddot = (accel - accel_prev) / dt_c if k > 1 else np.zeros(6)
+        true_motion = DesiredMotion(np.tile(accel, (n_c, 1)), np.tile(nu_ddot, (n_c, 1)))
+    cc = cable_commands(ca, R, meas.sigma, meas.nu, meas.position_m, e_rows, rate_rows, st.uav_pos, st.uav_vel,
+                        true_motion)  # fmt: skip
+    F, cab, cref = cc.force_N, cc.cable, cc.reference
+    out["cable_err_deg"][k] = np.degrees(np.arccos(np.clip(np.sum(cab.eta * cref.eta, -1), -1.0, 1.0)))
+    cable_force = tension[:, None] * cab.eta  # on the payload, world
+    if uav_leaders:
+        lr = lay.leader_rows
+        fl = cable_force[lr]
+        out["lw"][k] = np.concatenate([cross(P[lr], fl @ R), fl], axis=-1)
+        Z, K = ca.zeta, ca.K
+        fb = -(Z[lr] * meas.nu + K[lr] * np.concatenate([e_l[:3] @ meas.Xi, e_l[3:]])[None]) @ model.mass_tensor.T
+        D = model.distribution_body[lr]
+        f_fb = n_c * np.einsum("nij,nj->ni", D, np.concatenate([fb[:, :3], fb[:, 3:] @ R], -1)) @ R.T
+        out["lfb"][k] = np.concatenate([cross(P[lr], f_fb @ R), f_fb], axis=-1)
+        out["leader_uav_force"][k] = F[lr]
+    if est is not None:
+        out["fc"][k] = cable_force[lay.follower_rows]
+    return F
+
+
+def _python_winch(k, out, winch: WinchLeaderLaw, st, meas, ref: Reference):
+    """The winch leader's law (Prop 6-3.1) at step k, recorded; returns its force, torque and winch commands."""
+    cmd = winch.command(st, meas, ref)
+    out["lw"][k, 0] = cmd.payload_wrench
+    out["lfb"][k, 0] = cmd.payload_feedback_wrench
+    out["leader_uav_force"][k, 0] = cmd.force_N
+    out["winch_tension"][k] = np.maximum(cmd.tension_N, 0.0)
+    out["winch_length_error"][k] = cmd.length_error_m
+    out["leader_body_pose"][k] = np.concatenate([st.leader_q, st.leader_r])
+    return cmd.force_N, cmd.torque_Nm, cmd.tension_N
+
+
+def _run_towing_python(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
     laws = build_laws(believed(sc), alone)  # the agents' model (model_error); the physics below: the truth
     lay = agent_layout(sc, alone)
     model = payload_model(sc, alone)
     winch = build_winch_leader(sc, alone) if sc.agents.leader_kind == "winch" else None
     spec = towing_spec(sc, alone, winch)
     n_c = model.attachment_m.shape[0]  # UAVs on single cables
-    n_l = sc.agents.n_leaders
     n_f = 0 if alone else sc.agents.n_followers
     obs = laws.observer
-    P = model.attachment_m
-    dt = sc.rates.physics_dt_s
-    n_sub = sc.rates.physics_steps_per_control
+    dt, n_sub = sc.rates.physics_dt_s, sc.rates.physics_steps_per_control
     dt_c = dt * n_sub
     n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
-    centralized = sc.cables.law == "centralized"
     ca = cable_agents(believed(sc), alone)
-
-    uav_leaders = sc.agents.leader_kind == "uav"
-    Z, K, lengths = ca.zeta, ca.K, ca.cable_length_m
-
-    # airborne start: payload at the origin with the scenario's twist, cables taut along the hover directions
-    p = sc.payload
-    q0 = np.array([1.0, 0.0, 0.0, 0.0])
-    om0, v0 = np.array(p.initial_omega_rad_s), np.array(p.initial_velocity_m_s)
-    eta0 = hover_command(ca).reference.eta if n_c else np.zeros((0, 3))
-    uav_pos = P + lengths[:, None] * eta0
-    uav_vel = v0 + cross(om0, P)  # R = I: the points' velocity, cables not turning
-    leader_state = winch.initial_state(v0) if winch is not None else None
-    x = towing.initial_state(spec, q0, np.zeros(3), om0, v0, uav_pos, uav_vel, leader_state)
+    x = airborne_start(sc, model, spec, ca, winch)
     towing.warm_up()
-
     t_s = np.arange(n_steps) * dt_c
-    n_lw = n_l if uav_leaders or winch is not None else 0
-    out = {
-        "state": np.empty((n_steps, 13)),
-        "mrp": np.empty((n_steps, 3)),
-        "ref": np.empty((n_steps, 6)),
-        "lw": np.zeros((n_steps, n_lw, 6)),
-        "lfb": np.zeros((n_steps, n_lw, 6)),
-        "le": np.empty((n_steps, 6)),
-        "est": np.empty((n_steps, n_f, 6)),
-        "fc": np.empty((n_steps, n_f, 3)),
-        "uav_pos": np.empty((n_steps, n_c, 3)),
-        "uav_force": np.empty((n_steps, n_c, 3)),
-        "tension": np.empty((n_steps, n_c)),
-        "cable_err_deg": np.empty((n_steps, n_c)),
-        "leader_uav_force": np.zeros((n_steps, n_lw, 3)),
-    }
-    if winch is not None:
-        out["winch_tension"] = np.empty((n_steps, 3))
-        out["winch_length_error"] = np.empty((n_steps, 3))
-        out["leader_body_pose"] = np.empty((n_steps, 7))
-    accel = np.zeros(6)
-    accel_prev = np.zeros(6)
-    tension = np.zeros(n_c)
+    n_lw = sc.agents.n_leaders if sc.agents.leader_kind == "uav" or winch is not None else 0
+    out = _python_outputs(n_steps, n_lw, n_f, n_c, winch is not None)
+    accel, accel_prev, tension = np.zeros(6), np.zeros(6), np.zeros(n_c)
     meas, q_prev = measure(0.0, x[:13], accel, None)
     est = obs.init_state(meas, initial_guesses(sc, meas.position_m, meas.nu)) if n_f else None
     ref_before, ref_after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
@@ -165,71 +212,23 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True, c
             if n_f:
                 est = obs.step(est, meas, dt_c)
         ref: Reference = reference_at(sc, t) if shaped else (ref_after if t >= sc.reference.step_time_s else ref_before)
-        R = meas.R
         e_l = np.concatenate([meas.sigma - ref.sigma, meas.position_m - ref.r])
         st = towing.unpack(spec, x)
         F = np.zeros((n_c, 3))
         if n_c:
-            e_rows = np.zeros((n_c, 6))
-            rate_rows = np.zeros((n_c, 6))
-            if uav_leaders:
-                e_rows[lay.leader_rows] = e_l
-                rate_rows[lay.leader_rows] = meas.nu
-            if n_f:
-                e_rows[lay.follower_rows] = obs.estimate6(est)
-                rate_rows[lay.follower_rows] = obs.control_inputs(est, meas).rate6
-            true_motion = None
-            if centralized:
-                # Theorem 5-1.1 reads the full state: the true payload acceleration, and its rate from the
-                # last two steps (the jerk along the true closed loop, one control period late)
-                nu_ddot = (accel - accel_prev) / dt_c if k > 1 else np.zeros(6)
-                true_motion = DesiredMotion(np.tile(accel, (n_c, 1)), np.tile(nu_ddot, (n_c, 1)))
-            cc = cable_commands(
-                ca, R, meas.sigma, meas.nu, meas.position_m, e_rows, rate_rows, st.uav_pos, st.uav_vel, true_motion
-            )
-            F, cab, cref = cc.force_N, cc.cable, cc.reference
-            out["cable_err_deg"][k] = np.degrees(np.arccos(np.clip(np.sum(cab.eta * cref.eta, -1), -1.0, 1.0)))
-            cable_force = tension[:, None] * cab.eta  # on the payload, world
-            if uav_leaders:
-                lr = lay.leader_rows
-                fl = cable_force[lr]
-                out["lw"][k] = np.concatenate([cross(P[lr], fl @ R), fl], axis=-1)
-                fb = (
-                    -(Z[lr] * meas.nu + K[lr] * np.concatenate([e_l[:3] @ meas.Xi, e_l[3:]])[None])
-                    @ model.mass_tensor.T
-                )
-                D = model.distribution_body[lr]
-                f_fb = n_c * np.einsum("nij,nj->ni", D, np.concatenate([fb[:, :3], fb[:, 3:] @ R], -1)) @ R.T
-                out["lfb"][k] = np.concatenate([cross(P[lr], f_fb @ R), f_fb], axis=-1)
-                out["leader_uav_force"][k] = F[lr]
-            if n_f:
-                out["fc"][k] = cable_force[lay.follower_rows]
+            F = _python_cables(sc, k, out, ca, lay, obs, est, meas, e_l, st, tension, accel, accel_prev, dt_c)
         f_l = tau_l = lam = None
         if winch is not None:
-            cmd = winch.command(towing.unpack(spec, x), meas, ref)
-            f_l, tau_l, lam = cmd.force_N, cmd.torque_Nm, cmd.tension_N
-            out["lw"][k, 0] = cmd.payload_wrench
-            out["lfb"][k, 0] = cmd.payload_feedback_wrench
-            out["leader_uav_force"][k, 0] = f_l
-            out["winch_tension"][k] = np.maximum(lam, 0.0)
-            out["winch_length_error"][k] = cmd.length_error_m
-            out["leader_body_pose"][k] = np.concatenate([st.leader_q, st.leader_r])
+            f_l, tau_l, lam = _python_winch(k, out, winch, st, meas, ref)
         if n_f:
             states.append(est)
-        out["state"][k] = x[:13]
-        out["mrp"][k] = meas.sigma
-        out["ref"][k, :3] = ref.sigma
-        out["ref"][k, 3:] = ref.r
-        out["le"][k] = e_l
-        out["uav_pos"][k] = st.uav_pos
-        out["uav_force"][k] = F
-        out["tension"][k] = tension
+        for name, v in (("state", x[:13]), ("mrp", meas.sigma), ("le", e_l), ("uav_pos", st.uav_pos),
+                        ("uav_force", F), ("tension", tension)):  # fmt: skip
+            out[name][k] = v
+        out["ref"][k, :3], out["ref"][k, 3:] = ref.sigma, ref.r
         if k + 1 < n_steps:
             res = towing.step(spec, x, F, f_l, tau_l, lam, dt, n_sub)
-            x = res.x
-            accel_prev = accel
-            accel = res.payload_accel
-            tension = res.tension_N
+            x, accel_prev, accel, tension = res.x, accel, res.payload_accel, res.tension_N
         if progress and (k + 1) / n_steps >= next_report:
             log.info(
                 "%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)",
@@ -240,7 +239,8 @@ def run_towing_study(sc: Scenario, alone: bool = False, progress: bool = True, c
     if n_f:
         out["est"][:] = obs.estimate6(stack_states(states))
     wall = time.perf_counter() - wall0
-    towed = TowingSeries(attach_m=P, **{k: out[k] for k in _SERIES}, **{k: out[k] for k in _WINCH_SERIES if k in out})
+    winch_series = {k: out[k] for k in _WINCH_SERIES if k in out}
+    towed = TowingSeries(attach_m=model.attachment_m, **{k: out[k] for k in _SERIES}, **winch_series)
     return StudyResult(
         scenario=sc, alone=alone, t_s=t_s, state=out["state"], mrp=out["mrp"], ref=out["ref"],
         leader_wrench=out["lw"], leader_feedback=out["lfb"], leader_error6=out["le"], estimates=out["est"],
@@ -408,14 +408,7 @@ def _run_towing_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResu
     dt, n_sub = sc.rates.physics_dt_s, sc.rates.physics_steps_per_control
     dt_c = dt * n_sub
     n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
-    ca = cable_agents(believed(sc), alone)
-    p = sc.payload
-    om0, v0 = np.array(p.initial_omega_rad_s), np.array(p.initial_velocity_m_s)
-    eta0 = hover_command(ca).reference.eta if n_c else np.zeros((0, 3))
-    uav_pos = model.attachment_m + ca.cable_length_m[:, None] * eta0
-    uav_vel = v0 + cross(om0, model.attachment_m)
-    leader_state = winch.initial_state(v0) if winch is not None else None
-    x = towing.initial_state(spec, np.array([1.0, 0, 0, 0]), np.zeros(3), om0, v0, uav_pos, uav_vel, leader_state)
+    x = airborne_start(sc, model, spec, cable_agents(believed(sc), alone), winch)
     t_s = np.arange(n_steps) * dt_c
     obs, est = _observer_args(sc, alone, x, n_f)
     ref_sigma, ref_R, ref_r = references(sc, t_s)
