@@ -126,10 +126,10 @@ def _python_outputs(n_steps: int, n_lw: int, n_f: int, n_c: int, winch: bool) ->
     return out
 
 
-def _python_cables(sc, k, out, ca, lay, obs, est, meas, e_l, st, tension, accel, accel_prev, dt_c) -> Array:
+def _python_cables(sc, k, out, model, ca, lay, obs, est, meas, e_l, st, tension, accel, accel_prev, dt_c) -> Array:
     """Every single cable's law at step k (the UAV leaders on the true error, the followers on their estimates),
-    the leaders' effort recorded; returns the UAV forces (n_c, 3) N world."""
-    model = ca.model
+    the leaders' effort recorded (with the true payload ``model``: what their cables do, not what the agents
+    believe); returns the UAV forces (n_c, 3) N world."""
     n_c = model.attachment_m.shape[0]
     P, R = model.attachment_m, meas.R
     uav_leaders = sc.agents.leader_kind == "uav"
@@ -216,7 +216,8 @@ def _run_towing_python(sc: Scenario, alone: bool, progress: bool) -> StudyResult
         st = towing.unpack(spec, x)
         F = np.zeros((n_c, 3))
         if n_c:
-            F = _python_cables(sc, k, out, ca, lay, obs, est, meas, e_l, st, tension, accel, accel_prev, dt_c)
+            F = _python_cables(sc, k, out, model, ca, lay, obs, est, meas, e_l, st, tension, accel, accel_prev,
+                               dt_c)  # fmt: skip
         f_l = tau_l = lam = None
         if winch is not None:
             f_l, tau_l, lam = _python_winch(k, out, winch, st, meas, ref)
