@@ -301,3 +301,15 @@ def test_the_winch_mrp_torque_law_keeps_the_python_loop():
     a = run_study(sc, progress=False, compiled=True)
     b = run_study(sc, progress=False, compiled=False)
     np.testing.assert_array_equal(a.state, b.state)
+
+
+def test_every_shipped_towing_scenario_runs_the_compiled_loop():
+    """What benchmarks/study_speed.py times: every shipped chapter 5-6 scenario (and its benchmark run) goes
+    through the compiled loop, the winch leader's included."""
+    from mission.catalog import shipped
+
+    towed = [load_scenario(name) for name in shipped()]
+    towed = [sc for sc in towed if sc.towed]
+    assert {sc.agents.leader_kind for sc in towed} == {"uav", "winch"}
+    for sc in towed:
+        assert compiles(sc) and compiles(sc, alone=True), sc.name
