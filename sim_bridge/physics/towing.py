@@ -48,8 +48,9 @@ Cable models
 The leader body (if any) is a free rigid body; its only coupling is through the winch tensions.
 
 Inputs are held over ``n_sub`` RK4 steps of ``dt_s`` (zero-order hold, as a sampled controller holds them).  The
-hot loop (derivative, constraint solve, RK4, projections) is compiled with numba; call ``warm_up()`` once so that
-timing excludes compilation.
+hot loop (derivative, constraint solve, RK4, projections) is compiled with numba (``towing_kernels``); call
+``warm_up()`` once so that timing excludes compilation.  The parameters and the state layout are ``towing_spec``'s;
+this module is the Python API over both (and re-exports their public names).
 """
 
 from __future__ import annotations

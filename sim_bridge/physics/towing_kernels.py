@@ -507,6 +507,7 @@ def elastic_once(x, p_o, l_c, k, c):
 
 
 def raise_status(status: int) -> None:
+    """A kernel's status as the error it means (STATUS_OK: nothing)."""
     if status == STATUS_NONFINITE:
         raise FloatingPointError("towing physics diverged (non-finite state): reduce dt_s for stiff cables")
     if status == STATUS_SINGULAR:
