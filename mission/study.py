@@ -69,132 +69,229 @@ def run_study(sc: Scenario, alone: bool = False, progress: bool = True, compiled
         return run_towing_study(sc, alone, progress, compiled)
     if compiled:
         return _run_compiled(sc, alone, progress)
-    laws: LawSet = build_laws(sc, alone)
-    model = payload_model(sc, alone)
-    p = sc.payload
-    dt = sc.rates.physics_dt_s
-    n_sub = sc.rates.physics_steps_per_control
-    dt_c = dt * n_sub
-    n_steps = int(round(sc.scenario.duration_s / dt_c)) + 1
-    n_l = sc.agents.n_leaders
-    n_f = 0 if alone else sc.agents.n_followers
-    obs = laws.observer
-    force_act = laws.follower_actuation == "force"
+    return _PythonLoop(sc, alone).run(progress)
 
+
+def initial_payload_state(sc: Scenario) -> Array:
+    """The payload's state (13,) at t = 0: level at the origin with the scenario's initial twist (C-2)."""
+    p = sc.payload
     x = np.zeros(rigid_body.STATE_SIZE)
     x[0] = 1.0
     x[rigid_body.OMEGA] = p.initial_omega_rad_s
     x[rigid_body.VEL] = p.initial_velocity_m_s
-    inertia = model.inertia_kgm2
-    inertia_inv = np.linalg.inv(inertia)
-    accel = np.zeros(6)
-    P = model.attachment_m
+    return x
 
-    t_s = np.arange(n_steps) * dt_c
-    out_state = np.empty((n_steps, rigid_body.STATE_SIZE))
-    out_mrp = np.empty((n_steps, 3))
-    out_ref = np.empty((n_steps, 6))
-    out_lw = np.empty((n_steps, n_l, 6))
-    out_lfb = np.empty((n_steps, n_l, 6))
-    out_le = np.empty((n_steps, 6))
-    out_est = np.empty((n_steps, n_f, 6))
-    out_fc = np.empty((n_steps, n_f, 3 if force_act else 6))
 
-    needs_accel = obs is not None and obs.needs_acceleration
-    meas, q_prev = measure(0.0, x, accel if needs_accel else None, None)
-    est_state = None
-    if n_f:
-        guess = initial_guesses(sc, meas.position_m, meas.nu)
-        est_state = obs.init_state(meas, guess)
-    ref_before, ref_after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
-    shaped = sc.reference.shaping != "step"  # a moving reference: evaluated every step (else two constants)
-    zeros33 = np.zeros((3, 3))
-    states = []  # observer states per step, converted to estimates in one batch afterwards
-    rigid_body.warm_up()  # load the compiled integrator before the clock starts
-    wall0 = time.perf_counter()
-    next_report = 0.1
-    for k in range(n_steps):
-        t = t_s[k]
+def _report_progress(sc: Scenario, alone: bool, done: float, t: float, wall0: float) -> None:
+    log.info("%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)", sc.name, " benchmark" * alone, 100.0 * done, t,
+             sc.scenario.duration_s, time.perf_counter() - wall0)  # fmt: skip
+
+
+class _PythonLoop:
+    """``run_study`` step by step in Python: each control period every agent's own law (``build_laws``), then
+    the payload's RK4 over the period under the held commands."""
+
+    def __init__(self, sc: Scenario, alone: bool):
+        self.sc, self.alone = sc, alone
+        self.laws: LawSet = build_laws(sc, alone)
+        self.model = payload_model(sc, alone)
+        self.dt = sc.rates.physics_dt_s
+        self.n_sub = sc.rates.physics_steps_per_control
+        self.dt_c = self.dt * self.n_sub
+        n = self.n_steps = int(round(sc.scenario.duration_s / self.dt_c)) + 1
+        n_l = sc.agents.n_leaders
+        self.n_f = n_f = 0 if alone else sc.agents.n_followers
+        self.obs = self.laws.observer
+        self.force_act = self.laws.follower_actuation == "force"
+        self.x = initial_payload_state(sc)
+        self.inertia_inv = np.linalg.inv(self.model.inertia_kgm2)
+        self.accel = np.zeros(6)
+        self.t_s = np.arange(n) * self.dt_c
+        self.out = {"state": np.empty((n, rigid_body.STATE_SIZE)), "mrp": np.empty((n, 3)), "ref": np.empty((n, 6)),
+                    "lw": np.empty((n, n_l, 6)), "lfb": np.empty((n, n_l, 6)), "le": np.empty((n, 6)),
+                    "est": np.empty((n, n_f, 6)), "fc": np.empty((n, n_f, 3 if self.force_act else 6))}  # fmt: skip
+        self.needs_accel = self.obs is not None and self.obs.needs_acceleration
+        self.meas, self.q_prev = measure(0.0, self.x, self.accel if self.needs_accel else None, None)
+        self.est_state = None
+        if n_f:
+            guess = initial_guesses(sc, self.meas.position_m, self.meas.nu)
+            self.est_state = self.obs.init_state(self.meas, guess)
+        self.ref_before, self.ref_after = reference_at(sc, 0.0), reference_at(sc, sc.reference.step_time_s)
+        self.shaped = sc.reference.shaping != "step"  # a moving reference: evaluated every step (else two constants)
+        self.states = []  # observer states per step, converted to estimates in one batch afterwards
+
+    def run(self, progress: bool) -> StudyResult:
+        rigid_body.warm_up()  # load the compiled integrator before the clock starts
+        wall0 = time.perf_counter()
+        next_report = 0.1
+        for k in range(self.n_steps):
+            self._step(k)
+            if progress and (k + 1) / self.n_steps >= next_report:
+                _report_progress(self.sc, self.alone, (k + 1) / self.n_steps, self.t_s[k], wall0)
+                next_report += 0.1
+        o = self.out
+        if self.n_f:
+            o["est"][:] = self.obs.estimate6(stack_states(self.states))
+        return StudyResult(
+            scenario=self.sc, alone=self.alone, t_s=self.t_s, state=o["state"], mrp=o["mrp"], ref=o["ref"],
+            leader_wrench=o["lw"], leader_feedback=o["lfb"], leader_error6=o["le"], estimates=o["est"],
+            follower_command=o["fc"], wall_s=time.perf_counter() - wall0, model=self.model,
+        )  # fmt: skip
+
+    def _step(self, k: int) -> None:
+        sc, laws, model, o = self.sc, self.laws, self.model, self.out
+        t = self.t_s[k]
         if k:
-            meas, q_prev = measure(t, x, accel if needs_accel else None, q_prev)
-            if n_f:
-                est_state = obs.step(est_state, meas, dt_c)
-        ref = reference_at(sc, t) if shaped else (ref_after if t >= sc.reference.step_time_s else ref_before)
+            self.meas, self.q_prev = measure(t, self.x, self.accel if self.needs_accel else None, self.q_prev)
+            if self.n_f:
+                self.est_state = self.obs.step(self.est_state, self.meas, self.dt_c)
+        meas = self.meas
+        if self.shaped:
+            ref = reference_at(sc, t)
+        else:
+            ref = self.ref_after if t >= sc.reference.step_time_s else self.ref_before
         l_in, e_l = leader_inputs(laws.family, meas, ref)
         lw = laws.wrench(model, meas, l_in, laws.leader_gains, laws.n_agents)
         tau = lw.total[:, :3].sum(axis=0)
         force = lw.total[:, 3:].sum(axis=0)
-        arms = zeros33
-        if n_f:
-            f_in = obs.control_inputs(est_state, meas)
+        arms = np.zeros((3, 3))
+        if self.n_f:
+            f_in = self.obs.control_inputs(self.est_state, meas)
             fw = laws.wrench(model, meas, f_in, laws.follower_gains, laws.n_agents).total
-            if force_act:
+            if self.force_act:
                 F = attachment_forces(model, meas.R, fw)
                 force = force + F.sum(axis=0)
-                arms = P.T @ F
-                out_fc[k] = F
+                arms = model.attachment_m.T @ F
+                o["fc"][k] = F
             else:
                 tau = tau + fw[:, :3].sum(axis=0)
                 force = force + fw[:, 3:].sum(axis=0)
-                out_fc[k] = fw
-            states.append(est_state)
-        out_state[k] = x
-        out_mrp[k] = meas.sigma
-        out_ref[k, :3] = ref.sigma
-        out_ref[k, 3:] = ref.r
-        out_lw[k] = lw.total
-        out_lfb[k] = lw.feedback
-        out_le[k] = e_l[0]
-        if k + 1 < n_steps:
-            x = rigid_body.rk4_step(
-                x,
-                tau,
-                force,
-                arms,
-                inertia,
-                inertia_inv,
-                model.mass_kg,
-                model.gravity_m_s2,
-                dt,
-                n_sub,
-                accel,
-            )
-            if k % 100 == 0 and not np.all(np.isfinite(x)):
+                o["fc"][k] = fw
+            self.states.append(self.est_state)
+        o["state"][k] = self.x
+        o["mrp"][k] = meas.sigma
+        o["ref"][k, :3] = ref.sigma
+        o["ref"][k, 3:] = ref.r
+        o["lw"][k] = lw.total
+        o["lfb"][k] = lw.feedback
+        o["le"][k] = e_l[0]
+        if k + 1 < self.n_steps:
+            self.x = rigid_body.rk4_step(self.x, tau, force, arms, model.inertia_kgm2, self.inertia_inv, model.mass_kg,
+                                         model.gravity_m_s2, self.dt, self.n_sub, self.accel)  # fmt: skip
+            if k % 100 == 0 and not np.all(np.isfinite(self.x)):
                 raise FloatingPointError(f"{sc.name}: the payload state diverged at t = {t:.3f} s")
-        if progress and (k + 1) / n_steps >= next_report:
-            log.info(
-                "%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)",
-                sc.name,
-                " benchmark" if alone else "",
-                100.0 * (k + 1) / n_steps,
-                t,
-                sc.scenario.duration_s,
-                time.perf_counter() - wall0,
-            )
-            next_report += 0.1
-    if n_f:
-        out_est[:] = obs.estimate6(stack_states(states))
-    wall = time.perf_counter() - wall0
-    return StudyResult(
-        scenario=sc,
-        alone=alone,
-        t_s=t_s,
-        state=out_state,
-        mrp=out_mrp,
-        ref=out_ref,
-        leader_wrench=out_lw,
-        leader_feedback=out_lfb,
-        leader_error6=out_le,
-        estimates=out_est,
-        follower_command=out_fc,
-        wall_s=wall,
-        model=model,
-    )
 
 
 # --- the compiled closed loop (chapters 2-4) ----------------------------------------------------------
 
 FAMILY_CODES = {"mrp_acceleration": 0, "geometric_acceleration": 1, "mrp_velocity": 2, "ndi_velocity": 3}
+
+
+@njit(cache=True)
+def _kinematics(sigma, nu, Xi, Xi_inv, q_dot):
+    """The MRP kinematics at ``sigma``: Xi (A-9, ``towline.attitude.mrp_kinematics``), its inverse
+    ``16 / (1 + s^2)^2 Xi^T``, and ``q_dot = (Xi omega, v)`` from the twist ``nu``, written into the arrays."""
+    sx, sy, sz = sigma[0], sigma[1], sigma[2]
+    ss = sx * sx + sy * sy + sz * sz
+    d = 1.0 - ss
+    Xi[0, 0] = 0.25 * (d + 2 * sx * sx)
+    Xi[0, 1] = 0.25 * (2 * (sx * sy - sz))
+    Xi[0, 2] = 0.25 * (2 * (sx * sz + sy))
+    Xi[1, 0] = 0.25 * (2 * (sx * sy + sz))
+    Xi[1, 1] = 0.25 * (d + 2 * sy * sy)
+    Xi[1, 2] = 0.25 * (2 * (sy * sz - sx))
+    Xi[2, 0] = 0.25 * (2 * (sx * sz - sy))
+    Xi[2, 1] = 0.25 * (2 * (sy * sz + sx))
+    Xi[2, 2] = 0.25 * (d + 2 * sz * sz)
+    c = 16.0 / (1.0 + ss) ** 2
+    for a in range(3):
+        for b in range(3):
+            Xi_inv[a, b] = c * Xi[b, a]
+    for a in range(3):
+        q_dot[a] = Xi[a, 0] * nu[0] + Xi[a, 1] * nu[1] + Xi[a, 2] * nu[2]
+        q_dot[3 + a] = nu[3 + a]
+
+
+@njit(cache=True)
+def _observers_step(family, est, E, g1, g2, e1, e2, k_sum, zeta_sum, gamma_R, k_sum_R, epsilon, Xi, Xi_inv, nu,
+                    nu_dot, q_dot, dt_c, new_est, E_new, er_new):  # fmt: skip
+    """Every follower's observer over one control period, by family (``_closed_loop``'s codes), in place."""
+    if family == 0:
+        mrp_acceleration_step_kernel(est, g1, k_sum, zeta_sum, epsilon, Xi, Xi_inv, nu, nu_dot, dt_c, new_est)
+        est[:] = new_est
+    elif family == 1:
+        geometric_step_kernel(E, est, gamma_R, k_sum_R, zeta_sum[:3], g1[:, :3], k_sum[3:],
+                              zeta_sum[3:], nu, nu_dot, dt_c, E_new, er_new)  # fmt: skip
+        E[:] = E_new
+        est[:] = er_new
+    elif family == 2:
+        est[:] = mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
+    else:
+        est[:] = ndi_velocity_rk4_kernel(est, g1, g2, k_sum, zeta_sum, q_dot, dt_c)
+
+
+@njit(cache=True)
+def _leader_error(family, k, x, sigma, R, Xi, ref_sigma, ref_R, ref_r, A, l_err, out_le):
+    """The leader's true error at step k in its family's coordinates (``consensus.leader_inputs``) into ``l_err``
+    (1, 6) and ``out_le[k]`` (the geometric family's attitude part after the loop, in one batch; ``A`` is
+    scratch)."""
+    for j in range(3):
+        l_err[0, 3 + j] = x[4 + j] - ref_r[k, j]
+        out_le[k, 3 + j] = l_err[0, 3 + j]
+    if family == 1:
+        for a in range(3):  # E_l = R_des^T R; its MRPs (e_l) are added after the loop, in one batch
+            for b in range(3):
+                A[a, b] = ref_R[k, 0, a] * R[0, b] + ref_R[k, 1, a] * R[1, b] + ref_R[k, 2, a] * R[2, b]
+        l_err[0, 0] = 0.5 * (A[2, 1] - A[1, 2])
+        l_err[0, 1] = 0.5 * (A[0, 2] - A[2, 0])
+        l_err[0, 2] = 0.5 * (A[1, 0] - A[0, 1])
+    else:
+        for j in range(3):
+            l_err[0, j] = sigma[j] - ref_sigma[k, j]
+            out_le[k, j] = l_err[0, j]
+        if family != 3:
+            jt_rows_kernel(Xi, out_le[k : k + 1], l_err)
+
+
+@njit(cache=True)
+def _followers(family, force_act, A, fz, fK, est, E, Xi, nu, comp, D, R, P, f_err, f_tot, f_fb, F, tau, force, arms,
+               out_fc_k):  # fmt: skip
+    """The followers' wrenches from their estimates (2-17 with their own inputs), added to ``tau``, ``force``
+    (and, force-actuated, their attachment forces' ``arms``) after the leaders'; their commands into ``out_fc_k``."""
+    n_f = fz.shape[0]
+    if family == 0:
+        jt_rows_kernel(Xi, est, f_err)
+        gain_feedback_kernel(A, fz, fK, f_err, nu.reshape((1, 6)), comp, f_tot, f_fb)
+    elif family == 1:
+        geometric_inputs_kernel(E, est, f_err)
+        gain_feedback_kernel(A, fz, fK, f_err, nu.reshape((1, 6)), comp, f_tot, f_fb)
+    elif family == 2:
+        jt_rows_kernel(Xi, est[:, 6:], f_err)
+        gain_feedback_kernel(A, fz, fK, f_err, est[:, :6], comp, f_tot, f_fb)
+    else:
+        gain_feedback_kernel(A, fz, fK, est[:, 6:], est[:, :6], comp, f_tot, f_fb)
+    if force_act:
+        attachment_forces_kernel(D, R, f_tot, float(n_f), F)
+        for j in range(3):  # the followers' sum, then added: the Python loop's association
+            acc = 0.0
+            for i in range(n_f):
+                acc += F[i, j]
+            force[j] += acc
+        for a in range(3):
+            for b in range(3):
+                for i in range(n_f):
+                    arms[a, b] += P[i, a] * F[i, b]
+        out_fc_k[:] = F
+    else:
+        for j in range(3):
+            acc_t = 0.0
+            acc_f = 0.0
+            for i in range(n_f):
+                acc_t += f_tot[i, j]
+                acc_f += f_tot[i, 3 + j]
+            tau[j] += acc_t
+            force[j] += acc_f
+        out_fc_k[:] = f_tot
 
 
 @njit(cache=True)
@@ -241,57 +338,13 @@ def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, e
         for j in range(3):
             nu_dot[j] = accel[j]
             nu_dot[3 + j] = accel[3 + j]
-        sx, sy, sz = sigma[0], sigma[1], sigma[2]
-        ss = sx * sx + sy * sy + sz * sz
-        d = 1.0 - ss
-        Xi[0, 0] = 0.25 * (d + 2 * sx * sx)
-        Xi[0, 1] = 0.25 * (2 * (sx * sy - sz))
-        Xi[0, 2] = 0.25 * (2 * (sx * sz + sy))
-        Xi[1, 0] = 0.25 * (2 * (sx * sy + sz))
-        Xi[1, 1] = 0.25 * (d + 2 * sy * sy)
-        Xi[1, 2] = 0.25 * (2 * (sy * sz - sx))
-        Xi[2, 0] = 0.25 * (2 * (sx * sz - sy))
-        Xi[2, 1] = 0.25 * (2 * (sy * sz + sx))
-        Xi[2, 2] = 0.25 * (d + 2 * sz * sz)
-        c = 16.0 / (1.0 + ss) ** 2
-        for a in range(3):
-            for b in range(3):
-                Xi_inv[a, b] = c * Xi[b, a]
-        for a in range(3):
-            q_dot[a] = Xi[a, 0] * nu[0] + Xi[a, 1] * nu[1] + Xi[a, 2] * nu[2]
-            q_dot[3 + a] = nu[3 + a]
+        _kinematics(sigma, nu, Xi, Xi_inv, q_dot)
         # each follower's observer over the last period (its own discrete integrator)
         if k > 0 and n_f > 0:
-            if family == 0:
-                mrp_acceleration_step_kernel(est, g1, k_sum, zeta_sum, epsilon, Xi, Xi_inv, nu, nu_dot,
-                                             dt_c, new_est)  # fmt: skip
-                est[:] = new_est
-            elif family == 1:
-                geometric_step_kernel(E, est, gamma_R, k_sum_R, zeta_sum[:3], g1[:, :3], k_sum[3:],
-                                      zeta_sum[3:], nu, nu_dot, dt_c, E_new, er_new)  # fmt: skip
-                E[:] = E_new
-                est[:] = er_new
-            elif family == 2:
-                est[:] = mrp_velocity_rk4(est, Xi, nu, g1, g2, k_sum, zeta_sum, e1, e2, dt_c)
-            else:
-                est[:] = ndi_velocity_rk4_kernel(est, g1, g2, k_sum, zeta_sum, q_dot, dt_c)
+            _observers_step(family, est, E, g1, g2, e1, e2, k_sum, zeta_sum, gamma_R, k_sum_R, epsilon, Xi, Xi_inv,
+                            nu, nu_dot, q_dot, dt_c, new_est, E_new, er_new)  # fmt: skip
         # the leader(s): its true error in its family's coordinates (consensus.leader_inputs)
-        for j in range(3):
-            l_err[0, 3 + j] = x[4 + j] - ref_r[k, j]
-            out_le[k, 3 + j] = l_err[0, 3 + j]
-        if family == 1:
-            for a in range(3):  # E_l = R_des^T R; its MRPs (e_l) are added after the loop, in one batch
-                for b in range(3):
-                    A[a, b] = ref_R[k, 0, a] * R[0, b] + ref_R[k, 1, a] * R[1, b] + ref_R[k, 2, a] * R[2, b]
-            l_err[0, 0] = 0.5 * (A[2, 1] - A[1, 2])
-            l_err[0, 1] = 0.5 * (A[0, 2] - A[2, 0])
-            l_err[0, 2] = 0.5 * (A[1, 0] - A[0, 1])
-        else:
-            for j in range(3):
-                l_err[0, j] = sigma[j] - ref_sigma[k, j]
-                out_le[k, j] = l_err[0, j]
-            if family != 3:
-                jt_rows_kernel(Xi, out_le[k : k + 1], l_err)
+        _leader_error(family, k, x, sigma, R, Xi, ref_sigma, ref_R, ref_r, A, l_err, out_le)
         for j in range(6):
             l_rate[0, j] = q_dot[j] if family == 3 else nu[j]
         if family == 3:
@@ -310,39 +363,8 @@ def _closed_loop(k0, k1, family, force_act, n_sub, dt, dt_c, x, accel, q_prev, e
                 force[j] += l_tot[i, 3 + j]
         arms[:, :] = 0.0
         if n_f > 0:
-            if family == 0:
-                jt_rows_kernel(Xi, est, f_err)
-                gain_feedback_kernel(A, fz, fK, f_err, nu.reshape((1, 6)), comp, f_tot, f_fb)
-            elif family == 1:
-                geometric_inputs_kernel(E, est, f_err)
-                gain_feedback_kernel(A, fz, fK, f_err, nu.reshape((1, 6)), comp, f_tot, f_fb)
-            elif family == 2:
-                jt_rows_kernel(Xi, est[:, 6:], f_err)
-                gain_feedback_kernel(A, fz, fK, f_err, est[:, :6], comp, f_tot, f_fb)
-            else:
-                gain_feedback_kernel(A, fz, fK, est[:, 6:], est[:, :6], comp, f_tot, f_fb)
-            if force_act:
-                attachment_forces_kernel(D, R, f_tot, float(n_f), F)
-                for j in range(3):  # the followers' sum, then added: the Python loop's association
-                    acc = 0.0
-                    for i in range(n_f):
-                        acc += F[i, j]
-                    force[j] += acc
-                for a in range(3):
-                    for b in range(3):
-                        for i in range(n_f):
-                            arms[a, b] += P[i, a] * F[i, b]
-                out_fc[k] = F
-            else:
-                for j in range(3):
-                    acc_t = 0.0
-                    acc_f = 0.0
-                    for i in range(n_f):
-                        acc_t += f_tot[i, j]
-                        acc_f += f_tot[i, 3 + j]
-                    tau[j] += acc_t
-                    force[j] += acc_f
-                out_fc[k] = f_tot
+            _followers(family, force_act, A, fz, fK, est, E, Xi, nu, comp, D, R, P, f_err, f_tot, f_fb, F, tau, force,
+                       arms, out_fc[k])  # fmt: skip
             out_est[k] = est
             if family == 1:
                 out_E[k] = E
@@ -366,7 +388,6 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
     """``run_study`` through ``_closed_loop``: the same set-up and outputs as the Python loop above."""
     laws: LawSet = build_laws(sc, alone)
     model = payload_model(sc, alone)
-    p = sc.payload
     dt = sc.rates.physics_dt_s
     n_sub = sc.rates.physics_steps_per_control
     dt_c = dt * n_sub
@@ -376,11 +397,7 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
     obs = laws.observer
     family = FAMILY_CODES[laws.family]
     force_act = laws.follower_actuation == "force"
-
-    x = np.zeros(rigid_body.STATE_SIZE)
-    x[0] = 1.0
-    x[rigid_body.OMEGA] = p.initial_omega_rad_s
-    x[rigid_body.VEL] = p.initial_velocity_m_s
+    x = initial_payload_state(sc)
     inertia = np.ascontiguousarray(model.inertia_kgm2, dtype=float)
     inertia_inv = np.linalg.inv(inertia)
     t_s = np.arange(n_steps) * dt_c
@@ -396,23 +413,7 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
         else:
             est[:] = state
     ref_sigma, ref_R, ref_r = references(sc, t_s)
-    f = obs if n_f else None
-    one = np.ones((max(n_f, 1), 6))
-    if family == 0 and f is not None:
-        g1, g2, e1, e2 = gain_rows(f.gamma, n_f), one, one, one
-    elif family == 1 and f is not None:
-        g1 = np.zeros((n_f, 6))
-        g1[:, :3] = f.gamma_r
-        g2, e1, e2 = one, one, one
-    elif family == 2 and f is not None:
-        g1, g2, _, _, e1, e2 = f.kernel_gains(n_f)
-    elif family == 3 and f is not None:
-        g1, g2, e1, e2 = gain_rows(f.gamma_nu, n_f), gain_rows(f.gamma_e, n_f), one, one
-    else:
-        g1 = g2 = e1 = e2 = one
-    gamma_R = float(f.gamma_R) if family == 1 and f is not None else 0.0
-    k_sum_R = float(f.k_sum) if family == 1 and f is not None else 0.0
-    epsilon = float(f.epsilon) if family == 0 and f is not None else 0.0
+    g1, g2, e1, e2, gamma_R, k_sum_R, epsilon = _observer_gains(family, obs if n_f else None, n_f)
     D = np.ascontiguousarray(model.distribution_body) if n_f and force_act else np.zeros((0, 3, 6))
     P = np.ascontiguousarray(model.attachment_m, dtype=float) if n_f else np.zeros((0, 3))
 
@@ -441,9 +442,7 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
         if bad >= 0:
             raise FloatingPointError(f"{sc.name}: the payload state diverged at t = {t_s[bad]:.3f} s")
         if progress:
-            done = 100.0 * k1 / n_steps
-            log.info("%s%s: %3.0f%% (%.1f of %.1f s simulated, %.1f s wall)", sc.name, " benchmark" * alone, done,
-                     t_s[k1 - 1], sc.scenario.duration_s, time.perf_counter() - wall0)  # fmt: skip
+            _report_progress(sc, alone, k1 / n_steps, t_s[k1 - 1], wall0)
     if family == 1:  # consensus.leader_inputs' e_l and GeometricAccelerationObserver.estimate6, in compiled batches
         out_le[:, :3] = dcm_to_mrp_batch(np.swapaxes(ref_R, -1, -2) @ quat_to_dcm(out_state[:, :4]))
     if not n_f:
@@ -455,17 +454,30 @@ def _run_compiled(sc: Scenario, alone: bool, progress: bool) -> StudyResult:
     wall = time.perf_counter() - wall0
     out_ref = np.concatenate([ref_sigma, ref_r], axis=-1)
     return StudyResult(
-        scenario=sc,
-        alone=alone,
-        t_s=t_s,
-        state=out_state,
-        mrp=out_mrp,
-        ref=out_ref,
-        leader_wrench=out_lw,
-        leader_feedback=out_lfb,
-        leader_error6=out_le,
-        estimates=np.ascontiguousarray(estimates),
-        follower_command=out_fc,
-        wall_s=wall,
-        model=model,
-    )
+        scenario=sc, alone=alone, t_s=t_s, state=out_state, mrp=out_mrp, ref=out_ref, leader_wrench=out_lw,
+        leader_feedback=out_lfb, leader_error6=out_le, estimates=np.ascontiguousarray(estimates),
+        follower_command=out_fc, wall_s=wall, model=model,
+    )  # fmt: skip
+
+
+def _observer_gains(family: int, f, n_f: int):
+    """The followers' observer gains as ``_closed_loop`` takes them (its docstring has the codes): (g1, g2, e1,
+    e2) rows per follower, and the geometric observer's gamma_R, k_sum and the acceleration observer's epsilon;
+    ones and zeros where a family has no such gain (or there are no followers: ``f`` None)."""
+    one = np.ones((max(n_f, 1), 6))
+    if family == 0 and f is not None:
+        g1, g2, e1, e2 = gain_rows(f.gamma, n_f), one, one, one
+    elif family == 1 and f is not None:
+        g1 = np.zeros((n_f, 6))
+        g1[:, :3] = f.gamma_r
+        g2, e1, e2 = one, one, one
+    elif family == 2 and f is not None:
+        g1, g2, _, _, e1, e2 = f.kernel_gains(n_f)
+    elif family == 3 and f is not None:
+        g1, g2, e1, e2 = gain_rows(f.gamma_nu, n_f), gain_rows(f.gamma_e, n_f), one, one
+    else:
+        g1 = g2 = e1 = e2 = one
+    gamma_R = float(f.gamma_R) if family == 1 and f is not None else 0.0
+    k_sum_R = float(f.k_sum) if family == 1 and f is not None else 0.0
+    epsilon = float(f.epsilon) if family == 0 and f is not None else 0.0
+    return g1, g2, e1, e2, gamma_R, k_sum_R, epsilon

@@ -1,9 +1,9 @@
 """The compiled attitude math exists where the kernels need it -- the payload estimator (agents/estimation.py),
 the cable law (agents/laws/towing.py), the consensus observers (agents/laws/consensus.py), the towing physics
-(sim_bridge/physics/towing_kernels.py) and the JSBSim bridge's inner loops (sim_bridge/physics/inner_loops.py) -- beside
-the one reference, towline.attitude (itself tested against the thesis' identities in tests/test_attitude.py).  Every copy
-must agree with the reference on the same inputs (issue 17): random quaternions, rotation vectors (large, small
-and within the small-angle series) and MRPs.
+(sim_bridge/physics/towing_kernels.py) and the JSBSim bridge's inner loops (sim_bridge/physics/inner_loops.py) --
+beside the one reference, towline.attitude (itself tested against the thesis' identities in tests/test_attitude.py).
+Every copy must agree with the reference on the same inputs (issue 17): random quaternions, rotation vectors
+(large, small and within the small-angle series) and MRPs.
 
 Tolerance 1e-12: the copies are the same formulas written out per element (or, the physics' R(q), scaled by
 1/|q|^2), so they differ from the reference by float64 rounding of O(1) quantities, ~1e-15; the small-angle
