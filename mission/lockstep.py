@@ -114,6 +114,28 @@ CHUNKS = 10  # the loop returns to Python ten times: progress lines, and nothing
 
 
 @njit(cache=True)
+def mrp_matrices(sigma, Xi, Xi_inv):
+    """Xi(sigma) (A-27, ``towline.attitude.mrp_kinematics``) and its inverse 16 Xi^T / (1 + s.s)^2, in place: the
+    compiled loops' MRP kinematics."""
+    sx, sy, sz = sigma[0], sigma[1], sigma[2]
+    ss = sx * sx + sy * sy + sz * sz
+    d = 1.0 - ss
+    Xi[0, 0] = 0.25 * (d + 2 * sx * sx)
+    Xi[0, 1] = 0.25 * (2 * (sx * sy - sz))
+    Xi[0, 2] = 0.25 * (2 * (sx * sz + sy))
+    Xi[1, 0] = 0.25 * (2 * (sx * sy + sz))
+    Xi[1, 1] = 0.25 * (d + 2 * sy * sy)
+    Xi[1, 2] = 0.25 * (2 * (sy * sz - sx))
+    Xi[2, 0] = 0.25 * (2 * (sx * sz - sy))
+    Xi[2, 1] = 0.25 * (2 * (sy * sz + sx))
+    Xi[2, 2] = 0.25 * (d + 2 * sz * sz)
+    c = 16.0 / (1.0 + ss) ** 2
+    for a in range(3):
+        for b in range(3):
+            Xi_inv[a, b] = c * Xi[b, a]
+
+
+@njit(cache=True)
 def measure_into(x, q_prev, first, q, R, sigma, nu):
     """The compiled loops' ``measure``: the payload state ``x`` (13,: quaternion w x y z body -> world, position,
     body twist) read as the laws see it -- the quaternion on the previous one's hemisphere (``q_prev``, updated;

@@ -46,6 +46,7 @@ from mission.lockstep import (
     gain_rows,
     measure,
     measure_into,
+    mrp_matrices,
     references,
     stack_states,
 )
@@ -189,24 +190,9 @@ FAMILY_CODES = {"mrp_acceleration": 0, "geometric_acceleration": 1, "mrp_velocit
 
 @njit(cache=True)
 def _kinematics(sigma, nu, Xi, Xi_inv, q_dot):
-    """The MRP kinematics at ``sigma``: Xi (A-9, ``towline.attitude.mrp_kinematics``), its inverse
-    ``16 / (1 + s^2)^2 Xi^T``, and ``q_dot = (Xi omega, v)`` from the twist ``nu``, written into the arrays."""
-    sx, sy, sz = sigma[0], sigma[1], sigma[2]
-    ss = sx * sx + sy * sy + sz * sz
-    d = 1.0 - ss
-    Xi[0, 0] = 0.25 * (d + 2 * sx * sx)
-    Xi[0, 1] = 0.25 * (2 * (sx * sy - sz))
-    Xi[0, 2] = 0.25 * (2 * (sx * sz + sy))
-    Xi[1, 0] = 0.25 * (2 * (sx * sy + sz))
-    Xi[1, 1] = 0.25 * (d + 2 * sy * sy)
-    Xi[1, 2] = 0.25 * (2 * (sy * sz - sx))
-    Xi[2, 0] = 0.25 * (2 * (sx * sz - sy))
-    Xi[2, 1] = 0.25 * (2 * (sy * sz + sx))
-    Xi[2, 2] = 0.25 * (d + 2 * sz * sz)
-    c = 16.0 / (1.0 + ss) ** 2
-    for a in range(3):
-        for b in range(3):
-            Xi_inv[a, b] = c * Xi[b, a]
+    """The MRP kinematics at ``sigma`` (``lockstep.mrp_matrices``) and ``q_dot = (Xi omega, v)`` from the twist
+    ``nu``, written into the arrays."""
+    mrp_matrices(sigma, Xi, Xi_inv)
     for a in range(3):
         q_dot[a] = Xi[a, 0] * nu[0] + Xi[a, 1] * nu[1] + Xi[a, 2] * nu[2]
         q_dot[3 + a] = nu[3 + a]

@@ -29,7 +29,7 @@ from agents.laws.towing import cable_commands_kernel
 from agents.laws.winch import winch_command_kernel
 from agents.laws.wrench import attachment_forces_kernel
 from mission import lockstep
-from mission.lockstep import flush_if_kernels_changed, measure_into
+from mission.lockstep import flush_if_kernels_changed, measure_into, mrp_matrices
 from sim_bridge.physics import towing_kernels
 from sim_bridge.physics.towing_kernels import towing_rk4_step
 
@@ -39,27 +39,6 @@ TOWING_FAMILIES = {"mrp_acceleration": 0, "mrp_velocity": 2}  # estimate6 and ra
 # the laws' kernels they call as they were compiled (``flush_if_kernels_changed`` guards ``towing_loop``, whose
 # cache holds them compiled in); without a cache they are compiled afresh whenever ``towing_loop`` is.
 _jit = njit(error_model="numpy")
-
-
-@_jit
-def _mrp_matrices(sigma, Xi, Xi_inv):
-    """Xi(sigma) (A-27) and its inverse 16 Xi^T / (1 + s.s)^2, in place."""
-    sx, sy, sz = sigma[0], sigma[1], sigma[2]
-    ss = sx * sx + sy * sy + sz * sz
-    d = 1.0 - ss
-    Xi[0, 0] = 0.25 * (d + 2 * sx * sx)
-    Xi[0, 1] = 0.25 * (2 * (sx * sy - sz))
-    Xi[0, 2] = 0.25 * (2 * (sx * sz + sy))
-    Xi[1, 0] = 0.25 * (2 * (sx * sy + sz))
-    Xi[1, 1] = 0.25 * (d + 2 * sy * sy)
-    Xi[1, 2] = 0.25 * (2 * (sy * sz - sx))
-    Xi[2, 0] = 0.25 * (2 * (sx * sz - sy))
-    Xi[2, 1] = 0.25 * (2 * (sy * sz + sx))
-    Xi[2, 2] = 0.25 * (d + 2 * sz * sz)
-    c = 16.0 / (1.0 + ss) ** 2
-    for a in range(3):
-        for b in range(3):
-            Xi_inv[a, b] = c * Xi[b, a]
 
 
 @_jit
@@ -204,7 +183,7 @@ def towing_loop(k0, k1, x, accel, accel_prev, tension, q_prev, est, ref_sigma, r
     f_l, tau_l, t_w = np.zeros(3), np.zeros(3), np.zeros(3)
     for k in range(k0, k1):
         measure_into(x, q_prev, k == 0, q, R, sigma, nu)  # lockstep.measure, as the chapter 2-4 loop reads it
-        _mrp_matrices(sigma, Xi, Xi_inv)
+        mrp_matrices(sigma, Xi, Xi_inv)
         if k > 0 and n_f > 0:
             _observe(obs, est, new_est, Xi, Xi_inv, nu, accel, dt_c)
         for j in range(3):
