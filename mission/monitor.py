@@ -51,6 +51,11 @@ def _name(msg) -> str:
     return raw.rstrip("\x00")
 
 
+def _text(msg) -> str:
+    raw = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+    return raw.rstrip("\x00")
+
+
 @dataclass
 class VehicleView:
     sysid: int
@@ -67,6 +72,7 @@ class MonitorState:
     payload: dict[str, np.ndarray] = field(default_factory=dict)
     health: dict[str, float] = field(default_factory=dict)
     estimates: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    events: list[tuple[int, str]] = field(default_factory=list)  # agents' STATUSTEXT (sysid, text), once each
     bad_datagrams: int = 0
     nonfinite: int = 0
     unexpected_source: int = 0
@@ -123,6 +129,12 @@ class MonitorState:
                 self.estimates.setdefault(src, {})[name] = vec
             else:
                 self.unexpected_source += 1
+        elif t == "STATUSTEXT":
+            text = _text(msg)
+            if msg.get_srcComponent() != ONBOARD_COMPID or not 1 <= src < SERVER_SYSID:
+                self.unexpected_source += 1
+            elif (src, text) not in self.events:  # agents repeat an event (a lossy radio): one line each
+                self.events.append((src, text))
         elif t == "NAMED_VALUE_FLOAT":
             if src == SERVER_SYSID and msg.get_srcComponent() == AUTOPILOT_COMPID:
                 self.health[_name(msg)] = float(msg.value)
@@ -163,6 +175,7 @@ def render(state: MonitorState, now_s: float) -> str:
         pos = v.position_m if v.position_m is not None else np.full(3, np.nan)
         lines.append(f"{sysid:5d} {v.mode:>9s} {('yes' if v.armed else 'no'):>5s} {link:>6s} "
                      f"{pos[0]:8.2f} {pos[1]:8.2f} {pos[2]:8.2f}")  # fmt: skip
+    lines.extend(f"sysid {sysid}: {text}" for sysid, text in state.events[-5:])
     dropped = {"malformed datagrams": state.bad_datagrams, "non-finite values": state.nonfinite,
                "from unexpected sources": state.unexpected_source}  # fmt: skip
     if any(dropped.values()):

@@ -51,7 +51,7 @@ from mission.monitor import bus_socket
 from sim_bridge.server import check_simulable
 from sim_bridge.truth_log import load_truth
 from towline import wiring
-from towline.exit_reason import PLANNED, ExitReason
+from towline.exit_reason import FROM_OUTSIDE, PLANNED, ExitReason
 from towline.jsonfile import OutputWriteError, write_atomic, write_json_atomic
 from towline.keys import write_key
 from towline.lifeline import die_with_parent
@@ -362,7 +362,8 @@ def agent_outcomes(sc: Scenario, out: Path, exit_at: dict[str, float],
             why = reason if code == 0 else f"{reason} (exit code {code})"
         else:
             why = f"exit code {code}, no statistics"
-        own = own or code is None or code >= 0
+        outside = code == 0 and isinstance(reason, str) and ExitReason.of(reason) in FROM_OUTSIDE
+        own = own or code is None or (code >= 0 and not outside)
         failures.append({"uav": i, "reason": why, "exit_code": code, "at_s": exit_at.get(name)})
     return failures, own
 

@@ -27,6 +27,7 @@ class ExitReason(StrEnum):
     LIFT_FAILED = "lift failed"
     LANDING = "landing"  # "landing: <what went wrong>"
     LANDING_FAILED = "landing failed"  # "landing failed: not landed N s after the plan's end"
+    PILOT_TOOK_OVER = "pilot took over"  # someone else switched the vehicle's mode: "pilot took over: POSCTL ..."
 
     def text(self, detail: str | None = None, sep: str = ": ") -> str:
         """What is written for this reason with ``detail`` (none: the value alone)."""
@@ -46,3 +47,7 @@ class ExitReason(StrEnum):
 
 
 PLANNED = frozenset({ExitReason.MISSION_COMPLETE, ExitReason.LANDED, ExitReason.LEADER_LOST})
+# Ends from outside the fleet's software: a pilot (or a ground station) took the vehicle.  Not planned, so the
+# run lists the agent, but like an agent killed from outside it is a fault the others' failsafes absorb (a
+# leader's tone stops: the followers hold), not a failure of the run.
+FROM_OUTSIDE = frozenset({ExitReason.PILOT_TOOK_OVER})

@@ -70,6 +70,13 @@ class MonitorTx:
 
         self.mav = mavlink2.MAVLink(_W(), srcSystem=sysid, srcComponent=ONBOARD_COMPID)
 
+    def status(self, text: str, repeat: int = 3) -> None:
+        """A STATUSTEXT (severity CRITICAL, at most 50 characters) on the bus, ``repeat`` times: an event the
+        monitor must not miss on a lossy radio (it keeps one line per agent and text)."""
+        data = text.encode()[:50]
+        for _ in range(repeat):
+            self.mav.statustext_send(mavlink2.MAV_SEVERITY_CRITICAL, data)
+
     def send(self, t_s: float, e: np.ndarray) -> None:
         us = int(t_s * 1e6)
         self.mav.debug_vect_send(b"est_mrp", us, float(e[0]), float(e[1]), float(e[2]))
@@ -121,6 +128,20 @@ class AgentContext:
         """``end`` with the reason's whole ``text`` already written."""
         self.stats.exit_reason = text
         return reason
+
+    def pilot_took_over(self) -> ExitReason | None:
+        """None while the agent flies its vehicle; once someone else switched the vehicle's mode (``VehicleLink``
+        watches it: ``agents.process.failsafe.PilotWatch``), the vehicle released, the takeover on the monitoring
+        bus and in the statistics (``stats.takeover``), and the exit."""
+        v = self.vehicle
+        if not v.taken_over:
+            return None
+        v.release()
+        w = v.pilot
+        self.stats.takeover = {"from_mode": w.expected, "to_mode": w.taken, "seen_wall_s": w.taken_s,
+                               "exit_wall_s": time.monotonic(), "last_setpoint_wall_s": v.last_setpoint_s}  # fmt: skip
+        self.monitor.status(f"uav {self.uav}: {ExitReason.PILOT_TOOK_OVER.value} ({w.taken})")
+        return self.fail(ExitReason.PILOT_TOOK_OVER, f"the vehicle left {w.expected} for {w.taken}")
 
     def fail(self, reason: ExitReason, detail: str | None = None, sep: str = ": ") -> ExitReason:
         """A phase failed for ``reason``: logged and in the statistics; the vehicle is handed to hold at exit."""

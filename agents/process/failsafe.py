@@ -88,3 +88,59 @@ class Failsafe:
         """A leader's loss is declared: a loaded hold to the end."""
         self.leader_lost = uav
         self.hold = Hold.LEADER_LOADED
+
+
+# PX4's custom_mode (HEARTBEAT, CURRENT_MODE): main mode in bits 16-23, sub mode (AUTO's) in bits 24-31
+PX4_MODE_NAMES = {
+    (1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (4, 1): "READY", (4, 2): "TAKEOFF", (4, 3): "HOLD",
+    (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND", (5, 0): "ACRO", (6, 0): "OFFBOARD", (7, 0): "STABILIZED",
+}  # fmt: skip
+OFFBOARD_MODE = "OFFBOARD"
+HOLD_MODE = "HOLD"  # what MAVSDK's offboard stop asks for: DO_SET_MODE [129, 4, 3], AUTO.LOITER
+# After its own switch the agent waits this long for the vehicle to show the mode it asked for before it reads
+# any other mode as someone else's: MAVSDK's own rule (the heartbeat shows OFFBOARD within 3 s)
+MODE_CONFIRM_S = 3.0
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """The name of PX4's ``custom_mode`` (``PX4_MODE_NAMES``; an unknown one as ``"main/sub"``)."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    key = (main, sub if main == 4 else 0)
+    return PX4_MODE_NAMES.get(key, f"{key[0]}/{key[1]}")
+
+
+@dataclass
+class PilotWatch:
+    """Whether someone other than the agent (a pilot's RC mode switch, a ground station's command, the
+    autopilot's own failsafe) took the vehicle out of the mode the agent put it in: pure, the caller passes the
+    times.  The agent tells it each mode it switched the vehicle to (``commanded``, once the switch is
+    acknowledged) and every mode the vehicle reports (``observe``).  A reported mode other than the agent's is a
+    takeover once the agent's mode has been seen (the vehicle had switched, so this is a later switch), or
+    ``MODE_CONFIRM_S`` after the agent's switch (the vehicle never showed it: it was switched away at once).
+    Before the agent's first switch nothing is watched (a vehicle on the ground is in whatever mode its pilot
+    left it); a disarmed vehicle is not watched (nothing flies).  A takeover is final: ``taken`` keeps the mode
+    the vehicle was switched to, and the agent never commands that vehicle again."""
+
+    confirm_s: float = MODE_CONFIRM_S
+    expected: str | None = None  # the mode the agent last switched the vehicle to (None: none yet)
+    since_s: float = 0.0  # when
+    confirmed: bool = False  # the vehicle has shown ``expected`` since
+    taken: str | None = None  # the mode someone else switched the vehicle to, once declared
+    taken_s: float | None = None  # when the takeover was declared (the caller's clock)
+
+    def commanded(self, now_s: float, mode: str) -> None:
+        """The agent switched the vehicle to ``mode`` at ``now_s`` (its command acknowledged)."""
+        if self.taken is None:
+            self.expected, self.since_s, self.confirmed = mode, now_s, False
+
+    def observe(self, now_s: float, mode: str, armed: bool = True) -> bool:
+        """The vehicle reports ``mode`` at ``now_s``; True the once a takeover is declared."""
+        if self.taken is not None or self.expected is None or not armed:
+            return False
+        if mode == self.expected:
+            self.confirmed = True
+            return False
+        if self.confirmed or now_s - self.since_s >= self.confirm_s:
+            self.taken, self.taken_s = mode, now_s
+            return True
+        return False

@@ -183,6 +183,8 @@ async def _fly_lift(ctx: AgentContext, lift: _Lift) -> ExitReason | None:
     ticker = Ticker(ctx.dt_s)
     stream_from, phase, last_usec = None, None, None
     while True:
+        if (took := ctx.pilot_took_over()) is not None:
+            return took
         rx.poll()
         odom, pv = rx.latest_odometry, vehicle.telemetry.pv
         now = time.monotonic()

@@ -146,6 +146,8 @@ async def _plan_sample(ctx: AgentContext, sp: _Setpoints):
     ticker = Ticker(ctx.dt_s)
     deadline = ticker.next_s + LIFT_STREAM_LOSS_S
     while True:
+        if (took := ctx.pilot_took_over()) is not None:
+            return took
         ctx.rx.poll()
         odom = ctx.rx.latest_odometry
         if ctx.vehicle.telemetry.link_lost(time.monotonic()):
@@ -187,6 +189,8 @@ def _plan(ctx: AgentContext, odom) -> _Landing:
 async def _land_tick(ctx: AgentContext, ld: _Landing, sp: _Setpoints) -> ExitReason | None:
     """One tick of the landing: the plan's setpoint, then the touchdown; the landing's end, or None."""
     rx, tel, landing = ctx.rx, ctx.vehicle.telemetry, ctx.stats.landing
+    if (took := ctx.pilot_took_over()) is not None:
+        return took
     rx.poll()
     odom, imu, pv = rx.latest_odometry, rx.latest_imu, tel.pv
     now = time.monotonic()

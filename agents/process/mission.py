@@ -85,6 +85,8 @@ async def fly(ctx: AgentContext) -> ExitReason:
 async def _step(ctx: AgentContext, m: _Mission) -> ExitReason | None:
     """One control tick; the reason the mission ends, or None."""
     rx, stats = ctx.rx, ctx.stats
+    if (took := ctx.pilot_took_over()) is not None:
+        return took
     m.tick += 1
     timed = m.tick % CPU_SAMPLE_EVERY == 0
     c0 = time.thread_time() if timed else None

@@ -67,6 +67,7 @@ class AgentStats:
     liveness: dict | None = None  # leaders: the tone they send (agents.liveness)
     watch: object | None = None  # followers: their LivenessDetector (its statistics: what they heard)
     landing: dict | None = None  # scenario.finish = "land": the plan and the touchdown (agents.process.landing)
+    takeover: dict | None = None  # someone else took the vehicle: modes and wall times (AgentContext.pilot_took_over)
 
     def charge(self, part: str, t0: float | None) -> float | None:
         """Add the thread CPU time since ``t0`` to ``part``, weighted by ``CPU_SAMPLE_EVERY`` (a tick that is
@@ -115,6 +116,7 @@ class AgentStats:
             "origin": self.origin,
             "liveness": self.watch.stats() if self.watch is not None else self.liveness,
             "landing": self.landing,
+            "takeover": self.takeover,
         }
 
 

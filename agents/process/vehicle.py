@@ -10,6 +10,7 @@ disarm, and the vehicle's local origin (``agents.process.origin``)."""
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import threading
 import time
@@ -19,6 +20,7 @@ from contextlib import asynccontextmanager
 import numpy as np
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
 from mavsdk.asyncio.plugins.offboard import (
     AccelerationNed,
     ActuatorControl,
@@ -29,11 +31,14 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync, TelemetryError
 from mavsdk.exceptions import MavsdkError
+from mavsdk.plugins.mavlink_direct.mavlink_direct import MavlinkDirectError, MavlinkMessage
 
+from agents.process.failsafe import HOLD_MODE, OFFBOARD_MODE, PilotWatch, px4_mode_name
 from agents.process.origin import local_origin, origin_failure
 from agents.process.telemetry import PositionVelocity, VehicleTelemetry
 from towline.geo import ned_from_geodetic
 from towline.winch_link import encode_actuator_controls
+from towline.wiring import AUTOPILOT_COMPID
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +55,12 @@ log = logging.getLogger(__name__)
 TRIMMED_STREAMS_HZ = {"set_rate_attitude_euler": -1.0, "set_rate_fixedwing_metrics": -1.0, "set_rate_position": 1.0,
                       "set_rate_gps_info": 1.0, "set_rate_in_air": 2.0,
                       "set_rate_attitude_quaternion": -1.0}  # fmt: skip
+# The vehicle's mode, watched for a pilot's takeover (issue 16): HEARTBEAT is 1 Hz on PX4 and PX4 refuses to
+# change its rate (MavlinkReceiver::set_message_interval), so a mode switch could go unseen for a second;
+# CURRENT_MODE (#436, PX4 v1.15 on) goes out when vehicle_status changes, at most at the rate asked for here.
+# The embedded autopilot has no CURRENT_MODE and sends a HEARTBEAT on every link at once when its mode changes.
+MODE_MESSAGES = ("HEARTBEAT", "CURRENT_MODE")
+CURRENT_MODE_INTERVAL_US = 20_000  # 50 Hz at most: a takeover seen within 20 ms of PX4's commander publishing it
 
 
 async def switch_offboard(call: Callable[[], Awaitable[None]], what: str, uav: int) -> bool:
@@ -84,6 +95,60 @@ class VehicleLink:
         self._tel_sync = self._tel._plugin
         self._off_sync = self._off._plugin
         self._subscriptions: list = []
+        self._direct_async = MavlinkDirectAsync(system)  # held: the wrapper's end destroys its plugin
+        self._direct = self._direct_async._plugin
+        self._direct_subs: list = []
+        self.sysid = system._system.get_system_id()
+        self.pilot = PilotWatch()  # whether someone else took the vehicle out of the agent's mode
+        self._pilot_lock = threading.Lock()  # MAVSDK's callback thread observes, the loop commands
+        self._armed = True  # from the HEARTBEAT's base_mode (CURRENT_MODE carries none): watched until seen
+        self.last_setpoint_s: float | None = None  # time.monotonic() of the last setpoint sent
+        self.taken_over = False  # set once, on MAVSDK's callback thread: no setpoint or switch goes out after it
+
+    # -- the pilot's takeover
+    def _on_mode(self, msg, _ud=None) -> None:
+        """HEARTBEAT / CURRENT_MODE from the autopilot: its mode into ``pilot``; on a takeover the agent's
+        setpoints and switches stop here at once (``taken_over``), and the phase's next tick ``release``s the
+        vehicle."""
+        if msg.component_id != AUTOPILOT_COMPID or self.taken_over:
+            return
+        try:
+            f = json.loads(msg.fields_json)
+            custom = int(f["custom_mode"])
+            if msg.message_name == "HEARTBEAT":
+                self._armed = bool(int(f["base_mode"]) & 128)  # MAV_MODE_FLAG_SAFETY_ARMED
+        except (ValueError, KeyError, TypeError):
+            return
+        mode = px4_mode_name(custom)
+        with self._pilot_lock:
+            took = self.pilot.observe(time.monotonic(), mode, self._armed)
+        if took:
+            self.taken_over = True
+            log.warning("uav %d: the vehicle left %s for %s: pilot took over", self.uav, self.pilot.expected, mode)
+
+    def release(self) -> None:
+        """After a takeover: MAVSDK's offboard plugin destroyed, which ends its own 20 Hz resend of the last
+        setpoint (on the loop's thread, so that no setpoint call can meet a destroyed plugin)."""
+        self._off_sync.destroy()
+
+    def _commanded(self, mode: str) -> None:
+        with self._pilot_lock:
+            self.pilot.commanded(time.monotonic(), mode)
+
+    async def request_mode_stream(self) -> None:
+        """CURRENT_MODE at ``CURRENT_MODE_INTERVAL_US`` (PX4); an autopilot without it (the embedded one) says
+        so, and its HEARTBEAT on every mode change does instead."""
+        fields = {"target_system": self.sysid, "target_component": AUTOPILOT_COMPID, "command": 511,
+                  "confirmation": 0, "param1": 436, "param2": CURRENT_MODE_INTERVAL_US, "param3": 0, "param4": 0,
+                  "param5": 0, "param6": 0, "param7": 0}  # fmt: skip
+        cmd = MavlinkMessage("COMMAND_LONG", 0, 0, self.sysid, AUTOPILOT_COMPID, json.dumps(fields))
+        try:
+            ack = await asyncio.to_thread(self._direct.send_command, cmd)
+            result = json.loads(ack.fields_json).get("result")
+        except (MavlinkDirectError, ValueError) as e:
+            result = str(e)
+        if result != 0:
+            log.info("uav %d: CURRENT_MODE stream not available (%s): the mode comes from HEARTBEAT", self.uav, result)
 
     # -- telemetry
     def subscribe(self) -> None:
@@ -122,11 +187,15 @@ class VehicleLink:
                          T.unsubscribe_attitude_angular_velocity_body))  # fmt: skip
             subs.append((T.subscribe_attitude_quaternion(on_quat), T.unsubscribe_attitude_quaternion))
         self._subscriptions = subs
+        self._direct_subs = [self._direct.subscribe_message(name, self._on_mode) for name in MODE_MESSAGES]
 
     def unsubscribe(self) -> None:
         for handle, unsubscribe in self._subscriptions:
             unsubscribe(handle)
         self._subscriptions = []
+        for handle in self._direct_subs:
+            self._direct.unsubscribe_message(handle)
+        self._direct_subs = []
 
     async def trim_streams(self) -> None:
         """Turn off or down the vehicle's streams the agent does not read (``TRIMMED_STREAMS_HZ``). A vehicle that
@@ -163,21 +232,29 @@ class VehicleLink:
 
     # -- offboard and commands
     async def start_offboard(self) -> bool:
-        """Offboard on (PX4's rule: the setpoint stream runs before the switch); False if it failed this time."""
+        """Offboard on (PX4's rule: the setpoint stream runs before the switch); False if it failed this time,
+        and always once someone else took the vehicle (``taken_over``: never taken back)."""
+        if self.taken_over:
+            return False
         if await switch_offboard(self._off.start, "start", self.uav):
             self.offboard = True
+            self._commanded(OFFBOARD_MODE)
         return self.offboard
 
     async def stop_offboard(self) -> bool:
-        """Offboard off: the autopilot's hold; False if it failed this time."""
+        """Offboard off: the autopilot's hold; False if it failed this time, or the vehicle was taken over."""
+        if self.taken_over:
+            return False
         if await switch_offboard(self._off.stop, "stop (hold)", self.uav):
             self.offboard = False
+            self._commanded(HOLD_MODE)
             return True
         return False
 
     async def start_offboard_and_arm(self) -> None:
         """Offboard on, then arm; raises MAVSDK's OffboardError / ActionError (they carry the reason)."""
         await self._off.start()
+        self._commanded(OFFBOARD_MODE)
         await self._action.arm()
         self.offboard = True
 
@@ -188,7 +265,9 @@ class VehicleLink:
     def hold_quietly(self, timeout_s: float) -> None:
         """Hand the vehicle back to hold at exit, waiting at most ``timeout_s``: on a daemon thread, because
         MAVSDK's blocking stop retries for a vehicle that is gone, and asyncio's default executor would hold
-        the process's exit until it gives up."""
+        the process's exit until it gives up.  A vehicle someone else took keeps the mode they chose."""
+        if self.taken_over:
+            return
 
         def stop() -> None:
             try:
@@ -202,12 +281,18 @@ class VehicleLink:
 
     # -- setpoints
     def send_acceleration(self, a_m_s2: np.ndarray) -> None:
-        """An acceleration setpoint (3,) m/s^2, NED (= F/m + g e3)."""
+        """An acceleration setpoint (3,) m/s^2, NED (= F/m + g e3); none once the vehicle was taken over."""
+        if self.taken_over:
+            return
+        self.last_setpoint_s = time.monotonic()
         self._off_sync.set_acceleration_ned(AccelerationNed(float(a_m_s2[0]), float(a_m_s2[1]), float(a_m_s2[2])))
 
     def send_position_velocity_acceleration(self, p_m, v_m_s, a_m_s2, yaw_deg: float) -> None:
         """A position setpoint (3,) m in the vehicle's LOCAL_NED with velocity (3,) m/s and acceleration (3,)
-        m/s^2 fed forward, and a heading ``yaw_deg``."""
+        m/s^2 fed forward, and a heading ``yaw_deg``; none once the vehicle was taken over."""
+        if self.taken_over:
+            return
+        self.last_setpoint_s = time.monotonic()
         self._off_sync.set_position_velocity_acceleration_ned(
             PositionNedYaw(float(p_m[0]), float(p_m[1]), float(p_m[2]), yaw_deg),
             VelocityNedYaw(float(v_m_s[0]), float(v_m_s[1]), float(v_m_s[2]), yaw_deg),
@@ -222,6 +307,9 @@ class VehicleLink:
             g0, g1 = encode_actuator_controls(torque_Nm, tension_N)
         except ValueError:
             return
+        if self.taken_over:
+            return
+        self.last_setpoint_s = time.monotonic()
         self._off_sync.set_actuator_control(ActuatorControl([ActuatorControlGroup(g0), ActuatorControlGroup(g1)]))
 
 
@@ -238,7 +326,10 @@ async def connect(uav: int, url: str, timeout_s: float, keep_attitude: bool) -> 
         link.subscribe()
         try:
             await link.trim_streams()
+            await link.request_mode_stream()
             yield link
         finally:
             link.unsubscribe()
+            if link.taken_over:
+                link.release()
             link.hold_quietly(2.0)
