@@ -140,3 +140,48 @@ def test_a_pilots_mode_switch_on_the_embedded_autopilot(tmp_path: Path):
             assert json.loads((out / "agents" / f"uav_{uav:02d}.json").read_text())["exit_reason"] == "mission complete"
     print("takeover (embedded): tlog last setpoint after the switch", max(late, default=None), "s; agent", t,
           "gcs sent", gcs["sent_monotonic_s"])  # fmt: skip
+
+
+@pytest.mark.px4
+def test_a_pilots_mode_switch_on_px4(tmp_path: Path):
+    """The same switch on real PX4 v1.16 (three leaders, each a PX4 instance, in a namespace of its own): PX4's
+    heartbeat is 1 Hz and its rate cannot be raised, so the agent reads the switch from PX4's CURRENT_MODE
+    (asked at 50 Hz): seen, and the last setpoint sent, within 0.1 s of the ground station's command."""
+    from px4_helpers import require_px4, start_px4_run
+
+    from mission.netns import Netns
+    from mission.run import BusRecorder
+
+    build = require_px4()
+    sc = load_scenario("ch5_three_leaders_6dof", [], sitl=True)
+    victim = int(agent_layout(sc).leader_rows[1])
+    out = tmp_path / "run"
+    with Netns(f"tl-pilot-{os.getpid()}") as ns:
+        proc = start_px4_run(ns, build, "ch5_three_leaders_6dof", out, 22.0)
+        sock = ns.bind_udp(MONITOR_PORT)
+        sock.settimeout(0.2)
+        try:
+            target = wait_for_mission(proc, out, timeout_s=400)["mission_start_s"] + 12.0
+            rec = BusRecorder(late_join=True)  # PX4 in lockstep may run below real time: wait on the stream clock
+            while rec.sim_time_s < target:
+                assert proc.poll() is None, "the run ended before the switch"
+                try:
+                    rec.handle(sock.recv(65536), time.monotonic())
+                except TimeoutError:
+                    continue
+            gcs = gcs_switch(vehicle_sysid(victim), watch_s=6.0, prefix=ns.prefix())
+            log, _ = proc.communicate(timeout=400)
+        finally:
+            sock.close()
+            stop_run(proc)
+    assert gcs["ack_result"] == 0, gcs
+    a = json.loads((out / "agents" / f"uav_{victim:02d}.json").read_text())
+    assert a["exit_reason"] == "pilot took over: the vehicle left OFFBOARD for HOLD", (a["exit_reason"], log[-3000:])
+    t = a["takeover"]
+    assert 0.0 < t["seen_wall_s"] - gcs["sent_monotonic_s"] < STOP_WITHIN_S, (t, gcs)
+    assert t["last_setpoint_wall_s"] - gcs["sent_monotonic_s"] < STOP_WITHIN_S, (t, gcs)
+    assert len(gcs["modes"]) >= 4 and all(m == HOLD for _, m in gcs["modes"]), gcs  # PX4 stayed in Hold
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sitl"]["agents_failed"] == [victim], s["sitl"].get("agent_failures")
+    assert proc.returncode == 0, log[-3000:]
+    print("takeover (px4): agent", t, "gcs sent", gcs["sent_monotonic_s"])
