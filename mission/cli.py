@@ -215,6 +215,7 @@ def cmd_agent(args) -> int:
 
     from agents.process.main import run_agent
     from agents.process.options import AgentOptions
+    from mission.px4_sitl import mission_params
 
     opts = AgentOptions(
         uav=args.uav,
@@ -231,6 +232,8 @@ def cmd_agent(args) -> int:
         payload_fault=faults.get("payload"),
         monitor_dest=(wiring.BROADCAST_ADDR, args.monitor_port),
         local_origin_m=ca.three_floats(args.local_origin, "--local-origin") if args.local_origin else None,
+        params=args.params,
+        required_params=mission_params(sc) if args.params != "off" else None,
     )
     if args.lift_start is not None:  # a ground start without towline run's mission file
         from agents.liftoff import lift_duration_s
@@ -479,23 +482,16 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
     )
-    p.add_argument(
-        "--command-port",
-        type=ca.port,
-        default=wiring.COMMAND_PORT,
-        metavar="PORT",
-        help="the command link's UDP port",
-    )
-    p.add_argument(
-        "--monitor-port",
-        type=ca.port,
-        default=wiring.MONITOR_PORT,
-        metavar="PORT",
-        help="the monitoring bus's UDP port",
-    )
+    p.add_argument("--command-port", type=ca.port, default=wiring.COMMAND_PORT, metavar="PORT",
+                   help="the command link's UDP port")  # fmt: skip
+    p.add_argument("--monitor-port", type=ca.port, default=wiring.MONITOR_PORT, metavar="PORT",
+                   help="the monitoring bus's UDP port")  # fmt: skip
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="network faults on the received payload stream, e.g. drop=0.05,delay_ms=20,jitter_ms=5 "
                         "(keys drop, delay_ms, jitter_ms, seed)")  # fmt: skip
+    p.add_argument("--params", choices=("check", "set", "off"), default="check",
+                   help="before arming: check the PX4 parameters the mission needs and refuse a wrong one "
+                        "(default), set them, or skip the check (the embedded autopilot)")  # fmt: skip
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("reference", help="change the leaders' reference live: one signed command to all leaders")

@@ -362,8 +362,7 @@ def agent_outcomes(sc: Scenario, out: Path, exit_at: dict[str, float],
             why = reason if code == 0 else f"{reason} (exit code {code})"
         else:
             why = f"exit code {code}, no statistics"
-        outside = code == 0 and isinstance(reason, str) and ExitReason.of(reason) in FROM_OUTSIDE
-        own = own or code is None or (code >= 0 and not outside)
+        own = own or code is None or (code >= 0 and not (code == 0 and ExitReason.of(reason) in FROM_OUTSIDE))
         failures.append({"uav": i, "reason": why, "exit_code": code, "at_s": exit_at.get(name)})
     return failures, own
 
@@ -565,7 +564,8 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
                 f"agent_{i:02d}",
                 py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                       "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
-                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults],
+                      "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults,
+                      "--params", "check" if opts.autopilot == "px4" else "off"],  # embedded: few of PX4's params
                 nice=AGENT_NICE,
             )  # fmt: skip
 

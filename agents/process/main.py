@@ -14,6 +14,7 @@ from agents.payload_stream import PayloadStreamReceiver
 from agents.process import ground, landing, mission
 from agents.process.context import AgentContext, MonitorTx
 from agents.process.options import AgentOptions, AgentStats
+from agents.process.params import check_params
 from agents.process.vehicle import VehicleLink, connect
 from agents.uav_law import AgentLaw, WinchAgentLaw
 from towline.exit_reason import ExitReason
@@ -54,8 +55,11 @@ def _law(sc: Scenario, opts: AgentOptions) -> AgentLaw | WinchAgentLaw:
 
 
 async def _fly(ctx: AgentContext) -> ExitReason:
-    """The phases in turn: a failed ground start has said why in exit_reason (hold and exit); a mission that
-    completes lands if the scenario says so."""
+    """The preflight's parameter check, then the phases in turn: a failed ground start has said why in
+    exit_reason (hold and exit); a mission that completes lands if the scenario says so."""
+    ctx.stats.preflight, refused = await check_params(ctx.vehicle, ctx.opts.required_params or {}, ctx.opts.params)
+    if refused is not None:
+        return ctx.fail(ExitReason.PREFLIGHT, refused)
     if ctx.sc.scenario.start == "ground":
         failed = await ground.fly(ctx)
         if failed is not None:

@@ -46,6 +46,9 @@ class AgentOptions:
     # the shared-frame NED of the vehicle's LOCAL_NED origin (towline run: the server's spawn point, exact); None:
     # from GPS_GLOBAL_ORIGIN, whose degE7 latitude/longitude are ~1.1 cm / ~0.7 cm steps (see local_origin)
     local_origin_m: tuple[float, float, float] | None = None
+    # the preflight's PX4 parameter check (agents.process.params): "check" (refuse a wrong one), "set", "off"
+    params: str = "off"
+    required_params: dict | None = None  # name -> (value, MAV_PARAM_TYPE): towline agent's mission_params
 
 
 @dataclass
@@ -67,6 +70,7 @@ class AgentStats:
     liveness: dict | None = None  # leaders: the tone they send (agents.liveness)
     watch: object | None = None  # followers: their LivenessDetector (its statistics: what they heard)
     landing: dict | None = None  # scenario.finish = "land": the plan and the touchdown (agents.process.landing)
+    preflight: dict | None = None  # what the preflight checked before any phase (agents.process.params)
     takeover: dict | None = None  # someone else took the vehicle: modes and wall times (AgentContext.pilot_took_over)
 
     def charge(self, part: str, t0: float | None) -> float | None:
@@ -116,6 +120,7 @@ class AgentStats:
             "origin": self.origin,
             "liveness": self.watch.stats() if self.watch is not None else self.liveness,
             "landing": self.landing,
+            "preflight": self.preflight,
             "takeover": self.takeover,
         }
 

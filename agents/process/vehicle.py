@@ -29,6 +29,7 @@ from mavsdk.asyncio.plugins.offboard import (
     PositionNedYaw,
     VelocityNedYaw,
 )
+from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync, TelemetryError
 from mavsdk.exceptions import MavsdkError
 from mavsdk.plugins.mavlink_direct.mavlink_direct import MavlinkDirectError, MavlinkMessage
@@ -88,6 +89,7 @@ class VehicleLink:
         self._tel = TelemetryAsync(system)
         self._off = OffboardAsync(system)
         self._action = ActionAsync(system)
+        self._param = ParamAsync(system)
         # The bindings' blocking calls: a setpoint only queues one MAVLink message (~0.1 ms), and made directly it
         # saves the thread-pool round trip the async wrapper pays per setpoint (~a third of the agent's CPU at
         # 100 Hz, which 13 agents on two cores cannot afford); the callback subscriptions likewise skip the event
@@ -229,6 +231,31 @@ class VehicleLink:
             else:
                 self.telemetry.origin_rejected = origin_failure(info)
             return info
+
+    # -- parameters (the preflight's check: agents.process.params)
+    async def get_params(self) -> dict[str, float] | None:
+        """Every parameter of the autopilot (one PARAM_REQUEST_LIST: asking ~35 names one by one costs MAVSDK's
+        timeout for each the vehicle lacks), INT32 and REAL32 alike as floats; None if the list did not come."""
+        try:
+            every = await self._param.get_all_params()
+        except ParamError as e:
+            log.warning("uav %d: the parameter list: %s", self.uav, e)
+            return None
+        values = {p.name: float(p.value) for p in every.float_params}
+        values.update({p.name: float(p.value) for p in every.int_params})
+        return values
+
+    async def set_param(self, name: str, value: float, is_int: bool) -> bool:
+        """Set the autopilot's parameter ``name``; False if it refused or did not answer."""
+        try:
+            if is_int:
+                await self._param.set_param_int(name, int(value))
+            else:
+                await self._param.set_param_float(name, float(value))
+        except ParamError as e:
+            log.warning("uav %d: setting %s to %s failed: %s", self.uav, name, value, e)
+            return False
+        return True
 
     # -- offboard and commands
     async def start_offboard(self) -> bool:

@@ -1,0 +1,60 @@
+"""A serial line for tests: a pseudo-terminal whose far end is a vehicle's UDP link, so that an agent started
+with ``--vehicle serial:///dev/pts/N:921600`` talks to the embedded autopilot (or PX4) through a real tty, as a
+companion computer on a flight controller's TELEM port does.  Bytes from the tty are cut into whole MAVLink
+frames (pymavlink's parser) and sent one datagram each, as a UDP autopilot expects; datagrams from the
+vehicle are written to the tty as they come."""
+
+from __future__ import annotations
+
+import os
+import pty
+import select
+import socket
+import threading
+import tty
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+
+class SerialRelay:
+    def __init__(self, listen_port: int, vehicle: tuple[str, int]):
+        self.master, self.slave = pty.openpty()
+        tty.setraw(self.slave)
+        self.device = os.ttyname(self.slave)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", listen_port))  # where the vehicle's link sends (the agent's port)
+        self.vehicle = vehicle
+        self.frames_to_vehicle = 0
+        self.datagrams_to_tty = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> SerialRelay:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        parser = mavlink2.MAVLink(None)
+        parser.robust_parsing = True
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.master, self.sock], [], [], 0.1)
+            if self.master in ready:
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:
+                    return
+                for m in parser.parse_buffer(data) or []:
+                    if m.get_type() != "BAD_DATA":
+                        self.sock.sendto(m.get_msgbuf(), self.vehicle)
+                        self.frames_to_vehicle += 1
+            if self.sock in ready:
+                data = self.sock.recv(65536)
+                os.write(self.master, data)
+                self.datagrams_to_tty += 1
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sock.close()
+        os.close(self.master)
+        os.close(self.slave)
