@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from mission import cli_args as ca
-from mission import cli_summary
+from mission import cli_summary, payload_node_cli
 from towline import wiring
 from towline.jsonfile import OutputWriteError, is_output_error, write_json_atomic
 from towline.scenario import ScenarioError
@@ -571,6 +571,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-bus", action="store_true", help="do not listen to the monitoring bus")
     p.add_argument("--duration", type=ca.seconds, metavar="S", help="stop after S seconds and print the last view")
     p.set_defaults(func=cmd_monitor)
+    payload_node_cli.add_parser(sub)  # towline payload-node (issue 16)
 
     p = sub.add_parser("sweep", help="many studies of a scenario over a grid / random samples of fields and seeds")
     p.add_argument(
