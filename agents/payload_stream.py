@@ -20,6 +20,7 @@ first covariance element = unknown" is honoured: the covariance is then None.
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import math
 import operator
@@ -228,10 +229,21 @@ def _covariance(c) -> Array | None:
     return _ro(c)
 
 
-def broadcast_receiver_socket(port: int, bind_addr: str = "0.0.0.0", rcvbuf_bytes: int | None = None) -> socket.socket:
+def is_multicast(addr: str) -> bool:
+    """``addr`` is an IPv4 multicast group (224.0.0.0/4)."""
+    try:
+        return ipaddress.ip_address(addr).is_multicast
+    except ValueError:
+        return False
+
+
+def broadcast_receiver_socket(port: int, bind_addr: str = "0.0.0.0", rcvbuf_bytes: int | None = None,
+                              interface: str = "0.0.0.0") -> socket.socket:  # fmt: skip
     """A non-blocking UDP socket bound to ``port`` with SO_REUSEADDR (and SO_REUSEPORT where the kernel
-    allows), so that every receiver on the machine gets every broadcast datagram; ``rcvbuf_bytes``:
-    the SO_RCVBUF asked for (the kernel may cap it)."""
+    allows), so that every receiver on the machine gets every broadcast datagram; ``bind_addr`` a multicast
+    group: bound to every address and the group joined on ``interface`` (0.0.0.0: the kernel's choice by its
+    routes); ``rcvbuf_bytes``: the SO_RCVBUF asked for (the kernel may cap it)."""
+    group = bind_addr if is_multicast(bind_addr) else None
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -245,7 +257,10 @@ def broadcast_receiver_socket(port: int, bind_addr: str = "0.0.0.0", rcvbuf_byte
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(rcvbuf_bytes))
             except OSError:
                 pass
-        sock.bind((bind_addr, int(port)))
+        sock.bind(("0.0.0.0" if group else bind_addr, int(port)))
+        if group is not None:
+            mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton(interface))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
         sock.setblocking(False)
     except BaseException:
         sock.close()
@@ -258,7 +273,8 @@ class PayloadStreamReceiver:
 
     key            32-byte signing key
     port           UDP port (14650)
-    bind_addr      "0.0.0.0" receives the 127.255.255.255 broadcast (a unicast address would not)
+    bind_addr      "0.0.0.0" receives the 127.255.255.255 broadcast (a unicast address would not); a multicast
+                   group (224.0.0.0/4) is joined
     source         (sysid, compid) of the payload node, or None to accept any signed source
     late_window_s  see SignatureVerifier
     rate_window_s  sliding window of :meth:`rates_hz`

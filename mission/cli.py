@@ -205,7 +205,10 @@ def cmd_agent(args) -> int:
     if not 0 <= args.uav < sc.agents.n_agents:
         raise ScenarioError(sc.source, "--uav", f"got {args.uav}; must be 0..{sc.agents.n_agents - 1} "
                                                 f"({sc.agents.n_agents} UAVs in {sc.name})")  # fmt: skip
-    port = ca.payload_stream_port(args.payload_stream)
+    stream_bind, port = ca.udp_url(args.payload_stream, "--payload-stream", wiring.PAYLOAD_STREAM_PORT)
+    command_bind, command_port = ca.udp_url(args.command_link or f"udp://:{args.command_port}", "--command-link",
+                                            wiring.COMMAND_PORT)  # fmt: skip
+    monitor = ca.host_port(args.monitor, "--monitor") if args.monitor else (wiring.BROADCAST_ADDR, args.monitor_port)
     if args.vehicle is not None:
         ca.check_vehicle_url(args.vehicle)
     faults = ca.faults(args.fault, ("payload",), "an agent (vehicle: faults are applied by the server)")
@@ -221,6 +224,7 @@ def cmd_agent(args) -> int:
         uav=args.uav,
         vehicle_url=args.vehicle,
         stream_port=port,
+        stream_bind=stream_bind,
         key=key,
         mission_start_s=args.mission_start,
         mission_end_s=args.mission_end,
@@ -228,9 +232,10 @@ def cmd_agent(args) -> int:
         ready_file=Path(args.ready_file) if args.ready_file else None,
         stats_path=Path(args.stats) if args.stats else None,
         command_key=command_key,
-        command_port=args.command_port,
+        command_port=command_port,
+        command_bind=command_bind,
         payload_fault=faults.get("payload"),
-        monitor_dest=(wiring.BROADCAST_ADDR, args.monitor_port),
+        monitor_dest=monitor,
         local_origin_m=ca.three_floats(args.local_origin, "--local-origin") if args.local_origin else None,
         params=args.params,
         required_params=mission_params(sc) if args.params != "off" else None,
@@ -325,7 +330,7 @@ def cmd_reference(args) -> int:
     dest = ca.host_port(args.dest, "--dest")
     key = load_key(args.key)
     try:
-        t_act = args.at if args.at is not None else stream_time_from_bus(args.bus_port) + args.in_s
+        t_act = args.at if args.at is not None else stream_time_from_bus(args.bus_port, addr=args.bus_addr) + args.in_s
     except TimeoutError as exc:
         raise ScenarioError("--in", "in", f"{exc}: give the activation time with --at instead") from None
     change = reference_change_from_params([*position, *rv, t_act], geofence_m=1e9)
@@ -348,7 +353,7 @@ def cmd_monitor(args) -> int:
         ca.check_connect_url(args.connect)
     from mission.monitor import run_monitor
 
-    run_monitor(args.connect, None if args.no_bus else args.bus_port, args.duration)
+    run_monitor(args.connect, None if args.no_bus else args.bus_port, args.duration, bus_addr=args.bus_addr)
     return 0
 
 
@@ -457,12 +462,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--vehicle", metavar="URL", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+N, 14700+N from N = 10)"
     )
-    p.add_argument(
-        "--payload-stream",
-        metavar="URL",
-        default=f"udp://:{wiring.PAYLOAD_STREAM_PORT}",
-        help="payload stream (udp://:PORT)",
-    )
+    p.add_argument("--payload-stream", metavar="URL", default=f"udp://:{wiring.PAYLOAD_STREAM_PORT}",
+                   help="the stream to receive: udp://[BIND]:PORT, BIND an address or multicast group")  # fmt: skip
     p.add_argument("--key", required=True, metavar="FILE", help="the payload stream's signing key")
     p.add_argument(
         "--mission-start", type=ca.finite, default=3.0, metavar="S", help="mission start on the stream clock"
@@ -477,15 +478,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where the vehicle's LOCAL_NED origin is in the shared frame, m (towline run: the spawn "
                         "point); default: the vehicle's GPS_GLOBAL_ORIGIN "
                         "(1e-7 deg latitude/longitude: ~1 cm steps)")  # fmt: skip
-    p.add_argument(
-        "--command-key",
-        metavar="FILE",
-        help="leaders: the GCS command link's signing key (live reference changes; towline reference)",
-    )
+    p.add_argument("--command-key", metavar="FILE",
+                   help="leaders: the GCS command link's key (live reference changes: towline reference)")  # fmt: skip
     p.add_argument("--command-port", type=ca.port, default=wiring.COMMAND_PORT, metavar="PORT",
                    help="the command link's UDP port")  # fmt: skip
+    p.add_argument("--command-link", metavar="URL", help="the command link to receive: udp://[BIND]:PORT "
+                                                         "(overrides --command-port)")  # fmt: skip
     p.add_argument("--monitor-port", type=ca.port, default=wiring.MONITOR_PORT, metavar="PORT",
                    help="the monitoring bus's UDP port")  # fmt: skip
+    p.add_argument("--monitor", metavar="HOST:PORT", help="where this agent's monitoring telemetry goes (default "
+                   f"{wiring.BROADCAST_ADDR}:--monitor-port)")  # fmt: skip
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="network faults on the received payload stream, e.g. drop=0.05,delay_ms=20,jitter_ms=5 "
                         "(keys drop, delay_ms, jitter_ms, seed)")  # fmt: skip
@@ -515,6 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="where the leaders listen",
     )
     p.add_argument("--bus-port", type=ca.port, default=wiring.MONITOR_PORT, help="the monitoring bus port (for --in)")
+    p.add_argument("--bus-addr", default="0.0.0.0", help="the bus' bind address or multicast group (for --in)")
     p.add_argument("--expect", type=ca.count, metavar="N", help="wait for N leaders' answers (default: 2 s)")
     p.set_defaults(func=cmd_reference)
 
@@ -562,12 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("monitor", help="live terminal ground-station view of a run or of any PX4 fleet")
     p.add_argument("--connect", metavar="URL", help="a MAVLink GCS connection, e.g. udpin:0.0.0.0:14550")
-    p.add_argument(
-        "--bus-port",
-        type=ca.port,
-        default=wiring.MONITOR_PORT,
-        help=f"the monitoring bus port (default {wiring.MONITOR_PORT})",
-    )
+    p.add_argument("--bus-port", type=ca.port, default=wiring.MONITOR_PORT,
+                   help=f"the monitoring bus port (default {wiring.MONITOR_PORT})")  # fmt: skip
+    p.add_argument("--bus-addr", default="0.0.0.0", help="the bus' bind address or multicast group to join")
     p.add_argument("--no-bus", action="store_true", help="do not listen to the monitoring bus")
     p.add_argument("--duration", type=ca.seconds, metavar="S", help="stop after S seconds and print the last view")
     p.set_defaults(func=cmd_monitor)

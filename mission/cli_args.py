@@ -9,7 +9,6 @@ import math
 import tempfile
 from pathlib import Path
 
-from towline import wiring
 from towline.scenario import ScenarioError
 
 
@@ -104,14 +103,16 @@ def check_connect_url(url: str) -> str:
     return url
 
 
-def payload_stream_port(url: str) -> int:
-    """``udp://:PORT`` (or ``udp://HOST:PORT``; receivers bind every address) -> PORT."""
+def udp_url(url: str, flag: str, default_port: int) -> tuple[str, int]:
+    """``udp://[HOST]:PORT`` of a receiving link -> (HOST, PORT): HOST the address to bind (empty or 0.0.0.0:
+    every address, which receives broadcasts) or a multicast group to join."""
     scheme, sep, rest = url.partition("://")
-    port = _port_or_none(rest.rpartition(":")[2]) if sep and scheme == "udp" and ":" in rest else None
+    host, _, port_text = rest.rpartition(":")
+    port = _port_or_none(port_text) if sep and scheme == "udp" and ":" in rest else None
     if port is None:
-        raise ScenarioError("--payload-stream", "url", f"{url!r}: expected udp://:PORT with a port 1..65535 "
-                                                       f"(default udp://:{wiring.PAYLOAD_STREAM_PORT})")  # fmt: skip
-    return port
+        raise ScenarioError(flag, "url", f"{url!r}: expected udp://[HOST]:PORT with a port 1..65535 "
+                                         f"(default udp://:{default_port})")  # fmt: skip
+    return host or "0.0.0.0", port
 
 
 def faults(texts: list[str], allowed_streams: tuple[str, ...], where: str, autopilot: str = "embedded"):

@@ -22,11 +22,11 @@ from towline.wiring import MONITOR_PORT, ONBOARD_COMPID
 GCS_SYSID = 255  # QGroundControl's default system id
 
 
-def stream_time_from_bus(port: int = MONITOR_PORT, timeout_s: float = 5.0) -> float:
+def stream_time_from_bus(port: int = MONITOR_PORT, timeout_s: float = 5.0, addr: str = "0.0.0.0") -> float:
     """The current shared (stream) clock, read from the server's messages on the monitoring bus through
     the run logger's checks (``mission.run.BusRecorder``: the server's ids, finite values, a plausible
-    clock — the bus is unsigned)."""
-    sock = bus_socket(port)
+    clock — the bus is unsigned); ``addr``: the bus' multicast group, if it is one."""
+    sock = bus_socket(port, addr)
     sock.settimeout(0.2)
     rec = BusRecorder(late_join=True)
     deadline = time.monotonic() + timeout_s

@@ -31,6 +31,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from agents.payload_stream import broadcast_receiver_socket
 from sim_bridge.autopilot import decode_px4_custom_mode
 from towline.attitude import mrp_to_dcm, rotation_angle_rad
 from towline.mavlink_signing import decode_datagram
@@ -183,20 +184,16 @@ def render(state: MonitorState, now_s: float) -> str:
     return "\n".join(lines)
 
 
-def bus_socket(port: int) -> socket.socket:
-    """A non-blocking listener on the monitoring bus that shares the port with every other one."""
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    if hasattr(socket, "SO_REUSEPORT"):
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-    s.bind(("", port))
-    s.setblocking(False)
-    return s
+def bus_socket(port: int, addr: str = "0.0.0.0") -> socket.socket:
+    """A non-blocking listener on the monitoring bus that shares the port with every other one; ``addr`` a
+    multicast group: joined (``agents.payload_stream.broadcast_receiver_socket``, the agents' own)."""
+    return broadcast_receiver_socket(port, addr)
 
 
-def run_monitor(connect: str | None, bus_port: int | None, duration_s: float | None, refresh_s: float = 0.5) -> str:
+def run_monitor(connect: str | None, bus_port: int | None, duration_s: float | None, refresh_s: float = 0.5,
+                bus_addr: str = "0.0.0.0") -> str:  # fmt: skip
     state = MonitorState()
-    bus = bus_socket(bus_port) if bus_port else None
+    bus = bus_socket(bus_port, bus_addr) if bus_port else None
     parser = mavlink2.MAVLink(None)
     parser.robust_parsing = True
     gcs = mavutil.mavlink_connection(connect, source_system=255) if connect else None

@@ -85,8 +85,8 @@ class RunPorts:
     def server_options(self) -> dict:
         """``ServerOptions`` fields (``towline sim --ports``)."""
         return {
-            "payload_stream_dest": ("127.255.255.255", self.payload_stream),
-            "monitor_dest": ("127.255.255.255", self.monitor),
+            "payload_stream_dest": (wiring.BROADCAST_ADDR, self.payload_stream),
+            "monitor_dest": (wiring.BROADCAST_ADDR, self.monitor),
             "gcs_port": self.gcs, "offboard_local_base": self.offboard_local_base,
             "offboard_remote_base": self.offboard_remote_base,
             "offboard_remote_high_base": self.offboard_remote_high_base, "gcs_local_base": self.gcs_local_base,

@@ -97,7 +97,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     opts = _resolve_limits(sc, opts)
     law = _law(sc, opts)
     stats = AgentStats()
-    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port, fault=_fault(opts, sc))
+    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port, bind_addr=opts.stream_bind, fault=_fault(opts, sc))
     est = PayloadEstimator(gravity_m_s2=sc.payload.gravity_m_s2)
     est.warm_up()
     # what start-up loaded (numpy, MAVSDK, pymavlink, numba's kernels: ~130,000 objects) leaves the cyclic
@@ -108,7 +108,9 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     if law.is_leader and opts.command_key is not None:  # followers never bind the command port
         from agents.command_link import CommandReceiver
 
-        cmd = CommandReceiver(opts.command_key, vehicle_sysid(opts.uav), opts.command_port, opts.geofence_m)
+        cmd = CommandReceiver(
+            opts.command_key, vehicle_sysid(opts.uav), opts.command_port, opts.geofence_m, bind_addr=opts.command_bind
+        )
     parts = dict(law=law, rx=rx, est=est, monitor=mon, stats=stats, dt_s=1.0 / sc.sitl.control_rate_hz, command=cmd)
     url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
     try:

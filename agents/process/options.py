@@ -25,6 +25,7 @@ class AgentOptions:
     uav: int
     vehicle_url: str | None = None  # default udpin://0.0.0.0:<towline.wiring.vehicle_port(uav)>
     stream_port: int = PAYLOAD_STREAM_PORT
+    stream_bind: str = "0.0.0.0"  # the payload stream's bind address, or a multicast group to join
     key: bytes | None = None
     mission_start_s: float = 3.0
     mission_end_s: float | None = None
@@ -40,6 +41,7 @@ class AgentOptions:
     lift_start_s: float | None = None  # ground start: the lift schedule's start on the stream clock
     command_key: bytes | None = None  # leaders: the GCS command link's key (towline.commands); None: no link
     command_port: int = COMMAND_PORT
+    command_bind: str = "0.0.0.0"  # the command link's bind address, or a multicast group to join
     ready_file: Path | None = None  # touched once connected with a valid stream (ground: preflight passed)
     preflight_timeout_s: float = 20.0  # ground start: wall seconds for the vehicle and the payload stream
     payload_fault: FaultSpec | None = None  # issue 7: --fault, network faults on the received payload stream
