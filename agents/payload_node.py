@@ -17,7 +17,8 @@ sensor's position in the payload's body frame from its body origin, m), for a ri
     v_O = R_NS v_S - R_NB (Omega x r),  twist v_B = R_NB^T v_O
 with dOmega from consecutive gyro samples.  The EKF's origin (GPS_GLOBAL_ORIGIN) is put in the shared frame of
 the scenario's origin (``towline.geo``); EKF2's NED axes are the shared ones (true north, down).  Covariances pass
-through unrotated (they describe the sensor's estimate; the agents use their diagonal only as a quality hint).
+through unrotated, diagonal only (they describe the sensor's estimate; the agents use the diagonal only as a
+quality hint).
 ``time_usec`` passes through: the source's clock is the stream's (the mission) clock every agent shares.
 
 The gate (``SourceHealth``, pure: the caller passes the times): the stream starts only once the source has
@@ -52,8 +53,12 @@ IMU_RATE_HZ, ODOM_RATE_HZ, STATUS_RATE_HZ = 250.0, 50.0, 5.0  # asked of the sou
 ESTIMATOR_NEEDED = (mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ | mavlink2.ESTIMATOR_VELOCITY_VERT
                     | mavlink2.ESTIMATOR_POS_HORIZ_REL | mavlink2.ESTIMATOR_POS_HORIZ_ABS
                     | mavlink2.ESTIMATOR_POS_VERT_ABS)  # fmt: skip
-ESTIMATOR_BAD = mavlink2.ESTIMATOR_GPS_GLITCH | mavlink2.ESTIMATOR_ACCEL_ERROR | mavlink2.ESTIMATOR_CONST_POS_MODE
+# (not CONST_POS_MODE: PX4 v1.16 SITL reports it beside a valid GNSS position and velocity, flags 0x3bf measured
+# on the ground with EKF2 fusing HIL_GPS)
+ESTIMATOR_BAD = mavlink2.ESTIMATOR_GPS_GLITCH | mavlink2.ESTIMATOR_ACCEL_ERROR
 HIGHRES_IMU_FIELDS = 0x1FF  # accel, gyro, mag (x, y, z each)
+# ODOMETRY's twist frames taken: body axes (the contract's), or NED (PX4 v1.16: EKF2's velocity frame)
+ODOM_TWIST_FRAMES = (mavlink2.MAV_FRAME_BODY_FRD, mavlink2.MAV_FRAME_LOCAL_NED)
 
 
 @dataclass(frozen=True)
@@ -85,18 +90,37 @@ def imu_to_payload(m: Mounting, accel_S, gyro_S, mag_S, omega_dot_B) -> tuple[np
     return f, w, R @ np.asarray(mag_S, dtype=float)
 
 
-def odometry_to_payload(m: Mounting, origin_m, p_S, q_NS, v_S_body, w_S_body):
+def odometry_to_payload(m: Mounting, origin_m, p_S, q_NS, v_S, w_S_body, velocity_in_body: bool = True):
     """One estimate of the sensor (position (3,) m in its EKF's NED, quaternion (4,) sensor FRD -> NED, velocity
-    (3,) m/s and rate (3,) rad/s in sensor axes) as the payload body origin's: (position shared NED, quaternion
-    body FRD -> NED, velocity (3,) body axes, rate (3,) body axes).  ``origin_m`` (3,): the EKF origin in the
-    shared NED."""
+    (3,) m/s in sensor axes, or in NED if not ``velocity_in_body`` (PX4 v1.16 sends EKF2's velocity in NED:
+    child_frame_id LOCAL_NED), rate (3,) rad/s in sensor axes) as the payload body origin's: (position shared
+    NED, quaternion body FRD -> NED, velocity (3,) body axes, rate (3,) body axes).  ``origin_m`` (3,): the EKF
+    origin in the shared NED."""
     R_NS = quat_to_dcm(np.asarray(q_NS, dtype=float))
     R_NB = R_NS @ m.R_BS.T
     w_B = m.R_BS @ np.asarray(w_S_body, dtype=float)
     arm_N = R_NB @ m.lever_arm_m
     p_O = np.asarray(origin_m, dtype=float) + np.asarray(p_S, dtype=float) - arm_N
-    v_O = R_NS @ np.asarray(v_S_body, dtype=float) - R_NB @ np.cross(w_B, m.lever_arm_m)
+    v_N = R_NS @ np.asarray(v_S, dtype=float) if velocity_in_body else np.asarray(v_S, dtype=float)
+    v_O = v_N - R_NB @ np.cross(w_B, m.lever_arm_m)
     return p_O, dcm_to_quat(R_NB), R_NB.T @ v_O, w_B
+
+
+COV21_DIAGONAL = (0, 6, 11, 15, 18, 20)  # the diagonal of a 6x6 row-major upper triangle (MAVLink)
+
+
+def contract_covariance(cov21) -> list[float]:
+    """The source's 21-element covariance as the contract carries it: its diagonal, zeros elsewhere (PX4 v1.16
+    fills the off-diagonal terms with NaN, which the agents would drop as malformed); a diagonal that is not all
+    finite becomes "unknown" (NaN first, MAVLink's convention)."""
+    diag = [float(cov21[i]) for i in COV21_DIAGONAL]
+    out = [0.0] * 21
+    if not all(math.isfinite(d) for d in diag):
+        out[0] = float("nan")
+        return out
+    for i, d in zip(COV21_DIAGONAL, diag, strict=True):
+        out[i] = d
+    return out
 
 
 class SourceHealth:
@@ -213,6 +237,8 @@ class PayloadNode:
         self.counters = {"source_messages": 0, "dropped_while_stopped": 0, "starts": 0, "stops": 0}
         self._next_request_s = 0.0
         self._next_hb_s = 0.0
+        self.waiting_for: list[str] = []  # while not streaming: what the gate still wants (logged every 5 s)
+        self._next_wait_log_s = 0.0
 
     # -- the source
     def request_streams(self) -> None:
@@ -240,8 +266,8 @@ class PayloadNode:
         elif kind == "ODOMETRY":
             h.sample(kind, now_s, msg.time_usec, (msg.x, msg.y, msg.z, *msg.q, msg.vx, msg.vy, msg.vz,
                                                   msg.rollspeed, msg.pitchspeed, msg.yawspeed))  # fmt: skip
-            if msg.frame_id != mavlink2.MAV_FRAME_LOCAL_NED or msg.child_frame_id != mavlink2.MAV_FRAME_BODY_FRD:
-                h.fault = f"ODOMETRY in frames {msg.frame_id}/{msg.child_frame_id}, not LOCAL_NED/BODY_FRD"
+            if msg.frame_id != mavlink2.MAV_FRAME_LOCAL_NED or msg.child_frame_id not in ODOM_TWIST_FRAMES:
+                h.fault = f"ODOMETRY in frames {msg.frame_id}/{msg.child_frame_id}, not LOCAL_NED/BODY_FRD or NED"
             self._gate(now_s)
             if self.streaming:
                 self._send_odometry(msg)
@@ -256,6 +282,10 @@ class PayloadNode:
 
     def _gate(self, now_s: float) -> None:
         problems = self.health.problems(now_s)
+        self.waiting_for = problems
+        if problems and not self.streaming and now_s >= self._next_wait_log_s:
+            self._next_wait_log_s = now_s + 5.0
+            log.warning("payload node: not streaming: %s", "; ".join(problems))
         if problems:
             self.healthy_since_s = None
             if self.streaming:
@@ -285,11 +315,13 @@ class PayloadNode:
 
     def _send_odometry(self, m) -> None:
         p, q, v, w = odometry_to_payload(self.mounting, self.ekf_origin_m, (m.x, m.y, m.z), m.q, (m.vx, m.vy, m.vz),
-                                         (m.rollspeed, m.pitchspeed, m.yawspeed))  # fmt: skip
+                                         (m.rollspeed, m.pitchspeed, m.yawspeed),
+                                         m.child_frame_id == mavlink2.MAV_FRAME_BODY_FRD)  # fmt: skip
         self.sender.send(mavlink2.MAVLink_odometry_message(
             m.time_usec, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD, *p.tolist(), q.tolist(),
-            *v.tolist(), *w.tolist(), list(m.pose_covariance), list(m.velocity_covariance), m.reset_counter,
-            mavlink2.MAV_ESTIMATOR_TYPE_GPS_INS, m.quality))  # fmt: skip
+            *v.tolist(), *w.tolist(), contract_covariance(m.pose_covariance),
+            contract_covariance(m.velocity_covariance), m.reset_counter, mavlink2.MAV_ESTIMATOR_TYPE_GPS_INS,
+            m.quality))  # fmt: skip
 
     def housekeeping(self, now_s: float) -> None:
         """Once a loop: the node's HEARTBEAT (1 Hz; MAV_STATE_CRITICAL while the stream is stopped), the rate and
@@ -319,7 +351,8 @@ class PayloadNode:
         return self.stats()
 
     def stats(self) -> dict:
-        return {"streaming": self.streaming, "stops": self.stops, "counters": dict(self.counters),
+        return {"streaming": self.streaming, "waiting_for": self.waiting_for, "stops": self.stops,
+                "counters": dict(self.counters),
                 "sent": dict(self.sender.counters),
                 "ekf_origin_m": None if self.ekf_origin_m is None else self.ekf_origin_m.tolist()}  # fmt: skip
 

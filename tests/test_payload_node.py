@@ -19,7 +19,14 @@ import pytest
 from pod_source import MAG_NED_GAUSS, Motion, PodSource
 from sitl_helpers import free_udp_port
 
-from agents.payload_node import ESTIMATOR_NEEDED, Mounting, SourceHealth, imu_to_payload, odometry_to_payload
+from agents.payload_node import (
+    ESTIMATOR_NEEDED,
+    Mounting,
+    SourceHealth,
+    contract_covariance,
+    imu_to_payload,
+    odometry_to_payload,
+)
 from agents.payload_stream import PayloadStreamReceiver
 from mission.catalog import load_scenario
 from towline.attitude import axis_angle_to_dcm, dcm_to_quat, rotation_angle_rad
@@ -51,12 +58,27 @@ def test_the_sensor_readings_give_the_payloads_motion_back():
     assert rotation_angle_rad(R_NB.T @ _R(q_NB)) < 1e-9
     np.testing.assert_allclose(v_B, R_NB.T @ Motion.v_N, atol=1e-12)
     np.testing.assert_allclose(w_B, w, atol=1e-12)
+    # PX4 v1.16's form: the sensor's velocity in NED (child_frame_id LOCAL_NED), the same answer
+    _, _, v_B_ned, _ = odometry_to_payload(m, origin, p_S - origin, dcm_to_quat(R_NS), v_S, m.R_BS.T @ w, False)
+    np.testing.assert_allclose(v_B_ned, R_NB.T @ Motion.v_N, atol=1e-12)
     a_S = R_NB @ (np.cross(dw, r) + np.cross(w, np.cross(w, r)))  # the origin does not accelerate
     f_S = R_NS.T @ (a_S - [0.0, 0.0, 9.81])
     f, g, mag = imu_to_payload(m, f_S, m.R_BS.T @ w, R_NS.T @ MAG_NED_GAUSS, dw)
     np.testing.assert_allclose(f, R_NB.T @ [0.0, 0.0, -9.81], atol=1e-12)
     np.testing.assert_allclose(g, w, atol=1e-12)
     np.testing.assert_allclose(mag, R_NB.T @ MAG_NED_GAUSS, atol=1e-12)
+
+
+def test_a_covariance_keeps_its_diagonal_and_an_unknown_one_stays_unknown():
+    nan = float("nan")
+    px4 = [nan] * 21  # PX4 v1.16: variances on the diagonal, NaN elsewhere
+    for k, i in enumerate((0, 6, 11, 15, 18, 20)):
+        px4[i] = 0.01 * (k + 1)
+    out = contract_covariance(px4)
+    assert [out[i] for i in (0, 6, 11, 15, 18, 20)] == [0.01, 0.02, 0.03, 0.04, 0.05, 0.06]
+    assert sum(out) == sum([0.01, 0.02, 0.03, 0.04, 0.05, 0.06])  # zeros elsewhere
+    unknown = contract_covariance([nan] + [0.0] * 20)
+    assert np.isnan(unknown[0]) and unknown[1:] == [0.0] * 20
 
 
 def _R(q):
