@@ -98,7 +98,9 @@ def test_a_pilots_mode_switch_on_the_embedded_autopilot(tmp_path: Path):
     stop = threading.Event()
     sock = bus_socket(MONITOR_PORT)
     listener = threading.Thread(target=bus_statustexts, args=(sock, stop, texts), daemon=True)
-    proc = start_run(SCENARIO, OVERRIDES, 22, out)
+    # 16 s after the switch: the followers' tone detector takes 3-6 s after a leader's loss on a quiet host
+    # (tests/test_faults_run.py); measured here under load 4.5-11.7 s (two runs, three followers each)
+    proc = start_run(SCENARIO, OVERRIDES, 28, out)
     try:
         listener.start()
         start = wait_for_mission(proc, out)["mission_start_s"]

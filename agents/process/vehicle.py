@@ -105,6 +105,7 @@ class VehicleLink:
         self._pilot_lock = threading.Lock()  # MAVSDK's callback thread observes, the loop commands
         self._armed = True  # from the HEARTBEAT's base_mode (CURRENT_MODE carries none): watched until seen
         self.last_setpoint_s: float | None = None  # time.monotonic() of the last setpoint sent
+        self.current_mode_seen = False  # the autopilot sends CURRENT_MODE (PX4 v1.15 on, 0.5 Hz by default)
         self.taken_over = False  # set once, on MAVSDK's callback thread: no setpoint or switch goes out after it
 
     # -- the pilot's takeover
@@ -114,6 +115,8 @@ class VehicleLink:
         vehicle."""
         if msg.component_id != AUTOPILOT_COMPID or self.taken_over:
             return
+        if msg.message_name == "CURRENT_MODE":
+            self.current_mode_seen = True
         try:
             f = json.loads(msg.fields_json)
             custom = int(f["custom_mode"])
@@ -137,9 +140,15 @@ class VehicleLink:
         with self._pilot_lock:
             self.pilot.commanded(time.monotonic(), mode)
 
-    async def request_mode_stream(self) -> None:
-        """CURRENT_MODE at ``CURRENT_MODE_INTERVAL_US`` (PX4); an autopilot without it (the embedded one) says
-        so, and its HEARTBEAT on every mode change does instead."""
+    async def request_mode_stream(self, wait_s: float = 5.0) -> None:
+        """CURRENT_MODE at ``CURRENT_MODE_INTERVAL_US``, asked of an autopilot that sends CURRENT_MODE at all (PX4
+        does, at 0.5 Hz on its onboard link, measured; the embedded autopilot has none and sends a HEARTBEAT on
+        every mode change instead, and would only refuse the request): waits up to ``wait_s`` for the first."""
+        end = time.monotonic() + wait_s
+        while not self.current_mode_seen:
+            if time.monotonic() > end:
+                return
+            await asyncio.sleep(0.1)
         fields = {"target_system": self.sysid, "target_component": AUTOPILOT_COMPID, "command": 511,
                   "confirmation": 0, "param1": 436, "param2": CURRENT_MODE_INTERVAL_US, "param3": 0, "param4": 0,
                   "param5": 0, "param6": 0, "param7": 0}  # fmt: skip
@@ -150,7 +159,8 @@ class VehicleLink:
         except (MavlinkDirectError, ValueError) as e:
             result = str(e)
         if result != 0:
-            log.info("uav %d: CURRENT_MODE stream not available (%s): the mode comes from HEARTBEAT", self.uav, result)
+            log.warning("uav %d: CURRENT_MODE at 50 Hz refused (%s): a mode switch is seen at the heartbeat (1 Hz)",
+                        self.uav, result)  # fmt: skip
 
     # -- telemetry
     def subscribe(self) -> None:
@@ -352,10 +362,11 @@ async def connect(uav: int, url: str, timeout_s: float, keep_attitude: bool) -> 
         link = VehicleLink(uav, system, keep_attitude)
         link.subscribe()
         try:
+            mode_stream = asyncio.ensure_future(link.request_mode_stream())  # alongside: PX4 sends it at 0.5 Hz
             await link.trim_streams()
-            await link.request_mode_stream()
             yield link
         finally:
+            mode_stream.cancel()
             link.unsubscribe()
             if link.taken_over:
                 link.release()
