@@ -1,9 +1,9 @@
 """The compiled attitude math exists where the kernels need it -- the payload estimator (agents/estimation.py),
 the cable law (agents/laws/towing.py), the consensus observers (agents/laws/consensus.py), the towing physics
-(sim_bridge/physics/towing.py) and the JSBSim bridge (sim_bridge/physics/jsbsim_vehicle.py) -- beside the one
-reference, towline.attitude (itself tested against the thesis' identities in tests/test_attitude.py).  Every copy
-must agree with the reference on the same inputs (issue 17): random quaternions, rotation vectors (large, small
-and within the small-angle series) and MRPs.
+(sim_bridge/physics/towing_kernels.py) and the JSBSim bridge's inner loops (sim_bridge/physics/inner_loops.py) --
+beside the one reference, towline.attitude (itself tested against the thesis' identities in tests/test_attitude.py).
+Every copy must agree with the reference on the same inputs (issue 17): random quaternions, rotation vectors
+(large, small and within the small-angle series) and MRPs.
 
 Tolerance 1e-12: the copies are the same formulas written out per element (or, the physics' R(q), scaled by
 1/|q|^2), so they differ from the reference by float64 rounding of O(1) quantities, ~1e-15; the small-angle
@@ -18,8 +18,7 @@ import pytest
 from agents import estimation
 from agents.laws import consensus
 from agents.laws import towing as law_towing
-from sim_bridge.physics import jsbsim_vehicle
-from sim_bridge.physics import towing as physics_towing
+from sim_bridge.physics import inner_loops, towing_kernels
 from towline import attitude
 
 TOL = 1e-12
@@ -40,17 +39,17 @@ def _rotvecs() -> list[np.ndarray]:
 @pytest.mark.parametrize("q", list(_quats(50)))
 def test_the_estimators_quaternion_kernels_are_the_reference(q):
     p = _quats(1)[0]
-    np.testing.assert_allclose(estimation._qmul(p, q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
-    np.testing.assert_allclose(estimation._qdcm(q), attitude.quat_to_dcm(q), atol=TOL, rtol=0)
-    np.testing.assert_allclose(estimation._qlog(q), attitude.quat_log(q), atol=TOL, rtol=0)
+    np.testing.assert_allclose(estimation.qmul(p, q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
+    np.testing.assert_allclose(estimation.qdcm(q), attitude.quat_to_dcm(q), atol=TOL, rtol=0)
+    np.testing.assert_allclose(estimation.qlog(q), attitude.quat_log(q), atol=TOL, rtol=0)
 
 
 @pytest.mark.parametrize("phi", _rotvecs())
 def test_the_exponentials_are_the_reference(phi):
     """quat_exp (estimator) and so3_exp (geometric observer) of the same vector: the same rotation."""
-    np.testing.assert_allclose(estimation._qexp(phi), attitude.quat_exp(phi), atol=TOL, rtol=0)
+    np.testing.assert_allclose(estimation.qexp(phi), attitude.quat_exp(phi), atol=TOL, rtol=0)
     R = np.empty((3, 3))
-    consensus._so3_exp_into(phi, R)
+    consensus.so3_exp_into(phi, R)
     np.testing.assert_allclose(R, attitude.so3_exp(phi), atol=TOL, rtol=0)
     np.testing.assert_allclose(R, attitude.quat_to_dcm(attitude.quat_exp(phi)), atol=TOL, rtol=0)
 
@@ -70,10 +69,10 @@ def test_the_physics_rotation_and_quaternion_rate_are_the_reference():
     out = np.zeros(5)
     for q in _quats():
         scaled = np.concatenate([[9.0], q * 1.001])  # at an offset in the state, 0.1 % off the unit norm
-        physics_towing._quat_to_rot(scaled, 1, R)
+        towing_kernels.quat_to_rot(scaled, 1, R)
         np.testing.assert_allclose(R, attitude.quat_to_dcm(q), atol=TOL, rtol=0)
         om = RNG.normal(size=3)
-        physics_towing._quat_dot(np.concatenate([[0.0], q]), 1, om, out)
+        towing_kernels.quat_dot(np.concatenate([[0.0], q]), 1, om, out)
         np.testing.assert_allclose(out[1:], 0.5 * attitude.quat_multiply(q, np.concatenate([[0.0], om])),
                                    atol=TOL, rtol=0)  # fmt: skip
 
@@ -81,11 +80,11 @@ def test_the_physics_rotation_and_quaternion_rate_are_the_reference():
 def test_the_jsbsim_bridges_quaternions_are_the_reference():
     for q in _quats():
         p = _quats(1)[0]
-        np.testing.assert_allclose(jsbsim_vehicle._qmul(*p, *q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
-        back = np.array(jsbsim_vehicle._quat_from_dcm(*attitude.quat_to_dcm(q).ravel()))
+        np.testing.assert_allclose(inner_loops.qmul_scalars(*p, *q), attitude.quat_multiply(p, q), atol=TOL, rtol=0)
+        back = np.array(inner_loops.quat_from_dcm_scalars(*attitude.quat_to_dcm(q).ravel()))
         np.testing.assert_allclose(back * np.sign(back[0] * q[0] or 1.0), q, atol=TOL, rtol=0)  # q and -q: one R
     for phi, theta, psi in RNG.uniform(-1.4, 1.4, size=(50, 3)) * (1.0, 1.0, 2.2):
-        q = np.array(jsbsim_vehicle.quat_from_euler(phi, theta, psi))
+        q = np.array(inner_loops.quat_from_euler(phi, theta, psi))
         qz = attitude.quat_exp([0.0, 0.0, psi])
         qy = attitude.quat_exp([0.0, theta, 0.0])
         qx = attitude.quat_exp([phi, 0.0, 0.0])

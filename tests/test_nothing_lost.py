@@ -17,31 +17,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sitl_helpers import free_port_bases, free_udp_port, processes_naming
+from sitl_helpers import processes_naming, small_server
 
 from mission.catalog import load_scenario
-from mission.run import Children, _partial_summary
-from sim_bridge.server import ServerOptions, SimServer
+from mission.run import Children, partial_summary
 from sim_bridge.truth_log import TRUTH_KEYS, load_truth
-from towline.keys import generate_key
-
-
-def _server(out, duration_s, realtime: bool = False):
-    sc = load_scenario("ch5_three_leaders", ["cables.model=elastic", "cables.lean=outward"])
-    b = free_port_bases(3, start=47200)
-    opts = ServerOptions(
-        key=generate_key(), out_dir=out, duration_s=duration_s, realtime=realtime, stats_interval_s=0.5,
-        payload_stream_dest=("127.0.0.1", free_udp_port()), monitor_dest=("127.0.0.1", free_udp_port()),
-        gcs_port=free_udp_port(), offboard_local_base=b["offboard_local_base"],
-        offboard_remote_base=b["offboard_remote_base"], offboard_remote_high_base=b["offboard_remote_base_high"],
-        gcs_local_base=b["gcs_local_base"],
-    )  # fmt: skip
-    return SimServer(sc, opts)
 
 
 @pytest.mark.sitl
 def test_truth_chunks_while_running_equal_the_final_truth(tmp_path):
-    srv = _server(tmp_path / "sim", 2.0)
+    srv = small_server(tmp_path / "sim", 2.0)
     srv.run()
     ends = srv.truth.chunk_ends  # the row count at every chunk handed to the writer
     assert len(ends) >= 3 and ends == sorted(ends) and ends[0] < 0.5 * len(srv.truth)  # during the run, in order
@@ -53,7 +38,7 @@ def test_truth_chunks_while_running_equal_the_final_truth(tmp_path):
 @pytest.mark.sitl
 def test_a_killed_server_leaves_chunks_that_load_truth_reads(tmp_path):
     # the server is "killed" after the loop: close() never runs, only the chunks flushed so far exist
-    srv = _server(tmp_path / "sim", 2.0)
+    srv = small_server(tmp_path / "sim", 2.0)
     srv.close = lambda: None  # what SIGKILL does to the final write
     srv.run()
     srv.truth.wait()
@@ -81,10 +66,10 @@ def test_no_truth_at_all_is_a_clear_error(tmp_path):
 
 @pytest.mark.parametrize("killed", [False, True], ids=["server-stopped", "server-killed"])
 @pytest.mark.sitl
-def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
+def testpartial_summary_of_an_interrupted_mission(tmp_path, killed):
     # 6 s of simulation, a mission scheduled from 3 s to 23 s: interrupted 3 s into it
     out = tmp_path / "run"
-    srv = _server(out / "sim", 6.0)
+    srv = small_server(out / "sim", 6.0)
     if killed:
         srv.close = lambda: None  # only the flushed chunks remain
     srv.run()
@@ -92,7 +77,7 @@ def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
         srv.truth.wait()
     sc = srv.sc
     mission = {"mission_start_s": 3.0, "mission_end_s": 23.0}
-    s = _partial_summary(sc, out, mission, "SIGTERM", None)
+    s = partial_summary(sc, out, mission, "SIGTERM", None)
     assert s["partial"] is True and s["interrupted_by"] == "SIGTERM" and s["mode"] == "sitl"
     t_last = float(load_truth(out / "sim")["t_s"][-1])
     assert s["interrupted_at_s"] == pytest.approx(t_last - 3.0)
@@ -106,12 +91,12 @@ def test_partial_summary_of_an_interrupted_mission(tmp_path, killed):
             assert ap.handler_errors == 0
 
 
-def test_partial_summary_before_the_mission_and_without_any_truth(tmp_path):
+def testpartial_summary_before_the_mission_and_without_any_truth(tmp_path):
     sc = load_scenario("ch5_three_leaders")
-    s = _partial_summary(sc, tmp_path, None, "SIGINT", None)
+    s = partial_summary(sc, tmp_path, None, "SIGINT", None)
     assert s == {"scenario": "ch5_three_leaders", "mode": "sitl", "partial": True, "interrupted_by": "SIGINT",
                  "interrupted_at_s": None}  # fmt: skip
-    s = _partial_summary(sc, tmp_path, {"mission_start_s": 3.0, "mission_end_s": 9.0}, None, "RuntimeError: boom")
+    s = partial_summary(sc, tmp_path, {"mission_start_s": 3.0, "mission_end_s": 9.0}, None, "RuntimeError: boom")
     assert s["partial"] is True and s["failed"] == "RuntimeError: boom" and "metrics_error" in s
     assert s["interrupted_at_s"] is None
 

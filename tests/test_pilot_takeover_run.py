@@ -151,8 +151,8 @@ def test_a_pilots_mode_switch_on_px4(tmp_path: Path):
     (asked at 50 Hz): seen, and the last setpoint sent, within 0.1 s of the ground station's command."""
     from px4_helpers import require_px4, start_px4_run
 
+    from mission.bus_log import BusRecorder
     from mission.netns import Netns
-    from mission.run import BusRecorder
 
     build = require_px4()
     sc = load_scenario("ch5_three_leaders_6dof", [], sitl=True)

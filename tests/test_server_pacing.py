@@ -8,9 +8,9 @@ from __future__ import annotations
 import time
 
 import pytest
-from test_nothing_lost import _server
+from sitl_helpers import small_server
 
-from sim_bridge.server import MAX_CATCH_UP_S
+from sim_bridge.pacing import MAX_CATCH_UP_S
 
 pytestmark = pytest.mark.sitl  # starts a run's processes or a server on real sockets: -m 'not sitl' leaves it out
 
@@ -18,7 +18,7 @@ STALL_S = 0.2
 
 
 def test_a_stalled_server_runs_slower_rather_than_bursting(tmp_path):
-    srv = _server(tmp_path / "sim", 1.5, realtime=True)
+    srv = small_server(tmp_path / "sim", 1.5, realtime=True)
     dt = srv.dt
     k_stall = int(round(0.5 / dt))
     step = srv.step
