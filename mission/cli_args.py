@@ -110,7 +110,8 @@ def udp_url(url: str, flag: str, default_port: int) -> tuple[str, int]:
     host, _, port_text = rest.rpartition(":")
     port = _port_or_none(port_text) if sep and scheme == "udp" and ":" in rest else None
     if port is None:
-        raise ScenarioError(flag, "url", f"{url!r}: expected udp://[HOST]:PORT with a port 1..65535 "
+        raise ScenarioError(flag, "url", f"{url!r}: expected udp://:PORT, or udp://HOST:PORT with HOST an address "
+                                         f"to bind or a multicast group; a port 1..65535 "
                                          f"(default udp://:{default_port})")  # fmt: skip
     return host or "0.0.0.0", port
 
