@@ -31,6 +31,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from agents.payload_stream import broadcast_receiver_socket
 from sim_bridge.autopilot import decode_px4_custom_mode
 from towline.attitude import mrp_to_dcm, rotation_angle_rad
 from towline.mavlink_signing import decode_datagram
@@ -51,6 +52,11 @@ def _name(msg) -> str:
     return raw.rstrip("\x00")
 
 
+def _text(msg) -> str:
+    raw = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+    return raw.rstrip("\x00")
+
+
 @dataclass
 class VehicleView:
     sysid: int
@@ -67,6 +73,7 @@ class MonitorState:
     payload: dict[str, np.ndarray] = field(default_factory=dict)
     health: dict[str, float] = field(default_factory=dict)
     estimates: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    events: list[tuple[int, str]] = field(default_factory=list)  # agents' STATUSTEXT (sysid, text), once each
     bad_datagrams: int = 0
     nonfinite: int = 0
     unexpected_source: int = 0
@@ -123,6 +130,12 @@ class MonitorState:
                 self.estimates.setdefault(src, {})[name] = vec
             else:
                 self.unexpected_source += 1
+        elif t == "STATUSTEXT":
+            text = _text(msg)
+            if msg.get_srcComponent() != ONBOARD_COMPID or not 1 <= src < SERVER_SYSID:
+                self.unexpected_source += 1
+            elif (src, text) not in self.events:  # agents repeat an event (a lossy radio): one line each
+                self.events.append((src, text))
         elif t == "NAMED_VALUE_FLOAT":
             if src == SERVER_SYSID and msg.get_srcComponent() == AUTOPILOT_COMPID:
                 self.health[_name(msg)] = float(msg.value)
@@ -163,6 +176,7 @@ def render(state: MonitorState, now_s: float) -> str:
         pos = v.position_m if v.position_m is not None else np.full(3, np.nan)
         lines.append(f"{sysid:5d} {v.mode:>9s} {('yes' if v.armed else 'no'):>5s} {link:>6s} "
                      f"{pos[0]:8.2f} {pos[1]:8.2f} {pos[2]:8.2f}")  # fmt: skip
+    lines.extend(f"sysid {sysid}: {text}" for sysid, text in state.events[-5:])
     dropped = {"malformed datagrams": state.bad_datagrams, "non-finite values": state.nonfinite,
                "from unexpected sources": state.unexpected_source}  # fmt: skip
     if any(dropped.values()):
@@ -170,20 +184,16 @@ def render(state: MonitorState, now_s: float) -> str:
     return "\n".join(lines)
 
 
-def bus_socket(port: int) -> socket.socket:
-    """A non-blocking listener on the monitoring bus that shares the port with every other one."""
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    if hasattr(socket, "SO_REUSEPORT"):
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-    s.bind(("", port))
-    s.setblocking(False)
-    return s
+def bus_socket(port: int, addr: str = "0.0.0.0") -> socket.socket:
+    """A non-blocking listener on the monitoring bus that shares the port with every other one; ``addr`` a
+    multicast group: joined (``agents.payload_stream.broadcast_receiver_socket``, the agents' own)."""
+    return broadcast_receiver_socket(port, addr)
 
 
-def run_monitor(connect: str | None, bus_port: int | None, duration_s: float | None, refresh_s: float = 0.5) -> str:
+def run_monitor(connect: str | None, bus_port: int | None, duration_s: float | None, refresh_s: float = 0.5,
+                bus_addr: str = "0.0.0.0") -> str:  # fmt: skip
     state = MonitorState()
-    bus = bus_socket(bus_port) if bus_port else None
+    bus = bus_socket(bus_port, bus_addr) if bus_port else None
     parser = mavlink2.MAVLink(None)
     parser.robust_parsing = True
     gcs = mavutil.mavlink_connection(connect, source_system=255) if connect else None

@@ -47,7 +47,7 @@ from mission.bus_log import MonitorLogger
 from sim_bridge.server_options import check_simulable
 from sim_bridge.truth_log import load_truth
 from towline import wiring
-from towline.exit_reason import PLANNED, ExitReason
+from towline.exit_reason import FROM_OUTSIDE, PLANNED, ExitReason
 from towline.jsonfile import OutputWriteError, write_json_atomic
 from towline.keys import write_key
 from towline.lifeline import die_with_parent
@@ -80,8 +80,8 @@ class RunPorts:
     def server_options(self) -> dict:
         """``ServerOptions`` fields (``towline sim --ports``)."""
         return {
-            "payload_stream_dest": ("127.255.255.255", self.payload_stream),
-            "monitor_dest": ("127.255.255.255", self.monitor),
+            "payload_stream_dest": (wiring.BROADCAST_ADDR, self.payload_stream),
+            "monitor_dest": (wiring.BROADCAST_ADDR, self.monitor),
             "gcs_port": self.gcs, "offboard_local_base": self.offboard_local_base,
             "offboard_remote_base": self.offboard_remote_base,
             "offboard_remote_high_base": self.offboard_remote_high_base, "gcs_local_base": self.gcs_local_base,
@@ -244,7 +244,7 @@ def agent_outcomes(sc: Scenario, out: Path, exit_at: dict[str, float],
             why = reason if code == 0 else f"{reason} (exit code {code})"
         else:
             why = f"exit code {code}, no statistics"
-        own = own or code is None or code >= 0
+        own = own or code is None or (code >= 0 and not (code == 0 and ExitReason.of(reason) in FROM_OUTSIDE))
         failures.append({"uav": i, "reason": why, "exit_code": code, "at_s": exit_at.get(name)})
     return failures, own
 
@@ -499,7 +499,8 @@ def _start_processes(sc: Scenario, opts: RunOptions, children: Children, logger:
             f"agent_{i:02d}",
             py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                   "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
-                  "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults],
+                  "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults,
+                  "--params", "check" if opts.autopilot == "px4" else "off"],  # embedded: few of PX4's params
             nice=AGENT_NICE,
         )  # fmt: skip
 

@@ -14,6 +14,7 @@ from agents.payload_stream import PayloadStreamReceiver
 from agents.process import ground, landing, mission
 from agents.process.context import AgentContext, MonitorTx
 from agents.process.options import AgentOptions, AgentStats
+from agents.process.params import check_params
 from agents.process.vehicle import VehicleLink, connect
 from agents.uav_law import AgentLaw, WinchAgentLaw
 from towline.exit_reason import ExitReason
@@ -54,8 +55,11 @@ def _law(sc: Scenario, opts: AgentOptions) -> AgentLaw | WinchAgentLaw:
 
 
 async def _fly(ctx: AgentContext) -> ExitReason:
-    """The phases in turn: a failed ground start has said why in exit_reason (hold and exit); a mission that
-    completes lands if the scenario says so."""
+    """The preflight's parameter check, then the phases in turn: a failed ground start has said why in
+    exit_reason (hold and exit); a mission that completes lands if the scenario says so."""
+    ctx.stats.preflight, refused = await check_params(ctx.vehicle, ctx.opts.required_params or {}, ctx.opts.params)
+    if refused is not None:
+        return ctx.fail(ExitReason.PREFLIGHT, refused)
     if ctx.sc.scenario.start == "ground":
         failed = await ground.fly(ctx)
         if failed is not None:
@@ -93,7 +97,7 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     opts = _resolve_limits(sc, opts)
     law = _law(sc, opts)
     stats = AgentStats()
-    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port, fault=_fault(opts, sc))
+    rx = PayloadStreamReceiver(opts.key, port=opts.stream_port, bind_addr=opts.stream_bind, fault=_fault(opts, sc))
     est = PayloadEstimator(gravity_m_s2=sc.payload.gravity_m_s2)
     est.warm_up()
     # what start-up loaded (numpy, MAVSDK, pymavlink, numba's kernels: ~130,000 objects) leaves the cyclic
@@ -104,7 +108,9 @@ async def run_agent(sc: Scenario, opts: AgentOptions) -> dict:
     if law.is_leader and opts.command_key is not None:  # followers never bind the command port
         from agents.command_link import CommandReceiver
 
-        cmd = CommandReceiver(opts.command_key, vehicle_sysid(opts.uav), opts.command_port, opts.geofence_m)
+        cmd = CommandReceiver(
+            opts.command_key, vehicle_sysid(opts.uav), opts.command_port, opts.geofence_m, bind_addr=opts.command_bind
+        )
     parts = dict(law=law, rx=rx, est=est, monitor=mon, stats=stats, dt_s=1.0 / sc.sitl.control_rate_hz, command=cmd)
     url = opts.vehicle_url or f"udpin://0.0.0.0:{vehicle_port(opts.uav)}"
     try:

@@ -25,6 +25,7 @@ class AgentOptions:
     uav: int
     vehicle_url: str | None = None  # default udpin://0.0.0.0:<towline.wiring.vehicle_port(uav)>
     stream_port: int = PAYLOAD_STREAM_PORT
+    stream_bind: str = "0.0.0.0"  # the payload stream's bind address, or a multicast group to join
     key: bytes | None = None
     mission_start_s: float = 3.0
     mission_end_s: float | None = None
@@ -40,12 +41,16 @@ class AgentOptions:
     lift_start_s: float | None = None  # ground start: the lift schedule's start on the stream clock
     command_key: bytes | None = None  # leaders: the GCS command link's key (towline.commands); None: no link
     command_port: int = COMMAND_PORT
+    command_bind: str = "0.0.0.0"  # the command link's bind address, or a multicast group to join
     ready_file: Path | None = None  # touched once connected with a valid stream (ground: preflight passed)
     preflight_timeout_s: float = 20.0  # ground start: wall seconds for the vehicle and the payload stream
     payload_fault: FaultSpec | None = None  # issue 7: --fault, network faults on the received payload stream
     # the shared-frame NED of the vehicle's LOCAL_NED origin (towline run: the server's spawn point, exact); None:
     # from GPS_GLOBAL_ORIGIN, whose degE7 latitude/longitude are ~1.1 cm / ~0.7 cm steps (see local_origin)
     local_origin_m: tuple[float, float, float] | None = None
+    # the preflight's PX4 parameter check (agents.process.params): "check" (refuse a wrong one), "set", "off"
+    params: str = "off"
+    required_params: dict | None = None  # name -> (value, MAV_PARAM_TYPE): towline agent's mission_params
 
 
 @dataclass
@@ -67,6 +72,8 @@ class AgentStats:
     liveness: dict | None = None  # leaders: the tone they send (agents.liveness)
     watch: object | None = None  # followers: their LivenessDetector (its statistics: what they heard)
     landing: dict | None = None  # scenario.finish = "land": the plan and the touchdown (agents.process.landing)
+    preflight: dict | None = None  # what the preflight checked before any phase (agents.process.params)
+    takeover: dict | None = None  # someone else took the vehicle: modes and wall times (AgentContext.pilot_took_over)
 
     def charge(self, part: str, t0: float | None) -> float | None:
         """Add the thread CPU time since ``t0`` to ``part``, weighted by ``CPU_SAMPLE_EVERY`` (a tick that is
@@ -115,6 +122,8 @@ class AgentStats:
             "origin": self.origin,
             "liveness": self.watch.stats() if self.watch is not None else self.liveness,
             "landing": self.landing,
+            "preflight": self.preflight,
+            "takeover": self.takeover,
         }
 
 
