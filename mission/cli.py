@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from mission import cli_args as ca
-from mission import cli_summary, payload_node_cli
+from mission import cli_summary, payload_node_cli, sweep_cli
 from towline import wiring
 from towline.jsonfile import OutputWriteError, is_output_error, write_json_atomic
 from towline.scenario import ScenarioError
@@ -358,40 +358,6 @@ def cmd_monitor(args) -> int:
     return 0
 
 
-def cmd_sweep(args) -> int:
-    from mission.sweep import build_spec, default_out
-
-    seed_list = None
-    if args.seed_list is not None:
-        try:
-            seed_list = [int(x) for x in args.seed_list.split(",")]
-        except ValueError:
-            problem = f"expected integers A,B,C, got {args.seed_list!r}"
-            raise ScenarioError("--seed-list", "seed-list", problem) from None
-    spec = build_spec(args.scenario, args.overrides, args.grid, args.random, args.samples, args.sample_seed,
-                      args.seeds, seed_list, True if args.benchmark else None, args.duration, args.file)  # fmt: skip
-    out = ca.check_out(Path(args.out) if args.out else default_out(spec))
-    from mission.sweep import expand, run_sweep  # the heavy modules only once every input is known good
-    from mission.sweep_engines import make_engine
-
-    engine = make_engine(args.cluster, args.workers)
-    n = len(expand(spec))
-    print(f"sweep of {spec.scenario}: {n} runs ({', '.join(spec.varied) or 'seeds only'}; "
-          f"{len(spec.seeds)} seed(s)) on the {engine.describe}, into {out}", flush=True)  # fmt: skip
-    try:
-        res = run_sweep(spec, out, engine, progress=not args.quiet, retry_failed=args.retry_failed,
-                        metrics=args.metric)  # fmt: skip
-    except KeyboardInterrupt:
-        print(f"towline: interrupted; the finished runs are in {out}; the same command resumes", file=sys.stderr)
-        return 130
-    finally:
-        getattr(engine, "close", lambda: None)()
-    print(f"  {res.n_runs} runs: {res.n_computed} computed now in {res.wall_s:.1f} s, {res.n_reused} found done, "
-          f"{res.n_failed} failed" + (" (their errors: the table's error column)" if res.n_failed else ""))  # fmt: skip
-    print(f"  wrote {res.table}" + "".join(f"\n  wrote {p}" for p in res.figures))
-    return 0
-
-
 def cmd_report(args) -> int:
     from mission.report import make_report
 
@@ -405,7 +371,22 @@ def build_parser() -> argparse.ArgumentParser:
     ap = ca.Parser(prog="towline", description="Cooperative aerial towing: studies, SITL runs, reports")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_study(sub)
+    _add_gains(sub)
+    _add_ikp(sub)
+    _add_sim(sub)
+    _add_agent(sub)
+    _add_reference(sub)
+    _add_run(sub)
+    _add_keygen(sub)
+    _add_monitor(sub)
+    sweep_cli.add_parser(sub)
+    _add_report(sub)
+    payload_node_cli.add_parser(sub)  # towline payload-node (issue 16)
+    return ap
 
+
+def _add_study(sub) -> None:
     p = sub.add_parser("study", help="in-process lockstep study of a scenario, as fast as possible")
     _scenario_args(p)
     p.add_argument("--duration", type=ca.seconds, metavar="S", help="simulated seconds (scenario.duration_s)")
@@ -415,11 +396,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_study)
 
+
+def _add_gains(sub) -> None:
     p = sub.add_parser("gains", help="the LQ design of the tracking and observer gains")
     _scenario_args(p)
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_gains)
 
+
+def _add_ikp(sub) -> None:
     p = sub.add_parser("ikp", help="solve the inverse kinematics problem of the chapter 6 leader (Prop 6-2.1)")
     p.add_argument("--angle-deg", type=ca.finite, required=True, help="desired payload rotation angle")
     p.add_argument("--axis", required=True, metavar="X,Y,Z", help="rotation axis, e.g. 3,2,1")
@@ -435,6 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_ikp)
 
+
+def _add_sim(sub) -> None:
     p = sub.add_parser("sim", help="the real-time simulation server alone (bring your own agents or MAVLink client)")
     _scenario_args(p)
     p.add_argument("--vehicle", choices=("point", "jsbsim"), help="vehicle model (default: the scenario's)")
@@ -456,6 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ports", metavar="JSON", help=argparse.SUPPRESS)  # mission.run.RunPorts
     p.set_defaults(func=cmd_sim)
 
+
+def _add_agent(sub) -> None:
     p = sub.add_parser("agent", help="one UAV agent: the process a companion computer runs")
     p.add_argument("--scenario", required=True, metavar="SCENARIO")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -497,6 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default), set them, or skip the check (the embedded autopilot)")  # fmt: skip
     p.set_defaults(func=cmd_agent)
 
+
+def _add_reference(sub) -> None:
     p = sub.add_parser("reference", help="change the leaders' reference live: one signed command to all leaders")
     p.add_argument("--key", required=True, metavar="FILE", help="the GCS command link's signing key (gcs.key of a run)")
     p.add_argument("--position", required=True, metavar="N,E,D", help="new payload position, m, from the start pose")
@@ -522,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expect", type=ca.count, metavar="N", help="wait for N leaders' answers (default: 2 s)")
     p.set_defaults(func=cmd_reference)
 
+
+def _add_run(sub) -> None:
     p = sub.add_parser("run", help="the full SITL run: server, one agent process per UAV, logger; real time")
     _scenario_args(p)
     p.add_argument("--duration", type=ca.seconds, metavar="S", help="mission seconds (scenario.duration_s)")
@@ -559,11 +552,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ports", metavar="JSON", help=argparse.SUPPRESS)  # mission.run.RunPorts: the port plan moved
     p.set_defaults(func=cmd_run)
 
+
+def _add_keygen(sub) -> None:
     p = sub.add_parser("keygen", help="write a MAVLink signing key file (64 hex characters)")
     p.add_argument("file", metavar="FILE")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
     p.set_defaults(func=cmd_keygen)
 
+
+def _add_monitor(sub) -> None:
     p = sub.add_parser("monitor", help="live terminal ground-station view of a run or of any PX4 fleet")
     p.add_argument("--connect", metavar="URL", help="a MAVLink GCS connection, e.g. udpin:0.0.0.0:14550")
     p.add_argument("--bus-port", type=ca.port, default=wiring.MONITOR_PORT,
@@ -572,90 +569,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-bus", action="store_true", help="do not listen to the monitoring bus")
     p.add_argument("--duration", type=ca.seconds, metavar="S", help="stop after S seconds and print the last view")
     p.set_defaults(func=cmd_monitor)
-    payload_node_cli.add_parser(sub)  # towline payload-node (issue 16)
 
-    p = sub.add_parser("sweep", help="many studies of a scenario over a grid / random samples of fields and seeds")
-    p.add_argument(
-        "scenario",
-        metavar="SCENARIO",
-        nargs="?",
-        help="a shipped scenario name or a path to a TOML file (or scenario = ... in --file)",
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario field in every run, e.g. --set payload.mass_kg=4 (repeatable)",
-    )
-    p.add_argument(
-        "--grid",
-        action="append",
-        default=[],
-        metavar="KEY=V1,V2,...",
-        help="vary a field over values, every combination with the other grids, e.g. "
-        "--grid law.k_sum=1,2.53,5 (repeatable)",
-    )
-    p.add_argument(
-        "--random",
-        action="append",
-        default=[],
-        metavar="KEY=DIST:ARGS",
-        help="draw a field: uniform:LOW,HIGH, loguniform:LOW,HIGH, int:LOW,HIGH or choice:V1,V2 "
-        "(repeatable; needs --samples)",
-    )
-    p.add_argument(
-        "--samples",
-        type=ca.arg_type(int, lambda n: n >= 0, "a whole number >= 0"),
-        metavar="N",
-        help="random draws, each run at every grid point",
-    )
-    p.add_argument(
-        "--sample-seed",
-        type=ca.arg_type(int, lambda n: n >= 0, "a whole number >= 0"),
-        metavar="N",
-        help="seed of the random draws (default 0; the same seed draws the same samples)",
-    )
-    p.add_argument(
-        "--seeds",
-        type=ca.count,
-        metavar="N",
-        help="N seeds per setting: the scenario's seed and the N-1 after it (default: its seed)",
-    )
-    p.add_argument("--seed-list", metavar="A,B,C", help="these seeds per setting")
-    p.add_argument(
-        "--file",
-        metavar="SWEEP.toml",
-        help="a sweep file: scenario, set, seeds (a count) or seed_list, samples, sample_seed, benchmark, "
-        "duration_s, [grid] KEY = [V1, V2], [random] KEY = {dist = 'uniform', low = 1, high = 5}",
-    )
-    p.add_argument("--duration", type=ca.seconds, metavar="S", help="simulated seconds of every run")
-    p.add_argument("--benchmark", action="store_true", help="each run also flies the leader alone (amplification.*)")
-    p.add_argument(
-        "--out", metavar="DIR", help="output directory (default runs/SCENARIO-sweep-HASH: the same sweep resumes there)"
-    )
-    p.add_argument("--workers", type=ca.count, metavar="N", help="local pool size (default: one per core)")
-    p.add_argument(
-        "--cluster",
-        metavar="ADDRESS",
-        help="run on a Dask distributed scheduler, e.g. tcp://127.0.0.1:8786 (pip install '.[cluster]')",
-    )
-    p.add_argument("--retry-failed", action="store_true", help="run again the runs that failed last time")
-    p.add_argument(
-        "--metric",
-        action="append",
-        default=[],
-        metavar="NAME",
-        help="a summary metric to plot, e.g. payload.settling_time_s (repeatable; default: the main ones)",
-    )
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_sweep)
 
+def _add_report(sub) -> None:
     p = sub.add_parser("report", help="thesis-style figures of a study or run directory into DIR/figures/")
     p.add_argument("dir", metavar="DIR")
     p.set_defaults(func=cmd_report)
-    return ap
 
 
 def main(argv: list[str] | None = None) -> int:
