@@ -56,11 +56,11 @@ def test_the_exponentials_are_the_reference(phi):
 
 def test_the_cable_laws_mrp_kinematics_and_products_are_the_reference():
     for s in RNG.normal(size=(100, 3)) * 0.6:
-        np.testing.assert_allclose(law_towing._xi(s), attitude.mrp_kinematics(s), atol=TOL, rtol=0)
-        np.testing.assert_allclose(law_towing._hat(s), attitude.hat(s), atol=TOL, rtol=0)
+        np.testing.assert_allclose(law_towing.xi3(s), attitude.mrp_kinematics(s), atol=TOL, rtol=0)
+        np.testing.assert_allclose(law_towing.hat3(s), attitude.hat(s), atol=TOL, rtol=0)
         A, x = RNG.normal(size=(3, 3)), RNG.normal(size=3)
         np.testing.assert_allclose(law_towing.mat_vec3(A, x), A @ x, atol=TOL, rtol=0)
-        np.testing.assert_allclose(law_towing._cross(s, x), np.cross(s, x), atol=TOL, rtol=0)
+        np.testing.assert_allclose(law_towing.cross3(s, x), np.cross(s, x), atol=TOL, rtol=0)
 
 
 def test_the_physics_rotation_and_quaternion_rate_are_the_reference():

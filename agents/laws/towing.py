@@ -176,20 +176,20 @@ def _dmv(D, off, x):
 
 
 @njit(cache=True)
-def _cross(a, b):
+def cross3(a, b):
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 @njit(cache=True)
-def _hat(a):
+def hat3(a):
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
 @njit(cache=True)
-def _xi(s):
+def xi3(s):
     """Xi(sigma) (A-28)."""
     d = 1.0 - (s[0] * s[0] + s[1] * s[1] + s[2] * s[2])
-    out = 2.0 * _hat(s)
+    out = 2.0 * hat3(s)
     for i in range(3):
         out[i, i] += d
         for j in range(3):
@@ -207,14 +207,14 @@ def _xi_rate(s, sd, sdd):
     if sdd is None:
         v = sd
         tr = -2.0 * (s[0] * v[0] + s[1] * v[1] + s[2] * v[2])
-        out = 2.0 * _hat(v)
+        out = 2.0 * hat3(v)
         for i in range(3):
             out[i, i] += tr
             for j in range(3):
                 out[i, j] += 2.0 * (v[i] * s[j] + s[i] * v[j])
         return 0.25 * out
     tr = a - 2.0 * (s[0] * sdd[0] + s[1] * sdd[1] + s[2] * sdd[2])
-    out = 2.0 * _hat(sdd)
+    out = 2.0 * hat3(sdd)
     for i in range(3):
         out[i, i] += tr
         for j in range(3):
@@ -242,7 +242,7 @@ def _xi_second_rate(s, sd, sdd, out):
 @njit(cache=True)
 def _desired_motion_kernel(sigma, nu, e, zeta_sum, k_sum, nd, ndd):
     Om = nu[:3]
-    Xi = _xi(sigma)
+    Xi = xi3(sigma)
     sig_dot = mat_vec3(Xi, Om)
     Xi_d = _xi_rate(sigma, sig_dot, None)
     for i in range(e.shape[0]):
@@ -314,10 +314,10 @@ def _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, i
     written with numpy-style temporaries it allocated ~100 small arrays per agent, which was most of a 13-cable
     study's time (measured: 72 of 97 us per control step); the sums are the same, in the same order."""
     Om = nu[:3]
-    Xi = _xi(sigma)
+    Xi = xi3(sigma)
     sig_dot = mat_vec3(Xi, Om)
     Xi_d = _xi_rate(sigma, sig_dot, None)
-    Wh = _hat(Om)
+    Wh = hat3(Om)
     Rd = _mm3(R, Wh)
     WW = _mm3(Wh, Wh)
     IOm = _tmv(inertia, Om)
@@ -347,7 +347,7 @@ def _force_derivatives_kernel(R, sigma, nu, e, rate6, zeta, K, nd, ndd, D, pc, i
         tau_dd = _tsub((C_dd[0] / n_agents, C_dd[1] / n_agents, C_dd[2] / n_agents),
                        _tmv(inertia, _tgain(z, Om_dd, k, jte_dd_s, 0)))  # fmt: skip
         f_dd = _tscale(-mass, _tgain(z, ndd[i], k, nd[i, 3:], 3))
-        for a in range(3):  # R (hat(Om)^2 + hat(Om_dot)), as _mm3(R, WW + _hat(Om_d))
+        for a in range(3):  # R (hat(Om)^2 + hat(Om_dot)), as _mm3(R, WW + hat3(Om_d))
             for b in range(3):
                 WH[a, b] = WW[a, b] + (0.0 if a == b else (Om_d[3 - a - b] if (b - a) % 3 == 2 else -Om_d[3 - a - b]))
         _mm3_into(R, WH, Rdd)
