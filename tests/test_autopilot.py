@@ -200,7 +200,8 @@ def test_every_command_is_acknowledged(make_sim):
         | R.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
         | R.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     )
-    assert av.capabilities & need == need and not av.capabilities & R.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert av.capabilities & need == need and av.capabilities & R.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert not av.capabilities & R.MAV_PROTOCOL_CAPABILITY_FTP  # no MAVLink FTP served: not claimed
     check(R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1, expect=ACCEPTED)
     assert client.take("AUTOPILOT_VERSION")
     check(R.MAV_CMD_REQUEST_MESSAGE, R.MAVLINK_MSG_ID_HOME_POSITION, expect=ACCEPTED)
@@ -240,8 +241,8 @@ def test_every_command_is_acknowledged(make_sim):
     check(R.MAV_CMD_DO_FLIGHTTERMINATION, 1, expect=DENIED)  # not armed
     # not implemented here -> UNSUPPORTED, never silence
     check(R.MAV_CMD_DO_SET_SERVO, 1, 1500, expect=UNSUPPORTED)
-    check(R.MAV_CMD_NAV_RETURN_TO_LAUNCH, expect=UNSUPPORTED)
-    check(R.MAV_CMD_DO_CHANGE_SPEED, 1, 3, -1, expect=UNSUPPORTED)
+    check(R.MAV_CMD_NAV_RETURN_TO_LAUNCH, expect=TEMP_REJECTED)  # landed (PX4: no Return on the ground)
+    check(R.MAV_CMD_DO_CHANGE_SPEED, 1, 3, -1, expect=ACCEPTED)
 
     # COMMAND_INT: set home to a given place, an unsupported one
     lat, lon, alt = ned_to_geodetic(*ap.origin, (20.0, -10.0, 0.0))

@@ -20,6 +20,8 @@ from sim_bridge.autopilot.modes import (
     MAIN_STABILIZED,
     SUB_LAND,
     SUB_LOITER,
+    SUB_MISSION,
+    SUB_RTL,
     SUB_TAKEOFF,
 )
 from sim_bridge.autopilot.streams import REQUESTABLE, STATELESS, STREAM_IDS, STREAM_NAMES
@@ -83,8 +85,9 @@ class Commands:
         if main == MAIN_OFFBOARD:
             return self._request_mode("OFFBOARD")
         if main == MAIN_AUTO:
-            target = {SUB_LOITER: "AUTO_LOITER", SUB_TAKEOFF: "AUTO_TAKEOFF", SUB_LAND: "AUTO_LAND"}.get(sub)
-            if target is None:  # READY, MISSION (also sub 0), RTL, ...: not available here
+            target = {SUB_LOITER: "AUTO_LOITER", SUB_TAKEOFF: "AUTO_TAKEOFF", SUB_LAND: "AUTO_LAND",
+                      SUB_RTL: "AUTO_RTL", SUB_MISSION: "AUTO_MISSION"}.get(sub)  # fmt: skip
+            if target is None:  # READY, follow-target, precision land, ...: not available here
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to this auto mode is not available")
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
             return self._request_mode(target)
@@ -101,6 +104,31 @@ class Commands:
 
     def _cmd_land(self, link, p, frame) -> int:
         self._start_land()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _cmd_rtl(self, link, p, frame) -> int:
+        if self.nav_state == "AUTO_RTL":
+            return mavlink.MAV_RESULT_ACCEPTED
+        return self._start_rtl()
+
+    def _cmd_mission_start(self, link, p, frame) -> int:
+        first = int(p[0]) if math.isfinite(p[0]) else 0
+        if first > 0 and not self._set_mission_current(first):
+            return mavlink.MAV_RESULT_DENIED
+        return mavlink.MAV_RESULT_ACCEPTED if self.nav_state == "AUTO_MISSION" else self._start_mission()
+
+    def _cmd_set_mission_current(self, link, p, frame) -> int:
+        seq = int(p[0]) if math.isfinite(p[0]) else -1
+        return mavlink.MAV_RESULT_ACCEPTED if self._set_mission_current(seq) else mavlink.MAV_RESULT_DENIED
+
+    def _cmd_orbit(self, link, p, frame) -> int:
+        return self._start_orbit(p, frame)
+
+    def _cmd_change_speed(self, link, p, frame) -> int:
+        return mavlink.MAV_RESULT_ACCEPTED if self._change_speed(p[0], p[1]) else mavlink.MAV_RESULT_DENIED
+
+    def _cmd_flight_information(self, link, p, frame) -> int:
+        self._send(link, self._msg_flight_information())
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_reposition(self, link, p, frame) -> int:
@@ -189,6 +217,12 @@ class Commands:
         mavlink.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
         mavlink.MAV_CMD_NAV_LAND: _cmd_land,
         mavlink.MAV_CMD_DO_REPOSITION: _cmd_reposition,
+        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_rtl,
+        mavlink.MAV_CMD_MISSION_START: _cmd_mission_start,
+        mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: _cmd_set_mission_current,
+        mavlink.MAV_CMD_DO_ORBIT: _cmd_orbit,
+        mavlink.MAV_CMD_DO_CHANGE_SPEED: _cmd_change_speed,
+        mavlink.MAV_CMD_REQUEST_FLIGHT_INFORMATION: _cmd_flight_information,
         mavlink.MAV_CMD_DO_SET_HOME: _cmd_set_home,
         mavlink.MAV_CMD_DO_FLIGHTTERMINATION: _cmd_termination,
         mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_set_message_interval,
@@ -198,7 +232,14 @@ class Commands:
         mavlink.MAV_CMD_RUN_PREARM_CHECKS: _cmd_run_prearm_checks,
     }
 
+    def _on_log_request_list(self, link: Link, m) -> None:
+        """PX4's log handler with no log on its storage: one LOG_ENTRY saying there are none."""
+        if not self._for_us(m.target_system, m.target_component):
+            return
+        self._send(link, mavlink.MAVLink_log_entry_message(0, 0, 0, 0, 0))
+
     commands_handlers: dict[str, Callable] = {
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
+        "LOG_REQUEST_LIST": _on_log_request_list,
     }

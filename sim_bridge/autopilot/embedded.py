@@ -22,7 +22,9 @@ from sim_bridge.autopilot.link import (
     Tap,
     offboard_remote_port,
 )
+from sim_bridge.autopilot.mission import FENCE, MISSION, RALLY, MissionProtocol
 from sim_bridge.autopilot.modes import FlightModes
+from sim_bridge.autopilot.navigator import Navigator
 from sim_bridge.autopilot.parameters import PARAM_SPECS, ParameterProtocol
 from sim_bridge.autopilot.position_control import Control
 from sim_bridge.autopilot.setpoints import Setpoint, Setpoints
@@ -33,7 +35,9 @@ from towline.faults import FaultInjector
 Array = np.ndarray
 
 
-class EmbeddedAutopilot(LinkIO, ParameterProtocol, Commands, Setpoints, FlightModes, Control, Telemetry, Frames):
+class EmbeddedAutopilot(
+    LinkIO, ParameterProtocol, Commands, MissionProtocol, Setpoints, FlightModes, Navigator, Control, Telemetry, Frames
+):
     """A PX4-like MAVLink autopilot for one simulated vehicle (see the module docstring).
 
     Parameters: ``instance`` (0-based, sysid = instance+1); the vehicle's ``mass_kg``,
@@ -54,6 +58,7 @@ class EmbeddedAutopilot(LinkIO, ParameterProtocol, Commands, Setpoints, FlightMo
         **LinkIO.link_handlers,
         **Commands.commands_handlers,
         **ParameterProtocol.parameters_handlers,
+        **MissionProtocol.mission_handlers,
         **Setpoints.setpoints_handlers,
     }
 
@@ -151,6 +156,22 @@ class EmbeddedAutopilot(LinkIO, ParameterProtocol, Commands, Setpoints, FlightMo
         self._cmd: VehicleCommand = IDLE
         self._thrust_fraction = 0.0
         self._status_dirty = False
+        # navigator (Return, Mission, Orbit, speed, geofence) and the plans
+        self._plans: dict[int, list] = {MISSION: [], FENCE: [], RALLY: []}
+        self._upload = None
+        self._mis_current, self._mis_done, self._mis_started, self._mis_takeoff = 0, False, False, False
+        self._mis_hold_since: float | None = None
+        self._nav_vel_ff = np.zeros(3)
+        self._nav_landing = False
+        self._land_ground_z = self.home_ned_m[2]
+        self._cruise_m_s: float | None = None
+        self._rtl_phase, self._rtl_dest, self._rtl_z, self._rtl_wait_t = "", self.home_ned_m.copy(), 0.0, 0.0
+        self._orbit_center, self._orbit_r, self._orbit_v = self.home_ned_m.copy(), 10.0, 2.0
+        self._orbit_angle, self._orbit_yaw_mode = 0.0, 0
+        self._fence_breached = False
+        self.geofence_breaches = 0
+        self._armed_utc_us = self._takeoff_utc_us = 0
+        self._flight_uuid = 0
         if start_armed:
             self.armed, self._took_off, self._landed = True, True, False
 
@@ -215,4 +236,5 @@ class EmbeddedAutopilot(LinkIO, ParameterProtocol, Commands, Setpoints, FlightMo
             "last_setpoint_t": self.last_setpoint_t,
             "last_failsafe_t": self.last_failsafe_t,
             "mode_changes": list(self.mode_changes),
+            "geofence_breaches": self.geofence_breaches,
         }

@@ -4,6 +4,7 @@ detector, offboard loss (``FlightModes``)."""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -15,13 +16,22 @@ MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN
 
 SUB_READY, SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 1, 2, 3, 4, 5, 6
 
+SUB_POSCTL_ORBIT = 1  # PX4_CUSTOM_SUB_MODE_POSCTL_ORBIT
+
 # nav_state -> (main, sub); names as PX4's vehicle_status NAVIGATION_STATE_*
 NAV_STATES: dict[str, tuple[int, int]] = {
     "AUTO_LOITER": (MAIN_AUTO, SUB_LOITER),
     "AUTO_TAKEOFF": (MAIN_AUTO, SUB_TAKEOFF),
     "AUTO_LAND": (MAIN_AUTO, SUB_LAND),
+    "AUTO_RTL": (MAIN_AUTO, SUB_RTL),
+    "AUTO_MISSION": (MAIN_AUTO, SUB_MISSION),
     "OFFBOARD": (MAIN_OFFBOARD, 0),
+    "POSCTL": (MAIN_POSCTL, 0),
+    "ORBIT": (MAIN_POSCTL, SUB_POSCTL_ORBIT),
+    "ALTCTL": (MAIN_ALTCTL, 0),
 }
+
+MANUAL_NAV = ("POSCTL", "ALTCTL")  # the nav states that fly MANUAL_CONTROL's sticks
 
 
 def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
@@ -52,6 +62,10 @@ class FlightModes:
             b |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         if self.nav_state == "OFFBOARD":
             b |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED  # attitude control on, no auto/manual
+        elif self.nav_state in ("POSCTL", "ALTCTL", "ORBIT"):  # PX4 position / altitude: manual input, stabilised
+            b |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+            if self.nav_state != "ALTCTL":
+                b |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
         else:  # PX4 auto modes: flag_control_auto_enabled
             b |= (
                 mavlink.MAV_MODE_FLAG_AUTO_ENABLED
@@ -74,6 +88,8 @@ class FlightModes:
         s = self._state
         self.armed = True
         self._armed_t = self._t
+        self._armed_utc_us, self._takeoff_utc_us = int(time.time() * 1e6), 0
+        self._flight_uuid = (self._flight_uuid + 1) & 0xFFFFFFFFFFFFFFFF
         self._took_off = False
         self._landed_since = None
         self._vel_int[:] = 0.0
@@ -93,7 +109,7 @@ class FlightModes:
         self._took_off = False
         self._cmd = IDLE
         self._vel_int[:] = 0.0
-        if self.nav_state in ("AUTO_LAND", "AUTO_TAKEOFF"):
+        if self.nav_state in ("AUTO_LAND", "AUTO_TAKEOFF", "AUTO_RTL", "ORBIT"):
             self._set_nav("AUTO_LOITER")
             if self._state is not None:
                 self._hold_ned = self._state.position_m.copy()
@@ -120,6 +136,10 @@ class FlightModes:
         if target == "AUTO_LAND":
             self._start_land()
             return mavlink.MAV_RESULT_ACCEPTED
+        if target == "AUTO_RTL":
+            return mavlink.MAV_RESULT_ACCEPTED if self.nav_state == "AUTO_RTL" else self._start_rtl()
+        if target == "AUTO_MISSION":
+            return mavlink.MAV_RESULT_ACCEPTED if self.nav_state == "AUTO_MISSION" else self._start_mission()
         return mavlink.MAV_RESULT_UNSUPPORTED
 
     # ------------------------------------------------------------------ modes
@@ -128,6 +148,7 @@ class FlightModes:
             self.nav_state = nav
             self.mode_changes.append((self._t, nav))
             self._status_dirty = True
+            self._reset_nav()
 
     def _current_yaw(self) -> float:
         return quat_to_euler(self._state.quat_wxyz)[2] if self._state is not None else 0.0
@@ -195,12 +216,16 @@ class FlightModes:
             elif act == 4:
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, activating Land")
                 self._start_land()
-            else:  # 5 Hold; 0-2 need RC and 3 (Return) is not simulated: Hold
+            elif act == 3 and self._start_rtl() == mavlink.MAV_RESULT_ACCEPTED:
+                self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, activating Return")
+            else:  # 5 Hold; 0-2 need RC; Return refused (landed): Hold
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, activating Hold")
                 self._enter_hold()
         if not self.armed:
             return
         if not self.landed:
+            if not self._took_off:
+                self._takeoff_utc_us = int(time.time() * 1e6)
             self._took_off = True
         # takeoff complete -> loiter at the takeoff point
         if (

@@ -31,25 +31,44 @@ class ParamSpec:
 
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("BAT1_CAPACITY", PARAM_REAL32, 5000.0, -1.0, 100000.0),  # mAh (PX4 -1 = unknown; Towline sets one)
+    ParamSpec("BAT1_N_CELLS", PARAM_INT32, 4, 1, 50),  # PX4 SITL rcS: 4
+    ParamSpec("BAT1_V_CHARGED", PARAM_REAL32, 4.05, 3.0, 5.0),  # V per cell, full
+    ParamSpec("BAT1_V_EMPTY", PARAM_REAL32, 3.6, 2.5, 4.5),  # V per cell, empty
+    ParamSpec("BAT_CRIT_THR", PARAM_REAL32, 0.07, 0.05, 0.5),  # remaining fraction: critical
+    ParamSpec("BAT_EMERGEN_THR", PARAM_REAL32, 0.05, 0.03, 0.5),  # remaining fraction: emergency
+    ParamSpec("BAT_LOW_THR", PARAM_REAL32, 0.15, 0.12, 0.5),  # remaining fraction: low (warning)
     ParamSpec("COM_DISARM_LAND", PARAM_REAL32, 2.0, -1.0, 20.0),  # s landed before auto-disarm (<= 0 off)
     ParamSpec("COM_DISARM_PRFLT", PARAM_REAL32, 10.0, -1.0, 60.0),  # s armed without takeoff before disarm
+    ParamSpec(
+        "COM_LOW_BAT_ACT", PARAM_INT32, 3, 0, 3
+    ),  # 0 warn, 2 land, 3 return at critical/land at emergency (SITL rcS: 3)
     ParamSpec("COM_OBL_RC_ACT", PARAM_INT32, 5, 0, 7),  # offboard loss action; PX4 default 0 (Position)
     ParamSpec("COM_OF_LOSS_T", PARAM_REAL32, 1.0, 0.0, 60.0),  # s without setpoint -> offboard lost
+    ParamSpec("GF_ACTION", PARAM_INT32, 2, 0, 5),  # 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land
+    ParamSpec("GF_MAX_HOR_DIST", PARAM_REAL32, 0.0, 0.0, 10000.0),  # m from home (0: off)
+    ParamSpec("GF_MAX_VER_DIST", PARAM_REAL32, 120.0, 0.0, 10000.0),  # m above home (PX4 0 = off; see docs)
     ParamSpec("LNDMC_TRIG_TIME", PARAM_REAL32, 1.0, 0.1, 10.0),  # s of ground contact -> landed
     ParamSpec("MAV_COMP_ID", PARAM_INT32, COMP_ID, 1, 255, True),
     ParamSpec("MAV_SYS_ID", PARAM_INT32, 1, 1, 255, True),  # set per instance
+    ParamSpec("MC_ORBIT_RAD_MAX", PARAM_REAL32, 1000.0, 1.0, 10000.0),  # m
     ParamSpec("MC_YAWRATE_MAX", PARAM_REAL32, 200.0, 0.0, 1800.0),  # deg/s, offboard yaw slew
     ParamSpec("MIS_TAKEOFF_ALT", PARAM_REAL32, 2.5, 0.0, 1000.0),  # m above home
     ParamSpec("MPC_ACC_DOWN_MAX", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto modes, m/s^2
     ParamSpec("MPC_ACC_HOR", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto modes, m/s^2 (also braking distance)
     ParamSpec("MPC_ACC_UP_MAX", PARAM_REAL32, 4.0, 0.5, 15.0),  # auto modes, m/s^2
+    ParamSpec("MPC_LAND_ALT1", PARAM_REAL32, 10.0, 0.0, 122.0),  # m: below it the descent slows
+    ParamSpec("MPC_LAND_ALT2", PARAM_REAL32, 5.0, 0.0, 122.0),  # m: below it MPC_LAND_SPEED
     ParamSpec("MPC_LAND_SPEED", PARAM_REAL32, 0.7, 0.1, 5.0),  # m/s
+    ParamSpec("MPC_MAN_TILT_MAX", PARAM_REAL32, 35.0, 1.0, 70.0),  # deg, Altitude mode stick tilt
+    ParamSpec("MPC_MAN_Y_MAX", PARAM_REAL32, 150.0, 0.0, 400.0),  # deg/s, manual yaw rate
     ParamSpec("MPC_THR_MAX", PARAM_REAL32, 1.0, 0.0, 1.0),  # fraction of max thrust
     ParamSpec("MPC_THR_MIN", PARAM_REAL32, 0.12, 0.0, 0.5),  # fraction of max thrust (airborne)
     ParamSpec("MPC_THR_XY_MARG", PARAM_REAL32, 0.3, 0.0, 0.5),  # fraction of max thrust kept for the horizontal
     ParamSpec("MPC_TILTMAX_AIR", PARAM_REAL32, 45.0, 1.0, 89.0),  # deg
     ParamSpec("MPC_TKO_SPEED", PARAM_REAL32, 1.5, 0.1, 5.0),  # m/s
     ParamSpec("MPC_USE_HTE", PARAM_INT32, 0, 0, 1, True),  # PX4 default 1; Towline needs 0 (see reference)
+    ParamSpec("MPC_VEL_MANUAL", PARAM_REAL32, 10.0, 3.0, 20.0),  # m/s, Position mode full stick
     ParamSpec("MPC_XY_CRUISE", PARAM_REAL32, 5.0, 0.5, 20.0),  # auto modes, m/s
     ParamSpec("MPC_XY_P", PARAM_REAL32, 0.95, 0.0, 5.0),
     ParamSpec("MPC_XY_VEL_D_ACC", PARAM_REAL32, 0.2, 0.0, 2.0),
@@ -65,7 +84,14 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_Z_VEL_P_ACC", PARAM_REAL32, 4.0, 2.0, 15.0),
     ParamSpec("MPC_Z_V_AUTO_DN", PARAM_REAL32, 1.5, 0.5, 4.0),
     ParamSpec("MPC_Z_V_AUTO_UP", PARAM_REAL32, 3.0, 0.5, 8.0),
+    ParamSpec("NAV_ACC_RAD", PARAM_REAL32, 2.0, 0.05, 200.0),  # m, waypoint acceptance (rc.mc_defaults: 2)
     ParamSpec("NAV_MC_ALT_RAD", PARAM_REAL32, 0.8, 0.05, 10.0),  # m, takeoff altitude reached
+    ParamSpec("RTL_CONE_ANG", PARAM_INT32, 45, 0, 90),  # deg, return altitude cone half-angle (0: off)
+    ParamSpec("RTL_DESCEND_ALT", PARAM_REAL32, 10.0, 0.0, 10000.0),  # m, loiter altitude (rc.mc_defaults: 10)
+    ParamSpec("RTL_LAND_DELAY", PARAM_REAL32, 0.0, -1.0, 300.0),  # s at RTL_DESCEND_ALT (0: land at once, -1 never)
+    ParamSpec("RTL_MIN_DIST", PARAM_REAL32, 10.0, 0.5, 10000.0),  # m: within it the cone applies
+    ParamSpec("RTL_RETURN_ALT", PARAM_REAL32, 30.0, 0.0, 10000.0),  # m above home (rc.mc_defaults: 30)
+    ParamSpec("RTL_TYPE", PARAM_INT32, 0, 0, 0, True),  # 0: closest of home and rally points, direct
 )
 
 PARAM_INDEX = {p.name: i for i, p in enumerate(PARAM_SPECS)}

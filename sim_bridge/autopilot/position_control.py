@@ -151,6 +151,7 @@ class Control:
         dt = self.control_dt_s if self._last_control_t is None else min(self._t - self._last_control_t, 0.1)
         self._last_control_t = self._t
         self._step_modes(state)
+        self._step_navigator(state, dt)
         self._cmd = self._control(dt, state) if self.armed else IDLE
         if self._status_dirty:
             self._status_dirty = False
@@ -177,14 +178,14 @@ class Control:
         else:
             pos_sp = NAN3
             vel_ff, acc_ff = self._auto_velocity(dt, s)
-            lim_h = P["MPC_XY_CRUISE"]
+            lim_h = max(self._cruise_speed(), float(np.hypot(*self._nav_vel_ff[:2])))
             lim_up = P["MPC_TKO_SPEED"] if self.nav_state == "AUTO_TAKEOFF" else P["MPC_Z_V_AUTO_UP"]
             lim_dn = P["MPC_Z_V_AUTO_DN"]
             yaw_sp = self._yaw_hold
             yaw_rate_max = math.radians(P["MPC_YAWRAUTO_MAX"])
         force, vel_sp = self._position_velocity_control(dt, s, pos_sp, vel_ff, acc_ff, lim_h, lim_up, lim_dn)
         # PX4 takeoff handling: on the ground, idle until the setpoint asks to climb
-        target_z = self._hold_ned[2] if self.nav_state in ("AUTO_LOITER", "AUTO_TAKEOFF") else pos_sp[2]
+        target_z = self._hold_ned[2] if self.nav_state != "OFFBOARD" else pos_sp[2]
         wants_takeoff = (
             (math.isfinite(target_z) and target_z < s.position_m[2] - 0.2)
             or (math.isfinite(vel_sp[2]) and vel_sp[2] < -0.3)
@@ -209,14 +210,15 @@ class Control:
         the ramp's acceleration fed forward, like PX4's trajectory smoothing."""
         P = self._params
         err = self._hold_ned - s.position_m
-        want = np.array([P["MPC_XY_P"] * err[0], P["MPC_XY_P"] * err[1], P["MPC_Z_P"] * err[2]])
+        want = np.array([P["MPC_XY_P"] * err[0], P["MPC_XY_P"] * err[1], P["MPC_Z_P"] * err[2]]) + self._nav_vel_ff
         n = float(np.hypot(want[0], want[1]))
-        if n > P["MPC_XY_CRUISE"]:
-            want[:2] *= P["MPC_XY_CRUISE"] / n
+        cruise = max(self._cruise_speed(), float(np.hypot(*self._nav_vel_ff[:2])))
+        if n > cruise:
+            want[:2] *= cruise / n
         up = P["MPC_TKO_SPEED"] if self.nav_state == "AUTO_TAKEOFF" else P["MPC_Z_V_AUTO_UP"]
         want[2] = min(max(want[2], -up), P["MPC_Z_V_AUTO_DN"])
-        if self.nav_state == "AUTO_LAND":
-            want[2] = P["MPC_LAND_SPEED"]
+        if self.nav_state == "AUTO_LAND" or self._nav_landing:
+            want[2] = self._land_speed(s)
         dv = want - self._auto_vel_sp
         nh = float(np.hypot(dv[0], dv[1]))
         amax = P["MPC_ACC_HOR"] * dt
@@ -225,6 +227,17 @@ class Control:
         dv[2] = max(-P["MPC_ACC_UP_MAX"] * dt, min(P["MPC_ACC_DOWN_MAX"] * dt, dv[2]))
         self._auto_vel_sp = self._auto_vel_sp + dv
         return self._auto_vel_sp.copy(), dv / dt
+
+    def _land_speed(self, s: VehicleState) -> float:
+        """PX4 FlightTaskAuto's landing descent: MPC_Z_V_AUTO_DN above MPC_LAND_ALT1 over the ground (home's
+        altitude, or the Return destination's), MPC_LAND_SPEED below MPC_LAND_ALT2, linear between."""
+        P = self._params
+        h = self._land_ground_z - s.position_m[2]
+        lo, hi = P["MPC_LAND_ALT2"], P["MPC_LAND_ALT1"]
+        slow, fast = P["MPC_LAND_SPEED"], max(P["MPC_Z_V_AUTO_DN"], P["MPC_LAND_SPEED"])
+        if h <= lo or hi <= lo:
+            return slow if h <= lo else fast
+        return slow + (fast - slow) * min((h - lo) / (hi - lo), 1.0)
 
     def _tilt_limit(self) -> float:
         return min(math.radians(self._params["MPC_TILTMAX_AIR"]), self.max_tilt_rad)

@@ -3,14 +3,23 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import platform
+import re
+import subprocess
+import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.autopilot.frames import quat_to_euler
-from sim_bridge.vehicles import VehicleState
+from sim_bridge.vehicles import GRAVITY_M_S2, VehicleState
+from towline.attitude import quat_to_dcm
+
+Array = np.ndarray
 
 STREAM_IDS: dict[str, int] = {
     "HEARTBEAT": mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -25,6 +34,10 @@ STREAM_IDS: dict[str, int] = {
     "GPS_GLOBAL_ORIGIN": mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     "BATTERY_STATUS": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
     "VFR_HUD": mavlink.MAVLINK_MSG_ID_VFR_HUD,
+    "SYSTEM_TIME": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+    "MISSION_CURRENT": mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+    "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
+    "SCALED_IMU": mavlink.MAVLINK_MSG_ID_SCALED_IMU,
 }
 
 STREAM_NAMES = {v: k for k, v in STREAM_IDS.items()}
@@ -42,6 +55,10 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "GPS_GLOBAL_ORIGIN": 1.0,
     "BATTERY_STATUS": 0.5,
     "VFR_HUD": 10.0,
+    "SYSTEM_TIME": 1.0,
+    "MISSION_CURRENT": 1.0,
+    "HIGHRES_IMU": 0.0,  # off until SET_MESSAGE_INTERVAL asks (MAVSDK's set_rate_imu)
+    "SCALED_IMU": 0.0,
 }
 
 NORMAL_RATES_HZ: dict[str, float] = {
@@ -57,10 +74,17 @@ NORMAL_RATES_HZ: dict[str, float] = {
     "GPS_GLOBAL_ORIGIN": 1.0,
     "BATTERY_STATUS": 0.5,
     "VFR_HUD": 4.0,
+    "SYSTEM_TIME": 1.0,
+    "MISSION_CURRENT": 1.0,
+    "HIGHRES_IMU": 0.0,
+    "SCALED_IMU": 0.0,
 }
 
 # messages REQUEST_MESSAGE can ask for, on top of the streams
-REQUESTABLE = set(STREAM_IDS.values()) | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
+REQUESTABLE = set(STREAM_IDS.values()) | {
+    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+    mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION,
+}
 
 STATELESS = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -70,6 +94,9 @@ STATELESS = {
     mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+    mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION,
 }
 
 # SYS_STATUS sensor bits PX4 reports for a healthy quadrotor with GNSS (MAVSDK's health needs
@@ -92,8 +119,13 @@ SENSORS_PRESENT = (
 
 PREARM_CHECK = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 
+# what it does serve (PX4 v1.16 also claims MAVLink FTP and SET_ACTUATOR_TARGET, which it is not asked for here)
 CAPABILITIES = (
-    mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
@@ -102,7 +134,29 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
 )
 
-FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV  # "1.16.0 dev"
+FLIGHT_SW_VERSION = (
+    (1 << 24) | (16 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
+)  # "1.16.0", as PX4 v1.16.0
+
+
+@functools.cache
+def git_hash_bytes() -> list[int]:
+    """The first 8 bytes of this checkout's commit hash, binary (PX4 puts its own there: px4_firmware_version_binary);
+    zeros outside a git checkout."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True,
+                             timeout=5, check=True).stdout.strip()  # fmt: skip
+        return list(bytes.fromhex(out[:16]))
+    except (OSError, subprocess.SubprocessError, ValueError):
+        return [0] * 8
+
+
+def os_sw_version() -> int:
+    """The host kernel's version in MAVLink's packing (PX4 posix: px4_os_version, from uname)."""
+    nums = [int(x) for x in re.findall(r"\d+", platform.release())[:3]] + [0, 0, 0]
+    return (
+        (nums[0] & 0xFF) << 24 | (nums[1] & 0xFF) << 16 | (nums[2] & 0xFF) << 8 | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
+    )
 
 
 class Telemetry:
@@ -117,6 +171,7 @@ class Telemetry:
         self._t = float(t_s)
         if state is not None:
             self._state = state
+        self._step_mission_transfer()
         if self._state is None:
             return 0
         n = 0
@@ -268,19 +323,51 @@ class Telemetry:
         return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, max(0, min(100, thr)), alt, -float(v[2]))
 
     def _msg_autopilot_version(self):
+        # vendor / product: PX4 SITL sends 0 (no USB device: CONFIG_CDCACM_VENDORID unset); so does this
         return mavlink.MAVLink_autopilot_version_message(
             CAPABILITIES,
             FLIGHT_SW_VERSION,
+            FLIGHT_SW_VERSION,
+            os_sw_version(),
             0,
-            0,
-            0,
-            list(b"towline\0"),
-            [0] * 8,
+            git_hash_bytes(),
+            git_hash_bytes(),
             [0] * 8,
             0,
             0,
             0x70_0000_0000 + self.sysid,
         )
+
+    def _msg_system_time(self):
+        return mavlink.MAVLink_system_time_message(int(time.time() * 1e6), self._time_boot_ms())
+
+    def _msg_flight_information(self):
+        return mavlink.MAVLink_flight_information_message(
+            self._time_boot_ms(), self._armed_utc_us, self._takeoff_utc_us, self._flight_uuid
+        )
+
+    def _msg_highres_imu(self):
+        s = self._state
+        f = self._specific_force_body(s)
+        w = np.asarray(s.omega_rad_s, dtype=float)
+        alt = float(self.geodetic(s.position_m)[2])
+        p_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588  # ISA pressure at that altitude
+        mag = (0.2, 0.0, 0.4)  # gauss, a fixed field
+        return mavlink.MAVLink_highres_imu_message(int(self._t * 1e6), *map(float, f), *map(float, w), *mag, p_hpa,
+                                                   0.0, alt, 20.0, 0x1FFF)  # fmt: skip
+
+    def _msg_scaled_imu(self):
+        s = self._state
+        f = self._specific_force_body(s)
+        w = np.asarray(s.omega_rad_s, dtype=float)
+        mg = [int(round(x / 9.80665 * 1000.0)) for x in f]
+        mrad = [int(round(x * 1000.0)) for x in w]
+        return mavlink.MAVLink_scaled_imu_message(self._time_boot_ms(), *mg, *mrad, 200, 0, 400)
+
+    def _specific_force_body(self, s) -> Array:
+        """What an accelerometer reads (body FRD, m/s^2): R^T (a - g e3)."""
+        a = np.asarray(s.accel_m_s2, dtype=float) - np.array([0.0, 0.0, GRAVITY_M_S2])
+        return quat_to_dcm(np.asarray(s.quat_wxyz, dtype=float)).T @ a
 
     _builders: dict[int, Callable] = {
         mavlink.MAVLINK_MSG_ID_HEARTBEAT: _msg_heartbeat,
@@ -296,4 +383,9 @@ class Telemetry:
         mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: _msg_battery_status,
         mavlink.MAVLINK_MSG_ID_VFR_HUD: _msg_vfr_hud,
         mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _msg_autopilot_version,
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: _msg_system_time,
+        mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: lambda self: self._msg_mission_current(),
+        mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: _msg_flight_information,
+        mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: _msg_highres_imu,
+        mavlink.MAVLINK_MSG_ID_SCALED_IMU: _msg_scaled_imu,
     }
