@@ -90,7 +90,7 @@ def _item_problem(item: PlanItem, mission_type: int) -> int | None:
     """Why PX4 would refuse an item of this plan type (a MAV_MISSION_RESULT), or None."""
     if item.frame not in FRAMES_OK:
         return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
-    if not all(math.isfinite(v) or math.isnan(v) for v in item.params) or not math.isfinite(item.z):
+    if any(math.isinf(v) for v in (*item.params, item.z)):  # NaN is MAVLink's "not set"; infinity is nothing
         return mavlink.MAV_MISSION_INVALID_PARAM7
     if item.frame != mavlink.MAV_FRAME_MISSION and not (abs(item.x) <= 900_000_000 and abs(item.y) <= 1_800_000_000):
         return mavlink.MAV_MISSION_INVALID_PARAM5_X
