@@ -53,7 +53,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MAV_SYS_ID", PARAM_INT32, 1, 1, 255, True),  # set per instance
     ParamSpec("MC_ORBIT_RAD_MAX", PARAM_REAL32, 1000.0, 1.0, 10000.0),  # m
     ParamSpec("MC_YAWRATE_MAX", PARAM_REAL32, 200.0, 0.0, 1800.0),  # deg/s, offboard yaw slew
-    ParamSpec("MIS_DIST_1WP", PARAM_REAL32, 10000.0, -1.0, 100000.0),  # m: the first waypoint at most this far from home
+    ParamSpec("MIS_DIST_1WP", PARAM_REAL32, 10000.0, -1.0, 100000.0),  # m, home to the first waypoint at most
     ParamSpec("MIS_TAKEOFF_ALT", PARAM_REAL32, 2.5, 0.0, 1000.0),  # m above home
     ParamSpec("MPC_ACC_DOWN_MAX", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto modes, m/s^2
     ParamSpec("MPC_ACC_HOR", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto modes, m/s^2 (also braking distance)
