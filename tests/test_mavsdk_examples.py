@@ -1,0 +1,329 @@
+"""MAVSDK 4's own examples (the MAVSDK repository, ``py/mavsdk/examples/asyncio``) against ``towline sim
+free_flight`` -- and, where a PX4 v1.16 SITL build is at hand, the same calls against PX4 on the same simulator
+(``--autopilot px4``), so the two answers can be compared (issue 19).
+
+The examples are not vendored: each is written here from the same API calls in the same order with the same
+arguments (``takeoff_and_land``, ``telemetry``, ``params`` get_all / get / set, ``mission`` with its six Zurich
+waypoints, pause, resume and Return), each run as its own process (``python tests/test_mavsdk_examples.py NAME
+URL``) with the examples' own URL, ``udpin://0.0.0.0:14540``, inside a network namespace of its own
+(``mission.netns``), so PX4's fixed ports meet nothing else on the machine.  The vehicle stands where PX4 SITL's
+default home is (47.397742 N, 8.545594 E, 488 m: the mission example's waypoints are around it).  Not applicable
+here and left out: ``calibration`` (no sensors to calibrate), ``camera-client`` / ``camera-server`` (no camera),
+``mavlink_direct*`` (a custom dialect).
+
+Each example must end as on PX4 (exit 0, its last line printed), and the simulator's truth must agree with what it
+asked for: the takeoff altitude it read (MIS_TAKEOFF_ALT), the Return altitude (RTL_RETURN_ALT), the parameter it
+set, the mission's waypoints flown and the vehicle back at home.  One simulator per module (the examples run one
+after the other on it, waiting for the vehicle to be disarmed on the ground between them).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+URL = "udpin://0.0.0.0:14540"  # the examples' own
+HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (PX4_HOME_LAT/LON/ALT)
+MISSION_WPS = [  # the mission example's waypoints, 10 m above home
+    (47.398170327054473, 8.5456490218639658),
+    (47.398241338125118, 8.5455360114574432),
+    (47.398139363821485, 8.5453846156597137),
+    (47.398058617228855, 8.5454618036746979),
+    (47.398100366082858, 8.5456969141960144),
+    (47.398001890458097, 8.5455576181411743),
+]
+
+
+# ============================================================================ the examples' calls
+async def _discover(url: str):
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+    mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    await mavsdk.add_any_connection(url)
+    async for _ in mavsdk.on_new_system():
+        for system in await mavsdk.get_systems():
+            if await system.has_autopilot() and await system.is_connected():
+                return mavsdk, system
+    raise RuntimeError("no autopilot")
+
+
+async def ex_takeoff_and_land(url: str) -> int:
+    from mavsdk.asyncio.plugins.action import ActionAsync
+
+    _m, drone = await _discover(url)
+    action = ActionAsync(drone)
+    print(f"Takeoff altitude: {await action.get_takeoff_altitude()}")
+    print(f"RTL altitude: {await action.get_return_to_launch_altitude()}")
+    await action.arm()
+    await action.takeoff()
+    await asyncio.sleep(2)
+    await action.land()
+    print("Mission complete!")
+    return 0
+
+
+async def ex_telemetry(url: str) -> int:
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
+
+    _m, drone = await _discover(url)
+    action, telemetry = ActionAsync(drone), TelemetryAsync(drone)
+
+    async def positions():
+        async for p in telemetry.subscribe_position():
+            lat, lon, alt = p.latitude_deg, p.longitude_deg, p.relative_altitude_m
+            print(f"Position update: Lat={lat:.6f}, Lon={lon:.6f}, Alt={alt:.1f}m")
+
+    task = asyncio.create_task(positions())
+    await action.arm()
+    await action.takeoff()
+    await asyncio.sleep(10)
+    pos = await telemetry.position()
+    print(f"  Alt: {pos.relative_altitude_m:.1f}m")
+    await action.land()
+    async for state in telemetry.subscribe_landed_state():
+        if state == LandedState.ON_GROUND:
+            break
+    print("Mission complete!")
+    task.cancel()
+    return 0
+
+
+async def ex_params(url: str, action_str: str, *args: str) -> int:
+    from mavsdk.asyncio.plugins.param import ParamAsync
+
+    _m, drone = await _discover(url)
+    param = ParamAsync(drone)
+    if action_str == "get_all":
+        allp = await param.get_all_params()
+        for p in allp.int_params:
+            print(f"{p.name}: {p.value}")
+        for p in allp.float_params:
+            print(f"{p.name}: {p.value}")
+    elif action_str == "get":
+        try:
+            print(f"{args[0]}: {await param.get_param_float(args[0])}")
+        except Exception as e:  # noqa: BLE001 - the example's own fallback to the int getter
+            if "WRONG_TYPE" not in str(e):
+                print(f"Failed: {e}")
+                return 1
+            print(f"{args[0]}: {await param.get_param_int(args[0])}")
+    elif action_str == "set":
+        try:
+            await param.set_param_int(args[0], int(args[1]))
+        except ValueError:
+            await param.set_param_float(args[0], float(args[1]))
+        print("Ok")
+    return 0
+
+
+async def ex_mission(url: str) -> int:
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    _m, drone = await _discover(url)
+    action, mission, telemetry = ActionAsync(drone), MissionAsync(drone), TelemetryAsync(drone)
+    while True:
+        h = await telemetry.health()
+        if (h.is_gyrometer_calibration_ok and h.is_accelerometer_calibration_ok and h.is_magnetometer_calibration_ok
+                and h.is_local_position_ok and h.is_global_position_ok and h.is_home_position_ok):  # fmt: skip
+            break
+        await asyncio.sleep(1)
+    CA = MissionItem.CameraAction
+    spec = [(10.0, 5.0, False, 20.0, 60.0, CA.NONE), (10.0, 2.0, True, 0.0, -60.0, CA.TAKE_PHOTO),
+            (10.0, 5.0, True, -45.0, 0.0, CA.START_VIDEO), (10.0, 2.0, False, -90.0, 30.0, CA.STOP_VIDEO),
+            (10.0, 5.0, False, -45.0, -30.0, CA.START_PHOTO_INTERVAL),
+            (10.0, 5.0, False, 0.0, 0.0, CA.STOP_PHOTO_INTERVAL)]  # fmt: skip
+    items = []
+    for (lat, lon), (alt, speed, through, pitch, yaw, cam) in zip(MISSION_WPS, spec, strict=True):
+        it = MissionItem()
+        it.latitude_deg, it.longitude_deg, it.relative_altitude_m, it.speed_m_s = lat, lon, alt, speed
+        it.is_fly_through, it.gimbal_pitch_deg, it.gimbal_yaw_deg, it.camera_action = through, pitch, yaw, cam
+        it.loiter_time_s, it.camera_photo_interval_s, it.acceptance_radius_m, it.yaw_deg = 0.0, 1.0, 1.0, 0.0
+        it.camera_photo_distance_m, it.vehicle_action = 0.0, MissionItem.VehicleAction.NONE
+        items.append(it)
+    await mission.upload_mission(MissionPlan(items))
+    await action.arm()
+    want_to_pause = asyncio.Event()
+
+    async def progress():
+        async for p in mission.subscribe_mission_progress():
+            print(f"Mission status update: {p.current} / {p.total}")
+            if p.current >= 2:
+                want_to_pause.set()
+                return
+
+    task = asyncio.create_task(progress())
+    await mission.start_mission()
+    await want_to_pause.wait()
+    await mission.pause_mission()
+    print("Mission paused.")
+    await asyncio.sleep(5)
+    await mission.start_mission()
+    task.cancel()
+    while not await mission.is_mission_finished():
+        await asyncio.sleep(1)
+    await action.return_to_launch()
+    print("Commanded RTL.")
+    await asyncio.sleep(2)
+    while await telemetry.armed():
+        await asyncio.sleep(1)
+    print("Disarmed, exiting.")
+    return 0
+
+
+async def wait_disarmed_on_ground(url: str) -> int:
+    """Between examples: until the vehicle is disarmed and on the ground (not an example)."""
+    from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
+
+    _m, drone = await _discover(url)
+    telemetry = TelemetryAsync(drone)
+    while await telemetry.armed() or await telemetry.landed_state() != LandedState.ON_GROUND:
+        await asyncio.sleep(0.5)
+    print("idle")
+    return 0
+
+
+EXAMPLES = {
+    "takeoff_and_land": ex_takeoff_and_land,
+    "telemetry": ex_telemetry,
+    "params": ex_params,
+    "mission": ex_mission,
+    "wait": wait_disarmed_on_ground,
+}
+
+
+# ============================================================================ the harness
+class Simulator:
+    """``towline sim free_flight`` at PX4 SITL's home in a namespace of its own; with ``px4`` a PX4 v1.16 SITL
+    instance on it as well."""
+
+    def __init__(self, out: Path, px4_build=None) -> None:
+        from mission.netns import Netns
+
+        self.out = out
+        self.ns = Netns(f"tl-mx-{os.getpid()}-{'px4' if px4_build else 'emb'}").__enter__()
+        sets = [f"scenario.origin_lat_deg={HOME[0]}", f"scenario.origin_lon_deg={HOME[1]}",
+                f"scenario.origin_alt_m={HOME[2]}"]  # fmt: skip
+        cmd = [*self.ns.prefix(), sys.executable, "-m", "mission.cli", "sim", "free_flight", "--duration", "900",
+               "--out", str(out / "sim"), *(a for s in sets for a in ("--set", s))]  # fmt: skip
+        self.procs = []
+        self.log = open(out / "sim.log", "w")  # noqa: SIM115 - closed in close()
+        if px4_build is not None:
+            cmd += ["--autopilot", "px4", "--vehicle", "jsbsim"]
+        self.procs.append(subprocess.Popen(cmd, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT))
+        if px4_build is not None:
+            from mission import px4_sitl
+
+            rc = px4_sitl.prepare_instances(out, 1, build=px4_build)
+            px4 = [*self.ns.prefix(), *px4_sitl.instance_command(px4_build, out, 0)]
+            self.procs.append(subprocess.Popen(px4, cwd=out / "px4" / "0", env=px4_sitl.instance_env(rc),
+                                               stdout=self.log, stderr=subprocess.STDOUT))  # fmt: skip
+
+    def run(self, name: str, *args: str, timeout_s: float = 240.0) -> subprocess.CompletedProcess:
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        cmd = [*self.ns.prefix(), sys.executable, str(Path(__file__).resolve()), name, URL, *args]
+        return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s)
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        self.log.close()
+        self.ns.__exit__(None, None, None)
+
+
+def _lines(proc) -> list[str]:
+    return proc.stdout.splitlines()
+
+
+def _value(proc, key: str) -> str:
+    return next(ln.split(": ", 1)[1] for ln in _lines(proc) if ln.startswith(key + ": "))
+
+
+def _check_examples(sim: Simulator, results: dict) -> None:
+    """Every example in turn; what each printed and returned goes into ``results`` (also on failure)."""
+    for name, args in (("takeoff_and_land", ()), ("telemetry", ()), ("params", ("get_all",)),
+                       ("params", ("get", "MPC_XY_CRUISE")), ("params", ("set", "MPC_XY_CRUISE", "6.5")),
+                       ("params", ("get", "MPC_XY_CRUISE")), ("mission", ())):  # fmt: skip
+        w = sim.run("wait", timeout_s=120)
+        assert w.returncode == 0, w.stdout[-2000:] + w.stderr[-2000:]
+        t0 = time.monotonic()
+        p = sim.run(name, *args)
+        key = " ".join((name, *args))
+        key = key if key not in results else key + " (again)"
+        results[key] = (p.returncode, time.monotonic() - t0, p)
+        assert p.returncode == 0, (key, p.stdout[-3000:], p.stderr[-3000:])
+
+
+def _assert_answers(results: dict, truth_path: Path) -> None:
+    tl = results["takeoff_and_land"][2]
+    assert float(_value(tl, "Takeoff altitude")) == 2.5  # MIS_TAKEOFF_ALT, PX4's default
+    assert float(_value(tl, "RTL altitude")) == 30.0  # RTL_RETURN_ALT, PX4 v1.16's multicopter default
+    tel = results["telemetry"][2]
+    assert abs(float(_value(tel, "  Alt").rstrip("m")) - 2.5) < 0.3  # hovering at MIS_TAKEOFF_ALT, 0.1 m display
+    allp = results["params get_all"][2]
+    names = {ln.split(":")[0] for ln in _lines(allp) if ": " in ln}
+    assert {"RTL_RETURN_ALT", "MIS_TAKEOFF_ALT", "MPC_XY_CRUISE", "NAV_ACC_RAD", "GF_ACTION"} <= names
+    assert float(_value(results["params get MPC_XY_CRUISE"][2], "MPC_XY_CRUISE")) == 5.0
+    # set, then read back by a new process: the value the autopilot keeps
+    assert results["params set MPC_XY_CRUISE 6.5"][0] == 0
+    assert float(_value(results["params get MPC_XY_CRUISE (again)"][2], "MPC_XY_CRUISE")) == 6.5
+    assert "Mission status update: 2 / 6" in results["mission"][2].stdout
+    assert _lines(results["mission"][2])[-1] == "Disarmed, exiting."
+    truth = np.load(truth_path)
+    from towline.geo import ned_from_geodetic
+
+    p = truth["vehicle_pos"][:, 0, :]
+    assert abs(-p[:, 2].min() - 30.0) < 0.8  # the Return's climb: RTL_RETURN_ALT (NAV_MC_ALT_RAD)
+    assert np.hypot(*p[-1, :2]) < 0.5 and abs(p[-1, 2]) < 0.1  # back on the ground at home after the Return
+    p = p[: np.argmax(-p[:, 2] > 10.5)]  # the mission (at 10 m), up to that climb
+    for lat, lon in MISSION_WPS:  # every waypoint passed within MAVSDK's 1 m acceptance radius (+ a 10 cm margin)
+        wp = ned_from_geodetic(lat, lon, HOME[2], HOME)
+        d = np.hypot(p[:, 0] - wp[0], p[:, 1] - wp[1])
+        near = d < 1.1
+        assert near.any(), (lat, lon, d.min())
+        assert np.all(np.abs(-p[near, 2] - 10.0) < 1.0)  # at the items' 10 m
+
+
+@pytest.mark.sitl
+def test_mavsdk_examples_against_the_embedded_autopilot(tmp_path):
+    from mission.netns import netns_available
+
+    if not netns_available():
+        pytest.skip("needs a network namespace of its own (root and ip): the examples use PX4's fixed ports")
+    sim = Simulator(tmp_path)
+    results: dict = {}
+    try:
+        _check_examples(sim, results)
+    finally:
+        sim.close()
+        print("\nMAVSDK examples (embedded):", {k: (v[0], round(v[1], 1)) for k, v in results.items()})
+    _assert_answers(results, tmp_path / "sim" / "truth.npz")
+    w = sim.out / "sim" / "sim_stats.json"
+    stats = json.loads(w.read_text())["autopilots"][0]
+    assert stats["handler_errors"] == 0 and stats["geofence_breaches"] == 0
+
+
+def main() -> int:
+    name, url, *args = sys.argv[1:]
+    return asyncio.run(EXAMPLES[name](url, *args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
