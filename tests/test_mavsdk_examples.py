@@ -183,12 +183,17 @@ async def ex_mission(url: str) -> int:
 
 
 async def wait_disarmed_on_ground(url: str) -> int:
-    """Between examples: until the vehicle is disarmed and on the ground (not an example)."""
+    """Between examples: until the vehicle is disarmed, on the ground and armable (not an example)."""
     from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
 
     _m, drone = await _discover(url)
     telemetry = TelemetryAsync(drone)
     while await telemetry.armed() or await telemetry.landed_state() != LandedState.ON_GROUND:
+        await asyncio.sleep(0.5)
+    while True:  # and ready to arm again (PX4 after boot: its estimator converging)
+        h = await telemetry.health()
+        if h.is_armable and h.is_global_position_ok and h.is_home_position_ok:
+            break
         await asyncio.sleep(0.5)
     print("idle")
     return 0
@@ -318,6 +323,29 @@ def test_mavsdk_examples_against_the_embedded_autopilot(tmp_path):
     w = sim.out / "sim" / "sim_stats.json"
     stats = json.loads(w.read_text())["autopilots"][0]
     assert stats["handler_errors"] == 0 and stats["geofence_breaches"] == 0
+
+
+@pytest.mark.sitl
+@pytest.mark.px4
+def test_mavsdk_examples_against_px4_sitl(tmp_path):
+    """The same calls against PX4 v1.16 SITL on the same simulator: the same answers (the parameters' values, the
+    mission flown, back at home)."""
+    from px4_helpers import require_px4
+
+    from mission.netns import netns_available
+    from mission.px4_sitl import check_build
+
+    build = check_build(require_px4())
+    if not netns_available():
+        pytest.skip("needs a network namespace of its own (root and ip): PX4's ports are fixed")
+    sim = Simulator(tmp_path, px4_build=build)
+    results: dict = {}
+    try:
+        _check_examples(sim, results)
+    finally:
+        sim.close()
+        print("\nMAVSDK examples (PX4 v1.16):", {k: (v[0], round(v[1], 1)) for k, v in results.items()})
+    _assert_answers(results, tmp_path / "sim" / "truth.npz")
 
 
 def main() -> int:
