@@ -17,7 +17,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 
 import numpy as np
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio import Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import (
     AccelerationNed,
@@ -34,6 +34,7 @@ from agents.process.origin import local_origin, origin_failure
 from agents.process.telemetry import PositionVelocity, VehicleTelemetry
 from towline.geo import ned_from_geodetic
 from towline.winch_link import encode_actuator_controls
+from towline.wiring import ONBOARD_COMPID, vehicle_sysid
 
 log = logging.getLogger(__name__)
 
@@ -230,7 +231,9 @@ async def connect(uav: int, url: str, timeout_s: float, keep_attitude: bool) -> 
     """The link to vehicle ``uav`` at the MAVSDK connection ``url``: raises TimeoutError if no autopilot answers
     within ``timeout_s``; ``keep_attitude``: subscribe ATTITUDE_QUATERNION (the winch leader).  On exit the
     subscriptions end and the vehicle is handed to hold (``hold_quietly``)."""
-    config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+    # its own MAVLink identity: its vehicle's sysid, the onboard computer's compid (MAVSDK's companion default is
+    # 1:195 for every agent alike, which a log cannot tell apart)
+    config = Configuration.create_manual(vehicle_sysid(uav), ONBOARD_COMPID, True)
     async with Mavsdk(config) as mavsdk:
         await mavsdk.add_any_connection(url)
         system = await mavsdk.first_autopilot(timeout_s=timeout_s)

@@ -11,6 +11,10 @@ MAVSDK or pymavlink script flies it unmodified:
   also answers whoever talks to it: every address heard from in the last ``PEER_TIMEOUT_S``
   gets the link's traffic too.  MAVLink 2, unsigned (MAVSDK has no signing), sysid ``i+1``,
   compid 1 (MAV_COMP_ID_AUTOPILOT1), type quadrotor, autopilot PX4.
+* The ``tap`` (the run's tlog) sees every datagram received on either link and those the offboard link sends:
+  the GCS link sends the same streams again at its own rates and with its own sequence numbers, and a log with
+  both reads, to pymavlink's ``mavloss.py``, as one sender losing most of its messages.  What the GCS link
+  alone sends (replies to a ground station's requests) is the ground station's own log's business.
 * ``poll(t_s)`` drains the sockets and handles every message (commands are acknowledged at
   once); ``update(t_s, state)`` runs the flight modes and the position/velocity/acceleration
   controller at ``control_rate_hz`` and returns the ``VehicleCommand`` for the vehicle model

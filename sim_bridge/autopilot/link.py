@@ -148,8 +148,8 @@ class LinkIO:
                 self.datagrams_sent += 1
             except OSError:
                 self.send_errors += 1
-        if self.tap is not None:
-            self.tap(buf)
+        if self.tap is not None and link is self.offboard_link:
+            self.tap(buf)  # each message once: the GCS link's copies of the streams (own sequence) stay out
 
     def _send_all(self, msg_factory: Callable[[], object]) -> None:
         for link in self.links:
