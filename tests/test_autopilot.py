@@ -220,7 +220,7 @@ def test_every_command_is_acknowledged(make_sim):
     assert client.take("MESSAGE_INTERVAL")[-1].interval_us == 33333  # PX4 onboard profile: 30 Hz
     # modes
     check(R.MAV_CMD_DO_SET_MODE, 1, 4, 3, expect=ACCEPTED)  # hold
-    check(R.MAV_CMD_DO_SET_MODE, 1, 3, 0, expect=TEMP_REJECTED)  # POSCTL needs RC
+    check(R.MAV_CMD_DO_SET_MODE, 1, 3, 0, expect=TEMP_REJECTED)  # POSCTL needs MANUAL_CONTROL (none yet)
     check(R.MAV_CMD_DO_SET_MODE, 1, 4, 4, expect=TEMP_REJECTED)  # mission: none
     check(R.MAV_CMD_DO_SET_MODE, 1, 6, 0, expect=TEMP_REJECTED)  # offboard without setpoints
     check(R.MAV_CMD_DO_SET_MODE, 0, 4, 3, expect=UNSUPPORTED)  # base mode without the custom flag

@@ -91,8 +91,10 @@ class Commands:
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to this auto mode is not available")
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
             return self._request_mode(target)
+        if main in (MAIN_POSCTL, MAIN_ALTCTL) and sub == 0:
+            return self._request_manual("POSCTL" if main == MAIN_POSCTL else "ALTCTL")
         if main in (MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_ACRO, MAIN_STABILIZED):
-            self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to this mode needs manual control (no RC)")
+            self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "This mode is not available (no attitude-only modes)")
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         return mavlink.MAV_RESULT_UNSUPPORTED
 

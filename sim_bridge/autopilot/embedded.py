@@ -22,6 +22,7 @@ from sim_bridge.autopilot.link import (
     Tap,
     offboard_remote_port,
 )
+from sim_bridge.autopilot.manual import Manual
 from sim_bridge.autopilot.mission import FENCE, MISSION, RALLY, MissionProtocol
 from sim_bridge.autopilot.modes import FlightModes
 from sim_bridge.autopilot.navigator import Navigator
@@ -36,7 +37,17 @@ Array = np.ndarray
 
 
 class EmbeddedAutopilot(
-    LinkIO, ParameterProtocol, Commands, MissionProtocol, Setpoints, FlightModes, Navigator, Control, Telemetry, Frames
+    LinkIO,
+    ParameterProtocol,
+    Commands,
+    MissionProtocol,
+    Setpoints,
+    Manual,
+    FlightModes,
+    Navigator,
+    Control,
+    Telemetry,
+    Frames,
 ):
     """A PX4-like MAVLink autopilot for one simulated vehicle (see the module docstring).
 
@@ -59,6 +70,7 @@ class EmbeddedAutopilot(
         **Commands.commands_handlers,
         **ParameterProtocol.parameters_handlers,
         **MissionProtocol.mission_handlers,
+        **Manual.manual_handlers,
         **Setpoints.setpoints_handlers,
     }
 
@@ -169,6 +181,9 @@ class EmbeddedAutopilot(
         self._orbit_center, self._orbit_r, self._orbit_v = self.home_ned_m.copy(), 10.0, 2.0
         self._orbit_angle, self._orbit_yaw_mode = 0.0, 0
         self._fence_breached = False
+        self._sticks = np.array([0.0, 0.0, 0.0, 0.0])  # MANUAL_CONTROL x, y, z (centred), r; -1..1
+        self._sticks_t: float | None = None
+        self._stick_lock = np.full(3, np.nan)
         self.geofence_breaches = 0
         self._armed_utc_us = self._takeoff_utc_us = 0
         self._flight_uuid = 0

@@ -45,6 +45,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ),  # 0 warn, 2 land, 3 return at critical/land at emergency (SITL rcS: 3)
     ParamSpec("COM_OBL_RC_ACT", PARAM_INT32, 5, 0, 7),  # offboard loss action; PX4 default 0 (Position)
     ParamSpec("COM_OF_LOSS_T", PARAM_REAL32, 1.0, 0.0, 60.0),  # s without setpoint -> offboard lost
+    ParamSpec("COM_RC_LOSS_T", PARAM_REAL32, 0.5, 0.0, 35.0),  # s without MANUAL_CONTROL: manual control lost
     ParamSpec("GF_ACTION", PARAM_INT32, 2, 0, 5),  # 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land
     ParamSpec("GF_MAX_HOR_DIST", PARAM_REAL32, 0.0, 0.0, 10000.0),  # m from home (0: off)
     ParamSpec("GF_MAX_VER_DIST", PARAM_REAL32, 120.0, 0.0, 10000.0),  # m above home (PX4 0 = off; see docs)
@@ -58,6 +59,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_ACC_DOWN_MAX", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto modes, m/s^2
     ParamSpec("MPC_ACC_HOR", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto modes, m/s^2 (also braking distance)
     ParamSpec("MPC_ACC_UP_MAX", PARAM_REAL32, 4.0, 0.5, 15.0),  # auto modes, m/s^2
+    ParamSpec("MPC_HOLD_MAX_XY", PARAM_REAL32, 0.8, 0.0, 3.0),  # m/s: Position mode holds below this speed
     ParamSpec("MPC_LAND_ALT1", PARAM_REAL32, 10.0, 0.0, 122.0),  # m: below it the descent slows
     ParamSpec("MPC_LAND_ALT2", PARAM_REAL32, 5.0, 0.0, 122.0),  # m: below it MPC_LAND_SPEED
     ParamSpec("MPC_LAND_SPEED", PARAM_REAL32, 0.7, 0.1, 5.0),  # m/s
@@ -87,6 +89,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_Z_V_AUTO_UP", PARAM_REAL32, 3.0, 0.5, 8.0),
     ParamSpec("NAV_ACC_RAD", PARAM_REAL32, 2.0, 0.05, 200.0),  # m, waypoint acceptance (rc.mc_defaults: 2)
     ParamSpec("NAV_MC_ALT_RAD", PARAM_REAL32, 0.8, 0.05, 10.0),  # m, takeoff altitude reached
+    ParamSpec("NAV_RCL_ACT", PARAM_INT32, 2, 1, 6),  # manual control loss: 1 Hold, 2 Return, 3 Land, 6 disarm
     ParamSpec("RTL_CONE_ANG", PARAM_INT32, 45, 0, 90),  # deg, return altitude cone half-angle (0: off)
     ParamSpec("RTL_DESCEND_ALT", PARAM_REAL32, 10.0, 0.0, 10000.0),  # m, loiter altitude (rc.mc_defaults: 10)
     ParamSpec("RTL_LAND_DELAY", PARAM_REAL32, 0.0, -1.0, 300.0),  # s at RTL_DESCEND_ALT (0: land at once, -1 never)

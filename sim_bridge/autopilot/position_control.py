@@ -9,6 +9,7 @@ import numpy as np
 from numba import njit
 
 from sim_bridge.autopilot.frames import quat_to_euler, wrap_pi
+from sim_bridge.autopilot.modes import MANUAL_NAV
 from sim_bridge.autopilot.setpoints import E3, NAN3, Setpoint
 from sim_bridge.vehicles import GRAVITY_M_S2, IDLE, VehicleCommand, VehicleState
 from towline.attitude import quat_multiply, quat_to_dcm
@@ -152,6 +153,7 @@ class Control:
         self._last_control_t = self._t
         self._step_modes(state)
         self._step_navigator(state, dt)
+        self._step_manual_loss()
         self._cmd = self._control(dt, state) if self.armed else IDLE
         if self._status_dirty:
             self._status_dirty = False
@@ -175,6 +177,11 @@ class Control:
             else:
                 yaw_sp = self._yaw_hold
             yaw_rate_max = math.radians(P["MC_YAWRATE_MAX"])
+        elif self.nav_state in MANUAL_NAV:
+            pos_sp, vel_ff, acc_ff = self._manual_setpoints(dt, s)
+            lim_h, lim_up, lim_dn = P["MPC_VEL_MANUAL"], P["MPC_Z_VEL_MAX_UP"], P["MPC_Z_VEL_MAX_DN"]
+            yaw_sp = self._yaw_hold
+            yaw_rate_max = math.radians(P["MPC_MAN_Y_MAX"])
         else:
             pos_sp = NAN3
             vel_ff, acc_ff = self._auto_velocity(dt, s)
@@ -185,7 +192,7 @@ class Control:
             yaw_rate_max = math.radians(P["MPC_YAWRAUTO_MAX"])
         force, vel_sp = self._position_velocity_control(dt, s, pos_sp, vel_ff, acc_ff, lim_h, lim_up, lim_dn)
         # PX4 takeoff handling: on the ground, idle until the setpoint asks to climb
-        target_z = self._hold_ned[2] if self.nav_state != "OFFBOARD" else pos_sp[2]
+        target_z = self._hold_ned[2] if self.nav_state not in ("OFFBOARD", *MANUAL_NAV) else pos_sp[2]
         wants_takeoff = (
             (math.isfinite(target_z) and target_z < s.position_m[2] - 0.2)
             or (math.isfinite(vel_sp[2]) and vel_sp[2] < -0.3)
