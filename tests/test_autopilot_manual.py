@@ -63,7 +63,7 @@ def test_position_mode_flies_the_sticks_and_fails_over_to_return(sim_factory):  
     v_want = scaled(stick / 1000) * ap.param("MPC_VEL_MANUAL")  # nose north: forward is north
     assert abs(v[:, 0].mean() - v_want) < 0.05 * v_want and np.abs(v[:, 1]).max() < 0.05
     rec = []
-    t_last = sticks(sim, client, 15.0, rec=rec)  # released: it brakes, takes the point below MPC_HOLD_MAX_XY and holds it
+    t_last = sticks(sim, client, 15.0, rec=rec)  # released: brakes, holds the point below MPC_HOLD_MAX_XY
     p = np.array([r[1] for r in rec if r[0] > rec[0][0] + 13.0])
     assert np.max(np.linalg.norm(p - p[-1], axis=1)) < 0.05
     sim.advance(1.0)  # no more sticks: manual control lost -> NAV_RCL_ACT 2, Return
