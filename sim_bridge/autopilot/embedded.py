@@ -8,6 +8,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
+from sim_bridge.autopilot.battery import Battery
 from sim_bridge.autopilot.commands import Commands
 from sim_bridge.autopilot.frames import Frames
 from sim_bridge.autopilot.link import (
@@ -47,6 +48,7 @@ class EmbeddedAutopilot(
     Navigator,
     Control,
     Telemetry,
+    Battery,
     Frames,
 ):
     """A PX4-like MAVLink autopilot for one simulated vehicle (see the module docstring).
@@ -184,6 +186,7 @@ class EmbeddedAutopilot(
         self._sticks = np.array([0.0, 0.0, 0.0, 0.0])  # MANUAL_CONTROL x, y, z (centred), r; -1..1
         self._sticks_t: float | None = None
         self._stick_lock = np.full(3, np.nan)
+        self._bat_used_J, self._bat_power_W, self._bat_level = 0.0, 0.0, 0
         self.geofence_breaches = 0
         self._armed_utc_us = self._takeoff_utc_us = 0
         self._flight_uuid = 0
@@ -252,4 +255,5 @@ class EmbeddedAutopilot(
             "last_failsafe_t": self.last_failsafe_t,
             "mode_changes": list(self.mode_changes),
             "geofence_breaches": self.geofence_breaches,
+            "battery_remaining": self.battery_remaining,
         }

@@ -337,7 +337,7 @@ class Navigator:
     def _change_speed(self, speed_type: float, speed: float) -> bool:
         """DO_CHANGE_SPEED for a multicopter: the ground (or air) speed of the auto modes; -1 no change, -2 (or
         0 with PX4) back to MPC_XY_CRUISE; climb/descent speed types are not taken."""
-        if not math.isfinite(speed) or int(speed_type) not in (0, 1):
+        if not (math.isfinite(speed) and math.isfinite(speed_type)) or int(speed_type) not in (0, 1):
             return False
         if speed == -2.0 or speed == 0.0:
             self._cruise_m_s = None

@@ -154,6 +154,7 @@ class Control:
         self._step_modes(state)
         self._step_navigator(state, dt)
         self._step_manual_loss()
+        self._step_battery(dt)
         self._cmd = self._control(dt, state) if self.armed else IDLE
         if self._status_dirty:
             self._status_dirty = False

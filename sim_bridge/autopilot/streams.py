@@ -205,9 +205,9 @@ class Telemetry:
             SENSORS_PRESENT | PREARM_CHECK,
             health,
             100,
-            16200,
-            -1,
-            100,
+            int(round(1000.0 * self.battery_voltage())),
+            int(round(100.0 * self.battery_current())),
+            int(round(100.0 * self.battery_remaining)),
             0,
             0,
             0,
@@ -307,12 +307,6 @@ class Telemetry:
             int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)), int(self._t * 1e6)
         )
 
-    def _msg_battery_status(self):
-        cells = [4050] * 4 + [65535] * 6
-        return mavlink.MAVLink_battery_status_message(
-            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, 100
-        )
-
     def _msg_vfr_hud(self):
         s = self._state
         v = s.velocity_m_s
@@ -380,7 +374,7 @@ class Telemetry:
         mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _msg_gps_raw_int,
         mavlink.MAVLINK_MSG_ID_HOME_POSITION: _msg_home_position,
         mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _msg_gps_global_origin,
-        mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: _msg_battery_status,
+        mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: lambda self: self._msg_battery_status(),  # battery.Battery
         mavlink.MAVLINK_MSG_ID_VFR_HUD: _msg_vfr_hud,
         mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _msg_autopilot_version,
         mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: _msg_system_time,
