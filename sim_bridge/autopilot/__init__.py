@@ -21,10 +21,13 @@ MAVSDK or pymavlink script flies it unmodified:
   (held between control ticks); ``send_telemetry(t_s, state)`` streams, rate-limited per
   link and message (call it every server tick).  ``t_s`` is the simulation clock: it is the
   autopilot's boot clock (``time_boot_ms``) and every timeout runs on it.
-* Flight modes (PX4 ``nav_state``): AUTO_LOITER (Hold), AUTO_TAKEOFF, AUTO_LAND, OFFBOARD.
-  Modes that need RC (MANUAL, ALTCTL, POSCTL, STABILIZED, ACRO) and the ones not simulated
-  (MISSION, RTL) are rejected with MAV_RESULT_TEMPORARILY_REJECTED, as PX4 rejects a mode
-  whose requirements are not met.
+* Flight modes (PX4 ``nav_state``): AUTO_LOITER (Hold), AUTO_TAKEOFF, AUTO_LAND, AUTO_RTL (Return), AUTO_MISSION,
+  ORBIT, OFFBOARD, and with MANUAL_CONTROL POSCTL and ALTCTL (``manual``); the navigator (``navigator``: Return
+  with PX4's RTL parameters, Mission, Orbit, DO_CHANGE_SPEED, the geofence) and the mission protocol (``mission``:
+  mission, fence and rally plans) are PX4's.  The attitude-only modes (MANUAL, STABILIZED, ACRO) and a mode whose
+  requirements are not met (Mission without a mission, Return on the ground, Position without sticks) are
+  rejected with MAV_RESULT_TEMPORARILY_REJECTED, as PX4 rejects them.  A battery drains with the rotors' power
+  and has PX4's failsafe (``battery``).  docs/ground-stations.md lists the surface and how it compares with PX4.
 * Control (PX4 ``PositionControl`` structure, ``MPC_*`` gains and limits from the parameter
   table): position -> velocity (P), velocity -> acceleration (PID with PX4's anti-windup),
   acceleration feed-forward added, then the thrust force ``F = m (a_sp - g e3)`` -- gravity
@@ -60,8 +63,10 @@ Layout, split as PX4 splits its modules: ``link`` (sockets, the port rule from `
 ``parameters`` (the table and the parameter protocol), ``commands`` (MAV_CMDs), ``setpoints`` (offboard parsing and
 bounds), ``modes`` (nav states, arming, hold / takeoff / land, the land detector, offboard loss),
 ``position_control`` (PX4's PositionControl, compiled), ``streams`` (telemetry and its rates), ``frames`` (shared
-NED, LOCAL_NED, geodetic); ``embedded`` composes them into ``EmbeddedAutopilot``, one mixin each, the state in its
-``__init__``.  The command's way to the motors afterwards is ``sim_bridge.command_pipeline``'s.
+NED, LOCAL_NED, geodetic), ``mission`` (the mission protocol), ``navigator`` (Return, Mission, Orbit, geofence),
+``manual`` (MANUAL_CONTROL, Position and Altitude), ``battery``; ``embedded`` composes them into
+``EmbeddedAutopilot``, one mixin each, the state in its ``__init__``.  The command's way to the motors afterwards
+is ``sim_bridge.command_pipeline``'s.
 """
 
 # the package's public names, where they were when it was one module (sim_bridge/autopilot.py)
