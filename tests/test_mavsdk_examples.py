@@ -182,6 +182,112 @@ async def ex_mission(url: str) -> int:
     return 0
 
 
+# ---- MAVSDK-Python 3.x examples, their calls through MAVSDK 4's API (waits shortened, noted where)
+async def ex_firmware_version(url: str) -> int:
+    from mavsdk.asyncio.plugins.info import InfoAsync
+
+    _m, drone = await _discover(url)
+    v = await InfoAsync(drone).get_version()
+    print(f"Version: {v.flight_sw_major}.{v.flight_sw_minor}.{v.flight_sw_patch} git {v.flight_sw_git_hash}")
+    return 0
+
+
+async def ex_logfile_entries(url: str) -> int:
+    from mavsdk.asyncio.plugins.log_files import LogFilesAsync, LogFilesError
+
+    _m, drone = await _discover(url)
+    try:
+        print(f"Log entries: {len(await LogFilesAsync(drone).get_entries())}")
+    except LogFilesError as e:  # MAVSDK's answer to LOG_ENTRY num_logs 0: the example stops here
+        if "NO_LOGFILES" not in str(e):
+            raise
+        print("Log entries: 0")
+    return 0
+
+
+async def ex_geofence(url: str) -> int:
+    from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceAsync, GeofenceData, Point, Polygon
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    _m, drone = await _discover(url)
+    home = await TelemetryAsync(drone).home()
+    lat, lon = home.latitude_deg, home.longitude_deg
+    d = 0.0001  # about 11 m (the example's offset)
+    pts = [Point(lat - d, lon - d), Point(lat + d, lon - d), Point(lat + d, lon + d), Point(lat - d, lon + d)]
+    await GeofenceAsync(drone).upload_geofence(GeofenceData([Polygon(pts, FenceType.INCLUSION)], []))
+    print("Geofence uploaded!")
+    return 0
+
+
+async def ex_imu(url: str) -> int:
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    _m, drone = await _discover(url)
+    telemetry = TelemetryAsync(drone)
+    await telemetry.set_rate_imu(50.0)
+    n, t0, last = 0, time.monotonic(), None
+    async for imu in telemetry.subscribe_imu():
+        n, last = n + 1, imu
+        if n == 100:
+            break
+    print(f"IMU rate: {n / (time.monotonic() - t0):.0f} Hz")
+    print(f"IMU accel z: {last.acceleration_frd.down_m_s2:.2f}")
+    return 0
+
+
+async def ex_do_orbit(url: str) -> int:
+    from mavsdk.asyncio.plugins.action import ActionAsync, OrbitYawBehavior
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+    _m, drone = await _discover(url)
+    action, telemetry = ActionAsync(drone), TelemetryAsync(drone)
+    await action.arm()
+    await action.takeoff()
+    await asyncio.sleep(10)
+    pos = await telemetry.position()
+    await action.do_orbit(radius_m=10.0, velocity_ms=2.0, yaw_behavior=OrbitYawBehavior.HOLD_FRONT_TO_CIRCLE_CENTER,
+                          latitude_deg=pos.latitude_deg, longitude_deg=pos.longitude_deg,
+                          absolute_altitude_m=pos.absolute_altitude_m)  # fmt: skip
+    await asyncio.sleep(20)  # the example: 60 s
+    print(f"Flight mode in orbit: {FlightMode(await telemetry.flight_mode()).name}")
+    await action.land()  # the example: return_to_launch
+    print("Orbit done.")
+    return 0
+
+
+async def ex_manual_control(url: str) -> int:
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.manual_control import ManualControlAsync
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+    _m, drone = await _discover(url)
+    action, manual, telemetry = ActionAsync(drone), ManualControlAsync(drone), TelemetryAsync(drone)
+    sticks = [0.0, 0.0, 0.5, 0.0]  # x, y, z (0.5: centred throttle), r
+
+    async def send():
+        while True:
+            await manual.set_manual_control_input(*sticks)
+            await asyncio.sleep(0.1)
+
+    task = asyncio.create_task(send())
+    await asyncio.sleep(1)
+    await action.arm()
+    await action.takeoff()
+    await asyncio.sleep(8)
+    await manual.start_position_control()
+    print(f"Flight mode: {FlightMode(await telemetry.flight_mode()).name}")
+    sticks[0] = 0.5
+    await asyncio.sleep(5)
+    pv = await telemetry.position_velocity_ned()
+    print(f"Velocity north: {pv.velocity.north_m_s:.2f}")
+    sticks[0] = 0.0
+    await asyncio.sleep(3)
+    await action.land()
+    task.cancel()
+    print("Manual control done.")
+    return 0
+
+
 async def wait_disarmed_on_ground(url: str) -> int:
     """Between examples: until the vehicle is disarmed, on the ground and armable (not an example)."""
     from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
@@ -204,6 +310,12 @@ EXAMPLES = {
     "telemetry": ex_telemetry,
     "params": ex_params,
     "mission": ex_mission,
+    "firmware_version": ex_firmware_version,
+    "logfile_entries": ex_logfile_entries,
+    "geofence": ex_geofence,
+    "imu": ex_imu,
+    "do_orbit": ex_do_orbit,
+    "manual_control": ex_manual_control,
     "wait": wait_disarmed_on_ground,
 }
 
@@ -265,7 +377,8 @@ def _check_examples(sim: Simulator, results: dict) -> None:
     """Every example in turn; what each printed and returned goes into ``results`` (also on failure)."""
     for name, args in (("takeoff_and_land", ()), ("telemetry", ()), ("params", ("get_all",)),
                        ("params", ("get", "MPC_XY_CRUISE")), ("params", ("set", "MPC_XY_CRUISE", "6.5")),
-                       ("params", ("get", "MPC_XY_CRUISE")), ("mission", ())):  # fmt: skip
+                       ("params", ("get", "MPC_XY_CRUISE")), ("mission", ()), ("firmware_version", ()),
+                       ("logfile_entries", ()), ("imu", ()), ("do_orbit", ()), ("manual_control", ())):  # fmt: skip
         w = sim.run("wait", timeout_s=120)
         assert w.returncode == 0, w.stdout[-2000:] + w.stderr[-2000:]
         t0 = time.monotonic()
@@ -291,6 +404,13 @@ def _assert_answers(results: dict, truth_path: Path) -> None:
     assert float(_value(results["params get MPC_XY_CRUISE (again)"][2], "MPC_XY_CRUISE")) == 6.5
     assert "Mission status update: 2 / 6" in results["mission"][2].stdout
     assert _lines(results["mission"][2])[-1] == "Disarmed, exiting."
+    assert _value(results["firmware_version"][2], "Version").startswith("1.16.0")
+    assert int(_value(results["logfile_entries"][2], "Log entries")) >= 0
+    assert abs(float(_value(results["imu"][2], "IMU accel z")) + 9.81) < 0.3  # on the ground: -g (noise on PX4)
+    assert 40 <= float(_value(results["imu"][2], "IMU rate").split()[0]) <= 60  # asked for 50 Hz
+    assert float(_value(results["manual_control"][2], "Velocity north")) > 1.0  # half stick forward, nose north
+    assert _value(results["manual_control"][2], "Flight mode") == "POSCTL"
+    assert _value(results["do_orbit"][2], "Flight mode in orbit") == "POSCTL"  # PX4's orbit: POSCTL.ORBIT
     truth = np.load(truth_path)
     from towline.geo import ned_from_geodetic
 
