@@ -19,8 +19,8 @@ speed) or asks for the landing descent (``_nav_landing``: over the hold point, a
   MISSION_ITEM_REACHED, each new current item a MISSION_CURRENT; after the last one it holds there.  Hold pauses
   it, Mission resumes it at the current item.
 * Orbit (MAV_CMD_DO_ORBIT): a circle of param1 m (at most ``MC_ORBIT_RAD_MAX``) at param2 m/s (positive clockwise
-  seen from above), about param5/param6 (NaN: here) at param7 (NaN: this altitude), nose to the centre (yaw
-  behaviour 0) or along the path (3).
+  seen from above), about param5/param6 (NaN: here) at param7 (AMSL, whatever the command's frame, as PX4 reads it;
+  NaN: this altitude), nose to the centre (yaw behaviour 0) or along the path (3).
 * Geofence (PX4 ``Geofence``): the vehicle is out when higher than ``GF_MAX_VER_DIST`` above home, farther than
   ``GF_MAX_HOR_DIST`` from home (each 0: no limit), outside an inclusion polygon or circle or inside an exclusion one
   of the uploaded fence; on the way out ``GF_ACTION`` acts once: 1 warning, 2 Hold, 3 Return, 4 terminate, 5 Land.
@@ -314,8 +314,8 @@ class Navigator:
             if not (abs(p[4]) <= 90.0 and abs(p[5]) <= 180.0):
                 return mavlink.MAV_RESULT_DENIED
             center[:2] = geodetic_to_ned(*self.origin, p[4], p[5], self.origin[2])[:2]
-        if math.isfinite(p[6]):
-            center[2] = self._alt_to_z(p[6], frame)
+        if math.isfinite(p[6]):  # AMSL whatever the frame says, as PX4's FlightTaskOrbit reads it (MAVSDK's
+            center[2] = self.origin[2] - p[6]  # do_orbit sends an AMSL altitude in MAV_FRAME_GLOBAL_RELATIVE_ALT)
         self._enter_hold("ORBIT")
         self._reset_nav()
         d = s.position_m[:2] - center[:2]
