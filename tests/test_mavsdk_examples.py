@@ -275,9 +275,10 @@ async def ex_manual_control(url: str) -> int:
     await action.takeoff()
     await asyncio.sleep(8)
     await manual.start_position_control()
-    print(f"Flight mode: {FlightMode(await telemetry.flight_mode()).name}")
     sticks[0] = 0.5
-    await asyncio.sleep(5)
+    await asyncio.sleep(1.5)  # PX4 tells its mode in the 1 Hz HEARTBEAT: read it after one
+    print(f"Flight mode: {FlightMode(await telemetry.flight_mode()).name}")
+    await asyncio.sleep(3.5)
     pv = await telemetry.position_velocity_ned()
     print(f"Velocity north: {pv.velocity.north_m_s:.2f}")
     sticks[0] = 0.0
@@ -377,8 +378,8 @@ def _check_examples(sim: Simulator, results: dict) -> None:
     """Every example in turn; what each printed and returned goes into ``results`` (also on failure)."""
     for name, args in (("takeoff_and_land", ()), ("telemetry", ()), ("params", ("get_all",)),
                        ("params", ("get", "MPC_XY_CRUISE")), ("params", ("set", "MPC_XY_CRUISE", "6.5")),
-                       ("params", ("get", "MPC_XY_CRUISE")), ("mission", ()), ("firmware_version", ()),
-                       ("logfile_entries", ()), ("imu", ()), ("do_orbit", ()), ("manual_control", ())):  # fmt: skip
+                       ("params", ("get", "MPC_XY_CRUISE")), ("firmware_version", ()), ("logfile_entries", ()),
+                       ("imu", ()), ("do_orbit", ()), ("manual_control", ()), ("mission", ())):  # fmt: skip
         w = sim.run("wait", timeout_s=120)
         assert w.returncode == 0, w.stdout[-2000:] + w.stderr[-2000:]
         t0 = time.monotonic()
@@ -403,7 +404,7 @@ def _answers(results: dict) -> dict:
     return out
 
 
-def _assert_answers(results: dict, truth_path: Path, px4: bool = False) -> None:
+def _assert_answers(results: dict, truth_path: Path) -> None:
     tl = results["takeoff_and_land"][2]
     assert float(_value(tl, "Takeoff altitude")) == 2.5  # MIS_TAKEOFF_ALT, PX4's default
     assert float(_value(tl, "RTL altitude")) == 30.0  # RTL_RETURN_ALT, PX4 v1.16's multicopter default
@@ -422,17 +423,16 @@ def _assert_answers(results: dict, truth_path: Path, px4: bool = False) -> None:
     assert int(_value(results["logfile_entries"][2], "Log entries")) >= 0
     assert abs(float(_value(results["imu"][2], "IMU accel z")) + 9.81) < 0.3  # on the ground: -g (noise on PX4)
     assert 40 <= float(_value(results["imu"][2], "IMU rate").split()[0]) <= 60  # asked for 50 Hz
-    if not px4:  # PX4 v1.16 SITL answered start_position_control with Hold here (not understood yet: see docs)
-        assert float(_value(results["manual_control"][2], "Velocity north")) > 1.0  # half stick forward, nose north
-        assert _value(results["manual_control"][2], "Flight mode") == "POSCTL"
+    assert float(_value(results["manual_control"][2], "Velocity north")) > 1.0  # half stick forward, nose north
+    assert _value(results["manual_control"][2], "Flight mode") == "POSCTL"
     assert _value(results["do_orbit"][2], "Flight mode in orbit") == "POSCTL"  # PX4's orbit: POSCTL.ORBIT
     truth = np.load(truth_path)
     from towline.geo import ned_from_geodetic
 
     p = truth["vehicle_pos"][:, 0, :]
     assert abs(-p[:, 2].min() - 30.0) < 0.8  # the Return's climb: RTL_RETURN_ALT (NAV_MC_ALT_RAD)
-    assert np.hypot(*p[-1, :2]) < 0.5 and abs(p[-1, 2]) < 0.1  # back on the ground at home after the Return
-    p = p[: np.argmax(-p[:, 2] > 10.5)]  # the mission (at 10 m), up to that climb
+    assert np.hypot(*p[-1, :2]) < 0.5 and abs(p[-1, 2]) < 0.1  # the mission (last) back on the ground at home
+    p = p[: np.argmax(-p[:, 2] > 10.5)]  # up to that climb (the mission's 10 m, the others' 2.5 m below it)
     for lat, lon in MISSION_WPS:  # every waypoint passed within MAVSDK's 1 m acceptance radius (+ a 10 cm margin)
         wp = ned_from_geodetic(lat, lon, HOME[2], HOME)
         d = np.hypot(p[:, 0] - wp[0], p[:, 1] - wp[1])
@@ -484,7 +484,7 @@ def test_mavsdk_examples_against_px4_sitl(tmp_path):
         print(
             "\nMAVSDK examples (PX4 v1.16):", {k: (v[0], round(v[1], 1)) for k, v in results.items()}, _answers(results)
         )
-    _assert_answers(results, tmp_path / "sim" / "truth.npz", px4=True)
+    _assert_answers(results, tmp_path / "sim" / "truth.npz")
 
 
 def main() -> int:
