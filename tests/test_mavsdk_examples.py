@@ -379,7 +379,7 @@ def _check_examples(sim: Simulator, results: dict) -> None:
     for name, args in (("takeoff_and_land", ()), ("telemetry", ()), ("params", ("get_all",)),
                        ("params", ("get", "MPC_XY_CRUISE")), ("params", ("set", "MPC_XY_CRUISE", "6.5")),
                        ("params", ("get", "MPC_XY_CRUISE")), ("firmware_version", ()), ("logfile_entries", ()),
-                       ("imu", ()), ("do_orbit", ()), ("manual_control", ()), ("mission", ())):  # fmt: skip
+                       ("imu", ()), ("mission", ()), ("do_orbit", ()), ("manual_control", ())):  # fmt: skip
         w = sim.run("wait", timeout_s=120)
         assert w.returncode == 0, w.stdout[-2000:] + w.stderr[-2000:]
         t0 = time.monotonic()
@@ -430,9 +430,12 @@ def _assert_answers(results: dict, truth_path: Path) -> None:
     from towline.geo import ned_from_geodetic
 
     p = truth["vehicle_pos"][:, 0, :]
-    assert abs(-p[:, 2].min() - 30.0) < 0.8  # the Return's climb: RTL_RETURN_ALT (NAV_MC_ALT_RAD)
-    assert np.hypot(*p[-1, :2]) < 0.5 and abs(p[-1, 2]) < 0.1  # the mission (last) back on the ground at home
-    p = p[: np.argmax(-p[:, 2] > 10.5)]  # up to that climb (the mission's 10 m, the others' 2.5 m below it)
+    top = int(np.argmin(p[:, 2]))  # the mission's Return: the only flight above 10 m
+    assert abs(-p[top, 2] - 30.0) < 0.8  # climbed to RTL_RETURN_ALT (NAV_MC_ALT_RAD)
+    down = top + int(np.argmax(-p[top:, 2] < 0.05))
+    # down at home (the mission armed at home: the examples before it land where they took off)
+    assert np.hypot(*p[down, :2]) < 0.5
+    p = p[: np.argmax(-p[:, 2] > 10.5)]  # up to that climb (the mission at 10 m; the examples before at 2.5 m)
     for lat, lon in MISSION_WPS:  # every waypoint passed within MAVSDK's 1 m acceptance radius (+ a 10 cm margin)
         wp = ned_from_geodetic(lat, lon, HOME[2], HOME)
         d = np.hypot(p[:, 0] - wp[0], p[:, 1] - wp[1])
