@@ -118,35 +118,11 @@ class EmbeddedAutopilot(
         self.tap = tap
         self.control_dt_s = 1.0 / float(control_rate_hz)
 
-        self._params = {p.name: float(p.default) for p in PARAM_SPECS}
-        self._params_version = 0  # bumped by set_param: compiled controllers re-read their gains
-        self._pv_gains: Array | None = None
-        self._pv_params_version = -1
-        self._params["MAV_SYS_ID"] = float(self.sysid)
-        for k, v in (params or {}).items():
-            if k not in self._params:
-                raise KeyError(f"unknown parameter {k}")
-            if not self.set_param(k, v):
-                raise ValueError(f"parameter {k}={v} is read-only or out of range")
-
-        for rates in (offboard_rates_hz or {}, gcs_rates_hz or {}):
-            unknown = set(rates) - set(STREAM_IDS)
-            if unknown:
-                raise KeyError(f"unknown streams {sorted(unknown)}")
-        onboard = dict(ONBOARD_RATES_HZ, **(offboard_rates_hz or {}))
-        normal = dict(NORMAL_RATES_HZ, **(gcs_rates_hz or {}))
-        remote = offboard_remote_port(instance, offboard_remote_base, offboard_remote_base_high)
-        self.offboard_link = Link(
-            "offboard", (host, offboard_local_base + instance), (host, remote), self.sysid, onboard
-        )
-        try:
-            self.gcs_link = Link("gcs", (host, gcs_local_base + instance), (host, gcs_remote_port), self.sysid, normal)
-        except OSError:
-            self.offboard_link.sock.close()
-            raise
-        self.links = (self.offboard_link, self.gcs_link)
-        self.offboard_link.fault = offboard_fault
-        self.offboard_link.fault_out = offboard_fault_out
+        self._init_params(params)
+        self._init_links(
+            host, offboard_local_base, offboard_remote_base, offboard_remote_base_high, gcs_local_base, gcs_remote_port,
+            offboard_rates_hz, gcs_rates_hz, offboard_fault, offboard_fault_out,
+        )  # fmt: skip
 
         # vehicle / flight state
         self._t = 0.0
@@ -170,7 +146,53 @@ class EmbeddedAutopilot(
         self._cmd: VehicleCommand = IDLE
         self._thrust_fraction = 0.0
         self._status_dirty = False
-        # navigator (Return, Mission, Orbit, speed, geofence) and the plans
+        self._init_navigator()
+        if start_armed:
+            self.armed, self._took_off, self._landed = True, True, False
+
+        self._init_counters()
+
+    def _init_params(self, params: Mapping[str, float] | None) -> None:
+        """PX4's defaults (``PARAM_SPECS``), this instance's MAV_SYS_ID, then ``params`` (each checked)."""
+        self._params = {p.name: float(p.default) for p in PARAM_SPECS}
+        self._params_version = 0  # bumped by set_param: compiled controllers re-read their gains
+        self._pv_gains: Array | None = None
+        self._pv_params_version = -1
+        self._params["MAV_SYS_ID"] = float(self.sysid)
+        for k, v in (params or {}).items():
+            if k not in self._params:
+                raise KeyError(f"unknown parameter {k}")
+            if not self.set_param(k, v):
+                raise ValueError(f"parameter {k}={v} is read-only or out of range")
+
+    def _init_links(
+        self, host, offboard_local_base, offboard_remote_base, offboard_remote_base_high, gcs_local_base,
+        gcs_remote_port, offboard_rates_hz, gcs_rates_hz, offboard_fault, offboard_fault_out,
+    ) -> None:  # fmt: skip
+        """The offboard (API) and GCS links on this instance's ports (PX4's port rule), their stream rates."""
+        for rates in (offboard_rates_hz or {}, gcs_rates_hz or {}):
+            unknown = set(rates) - set(STREAM_IDS)
+            if unknown:
+                raise KeyError(f"unknown streams {sorted(unknown)}")
+        onboard = dict(ONBOARD_RATES_HZ, **(offboard_rates_hz or {}))
+        normal = dict(NORMAL_RATES_HZ, **(gcs_rates_hz or {}))
+        remote = offboard_remote_port(self.instance, offboard_remote_base, offboard_remote_base_high)
+        self.offboard_link = Link(
+            "offboard", (host, offboard_local_base + self.instance), (host, remote), self.sysid, onboard
+        )
+        try:
+            self.gcs_link = Link(
+                "gcs", (host, gcs_local_base + self.instance), (host, gcs_remote_port), self.sysid, normal
+            )
+        except OSError:
+            self.offboard_link.sock.close()
+            raise
+        self.links = (self.offboard_link, self.gcs_link)
+        self.offboard_link.fault = offboard_fault
+        self.offboard_link.fault_out = offboard_fault_out
+
+    def _init_navigator(self) -> None:
+        """The navigator's state (Return, Mission, Orbit, speed, geofence), the plans, sticks and battery."""
         self._plans: dict[int, list] = {MISSION: [], FENCE: [], RALLY: []}
         self._upload = None
         self._mis_current, self._mis_done, self._mis_started, self._mis_takeoff = 0, False, False, False
@@ -190,10 +212,9 @@ class EmbeddedAutopilot(
         self.geofence_breaches = 0
         self._armed_utc_us = self._takeoff_utc_us = 0
         self._flight_uuid = 0
-        if start_armed:
-            self.armed, self._took_off, self._landed = True, True, False
 
-        # counters
+    def _init_counters(self) -> None:
+        """What the autopilot counts: rejected traffic by reason, commands and results, messages, errors."""
         self.rejected: dict[str, int] = {
             k: 0
             for k in (
