@@ -18,6 +18,59 @@ Array = np.ndarray
 
 
 @njit(cache=True)
+def _constrain_xy(v0x, v0y, v1x, v1y, lim_h):
+    """PX4's ControlMath::constrainXY(v0, v1, vmax): the horizontal velocity setpoint v0 + v1 within ``lim_h``,
+    keeping the position loop's part v0 first; returns (x, y)."""
+    sx, sy = v0x + v1x, v0y + v1y
+    if math.hypot(sx, sy) > lim_h:
+        n0 = math.hypot(v0x, v0y)
+        if n0 >= lim_h:
+            sx, sy = v0x / n0 * lim_h, v0y / n0 * lim_h
+        elif math.hypot(v1x - v0x, v1y - v0y) < 1e-3:
+            sx, sy = v0x / max(n0, 1e-9) * lim_h, v0y / max(n0, 1e-9) * lim_h
+        elif n0 < 1e-3:
+            n1 = max(math.hypot(v1x, v1y), 1e-9)
+            sx, sy = v1x / n1 * lim_h, v1y / n1 * lim_h
+        else:
+            n1 = math.hypot(v1x, v1y)
+            ux, uy = v1x / n1, v1y / n1
+            mm = ux * v0x + uy * v0y
+            c = v0x * v0x + v0y * v0y - lim_h * lim_h
+            r = -mm + math.sqrt(max(mm * mm - c, 0.0))
+            sx, sy = v0x + ux * r, v0y + uy * r
+    return sx, sy
+
+
+@njit(cache=True)
+def _saturate_thrust(f, t_max, tilt, xy_margin):
+    """The thrust force ``f`` (3,) within the vehicle's limits, in place, PX4's order: the vertical first but
+    ``xy_margin`` (N) kept for the horizontal, then the horizontal in what is left and the tilt, then
+    ``sim_bridge.vehicles.limit_force``; returns the vertical cap it applied (N)."""
+    z_cap = math.sqrt(max(t_max * t_max - min(math.hypot(f[0], f[1]), xy_margin) ** 2, 0.0))
+    f[2] = max(f[2], -z_cap)
+    h_max = min(abs(f[2]) * math.tan(tilt), math.sqrt(max(t_max * t_max - f[2] * f[2], 0.0)))
+    hn = math.hypot(f[0], f[1])
+    if hn > h_max:
+        f[0] *= h_max / hn
+        f[1] *= h_max / hn
+    # limit_force (sim_bridge.vehicles)
+    up = -f[2]
+    if up <= 0.0:
+        f[0] = f[1] = f[2] = 0.0
+    else:
+        horiz = math.hypot(f[0], f[1])
+        max_h = up * math.tan(tilt)
+        if horiz > max_h:
+            f[0] *= max_h / horiz
+            f[1] *= max_h / horiz
+        n = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        if n > t_max:
+            for k in range(3):
+                f[k] *= t_max / n
+    return z_cap
+
+
+@njit(cache=True)
 def pv_control_kernel(dt, pos, vel, acc_meas, pos_sp, vel_ff, acc_ff, lim_h, lim_up, lim_dn, gains, m, g, t_max,
                        t_min, tilt, vel_int, out, xy_margin=0.0):  # fmt: skip
     """Compiled ``EmbeddedAutopilot._position_velocity_control`` (PX4 PositionControl, see there): writes the
@@ -35,27 +88,8 @@ def pv_control_kernel(dt, pos, vel, acc_meas, pos_sp, vel_ff, acc_ff, lim_h, lim
         a, b = vel_ff[k], vsp
         vel_sp[k] = (a + b if b == b else a) if a == a else b  # addIfNotNan
         vp0[k] = vsp if vsp == vsp else 0.0
-    if np.isfinite(vel_sp[0]) and np.isfinite(vel_sp[1]):  # ControlMath::constrainXY(v0, v1, vmax)
-        v0x, v0y = vp0[0], vp0[1]
-        v1x, v1y = vel_sp[0] - v0x, vel_sp[1] - v0y
-        sx, sy = v0x + v1x, v0y + v1y
-        if math.hypot(sx, sy) > lim_h:
-            n0 = math.hypot(v0x, v0y)
-            if n0 >= lim_h:
-                sx, sy = v0x / n0 * lim_h, v0y / n0 * lim_h
-            elif math.hypot(v1x - v0x, v1y - v0y) < 1e-3:
-                sx, sy = v0x / max(n0, 1e-9) * lim_h, v0y / max(n0, 1e-9) * lim_h
-            elif n0 < 1e-3:
-                n1 = max(math.hypot(v1x, v1y), 1e-9)
-                sx, sy = v1x / n1 * lim_h, v1y / n1 * lim_h
-            else:
-                n1 = math.hypot(v1x, v1y)
-                ux, uy = v1x / n1, v1y / n1
-                mm = ux * v0x + uy * v0y
-                c = v0x * v0x + v0y * v0y - lim_h * lim_h
-                r = -mm + math.sqrt(max(mm * mm - c, 0.0))
-                sx, sy = v0x + ux * r, v0y + uy * r
-        vel_sp[0], vel_sp[1] = sx, sy
+    if np.isfinite(vel_sp[0]) and np.isfinite(vel_sp[1]):
+        vel_sp[0], vel_sp[1] = _constrain_xy(vp0[0], vp0[1], vel_sp[0] - vp0[0], vel_sp[1] - vp0[1], lim_h)
     if np.isfinite(vel_sp[2]):
         vel_sp[2] = min(max(vel_sp[2], -lim_up), lim_dn)
     vel_int[2] = min(max(vel_int[2], -g), g)
@@ -82,27 +116,7 @@ def pv_control_kernel(dt, pos, vel, acc_meas, pos_sp, vel_ff, acc_ff, lim_h, lim
     # PX4 PositionControl::_accelerationControl: the vertical has priority, but keeps MPC_THR_XY_MARG of the
     # thrust for the horizontal (measured on PX4 v1.16 at saturation: 0.300 horizontal, 0.954 vertical of the
     # maximum; docs/px4-conformance.md); then the horizontal gets what is left
-    z_cap = math.sqrt(max(t_max * t_max - min(math.hypot(f[0], f[1]), xy_margin) ** 2, 0.0))
-    f[2] = max(f[2], -z_cap)
-    h_max = min(abs(f[2]) * math.tan(tilt), math.sqrt(max(t_max * t_max - f[2] * f[2], 0.0)))
-    hn = math.hypot(f[0], f[1])
-    if hn > h_max:
-        f[0] *= h_max / hn
-        f[1] *= h_max / hn
-    # limit_force (sim_bridge.vehicles)
-    up = -f[2]
-    if up <= 0.0:
-        f[0] = f[1] = f[2] = 0.0
-    else:
-        horiz = math.hypot(f[0], f[1])
-        max_h = up * math.tan(tilt)
-        if horiz > max_h:
-            f[0] *= max_h / horiz
-            f[1] *= max_h / horiz
-        n = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
-        if n > t_max:
-            for k in range(3):
-                f[k] *= t_max / n
+    z_cap = _saturate_thrust(f, t_max, tilt, xy_margin)
     at_min = f[2] >= -t_min * 1.0001
     at_max = f[2] <= -z_cap * 0.9999
     if np.isfinite(vel_err[2]) and ((at_min and vel_err[2] >= 0.0) or (at_max and vel_err[2] <= 0.0)):
