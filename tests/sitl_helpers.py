@@ -144,13 +144,21 @@ def udp_port_free(port: int) -> bool:
         s.close()
 
 
+_HANDED_OUT: set[int] = set()  # every port free_udp_port gave this process
+
+
 def free_udp_port() -> int:
-    """A port the kernel says is free now (tiny race until the caller binds it)."""
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind((HOST, 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+    """A port the kernel says is free now (tiny race until the caller binds it), never one this process was given
+    before: the kernel hands a just-closed ephemeral port out again, so ``src, dst = free_udp_port(),
+    free_udp_port()`` could be one port twice (seen: a payload node sending its stream to its own source port)."""
+    while True:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind((HOST, 0))
+        port = s.getsockname()[1]
+        s.close()
+        if port not in _HANDED_OUT:
+            _HANDED_OUT.add(port)
+            return port
 
 
 def find_free_instances(count: int = 1, start: int = 20, stop: int = 200) -> int:
