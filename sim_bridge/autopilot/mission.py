@@ -118,6 +118,18 @@ class MissionProtocol:
         t = getattr(m, "mission_type", MISSION)
         return t if t in self._plans else None
 
+    def _plan_request(self, link: Link, m) -> tuple[tuple[int, int], int] | None:
+        """A plan message's (sender, plan type), or None: not for this vehicle (ignored), or a plan type it does not
+        keep (answered MAV_MISSION_UNSUPPORTED)."""
+        if not self._for_us(m.target_system, m.target_component):
+            return None
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        mtype = self._plan_type(m)
+        if mtype is None:
+            self._ack(link, src, getattr(m, "mission_type", 0), mavlink.MAV_MISSION_UNSUPPORTED)
+            return None
+        return src, mtype
+
     def _store_plan(self, mission_type: int, items: list[PlanItem]) -> None:
         self._plans[mission_type] = items
         if mission_type == MISSION:
@@ -125,13 +137,10 @@ class MissionProtocol:
 
     # ------------------------------------------------------------------ upload
     def _on_mission_count(self, link: Link, m) -> None:
-        if not self._for_us(m.target_system, m.target_component):
+        got = self._plan_request(link, m)
+        if got is None:
             return
-        src = (m.get_srcSystem(), m.get_srcComponent())
-        mtype = self._plan_type(m)
-        if mtype is None:
-            self._ack(link, src, getattr(m, "mission_type", 0), mavlink.MAV_MISSION_UNSUPPORTED)
-            return
+        src, mtype = got
         if m.count > MAX_ITEMS:
             self._ack(link, src, mtype, mavlink.MAV_MISSION_NO_SPACE)
             return
@@ -205,13 +214,10 @@ class MissionProtocol:
 
     # ------------------------------------------------------------------ download, clear, current
     def _on_mission_request_list(self, link: Link, m) -> None:
-        if not self._for_us(m.target_system, m.target_component):
+        got = self._plan_request(link, m)
+        if got is None:
             return
-        src = (m.get_srcSystem(), m.get_srcComponent())
-        mtype = self._plan_type(m)
-        if mtype is None:
-            self._ack(link, src, getattr(m, "mission_type", 0), mavlink.MAV_MISSION_UNSUPPORTED)
-            return
+        src, mtype = got
         n = len(self._plans[mtype])
         self._send(link, mavlink.MAVLink_mission_count_message(*src, n, mtype))
 
