@@ -125,15 +125,22 @@ def contract_covariance(cov21) -> list[float]:
 
 class SourceHealth:
     """Whether the source may feed the stream (see the module's gate); pure: ``now_s`` is the caller's wall
-    clock (``time.monotonic``) at each sample's arrival."""
+    clock (``time.monotonic``) at each sample's arrival.
+
+    A rate is counted on the source's own clock: the samples whose ``time_usec`` lies within the second before
+    the newest one (what the source measured, whatever the network did to the arrivals), and a stream that has
+    not arrived for ``silence_s`` of wall time counts as none.  The source's clock must advance with the wall's
+    within ``clock_tolerance``: 0.2 for a real sensor; a SITL rehearsal's pod runs on a lockstep simulator at
+    its real-time factor (0.6-1.0 measured on two cores) and is started with a wider one."""
 
     def __init__(self, imu_rate_hz: float = IMU_RATE_HZ, odom_rate_hz: float = ODOM_RATE_HZ,
                  min_rate_fraction: float = 0.8, status_timeout_s: float = 1.0,
-                 clock_tolerance: float = 0.2):  # fmt: skip
+                 clock_tolerance: float = 0.2, silence_s: float = 0.25):  # fmt: skip
         self.min_hz = {"HIGHRES_IMU": min_rate_fraction * imu_rate_hz, "ODOMETRY": min_rate_fraction * odom_rate_hz}
         self.status_timeout_s = status_timeout_s
         self.clock_tolerance = clock_tolerance
-        self.arrivals: dict[str, deque] = {k: deque() for k in self.min_hz}
+        self.silence_s = silence_s
+        self.arrivals: dict[str, deque] = {k: deque() for k in self.min_hz}  # (wall arrival, time_usec)
         self.last_usec: dict[str, int] = {}
         self.clock: dict[str, tuple[float, int]] = {}  # type -> (wall, usec) a second or more ago
         self.status: tuple[float, int] | None = None  # (arrival, ESTIMATOR_STATUS.flags)
@@ -149,8 +156,8 @@ class SourceHealth:
             self.fault = f"{kind} carries a non-finite value"
         self.last_usec[kind] = time_usec
         q = self.arrivals[kind]
-        q.append(now_s)
-        while q and q[0] < now_s - 1.0:
+        q.append((now_s, time_usec))
+        while q and q[0][1] < time_usec - 2_000_000:  # (the count's window is the newest second of any kind)
             q.popleft()
         ref = self.clock.get(kind)
         if ref is None or now_s - ref[0] > 2.0:
@@ -167,9 +174,10 @@ class SourceHealth:
     def problems(self, now_s: float) -> list[str]:
         """Why the source may not feed the stream at ``now_s`` (empty: healthy)."""
         out = []
+        src_now = max((q[-1][1] for q in self.arrivals.values() if q), default=0)  # the source's clock, newest
         for kind, hz in self.min_hz.items():
             q = self.arrivals[kind]
-            n = sum(1 for t in q if t >= now_s - 1.0)
+            n = 0 if not q or now_s - q[-1][0] > self.silence_s else sum(1 for _, u in q if u > src_now - 1_000_000)
             if n < hz:
                 out.append(f"{kind} at {n} Hz (< {hz:g})")
         if self.status is None or now_s - self.status[0] > self.status_timeout_s:

@@ -177,8 +177,15 @@ def cmd_sim(args) -> int:
         stream_outages=outages,
         mission_file=Path(args.mission_file) if args.mission_file else None,
         sensor_noise=not args.no_sensor_noise,
+        hil_host=args.hil_host,
+        payload_pod=args.payload_pod,
         **ca.port_plan(args.ports),
     )
+    if args.monitor_dest:
+        opts.monitor_dest = ca.host_port(args.monitor_dest, "--monitor-dest")
+    if args.payload_pod and args.stream_outage:
+        raise ScenarioError("--stream-outage", "stream-outage", "the server sends no payload stream with "
+                            "--payload-pod (towline payload-node does)")  # fmt: skip
     if sc.agents.leader_kind == "winch":  # issue 5: the leader body hovers where its law's IKP puts it
         from mission.towing_study import winch_start
 
@@ -267,6 +274,19 @@ def cmd_run(args) -> int:
     faults = ca.faults(args.fault, ("payload", "vehicle"), "towline run", args.autopilot)
     outages = [ca.outage(x) for x in args.stream_outage]
     ports = ca.run_ports(args.ports)
+    if args.topology == "field":
+        from mission.netns import netns_available
+
+        if args.autopilot != "px4":
+            raise ScenarioError("--topology", "topology", "field rehearses PX4 flight controllers: needs "
+                                "--autopilot px4 (and --px4)")  # fmt: skip
+        if ports is not None or outages:
+            raise ScenarioError("--topology", "topology", "field puts every machine on the standard ports of "
+                                "its own network, and the payload node makes the stream: no --ports, "
+                                "no --stream-outage")  # fmt: skip
+        if not netns_available():
+            raise ScenarioError("--topology", "topology", "field needs root and iproute2's ip (namespaces, veth, "
+                                "a bridge)")  # fmt: skip
     if sc.free_flight or not sc.towed:
         raise ScenarioError(sc.source, "agents.leader_kind", "towline run flies a towing scenario ('uav' leaders)")
     if args.autopilot == "px4" and sc.agents.leader_kind == "winch":
@@ -300,6 +320,7 @@ def cmd_run(args) -> int:
         stream_outages=outages,
         sensor_noise=not args.no_sensor_noise,
         ports=ports,
+        topology=args.topology,
     )
     from mission.run import RunInterrupted
 
@@ -441,6 +462,21 @@ def _add_sim(sub) -> None:
     p.add_argument("--no-sensor-noise", action="store_true",
                    help="the payload IMU reports the truth: no noise, bias or latency (experiments)")  # fmt: skip
     p.add_argument("--ports", metavar="JSON", help=argparse.SUPPRESS)  # mission.run.RunPorts
+    p.add_argument(
+        "--hil-host",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="with --autopilot px4: the address PX4 connects to (0.0.0.0: every one; default 127.0.0.1)",
+    )
+    p.add_argument("--payload-pod", action="store_true",
+                   help="with --autopilot px4: the payload carries a PX4 sensor pod, one more instance (TCP "
+                        "4560+vehicles) fed the payload's motion; towline payload-node makes the stream from its "
+                        "estimate and the server sends none")  # fmt: skip
+    p.add_argument(
+        "--monitor-dest",
+        metavar="HOST:PORT",
+        help=f"where the monitoring bus goes (default {wiring.BROADCAST_ADDR}:{wiring.MONITOR_PORT})",
+    )
     p.set_defaults(func=cmd_sim)
 
 
@@ -550,6 +586,11 @@ def _add_run(sub) -> None:
                    help="network faults, e.g. drop=0.05,delay_ms=20,jitter_ms=5 on every agent's payload stream "
                         "(payload:, the default) or vehicle:SPEC on the agent<->vehicle links; repeatable")  # fmt: skip
     p.add_argument("--ports", metavar="JSON", help=argparse.SUPPRESS)  # mission.run.RunPorts: the port plan moved
+    p.add_argument("--topology", choices=("loopback", "field"), default="loopback",
+                   help="loopback: every process on this machine's network; field (with --autopilot px4, as root): "
+                        "each drone (PX4 + agent), the payload (a PX4 sensor pod + towline payload-node) and the "
+                        "server a network namespace of its own on a private subnet "
+                        "(docs/field-deployment.md)")  # fmt: skip
     p.set_defaults(func=cmd_run)
 
 

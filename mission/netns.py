@@ -14,6 +14,7 @@ import shutil
 import socket
 import subprocess
 import threading
+from collections.abc import Callable
 
 CLONE_NEWNET = 0x40000000  # <linux/sched.h>
 
@@ -42,32 +43,36 @@ class Netns:
 
     def bind_udp(self, port: int) -> socket.socket:
         """A UDP socket bound to ``port`` inside the namespace (the machine's network without one), sharing the
-        port as the monitoring bus' listeners do (``mission.monitor.bus_socket``).  A socket belongs to the
-        namespace it was made in, whichever thread uses it later; setns(2) moves only the calling thread, so a
-        short-lived thread enters the namespace, makes the socket and ends."""
+        port as the monitoring bus' listeners do (``mission.monitor.bus_socket``); a socket belongs to the
+        namespace it was made in, whichever thread uses it later (:func:`call_in_netns`)."""
         from mission.monitor import bus_socket
 
-        if self.name is None:
-            return bus_socket(port)
-        made: dict = {}
-
-        def enter_and_bind() -> None:
-            try:
-                libc = ctypes.CDLL(None, use_errno=True)
-                with open(f"/var/run/netns/{self.name}") as fh:
-                    if libc.setns(fh.fileno(), CLONE_NEWNET) != 0:
-                        raise OSError(ctypes.get_errno(), f"setns into {self.name}")
-                made["sock"] = bus_socket(port)
-            except OSError as exc:
-                made["error"] = exc
-
-        t = threading.Thread(target=enter_and_bind)
-        t.start()
-        t.join()
-        if "error" in made:
-            raise made["error"]
-        return made["sock"]
+        return bus_socket(port) if self.name is None else call_in_netns(self.name, bus_socket, port)
 
     def __exit__(self, *exc) -> None:
         if self.name is not None:
             subprocess.run(["ip", "netns", "delete", self.name], capture_output=True)
+
+
+def call_in_netns(netns: str, fn: Callable, *args, **kwargs):
+    """``fn(*args, **kwargs)`` inside ``netns``: sockets it makes belong there.  setns(2) moves only the calling
+    thread, so a thread of its own enters the namespace, runs ``fn`` and ends; its result (or exception) is
+    returned (raised) here."""
+    done: dict = {}
+
+    def enter_and_call() -> None:
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            with open(f"/var/run/netns/{netns}") as fh:
+                if libc.setns(fh.fileno(), CLONE_NEWNET) != 0:
+                    raise OSError(ctypes.get_errno(), f"setns into {netns}: {os.strerror(ctypes.get_errno())}")
+            done["result"] = fn(*args, **kwargs)
+        except BaseException as exc:  # noqa: BLE001 - raised again in the caller's thread
+            done["error"] = exc
+
+    t = threading.Thread(target=enter_and_call, name=f"netns-{netns}")
+    t.start()
+    t.join()
+    if "error" in done:
+        raise done["error"]
+    return done.get("result")

@@ -59,6 +59,14 @@ def add_parser(sub) -> None:
         metavar="F",
         help="HIGHRES_IMU and ODOMETRY at no less than F of 250 / 50 Hz",
     )
+    p.add_argument(
+        "--clock-tolerance",
+        type=ca.finite,
+        default=0.2,
+        metavar="F",
+        help="the source's clock must run at 1 +- F s per wall second (default 0.2; a SITL pod on a lockstep "
+        "simulator runs at its real-time factor: towline run --topology field passes 0.5)",
+    )
     p.add_argument("--multicast-ttl", type=int, default=1, metavar="N")
     p.add_argument("--duration", type=ca.seconds, metavar="S", help="stop after S seconds")
     p.add_argument("--stats", metavar="FILE", help="write the node's statistics (JSON) here at exit")
@@ -82,8 +90,10 @@ def cmd_payload_node(args) -> int:
     except ValueError as e:
         raise ScenarioError("--source", "source", str(e)) from None
     origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
-    node = PayloadNode(source, StreamSender(key, dests, multicast_ttl=args.multicast_ttl), mount, origin,
-                       SourceHealth(min_rate_fraction=args.min_rate_fraction), check_s=args.check_s)  # fmt: skip
+    health = SourceHealth(min_rate_fraction=args.min_rate_fraction, clock_tolerance=args.clock_tolerance)
+    node = PayloadNode(
+        source, StreamSender(key, dests, multicast_ttl=args.multicast_ttl), mount, origin, health, check_s=args.check_s
+    )
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     log.info("payload node: %s -> %s", args.source, ", ".join(f"{h}:{p}" for h, p in dests))
     try:

@@ -177,12 +177,17 @@ def instance_command(build: Px4Build, out: Path, i: int) -> list[str]:
     return [sys.executable, "-m", "mission.px4_private_tmp", *(a for k in keep for a in ("--keep", k)), "--", *px4]
 
 
-def instance_env(rc_dir: Path, base: dict | None = None) -> dict:
+def instance_env(rc_dir: Path, base: dict | None = None, sim_host: str | None = None) -> dict:
+    """PX4's environment: the airframe, the run's rc directory first on PATH, and where its simulator is
+    (px4-rc.mavlinksim: ``sim_host`` as PX4_SIM_HOST_ADDR, ``simulator_mavlink start -t ADDR``; None: this
+    machine's 127.0.0.1, whatever the caller's environment says)."""
     env = dict(os.environ if base is None else base)
     env["PX4_SIM_MODEL"] = SIM_MODEL
     env["PATH"] = f"{rc_dir}{os.pathsep}{env.get('PATH', '')}"
-    env.pop("PX4_SIM_HOSTNAME", None)  # the simulator is this machine's server: 127.0.0.1 (px4-rc.simulator)
+    env.pop("PX4_SIM_HOSTNAME", None)
     env.pop("PX4_SIM_HOST_ADDR", None)
+    if sim_host is not None:
+        env["PX4_SIM_HOST_ADDR"] = sim_host
     return env
 
 

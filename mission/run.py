@@ -119,6 +119,7 @@ class RunOptions:
     ports: RunPorts | None = None  # None: the standard ports (DESIGN.md)
     faults: list[str] = field(default_factory=list)  # --fault specs (towline.faults text), per stream
     strict: bool = False  # --strict: an agent killed from outside fails the run too (CI, acceptance runs)
+    topology: str = "loopback"  # --topology: "field" puts each drone, the payload, the server on a machine of its own
 
 
 class Children:
@@ -128,7 +129,11 @@ class Children:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, argv: list[str], nice: int = 0, env: dict | None = None) -> subprocess.Popen:
+    def start(self, name: str, argv: list[str], nice: int = 0, env: dict | None = None,
+              on: list[str] = ()) -> subprocess.Popen:  # fmt: skip
+        """``argv`` as child ``name``; ``on``: the prefix that puts it on another machine (``ip netns exec NS``,
+        which execs it: the child is still the process the teardown signals)."""
+        argv = [*on, *argv]
         fh = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
         env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
 
@@ -323,24 +328,33 @@ def partial_summary(sc: Scenario, out: Path, mission: dict | None, interrupted_b
 # --- PX4 mode (issue 6): one PX4 SITL instance per vehicle (mission.px4_sitl) -----------------------------
 
 
-def _start_px4(sc: Scenario, opts: RunOptions, children: Children, n: int) -> None:
+def _start_px4(sc: Scenario, opts: RunOptions, children: Children, n: int, topo) -> None:
+    """PX4 instance i on drone i's machine; with a payload pod (``--topology field``) instance n on the payload's."""
     from mission.px4_sitl import instance_command, instance_env, prepare_instances
 
-    rc = prepare_instances(opts.out, n, build=opts.px4_build)
-    env = instance_env(rc)
-    for i in range(n):
-        children.start(f"px4_{i:02d}", instance_command(opts.px4_build, opts.out, i), env=env)
-    log.info("started %d PX4 instance(s) from %s", n, opts.px4_build.root)
+    pods = 1 if topo.payload_pod else 0
+    rc = prepare_instances(opts.out, n + pods, build=opts.px4_build)
+    for i in range(n + pods):
+        role = f"drone{i}" if i < n else "payload"
+        children.start(f"px4_{i:02d}" if i < n else "px4_pod", instance_command(opts.px4_build, opts.out, i),
+                       env=instance_env(rc, sim_host=topo.sim_host), on=topo.prefix(role))  # fmt: skip
+    log.info("started %d PX4 instance(s) from %s%s", n + pods, opts.px4_build.root, " (one the payload's pod)" * pods)
 
 
-def _configure_px4(sc: Scenario, n: int) -> None:
-    """The mission's parameters on every instance, over its offboard port before the agent binds it."""
+def _configure_px4(sc: Scenario, n: int, topo) -> None:
+    """The mission's parameters on every instance, over its offboard port before the agent binds it (from the
+    instance's own machine)."""
     from mission.px4_sitl import mission_params, set_parameters
 
     params = mission_params(sc)
     for i in range(n):
-        set_parameters(vehicle_port(i), i + 1, params)
+        topo.call(f"drone{i}", set_parameters, vehicle_port(i), i + 1, params)
         log.info("PX4 instance %d (sysid %d): %d parameters set", i, i + 1, len(params))
+    if topo.payload_pod:
+        from mission.topology import POD_PARAMS
+
+        topo.call("payload", set_parameters, vehicle_port(n), n + 1, POD_PARAMS)
+        log.info("PX4 instance %d (sysid %d, the payload's pod): %s set", n, n + 1, ", ".join(POD_PARAMS))
 
 
 def mission_window(sc: Scenario, now_s: float, lead_in_s: float, duration_s: float) -> MissionWindow:
@@ -378,9 +392,12 @@ def run(sc: Scenario, opts: RunOptions) -> dict:
     """Run the SITL system; returns the summary (also written to ``out/summary.json``). On SIGINT
     or SIGTERM the run stops, a partial summary is written and :class:`RunInterrupted` is raised
     with the summary as ``exc.summary``."""
+    from mission.topology import make_topology
+
     previous = _set_handlers(_interrupt)
     try:
-        return _run(sc, opts)
+        with make_topology(opts.topology, sc.agents.n_agents) as topo:
+            return _run(sc, opts, topo)
     finally:
         for sig, h in previous.items():
             signal.signal(sig, h)
@@ -393,18 +410,30 @@ class _Progress:
 
     mission: dict | None = None
     exit_at: dict[str, float] = field(default_factory=dict)
+    topology: dict = field(default_factory=dict)  # mission.topology's describe()
+
+    def note_topology(self, summary: dict, out: Path) -> None:
+        """``sitl.topology``, and the payload node's statistics where it ran (``--topology field``)."""
+        sitl = summary.setdefault("sitl", {})
+        sitl["topology"] = self.topology
+        node = out / "payload_node.json"
+        if node.exists():
+            try:
+                sitl["payload_node"] = json.loads(node.read_text())
+            except (OSError, ValueError) as exc:
+                sitl["payload_node"] = {"error": f"{type(exc).__name__}: {exc}"}
 
 
-def _run(sc: Scenario, opts: RunOptions) -> dict:
+def _run(sc: Scenario, opts: RunOptions, topo) -> dict:
     out = opts.out
     key_path, gcs_key_path = _prepare_out(sc, opts)
     children = Children(out / "logs")
     logger = MonitorLogger(opts.ports.monitor if opts.ports is not None else wiring.MONITOR_PORT)
     logger.start()
-    progress = _Progress()
+    progress = _Progress(topology=topo.describe())
     t0 = time.monotonic()
     try:
-        _start_processes(sc, opts, children, logger, key_path, gcs_key_path)
+        _start_processes(sc, opts, children, logger, key_path, gcs_key_path, topo)
         progress.mission = _start_mission(sc, opts, logger, t0)
         _watch_agents(sc, opts, children, logger, progress)
     except (RunInterrupted, RuntimeError, TimeoutError) as exc:
@@ -416,6 +445,7 @@ def _run(sc: Scenario, opts: RunOptions) -> dict:
         summary = partial_summary(sc, out, progress.mission, str(interrupted) if interrupted else None,
                                    None if interrupted else f"{type(exc).__name__}: {exc}")  # fmt: skip
         summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
+        progress.note_topology(summary, out)
         if progress.mission is not None:  # who had already given up (agents the teardown stopped had not)
             judge_agents(sc, out, summary, progress.exit_at, running_ok=True)
             if interrupted:
@@ -465,8 +495,9 @@ def _prepare_out(sc: Scenario, opts: RunOptions) -> tuple[Path, Path]:
 
 
 def _start_processes(sc: Scenario, opts: RunOptions, children: Children, logger: MonitorLogger, key_path: Path,
-                     gcs_key_path: Path) -> None:  # fmt: skip
-    """The server (and PX4 per vehicle), then every agent, each once the previous is ready."""
+                     gcs_key_path: Path, topo) -> None:  # fmt: skip
+    """The server (and PX4 per vehicle), then every agent, each once the previous is ready; each on its machine
+    of ``topo`` (``mission.topology``)."""
     out, n = opts.out, sc.agents.n_agents
     sets = [a for o in opts.overrides for a in ("--set", o)]
     agent_faults = [a for f in opts.faults if f.startswith("payload:") for a in ("--fault", f)]
@@ -480,13 +511,17 @@ def _start_processes(sc: Scenario, opts: RunOptions, children: Children, logger:
                      "--autopilot", opts.autopilot, "--out", str(out / "sim"),
                      "--ready-file", str(out / "sim_ready"), "--mission-file", str(mission_file), *port_args,
                      *[a for t, d in opts.stream_outages for a in ("--stream-outage", f"{t}:{d}")],
-                     *([] if opts.sensor_noise else ["--no-sensor-noise"]), *sim_faults],
+                     *([] if opts.sensor_noise else ["--no-sensor-noise"]), *sim_faults, *topo.sim_args()],
+        on=topo.prefix("server"),
     )  # fmt: skip
     if opts.autopilot == "px4":  # PX4 per vehicle: they connect to the server, whose clock then starts
-        _start_px4(sc, opts, children, n)
+        _start_px4(sc, opts, children, n, topo)
     _wait_for(lambda: (out / "sim_ready").exists(), opts.ready_timeout_s, "the simulation server", children)
     if opts.autopilot == "px4":
-        _configure_px4(sc, n)
+        _configure_px4(sc, n, topo)
+    if topo.payload_pod:  # the payload's own computer: the pod's estimate -> the signed stream
+        node = topo.payload_node_argv(opts.scenario_arg, sets, key_path, out / "payload_node.json")
+        children.start("payload_node", node, on=topo.prefix("payload"))
     leaders = set(leader_agents(sc))  # the winch leader too: it takes live changes as UAV leaders do
     origins = _local_origins(out / "sim_ready", n)
     for i in range(n):
@@ -500,8 +535,9 @@ def _start_processes(sc: Scenario, opts: RunOptions, children: Children, logger:
             py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                   "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
                   "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults,
-                  "--params", "check" if opts.autopilot == "px4" else "off"],  # embedded: few of PX4's params
-            nice=AGENT_NICE,
+                  "--params", "check" if opts.autopilot == "px4" else "off",  # embedded: few of PX4's params
+                  *topo.agent_args(i)],
+            nice=AGENT_NICE, on=topo.prefix(f"drone{i}"),
         )  # fmt: skip
 
     def all_ready():
@@ -567,6 +603,7 @@ def _finish(sc: Scenario, opts: RunOptions, logger: MonitorLogger, progress: _Pr
         summary = partial_summary(sc, out, progress.mission, None, f"{type(exc).__name__}: {exc}")
     summary.setdefault("partial", False)
     summary.setdefault("sitl", {})["monitor_bus"] = dict(logger.recorder.counters)
+    progress.note_topology(summary, out)
     failed = judge_agents(sc, out, summary, progress.exit_at, strict=opts.strict) or summary.get("failed")
     cut_short = _mark_incomplete(out, summary, refused)
     if cut_short and not failed:

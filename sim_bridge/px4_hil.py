@@ -493,7 +493,8 @@ class Px4HilFleet:
     ``controls[i]`` are vehicle i's motor commands in [0, 1] afterwards."""
 
     def __init__(self, start_positions, origin: tuple[float, float, float], every: int, *, port_base: int, noise,
-                 seed: int, gravity_m_s2: float, mag_year: float | None, timeout_s: float, tap=None):  # fmt: skip
+                 seed: int, gravity_m_s2: float, mag_year: float | None, timeout_s: float, tap=None,
+                 host: str = "127.0.0.1"):  # fmt: skip
         from towline.geomagnetic import earth_field_ned_gauss
 
         self.every, self.timeout_s = every, timeout_s
@@ -502,12 +503,12 @@ class Px4HilFleet:
             for i, pos in enumerate(start_positions):
                 lat, lon, alt = geodetic_from_ned(pos, origin)
                 field_ned = earth_field_ned_gauss(lat, lon, alt, mag_year)
-                self.links.append(Px4HilLink(i, port_base + i, origin, field_ned, noise=noise, seed=seed,
+                self.links.append(Px4HilLink(i, port_base + i, origin, field_ned, host=host, noise=noise, seed=seed,
                                              gravity_m_s2=gravity_m_s2, tap=tap))  # fmt: skip
         except OSError:
             self.close()
             raise
-        log.info("PX4 HIL: listening on TCP 127.0.0.1:%d..%d", port_base, port_base + len(self.links) - 1)
+        log.info("PX4 HIL: listening on TCP %s:%d..%d", host, port_base, port_base + len(self.links) - 1)
 
     def exchange(self, k: int, t: float, states) -> None:
         for lk in self.links:

@@ -87,20 +87,25 @@ class SimServer:
         tap = self.tlog.write if self.tlog is not None else None
         self.world = World(sc, opts, PX4_AIRFRAME if self.px4 else {})
         self.hil = None  # PX4 mode: the PX4 instances (sim_bridge.px4_hil.Px4HilFleet)
+        if opts.payload_pod and not (self.px4 and self.world.spec is not None):
+            raise ScenarioError(sc.source, "payload.present", "a payload sensor pod (--payload-pod) needs a payload "
+                                "and --autopilot px4: the pod is one more PX4 instance")  # fmt: skip
         if self.px4:
             s = sc.scenario
+            homes = [v.state().position_m for v in self.world.vehicles]
+            if opts.payload_pod:  # the pod: instance len(vehicles), at the payload's CoG (its identity mounting)
+                homes.append(self.world.payload_x[4:7].copy())
             self.hil = Px4HilFleet(
-                [v.state().position_m for v in self.world.vehicles], (s.origin_lat_deg, s.origin_lon_deg,
-                s.origin_alt_m), self._hil_every, port_base=opts.hil_port_base, noise=opts.hil_noise, seed=s.seed,
-                gravity_m_s2=sc.payload.gravity_m_s2, mag_year=opts.mag_year, timeout_s=opts.lockstep_timeout_s,
-                tap=tap,
+                homes, (s.origin_lat_deg, s.origin_lon_deg, s.origin_alt_m), self._hil_every,
+                port_base=opts.hil_port_base, noise=opts.hil_noise, seed=s.seed, gravity_m_s2=sc.payload.gravity_m_s2,
+                mag_year=opts.mag_year, timeout_s=opts.lockstep_timeout_s, tap=tap, host=opts.hil_host,
             )  # fmt: skip
             self.commands = [IDLE] * len(self.world.vehicles)
         else:
             self._build_autopilots(tap)
         self.monitor = MonitorPublisher(opts.monitor_dest, tap=tap)
         self.imu = None
-        if sc.payload.present:
+        if sc.payload.present and not opts.payload_pod:  # with a pod, towline payload-node is the producer
             from sim_bridge.payload_imu import ImuNoise, PayloadImuNode
 
             noise = ImuNoise() if opts.sensor_noise else ImuNoise.none()
@@ -188,9 +193,9 @@ class SimServer:
         """Lockstep: HIL_SENSOR at t, wait for every PX4's HIL_ACTUATOR_CONTROLS, then step t -> t + dt."""
         t = k * self.dt
         states = [v.state() for v in self.world.vehicles]
-        self.hil.exchange(k, t, states)
+        self.hil.exchange(k, t, states + [self.world.payload_state()] if self.opts.payload_pod else states)
         f_uav, f_pay, tension = self.world.cable_forces(states)
-        for v, u, f in zip(self.world.vehicles, self.hil.controls, f_uav, strict=True):
+        for v, u, f in zip(self.world.vehicles, self.hil.controls[: len(states)], f_uav, strict=True):
             v.step_rotors(self.dt, u, f)
         self._payload_and_imu(t, f_pay)
         self._log(k, t, states, tension)
@@ -200,7 +205,7 @@ class SimServer:
             return
         self.world.step_payload(f_pay, self._winch_force)
         x = self.world.payload_x
-        if self._stream_out(t + self.dt):
+        if self.imu is None or self._stream_out(t + self.dt):
             return
         self.imu.update(t + self.dt, x[:4], x[4:7], x[10:13], x[7:10], self.world.accel[3:])
 

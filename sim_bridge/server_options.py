@@ -67,7 +67,12 @@ class ServerOptions:
     sensor_noise: bool = True  # False: the payload IMU node reports the truth (no noise, bias or latency)
     mission_file: Path | None = None
     # --- PX4 mode (autopilot "px4") ---
-    hil_port_base: int = HIL_PORT_BASE  # PX4 instance i connects to 127.0.0.1:hil_port_base+i (PX4 fixes 4560)
+    hil_port_base: int = HIL_PORT_BASE  # PX4 instance i connects to hil_host:hil_port_base+i (PX4 fixes 4560)
+    hil_host: str = "127.0.0.1"  # where the HIL links listen ("0.0.0.0": every address; the field rehearsal's)
+    # issue 16: the payload carries a PX4 sensor pod, one more instance (index: the vehicles' count) that the
+    # server feeds the payload's motion over HIL; ``towline payload-node`` then produces the payload stream from
+    # its EKF2, and the server sends none of its own
+    payload_pod: bool = False
     hil_sensor_rate_hz: float = 250.0  # HIL_SENSOR rate (PX4 sets IMU_INTEG_RATE 250); a multiple of 1/dt
     lockstep_timeout_s: float = 1.0  # wall seconds to wait for a HIL_ACTUATOR_CONTROLS before holding the last
     hil_noise: object | None = None  # sim_bridge.px4_hil.HilNoise; None: its defaults

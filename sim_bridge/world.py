@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from sim_bridge.physics import rigid_body, towing
 from sim_bridge.server_options import JSBSIM_DT_S, ServerOptions
-from sim_bridge.vehicles import PointVehicle
+from sim_bridge.vehicles import PointVehicle, VehicleState
 from towline.attitude import quat_to_dcm
 from towline.cables import hover_attachment_forces, mu_for_cable_angle
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
@@ -175,6 +175,13 @@ class World:
         pos = np.array([s.position_m for s in states]).reshape(-1, 3)
         vel = np.array([s.velocity_m_s for s in states]).reshape(-1, 3)
         return towing.cable_forces_elastic(self.spec, x[:4], x[4:7], x[7:10], x[10:13], pos, vel)
+
+    def payload_state(self) -> VehicleState:
+        """The payload's CoG as a body a PX4 sensor pod there feels (``sim_bridge.px4_hil``, the field
+        rehearsal's pod): position, velocity, last step's acceleration (world NED), attitude, body rates."""
+        x = self.payload_x
+        return VehicleState(x[4:7].copy(), x[10:13].copy(), x[:4].copy(), x[7:10].copy(), self.accel[3:].copy(),
+                            landed=bool(x[6] > -self._contact_reach_m))  # fmt: skip
 
     def step_payload(self, f_pay: Array, winch_force: Array) -> None:
         """One RK4 step of the payload under its cables' forces ``f_pay`` (n, 3) at the attachment points, the
