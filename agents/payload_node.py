@@ -131,7 +131,8 @@ class SourceHealth:
     the newest one (what the source measured, whatever the network did to the arrivals), and a stream that has
     not arrived for ``silence_s`` of wall time counts as none.  The source's clock must advance with the wall's
     within ``clock_tolerance``: 0.2 for a real sensor; a SITL rehearsal's pod runs on a lockstep simulator at
-    its real-time factor (0.6-1.0 measured on two cores) and is started with a wider one."""
+    its real-time factor (0.4-1.0 measured on two cores) and is started with a wider one
+    (``mission.topology.POD_CLOCK_TOLERANCE``)."""
 
     def __init__(self, imu_rate_hz: float = IMU_RATE_HZ, odom_rate_hz: float = ODOM_RATE_HZ,
                  min_rate_fraction: float = 0.8, status_timeout_s: float = 1.0,

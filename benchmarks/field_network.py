@@ -1,6 +1,7 @@
 """The payload stream over a field-like network (issue 16, a first part of the rehearsal): every drone and the
 payload in a network namespace of its own, joined by a bridge on a private subnet (10.77.0.0/24) that this
-script creates and removes itself.  The payload namespace holds a sensor pod (``tests/pod_source.py``, a
+script creates and removes itself (``mission.field_net.FieldNetwork``, the network of ``towline run --topology
+field``).  The payload namespace holds a sensor pod (``tests/pod_source.py``, a
 pymavlink PX4 look-alike) and ``towline payload-node``, which broadcasts to the subnet (10.77.0.255); each drone
 namespace holds the agents' own receiver (``agents.payload_stream.PayloadStreamReceiver``) on every address.
 
@@ -20,30 +21,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-SUBNET, BROADCAST, PORT, SOURCE_PORT = "10.77.0", "10.77.0.255", 14650, 14560
-HUB, PAYLOAD = "tlf-hub", "tlf-payload"
-
-
-def sh(*cmd: str) -> None:
-    subprocess.run(cmd, check=True, capture_output=True)
-
-
-def topology(drones: int) -> list[str]:
-    """The namespaces, the bridge and a veth pair per namespace; returns the namespaces made."""
-    names = [PAYLOAD] + [f"tlf-drone{i}" for i in range(drones)]
-    for ns in [HUB, *names]:
-        subprocess.run(["ip", "netns", "delete", ns], capture_output=True)  # a leftover of a killed run
-        sh("ip", "netns", "add", ns)
-        sh("ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up")
-    sh("ip", "netns", "exec", HUB, "ip", "link", "add", "br0", "type", "bridge")
-    sh("ip", "netns", "exec", HUB, "ip", "link", "set", "br0", "up")
-    for k, ns in enumerate(names):
-        sh("ip", "netns", "exec", HUB, "ip", "link", "add", f"vh{k}", "type", "veth", "peer", "name", "eth0",
-           "netns", ns)  # fmt: skip
-        sh("ip", "netns", "exec", HUB, "ip", "link", "set", f"vh{k}", "master", "br0", "up")
-        sh("ip", "netns", "exec", ns, "ip", "addr", "add", f"{SUBNET}.{10 + k}/24", "brd", BROADCAST, "dev", "eth0")
-        sh("ip", "netns", "exec", ns, "ip", "link", "set", "eth0", "up")
-    return [HUB, *names]
+PORT, SOURCE_PORT = 14650, 14560
 
 
 def receiver(key_hex: str, seconds: float) -> None:
@@ -102,25 +80,24 @@ def main() -> None:
     (tmp / "k.key").write_text(key.hex())
     (tmp / "k.key").chmod(0o600)
     env = {"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"}
-    made = topology(args.drones)
     me = [sys.executable, str(Path(__file__).resolve())]
-    try:
-        rx = [subprocess.Popen(["ip", "netns", "exec", f"tlf-drone{i}", *me, "--role", "receiver", "--key", key.hex(),
+    from mission.field_net import FieldNetwork
+
+    with FieldNetwork(args.drones, "fnb", 0) as net:
+        rx = [subprocess.Popen([*d.prefix(), *me, "--role", "receiver", "--key", key.hex(),
                                 "--seconds", str(args.seconds + 2)], stdout=subprocess.PIPE, text=True, env=env)
-              for i in range(args.drones)]  # fmt: skip
-        node = subprocess.Popen(["ip", "netns", "exec", PAYLOAD, sys.executable, "-m", "mission.cli", "payload-node",
+              for d in net.drones]  # fmt: skip
+        node = subprocess.Popen([*net.payload.prefix(), sys.executable, "-m", "mission.cli", "payload-node",
                                  "--scenario", "ch5_three_leaders_6dof", "--source", f"udpin:127.0.0.1:{SOURCE_PORT}",
-                                 "--key", str(tmp / "k.key"), "--dest", f"{BROADCAST}:{PORT}", "--check-s", "1",
+                                 "--key", str(tmp / "k.key"), "--dest", f"{net.broadcast}:{PORT}", "--check-s", "1",
                                  "--duration", str(args.seconds + 1)], env=env, cwd=REPO,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-        subprocess.run(["ip", "netns", "exec", PAYLOAD, *me, "--role", "pod", "--seconds", str(args.seconds)],
+        subprocess.run([*net.payload.prefix(), *me, "--role", "pod", "--seconds", str(args.seconds)],
                        env=env, check=True)  # fmt: skip
         node.wait(30)
         rows = [json.loads(p.communicate(timeout=30)[0].strip().splitlines()[-1]) for p in rx]
-    finally:
-        for ns in reversed(made):
-            subprocess.run(["ip", "netns", "delete", ns], capture_output=True)
-    print(f"payload stream over {SUBNET}.0/24 (bridge, broadcast {BROADCAST}), {args.seconds:g} s of pod data:")
+        subnet, broadcast = f"{net.prefix}.0/24", net.broadcast
+    print(f"payload stream over {subnet} (bridge, broadcast {broadcast}), {args.seconds:g} s of pod data:")
     print(f"{'drone':>5s} {'IMU':>6s} {'ODOM':>5s} {'rejected':>8s} {'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s}")
     for i, r in enumerate(rows):
         print(f"{i:5d} {r['imu']:6d} {r['odometry']:5d} {r['rejected']:8d} {r['latency_ms_p50']:7.2f} "

@@ -65,7 +65,7 @@ def add_parser(sub) -> None:
         default=0.2,
         metavar="F",
         help="the source's clock must run at 1 +- F s per wall second (default 0.2; a SITL pod on a lockstep "
-        "simulator runs at its real-time factor: towline run --topology field passes 0.5)",
+        "simulator runs at its real-time factor: towline run --topology field passes 0.9)",
     )
     p.add_argument("--multicast-ttl", type=int, default=1, metavar="N")
     p.add_argument("--duration", type=ca.seconds, metavar="S", help="stop after S seconds")

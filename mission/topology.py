@@ -21,9 +21,13 @@ from towline import wiring
 from towline.wiring import vehicle_port
 
 TOPOLOGIES = ("loopback", "field")
-# the pod's clock is the lockstep simulator's, at its real-time factor (0.6-1.0 measured with four PX4 instances
-# on two cores): the node's wall-clock check (agents.payload_node.SourceHealth) accepts 0.5-1.5 s per second
-POD_CLOCK_TOLERANCE = 0.5
+# the pod's clock is the lockstep simulator's, at its real-time factor: 0.9 on an idle two-core machine with
+# four PX4 instances, 0.4-0.5 for long stretches with other work beside it (measured: with the node's real-sensor
+# tolerance of 0.5 the stream stopped and restarted nine times in a 30 s mission and every stop cost the agents
+# the node's 2 s re-check: the payload fell to 0.6 m above the ground).  What the wall-clock check is for in the
+# field, a source replaying old samples at another speed, cannot happen to a pod fed by the server; a clock that
+# stops is still caught (no sample for 0.25 s: the node's silence check).  So 0.1-1.9 s per wall second
+POD_CLOCK_TOLERANCE = 0.9
 # what the pod's PX4 must not check: it never arms, so EKF2 runs its on-ground GNSS checks all flight, and with
 # the pod lifted smoothly its IMU reads "at rest"; the drift checks (EKF2_GPS_CHECK bits 5-8: horizontal and
 # vertical position rate, horizontal speed, vertical velocity discrepancy) then fail as the payload climbs and

@@ -101,6 +101,19 @@ def _feed(h: SourceHealth, t0: float, t1: float, odom_hz: float = 50.0, flags: i
             h.estimator(t, flags)
 
 
+def test_rates_count_on_the_source_clock_and_a_silent_source_has_none():
+    """A lockstep SITL pod at a real-time factor of 0.7 delivers every sample, 175 IMU samples per wall second
+    (< 200): counted on its own clock it is a full 250 Hz, and with the clock check widened to 0.5
+    healthy (a real sensor's 0.2 refuses it); a source that stops is at 0 Hz once silent for 0.25 s of wall time."""
+    h = SourceHealth(clock_tolerance=0.5)
+    h.origin_known = True
+    _feed(h, 0.0, 3.0, clock=0.7)
+    assert h.problems(3.0) == []
+    assert SourceHealth().clock_tolerance == 0.2  # a real sensor's default: that same source would be refused
+    assert h.problems(3.2) == []  # 0.2 s without a sample: not yet silent
+    assert h.problems(3.3) == ["HIGHRES_IMU at 0 Hz (< 200)", "ODOMETRY at 0 Hz (< 40)"]
+
+
 def test_the_gate_passes_a_good_source_and_names_what_is_wrong_with_a_bad_one():
     h = SourceHealth()
     assert "no EKF origin (GPS_GLOBAL_ORIGIN)" in h.problems(0.0)
