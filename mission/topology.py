@@ -32,8 +32,15 @@ POD_CLOCK_TOLERANCE = 0.9
 # the pod lifted smoothly its IMU reads "at rest"; the drift checks (EKF2_GPS_CHECK bits 5-8: horizontal and
 # vertical position rate, horizontal speed, vertical velocity discrepancy) then fail as the payload climbs and
 # EKF2 stops fusing GNSS (measured: failing from the lift's 0.5 m/s climb, GNSS fusion off 7 s later, the
-# estimate in constant-position mode).  The other checks stay (PX4 v1.16 default 1023 minus bits 5-8)
-POD_PARAMS = {"EKF2_GPS_CHECK": (1023 & ~(0b1111 << 5), INT32)}
+# estimate in constant-position mode).  The other checks stay (PX4 v1.16 default 1023 minus bits 5-8).
+# And "at rest" (landed, as every disarmed PX4 is, and turning slower than 3 deg/s for 1 s: LandDetector) makes
+# EKF2 fuse the gyro as a direct observation of its bias (zero_gyro_update.cpp): a payload turning slowly is
+# then learnt as gyro bias, and the attitude drifts with it (measured: the bias estimate jumped from 0.01 to
+# 1.5 deg/s as the payload settled after the step, the estimate and the payload, which the agents steer by it,
+# turned 16 deg off in 3 s; with the bias fused the payload sat 4-6 deg off in yaw).  EKF2_IMU_CTRL without
+# bit 0 (gyro bias; 7 = gyro bias, accel bias, gravity vector) turns that update off, with the in-run gyro bias
+# estimate: the pod keeps its start-up gyro calibration
+POD_PARAMS = {"EKF2_GPS_CHECK": (1023 & ~(0b1111 << 5), INT32), "EKF2_IMU_CTRL": (6, INT32)}
 
 
 class Loopback:
