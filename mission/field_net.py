@@ -17,6 +17,8 @@ faults come from the project's own injector (``towline run --fault``).  Needs ro
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 from dataclasses import dataclass
 
@@ -25,6 +27,34 @@ from mission.netns import netns_available
 SUBNET_FIRST_OCTETS = "10.77"
 SERVER_HOST, PAYLOAD_HOST, GCS_HOST, DRONE_HOST_BASE = 2, 3, 1, 10
 MAX_DRONES = 240  # .10 .. .249
+
+
+def launcher_tag(pid: int) -> str:
+    """The tag of a rehearsal launched by process ``pid`` ("p" and its pid in hex): what lets a later run tell
+    the network of a launcher that was killed outright (kill -9: no teardown) and remove it."""
+    return f"p{pid:x}"
+
+
+def remove_orphans() -> list[str]:
+    """Remove the namespaces and bridge of every rehearsal whose launcher (``launcher_tag``) is gone; returns
+    the namespaces removed."""
+    names = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+    gone = []
+    for name in names:
+        m = re.fullmatch(r"tl(p[0-9a-f]{1,6})-(server|payload|drone\d+)", name)
+        if m is None:
+            continue
+        try:
+            os.kill(int(m[1][1:], 16), 0)
+            continue  # its launcher still runs
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        subprocess.run(["ip", "netns", "delete", name], capture_output=True)
+        subprocess.run(["ip", "link", "delete", f"tlbr{m[1]}"], capture_output=True)
+        gone.append(name)
+    return gone
 
 
 def _ip(*args: str) -> None:
@@ -56,8 +86,8 @@ class FieldNetwork:
             raise RuntimeError("--topology field needs root and iproute2's ip (network namespaces, veth, a bridge)")
         if not 1 <= n_drones <= MAX_DRONES:
             raise ValueError(f"--topology field: 1..{MAX_DRONES} drones, got {n_drones}")
-        if not (tag.isalnum() and len(tag) <= 6):
-            raise ValueError(f"FieldNetwork tag {tag!r}: up to 6 letters or digits (interface names are short)")
+        if not (tag.isalnum() and len(tag) <= 7):
+            raise ValueError(f"FieldNetwork tag {tag!r}: up to 7 letters or digits (interface names are short)")
         if not 0 <= net <= 249:
             raise ValueError(f"FieldNetwork net {net}: 0..249")
         self.tag, self.prefix = tag, f"{SUBNET_FIRST_OCTETS}.{net}"
@@ -81,7 +111,8 @@ class FieldNetwork:
         return [self.server, self.payload, *self.drones]
 
     def __enter__(self) -> FieldNetwork:
-        self._remove()  # a leftover of a killed run
+        self._remove()  # a leftover of a killed run with this tag
+        remove_orphans()
         try:
             _ip("link", "add", self.bridge, "type", "bridge")
             self._made.append(self.bridge)

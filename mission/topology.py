@@ -81,10 +81,10 @@ class Field:
     payload_pod = True
 
     def __init__(self, n_drones: int, tag: str | None = None, net: int | None = None):
-        from mission.field_net import FieldNetwork
+        from mission.field_net import FieldNetwork, launcher_tag
 
         pid = os.getpid()
-        self.net = FieldNetwork(n_drones, tag or format(pid % 0xFFFFFF, "x"), pid % 250 if net is None else net)
+        self.net = FieldNetwork(n_drones, tag or launcher_tag(pid), pid % 250 if net is None else net)
         self.n = n_drones
 
     def __enter__(self) -> Field:

@@ -75,12 +75,33 @@ def test_a_subnet_broadcast_from_the_payload_reaches_every_drone_and_the_ground_
     assert r["bridge"] not in links
 
 
+@needs_root
+def test_the_network_of_a_launcher_killed_outright_is_removed_by_the_next_run():
+    from mission.field_net import launcher_tag
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid whose process is gone (a launcher killed with kill -9 tears nothing down)
+    with Netns(f"tl-orph-{os.getpid()}") as outer:
+
+        def scenario() -> tuple[list, list, list]:
+            orphan = FieldNetwork(1, launcher_tag(dead.pid), 8).__enter__()  # never exited
+            names = [h.netns for h in orphan.hosts]
+            before = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+            with FieldNetwork(1, launcher_tag(os.getpid()), 9):
+                after = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+            return names, before, after
+
+        names, before, after = call_in_netns(outer.name, scenario)
+    assert all(n in before for n in names)
+    assert not [n for n in names if n in after], after
+
+
 def test_field_network_refuses_what_interface_names_cannot_hold():
     if not netns_available():
         with pytest.raises(RuntimeError, match="needs root"):
             FieldNetwork(1, "a", 0)
         return
-    with pytest.raises(ValueError, match="up to 6 letters"):
+    with pytest.raises(ValueError, match="up to 7 letters"):
         FieldNetwork(1, "toolongtag", 0)
     with pytest.raises(ValueError, match="1..240 drones"):
         FieldNetwork(0, "a", 0)
