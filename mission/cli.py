@@ -219,7 +219,9 @@ def cmd_agent(args) -> int:
 
     from agents.process.main import run_agent
     from agents.process.options import AgentOptions
-    from mission.px4_sitl import mission_params
+    from mission.px4_sitl import law_params, mission_params
+
+    required = mission_params if args.params_profile == "sitl" else law_params  # field: what the laws depend on
 
     opts = AgentOptions(
         uav=args.uav,
@@ -239,7 +241,7 @@ def cmd_agent(args) -> int:
         monitor_dest=monitor,
         local_origin_m=ca.three_floats(args.local_origin, "--local-origin") if args.local_origin else None,
         params=args.params,
-        required_params=mission_params(sc) if args.params != "off" else None,
+        required_params=None if args.params == "off" else required(sc),
     )
     if args.lift_start is not None:  # a ground start without towline run's mission file
         from agents.liftoff import lift_duration_s
@@ -484,6 +486,10 @@ def _add_agent(sub) -> None:
     p.add_argument("--params", choices=("check", "set", "off"), default="check",
                    help="before arming: check the PX4 parameters the mission needs and refuse a wrong one "
                         "(default), set them, or skip the check (the embedded autopilot)")  # fmt: skip
+    p.add_argument("--params-profile", choices=("field", "sitl"), default="field",
+                   help="which parameters --params checks: those the laws depend on, which any vehicle must hold "
+                        "(field, the default), or those and the SITL rig's (no RC, no GCS, the simulated GNSS, "
+                        "the simulated airframe's gains: all towline run writes into PX4 SITL)")  # fmt: skip
     p.set_defaults(func=cmd_agent)
 
 

@@ -186,8 +186,32 @@ def instance_env(rc_dir: Path, base: dict | None = None) -> dict:
     return env
 
 
+# The SITL rig's settings among ``mission_params`` (besides the inner-loop gains, ``inner_loop_params``): what the
+# simulated vehicle needs because it has no RC, no ground station and a simulated RTK GNSS -- not what the laws
+# depend on.  A field vehicle has an RC receiver (COM_RC_IN_MODE 0..3, the pilot in charge), its own RC-loss and
+# GCS-loss failsafes, its own EKF2 tuning for its GNSS, and its own attitude and rate tuning for its airframe.
+SITL_RIG_PARAMS = ("COM_RC_IN_MODE", "COM_RCL_EXCEPT", "NAV_DLL_ACT", "EKF2_GPS_P_NOISE", "EKF2_HGT_REF")
+
+
+def law_params(sc: Scenario) -> dict[str, tuple[float, int]]:
+    """What the laws and the mission's failsafes depend on: what every vehicle, a real one too, must hold before
+    the agent arms it (``towline agent --params check``, the default profile ``field``).  The same values as in
+    ``mission_params``, in its order, without the SITL rig's (``sitl_rig_params``)."""
+    rig = sitl_rig_params(sc)
+    return {n: v for n, v in mission_params(sc).items() if n not in rig}
+
+
+def sitl_rig_params(sc: Scenario) -> dict[str, tuple[float, int]]:
+    """The SITL rig's settings that ``towline run`` writes beside the law set (``SITL_RIG_PARAMS``: no RC, no GCS,
+    the simulated RTK GNSS; the inner-loop gains of the simulated airframe): checked by an agent only with
+    ``--params-profile sitl``."""
+    every = mission_params(sc)
+    return {n: every[n] for n in (*SITL_RIG_PARAMS, *inner_loop_params(sc))}
+
+
 def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
-    """What a towing mission needs set on every PX4 (names, values, ranges as in PX4 v1.16's parameter files)."""
+    """Everything a towing run writes into every PX4 SITL instance: the law set (``law_params``) and the SITL rig's
+    (``sitl_rig_params``), in one order (names, values, ranges as in PX4 v1.16's parameter files)."""
     from sim_bridge.autopilot import MISSION_OFFBOARD_LOSS_S, thrust_min_fraction
 
     v = sc.vehicles
@@ -214,10 +238,12 @@ def mission_params(sc: Scenario) -> dict[str, tuple[float, int]]:
         # offboard: setpoints stop -> Hold, as the embedded autopilot does (why 0.3 s and not PX4's 1 s: there)
         "COM_OF_LOSS_T": (MISSION_OFFBOARD_LOSS_S, REAL32),
         "COM_OBL_RC_ACT": (5, INT32),
-        # SITL has no RC and no GCS; the agents arm and take off on their own schedule
+        # SITL has no RC and no GCS (the rig's: SITL_RIG_PARAMS)
         "COM_RC_IN_MODE": (4, INT32),
         "COM_RCL_EXCEPT": (4, INT32),  # bit 2: offboard ignores manual-control loss
         "NAV_DLL_ACT": (0, INT32),
+        # the agents arm and take off on their own schedule and decide themselves when to disarm (agents.process
+        # .ground, .landing): PX4's own disarms (before takeoff: 10 s by default; after landing: 2 s) are off
         "COM_DISARM_PRFLT": (-1.0, REAL32),
         "COM_DISARM_LAND": (-1.0, REAL32),  # a vehicle on slack cables beside the payload is not "landed for good"
         # the simulated GNSS is RTK grade (sim_bridge.px4_hil.HilNoise): let EKF2 trust it accordingly

@@ -18,7 +18,7 @@ from serial_relay import SerialRelay
 
 from agents.process.params import ParamCheck, refusal
 from mission.catalog import load_scenario
-from mission.px4_sitl import INT32, mission_params
+from mission.px4_sitl import INT32, SITL_RIG_PARAMS, law_params, mission_params, sitl_rig_params
 from sim_bridge.autopilot import PARAM_SPECS
 from sim_bridge.server import embedded_autopilot_params
 from towline.keys import generate_key
@@ -47,6 +47,46 @@ def test_the_refusal_is_one_line_naming_each_wrong_parameter():
     assert refusal(checks[1:2]) is None
 
 
+def _px4_defaults() -> dict[str, float]:
+    """PX4 v1.16's own parameter defaults, from the build's metadata (``etc/extras/parameters.json.xz``, written
+    by PX4's ``make parameters_metadata`` from its parameter files): a vehicle nobody tuned for the mission."""
+    import lzma
+
+    from px4_helpers import require_px4
+
+    meta = require_px4() / "etc" / "extras" / "parameters.json.xz"
+    if not meta.is_file():
+        pytest.skip(f"no parameter metadata at {meta}")
+    return {p["name"]: float(p["default"]) for p in json.loads(lzma.open(meta).read())["parameters"]}
+
+
+def test_a_field_vehicle_with_an_rc_receiver_passes_the_law_set_and_the_rig_set_is_the_rest():
+    """The law set (what the laws and failsafes need) and the SITL rig's (no RC, no GCS, the simulated GNSS,
+    the simulated airframe's gains) split what ``towline run`` writes into PX4 SITL, each in its order.  A
+    field vehicle: PX4 v1.16's defaults (COM_RC_IN_MODE 3, an RC receiver; the GCS-loss and RC-loss failsafes
+    as PX4 ships them; its own gains) with the law set applied: the field check passes, while the full SITL
+    set refuses it naming exactly the rig's parameters whose PX4 default is not the rig's value."""
+    sc = load_scenario(SCENARIO, [], sitl=True)
+    law, rig, every = law_params(sc), sitl_rig_params(sc), mission_params(sc)
+    assert list(law) == [n for n in every if n in law] and list(rig) == [n for n in every if n in rig]
+    assert set(law) | set(rig) == set(every) and not set(law) & set(rig)
+    assert {"MPC_USE_HTE", "MPC_ACC_DECOUPLE", "MPC_TILTMAX_AIR", "COM_OF_LOSS_T", "COM_OBL_RC_ACT"} <= set(law)
+    assert set(SITL_RIG_PARAMS) <= set(rig) and not any(n.startswith("MC_") for n in law)
+    defaults = _px4_defaults()
+    assert set(every) <= set(defaults)  # PX4 v1.16's names, all of them
+    field = defaults | {n: float(v) for n, (v, _) in law.items()}
+    assert field["COM_RC_IN_MODE"] == 3  # PX4's default: RC transmitter or joystick, the first valid kept
+
+    def checks(need):
+        return [ParamCheck(n, float(v), field[n], t == INT32) for n, (v, t) in need.items()]
+
+    assert refusal(checks(law)) is None
+    line = refusal(checks(every))
+    wrong = sorted(n for n, (v, t) in rig.items() if not ParamCheck(n, float(v), defaults[n], t == INT32).ok)
+    assert "COM_RC_IN_MODE" in wrong and "COM_RCL_EXCEPT" in wrong  # the test means something
+    assert sorted(c.split(" ")[0] for c in line.split(": ", 1)[1].split("; ")) == wrong, line
+
+
 def _agent(key: Path, stats: Path, *extra: str) -> dict:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, "-m", "mission.cli", "agent", "--scenario", SCENARIO, "--uav", "0", "--key", str(key),
@@ -63,7 +103,7 @@ def test_the_preflight_over_a_serial_line_to_the_embedded_autopilot(tmp_path: Pa
     autopilot lacks or holds at another value than the mission's (the independent answer: its PARAM_SPECS);
     with ``--params set`` it sets those it has and names only the absent ones."""
     sc = load_scenario(SCENARIO, [], sitl=True)
-    needs = mission_params(sc)
+    needs = law_params(sc)  # the default profile, field: what the laws depend on
     # what the server's autopilots hold: PARAM_SPECS' defaults with the server's own mission values over them
     held = {p.name: float(p.default) for p in PARAM_SPECS} | embedded_autopilot_params(sc)
     absent = [n for n in needs if n not in held]
@@ -120,7 +160,7 @@ def test_the_preflight_on_px4_with_one_parameter_changed(tmp_path: Path):
     assert p.returncode == 0, p.stderr[-3000:]
     r = json.loads(p.stdout.strip().splitlines()[-1])
     assert r["check"]["exit_reason"] == "preflight: PX4 parameters: MPC_USE_HTE is 1 (needs 0)", r["check"]
-    assert len(r["check"]["preflight"]["checked"]) == len(mission_params(load_scenario(SCENARIO, [], sitl=True)))
+    assert len(r["check"]["preflight"]["checked"]) == len(law_params(load_scenario(SCENARIO, [], sitl=True)))
     assert r["set"]["preflight"]["set"] == ["MPC_USE_HTE"], r["set"]
     assert all(c["ok"] for c in r["set"]["preflight"]["checked"].values()), r["set"]
     assert r["set"]["exit_reason"] == "terminated", r["set"]  # stopped by the rig after its preflight

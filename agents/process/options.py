@@ -50,7 +50,7 @@ class AgentOptions:
     local_origin_m: tuple[float, float, float] | None = None
     # the preflight's PX4 parameter check (agents.process.params): "check" (refuse a wrong one), "set", "off"
     params: str = "off"
-    required_params: dict | None = None  # name -> (value, MAV_PARAM_TYPE): towline agent's mission_params
+    required_params: dict | None = None  # name -> (value, MAV_PARAM_TYPE): towline agent's law_params
 
 
 @dataclass

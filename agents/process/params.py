@@ -1,12 +1,14 @@
 """The preflight's parameter check (issue 16): before arming, the agent reads the PX4 parameters the mission's
-laws and failsafes depend on (``towline agent`` passes ``mission.px4_sitl.mission_params``, the set ``towline
-run`` writes into every PX4 SITL instance) and refuses to fly with one line naming each wrong one, or, with
-``--params set``, sets them and reads them back.  ``--params off`` skips it (the embedded autopilot, whose
-behaviour is the mission's by construction and which carries only a few of PX4's parameters).
+laws and failsafes depend on (``towline agent`` passes ``mission.px4_sitl.law_params``, what any vehicle, a real
+one with an RC receiver too, must hold; with ``--params-profile sitl`` also the SITL rig's settings, all that
+``towline run`` writes into every PX4 SITL instance, ``mission_params``) and refuses to fly with one line naming
+each wrong one, or, with ``--params set``, sets them and reads them back.  ``--params off`` skips it (the
+embedded autopilot, whose behaviour is the mission's by construction and which carries only a few of PX4's
+parameters).
 
 The why of each parameter lives beside its value in ``mission.px4_sitl.mission_params``: the hover-thrust
 estimator off (it would learn the cable load), PX4's acceleration decoupling off (the contract a = F/m + g e3),
-the tilt and thrust limits, the offboard-loss time and action, the inner-loop gains."""
+the tilt and thrust limits, the offboard-loss time and action, PX4's own disarms off."""
 
 from __future__ import annotations
 
