@@ -44,6 +44,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from towline.attitude import dcm_to_quat, quat_to_dcm
 from towline.geo import ned_from_geodetic
 from towline.mavlink_signing import TIMESTAMP_MAX, signing_mavlink, unix_to_signing_timestamp
+from towline.wiring import parse_serial_url
 
 log = logging.getLogger(__name__)
 
@@ -359,20 +360,25 @@ class PayloadNode:
 
 def open_source(url: str):
     """A pymavlink connection to the sensor pod: ``udpin:HOST:PORT`` / ``udpout:`` / ``tcp:``, or
-    ``serial:///dev/ttyACM0:921600`` (pymavlink's serial needs pyserial)."""
+    ``serial:///dev/ttyACM0:921600`` (``towline.wiring.parse_serial_url``; pymavlink's serial needs pyserial).
+    A ValueError saying what is wrong with the URL or the device."""
     import os
 
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
-    if url.startswith("serial://"):
-        device, _, baud = url[len("serial://") :].rpartition(":")
-        if not device or not baud.isdigit():
-            device, baud = url[len("serial://") :], "921600"
-        try:
-            import serial  # noqa: F401 - pymavlink's serial transport
-        except ImportError:
-            raise ValueError(f"--source {url}: a serial source needs pyserial (pip install pyserial)") from None
-        return mavutil.mavlink_connection(device, baud=int(baud), source_system=NODE_SYSID,
-                                          source_component=NODE_COMPID, dialect="common")  # fmt: skip
-    return mavutil.mavlink_connection(url, source_system=NODE_SYSID, source_component=NODE_COMPID, dialect="common")
+    ids = {"source_system": NODE_SYSID, "source_component": NODE_COMPID, "dialect": "common"}
+    if not url.startswith("serial://"):
+        return mavutil.mavlink_connection(url, **ids)
+    device, baud = parse_serial_url(url)
+    try:
+        import serial  # pymavlink's serial transport
+    except ImportError:
+        raise ValueError(f"{url}: a serial source needs pyserial (pip install pyserial)") from None
+    if not os.path.exists(device):
+        raise ValueError(f"{url!r}: no such serial device {device}")
+    mavutil.set_dialect(ids.pop("dialect"))
+    try:  # mavserial itself: mavlink_connection would read a regular file at that path as a log
+        return mavutil.mavserial(device, baud=baud, **ids)
+    except (serial.SerialException, OSError) as e:  # e.g. not a tty, or not in the dialout group
+        raise ValueError(f"{url!r}: cannot open {device}: {e}") from None

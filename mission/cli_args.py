@@ -10,6 +10,7 @@ import tempfile
 from pathlib import Path
 
 from towline.scenario import ScenarioError
+from towline.wiring import parse_serial_url
 
 
 class Parser(argparse.ArgumentParser):
@@ -72,18 +73,28 @@ def _port_or_none(text: str) -> int | None:
 
 def check_vehicle_url(url: str) -> str:
     """A MAVSDK connection URL: ``udpin://HOST:PORT``, ``udpout://``, ``tcpin://``, ``tcpout://``
-    or ``serial://DEVICE[:BAUD]``."""
-    allowed = "udpin://0.0.0.0:14540, udpout://HOST:PORT, tcpin://, tcpout://, serial:///dev/ttyUSB0:921600"
+    or ``serial://DEVICE:BAUD`` (``serial_device``)."""
+    allowed = "udpin://0.0.0.0:14540, udpout://HOST:PORT, tcpin://, tcpout://, serial:///dev/ttyAMA0:921600"
     scheme, sep, rest = url.partition("://")
     if not sep or scheme not in _MAVSDK_SCHEMES:
         raise ScenarioError("--vehicle", "url", f"{url!r}: scheme must be one of {', '.join(_MAVSDK_SCHEMES)} "
                                                 f"(e.g. {allowed})")  # fmt: skip
     if scheme == "serial":
-        if not rest:
-            raise ScenarioError("--vehicle", "url", f"{url!r}: serial:// needs a device, e.g. serial:///dev/ttyUSB0")
+        serial_device(url, "--vehicle")
     else:
         _check_host_port("--vehicle", url, rest, allowed)
     return url
+
+
+def serial_device(url: str, flag: str) -> tuple[str, int]:
+    """``serial://DEVICE:BAUD`` of ``flag`` -> (DEVICE, BAUD), the device there; a ScenarioError otherwise."""
+    try:
+        device, baud = parse_serial_url(url)
+    except ValueError as e:
+        raise ScenarioError(flag, "url", str(e)) from None
+    if not Path(device).exists():
+        raise ScenarioError(flag, "url", f"{url!r}: no such serial device {device}")
+    return device, baud
 
 
 def check_connect_url(url: str) -> str:

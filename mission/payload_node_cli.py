@@ -1,5 +1,5 @@
 """``towline payload-node``: the command wiring of ``agents.payload_node`` (the process on the payload's own
-computer): its flags, the scenario's shared origin, the key, the destinations."""
+computer): its flags, the scenario's shared origin and sensor mounting, the key, the destinations."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ log = logging.getLogger(__name__)
 
 def add_parser(sub) -> None:
     p = sub.add_parser("payload-node", help="the payload's sensor node: a MAVLink sensor pod -> the signed stream")
-    p.add_argument("--scenario", required=True, metavar="SCENARIO", help="for the shared origin")
+    p.add_argument("--scenario", required=True, metavar="SCENARIO",
+                   help="for the shared origin and the sensor's mounting (payload.sensor_*)")  # fmt: skip
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument(
         "--source",
@@ -35,15 +36,15 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--mount-rpy-deg",
-        default="0,0,0",
         metavar="R,P,Y",
-        help="the sensor's orientation on the payload (roll, pitch, yaw of its FRD axes in the payload's)",
+        help="the sensor's orientation on the payload (roll, pitch, yaw of its FRD axes in the payload's); "
+        "default the scenario's payload.sensor_mount_rpy_deg",
     )
     p.add_argument(
         "--lever-arm-m",
-        default="0,0,0",
         metavar="X,Y,Z",
-        help="the sensor's position in the payload body frame (FRD) from the payload's body origin, m",
+        help="the sensor's position in the payload body frame (FRD) from the payload's body origin, m; "
+        "default the scenario's payload.sensor_lever_arm_m",
     )
     p.add_argument(
         "--check-s",
@@ -65,6 +66,18 @@ def add_parser(sub) -> None:
     p.set_defaults(func=cmd_payload_node)
 
 
+def mounting(sc, mount_rpy_deg: str | None, lever_arm_m: str | None) -> tuple[tuple, tuple]:
+    """The sensor's mounting: the scenario's ``payload.sensor_mount_rpy_deg`` and ``payload.sensor_lever_arm_m``,
+    each overridden by its flag when given."""
+    rpy = sc.payload.sensor_mount_rpy_deg
+    arm = sc.payload.sensor_lever_arm_m
+    if mount_rpy_deg is not None:
+        rpy = ca.three_floats(mount_rpy_deg, "--mount-rpy-deg", "R,P,Y in degrees")
+    if lever_arm_m is not None:
+        arm = ca.three_floats(lever_arm_m, "--lever-arm-m", "X,Y,Z in metres")
+    return tuple(rpy), tuple(arm)
+
+
 def cmd_payload_node(args) -> int:
     from agents.payload_node import Mounting, PayloadNode, SourceHealth, StreamSender, open_source
     from mission.catalog import load_scenario
@@ -74,8 +87,7 @@ def cmd_payload_node(args) -> int:
     dests = [
         ca.host_port(d, "--dest") for d in (args.dest or [f"{wiring.BROADCAST_ADDR}:{wiring.PAYLOAD_STREAM_PORT}"])
     ]
-    mount = Mounting.from_rpy_deg(ca.three_floats(args.mount_rpy_deg, "--mount-rpy-deg", "R,P,Y in degrees"),
-                                  ca.three_floats(args.lever_arm_m, "--lever-arm-m", "X,Y,Z in metres"))  # fmt: skip
+    mount = Mounting.from_rpy_deg(*mounting(sc, args.mount_rpy_deg, args.lever_arm_m))
     key = load_signing_key(args.key)
     try:
         source = open_source(args.source)

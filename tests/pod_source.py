@@ -37,10 +37,12 @@ class Motion:
 
 
 class PodSource:
-    def __init__(self, port: int, mounting: Mounting, origin: tuple[float, float, float],
-                 ekf_origin_ned_m=(5.0, -3.0, 1.0)):  # fmt: skip
-        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1,
-                                               dialect="common")  # fmt: skip
+    def __init__(self, port: int | None, mounting: Mounting, origin: tuple[float, float, float],
+                 ekf_origin_ned_m=(5.0, -3.0, 1.0), link=None):  # fmt: skip
+        """To UDP ``port``, or over ``link`` (a pymavlink-like ``.mav`` and ``.close()``: a serial line,
+        ``serial_relay.PtyLink``)."""
+        self.conn = link or mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1,
+                                                       source_component=1, dialect="common")  # fmt: skip
         self.m, self.motion, self.origin = mounting, Motion(), origin
         self.ekf_origin_geo = geodetic_from_ned(np.asarray(ekf_origin_ned_m, dtype=float), origin)
         self.usec0 = 1_000_000

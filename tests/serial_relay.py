@@ -58,3 +58,42 @@ class SerialRelay:
         self.sock.close()
         os.close(self.master)
         os.close(self.slave)
+
+
+class PtyLink:
+    """A sensor pod's end of a serial line: a pseudo-terminal whose far end (``device``) a process opens as its
+    serial port; ``mav`` (pymavlink, sysid 1 / compid 1) writes to it, and a thread reads back what that process
+    sends (``received``: count per message type), so the line never fills.  ``close`` as a pymavlink link's."""
+
+    def __init__(self):
+        self.master, self.slave = pty.openpty()
+        tty.setraw(self.slave)
+        self.device = os.ttyname(self.slave)
+        self.mav = mavlink2.MAVLink(self, srcSystem=1, srcComponent=1)
+        self.received: dict[str, int] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def write(self, data: bytes) -> None:  # pymavlink's file interface
+        os.write(self.master, data)
+
+    def _read(self) -> None:
+        parser = mavlink2.MAVLink(None)
+        parser.robust_parsing = True
+        while not self._stop.is_set():
+            if not select.select([self.master], [], [], 0.1)[0]:
+                continue
+            try:
+                data = os.read(self.master, 4096)
+            except OSError:  # the far end closed and reopened: EIO until it does
+                self._stop.wait(0.05)
+                continue
+            for m in parser.parse_buffer(data) or []:
+                self.received[m.get_type()] = self.received.get(m.get_type(), 0) + 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        os.close(self.master)
+        os.close(self.slave)

@@ -84,6 +84,10 @@ def _v3(default, nonzero=False, lo=None, lo_open=False, floor=None):
     )
 
 
+def _bounded3(default, bound: float, unit: str):
+    return _Spec("vec3", default, _range(-bound, bound)[0], f"three numbers ({unit}), each in -{bound:g}..{bound:g}")
+
+
 def _s(default, *choices):
     return _Spec(
         "str", default, None, "one of " + ", ".join(repr(c) for c in choices) if choices else "a string", choices
@@ -115,6 +119,11 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
         "initial_omega_rad_s": _v3([0.3, 0.2, 0.1]),
         "initial_velocity_m_s": _v3([0.3, 0.2, 0.1]),
         "gravity_m_s2": _f(9.81, 0.0, 30.0, lo_open=True, floor=1.0),
+        # the payload's sensor (issue 16: towline payload-node's mounting): roll, pitch, yaw of its FRD axes in the
+        # payload's (z-y-x, as PX4's SENS_BOARD_ROT), and its position in the payload body frame from the body
+        # origin, m; the node's --mount-rpy-deg / --lever-arm-m override them
+        "sensor_mount_rpy_deg": _bounded3([0.0, 0.0, 0.0], 180.0, "degrees"),
+        "sensor_lever_arm_m": _bounded3([0.0, 0.0, 0.0], 100.0, "metres"),
     },
     "reference": {
         "step_time_s": _f(4.0, 0.0),
@@ -251,6 +260,8 @@ class PayloadSpec:
     initial_omega_rad_s: tuple[float, float, float]
     initial_velocity_m_s: tuple[float, float, float]
     gravity_m_s2: float
+    sensor_mount_rpy_deg: tuple[float, float, float]
+    sensor_lever_arm_m: tuple[float, float, float]
 
 
 @dataclass(frozen=True)

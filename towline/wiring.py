@@ -38,3 +38,27 @@ def vehicle_port(index: int, low_base: int = VEHICLE_PORT_BASE, high_base: int =
 def vehicle_sysid(index: int) -> int:
     """The MAVLink system id of vehicle ``index`` (0-based), its autopilot's and its agent's."""
     return index + 1
+
+
+# A serial link (a companion computer on a flight controller's TELEM port, the payload computer on its sensor pod):
+# ``serial://DEVICE:BAUD``, MAVSDK's form (its CliArg splits at the first ':' after the path and wants a path from
+# '/'), which the payload node's pymavlink link takes too.  The rates: the POSIX termios ones both transports set.
+SERIAL_BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000, 921600, 1000000, 1500000,
+                2000000, 3000000)  # fmt: skip
+SERIAL_EXAMPLE = "serial:///dev/ttyAMA0:921600"
+
+
+def parse_serial_url(url: str) -> tuple[str, int]:
+    """``serial://DEVICE:BAUD`` -> (DEVICE, BAUD); a ValueError saying what is wrong and what is allowed."""
+    rest = url[len("serial://") :] if url.startswith("serial://") else None
+    if rest is None:
+        raise ValueError(f"{url!r}: not a serial URL (e.g. {SERIAL_EXAMPLE})")
+    device, sep, baud = rest.rpartition(":")
+    if not sep or not device:
+        raise ValueError(f"{url!r}: needs a device and a baud rate, serial://DEVICE:BAUD (e.g. {SERIAL_EXAMPLE})")
+    if not device.startswith("/") or ":" in device:
+        raise ValueError(f"{url!r}: the device must be an absolute path without ':' (e.g. /dev/ttyACM0; a "
+                         "/dev/serial/by-path name has ':', use its /dev/tty* target)")  # fmt: skip
+    if not baud.isdigit() or int(baud) not in SERIAL_BAUDS:
+        raise ValueError(f"{url!r}: baud rate {baud!r} is not one of {', '.join(map(str, SERIAL_BAUDS))}")
+    return device, int(baud)
