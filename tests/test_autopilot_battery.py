@@ -49,3 +49,26 @@ def test_battery_drains_with_hover_power_and_fails_over_to_return_then_land(sim_
     client.take("SYS_STATUS")
     assert command(sim, client, R.MAV_CMD_REQUEST_MESSAGE, R.MAVLINK_MSG_ID_SYS_STATUS) == R.MAV_RESULT_ACCEPTED
     assert abs(client.take("SYS_STATUS")[-1].battery_remaining - 100 * ap.battery_remaining) <= 1
+
+
+def test_a_battery_failsafe_says_critical_in_the_heartbeat_until_a_commanded_mode_ends_it(sim_factory):  # noqa: F811
+    """PX4's HEARTBEAT stream: system_status MAV_STATE_CRITICAL while armed in a failsafe (vehicle_status.failsafe),
+    ACTIVE otherwise; a commanded mode change ends the failsafe's mode (the user's takeover).  What an agent reads
+    to tell the autopilot's own failsafe from a pilot's switch (agents.process.failsafe.PilotWatch)."""
+    sim, client = sim_factory()
+    ap = sim.ap
+    take_off(sim, client, 2.5)
+    client.take("HEARTBEAT")
+    sim.advance(1.2)
+    assert [m.system_status for m in client.take("HEARTBEAT")][-1] == R.MAV_STATE_ACTIVE
+    # a ground station shrinks the pack (PARAM_SET): the energy drawn so far is past BAT_EMERGEN_THR at once
+    client.send(R.MAVLink_param_set_message(ap.sysid, 1, b"BAT1_CAPACITY", 1.0, R.MAV_PARAM_TYPE_REAL32))
+    sim.advance(0.1)
+    assert ap.nav_state == "AUTO_LAND" and ap.armed  # COM_LOW_BAT_ACT 3 at the emergency level: Land
+    hb = client.take("HEARTBEAT")  # sent at once on the mode change, and at 1 Hz after
+    assert hb and all(m.system_status == R.MAV_STATE_CRITICAL for m in hb), [m.system_status for m in hb]
+    assert hb[0].custom_mode == 4 << 16 | 6 << 24  # the report that shows LAND says CRITICAL
+    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 4, 3) == R.MAV_RESULT_ACCEPTED  # a pilot: Hold
+    sim.advance(0.1)
+    hb = client.take("HEARTBEAT")
+    assert ap.nav_state == "AUTO_LOITER" and hb and hb[-1].system_status == R.MAV_STATE_ACTIVE

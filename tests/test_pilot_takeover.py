@@ -83,6 +83,34 @@ def test_a_disarmed_vehicle_is_not_watched():
     assert w.observe(31.0, "LAND", armed=True)
 
 
+def test_the_autopilots_failsafe_is_told_from_a_pilots_switch_by_the_report_that_shows_it():
+    """PX4 (mavlink's HEARTBEAT and CURRENT_MODE streams, Commander): in a failsafe the HEARTBEAT says
+    MAV_STATE_CRITICAL, and CURRENT_MODE's intended mode (the user's intention) stays the agent's while the
+    failsafe's mode replaces it; a pilot's switch changes the intention and leaves the state ACTIVE."""
+    cases = [  # (failsafe flag, intended mode) of the report that showed the new mode -> by the autopilot?
+        ((True, None), True),  # HEARTBEAT, system_status CRITICAL (battery failsafe: LAND)
+        ((False, None), False),  # HEARTBEAT, ACTIVE: a pilot's or a ground station's switch
+        ((False, "OFFBOARD"), True),  # CURRENT_MODE: the intention still the agent's mode
+        ((False, "POSCTL"), False),  # CURRENT_MODE: the intention is the new mode
+    ]
+    for (failsafe, intended), by_autopilot in cases:
+        w = PilotWatch()
+        w.commanded(0.0, "OFFBOARD")
+        assert not w.observe(0.1, "OFFBOARD")
+        assert not w.observe(1.0, "OFFBOARD", failsafe=True)  # the agent's own mode: nothing to tell
+        assert w.observe(2.0, "LAND" if by_autopilot else "POSCTL", failsafe=failsafe, intended=intended)
+        assert w.by_autopilot is by_autopilot, (failsafe, intended)
+        assert not w.observe(3.0, "POSCTL", failsafe=not failsafe)  # final: a later report changes nothing
+        assert w.by_autopilot is by_autopilot
+
+
+def test_an_autopilot_failsafe_is_an_end_from_outside_with_its_own_text():
+    text = ExitReason.AUTOPILOT_FAILSAFE.text("the vehicle left OFFBOARD for LAND")
+    assert text == "autopilot failsafe: the vehicle left OFFBOARD for LAND"
+    assert ExitReason.of(text) is ExitReason.AUTOPILOT_FAILSAFE
+    assert ExitReason.AUTOPILOT_FAILSAFE not in PLANNED and ExitReason.AUTOPILOT_FAILSAFE in FROM_OUTSIDE
+
+
 def test_pilot_took_over_is_an_end_from_outside_not_a_planned_one():
     text = ExitReason.PILOT_TOOK_OVER.text("the vehicle left OFFBOARD for HOLD")
     assert ExitReason.of(text) is ExitReason.PILOT_TOOK_OVER

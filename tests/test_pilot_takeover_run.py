@@ -37,11 +37,11 @@ HOLD = 4 << 16 | 3 << 24  # PX4's custom_mode for AUTO.LOITER (Hold)
 STOP_WITHIN_S = 0.1  # issue 16: the agent's commands stop within 0.1 s of the pilot's switch
 
 
-def gcs_switch(sysid: int, watch_s: float, prefix: list[str] = ()) -> dict:
+def gcs_switch(sysid: int, watch_s: float, prefix: list[str] = (), *extra: str) -> dict:
     """``tests/gcs_mode_switch.py`` for vehicle ``sysid`` (inside a namespace with ``prefix``): its JSON line."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     cmd = [*prefix, sys.executable, str(REPO / "tests" / "gcs_mode_switch.py"), "--sysid", str(sysid),
-           "--watch-s", str(watch_s)]  # fmt: skip
+           "--watch-s", str(watch_s), *extra]  # fmt: skip
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=watch_s + 40, env=env)
     assert p.returncode == 0, p.stderr[-2000:]
     return json.loads(p.stdout.strip().splitlines()[-1])
@@ -89,30 +89,40 @@ def tlog_after_switch(path: Path, sysid: int) -> dict:
     return {"t_switch": t_switch, "setpoints": setpoints, "modes": modes, "set_modes": set_modes}
 
 
-def test_a_pilots_mode_switch_on_the_embedded_autopilot(tmp_path: Path):
-    sc = load_scenario(SCENARIO, OVERRIDES, sitl=True)
-    lay = agent_layout(sc)
-    victim = int(lay.leader_rows[1])
-    out = tmp_path / "run"
+def run_with_gcs(scenario: str, overrides: list[str], duration_s: float, out: Path, at_s: float, sysid: int,
+                 watch_s: float, *gcs_args: str) -> tuple[dict, str, list, int]:  # fmt: skip
+    """A ``towline run`` on the embedded autopilot with ``tests/gcs_mode_switch.py`` acting on vehicle ``sysid`` at
+    mission time ``at_s``: (the ground station's JSON line, the run's output, the monitoring bus' STATUSTEXTs,
+    the run's exit code)."""
     texts: list = []
     stop = threading.Event()
     sock = bus_socket(MONITOR_PORT)
     listener = threading.Thread(target=bus_statustexts, args=(sock, stop, texts), daemon=True)
-    # 16 s after the switch: the followers' tone detector takes 3-6 s after a leader's loss on a quiet host
-    # (tests/test_faults_run.py); measured here under load 4.5-11.7 s (two runs, three followers each)
-    proc = start_run(SCENARIO, OVERRIDES, 28, out)
+    proc = start_run(scenario, overrides, duration_s, out)
     try:
         listener.start()
         start = wait_for_mission(proc, out)["mission_start_s"]
-        time.sleep(max(0.0, start + 12.0 - stream_time_from_bus()))  # mission t = 12 s (the step was at 4 s)
-        gcs = gcs_switch(vehicle_sysid(victim), watch_s=6.0)
+        time.sleep(max(0.0, start + at_s - stream_time_from_bus()))
+        gcs = gcs_switch(sysid, watch_s, (), *gcs_args)
         log, _ = proc.communicate(timeout=240)
     finally:
         stop.set()
         stop_run(proc)
         listener.join(2.0)
         sock.close()
-    assert proc.returncode == 0, log[-3000:]
+    return gcs, log, texts, proc.returncode
+
+
+def test_a_pilots_mode_switch_on_the_embedded_autopilot(tmp_path: Path):
+    sc = load_scenario(SCENARIO, OVERRIDES, sitl=True)
+    lay = agent_layout(sc)
+    victim = int(lay.leader_rows[1])
+    out = tmp_path / "run"
+    # 16 s after the switch: the followers' tone detector takes 3-6 s after a leader's loss on a quiet host
+    # (tests/test_faults_run.py); measured here under load 4.5-11.7 s (two runs, three followers each); the
+    # switch at mission t = 12 s (the step was at 4 s)
+    gcs, log, texts, code = run_with_gcs(SCENARIO, OVERRIDES, 28, out, 12.0, vehicle_sysid(victim), 6.0)
+    assert code == 0, log[-3000:]
     assert gcs["ack_result"] == 0, gcs  # MAV_RESULT_ACCEPTED
     a = json.loads((out / "agents" / f"uav_{victim:02d}.json").read_text())
     assert a["exit_reason"] == "pilot took over: the vehicle left OFFBOARD for HOLD", a["exit_reason"]
@@ -125,7 +135,7 @@ def test_a_pilots_mode_switch_on_the_embedded_autopilot(tmp_path: Path):
     # the agent never took offboard back: no mode command from anyone but the ground station after its switch
     assert all(src == 255 and p2 == 4.0 for _, src, _, p2 in tl["set_modes"]), tl["set_modes"]
     assert tl["modes"] and all(m == HOLD for m in tl["modes"]), tl["modes"]  # held to the end of the run
-    assert all(m == HOLD for _, m in gcs["modes"]) and len(gcs["modes"]) >= 4, gcs  # as the ground station saw it
+    assert all(m == HOLD for _, m, _ in gcs["modes"]) and len(gcs["modes"]) >= 4, gcs  # as the ground station saw it
     t = a["takeover"]  # the agent's own record, on the ground station's clock
     assert 0.0 < t["seen_wall_s"] - gcs["sent_monotonic_s"] < STOP_WITHIN_S, (t, gcs)
     assert t["last_setpoint_wall_s"] - gcs["sent_monotonic_s"] < STOP_WITHIN_S, (t, gcs)
@@ -142,6 +152,38 @@ def test_a_pilots_mode_switch_on_the_embedded_autopilot(tmp_path: Path):
             assert json.loads((out / "agents" / f"uav_{uav:02d}.json").read_text())["exit_reason"] == "mission complete"
     print("takeover (embedded): tlog last setpoint after the switch", max(late, default=None), "s; agent", t,
           "gcs sent", gcs["sent_monotonic_s"])  # fmt: skip
+
+
+LAND = 4 << 16 | 6 << 24  # PX4's custom_mode for AUTO.LAND
+
+
+def test_the_autopilots_battery_failsafe_is_not_a_pilot(tmp_path: Path):
+    """The embedded autopilot's battery failsafe (PX4's COM_LOW_BAT_ACT 3: Land at the emergency level) takes one
+    leader out of offboard: a ground station only sets the pack's capacity (PARAM_SET BAT1_CAPACITY 1 mAh: what
+    was drawn is past every threshold), the mode change is the autopilot's own.  Its agent stops as for a
+    pilot, but exits "autopilot failsafe" and says so on the monitoring bus (the HEARTBEAT that showed LAND said
+    MAV_STATE_CRITICAL: PX4's failsafe state)."""
+    sc = load_scenario("ch5_three_leaders_6dof", [], sitl=True)
+    victim = int(agent_layout(sc).leader_rows[1])
+    out = tmp_path / "run"
+    gcs, log, texts, code = run_with_gcs("ch5_three_leaders_6dof", [], 7, out, 3.0, vehicle_sysid(victim), 2.0,
+                                         "--param", "BAT1_CAPACITY=1")  # fmt: skip
+    assert code == 0, log[-3000:]
+    assert gcs["ack_result"] == 1.0, gcs  # PARAM_VALUE echoed the new capacity
+    assert gcs["modes"] and gcs["modes"][0][1:] == [LAND, mavlink_state("CRITICAL")], gcs  # at once, failsafe
+    a = json.loads((out / "agents" / f"uav_{victim:02d}.json").read_text())
+    assert a["exit_reason"] == "autopilot failsafe: the vehicle left OFFBOARD for LAND", a["exit_reason"]
+    assert a["takeover"]["by"] == "autopilot", a["takeover"]
+    assert 0.0 < a["takeover"]["seen_wall_s"] - gcs["sent_monotonic_s"] < STOP_WITHIN_S, (a["takeover"], gcs)
+    assert (vehicle_sysid(victim), 191, f"uav {victim}: autopilot failsafe (LAND)") in texts, texts
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sitl"]["agents_failed"] == [victim], s["sitl"]["agent_failures"]  # listed, as an end from outside
+
+
+def mavlink_state(name: str) -> int:
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    return getattr(mavlink2, f"MAV_STATE_{name}")
 
 
 @pytest.mark.px4
@@ -182,7 +224,7 @@ def test_a_pilots_mode_switch_on_px4(tmp_path: Path):
     t = a["takeover"]
     assert 0.0 < t["seen_wall_s"] - gcs["sent_monotonic_s"] < STOP_WITHIN_S, (t, gcs)
     assert t["last_setpoint_wall_s"] - gcs["sent_monotonic_s"] < STOP_WITHIN_S, (t, gcs)
-    assert len(gcs["modes"]) >= 4 and all(m == HOLD for _, m in gcs["modes"]), gcs  # PX4 stayed in Hold
+    assert len(gcs["modes"]) >= 4 and all(m == HOLD for _, m, _ in gcs["modes"]), gcs  # PX4 stayed in Hold
     s = json.loads((out / "summary.json").read_text())
     assert s["sitl"]["agents_failed"] == [victim], s["sitl"].get("agent_failures")
     assert proc.returncode == 0, log[-3000:]

@@ -28,6 +28,9 @@ class ExitReason(StrEnum):
     LANDING = "landing"  # "landing: <what went wrong>"
     LANDING_FAILED = "landing failed"  # "landing failed: not landed N s after the plan's end"
     PILOT_TOOK_OVER = "pilot took over"  # someone else switched the vehicle's mode: "pilot took over: POSCTL ..."
+    # the autopilot's own failsafe (battery, offboard or link loss) switched it: "autopilot failsafe: the vehicle
+    # left OFFBOARD for LAND" (agents.process.failsafe.PilotWatch: whose hand)
+    AUTOPILOT_FAILSAFE = "autopilot failsafe"
 
     def text(self, detail: str | None = None, sep: str = ": ") -> str:
         """What is written for this reason with ``detail`` (none: the value alone)."""
@@ -47,7 +50,9 @@ class ExitReason(StrEnum):
 
 
 PLANNED = frozenset({ExitReason.MISSION_COMPLETE, ExitReason.LANDED, ExitReason.LEADER_LOST})
-# Ends from outside the fleet's software: a pilot (or a ground station) took the vehicle.  Not planned, so the
-# run lists the agent, but like an agent killed from outside it is a fault the others' failsafes absorb (a
-# leader's tone stops: the followers hold), not a failure of the run.
-FROM_OUTSIDE = frozenset({ExitReason.PILOT_TOOK_OVER})
+# Ends from outside the fleet's software: a pilot (or a ground station) took the vehicle, or the autopilot's own
+# failsafe did (before the two were told apart both read "pilot took over").  Not planned, so the run lists the
+# agent, but like an agent killed from outside it is a fault the others' failsafes absorb (a leader's tone stops:
+# the followers hold), not a failure of the run.  (An offboard-loss failsafe that the agent's own stalled
+# setpoints caused is the agent's: its statistics' takeover.last_setpoint_wall_s against seen_wall_s says so.)
+FROM_OUTSIDE = frozenset({ExitReason.PILOT_TOOK_OVER, ExitReason.AUTOPILOT_FAILSAFE})

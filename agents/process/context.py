@@ -132,16 +132,19 @@ class AgentContext:
     def pilot_took_over(self) -> ExitReason | None:
         """None while the agent flies its vehicle; once someone else switched the vehicle's mode (``VehicleLink``
         watches it: ``agents.process.failsafe.PilotWatch``), the vehicle released, the takeover on the monitoring
-        bus and in the statistics (``stats.takeover``), and the exit."""
+        bus and in the statistics (``stats.takeover``), and the exit: "pilot took over", or "autopilot failsafe"
+        when the autopilot's own failsafe switched it."""
         v = self.vehicle
         if not v.taken_over:
             return None
         v.release()
         w = v.pilot
-        self.stats.takeover = {"from_mode": w.expected, "to_mode": w.taken, "seen_wall_s": w.taken_s,
-                               "exit_wall_s": time.monotonic(), "last_setpoint_wall_s": v.last_setpoint_s}  # fmt: skip
-        self.monitor.status(f"uav {self.uav}: {ExitReason.PILOT_TOOK_OVER.value} ({w.taken})")
-        return self.fail(ExitReason.PILOT_TOOK_OVER, f"the vehicle left {w.expected} for {w.taken}")
+        reason = ExitReason.AUTOPILOT_FAILSAFE if w.by_autopilot else ExitReason.PILOT_TOOK_OVER
+        self.stats.takeover = {"from_mode": w.expected, "to_mode": w.taken, "by": "autopilot" if w.by_autopilot
+                               else "pilot", "seen_wall_s": w.taken_s, "exit_wall_s": time.monotonic(),
+                               "last_setpoint_wall_s": v.last_setpoint_s}  # fmt: skip
+        self.monitor.status(f"uav {self.uav}: {reason.value} ({w.taken})")
+        return self.fail(reason, f"the vehicle left {w.expected} for {w.taken}")
 
     def fail(self, reason: ExitReason, detail: str | None = None, sep: str = ": ") -> ExitReason:
         """A phase failed for ``reason``: logged and in the statistics; the vehicle is handed to hold at exit."""

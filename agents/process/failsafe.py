@@ -119,7 +119,13 @@ class PilotWatch:
     ``MODE_CONFIRM_S`` after the agent's switch (the vehicle never showed it: it was switched away at once).
     Before the agent's first switch nothing is watched (a vehicle on the ground is in whatever mode its pilot
     left it); a disarmed vehicle is not watched (nothing flies).  A takeover is final: ``taken`` keeps the mode
-    the vehicle was switched to, and the agent never commands that vehicle again."""
+    the vehicle was switched to, and the agent never commands that vehicle again.
+
+    Whose hand (``by_autopilot``): the autopilot's own failsafe (battery, offboard or link loss) when the report
+    that showed the new mode says so -- PX4's HEARTBEAT ``system_status`` MAV_STATE_CRITICAL or worse (armed and
+    ``vehicle_status.failsafe``: mavlink's HEARTBEAT stream), or its CURRENT_MODE's ``intended_custom_mode``
+    still the agent's mode (the user's intention, ``nav_state_user_intention``, which a failsafe leaves alone
+    while it replaces ``nav_state``: Commander); a pilot's or a ground station's switch otherwise."""
 
     confirm_s: float = MODE_CONFIRM_S
     expected: str | None = None  # the mode the agent last switched the vehicle to (None: none yet)
@@ -127,14 +133,18 @@ class PilotWatch:
     confirmed: bool = False  # the vehicle has shown ``expected`` since
     taken: str | None = None  # the mode someone else switched the vehicle to, once declared
     taken_s: float | None = None  # when the takeover was declared (the caller's clock)
+    by_autopilot: bool = False  # the autopilot's own failsafe took it, not a pilot (see the class)
 
     def commanded(self, now_s: float, mode: str) -> None:
         """The agent switched the vehicle to ``mode`` at ``now_s`` (its command acknowledged)."""
         if self.taken is None:
             self.expected, self.since_s, self.confirmed = mode, now_s, False
 
-    def observe(self, now_s: float, mode: str, armed: bool = True) -> bool:
-        """The vehicle reports ``mode`` at ``now_s``; True the once a takeover is declared."""
+    def observe(self, now_s: float, mode: str, armed: bool = True, failsafe: bool = False,
+                intended: str | None = None) -> bool:  # fmt: skip
+        """The vehicle reports ``mode`` at ``now_s`` (``failsafe``: the report says the autopilot is in a failsafe;
+        ``intended``: the mode its user intends, where the report carries one); True the once a takeover is
+        declared."""
         if self.taken is not None or self.expected is None or not armed:
             return False
         if mode == self.expected:
@@ -142,5 +152,6 @@ class PilotWatch:
             return False
         if self.confirmed or now_s - self.since_s >= self.confirm_s:
             self.taken, self.taken_s = mode, now_s
+            self.by_autopilot = failsafe or intended == self.expected
             return True
         return False

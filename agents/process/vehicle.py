@@ -62,6 +62,9 @@ TRIMMED_STREAMS_HZ = {"set_rate_attitude_euler": -1.0, "set_rate_fixedwing_metri
 # The embedded autopilot has no CURRENT_MODE and sends a HEARTBEAT on every link at once when its mode changes.
 MODE_MESSAGES = ("HEARTBEAT", "CURRENT_MODE")
 CURRENT_MODE_INTERVAL_US = 20_000  # 50 Hz at most: a takeover seen within 20 ms of PX4's commander publishing it
+# HEARTBEAT.system_status of an armed autopilot in a failsafe (PX4: MAV_STATE_CRITICAL while vehicle_status.failsafe,
+# EMERGENCY in a failed landing, FLIGHT_TERMINATION): the mode it reports then is the failsafe's (PilotWatch)
+FAILSAFE_STATES = (5, 6, 8)  # MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY, MAV_STATE_FLIGHT_TERMINATION
 
 
 async def switch_offboard(call: Callable[[], Awaitable[None]], what: str, uav: int) -> bool:
@@ -117,19 +120,24 @@ class VehicleLink:
             return
         if msg.message_name == "CURRENT_MODE":
             self.current_mode_seen = True
+        failsafe, intended = False, None
         try:
             f = json.loads(msg.fields_json)
             custom = int(f["custom_mode"])
             if msg.message_name == "HEARTBEAT":
                 self._armed = bool(int(f["base_mode"]) & 128)  # MAV_MODE_FLAG_SAFETY_ARMED
+                failsafe = int(f["system_status"]) in FAILSAFE_STATES
+            elif int(f.get("intended_custom_mode", 0)):  # CURRENT_MODE; 0: the intention is not known
+                intended = px4_mode_name(int(f["intended_custom_mode"]))
         except (ValueError, KeyError, TypeError):
             return
         mode = px4_mode_name(custom)
         with self._pilot_lock:
-            took = self.pilot.observe(time.monotonic(), mode, self._armed)
+            took = self.pilot.observe(time.monotonic(), mode, self._armed, failsafe, intended)
         if took:
             self.taken_over = True
-            log.warning("uav %d: the vehicle left %s for %s: pilot took over", self.uav, self.pilot.expected, mode)
+            who = "the autopilot's failsafe" if self.pilot.by_autopilot else "pilot took over"
+            log.warning("uav %d: the vehicle left %s for %s: %s", self.uav, self.pilot.expected, mode, who)
 
     def release(self) -> None:
         """After a takeover: MAVSDK's offboard plugin destroyed, which ends its own 20 Hz resend of the last

@@ -239,6 +239,9 @@ class EmbeddedAutopilot(
         self.offboard_loss_events = 0
         self.last_setpoint_t: float | None = None
         self.last_failsafe_t: float | None = None
+        # a failsafe's mode holds (PX4's vehicle_status.failsafe: HEARTBEAT system_status CRITICAL while armed), until
+        # a commanded mode change or the disarm clears it (PX4's ClearCondition::OnModeChangeOrDisarm)
+        self.failsafe_active = False
         self.mode_changes: list[tuple[float, str]] = []
 
     # ------------------------------------------------------------------ lifecycle

@@ -62,6 +62,7 @@ class Manual:
         if not self._sticks_fresh():
             self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to this mode needs manual control (no RC)")
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        self.failsafe_active = False  # the user's mode change ends the failsafe's (PX4: user takeover)
         if self.nav_state != nav:
             self._set_nav(nav)
             s = self._state
@@ -74,6 +75,7 @@ class Manual:
             return
         act = int(self._params["NAV_RCL_ACT"])
         self.last_failsafe_t = self._t
+        self.failsafe_active = True
         self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: manual control lost")
         if act == 6 and self.armed:
             self._disarm("failsafe")

@@ -106,6 +106,7 @@ class FlightModes:
 
     def _disarm(self, reason: str) -> None:
         self.armed = False
+        self.failsafe_active = False
         self._took_off = False
         self._cmd = IDLE
         self._vel_int[:] = 0.0
@@ -117,6 +118,14 @@ class FlightModes:
         self._statustext(mavlink.MAV_SEVERITY_INFO, f"Disarmed by {reason}")
 
     def _request_mode(self, target: str) -> int:
+        """A mode commanded over a link (DO_SET_MODE / SET_MODE): accepted, it ends a failsafe's mode (PX4: the
+        user intention changed, the failsafe's OnModeChangeOrDisarm actions cleared)."""
+        result = self._commanded_mode(target)
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self.failsafe_active = False
+        return result
+
+    def _commanded_mode(self, target: str) -> int:
         if target == "OFFBOARD":
             if not self._offboard_signal():
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
@@ -208,6 +217,7 @@ class FlightModes:
         if self.nav_state == "OFFBOARD" and (self._setpoint is None or self._t - self._setpoint.t > P["COM_OF_LOSS_T"]):
             self.offboard_loss_events += 1
             self.last_failsafe_t = self._t
+            self.failsafe_active = True  # the disarm below clears it again
             act = int(P["COM_OBL_RC_ACT"])
             if act in (6, 7) and self.armed:
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, disarming")

@@ -193,7 +193,10 @@ class Telemetry:
         return int(self._t * 1000.0) & 0xFFFFFFFF
 
     def _msg_heartbeat(self):
-        status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        # PX4's HEARTBEAT stream: CRITICAL while armed in a failsafe (vehicle_status.failsafe)
+        status = mavlink.MAV_STATE_STANDBY
+        if self.armed:
+            status = mavlink.MAV_STATE_CRITICAL if self.failsafe_active else mavlink.MAV_STATE_ACTIVE
         return mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, self.base_mode, self.custom_mode, status, 3
         )
