@@ -27,7 +27,9 @@ rates over the last second, their ``time_usec`` strictly increasing and advancin
 estimator's status fresh with attitude, velocity and position valid and no GPS glitch or accelerometer error,
 the EKF origin known, every value finite -- and it stops, loudly (an error in the log, a STATUSTEXT on the
 stream, ``counters["stops"]``), the moment any of that fails, rather than send stale or invalid data; it starts
-again only after ``check_s`` of health."""
+again only after ``check_s`` of health.  A source whose link fails (a read raises: a serial cable pulled, a USB pod
+re-enumerating) stops the stream the same way; the node reopens it every ``REOPEN_S`` and goes through the gate
+again."""
 
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ import math
 import socket
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,6 +63,7 @@ ESTIMATOR_BAD = mavlink2.ESTIMATOR_GPS_GLITCH | mavlink2.ESTIMATOR_ACCEL_ERROR
 HIGHRES_IMU_FIELDS = 0x1FF  # accel, gyro, mag (x, y, z each)
 # ODOMETRY's twist frames taken: body axes (the contract's), or NED (PX4 v1.16: EKF2's velocity frame)
 ODOM_TWIST_FRAMES = (mavlink2.MAV_FRAME_BODY_FRD, mavlink2.MAV_FRAME_LOCAL_NED)
+REOPEN_S = 1.0  # a failed source link is reopened this often
 
 
 @dataclass(frozen=True)
@@ -225,8 +229,13 @@ class PayloadNode:
     (re)starts.  ``step`` handles one message; ``run`` loops until ``duration_s`` or a signal."""
 
     def __init__(self, source, sender: StreamSender, mounting: Mounting, origin: tuple[float, float, float],
-                 health: SourceHealth | None = None, check_s: float = 2.0):  # fmt: skip
+                 health: SourceHealth | None = None, check_s: float = 2.0,
+                 reopen: Callable[[], object] | None = None):  # fmt: skip
+        """``reopen``: a new connection to the source (``open_source``), tried every ``REOPEN_S`` once its link
+        failed (a serial cable pulled, a USB pod re-enumerated); without it the node stays stopped."""
         self.source, self.sender, self.mounting, self.origin = source, sender, mounting, origin
+        self.reopen = reopen
+        self._next_reopen_s = 0.0
         self.health = health or SourceHealth()
         self.check_s = check_s
         self.streaming = False
@@ -235,7 +244,8 @@ class PayloadNode:
         self.last_gyro: tuple[int, np.ndarray] | None = None  # (time_usec, body rate) for dOmega
         self.omega_dot = np.zeros(3)
         self.stops: list[dict] = []  # every stop: {"t_wall", "why"}
-        self.counters = {"source_messages": 0, "dropped_while_stopped": 0, "starts": 0, "stops": 0}
+        self.counters = {"source_messages": 0, "dropped_while_stopped": 0, "starts": 0, "stops": 0,
+                         "source_errors": 0, "reopens": 0}  # fmt: skip
         self._next_request_s = 0.0
         self._next_hb_s = 0.0
         self.waiting_for: list[str] = []  # while not streaming: what the gate still wants (logged every 5 s)
@@ -332,17 +342,57 @@ class PayloadNode:
             state = mavlink2.MAV_STATE_ACTIVE if self.streaming else mavlink2.MAV_STATE_CRITICAL
             self.sender.send(mavlink2.MAVLink_heartbeat_message(
                 mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, state, 3))  # fmt: skip
-        if now_s >= self._next_request_s:
+        if now_s >= self._next_request_s and self.source is not None:
             self._next_request_s = now_s + 2.0
             self.request_streams()
         self._gate(now_s)
+
+    # -- the source's link
+    def source_failed(self, now_s: float, error: Exception) -> None:
+        """The source's link failed (a read raised: pyserial's SerialException is an OSError): the stream stops
+        at once (the gate's fault), the link is closed, ``reopen`` tried from now on."""
+        self.counters["source_errors"] += 1
+        log.error("payload node: the source's link failed: %s", error)
+        self.health.fault = f"source link failed ({error})"
+        try:
+            self.source.close()
+        except OSError:
+            pass
+        self.source = None
+        self._next_reopen_s = now_s
+
+    def try_reopen(self, now_s: float) -> None:
+        """Once every ``REOPEN_S`` while the link is down: a new connection, or the reason it failed logged."""
+        if self.reopen is None or now_s < self._next_reopen_s:
+            return
+        self._next_reopen_s = now_s + REOPEN_S
+        try:
+            self.source = self.reopen()
+        except (ValueError, OSError) as e:  # open_source's ValueError: the device is not there (yet)
+            log.warning("payload node: reopening the source: %s", e)
+            return
+        self.counters["reopens"] += 1
+        self._next_request_s = now_s  # ask the (perhaps rebooted) source for its streams at once
+        log.warning("payload node: the source's link is open again; streaming after %.1f s of health", self.check_s)
+
+    def receive(self):
+        """The source's next message (0.05 s at most), or None; a failed link handed to ``source_failed``."""
+        if self.source is None:
+            self.try_reopen(time.monotonic())
+            time.sleep(0.05)
+            return None
+        try:
+            return self.source.recv_match(blocking=True, timeout=0.05)
+        except OSError as e:
+            self.source_failed(time.monotonic(), e)
+            return None
 
     def run(self, duration_s: float | None = None) -> dict:
         """Until ``duration_s`` (wall) or KeyboardInterrupt/SIGTERM (the caller's); returns the statistics."""
         t_end = None if duration_s is None else time.monotonic() + duration_s
         try:
             while t_end is None or time.monotonic() < t_end:
-                msg = self.source.recv_match(blocking=True, timeout=0.05)
+                msg = self.receive()
                 now = time.monotonic()
                 if msg is not None and msg.get_type() != "BAD_DATA":
                     self.step(msg, now)

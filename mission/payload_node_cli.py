@@ -95,7 +95,8 @@ def cmd_payload_node(args) -> int:
         raise ScenarioError("--source", "source", str(e)) from None
     origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
     node = PayloadNode(source, StreamSender(key, dests, multicast_ttl=args.multicast_ttl), mount, origin,
-                       SourceHealth(min_rate_fraction=args.min_rate_fraction), check_s=args.check_s)  # fmt: skip
+                       SourceHealth(min_rate_fraction=args.min_rate_fraction), check_s=args.check_s,
+                       reopen=lambda: open_source(args.source))  # fmt: skip
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     log.info("payload node: %s -> %s", args.source, ", ".join(f"{h}:{p}" for h, p in dests))
     try:

@@ -93,6 +93,9 @@ class PtyLink:
                 self.received[m.get_type()] = self.received.get(m.get_type(), 0) + 1
 
     def close(self) -> None:
+        """Both ends closed (the far end's reads then fail: a pulled cable); a second call does nothing."""
+        if self._stop.is_set():
+            return
         self._stop.set()
         self._thread.join(2.0)
         os.close(self.master)

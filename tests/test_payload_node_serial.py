@@ -31,6 +31,7 @@ from towline.wiring import parse_serial_url
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO = "ch5_three_leaders_6dof"
+REBOOTED_USEC0 = 60_000_000  # the second pod's clock at its start, us (the first's starts at 1 s)
 # a mounting with every part non-trivial: turned about all three axes, off the body origin on all three
 MOUNT = ("payload.sensor_mount_rpy_deg=[-30.0, 15.0, 120.0]", "payload.sensor_lever_arm_m=[-0.25, 0.4, 0.15]")
 
@@ -78,35 +79,71 @@ def test_the_mounting_comes_from_the_scenario_and_each_flag_overrides_its_part()
 def test_the_node_streams_the_payloads_truth_from_a_pod_on_a_serial_line_mounted_as_the_scenario_says(tmp_path):
     """The pod writes what its sensor, mounted as the scenario's keys say, reads of a known rigid motion
     (``PodSource``: the forward model); the node, told nothing but ``--scenario ... --set`` those keys and
-    ``--source serial://PTY:921600``, must give the payload body origin's motion back: the mounting undone."""
+    ``--source serial://DEVICE:921600``, must give the payload body origin's motion back: the mounting undone.
+    DEVICE is a symbolic link to the pseudo-terminal, as udev names a USB pod: the cable pulled (the terminal
+    closed), the stream stops at once, loudly; plugged again (a new terminal behind the same name, a pod that
+    rebooted: its clock starts again), the node reopens it and streams again after its check."""
     key, key_file = _key(tmp_path)
     sc = load_scenario(SCENARIO, list(MOUNT), True)
     m = Mounting.from_rpy_deg(sc.payload.sensor_mount_rpy_deg, sc.payload.sensor_lever_arm_m)
     dst = free_udp_port()
-    link = PtyLink()
+    device = tmp_path / "ttyPOD"
+    first = PtyLink()
+    device.symlink_to(first.device)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     sets = [a for s in MOUNT for a in ("--set", s)]
     node = subprocess.Popen([sys.executable, "-m", "mission.cli", "payload-node", "--scenario", SCENARIO, *sets,
-                             "--source", f"serial://{link.device}:921600", "--key", str(key_file), "--dest",
-                             f"127.0.0.1:{dst}", "--check-s", "1", "--duration", "6", "--stats",
+                             "--source", f"serial://{device}:921600", "--key", str(key_file), "--dest",
+                             f"127.0.0.1:{dst}", "--check-s", "1", "--duration", "9", "--stats",
                              str(tmp_path / "node.json")], stdout=subprocess.DEVNULL,
                             stderr=open(tmp_path / "node.log", "w"), env=env)  # fmt: skip
+    second = None
     try:
         deadline = time.monotonic() + 20
-        while not link.received.get("COMMAND_LONG"):  # the node has the line open: its stream requests arrive
+        while not first.received.get("COMMAND_LONG"):  # the node has the line open: its stream requests arrive
             assert node.poll() is None and time.monotonic() < deadline, (tmp_path / "node.log").read_text()[-2000:]
             time.sleep(0.05)
-        with PayloadStreamReceiver(key, port=dst) as rx, PodSource(None, m, _origin(), link=_Keep(link)) as pod:
-            got = _listen(rx, time.monotonic() + 3.5)
-            node.wait(20)
+        with PayloadStreamReceiver(key, port=dst) as rx:
+            with PodSource(None, m, _origin(), link=_Keep(first)) as pod:
+                got = _listen(rx, time.monotonic() + 3.5)
+            t_pulled = time.monotonic()
+            first.close()  # the cable pulled
+            second = PtyLink()
+            os.replace(_symlink(tmp_path / "ttyPOD.new", second.device), device)  # plugged again, same name
+            pod2 = PodSource(None, m, _origin(), link=_Keep(second))
+            pod2.usec0 = REBOOTED_USEC0  # another clock: its samples told from the first pod's still queued
+            with pod2:
+                again = _listen(rx, time.monotonic() + 4.0)
+                node.wait(20)
     finally:
-        link.close()
+        first.close()
+        if second is not None:
+            second.close()
     stats = json.loads((tmp_path / "node.json").read_text())
-    assert stats["counters"]["starts"] == 1 and stats["counters"]["stops"] == 0, stats
+    c = stats["counters"]
+    assert (c["starts"], c["stops"], c["source_errors"], c["reopens"]) == (2, 1, 1, 1), stats
+    assert "source link failed" in stats["stops"][0]["why"], stats["stops"]
     assert rx.rejected == 0, rx.counters
     # ~1.5 s of stream (the gate: a 1 s rate window, then 1 s of health): at 50 / 250 Hz ~75 poses, ~375 samples
     assert len(got["odom"]) > 50 and len(got["imu"]) > 250, (len(got["odom"]), len(got["imu"]))
-    for s in got["odom"]:  # the payload body origin's truth at the sample's time, as in test_payload_node
+    _is_the_truth(got, pod)
+    # the pull: the stream stopped at once (the node's CLOCK_MONOTONIC, this process's clock too)
+    assert 0.0 <= stats["stops"][0]["t_wall"] - t_pulled < 0.1, (stats["stops"], t_pulled)
+    again = {k: [x for x in v if x.time_usec >= REBOOTED_USEC0] for k, v in again.items()}
+    assert len(again["odom"]) > 25, len(again["odom"])  # streaming again, from the plugged-in pod
+    _is_the_truth(again, pod2)
+    # the identity is not a trivial one: the sensor's own pose is ~0.5 m and 120+ deg from the body origin's
+    assert np.linalg.norm(m.lever_arm_m) > 0.4 and rotation_angle_rad(m.R_BS) > 2.0
+
+
+def _symlink(path: Path, target: str) -> Path:
+    path.symlink_to(target)
+    return path
+
+
+def _is_the_truth(got: dict, pod: PodSource) -> None:
+    """Every pose and IMU sample the agents' receiver took is the payload body origin's truth at its time."""
+    for s in got["odom"]:  # as in test_payload_node
         R_NB, p = pod.truth_at_usec(s.time_usec)
         np.testing.assert_allclose(s.position_m, p, atol=1e-4)  # float32 of metres: ~1e-6 m
         assert rotation_angle_rad(R_NB.T @ s.R) < 1e-5  # float32 quaternion
@@ -116,8 +153,6 @@ def test_the_node_streams_the_payloads_truth_from_a_pod_on_a_serial_line_mounted
         R_NB, _ = pod.truth_at_usec(s.time_usec)
         np.testing.assert_allclose(s.accel_m_s2, R_NB.T @ [0.0, 0.0, -9.81], atol=1e-3)  # float32 + dOmega
         np.testing.assert_allclose(s.gyro_rad_s, Motion.omega_B, atol=1e-5)
-    # the identity is not a trivial one: the sensor's own pose is ~0.5 m and 120+ deg from the body origin's
-    assert np.linalg.norm(m.lever_arm_m) > 0.4 and rotation_angle_rad(m.R_BS) > 2.0
 
 
 class _Keep:
