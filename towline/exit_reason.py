@@ -54,5 +54,5 @@ PLANNED = frozenset({ExitReason.MISSION_COMPLETE, ExitReason.LANDED, ExitReason.
 # failsafe did (before the two were told apart both read "pilot took over").  Not planned, so the run lists the
 # agent, but like an agent killed from outside it is a fault the others' failsafes absorb (a leader's tone stops:
 # the followers hold), not a failure of the run.  (An offboard-loss failsafe that the agent's own stalled
-# setpoints caused is the agent's: its statistics' takeover.last_setpoint_wall_s against seen_wall_s says so.)
+# setpoints caused is the agent's: its statistics' setpoint_rate_hz_min near 0 says so.)
 FROM_OUTSIDE = frozenset({ExitReason.PILOT_TOOK_OVER, ExitReason.AUTOPILOT_FAILSAFE})
