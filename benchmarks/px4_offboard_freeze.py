@@ -6,10 +6,10 @@ PX4's CURRENT_MODE keeps the user's intended mode, OFFBOARD, and its HEARTBEAT s
 
     sudo python benchmarks/px4_offboard_freeze.py [--px4 ../shared/px4-sitl-v1.16.0] [--out /tmp/freeze]
 
-Prints the frozen agent's exit reason, whose hand it read, when it saw the mode change after the freeze began
-(CLOCK_MONOTONIC; its MAVSDK reads PX4's queued reports once it runs again) and its ``setpoint_rate_hz_min`` (0:
-the agent's own stall, which its statistics show beside the autopilot's failsafe).
-Runs in a network namespace of its own (needs root and ``ip``), ~2.5 min on two cores."""
+Prints the frozen agent's exit reason, whose hand it read and from which report (HEARTBEAT or CURRENT_MODE), when
+it saw the mode change after the freeze began (CLOCK_MONOTONIC; its MAVSDK reads PX4's queued reports once it runs
+again) and its ``setpoint_rate_hz_min`` (0: the agent's own stall, which its statistics show beside the autopilot's
+failsafe).  Runs in a network namespace of its own (needs root and ``ip``), ~1.5 min on two cores."""
 
 from __future__ import annotations
 
@@ -82,7 +82,7 @@ def main() -> None:
             stop_run(proc)
     a = json.loads((out / "agents" / f"uav_{args.uav:02d}.json").read_text())
     t = a.get("takeover") or {}
-    print(json.dumps({"exit_reason": a["exit_reason"], "by": t.get("by"),
+    print(json.dumps({"exit_reason": a["exit_reason"], "by": t.get("by"), "report": t.get("report"),
                       "seen_after_freeze_s": None if not t else round(t["seen_wall_s"] - frozen_at, 3),
                       "setpoint_rate_hz_min": a.get("setpoint_rate_hz_min")}))  # fmt: skip
 

@@ -173,7 +173,7 @@ def test_the_autopilots_battery_failsafe_is_not_a_pilot(tmp_path: Path):
     assert gcs["modes"] and gcs["modes"][0][1:] == [LAND, mavlink_state("CRITICAL")], gcs  # at once, failsafe
     a = json.loads((out / "agents" / f"uav_{victim:02d}.json").read_text())
     assert a["exit_reason"] == "autopilot failsafe: the vehicle left OFFBOARD for LAND", a["exit_reason"]
-    assert a["takeover"]["by"] == "autopilot", a["takeover"]
+    assert a["takeover"]["by"] == "autopilot" and a["takeover"]["report"] == "HEARTBEAT", a["takeover"]
     assert 0.0 < a["takeover"]["seen_wall_s"] - gcs["sent_monotonic_s"] < STOP_WITHIN_S, (a["takeover"], gcs)
     assert (vehicle_sysid(victim), 191, f"uav {victim}: autopilot failsafe (LAND)") in texts, texts
     s = json.loads((out / "summary.json").read_text())

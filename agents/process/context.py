@@ -141,7 +141,8 @@ class AgentContext:
         w = v.pilot
         reason = ExitReason.AUTOPILOT_FAILSAFE if w.by_autopilot else ExitReason.PILOT_TOOK_OVER
         self.stats.takeover = {"from_mode": w.expected, "to_mode": w.taken, "by": "autopilot" if w.by_autopilot
-                               else "pilot", "seen_wall_s": w.taken_s, "exit_wall_s": time.monotonic(),
+                               else "pilot", "report": v.takeover_report, "seen_wall_s": w.taken_s,
+                               "exit_wall_s": time.monotonic(),
                                "last_setpoint_wall_s": v.last_setpoint_s}  # fmt: skip
         self.monitor.status(f"uav {self.uav}: {reason.value} ({w.taken})")
         return self.fail(reason, f"the vehicle left {w.expected} for {w.taken}")

@@ -110,6 +110,7 @@ class VehicleLink:
         self.last_setpoint_s: float | None = None  # time.monotonic() of the last setpoint sent
         self.current_mode_seen = False  # the autopilot sends CURRENT_MODE (PX4 v1.15 on, 0.5 Hz by default)
         self.taken_over = False  # set once, on MAVSDK's callback thread: no setpoint or switch goes out after it
+        self.takeover_report: str | None = None  # the message that showed it (HEARTBEAT or CURRENT_MODE)
 
     # -- the pilot's takeover
     def _on_mode(self, msg, _ud=None) -> None:
@@ -136,6 +137,7 @@ class VehicleLink:
             took = self.pilot.observe(time.monotonic(), mode, self._armed, failsafe, intended)
         if took:
             self.taken_over = True
+            self.takeover_report = msg.message_name
             who = "the autopilot's failsafe" if self.pilot.by_autopilot else "pilot took over"
             log.warning("uav %d: the vehicle left %s for %s: %s", self.uav, self.pilot.expected, mode, who)
 
