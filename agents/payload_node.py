@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from towline.attitude import dcm_to_quat, quat_to_dcm
+from towline.attitude import dcm_to_quat, quat_to_dcm, rpy_deg_to_dcm
 from towline.geo import ned_from_geodetic
 from towline.mavlink_signing import TIMESTAMP_MAX, signing_mavlink, unix_to_signing_timestamp
 from towline.wiring import parse_serial_url
@@ -77,12 +77,8 @@ class Mounting:
     @classmethod
     def from_rpy_deg(cls, roll_pitch_yaw_deg, lever_arm_m) -> Mounting:
         """``R_BS`` from the sensor's roll, pitch, yaw in the payload frame (deg, z-y-x: R = Rz(yaw) Ry(pitch)
-        Rx(roll), as PX4's SENS_BOARD_ROT angles)."""
-        r, p, y = (math.radians(float(a)) for a in roll_pitch_yaw_deg)
-        cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-        R = np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                      [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                      [-sp, cp * sr, cp * cr]])  # fmt: skip
+        Rx(roll), as PX4's SENS_BOARD_ROT angles: ``towline.attitude.rpy_deg_to_dcm``)."""
+        R = rpy_deg_to_dcm(roll_pitch_yaw_deg)
         return cls(R, np.asarray(lever_arm_m, dtype=float).reshape(3))
 
 

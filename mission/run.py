@@ -424,6 +424,15 @@ class _Progress:
                 sitl["payload_node"] = {"error": f"{type(exc).__name__}: {exc}"}
 
 
+def _params_args(opts: RunOptions, topo) -> list[str]:
+    """What each agent checks of its PX4 before arming (agents.process.params): on loopback everything the
+    launcher wrote (the law set and the SITL rig's), in the field rehearsal the law set, as on a real vehicle;
+    the embedded autopilot has few of PX4's parameters: nothing."""
+    if opts.autopilot != "px4":
+        return ["--params", "off"]
+    return ["--params", "check", "--params-profile", "field" if topo.name == "field" else "sitl"]
+
+
 def _run(sc: Scenario, opts: RunOptions, topo) -> dict:
     out = opts.out
     key_path, gcs_key_path = _prepare_out(sc, opts)
@@ -535,8 +544,7 @@ def _start_processes(sc: Scenario, opts: RunOptions, children: Children, logger:
             py + ["agent", "--scenario", opts.scenario_arg, *sets, "--uav", str(i), "--key", str(key_path),
                   "--mission-file", str(mission_file), "--ready-file", str(out / "agents" / f"uav_{i:02d}.ready"),
                   "--stats", str(out / "agents" / f"uav_{i:02d}.json"), *command, *agent_faults,
-                  "--params", "check" if opts.autopilot == "px4" else "off",  # embedded: few of PX4's params
-                  *topo.agent_args(i)],
+                  *_params_args(opts, topo), *topo.agent_args(i)],
             nice=AGENT_NICE, on=topo.prefix(f"drone{i}"),
         )  # fmt: skip
 

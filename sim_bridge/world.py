@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from sim_bridge.physics import rigid_body, towing
 from sim_bridge.server_options import JSBSIM_DT_S, ServerOptions
 from sim_bridge.vehicles import PointVehicle, VehicleState
-from towline.attitude import quat_to_dcm
+from towline.attitude import dcm_to_quat, quat_to_dcm, rpy_deg_to_dcm
 from towline.cables import hover_attachment_forces, mu_for_cable_angle
 from towline.payload import E3, PayloadModel, disc_attachment_points, rim_points
 from towline.scenario import Scenario
@@ -177,11 +177,22 @@ class World:
         return towing.cable_forces_elastic(self.spec, x[:4], x[4:7], x[7:10], x[10:13], pos, vel)
 
     def payload_state(self) -> VehicleState:
-        """The payload's CoG as a body a PX4 sensor pod there feels (``sim_bridge.px4_hil``, the field
-        rehearsal's pod): position, velocity, last step's acceleration (world NED), attitude, body rates."""
+        """What a PX4 sensor pod on the payload feels (``sim_bridge.px4_hil``, the field rehearsal's pod), mounted
+        as the scenario says (``payload.sensor_mount_rpy_deg``: its FRD axes in the payload's, R_BS;
+        ``payload.sensor_lever_arm_m``: its place r from the payload's body origin, body axes), the inverse of
+        what ``towline payload-node`` undoes: R_NS = R_NB R_BS, p_S = p + R_NB r, v_S = v + R_NB (w x r),
+        a_S = a + R_NB (dw x r + w x (w x r)), w_S = R_BS^T w (``sim_bridge.px4_hil`` differentiates the
+        velocity for its accelerometer; a_S is its first sample's)."""
         x = self.payload_x
-        return VehicleState(x[4:7].copy(), x[10:13].copy(), x[:4].copy(), x[7:10].copy(), self.accel[3:].copy(),
-                            landed=bool(x[6] > -self._contact_reach_m))  # fmt: skip
+        R_NB = quat_to_dcm(x[:4])
+        R_BS = rpy_deg_to_dcm(self.sc.payload.sensor_mount_rpy_deg)
+        r = np.asarray(self.sc.payload.sensor_lever_arm_m, dtype=float)
+        w, dw = x[7:10], self.accel[:3]
+        return VehicleState(
+            x[4:7] + R_NB @ r, x[10:13] + R_NB @ np.cross(w, r), dcm_to_quat(R_NB @ R_BS), R_BS.T @ w,
+            self.accel[3:] + R_NB @ (np.cross(dw, r) + np.cross(w, np.cross(w, r))),
+            landed=bool(x[6] > -self._contact_reach_m),
+        )  # fmt: skip
 
     def step_payload(self, f_pay: Array, winch_force: Array) -> None:
         """One RK4 step of the payload under its cables' forces ``f_pay`` (n, 3) at the attachment points, the

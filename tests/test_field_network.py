@@ -125,3 +125,44 @@ def test_towline_run_field_needs_px4(tmp_path):
     assert p.returncode == 2, p.stderr[-2000:]
     assert "--topology" in p.stderr and "--autopilot px4" in p.stderr, p.stderr[-2000:]
     assert not (tmp_path / "r").exists()  # refused before anything was made
+
+
+def test_the_pods_mounted_sensor_is_what_the_payload_node_undoes():
+    """The server's pod feed (``World.payload_state``: the payload's motion as a sensor mounted at the scenario's
+    rotation and lever arm feels it) and the node's inverse (``agents.payload_node``) are two implementations of
+    one rigid-body identity: the node must give back the payload's own pose, twist and specific force.  1e-9:
+    both are exact formulas in float64 on values of order 1-10."""
+    import numpy as np
+
+    from agents.payload_node import Mounting, imu_to_payload, odometry_to_payload
+    from mission.catalog import load_scenario
+    from sim_bridge.server_options import ServerOptions
+    from sim_bridge.world import World
+    from towline.attitude import dcm_to_quat, quat_to_dcm, so3_exp
+
+    mount, arm = (-30.0, 15.0, 120.0), (0.31, -0.22, 0.12)
+    sc = load_scenario("ch5_three_leaders_6dof", [f"payload.sensor_mount_rpy_deg={list(mount)}",
+                                                  f"payload.sensor_lever_arm_m={list(arm)}"], sitl=True)  # fmt: skip
+    world = World(sc, ServerOptions(vehicle="jsbsim", autopilot="px4", payload_pod=True), {})
+    R_NB = so3_exp(np.array([0.4, -0.3, 1.1]))
+    w, dw = np.array([0.3, -0.5, 0.8]), np.array([1.5, 0.7, -2.0])
+    v, a = np.array([1.0, -2.0, 0.5]), np.array([0.6, 0.2, -1.3])
+    world.payload_x = np.concatenate([dcm_to_quat(R_NB), [2.0, 1.0, -4.0], w, v])
+    world.accel = np.concatenate([dw, a])
+    s = world.payload_state()
+    m = Mounting.from_rpy_deg(mount, arm)
+    p_O, q_O, v_B, w_B = odometry_to_payload(m, np.zeros(3), s.position_m, s.quat_wxyz, s.velocity_m_s,
+                                             s.omega_rad_s, velocity_in_body=False)  # fmt: skip
+    g = np.array([0.0, 0.0, sc.payload.gravity_m_s2])
+    f_S = quat_to_dcm(s.quat_wxyz).T @ (s.accel_m_s2 - g)
+    f_B, w_B2, _ = imu_to_payload(m, f_S, s.omega_rad_s, np.zeros(3), dw)
+    np.testing.assert_allclose(p_O, [2.0, 1.0, -4.0], atol=1e-9)
+    np.testing.assert_allclose(quat_to_dcm(q_O), R_NB, atol=1e-9)
+    np.testing.assert_allclose(v_B, R_NB.T @ v, atol=1e-9)
+    np.testing.assert_allclose(w_B, w, atol=1e-9)
+    np.testing.assert_allclose(w_B2, w, atol=1e-9)
+    np.testing.assert_allclose(f_B, R_NB.T @ (a - g), atol=1e-9)
+    # and a mounting the node does not know is seen: the identity fails by the lever arm's effect
+    p_wrong, *_ = odometry_to_payload(Mounting(), np.zeros(3), s.position_m, s.quat_wxyz, s.velocity_m_s,
+                                      s.omega_rad_s, velocity_in_body=False)  # fmt: skip
+    assert np.linalg.norm(p_wrong - [2.0, 1.0, -4.0]) > 0.3

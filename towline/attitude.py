@@ -365,3 +365,13 @@ def _dcm_to_mrp_rows(R, out):
         out[m, 0] = q1 / (1.0 + q0)
         out[m, 1] = q2 / (1.0 + q0)
         out[m, 2] = q3 / (1.0 + q0)
+
+
+def rpy_deg_to_dcm(roll_pitch_yaw_deg) -> Mat3:
+    """The rotation of roll, pitch, yaw (deg, z-y-x: R = Rz(yaw) Ry(pitch) Rx(roll), as PX4's SENS_BOARD_ROT
+    angles): a sensor's FRD axes in its carrier's, mapping sensor vectors to carrier ones."""
+    r, p, y = (math.radians(float(a)) for a in roll_pitch_yaw_deg)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])  # fmt: skip
