@@ -25,7 +25,8 @@ The gate (``SourceHealth``, pure: the caller passes the times): the stream start
 been healthy for ``check_s`` -- HIGHRES_IMU and ODOMETRY arriving at no less than ``min_rate_fraction`` of their
 rates over the last second, their ``time_usec`` strictly increasing and advancing with the wall clock, the
 estimator's status fresh with attitude, velocity and position valid and no GPS glitch or accelerometer error,
-the EKF origin known, every value finite -- and it stops, loudly (an error in the log, a STATUSTEXT on the
+the EKF origin known, every value finite, the pod's parameters read and none of POD_PARAM_RULES' bits set
+(a PX4 pod's EKF2 with them drifts once carried) -- and it stops, loudly (an error in the log, a STATUSTEXT on the
 stream, ``counters["stops"]``), the moment any of that fails, rather than send stale or invalid data; it starts
 again only after ``check_s`` of health.  A source whose link fails (a read raises: a serial cable pulled, a USB pod
 re-enumerating) stops the stream the same way; the node reopens it every ``REOPEN_S`` and goes through the gate
@@ -36,6 +37,7 @@ from __future__ import annotations
 import logging
 import math
 import socket
+import struct
 import time
 from collections import deque
 from collections.abc import Callable
@@ -61,6 +63,21 @@ ESTIMATOR_NEEDED = (mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HO
 # on the ground with EKF2 fusing HIL_GPS)
 ESTIMATOR_BAD = mavlink2.ESTIMATOR_GPS_GLITCH | mavlink2.ESTIMATOR_ACCEL_ERROR
 HIGHRES_IMU_FIELDS = 0x1FF  # accel, gyro, mag (x, y, z each)
+# A PX4 pod never arms, so PX4 thinks it landed for the whole flight, and "at rest" whenever it turns slower
+# than 3 deg/s for a second; two of EKF2's on-ground behaviours then corrupt a carried payload's estimate
+# (measured in the field rehearsal, docs/field-deployment.md section 1).  Each: the bits that must be clear, why.
+POD_PARAM_RULES = {
+    "EKF2_GPS_CHECK": (
+        0b1111 << 5,
+        "bits 5-8 (the on-ground GNSS drift checks) must be clear: they fail as the "
+        "payload is lifted and EKF2 stops fusing GNSS (543: PX4 v1.16's 1023 without them)",
+    ),
+    "EKF2_IMU_CTRL": (
+        0b1,
+        "bit 0 (gyro bias) must be clear: 'at rest', EKF2 learns a slowly turning payload as "
+        "gyro bias and the attitude drifts with it (6: accel bias and gravity vector)",
+    ),
+}
 # ODOMETRY's twist frames taken: body axes (the contract's), or NED (PX4 v1.16: EKF2's velocity frame)
 ODOM_TWIST_FRAMES = (mavlink2.MAV_FRAME_BODY_FRD, mavlink2.MAV_FRAME_LOCAL_NED)
 REOPEN_S = 1.0  # a failed source link is reopened this often
@@ -80,6 +97,14 @@ class Mounting:
         Rx(roll), as PX4's SENS_BOARD_ROT angles: ``towline.attitude.rpy_deg_to_dcm``)."""
         R = rpy_deg_to_dcm(roll_pitch_yaw_deg)
         return cls(R, np.asarray(lever_arm_m, dtype=float).reshape(3))
+
+
+def param_int(value: float, param_type: int) -> int:
+    """An integer parameter as PARAM_VALUE carries it: PX4 sends an INT32's bits in the float (bytewise
+    encoding); other autopilots its value as a float (C cast)."""
+    if param_type == mavlink2.MAV_PARAM_TYPE_INT32:
+        return struct.unpack("<i", struct.pack("<f", value))[0]
+    return int(round(value))
 
 
 def imu_to_payload(m: Mounting, accel_S, gyro_S, mag_S, omega_dot_B) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -137,11 +162,14 @@ class SourceHealth:
 
     def __init__(self, imu_rate_hz: float = IMU_RATE_HZ, odom_rate_hz: float = ODOM_RATE_HZ,
                  min_rate_fraction: float = 0.8, status_timeout_s: float = 1.0,
-                 clock_tolerance: float = 0.2, silence_s: float = 0.25):  # fmt: skip
+                 clock_tolerance: float = 0.2, silence_s: float = 0.25, pod_params: bool = False):  # fmt: skip
         self.min_hz = {"HIGHRES_IMU": min_rate_fraction * imu_rate_hz, "ODOMETRY": min_rate_fraction * odom_rate_hz}
         self.status_timeout_s = status_timeout_s
         self.clock_tolerance = clock_tolerance
         self.silence_s = silence_s
+        # POD_PARAM_RULES' names -> the pod's value (None: not read yet); empty: not checked (towline payload-node
+        # checks them unless --pod-params off)
+        self.pod_params: dict[str, int | None] = dict.fromkeys(POD_PARAM_RULES) if pod_params else {}
         self.arrivals: dict[str, deque] = {k: deque() for k in self.min_hz}  # (wall arrival, time_usec)
         self.last_usec: dict[str, int] = {}
         self.clock: dict[str, tuple[float, int]] = {}  # type -> (wall, usec) a second or more ago
@@ -190,6 +218,11 @@ class SourceHealth:
                 out.append(f"estimator not valid (ESTIMATOR_STATUS.flags 0x{flags:x})")
         if not self.origin_known:
             out.append("no EKF origin (GPS_GLOBAL_ORIGIN)")
+        for name, value in self.pod_params.items():
+            if value is None:
+                out.append(f"pod parameter {name} not read yet")
+            elif value & POD_PARAM_RULES[name][0]:
+                out.append(f"pod parameter {name} = {value}: {POD_PARAM_RULES[name][1]}")
         if self.fault is not None:
             out.append(self.fault)
         return out
@@ -264,6 +297,9 @@ class PayloadNode:
             s.mav.command_long_send(t, 1, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, 1e6 / hz, 0, 0, 0, 0, 0)
         if self.ekf_origin_m is None:
             s.mav.command_long_send(t, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0, 49, 0, 0, 0, 0, 0, 0)
+        for name, value in self.health.pod_params.items():
+            if value is None:
+                s.mav.param_request_read_send(t, 1, name.encode(), -1)
 
     def step(self, msg, now_s: float) -> None:
         """One message from the source at wall time ``now_s``."""
@@ -289,6 +325,8 @@ class PayloadNode:
                 self._send_odometry(msg)
         elif kind == "ESTIMATOR_STATUS":
             h.estimator(now_s, msg.flags)
+        elif kind == "PARAM_VALUE" and msg.param_id in h.pod_params:
+            h.pod_params[msg.param_id] = param_int(msg.param_value, msg.param_type)
         elif kind == "GPS_GLOBAL_ORIGIN":
             o = ned_from_geodetic(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, self.origin)
             if self.ekf_origin_m is not None and np.linalg.norm(o - self.ekf_origin_m) > 0.01:
@@ -348,7 +386,8 @@ class PayloadNode:
             self.sender.send(mavlink2.MAVLink_heartbeat_message(
                 mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, state, 3))  # fmt: skip
         if now_s >= self._next_request_s and self.source is not None:
-            self._next_request_s = now_s + 2.0
+            unread = any(v is None for v in self.health.pod_params.values())
+            self._next_request_s = now_s + (0.5 if unread else 2.0)  # parameters: asked again soon until read
             self.request_streams()
         self._gate(now_s)
 
@@ -378,6 +417,7 @@ class PayloadNode:
             return
         self.counters["reopens"] += 1
         self._next_request_s = now_s  # ask the (perhaps rebooted) source for its streams at once
+        self.health.pod_params = dict.fromkeys(self.health.pod_params)  # and its parameters again
         log.warning("payload node: the source's link is open again; streaming after %.1f s of health", self.check_s)
 
     def receive(self):

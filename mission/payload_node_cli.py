@@ -68,6 +68,13 @@ def add_parser(sub) -> None:
         help="the source's clock must run at 1 +- F s per wall second (default 0.2; a SITL pod on a lockstep "
         "simulator runs at its real-time factor: towline run --topology field passes 0.9)",
     )
+    p.add_argument(
+        "--pod-params",
+        choices=("check", "off"),
+        default="check",
+        help="check (default): stream only once the pod's EKF2_GPS_CHECK and EKF2_IMU_CTRL leave out what breaks "
+        "a carried, never-armed pod's estimate (docs/field-deployment.md); off: a source without PX4's parameters",
+    )
     p.add_argument("--multicast-ttl", type=int, default=1, metavar="N")
     p.add_argument("--duration", type=ca.seconds, metavar="S", help="stop after S seconds")
     p.add_argument("--stats", metavar="FILE", help="write the node's statistics (JSON) here at exit")
@@ -102,7 +109,11 @@ def cmd_payload_node(args) -> int:
     except ValueError as e:
         raise ScenarioError("--source", "source", str(e)) from None
     origin = (sc.scenario.origin_lat_deg, sc.scenario.origin_lon_deg, sc.scenario.origin_alt_m)
-    health = SourceHealth(min_rate_fraction=args.min_rate_fraction, clock_tolerance=args.clock_tolerance)
+    health = SourceHealth(
+        min_rate_fraction=args.min_rate_fraction,
+        clock_tolerance=args.clock_tolerance,
+        pod_params=args.pod_params == "check",
+    )
     node = PayloadNode(source, StreamSender(key, dests, multicast_ttl=args.multicast_ttl), mount, origin, health,
                        check_s=args.check_s, reopen=lambda: open_source(args.source))  # fmt: skip
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))

@@ -2,12 +2,14 @@
 with autopilot PX4, HIGHRES_IMU at 250 Hz, ODOMETRY at 50 Hz in its EKF's LOCAL_NED / BODY_FRD, ESTIMATOR_STATUS
 at 5 Hz, GPS_GLOBAL_ORIGIN at 1 Hz) through pymavlink over real UDP, for a known rigid motion of the payload
 (``truth``), seen from a sensor mounted with ``mounting`` whose EKF origin is ``ekf_origin_ned_m`` from the
-shared origin.  ``degrade(kind)`` from then on: ``"odom_rate"`` ODOMETRY at 10 Hz, ``"estimator"`` the
-estimator without an absolute horizontal position (a GNSS loss); ``restore()`` undoes it."""
+shared origin.  It answers PARAM_REQUEST_READ for ``params`` (PX4's bytewise INT32; by default what a pod
+needs, ``mission.topology.POD_PARAMS``'s values).  ``degrade(kind)`` from then on: ``"odom_rate"`` ODOMETRY at
+10 Hz, ``"estimator"`` the estimator without an absolute horizontal position (a GNSS loss); ``restore()`` undoes it."""
 
 from __future__ import annotations
 
 import os
+import struct
 import threading
 import time
 
@@ -38,7 +40,7 @@ class Motion:
 
 class PodSource:
     def __init__(self, port: int | None, mounting: Mounting, origin: tuple[float, float, float],
-                 ekf_origin_ned_m=(5.0, -3.0, 1.0), link=None):  # fmt: skip
+                 ekf_origin_ned_m=(5.0, -3.0, 1.0), link=None, params: dict | None = None):  # fmt: skip
         """To UDP ``port``, or over ``link`` (a pymavlink-like ``.mav`` and ``.close()``: a serial line,
         ``serial_relay.PtyLink``)."""
         self.conn = link or mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1,
@@ -51,7 +53,18 @@ class PodSource:
         self.degraded_at: float | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
-        self.sent = {"HIGHRES_IMU": 0, "ODOMETRY": 0}
+        self.sent = {"HIGHRES_IMU": 0, "ODOMETRY": 0, "PARAM_VALUE": 0}
+        self.params = dict(params if params is not None else {"EKF2_GPS_CHECK": 543, "EKF2_IMU_CTRL": 6})
+        self._polled = not hasattr(self.conn, "handlers")  # a UDP link is read here; a serial one calls back
+        if not self._polled:
+            self.conn.handlers.append(self._on_message)
+
+    def _on_message(self, m) -> None:
+        if m.get_type() == "PARAM_REQUEST_READ" and m.param_id in self.params:
+            raw = struct.unpack("<f", struct.pack("<i", int(self.params[m.param_id])))[0]
+            self.conn.mav.param_value_send(m.param_id.encode(), raw, 6, len(self.params),
+                                           sorted(self.params).index(m.param_id))  # fmt: skip
+            self.sent["PARAM_VALUE"] += 1
 
     def truth_at_usec(self, time_usec: int):
         return self.motion.at((time_usec - self.usec0) * 1e-6)
@@ -80,6 +93,8 @@ class PodSource:
             t = time.monotonic() - self.t0
             usec = self.usec0 + int(round(t * 1e6))
             self._imu(mav, usec)
+            while self._polled and (m := self.conn.recv_match(blocking=False)) is not None:
+                self._on_message(m)
             odom_every = 25 if self.mode == "odom_rate" else 5  # 10 Hz / 50 Hz
             if k % odom_every == 0:
                 self._odometry(mav, usec)

@@ -71,6 +71,7 @@ class PtyLink:
         self.device = os.ttyname(self.slave)
         self.mav = mavlink2.MAVLink(self, srcSystem=1, srcComponent=1)
         self.received: dict[str, int] = {}
+        self.handlers: list = []  # called with every message the far end sent (a pod answering its requests)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._read, daemon=True)
         self._thread.start()
@@ -91,6 +92,8 @@ class PtyLink:
                 continue
             for m in parser.parse_buffer(data) or []:
                 self.received[m.get_type()] = self.received.get(m.get_type(), 0) + 1
+                for handle in self.handlers:
+                    handle(m)
 
     def close(self) -> None:
         """Both ends closed (the far end's reads then fail: a pulled cable); a second call does nothing."""

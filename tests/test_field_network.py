@@ -166,3 +166,15 @@ def test_the_pods_mounted_sensor_is_what_the_payload_node_undoes():
     p_wrong, *_ = odometry_to_payload(Mounting(), np.zeros(3), s.position_m, s.quat_wxyz, s.velocity_m_s,
                                       s.omega_rad_s, velocity_in_body=False)  # fmt: skip
     assert np.linalg.norm(p_wrong - [2.0, 1.0, -4.0]) > 0.3
+
+
+def test_the_rehearsal_sets_on_its_pod_what_the_payload_node_checks():
+    from agents.payload_node import POD_PARAM_RULES
+    from mission.topology import POD_PARAMS
+
+    assert set(POD_PARAMS) == set(POD_PARAM_RULES)
+    for name, (value, _) in POD_PARAMS.items():
+        assert not int(value) & POD_PARAM_RULES[name][0], name
+    # and each keeps everything else PX4 v1.16 checks by default (1023: every GNSS check; 7: every IMU control)
+    assert POD_PARAMS["EKF2_GPS_CHECK"][0] | POD_PARAM_RULES["EKF2_GPS_CHECK"][0] == 1023
+    assert POD_PARAMS["EKF2_IMU_CTRL"][0] | POD_PARAM_RULES["EKF2_IMU_CTRL"][0] == 7

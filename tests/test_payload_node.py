@@ -21,6 +21,7 @@ from sitl_helpers import free_udp_port
 
 from agents.payload_node import (
     ESTIMATOR_NEEDED,
+    POD_PARAM_RULES,
     Mounting,
     SourceHealth,
     contract_covariance,
@@ -240,3 +241,43 @@ def test_a_source_whose_estimator_is_not_valid_never_starts_the_stream(tmp_path:
     stats = json.loads((tmp_path / "node.json").read_text())
     assert stats["counters"]["starts"] == 1, stats
     assert [s["t_wall"] > t_gone for s in stats["stops"]] == [True], stats["stops"]  # once: when the pod fell silent
+
+
+def test_the_pods_parameters_gate_the_stream_and_a_px4_int32_decodes_bytewise():
+    """A pod whose EKF2 would drift once carried (POD_PARAM_RULES: the on-ground GNSS drift checks, the in-run
+    gyro bias learnt 'at rest') is refused by name; unread parameters hold the stream too; PX4's INT32 comes as
+    the integer's bits in PARAM_VALUE's float (bytewise), another autopilot's as the value itself."""
+    import struct
+
+    from agents.payload_node import param_int
+
+    assert param_int(struct.unpack("<f", struct.pack("<i", 543))[0], 6) == 543  # MAV_PARAM_TYPE_INT32
+    assert param_int(6.0, 9) == 6  # REAL32: a C cast
+    h = SourceHealth(pod_params=True)
+    h.origin_known = True
+    _feed(h, 0.0, 3.0)
+    assert h.problems(3.0) == ["pod parameter EKF2_GPS_CHECK not read yet", "pod parameter EKF2_IMU_CTRL not read yet"]
+    h.pod_params.update(EKF2_GPS_CHECK=1023, EKF2_IMU_CTRL=6)  # PX4 v1.16's default GNSS checks
+    assert h.problems(3.0) == [f"pod parameter EKF2_GPS_CHECK = 1023: {POD_PARAM_RULES['EKF2_GPS_CHECK'][1]}"]
+    h.pod_params.update(EKF2_GPS_CHECK=543, EKF2_IMU_CTRL=7)  # PX4 v1.16's default IMU control
+    assert h.problems(3.0) == [f"pod parameter EKF2_IMU_CTRL = 7: {POD_PARAM_RULES['EKF2_IMU_CTRL'][1]}"]
+    h.pod_params.update(EKF2_IMU_CTRL=6)
+    assert h.problems(3.0) == []
+    assert SourceHealth().pod_params == {}  # the class alone does not ask (towline payload-node does by default)
+
+
+@pytest.mark.sitl
+def test_a_pod_with_px4s_default_imu_control_never_streams(tmp_path: Path):
+    key, key_file = _key(tmp_path)
+    src, dst = free_udp_port(), free_udp_port()
+    node = _node(tmp_path, src, dst, key_file, 4.0)
+    with PayloadStreamReceiver(key, port=dst) as rx:
+        time.sleep(0.5)
+        with PodSource(src, Mounting(), _origin(), params={"EKF2_GPS_CHECK": 543, "EKF2_IMU_CTRL": 7}) as pod:
+            got = _listen(rx, time.monotonic() + 3.0)
+        node.wait(20)
+    assert got["imu"] == [] and got["odom"] == [] and pod.sent["PARAM_VALUE"] >= 2
+    stats = json.loads((tmp_path / "node.json").read_text())
+    assert stats["counters"]["starts"] == 0, stats
+    # still named at the end, beside the silence of the pod that went away
+    assert f"pod parameter EKF2_IMU_CTRL = 7: {POD_PARAM_RULES['EKF2_IMU_CTRL'][1]}" in stats["waiting_for"], stats

@@ -160,6 +160,7 @@ class _Keep:
 
     def __init__(self, link: PtyLink):
         self.mav = link.mav
+        self.handlers = link.handlers
 
     def close(self) -> None:
         pass
