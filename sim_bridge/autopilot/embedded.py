@@ -11,6 +11,7 @@ import numpy as np
 from sim_bridge.autopilot.battery import Battery
 from sim_bridge.autopilot.commands import Commands
 from sim_bridge.autopilot.frames import Frames
+from sim_bridge.autopilot.ftp import Ftp
 from sim_bridge.autopilot.link import (
     GCS_LOCAL_BASE,
     GCS_REMOTE_PORT,
@@ -50,6 +51,7 @@ class EmbeddedAutopilot(
     Telemetry,
     Battery,
     Frames,
+    Ftp,
 ):
     """A PX4-like MAVLink autopilot for one simulated vehicle (see the module docstring).
 
@@ -74,6 +76,7 @@ class EmbeddedAutopilot(
         **MissionProtocol.mission_handlers,
         **Manual.manual_handlers,
         **Setpoints.setpoints_handlers,
+        **Ftp.ftp_handlers,
     }
 
     def __init__(
@@ -240,6 +243,8 @@ class EmbeddedAutopilot(
         self.last_setpoint_t: float | None = None
         self.last_failsafe_t: float | None = None
         self.mode_changes: list[tuple[float, str]] = []
+        self.ftp_requests = 0  # MAVLink FTP requests answered (all with PX4's answers for no file: ftp.py)
+        self._ftp_last: dict[str, bytes] = {}  # link name -> the last FTP answer (resent to a retry)
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -276,5 +281,6 @@ class EmbeddedAutopilot(
             "last_failsafe_t": self.last_failsafe_t,
             "mode_changes": list(self.mode_changes),
             "geofence_breaches": self.geofence_breaches,
+            "ftp_requests": self.ftp_requests,
             "battery_remaining": self.battery_remaining,
         }

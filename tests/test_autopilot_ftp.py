@@ -1,0 +1,75 @@
+"""The embedded autopilot's MAVLink FTP answers (``sim_bridge.autopilot.ftp``, issue 19): real pymavlink on loopback
+UDP, the autopilot in lockstep with a point vehicle.
+
+Independent answers: what PX4 v1.16 SITL sent MAVProxy 1.8 for its parameter-file open (seen on the wire,
+docs/ground-stations.md: OpenFileRO "@PARAM/param.pck?withdefaults=1" seq 0 -> NAK, seq 1, req_opcode 4, size 1,
+data [10], the session byte echoed) and the MAVLink FTP specification's opcodes and error codes.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import HOST, LockstepSim, MavClient, find_free_instances, free_udp_port, make_autopilot, make_vehicle
+
+from sim_bridge.autopilot import OFFBOARD_LOCAL_BASE, offboard_remote_port
+
+HEADER = struct.Struct("<HBBBBBBI")  # the specification's payload header
+ACK, NAK = 128, 129
+
+
+@pytest.fixture
+def ftp():
+    inst = find_free_instances(1, start=140)
+    veh = make_vehicle((0.0, 0.0, 0.0))
+    ap = make_autopilot(inst, veh, gcs_remote_port=free_udp_port())
+    sim = LockstepSim([(ap, veh)], dt_s=0.004)
+    client = MavClient(bind_port=offboard_remote_port(inst), dest=(HOST, OFFBOARD_LOCAL_BASE + inst))
+    sim.clients.append(client)
+    sim.advance(0.1)
+
+    def request(opcode, seq=0, session=7, data=b"", size=None, target=None):
+        """Send one request, return the answer's (seq, session, opcode, size, req_opcode, data[:size]) or None."""
+        head = HEADER.pack(seq, session, opcode, len(data) if size is None else size, 0, 0, 0, 0)
+        client.send(mavlink.MAVLink_file_transfer_protocol_message(0, ap.sysid if target is None else target, 1,
+                                                                   list((head + data).ljust(251, b"\0"))))  # fmt: skip
+        m = sim.wait_for(client, "FILE_TRANSFER_PROTOCOL", timeout_s=0.3)
+        if m is None:
+            return None
+        assert (m.target_system, m.target_component) == (client.mav.srcSystem, client.mav.srcComponent)
+        p = bytes(m.payload)
+        s, sess, op, size_, req, _b, _pad, _off = HEADER.unpack_from(p)
+        return s, sess, op, size_, req, p[HEADER.size : HEADER.size + size_]
+
+    yield ap, request
+    sim.close()
+
+
+def test_parameter_file_open_is_refused_as_px4_refuses_it(ftp):
+    ap, request = ftp
+    name = b"@PARAM/param.pck?withdefaults=1"
+    assert request(4, seq=0, session=223, data=name) == (1, 223, NAK, 1, 4, bytes([10]))  # PX4 v1.16, as seen
+    # MAVProxy then closes its session: none is open (InvalidSession, 4)
+    assert request(1, seq=1, session=223) == (2, 223, NAK, 1, 1, bytes([4]))
+    assert ap.stats()["ftp_requests"] == 2
+
+
+def test_every_opcode_has_an_answer(ftp):
+    _ap, request = ftp
+    want = {0: (ACK, b""), 2: (ACK, b""), 3: (NAK, b"\x0a"), 5: (NAK, b"\x04"), 6: (NAK, b"\x09"), 8: (NAK, b"\x0a"),
+            14: (NAK, b"\x0a"), 15: (NAK, b"\x04"), 16: (NAK, b"\x07"), 99: (NAK, b"\x07")}  # fmt: skip
+    for seq, (opcode, (kind, data)) in enumerate(want.items(), start=10):
+        got = request(opcode, seq=seq * 2, data=b"/" if opcode in (3, 6, 8, 14) else b"")
+        assert got is not None and got[0] == seq * 2 + 1 and got[2] == kind and got[4] == opcode, (opcode, got)
+        assert got[5] == data, (opcode, got)
+
+
+def test_a_retry_gets_the_same_answer_and_bad_requests_are_answered_or_dropped(ftp):
+    ap, request = ftp
+    first = request(4, seq=40, data=b"/fs/microsd/x")
+    assert request(4, seq=40, data=b"/fs/microsd/x") == first  # the answer was lost: the same one again
+    assert request(4, seq=50, size=240) == (51, 7, NAK, 1, 4, bytes([3]))  # size over 239: InvalidDataSize
+    assert request(4, seq=60, data=b"x", target=ap.sysid + 1) is None  # another vehicle's: not answered
+    assert ap.handler_errors == 0
