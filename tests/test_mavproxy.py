@@ -24,6 +24,8 @@ import pytest
 
 from sim_bridge.autopilot import PARAM_SPECS
 
+INT_FRAME = {0: 5, 3: 6}  # MAV_FRAME_GLOBAL -> GLOBAL_INT, GLOBAL_RELATIVE_ALT -> GLOBAL_RELATIVE_ALT_INT
+
 # a small mission as MAVProxy's files hold one (QGC WPL 110: seq, current, frame, command, p1-p4, lat, lon, alt,
 # autocontinue); item 0 is ArduPilot's home slot, which MAVProxy sends as any other item
 MISSION = [
@@ -108,7 +110,7 @@ class MavProxy:
 def _check_round_trip(sent, got) -> None:
     assert len(got) == len(sent)
     for (frame, cmd, lat, lon, alt, *p1), (c, f, la, lo, al, q1) in zip(sent, got, strict=True):
-        assert (c, f) == (cmd, frame)
+        assert (c, f) == (cmd, INT_FRAME.get(frame, frame))  # PX4 v1.16 answers with the _INT frames (5, 6), too
         assert abs(la - lat) <= DEG_TOL and abs(lo - lon) <= DEG_TOL
         assert abs(al - alt) < 1e-4 and abs(q1 - (p1[0] if p1 else 0.0)) < 1e-6  # floats on the wire, as sent
 

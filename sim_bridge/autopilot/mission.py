@@ -42,6 +42,8 @@ FLOAT_FRAME = {  # MISSION_ITEM (float) carries the frames without _INT
     mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
 }
 
+INT_FRAME = {v: k for k, v in FLOAT_FRAME.items()}  # MISSION_ITEM_INT carries the _INT frames (PX4's download)
+
 FENCE_COMMANDS = {
     mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT,
     mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
@@ -172,7 +174,7 @@ class MissionProtocol:
             x, y = int(round(m.x * 1e7)), int(round(m.y * 1e7))
         else:
             x, y = int(m.x), int(m.y)
-        frame = {v: k for k, v in FLOAT_FRAME.items()}.get(m.frame, m.frame)
+        frame = INT_FRAME.get(m.frame, m.frame)
         item = PlanItem(m.seq, frame, m.command, m.autocontinue, (m.param1, m.param2, m.param3, m.param4), x, y, m.z)
         self._take_item(link, m, item)
 
@@ -231,15 +233,19 @@ class MissionProtocol:
             self._ack(link, src, mtype if mtype is not None else 0, mavlink.MAV_MISSION_INVALID_SEQUENCE)
             return
         it = items[m.seq]
-        current = int(mtype == MISSION and it.seq == self._mis_current)
+        # as PX4 v1.16 answers (seen on the wire): the current flag on the mission's current item and on a fence's or
+        # rally plan's first; a fence item's autocontinue 0 (PX4 does not keep it); the _INT frames in MISSION_ITEM_INT
+        current = int(it.seq == (self._mis_current if mtype == MISSION else 0))
+        autocontinue = 0 if mtype == FENCE else it.autocontinue
         if as_int:
-            msg = mavlink.MAVLink_mission_item_int_message(*src, it.seq, it.frame, it.command, current, it.autocontinue,
+            frame = INT_FRAME.get(it.frame, it.frame)
+            msg = mavlink.MAVLink_mission_item_int_message(*src, it.seq, frame, it.command, current, autocontinue,
                                                            *it.params, it.x, it.y, it.z, mtype)  # fmt: skip
         else:
             glob = it.frame != mavlink.MAV_FRAME_MISSION
             x, y = (it.lat_deg, it.lon_deg) if glob else (float(it.x), float(it.y))
             frame = FLOAT_FRAME.get(it.frame, it.frame)
-            msg = mavlink.MAVLink_mission_item_message(*src, it.seq, frame, it.command, current, it.autocontinue,
+            msg = mavlink.MAVLink_mission_item_message(*src, it.seq, frame, it.command, current, autocontinue,
                                                        *it.params, x, y, it.z, mtype)  # fmt: skip
         self._send(link, msg)
 
