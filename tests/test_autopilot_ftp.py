@@ -73,3 +73,60 @@ def test_a_retry_gets_the_same_answer_and_bad_requests_are_answered_or_dropped(f
     assert request(4, seq=50, size=240) == (51, 7, NAK, 1, 4, bytes([3]))  # size over 239: InvalidDataSize
     assert request(4, seq=60, data=b"x", target=ap.sysid + 1) is None  # another vehicle's: not answered
     assert ap.handler_errors == 0
+
+
+# ----------------------------------------------------------------------------- SET_MODE, CURRENT_MODE
+def _set_mode(sim, client, ap, main, sub=0, target=None):
+    """SET_MODE (#11) as pymavlink's ``set_mode_px4`` fallback sends it; the COMMAND_ACK for DO_SET_MODE or None."""
+    client.take("COMMAND_ACK")
+    custom = (main << 16) | (sub << 24)  # PX4's custom_mode
+    client.send(mavlink.MAVLink_set_mode_message(ap.sysid if target is None else target,
+                                                 mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom))  # fmt: skip
+    ack = sim.wait_for(client, "COMMAND_ACK", lambda m: m.command == mavlink.MAV_CMD_DO_SET_MODE, timeout_s=0.3)
+    return None if ack is None else ack.result
+
+
+@pytest.fixture
+def lockstep():
+    from pymavlink.dialects.v20 import development
+
+    inst = find_free_instances(1, start=150)
+    veh = make_vehicle((0.0, 0.0, 0.0))
+    ap = make_autopilot(inst, veh, gcs_remote_port=free_udp_port())
+    sim = LockstepSim([(ap, veh)], dt_s=0.004)
+    client = MavClient(bind_port=offboard_remote_port(inst), dest=(HOST, OFFBOARD_LOCAL_BASE + inst))
+    client.mav = development.MAVLink(None, srcSystem=245, srcComponent=190)  # PX4's dialect: CURRENT_MODE
+    client.mav.robust_parsing = True
+    sim.clients.append(client)
+    sim.advance(0.1)
+    yield sim, client, ap
+    sim.close()
+
+
+def test_set_mode_is_do_set_mode_as_px4_takes_it(lockstep):
+    sim, client, ap = lockstep
+    R = mavlink
+    assert _set_mode(sim, client, ap, 4, 4) == R.MAV_RESULT_TEMPORARILY_REJECTED  # AUTO.MISSION, no mission
+    assert _set_mode(sim, client, ap, 3) == R.MAV_RESULT_TEMPORARILY_REJECTED  # POSCTL without sticks
+    assert _set_mode(sim, client, ap, 4, 2) == R.MAV_RESULT_ACCEPTED and ap.nav_state == "AUTO_TAKEOFF"
+    assert _set_mode(sim, client, ap, 4, 3) == R.MAV_RESULT_ACCEPTED and ap.nav_state == "AUTO_LOITER"
+    assert _set_mode(sim, client, ap, 4, 6, target=ap.sysid + 1) is None and ap.nav_state == "AUTO_LOITER"
+    assert ap.commands[R.MAV_CMD_DO_SET_MODE] == 4  # the one for another vehicle is not taken
+
+
+def test_current_mode_when_asked(lockstep):
+    sim, client, ap = lockstep
+    R = mavlink
+    sim.advance(1.5)
+    assert not client.take("CURRENT_MODE")  # off until asked (PX4 v1.16 SITL streams none by default)
+    client.command_long(ap.sysid, R.MAV_CMD_SET_MESSAGE_INTERVAL, 436, 100_000)  # 10 Hz
+    m = sim.wait_for(client, "CURRENT_MODE", timeout_s=0.5)
+    hb = sim.wait_for(client, "HEARTBEAT", timeout_s=1.5)
+    assert m is not None and m.custom_mode == m.intended_custom_mode == hb.custom_mode == (4 << 16 | 3 << 24)
+    assert m.standard_mode == 0  # Hold: no standard mode on a PX4 multicopter (mode_util)
+    sim.advance(1.0)
+    assert 9 <= len(client.take("CURRENT_MODE")) <= 11  # 10 Hz for 1 s
+    client.command_long(ap.sysid, R.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    client.command_long(ap.sysid, R.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 6, ap.origin[2] + 3.0)
+    m = sim.wait_for(client, "CURRENT_MODE", lambda m: m.custom_mode == (4 << 16 | 2 << 24), timeout_s=0.5)
+    assert m is not None and m.standard_mode == 8  # MAV_STANDARD_MODE_TAKEOFF

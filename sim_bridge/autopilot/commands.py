@@ -23,6 +23,7 @@ from sim_bridge.autopilot.modes import (
     SUB_MISSION,
     SUB_RTL,
     SUB_TAKEOFF,
+    decode_px4_custom_mode,
 )
 from sim_bridge.autopilot.streams import REQUESTABLE, STATELESS, STREAM_IDS, STREAM_NAMES
 
@@ -234,6 +235,16 @@ class Commands:
         mavlink.MAV_CMD_RUN_PREARM_CHECKS: _cmd_run_prearm_checks,
     }
 
+    def _on_set_mode(self, link: Link, m) -> None:
+        """SET_MODE (#11, deprecated for MAV_CMD_DO_SET_MODE): PX4's MavlinkReceiver turns it into DO_SET_MODE
+        (param1 base_mode, param2 main mode, param3 sub mode of custom_mode), which Commander answers with a
+        COMMAND_ACK for MAV_CMD_DO_SET_MODE; a SET_MODE for another system is not taken."""
+        if not self._for_us(m.target_system, 0):
+            return
+        main, sub = decode_px4_custom_mode(m.custom_mode)
+        self._command(link, m, mavlink.MAV_CMD_DO_SET_MODE, (float(m.base_mode), float(main), float(sub),
+                                                             0.0, 0.0, 0.0, 0.0), frame=None)  # fmt: skip
+
     def _on_log_request_list(self, link: Link, m) -> None:
         """PX4's log handler with no log on its storage: one LOG_ENTRY saying there are none."""
         if not self._for_us(m.target_system, m.target_component):
@@ -244,4 +255,5 @@ class Commands:
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
         "LOG_REQUEST_LIST": _on_log_request_list,
+        "SET_MODE": _on_set_mode,
     }

@@ -31,6 +31,18 @@ NAV_STATES: dict[str, tuple[int, int]] = {
     "ALTCTL": (MAIN_ALTCTL, 0),
 }
 
+# nav_state -> MAV_STANDARD_MODE, as PX4's mode_util::getStandardModeFromNavState for a multicopter (not VTOL); the
+# others (Hold, Offboard) are NON_STANDARD (0)
+STANDARD_MODES: dict[str, int] = {
+    "POSCTL": mavlink.MAV_STANDARD_MODE_POSITION_HOLD,
+    "ORBIT": mavlink.MAV_STANDARD_MODE_ORBIT,
+    "ALTCTL": mavlink.MAV_STANDARD_MODE_ALTITUDE_HOLD,
+    "AUTO_RTL": mavlink.MAV_STANDARD_MODE_SAFE_RECOVERY,
+    "AUTO_MISSION": mavlink.MAV_STANDARD_MODE_MISSION,
+    "AUTO_LAND": mavlink.MAV_STANDARD_MODE_LAND,
+    "AUTO_TAKEOFF": mavlink.MAV_STANDARD_MODE_TAKEOFF,
+}
+
 MANUAL_NAV = ("POSCTL", "ALTCTL")  # the nav states that fly MANUAL_CONTROL's sticks
 
 

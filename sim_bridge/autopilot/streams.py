@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import development  # CURRENT_MODE (#436): in PX4's dialect, not yet in common
 
 from sim_bridge.autopilot.frames import quat_to_euler
+from sim_bridge.autopilot.modes import STANDARD_MODES
 from sim_bridge.vehicles import GRAVITY_M_S2, VehicleState
 from towline.attitude import quat_to_dcm
 
@@ -38,6 +40,7 @@ STREAM_IDS: dict[str, int] = {
     "MISSION_CURRENT": mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
     "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
     "SCALED_IMU": mavlink.MAVLINK_MSG_ID_SCALED_IMU,
+    "CURRENT_MODE": development.MAVLINK_MSG_ID_CURRENT_MODE,
 }
 
 STREAM_NAMES = {v: k for k, v in STREAM_IDS.items()}
@@ -59,6 +62,7 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "MISSION_CURRENT": 1.0,
     "HIGHRES_IMU": 0.0,  # off until SET_MESSAGE_INTERVAL asks (MAVSDK's set_rate_imu)
     "SCALED_IMU": 0.0,
+    "CURRENT_MODE": 0.0,  # off until asked, as PX4 v1.16 SITL's links (none seen on its GCS or onboard link)
 }
 
 NORMAL_RATES_HZ: dict[str, float] = {
@@ -78,6 +82,7 @@ NORMAL_RATES_HZ: dict[str, float] = {
     "MISSION_CURRENT": 1.0,
     "HIGHRES_IMU": 0.0,
     "SCALED_IMU": 0.0,
+    "CURRENT_MODE": 0.0,
 }
 
 # messages REQUEST_MESSAGE can ask for, on top of the streams
@@ -97,6 +102,7 @@ STATELESS = {
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
     mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION,
+    development.MAVLINK_MSG_ID_CURRENT_MODE,
 }
 
 # SYS_STATUS sensor bits PX4 reports for a healthy quadrotor with GNSS (MAVSDK's health needs
@@ -340,6 +346,14 @@ class Telemetry:
             self._time_boot_ms(), self._armed_utc_us, self._takeoff_utc_us, self._flight_uuid
         )
 
+    def _msg_current_mode(self):
+        """PX4's CURRENT_MODE stream: the MAV_STANDARD_MODE of the nav state, its custom mode, and the one the user
+        asked for (PX4's nav_state_user_intention; the same here: no failsafe keeps an intention apart)."""
+        return development.MAVLink_current_mode_message(
+            STANDARD_MODES.get(self.nav_state, development.MAV_STANDARD_MODE_NON_STANDARD), self.custom_mode,
+            self.custom_mode,
+        )  # fmt: skip
+
     def _msg_highres_imu(self):
         s = self._state
         f = self._specific_force_body(s)
@@ -382,4 +396,5 @@ class Telemetry:
         mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: _msg_flight_information,
         mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: _msg_highres_imu,
         mavlink.MAVLINK_MSG_ID_SCALED_IMU: _msg_scaled_imu,
+        development.MAVLINK_MSG_ID_CURRENT_MODE: _msg_current_mode,
     }
