@@ -5,16 +5,18 @@ free_flight`` -- and, where a PX4 v1.16 SITL build is at hand, the same calls ag
 The examples are not vendored: each is written here from the same API calls in the same order with the same
 arguments (``takeoff_and_land``, ``telemetry``, ``params`` get_all / get / set, ``mission`` with its six Zurich
 waypoints, pause, resume and Return), each run as its own process (``python tests/test_mavsdk_examples.py NAME
-URL``) with the examples' own URL, ``udpin://0.0.0.0:14540``, inside a network namespace of its own
-(``mission.netns``), so PX4's fixed ports meet nothing else on the machine.  The vehicle stands where PX4 SITL's
-default home is (47.397742 N, 8.545594 E, 488 m: the mission example's waypoints are around it).  Not applicable
-here and left out: ``calibration`` (no sensors to calibrate), ``camera-client`` / ``camera-server`` (no camera),
-``mavlink_direct*`` (a custom dialect).
+URL``) with the examples' own URL, ``udpin://0.0.0.0:14540`` (the second vehicle's ``14541``), inside a network
+namespace of its own (``mission.netns``), so PX4's fixed ports meet nothing else on the machine.  Vehicle 1 stands
+where PX4 SITL's default home is (47.397742 N, 8.545594 E, 488 m: the mission example's waypoints are around it).
+Not applicable here and left out: ``calibration`` (no sensors to calibrate), ``camera-client`` / ``camera-server``
+(no camera), ``mavlink_direct*`` (a custom dialect).  MAVSDK-Python 3.x examples whose calls MAVSDK 4 has are run
+the same way (firmware version, log list, IMU rate, orbit, manual control, geofence).
 
 Each example must end as on PX4 (exit 0, its last line printed), and the simulator's truth must agree with what it
 asked for: the takeoff altitude it read (MIS_TAKEOFF_ALT), the Return altitude (RTL_RETURN_ALT), the parameter it
-set, the mission's waypoints flown and the vehicle back at home.  One simulator per module (the examples run one
-after the other on it, waiting for the vehicle to be disarmed on the ground between them).
+set, the mission's waypoints flown and the vehicle back at home, the fence's vertices.  One simulator per module,
+two vehicles on it: each vehicle's examples run one after the other (``LANES``), waiting for the vehicle to be
+disarmed on the ground between flights, the two vehicles' lanes at once.
 """
 
 from __future__ import annotations
@@ -30,9 +32,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from towline.geo import geodetic_from_ned, ned_from_geodetic
+
 REPO = Path(__file__).resolve().parents[1]
-URL = "udpin://0.0.0.0:14540"  # the examples' own
+URLS = ("udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541")  # the examples' own, and the second vehicle's
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (PX4_HOME_LAT/LON/ALT)
+HOME_NED = np.array([0.0, -1.0, 0.0])  # vehicle 1 in the simulator's frame: 1 m west of the two vehicles' centre
+ORIGIN = geodetic_from_ned(-HOME_NED, HOME)  # that centre, the scenario's origin
 MISSION_WPS = [  # the mission example's waypoints, 10 m above home
     (47.398170327054473, 8.5456490218639658),
     (47.398241338125118, 8.5455360114574432),
@@ -210,12 +216,17 @@ async def ex_geofence(url: str) -> int:
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     _m, drone = await _discover(url)
-    home = await TelemetryAsync(drone).home()
-    lat, lon = home.latitude_deg, home.longitude_deg
+    # the example's ``async for terrain_info in drone.telemetry.home()``: the first HOME_POSITION (MAVSDK 4's
+    # ``home()`` is a poll of the cached value, NaN until one has come: an upload of NaN vertices, INVALID_ARGUMENT)
+    async for home in TelemetryAsync(drone).subscribe_home():
+        lat, lon = home.latitude_deg, home.longitude_deg
+        break
+    await asyncio.sleep(1)
     d = 0.0001  # about 11 m (the example's offset)
     pts = [Point(lat - d, lon - d), Point(lat + d, lon - d), Point(lat + d, lon + d), Point(lat - d, lon + d)]
     await GeofenceAsync(drone).upload_geofence(GeofenceData([Polygon(pts, FenceType.INCLUSION)], []))
     print("Geofence uploaded!")
+    print(f"Fence centre: {lat:.7f} {lon:.7f}")
     return 0
 
 
@@ -323,16 +334,18 @@ EXAMPLES = {
 
 # ============================================================================ the harness
 class Simulator:
-    """``towline sim free_flight`` at PX4 SITL's home in a namespace of its own; with ``px4`` a PX4 v1.16 SITL
-    instance on it as well."""
+    """``towline sim free_flight`` with two vehicles in a namespace of its own, vehicle 1 standing at PX4 SITL's
+    home (the mission example's waypoints are around it), vehicle 2 two metres east (``sim_bridge.world``'s
+    spacing); with ``px4`` two PX4 v1.16 SITL instances on it as well (sysids 1 and 2, MAVSDK ports 14540 and
+    14541)."""
 
     def __init__(self, out: Path, px4_build=None) -> None:
         from mission.netns import Netns
 
         self.out = out
         self.ns = Netns(f"tl-mx-{os.getpid()}-{'px4' if px4_build else 'emb'}").__enter__()
-        sets = [f"scenario.origin_lat_deg={HOME[0]}", f"scenario.origin_lon_deg={HOME[1]}",
-                f"scenario.origin_alt_m={HOME[2]}"]  # fmt: skip
+        sets = [f"scenario.origin_lat_deg={ORIGIN[0]}", f"scenario.origin_lon_deg={ORIGIN[1]}",
+                f"scenario.origin_alt_m={ORIGIN[2]}", f"vehicles.count={len(URLS)}"]  # fmt: skip
         cmd = [*self.ns.prefix(), sys.executable, "-m", "mission.cli", "sim", "free_flight", "--duration", "900",
                "--out", str(out / "sim"), *(a for s in sets for a in ("--set", s))]  # fmt: skip
         self.procs = []
@@ -343,14 +356,15 @@ class Simulator:
         if px4_build is not None:
             from mission import px4_sitl
 
-            rc = px4_sitl.prepare_instances(out, 1, build=px4_build)
-            px4 = [*self.ns.prefix(), *px4_sitl.instance_command(px4_build, out, 0)]
-            self.procs.append(subprocess.Popen(px4, cwd=out / "px4" / "0", env=px4_sitl.instance_env(rc),
-                                               stdout=self.log, stderr=subprocess.STDOUT))  # fmt: skip
+            rc = px4_sitl.prepare_instances(out, len(URLS), build=px4_build)
+            for i in range(len(URLS)):
+                px4 = [*self.ns.prefix(), *px4_sitl.instance_command(px4_build, out, i)]
+                self.procs.append(subprocess.Popen(px4, cwd=out / "px4" / str(i), env=px4_sitl.instance_env(rc),
+                                                   stdout=self.log, stderr=subprocess.STDOUT))  # fmt: skip
 
-    def run(self, name: str, *args: str, timeout_s: float = 240.0) -> subprocess.CompletedProcess:
+    def run(self, name: str, *args: str, url: str = URLS[0], timeout_s: float = 240.0) -> subprocess.CompletedProcess:
         env = dict(os.environ, PYTHONPATH=str(REPO))
-        cmd = [*self.ns.prefix(), sys.executable, str(Path(__file__).resolve()), name, URL, *args]
+        cmd = [*self.ns.prefix(), sys.executable, str(Path(__file__).resolve()), name, url, *args]
         return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s)
 
     def close(self) -> None:
@@ -374,20 +388,43 @@ def _value(proc, key: str) -> str:
     return next(ln.split(": ", 1)[1] for ln in _lines(proc) if ln.startswith(key + ": "))
 
 
-def _check_examples(sim: Simulator, results: dict) -> None:
-    """Every example in turn; what each printed and returned goes into ``results`` (also on failure)."""
-    for name, args in (("takeoff_and_land", ()), ("telemetry", ()), ("params", ("get_all",)),
-                       ("params", ("get", "MPC_XY_CRUISE")), ("params", ("set", "MPC_XY_CRUISE", "6.5")),
-                       ("params", ("get", "MPC_XY_CRUISE")), ("firmware_version", ()), ("logfile_entries", ()),
-                       ("imu", ()), ("mission", ()), ("do_orbit", ()), ("manual_control", ())):  # fmt: skip
-        w = sim.run("wait", timeout_s=120)
-        assert w.returncode == 0, w.stdout[-2000:] + w.stderr[-2000:]
+# Two lanes, one vehicle each, run at once (they share nothing but the simulator): the mission vehicle's lane
+# holds the parameter examples (MPC_XY_CRUISE set to 6.5 before the mission flies, as one vehicle had it), the
+# mission and, once it is down, the geofence upload (which would fence in any flight after it); the other
+# vehicle's lane flies the rest.  Each flying example, and the IMU one (at rest), waits for its vehicle to be
+# disarmed, on the ground and armable first.
+LANES = (
+    (URLS[0], (("params", ("get_all",), False), ("params", ("get", "MPC_XY_CRUISE"), False),
+               ("params", ("set", "MPC_XY_CRUISE", "6.5"), False), ("params", ("get", "MPC_XY_CRUISE"), False),
+               ("firmware_version", (), False), ("logfile_entries", (), False), ("mission", (), True),
+               ("geofence", (), True))),
+    (URLS[1], (("takeoff_and_land", (), True), ("telemetry", (), True), ("imu", (), True), ("do_orbit", (), True),
+               ("manual_control", (), True))),
+)  # fmt: skip
+
+
+def _run_lane(sim: Simulator, url: str, examples, results: dict) -> None:
+    """One lane's examples in turn; what each printed and returned goes into ``results`` (also on failure)."""
+    for name, args, idle_first in examples:
+        if idle_first:
+            w = sim.run("wait", url=url, timeout_s=120)
+            assert w.returncode == 0, w.stdout[-2000:] + w.stderr[-2000:]
         t0 = time.monotonic()
-        p = sim.run(name, *args)
+        p = sim.run(name, *args, url=url)
         key = " ".join((name, *args))
         key = key if key not in results else key + " (again)"
         results[key] = (p.returncode, time.monotonic() - t0, p)
         assert p.returncode == 0, (key, p.stdout[-3000:], p.stderr[-3000:])
+
+
+def _check_examples(sim: Simulator, results: dict) -> None:
+    """Both lanes at once (``LANES``); the first failure of either is raised once both have ended."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(LANES)) as pool:
+        lanes = [pool.submit(_run_lane, sim, url, examples, results) for url, examples in LANES]
+    for lane in lanes:
+        lane.result()
 
 
 def _answers(results: dict) -> dict:
@@ -426,18 +463,16 @@ def _assert_answers(results: dict, truth_path: Path) -> None:
     assert float(_value(results["manual_control"][2], "Velocity north")) > 1.0  # half stick forward, nose north
     assert _value(results["manual_control"][2], "Flight mode") == "POSCTL"
     assert _value(results["do_orbit"][2], "Flight mode in orbit") == "POSCTL"  # PX4's orbit: POSCTL.ORBIT
+    assert "Geofence uploaded!" in results["geofence"][2].stdout
     truth = np.load(truth_path)
-    from towline.geo import ned_from_geodetic
-
-    p = truth["vehicle_pos"][:, 0, :]
-    top = int(np.argmin(p[:, 2]))  # the mission's Return: the only flight above 10 m
+    p = truth["vehicle_pos"][:, 0, :]  # vehicle 1: the mission's
+    top = int(np.argmin(p[:, 2]))  # the mission's Return: its only flight above 10 m
     assert abs(-p[top, 2] - 30.0) < 0.8  # climbed to RTL_RETURN_ALT (NAV_MC_ALT_RAD)
     down = top + int(np.argmax(-p[top:, 2] < 0.05))
-    # down at home (the mission armed at home: the examples before it land where they took off)
-    assert np.hypot(*p[down, :2]) < 0.5
-    p = p[: np.argmax(-p[:, 2] > 10.5)]  # up to that climb (the mission at 10 m; the examples before at 2.5 m)
+    assert np.hypot(*(p[down, :2] - HOME_NED[:2])) < 0.5  # down at home (where the mission armed)
+    p = p[: np.argmax(-p[:, 2] > 10.5)]  # up to that climb (the mission at 10 m)
     for lat, lon in MISSION_WPS:  # every waypoint passed within MAVSDK's 1 m acceptance radius (+ a 10 cm margin)
-        wp = ned_from_geodetic(lat, lon, HOME[2], HOME)
+        wp = ned_from_geodetic(lat, lon, HOME[2], ORIGIN)
         d = np.hypot(p[:, 0] - wp[0], p[:, 1] - wp[1])
         near = d < 1.1
         assert near.any(), (lat, lon, d.min())
@@ -460,9 +495,29 @@ def test_mavsdk_examples_against_the_embedded_autopilot(tmp_path):
             "\nMAVSDK examples (embedded):", {k: (v[0], round(v[1], 1)) for k, v in results.items()}, _answers(results)
         )
     _assert_answers(results, tmp_path / "sim" / "truth.npz")
-    w = sim.out / "sim" / "sim_stats.json"
-    stats = json.loads(w.read_text())["autopilots"][0]
-    assert stats["handler_errors"] == 0 and stats["geofence_breaches"] == 0
+    for stats in json.loads((sim.out / "sim" / "sim_stats.json").read_text())["autopilots"]:
+        assert stats["handler_errors"] == 0 and stats["geofence_breaches"] == 0
+    _assert_fence_arrived(tmp_path / "sim" / "telemetry.tlog")
+
+
+def _assert_fence_arrived(tlog: Path) -> None:
+    """The geofence example's polygon, in the run's tlog: four inclusion vertices 1e-4 deg about vehicle 1's home
+    (the example's square), and the autopilot's MISSION_ACK ACCEPTED for the fence plan."""
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog), dialect="common")
+    vertices, acked = [], False
+    while (m := log.recv_match(type=["MISSION_ITEM_INT", "MISSION_ACK"])) is not None:
+        if m.mission_type != mavutil.mavlink.MAV_MISSION_TYPE_FENCE:
+            continue
+        if m.get_type() == "MISSION_ITEM_INT" and m.target_system == 1:
+            vertices.append((m.command, m.x * 1e-7 - HOME[0], m.y * 1e-7 - HOME[1]))
+        elif m.get_type() == "MISSION_ACK" and m.get_srcSystem() == 1:
+            acked = m.type == mavutil.mavlink.MAV_MISSION_ACCEPTED
+    assert acked and len(vertices) == 4, (acked, vertices)
+    for cmd, dlat, dlon in vertices:  # degE7 on the wire: 1e-7 deg
+        assert cmd == mavutil.mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+        assert abs(abs(dlat) - 1e-4) < 2e-7 and abs(abs(dlon) - 1e-4) < 2e-7, (dlat, dlon)
 
 
 @pytest.mark.sitl
