@@ -117,16 +117,21 @@ def test_set_mode_is_do_set_mode_as_px4_takes_it(lockstep):
 def test_current_mode_when_asked(lockstep):
     sim, client, ap = lockstep
     R = mavlink
-    sim.advance(1.5)
-    assert not client.take("CURRENT_MODE")  # off until asked (PX4 v1.16 SITL streams none by default)
-    client.command_long(ap.sysid, R.MAV_CMD_SET_MESSAGE_INTERVAL, 436, 100_000)  # 10 Hz
-    m = sim.wait_for(client, "CURRENT_MODE", timeout_s=0.5)
+    client.take("CURRENT_MODE")
+    sim.advance(4.0)
+    assert len(client.take("CURRENT_MODE")) == 2  # 0.5 Hz by default, as PX4 v1.16 SITL on both links (measured)
+    client.command_long(ap.sysid, R.MAV_CMD_SET_MESSAGE_INTERVAL, 436, 100_000)  # 10 Hz asked
+    m = sim.wait_for(client, "CURRENT_MODE", timeout_s=0.6)
     hb = sim.wait_for(client, "HEARTBEAT", timeout_s=1.5)
     assert m is not None and m.custom_mode == m.intended_custom_mode == hb.custom_mode == (4 << 16 | 3 << 24)
     assert m.standard_mode == 0  # Hold: no standard mode on a PX4 multicopter (mode_util)
-    sim.advance(1.0)
-    assert 9 <= len(client.take("CURRENT_MODE")) <= 11  # 10 Hz for 1 s
+    client.take("CURRENT_MODE")
+    sim.advance(2.0)
+    # PX4 sends it only on a new vehicle_status, published at 2 Hz when nothing changes: 7 in 3 s measured at 10 Hz
+    assert 3 <= len(client.take("CURRENT_MODE")) <= 5
     client.command_long(ap.sysid, R.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     client.command_long(ap.sysid, R.MAV_CMD_NAV_TAKEOFF, *[float("nan")] * 6, ap.origin[2] + 3.0)
+    t0 = sim.t
     m = sim.wait_for(client, "CURRENT_MODE", lambda m: m.custom_mode == (4 << 16 | 2 << 24), timeout_s=0.5)
-    assert m is not None and m.standard_mode == 8  # MAV_STANDARD_MODE_TAKEOFF
+    assert m is not None and m.standard_mode == 8  # MAV_STANDARD_MODE_TAKEOFF (PX4 measured: 8, then Land 7)
+    assert sim.t - t0 < 0.15  # a change is a publication at once: the next 10 Hz tick sends it

@@ -245,6 +245,8 @@ class EmbeddedAutopilot(
         self.mode_changes: list[tuple[float, str]] = []
         self.ftp_requests = 0  # MAVLink FTP requests answered (all with PX4's answers for no file: ftp.py)
         self._ftp_last: dict[str, bytes] = {}  # link name -> the last FTP answer (resent to a retry)
+        self._status_pubs, self._status_pub_t, self._status_last = 0, -math.inf, None  # streams._publish_status
+        self._current_mode_sent: dict[str, int] = {}  # link name -> the publication its last CURRENT_MODE carried
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:

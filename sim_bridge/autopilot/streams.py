@@ -62,7 +62,7 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "MISSION_CURRENT": 1.0,
     "HIGHRES_IMU": 0.0,  # off until SET_MESSAGE_INTERVAL asks (MAVSDK's set_rate_imu)
     "SCALED_IMU": 0.0,
-    "CURRENT_MODE": 0.0,  # off until asked, as PX4 v1.16 SITL's links (none seen on its GCS or onboard link)
+    "CURRENT_MODE": 0.5,  # PX4 v1.16 SITL, measured on both links; sent only on a vehicle_status publication
 }
 
 NORMAL_RATES_HZ: dict[str, float] = {
@@ -82,8 +82,10 @@ NORMAL_RATES_HZ: dict[str, float] = {
     "MISSION_CURRENT": 1.0,
     "HIGHRES_IMU": 0.0,
     "SCALED_IMU": 0.0,
-    "CURRENT_MODE": 0.0,
+    "CURRENT_MODE": 0.5,
 }
+
+STATUS_PUBLISH_S = 0.5  # PX4's Commander publishes vehicle_status on a change and at least this often (2 Hz)
 
 # messages REQUEST_MESSAGE can ask for, on top of the streams
 REQUESTABLE = set(STREAM_IDS.values()) | {
@@ -181,16 +183,29 @@ class Telemetry:
         if self._state is None:
             return 0
         n = 0
+        self._publish_status()
         for link in self.links:
             for name, iv in link.interval_s.items():
                 if iv <= 0.0 or self._t < link.next_due[name]:
                     continue
+                if name == "CURRENT_MODE" and self._status_pubs == self._current_mode_sent.get(link.name):
+                    continue  # PX4's stream sends only a new vehicle_status (so ~2 Hz at most unless it changes)
                 nd = link.next_due[name] + iv
                 link.next_due[name] = nd if nd > self._t else self._t + iv
+                if name == "CURRENT_MODE":
+                    self._current_mode_sent[link.name] = self._status_pubs
                 self._send(link, self._build(STREAM_IDS[name]))
                 n += 1
         self._release_out()
         return n
+
+    def _publish_status(self) -> None:
+        """PX4's vehicle_status publication (what its CURRENT_MODE stream waits for): on a change of mode or
+        arming, else every ``STATUS_PUBLISH_S``."""
+        now = (self.custom_mode, self.armed)
+        if now != self._status_last or self._t - self._status_pub_t >= STATUS_PUBLISH_S:
+            self._status_last, self._status_pub_t = now, self._t
+            self._status_pubs += 1
 
     def _build(self, msg_id: int):
         return self._builders[msg_id](self)
