@@ -122,8 +122,9 @@ def test_a_pilots_mode_switch_on_the_embedded_autopilot(tmp_path: Path):
     # (measured: the last 10-30 ms after the switch, one agent tick plus the heartbeat's way back)
     late = [t - tl["t_switch"] for t in tl["setpoints"]]
     assert not late or max(late) < STOP_WITHIN_S, late
-    # the agent never took offboard back: no mode command from anyone but the ground station after its switch
-    assert all(src == 255 and p2 == 4.0 for _, src, _, p2 in tl["set_modes"]), tl["set_modes"]
+    # the agent never took offboard back: no mode command to the vehicle after the ground station's, which is in
+    # the tlog once (pymavlink's udpin sent it to all six vehicles' GCS links: six receptions, one message)
+    assert tl["set_modes"] == [], tl["set_modes"]
     assert tl["modes"] and all(m == HOLD for m in tl["modes"]), tl["modes"]  # held to the end of the run
     assert all(m == HOLD for _, m in gcs["modes"]) and len(gcs["modes"]) >= 4, gcs  # as the ground station saw it
     t = a["takeover"]  # the agent's own record, on the ground station's clock
