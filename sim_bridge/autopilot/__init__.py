@@ -27,7 +27,9 @@ MAVSDK or pymavlink script flies it unmodified:
   mission, fence and rally plans) are PX4's.  The attitude-only modes (MANUAL, STABILIZED, ACRO) and a mode whose
   requirements are not met (Mission without a mission, Return on the ground, Position without sticks) are
   rejected with MAV_RESULT_TEMPORARILY_REJECTED, as PX4 rejects them.  A battery drains with the rotors' power
-  and has PX4's failsafe (``battery``).  docs/ground-stations.md lists the surface and how it compares with PX4.
+  and has PX4's failsafe (``battery``).  SET_MODE is PX4's DO_SET_MODE; CURRENT_MODE goes out as PX4's stream
+  sends it; MAVLink FTP is answered as PX4 answers with no file (``ftp``: a ground station's parameter-file open
+  fails at once instead of timing out).  docs/ground-stations.md lists the surface and how it compares with PX4.
 * Control (PX4 ``PositionControl`` structure, ``MPC_*`` gains and limits from the parameter
   table): position -> velocity (P), velocity -> acceleration (PID with PX4's anti-windup),
   acceleration feed-forward added, then the thrust force ``F = m (a_sp - g e3)`` -- gravity
