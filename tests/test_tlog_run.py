@@ -26,6 +26,9 @@ pytestmark = pytest.mark.sitl
 SCENARIO = "ch5_three_leaders_ten_followers"
 OVERRIDES = ["agents.n_followers=1"]  # 4 vehicles, 4 agents
 TOOLS = Path(sys.executable).parent  # pymavlink installs its tools beside the interpreter
+# PX4 v1.16's dialect (the autopilot sends CURRENT_MODE, #436, as PX4 does; the tools' default, ardupilotmega, lacks
+# it, and a message it cannot decode reads as a gap in its sender's sequence: "lost")
+DIALECT = ("--dialect", "development")
 
 
 def _tool(name: str, *args: str) -> str:
@@ -54,11 +57,11 @@ def test_mavloss_finds_nothing_lost_per_sender(run_dir):
     assert all(a["send_errors"] == 0 for a in stats)  # every datagram left: a gap in the log would be the log's
     for sysid in range(1, len(stats) + 1):
         for compid in (1, 191):  # the autopilot, its agent
-            got = _tool("mavloss.py", "--sysid", str(sysid), "--compid", str(compid), tlog)
+            got = _tool("mavloss.py", *DIALECT, "--sysid", str(sysid), "--compid", str(compid), tlog)
             m = re.search(rf"Total \[sysid={sysid},compid={compid}\]: (\d+) packets, (\d+) lost", got)
             assert m is not None, got[-500:]
             assert int(m[1]) > 100 and int(m[2]) == 0, (sysid, compid, got[-300:])
-    total = re.search(r"Total: (\d+) packets, (\d+) lost", _tool("mavloss.py", tlog))
+    total = re.search(r"Total: (\d+) packets, (\d+) lost", _tool("mavloss.py", *DIALECT, tlog))
     assert int(total[2]) == 0  # and over the whole log: no two senders share an identity
 
 
