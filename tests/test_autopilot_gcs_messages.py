@@ -1,9 +1,10 @@
-"""The embedded autopilot's MAVLink FTP answers (``sim_bridge.autopilot.ftp``, issue 19): real pymavlink on loopback
-UDP, the autopilot in lockstep with a point vehicle.
+"""What a ground station sends beyond commands and plans (issue 19): MAVLink FTP (``sim_bridge.autopilot.ftp``),
+SET_MODE and CURRENT_MODE.  Real pymavlink on loopback UDP, the autopilot in lockstep with a point vehicle.
 
 Independent answers: what PX4 v1.16 SITL sent MAVProxy 1.8 for its parameter-file open (seen on the wire,
 docs/ground-stations.md: OpenFileRO "@PARAM/param.pck?withdefaults=1" seq 0 -> NAK, seq 1, req_opcode 4, size 1,
-data [10], the session byte echoed) and the MAVLink FTP specification's opcodes and error codes.
+data [10], the session byte echoed); the MAVLink FTP specification's opcodes and error codes; PX4 v1.16 SITL's
+CURRENT_MODE measured with pymavlink (0.5 Hz unasked, ~2 Hz when 10 Hz is asked, standard mode 8 in Takeoff).
 """
 
 from __future__ import annotations
