@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import development  # CURRENT_MODE (#436): in PX4's dialect, not yet in common
 
 from sim_bridge.autopilot.frames import quat_to_euler
+from sim_bridge.autopilot.modes import STANDARD_MODES
 from sim_bridge.vehicles import GRAVITY_M_S2, VehicleState
 from towline.attitude import quat_to_dcm
 
@@ -38,6 +40,7 @@ STREAM_IDS: dict[str, int] = {
     "MISSION_CURRENT": mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
     "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
     "SCALED_IMU": mavlink.MAVLINK_MSG_ID_SCALED_IMU,
+    "CURRENT_MODE": development.MAVLINK_MSG_ID_CURRENT_MODE,
 }
 
 STREAM_NAMES = {v: k for k, v in STREAM_IDS.items()}
@@ -59,6 +62,7 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "MISSION_CURRENT": 1.0,
     "HIGHRES_IMU": 0.0,  # off until SET_MESSAGE_INTERVAL asks (MAVSDK's set_rate_imu)
     "SCALED_IMU": 0.0,
+    "CURRENT_MODE": 0.5,  # PX4 v1.16 SITL, measured on both links; sent only on a vehicle_status publication
 }
 
 NORMAL_RATES_HZ: dict[str, float] = {
@@ -78,7 +82,10 @@ NORMAL_RATES_HZ: dict[str, float] = {
     "MISSION_CURRENT": 1.0,
     "HIGHRES_IMU": 0.0,
     "SCALED_IMU": 0.0,
+    "CURRENT_MODE": 0.5,
 }
+
+STATUS_PUBLISH_S = 0.5  # PX4's Commander publishes vehicle_status on a change and at least this often (2 Hz)
 
 # messages REQUEST_MESSAGE can ask for, on top of the streams
 REQUESTABLE = set(STREAM_IDS.values()) | {
@@ -97,6 +104,7 @@ STATELESS = {
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
     mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION,
+    development.MAVLINK_MSG_ID_CURRENT_MODE,
 }
 
 # SYS_STATUS sensor bits PX4 reports for a healthy quadrotor with GNSS (MAVSDK's health needs
@@ -175,16 +183,29 @@ class Telemetry:
         if self._state is None:
             return 0
         n = 0
+        self._publish_status()
         for link in self.links:
             for name, iv in link.interval_s.items():
                 if iv <= 0.0 or self._t < link.next_due[name]:
                     continue
+                if name == "CURRENT_MODE" and self._status_pubs == self._current_mode_sent.get(link.name):
+                    continue  # PX4's stream sends only a new vehicle_status (so ~2 Hz at most unless it changes)
                 nd = link.next_due[name] + iv
                 link.next_due[name] = nd if nd > self._t else self._t + iv
+                if name == "CURRENT_MODE":
+                    self._current_mode_sent[link.name] = self._status_pubs
                 self._send(link, self._build(STREAM_IDS[name]))
                 n += 1
         self._release_out()
         return n
+
+    def _publish_status(self) -> None:
+        """PX4's vehicle_status publication (what its CURRENT_MODE stream waits for): on a change of mode or
+        arming, else every ``STATUS_PUBLISH_S``."""
+        now = (self.custom_mode, self.armed)
+        if now != self._status_last or self._t - self._status_pub_t >= STATUS_PUBLISH_S:
+            self._status_last, self._status_pub_t = now, self._t
+            self._status_pubs += 1
 
     def _build(self, msg_id: int):
         return self._builders[msg_id](self)
@@ -343,6 +364,14 @@ class Telemetry:
             self._time_boot_ms(), self._armed_utc_us, self._takeoff_utc_us, self._flight_uuid
         )
 
+    def _msg_current_mode(self):
+        """PX4's CURRENT_MODE stream: the MAV_STANDARD_MODE of the nav state, its custom mode, and the one the user
+        asked for (PX4's nav_state_user_intention; the same here: no failsafe keeps an intention apart)."""
+        return development.MAVLink_current_mode_message(
+            STANDARD_MODES.get(self.nav_state, development.MAV_STANDARD_MODE_NON_STANDARD), self.custom_mode,
+            self.custom_mode,
+        )  # fmt: skip
+
     def _msg_highres_imu(self):
         s = self._state
         f = self._specific_force_body(s)
@@ -385,4 +414,5 @@ class Telemetry:
         mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION: _msg_flight_information,
         mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: _msg_highres_imu,
         mavlink.MAVLINK_MSG_ID_SCALED_IMU: _msg_scaled_imu,
+        development.MAVLINK_MSG_ID_CURRENT_MODE: _msg_current_mode,
     }
