@@ -41,15 +41,17 @@ def test_the_rehearsal_converges_on_the_pods_own_estimate(rehearsal):
     assert node["sent"]["HIGHRES_IMU"] > 0 and node["sent"]["ODOMETRY"] > 0 and node["sent"]["send_errors"] == 0
     assert s["sitl"]["payload_packets_rejected"] == 0
     assert s["sitl"]["payload_stream_rate_hz"] > 200  # the contract's 250 Hz at the agents (0.8 of it: the gate)
-    # converged: the loopback PX4 run of the same mission ends 1.0 cm / 0.3 deg off (tests/test_px4_sitl.py
+    # converged: the loopback PX4 run of the same mission ends 1.8 cm / 0.45 deg off (tests/test_px4_sitl.py
     # asserts 5 cm / 2 deg there); through the pod's EKF2 the payload's pose carries the estimator's error
-    # (measured 3-5 cm and up to 1 deg against the truth during the mission: benchmarks/field_rehearsal.py), so
-    # the same bounds doubled: 10 cm / 4 deg, still a converged run after a 3.7 m / 60 deg step
+    # (measured 1.6 cm RMS / 0.56 deg RMS, 1.05 deg at most, against the truth over the mission; the run itself
+    # ended 1.8 cm / 0.50 deg off: benchmarks/field_rehearsal.py), so those bounds doubled: 10 cm / 4 deg,
+    # still a converged run after a 3.7 m / 60 deg step
     assert s["payload"]["final_position_error_m"] < 0.10, s["payload"]
     assert s["payload"]["final_attitude_error_deg"] < 4.0, s["payload"]
     assert s["cables"]["min_tension_N"] > 0.0
     assert s["px4"]["failsafes"] == 0, s["px4"]["unhappy"]
-    assert s["sitl"]["agent_exit_reasons"] == ["mission complete"] * 3
+    assert s["sitl"]["agent_exit_reasons"] == ["landed"] * 3
+    assert s["landing"]["all_landed_and_disarmed"] and s["landing"]["payload_on_ground"], s["landing"]
 
 
 def test_the_rehearsal_removes_its_network(rehearsal):
