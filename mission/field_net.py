@@ -1,9 +1,9 @@
-"""The field rehearsal's network (issue 16, ``towline run --topology field``): every drone, the payload and the
-physics server each a network namespace of its own, all joined by a bridge on a private subnet that the run
-creates and removes itself.  The launcher (the ground station's seat: its monitoring-bus logger) sits on the
-bridge's own address in the machine's namespace.
+"""The field rehearsal's network (issue 16, ``towline run --topology field``): every drone, the payload, the
+physics server and the ground station's seat each a network namespace of its own, all joined by a bridge (in a
+namespace of its own too) on a private subnet that the run creates and removes itself; nothing of it is on the
+machine's own network.
 
-    10.77.<net>.1      the bridge: the launcher, the monitoring bus' logger (a ground station on the field network)
+    10.77.<net>.1      the ground station's seat: the launcher's monitoring-bus logger (its socket made there)
     10.77.<net>.2      the physics server (PX4's HIL simulator for every flight controller and the payload's pod)
     10.77.<net>.3      the payload: its PX4 sensor pod and ``towline payload-node``
     10.77.<net>.10+i   drone i: its PX4 instance (the flight controller) and its agent (the companion computer)
@@ -41,7 +41,7 @@ def remove_orphans() -> list[str]:
     names = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
     gone = []
     for name in names:
-        m = re.fullmatch(r"tl(p[0-9a-f]{1,6})-(server|payload|drone\d+)", name)
+        m = re.fullmatch(r"tl(p[0-9a-f]{1,6})-(hub|gcs|server|payload|drone\d+)", name)
         if m is None:
             continue
         try:
@@ -52,7 +52,6 @@ def remove_orphans() -> list[str]:
         except PermissionError:
             continue
         subprocess.run(["ip", "netns", "delete", name], capture_output=True)
-        subprocess.run(["ip", "link", "delete", f"tlbr{m[1]}"], capture_output=True)
         gone.append(name)
     return gone
 
@@ -79,7 +78,10 @@ class Host:
 class FieldNetwork:
     """``with FieldNetwork(n_drones, tag) as net:`` the namespaces, veth pairs and bridge of a rehearsal with
     ``n_drones`` drones, removed on exit (and a leftover of a killed run with the same ``tag`` before it starts).
-    ``net`` (0..249) picks the subnet 10.77.<net>.0/24; two rehearsals at once need different ``tag`` and ``net``."""
+    ``net`` (0..249) picks the subnet 10.77.<net>.0/24.  The bridge sits in a namespace of its own (``hub``) and
+    the ground station's seat is one too (``gcs``): nothing of the rehearsal touches the machine's own network
+    (its addresses and routes, which may well have a 10.77 subnet of their own), so two rehearsals at once only
+    need different tags."""
 
     def __init__(self, n_drones: int, tag: str, net: int):
         if not netns_available():
@@ -91,12 +93,11 @@ class FieldNetwork:
         if not 0 <= net <= 249:
             raise ValueError(f"FieldNetwork net {net}: 0..249")
         self.tag, self.prefix = tag, f"{SUBNET_FIRST_OCTETS}.{net}"
-        self.bridge = f"tlbr{tag}"
-        self.gcs = Host("gcs", "", self.addr(GCS_HOST))
+        self.hub, self.bridge = f"tl{tag}-hub", "br0"
+        self.gcs = Host("gcs", f"tl{tag}-gcs", self.addr(GCS_HOST))
         self.server = Host("server", f"tl{tag}-server", self.addr(SERVER_HOST))
         self.payload = Host("payload", f"tl{tag}-payload", self.addr(PAYLOAD_HOST))
         self.drones = [Host(f"drone{i}", f"tl{tag}-drone{i}", self.addr(DRONE_HOST_BASE + i)) for i in range(n_drones)]
-        self._made: list[str] = []
 
     def addr(self, host: int) -> str:
         return f"{self.prefix}.{host}"
@@ -108,22 +109,20 @@ class FieldNetwork:
 
     @property
     def hosts(self) -> list[Host]:
-        return [self.server, self.payload, *self.drones]
+        return [self.gcs, self.server, self.payload, *self.drones]
 
     def __enter__(self) -> FieldNetwork:
         self._remove()  # a leftover of a killed run with this tag
         remove_orphans()
         try:
-            _ip("link", "add", self.bridge, "type", "bridge")
-            self._made.append(self.bridge)
-            _ip("addr", "add", f"{self.gcs.address}/24", "brd", "+", "dev", self.bridge)
-            _ip("link", "set", self.bridge, "up")
+            _ip("netns", "add", self.hub)
+            _ip("-n", self.hub, "link", "add", self.bridge, "type", "bridge")
+            _ip("-n", self.hub, "link", "set", self.bridge, "up")
             for k, h in enumerate(self.hosts):
                 _ip("netns", "add", h.netns)
-                self._made.append(h.netns)
-                veth = f"tl{self.tag}v{k}"
-                _ip("link", "add", veth, "type", "veth", "peer", "name", "eth0", "netns", h.netns)
-                _ip("link", "set", veth, "master", self.bridge, "up")
+                veth = f"v{k}"
+                _ip("-n", self.hub, "link", "add", veth, "type", "veth", "peer", "name", "eth0", "netns", h.netns)
+                _ip("-n", self.hub, "link", "set", veth, "master", self.bridge, "up")
                 _ip("-n", h.netns, "addr", "add", f"{h.address}/24", "brd", "+", "dev", "eth0")
                 _ip("-n", h.netns, "link", "set", "eth0", "up")
                 _ip("-n", h.netns, "link", "set", "lo", "up")
@@ -133,11 +132,9 @@ class FieldNetwork:
         return self
 
     def _remove(self) -> None:
-        # a namespace's end of a veth pair goes with it, and the machine's end with its peer
-        for h in self.hosts:
-            subprocess.run(["ip", "netns", "delete", h.netns], capture_output=True)
-        subprocess.run(["ip", "link", "delete", self.bridge], capture_output=True)
-        self._made.clear()
+        # a namespace's end of a veth pair goes with it, the bridge with the hub
+        for name in [*(h.netns for h in self.hosts), self.hub]:
+            subprocess.run(["ip", "netns", "delete", name], capture_output=True)
 
     def __exit__(self, *exc) -> None:
         self._remove()

@@ -437,7 +437,8 @@ def _run(sc: Scenario, opts: RunOptions, topo) -> dict:
     out = opts.out
     key_path, gcs_key_path = _prepare_out(sc, opts)
     children = Children(out / "logs")
-    logger = MonitorLogger(opts.ports.monitor if opts.ports is not None else wiring.MONITOR_PORT)
+    # on the ground station's seat: its socket in that machine's namespace (mission.topology), wherever it is read
+    logger = topo.call("gcs", MonitorLogger, opts.ports.monitor if opts.ports is not None else wiring.MONITOR_PORT)
     logger.start()
     progress = _Progress(topology=topo.describe())
     t0 = time.monotonic()

@@ -7,7 +7,8 @@ talking over their own loopback; the payload's holds one more PX4 instance (inde
 the server its simulator over HIL like every other) and ``towline payload-node``, which turns the pod's EKF2
 estimate into the signed payload stream and broadcasts it on the subnet; the server's sends nothing of its own
 on the stream.  The server and every agent send the monitoring bus to the subnet's broadcast address; the
-launcher's logger hears it on the bridge.  The ports inside each namespace are the standard ones.
+launcher's logger hears it from the ground station's seat (its socket made in that namespace).  The ports
+inside each namespace are the standard ones.
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ class Loopback:
 
 class Field:
     """The rehearsal's machines (``mission.field_net.FieldNetwork``), made on ``__enter__`` and removed on exit.
-    Roles: ``"server"``, ``"payload"``, ``"drone<i>"``."""
+    Roles: ``"gcs"``, ``"server"``, ``"payload"``, ``"drone<i>"``."""
 
     name = "field"
     payload_pod = True
@@ -84,7 +85,7 @@ class Field:
         from mission.field_net import FieldNetwork, launcher_tag
 
         pid = os.getpid()
-        self.net = FieldNetwork(n_drones, tag or launcher_tag(pid), pid % 250 if net is None else net)
+        self.net = FieldNetwork(n_drones, tag or launcher_tag(pid), 0 if net is None else net)
         self.n = n_drones
 
     def __enter__(self) -> Field:
@@ -95,6 +96,8 @@ class Field:
         self.net.__exit__(*exc)
 
     def host(self, role: str):
+        if role == "gcs":
+            return self.net.gcs
         if role == "server":
             return self.net.server
         if role == "payload":
@@ -136,7 +139,7 @@ class Field:
 
     def describe(self) -> dict:
         n = self.net
-        return {"kind": self.name, "subnet": f"{n.prefix}.0/24", "bridge": n.bridge, "gcs": n.gcs.address,
+        return {"kind": self.name, "subnet": f"{n.prefix}.0/24", "hub": n.hub,
                 "hosts": {h.role: {"netns": h.netns, "address": h.address} for h in n.hosts}}  # fmt: skip
 
 

@@ -15,7 +15,7 @@ import time
 import pytest
 
 from mission.field_net import FieldNetwork
-from mission.netns import Netns, call_in_netns, netns_available
+from mission.netns import call_in_netns, netns_available
 from towline.scenario import ScenarioError
 
 needs_root = pytest.mark.skipif(not netns_available(), reason="needs root and iproute2's ip")
@@ -48,31 +48,22 @@ def _received(socks, timeout_s: float = 2.0) -> list[tuple[bytes, str] | None]:
 @needs_root
 def test_a_subnet_broadcast_from_the_payload_reaches_every_drone_and_the_ground_station():
     port = 24731
-    # inside a namespace of its own: the bridge (and its ground-station address) never touch the machine's network
-    with Netns(f"tl-fnet-{os.getpid()}") as outer:
-
-        def scenario() -> dict:
-            with FieldNetwork(2, format(os.getpid() % 0xFFFF, "x"), 7) as net:
-                drones = [call_in_netns(d.netns, _listener, port) for d in net.drones]
-                server = call_in_netns(net.server.netns, _listener, port)
-                gcs = _listener(port)  # this thread is in ``outer``: the bridge's side
-                call_in_netns(net.payload.netns, _broadcast, (net.broadcast, port), b"pose")
-                got = _received([*drones, server, gcs])
-                made = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
-                names = [h.netns for h in net.hosts]
-                return {"got": got, "payload": net.payload.address, "made": made, "names": names,
-                        "bridge": net.bridge}  # fmt: skip
-
-        r = call_in_netns(outer.name, scenario)
-        links = subprocess.run([*outer.prefix(), "ip", "-o", "link"], capture_output=True, text=True).stdout
+    before = subprocess.run(["ip", "-o", "addr"], capture_output=True, text=True).stdout
+    with FieldNetwork(2, format(os.getpid() % 0xFFFF, "x"), 7) as net:
+        listeners = [call_in_netns(h.netns, _listener, port) for h in (*net.drones, net.server, net.gcs)]
+        during = subprocess.run(["ip", "-o", "addr"], capture_output=True, text=True).stdout
+        call_in_netns(net.payload.netns, _broadcast, (net.broadcast, port), b"pose")
+        got = _received(listeners)
+        made = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+        names = [h.netns for h in net.hosts] + [net.hub]
+        payload = net.payload.address
     # every machine on the subnet hears it once, from the payload's address (10.77.7.3)
-    assert r["got"] == [(b"pose", r["payload"])] * 4, r["got"]
-    assert r["payload"] == "10.77.7.3"
-    assert all(n in r["made"] for n in r["names"])
-    # and all of it is gone: the namespaces, the veth pairs, the bridge
-    after = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
-    assert not [n for n in r["names"] if n in after.split()], after
-    assert r["bridge"] not in links
+    assert got == [(b"pose", payload)] * 4, got
+    assert payload == "10.77.7.3"
+    assert all(n in made for n in names)
+    assert during == before  # nothing of it on this machine's own network: no address, no bridge, no route
+    after = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+    assert not [n for n in names if n in after], after  # and all of it gone: namespaces, veth pairs, the bridge
 
 
 @needs_root
@@ -81,17 +72,11 @@ def test_the_network_of_a_launcher_killed_outright_is_removed_by_the_next_run():
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()  # a pid whose process is gone (a launcher killed with kill -9 tears nothing down)
-    with Netns(f"tl-orph-{os.getpid()}") as outer:
-
-        def scenario() -> tuple[list, list, list]:
-            orphan = FieldNetwork(1, launcher_tag(dead.pid), 8).__enter__()  # never exited
-            names = [h.netns for h in orphan.hosts]
-            before = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
-            with FieldNetwork(1, launcher_tag(os.getpid()), 9):
-                after = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
-            return names, before, after
-
-        names, before, after = call_in_netns(outer.name, scenario)
+    orphan = FieldNetwork(1, launcher_tag(dead.pid), 8).__enter__()  # never exited
+    names = [h.netns for h in orphan.hosts] + [orphan.hub]
+    before = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+    with FieldNetwork(1, launcher_tag(os.getpid()), 9):
+        after = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
     assert all(n in before for n in names)
     assert not [n for n in names if n in after], after
 

@@ -34,8 +34,8 @@ def test_the_rehearsal_converges_on_the_pods_own_estimate(rehearsal):
     topo = s["sitl"]["topology"]
     assert topo["kind"] == "field"
     hosts = topo["hosts"]
-    assert set(hosts) == {"server", "payload", "drone0", "drone1", "drone2"}
-    assert len({h["address"] for h in hosts.values()}) == 5 and len({h["netns"] for h in hosts.values()}) == 5
+    assert set(hosts) == {"gcs", "server", "payload", "drone0", "drone1", "drone2"}
+    assert len({h["address"] for h in hosts.values()}) == 6 and len({h["netns"] for h in hosts.values()}) == 6
     # the stream is the node's (from the pod's EKF2), and the server sent none of its own
     node = s["sitl"]["payload_node"]
     assert node["sent"]["HIGHRES_IMU"] > 0 and node["sent"]["ODOMETRY"] > 0 and node["sent"]["send_errors"] == 0
@@ -56,5 +56,6 @@ def test_the_rehearsal_converges_on_the_pods_own_estimate(rehearsal):
 
 def test_the_rehearsal_removes_its_network(rehearsal):
     names = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
-    tag_netns = {h["netns"] for h in rehearsal["sitl"]["topology"]["hosts"].values()}
+    topo = rehearsal["sitl"]["topology"]
+    tag_netns = {h["netns"] for h in topo["hosts"].values()} | {topo["hub"]}
     assert not [n for n in tag_netns if n in names.split()], names
