@@ -1,7 +1,8 @@
 """Real PX4 v1.16 as the payload's sensor pod, for tests/test_payload_node_px4.py (run inside a network
 namespace): ``towline sim free_flight --autopilot px4`` with one PX4 instance (the server is its simulator over
-HIL, so EKF2 estimates the simulated body's motion), ``towline payload-node --source udpin:0.0.0.0:14540`` on
-that instance's onboard link, and the agents' receiver on the node's destination.
+HIL, so EKF2 estimates the simulated body's motion), set up as a pod (``mission.topology.POD_PARAMS``), and
+``towline payload-node --source udpin:0.0.0.0:14540`` on that instance's onboard link, and the agents' receiver
+on the node's destination.
 
     python tests/payload_node_px4_rig.py OUT KEYFILE SECONDS
 
@@ -20,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.payload_stream import PayloadStreamReceiver
-from mission.px4_sitl import check_build, instance_command, instance_env, prepare_instances
+from mission.px4_sitl import check_build, instance_command, instance_env, prepare_instances, set_parameters
+from mission.topology import POD_PARAMS
 from sim_bridge.truth_log import load_truth
 from towline.attitude import quat_to_dcm, rotation_angle_rad
 from towline.wiring import vehicle_port
@@ -46,6 +48,8 @@ def main() -> None:
         while not (out / "ready").exists():
             assert time.monotonic() - t0 < 120, "the server did not get ready"
             time.sleep(0.2)
+        # a pod's own parameters, as the field rehearsal sets them (the node refuses PX4's defaults: 1023 / 7)
+        set_parameters(vehicle_port(0), 1, POD_PARAMS)
         node = subprocess.Popen([sys.executable, "-m", "mission.cli", "payload-node", "--scenario", "free_flight",
                                  "--source", f"udpin:0.0.0.0:{vehicle_port(0)}", "--key", key_file, "--dest",
                                  f"127.0.0.1:{STREAM_PORT}", "--duration", str(seconds), "--stats",
