@@ -21,15 +21,24 @@ HEADER = struct.Struct("<HBBBBBBI")  # the specification's payload header
 ACK, NAK = 128, 129
 
 
-@pytest.fixture
-def ftp():
-    inst = find_free_instances(1, start=140)
+def _one_vehicle(start: int, mav=None):
+    """One autopilot in a lockstep sim and a client on its offboard link (``mav``: the client's dialect, default
+    common), 0.1 s run: (sim, client, autopilot)."""
+    inst = find_free_instances(1, start=start)
     veh = make_vehicle((0.0, 0.0, 0.0))
     ap = make_autopilot(inst, veh, gcs_remote_port=free_udp_port())
     sim = LockstepSim([(ap, veh)], dt_s=0.004)
     client = MavClient(bind_port=offboard_remote_port(inst), dest=(HOST, OFFBOARD_LOCAL_BASE + inst))
+    if mav is not None:
+        client.mav = mav
     sim.clients.append(client)
     sim.advance(0.1)
+    return sim, client, ap
+
+
+@pytest.fixture
+def ftp():
+    sim, client, ap = _one_vehicle(140)
 
     def request(opcode, seq=0, session=7, data=b"", size=None, target=None):
         """Send one request, return the answer's (seq, session, opcode, size, req_opcode, data[:size]) or None."""
@@ -91,15 +100,9 @@ def _set_mode(sim, client, ap, main, sub=0, target=None):
 def lockstep():
     from pymavlink.dialects.v20 import development
 
-    inst = find_free_instances(1, start=150)
-    veh = make_vehicle((0.0, 0.0, 0.0))
-    ap = make_autopilot(inst, veh, gcs_remote_port=free_udp_port())
-    sim = LockstepSim([(ap, veh)], dt_s=0.004)
-    client = MavClient(bind_port=offboard_remote_port(inst), dest=(HOST, OFFBOARD_LOCAL_BASE + inst))
-    client.mav = development.MAVLink(None, srcSystem=245, srcComponent=190)  # PX4's dialect: CURRENT_MODE
-    client.mav.robust_parsing = True
-    sim.clients.append(client)
-    sim.advance(0.1)
+    mav = development.MAVLink(None, srcSystem=245, srcComponent=190)  # PX4's dialect: CURRENT_MODE
+    mav.robust_parsing = True
+    sim, client, ap = _one_vehicle(150, mav)
     yield sim, client, ap
     sim.close()
 
