@@ -17,6 +17,7 @@ import os
 import sys
 from pathlib import Path
 
+from agents.payload_node import POD_PARAM_RULES
 from mission.px4_sitl import INT32
 from towline import wiring
 from towline.wiring import vehicle_port
@@ -29,19 +30,11 @@ TOPOLOGIES = ("loopback", "field")
 # field, a source replaying old samples at another speed, cannot happen to a pod fed by the server; a clock that
 # stops is still caught (no sample for 0.25 s: the node's silence check).  So 0.1-1.9 s per wall second
 POD_CLOCK_TOLERANCE = 0.9
-# what the pod's PX4 must not check: it never arms, so EKF2 runs its on-ground GNSS checks all flight, and with
-# the pod lifted smoothly its IMU reads "at rest"; the drift checks (EKF2_GPS_CHECK bits 5-8: horizontal and
-# vertical position rate, horizontal speed, vertical velocity discrepancy) then fail as the payload climbs and
-# EKF2 stops fusing GNSS (measured: failing from the lift's 0.5 m/s climb, GNSS fusion off 7 s later, the
-# estimate in constant-position mode).  The other checks stay (PX4 v1.16 default 1023 minus bits 5-8).
-# And "at rest" (landed, as every disarmed PX4 is, and turning slower than 3 deg/s for 1 s: LandDetector) makes
-# EKF2 fuse the gyro as a direct observation of its bias (zero_gyro_update.cpp): a payload turning slowly is
-# then learnt as gyro bias, and the attitude drifts with it (measured: the bias estimate jumped from 0.01 to
-# 1.5 deg/s as the payload settled after the step, the estimate and the payload, which the agents steer by it,
-# turned 16 deg off in 3 s; with the bias fused the payload sat 4-6 deg off in yaw).  EKF2_IMU_CTRL without
-# bit 0 (gyro bias; 7 = gyro bias, accel bias, gravity vector) turns that update off, with the in-run gyro bias
-# estimate: the pod keeps its start-up gyro calibration
-POD_PARAMS = {"EKF2_GPS_CHECK": (1023 & ~(0b1111 << 5), INT32), "EKF2_IMU_CTRL": (6, INT32)}
+# a pod's EKF2 as the payload node wants it (agents.payload_node.POD_PARAM_RULES says which bits and why:
+# a never-armed pod is "landed" and "at rest" all flight, docs/field-deployment.md section 1): PX4 v1.16's
+# defaults without those bits; everything else it checks by default stays
+PX4_V116_DEFAULTS = {"EKF2_GPS_CHECK": 1023, "EKF2_IMU_CTRL": 7}
+POD_PARAMS = {name: (value & ~POD_PARAM_RULES[name][0], INT32) for name, value in PX4_V116_DEFAULTS.items()}
 
 
 class Loopback:

@@ -510,10 +510,15 @@ class Px4HilFleet:
             raise
         log.info("PX4 HIL: listening on TCP %s:%d..%d", host, port_base, port_base + len(self.links) - 1)
 
+    def sensors_due(self, k: int) -> bool:
+        """Whether step ``k`` sends HIL_SENSOR (PX4's clock is the sensor time: > 0, strictly increasing)."""
+        return k > 0 and k % self.every == 0
+
     def exchange(self, k: int, t: float, states) -> None:
+        """``states``: one per link when ``sensors_due(k)``, else not read."""
         for lk in self.links:
             lk.poll()
-        if k > 0 and k % self.every == 0:  # PX4's clock is the sensor time: > 0, strictly increasing
+        if self.sensors_due(k):
             for lk, st in zip(self.links, states, strict=True):
                 lk.send_sensors(t, st)
             wait_for_actuators(self.links, self.timeout_s)

@@ -193,7 +193,8 @@ class SimServer:
         """Lockstep: HIL_SENSOR at t, wait for every PX4's HIL_ACTUATOR_CONTROLS, then step t -> t + dt."""
         t = k * self.dt
         states = [v.state() for v in self.world.vehicles]
-        self.hil.exchange(k, t, states + [self.world.payload_state()] if self.opts.payload_pod else states)
+        pod = [self.world.payload_state()] if self.opts.payload_pod and self.hil.sensors_due(k) else []
+        self.hil.exchange(k, t, states + pod)
         f_uav, f_pay, tension = self.world.cable_forces(states)
         for v, u, f in zip(self.world.vehicles, self.hil.controls[: len(states)], f_uav, strict=True):
             v.step_rotors(self.dt, u, f)

@@ -69,6 +69,9 @@ class World:
             self.hover_force = [np.array([0.0, 0.0, -sc.vehicles.mass_kg * sc.payload.gravity_m_s2])] * len(starts)
             return
         self._build_towing()
+        # a PX4 sensor pod's mounting on the payload (payload_state): R_BS, and r (3,) m body FRD
+        self._pod_R_BS = rpy_deg_to_dcm(sc.payload.sensor_mount_rpy_deg)
+        self._pod_r = np.asarray(sc.payload.sensor_lever_arm_m, dtype=float)
         self._inertia_inv = np.linalg.inv(self.model.inertia_kgm2)
 
     def make_vehicle(self, position: Array, velocity: Array, yaw: float = 0.0):
@@ -184,9 +187,7 @@ class World:
         a_S = a + R_NB (dw x r + w x (w x r)), w_S = R_BS^T w (``sim_bridge.px4_hil`` differentiates the
         velocity for its accelerometer; a_S is its first sample's)."""
         x = self.payload_x
-        R_NB = quat_to_dcm(x[:4])
-        R_BS = rpy_deg_to_dcm(self.sc.payload.sensor_mount_rpy_deg)
-        r = np.asarray(self.sc.payload.sensor_lever_arm_m, dtype=float)
+        R_NB, R_BS, r = quat_to_dcm(x[:4]), self._pod_R_BS, self._pod_r
         w, dw = x[7:10], self.accel[:3]
         return VehicleState(
             x[4:7] + R_NB @ r, x[10:13] + R_NB @ np.cross(w, r), dcm_to_quat(R_NB @ R_BS), R_BS.T @ w,

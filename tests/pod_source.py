@@ -19,6 +19,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from agents.payload_node import ESTIMATOR_NEEDED, Mounting  # noqa: E402
+from mission.topology import POD_PARAMS  # noqa: E402
 from towline.attitude import axis_angle_to_dcm, dcm_to_quat, so3_exp  # noqa: E402
 from towline.geo import geodetic_from_ned  # noqa: E402
 
@@ -54,7 +55,7 @@ class PodSource:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self.sent = {"HIGHRES_IMU": 0, "ODOMETRY": 0, "PARAM_VALUE": 0}
-        self.params = dict(params if params is not None else {"EKF2_GPS_CHECK": 543, "EKF2_IMU_CTRL": 6})
+        self.params = dict(params if params is not None else {k: v for k, (v, _t) in POD_PARAMS.items()})
         self._polled = not hasattr(self.conn, "handlers")  # a UDP link is read here; a serial one calls back
         if not self._polled:
             self.conn.handlers.append(self._on_message)
