@@ -40,7 +40,10 @@ def test_the_rehearsal_converges_on_the_pods_own_estimate(rehearsal):
     node = s["sitl"]["payload_node"]
     assert node["sent"]["HIGHRES_IMU"] > 0 and node["sent"]["ODOMETRY"] > 0 and node["sent"]["send_errors"] == 0
     assert s["sitl"]["payload_packets_rejected"] == 0
-    assert s["sitl"]["payload_stream_rate_hz"] > 200  # the contract's 250 Hz at the agents (0.8 of it: the gate)
+    # the contract's 250 Hz on the mission clock, counted by the agents on the wall's: four PX4s in lockstep run
+    # below real time on two cores (measured 197 Hz at a real-time factor of 0.786, i.e. 250.6 Hz on the
+    # mission clock; CI's 189 Hz failed a wall-clock 200), so the bound of tests/test_sitl_run.py: 0.96 of it
+    assert s["sitl"]["payload_stream_rate_hz"] >= 0.96 * 250.0 * s["sitl"]["realtime_factor"], s["sitl"]
     # converged: the loopback PX4 run of the same mission ends 1.8 cm / 0.45 deg off (tests/test_px4_sitl.py
     # asserts 5 cm / 2 deg there); through the pod's EKF2 the payload's pose carries the estimator's error
     # (measured 1.6 cm RMS / 0.56 deg RMS, 1.05 deg at most, against the truth over the mission; the run itself

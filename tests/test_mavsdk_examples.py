@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import subprocess
 import sys
@@ -290,8 +291,9 @@ async def ex_manual_control(url: str) -> int:
     await asyncio.sleep(1.5)  # PX4 tells its mode in the 1 Hz HEARTBEAT: read it after one
     print(f"Flight mode: {FlightMode(await telemetry.flight_mode()).name}")
     await asyncio.sleep(3.5)
-    pv = await telemetry.position_velocity_ned()
-    print(f"Velocity north: {pv.velocity.north_m_s:.2f}")
+    pv, att = await telemetry.position_velocity_ned(), await telemetry.attitude_euler()
+    yaw = math.radians(att.yaw_deg)  # the nose: the stick's forward (its heading is whatever the last flight left)
+    print(f"Velocity forward: {pv.velocity.north_m_s * math.cos(yaw) + pv.velocity.east_m_s * math.sin(yaw):.2f}")
     sticks[0] = 0.0
     await asyncio.sleep(3)
     await action.land()
@@ -431,7 +433,7 @@ def _answers(results: dict) -> dict:
     """What the examples printed that tells the autopilots apart (for the report)."""
     want = [("firmware_version", "Version"), ("logfile_entries", "Log entries"), ("imu", "IMU rate"),
             ("imu", "IMU accel z"), ("do_orbit", "Flight mode in orbit"), ("manual_control", "Flight mode"),
-            ("manual_control", "Velocity north"), ("takeoff_and_land", "RTL altitude")]  # fmt: skip
+            ("manual_control", "Velocity forward"), ("takeoff_and_land", "RTL altitude")]  # fmt: skip
     out = {}
     for name, key in want:
         try:
@@ -460,7 +462,9 @@ def _assert_answers(results: dict, truth_path: Path) -> None:
     assert int(_value(results["logfile_entries"][2], "Log entries")) >= 0
     assert abs(float(_value(results["imu"][2], "IMU accel z")) + 9.81) < 0.3  # on the ground: -g (noise on PX4)
     assert 40 <= float(_value(results["imu"][2], "IMU rate").split()[0]) <= 60  # asked for 50 Hz
-    assert float(_value(results["manual_control"][2], "Velocity north")) > 1.0  # half stick forward, nose north
+    # half stick forward: along the nose, whichever way it points (the orbit before it leaves the heading where the
+    # orbit ended: CI once printed a north velocity of -1.48 m/s after it)
+    assert float(_value(results["manual_control"][2], "Velocity forward")) > 1.0
     assert _value(results["manual_control"][2], "Flight mode") == "POSCTL"
     assert _value(results["do_orbit"][2], "Flight mode in orbit") == "POSCTL"  # PX4's orbit: POSCTL.ORBIT
     assert "Geofence uploaded!" in results["geofence"][2].stdout
