@@ -1,8 +1,10 @@
 """MANUAL_CONTROL in PX4's Position and Altitude modes on the embedded autopilot (issue 19), lockstep, real UDP.
 
-Independent answers: the stick scaling PX4 documents (MPC_VEL_MANUAL at full stick in Position, MPC_MAN_TILT_MAX
-in Altitude, MPC_Z_VEL_MAX_UP for full throttle, the MPC_HOLD_DZ deadzone), g tan(tilt) for a tilted hover, and
-PX4's manual control loss action (NAV_RCL_ACT 2: Return).
+Independent answers: the stick scaling PX4 v1.16 documents and codes (Position: a stick's steady speed
+MPC_VEL_MANUAL times the stick after the MPC_HOLD_DZ deadzone and the MPC_XY_MAN_EXPO curve, the identity of
+StickAccelerationXY's drag, 2 MPC_ACC_HOR / MPC_VEL_MANUAL, against its acceleration, 2 MPC_ACC_HOR times the
+stick; Altitude: stick g tan(MPC_MAN_TILT_MAX) from the raw stick; MPC_Z_VEL_MAX_UP for full throttle), PX4's own
+expo written out here as a polynomial, and PX4's manual control loss action (NAV_RCL_ACT 2: Return).
 """
 
 from __future__ import annotations
@@ -13,7 +15,6 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 from test_autopilot_navigator import command, sim_factory  # noqa: F401 - the fixture, shared
 
-from sim_bridge.autopilot.manual import DEADZONE
 from sim_bridge.vehicles import GRAVITY_M_S2
 
 R = mavlink
@@ -34,8 +35,11 @@ def sticks(sim, client, seconds, x=0, y=0, z=500, r=0, rec=None):
     return t_sent
 
 
-def scaled(stick: float) -> float:
-    return (abs(stick) - DEADZONE) / (1.0 - DEADZONE)
+def expo_stick(stick: float, expo: float = 0.6, dz: float = 0.1) -> float:
+    """PX4's MPC_HOLD_DZ deadzone then its MPC_XY_MAN_EXPO curve (defaults 0.1, 0.6), for a stick outside the
+    deadzone: x = (|s| - dz) / (1 - dz), (1 - e) x + e x^3."""
+    x = (abs(stick) - dz) / (1.0 - dz)
+    return (1.0 - expo) * x + expo * x**3
 
 
 def test_position_mode_flies_the_sticks_and_fails_over_to_return(sim_factory):  # noqa: F811
@@ -57,11 +61,15 @@ def test_position_mode_flies_the_sticks_and_fails_over_to_return(sim_factory):  
     z = np.array([r[1][2] for r in rec if r[0] > rec[0][0] + 3.0])
     assert np.ptp(z) < 0.05
     rec = []
-    stick = 550  # half stick after the deadzone
-    sticks(sim, client, 8.0, x=stick, rec=rec)
-    v = np.array([r[2] for r in rec if r[0] > rec[0][0] + 6.0])
-    v_want = scaled(stick / 1000) * ap.param("MPC_VEL_MANUAL")  # nose north: forward is north
-    assert abs(v[:, 0].mean() - v_want) < 0.05 * v_want and np.abs(v[:, 1]).max() < 0.05
+    stick = 550  # half stick after the deadzone: 0.275 after the expo
+    sticks(sim, client, 15.0, x=stick, rec=rec)
+    v = np.array([r[2] for r in rec if r[0] > rec[0][0] + 12.0])
+    v_want = expo_stick(stick / 1000) * ap.param("MPC_VEL_MANUAL")  # nose north: forward is north
+    # 12 s in, the drag's time constant (MPC_VEL_MANUAL / (2 MPC_ACC_HOR) = 1.7 s) has left 0.1 % of the step;
+    # 3 %: the velocity loop's tail (its slow integrator pole, as for the climb above)
+    assert abs(v[:, 0].mean() - v_want) < 0.03 * v_want and np.abs(v[:, 1]).max() < 0.05
+    early = np.array([r[2][0] for r in rec if r[0] <= rec[0][0] + 1.0])
+    assert early.max() < 0.5 * v_want  # an acceleration, not a velocity step: 1 s in, well short of it
     rec = []
     t_last = sticks(sim, client, 15.0, rec=rec)  # released: brakes, holds the point below MPC_HOLD_MAX_XY
     p = np.array([r[1] for r in rec if r[0] > rec[0][0] + 13.0])
@@ -88,6 +96,7 @@ def test_altitude_mode_tilts_with_the_sticks(sim_factory):  # noqa: F811
     v = np.array([r[2] for r in rec])
     late = t > t[0] + 0.5
     a_east = np.polyfit(t[late], v[late, 1], 1)[0]
-    a_want = -GRAVITY_M_S2 * math.tan(scaled(stick / 1000) * math.radians(ap.param("MPC_MAN_TILT_MAX")))
+    # StickTiltXY: the raw stick (no deadzone), times tan(MPC_MAN_TILT_MAX) g
+    a_want = stick / 1000 * math.tan(math.radians(ap.param("MPC_MAN_TILT_MAX"))) * GRAVITY_M_S2
     assert abs(a_east - a_want) < 0.03 * abs(a_want)  # no position or velocity hold in Altitude mode
     assert np.abs(v[:, 2]).max() < 0.1  # altitude held meanwhile

@@ -211,6 +211,7 @@ class EmbeddedAutopilot(
         self._sticks = np.array([0.0, 0.0, 0.0, 0.0])  # MANUAL_CONTROL x, y, z (centred), r; -1..1
         self._sticks_t: float | None = None
         self._stick_lock = np.full(3, np.nan)
+        self._stick_vel, self._stick_acc, self._brake_boost = np.zeros(2), np.zeros(2), 1.0  # StickAccelerationXY
         self._bat_used_J, self._bat_power_W, self._bat_level = 0.0, 0.0, 0
         self.geofence_breaches = 0
         self._armed_utc_us = self._takeoff_utc_us = 0

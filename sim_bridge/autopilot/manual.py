@@ -1,15 +1,22 @@
 """MANUAL_CONTROL and the stick modes of a PX4 multicopter (``Manual``): Position (POSCTL) and Altitude (ALTCTL).
 
 The sticks (MANUAL_CONTROL, as PX4's ``MavlinkReceiver`` reads it): x pitch (forward +), y roll (right +), r yaw,
-each -1000..1000, and z the throttle 0..1000 with 500 the centre.  A stick within ``DEADZONE`` of its centre is
-centred (PX4 MPC_HOLD_DZ).
+each -1000..1000, and z the throttle 0..1000 with 500 the centre.  As PX4 v1.16's ``Sticks``, the horizontal,
+vertical and yaw sticks of both modes pass its ``expo_deadzone``: centred within ``MPC_HOLD_DZ``, rescaled outside
+it and bent by ``MPC_XY_MAN_EXPO``, ``MPC_Z_MAN_EXPO`` and ``MPC_YAW_EXPO`` (``expo_deadzone``).
 
-* Position: the horizontal sticks ask for a velocity along the vehicle's heading, full stick ``MPC_VEL_MANUAL``;
-  centred, the vehicle holds the point where it came to rest.  The throttle asks for a climb (up to
-  ``MPC_Z_VEL_MAX_UP``) or a descent (``MPC_Z_VEL_MAX_DN``); centred, it holds the altitude.  Yaw: a rate, full
-  stick ``MPC_MAN_Y_MAX``.
-* Altitude: as Position vertically and in yaw; the horizontal sticks tilt the vehicle (full stick
-  ``MPC_MAN_TILT_MAX``), i.e. ask for the horizontal acceleration g tan(tilt), and nothing holds the position.
+* Position (PX4's default MPC_POS_MODE 4, ``StickAccelerationXY``): the horizontal sticks ask for an
+  acceleration along the vehicle's heading, 2 ``MPC_ACC_HOR`` at full stick, slewed at ``MPC_JERK_MAX`` and tilted
+  no more than ``MPC_TILTMAX_AIR``; a drag, 2 ``MPC_ACC_HOR`` / ``MPC_VEL_MANUAL`` times the speed (its square root
+  below 1 m/s, boosted while the sticks are centred), brings the velocity setpoint to ``MPC_VEL_MANUAL`` times the
+  stick and back to rest, and at rest the vehicle holds the point where it stopped.  The throttle asks for a climb
+  (up to ``MPC_Z_VEL_MAX_UP``) or a descent (``MPC_Z_VEL_MAX_DN``); centred, it holds the altitude.  Yaw: a rate,
+  full stick ``MPC_MAN_Y_MAX``.
+* Altitude (``StickTiltXY``): as Position vertically and in yaw; the horizontal sticks, as they come (no deadzone),
+  ask for the horizontal acceleration stick g tan(``MPC_MAN_TILT_MAX``), and nothing holds the position.
+
+Not modelled: PX4's jerk-limited smoothing of the vertical velocity (``ManualVelocitySmoothingZ``) and its yaw
+filter (``MPC_MAN_Y_TAU``, 0.08 s).
 
 Either needs the sticks: a mode switch without MANUAL_CONTROL in the last ``COM_RC_LOSS_T`` is refused, as PX4
 refuses it without RC; losing them in flight is PX4's manual control loss, ``NAV_RCL_ACT`` (1 Hold, 2 Return, 3 Land,
@@ -28,16 +35,21 @@ from sim_bridge.autopilot.link import Link
 from sim_bridge.autopilot.setpoints import NAN3
 from sim_bridge.vehicles import GRAVITY_M_S2, VehicleState
 
-DEADZONE = 0.1  # PX4 MPC_HOLD_DZ: sticks within this of the centre are centred
-
 Array = np.ndarray
 
 
-def _dz(v: float) -> float:
-    """PX4's deadzone: 0 inside, rescaled to reach +-1 at full stick outside."""
-    if abs(v) <= DEADZONE:
-        return 0.0
-    return math.copysign((abs(v) - DEADZONE) / (1.0 - DEADZONE), v)
+def expo_deadzone(v: float, e: float, dz: float) -> float:
+    """PX4's ``math::expo_deadzone``: 0 within ``dz`` of the centre, rescaled to reach +-1 at full stick outside it,
+    then ``(1 - e) x + e x^3``."""
+    x = max(-1.0, min(1.0, v))
+    x = 0.0 if abs(x) <= dz else math.copysign((abs(x) - dz) / (1.0 - dz), x)
+    e = max(0.0, min(1.0, e))
+    return (1.0 - e) * x + e * x**3
+
+
+def sqrt_linear(v: float) -> float:
+    """PX4's ``math::sqrt_linear``: 0 below 0, the square root on [0, 1), the value itself above."""
+    return 0.0 if v < 0.0 else math.sqrt(v) if v < 1.0 else v
 
 
 class Manual:
@@ -66,7 +78,9 @@ class Manual:
         if self.nav_state != nav:
             self._set_nav(nav)
             s = self._state
-            self._stick_lock = s.position_m.copy() if s is not None else np.full(3, np.nan)
+            self._stick_lock = np.full(3, np.nan)  # PX4's activate(): no lock, the velocity as it is
+            self._stick_vel = s.velocity_m_s[:2].copy() if s is not None else np.zeros(2)
+            self._stick_acc = np.zeros(2)
             self._yaw_hold = self._current_yaw()
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -88,7 +102,10 @@ class Manual:
     def _manual_setpoints(self, dt: float, s: VehicleState) -> tuple[Array, Array, Array]:
         """(position, velocity, acceleration) setpoints of the stick modes, NaN where not controlled."""
         P = self._params
-        sx, sy, sz, sr = (_dz(v) for v in self._sticks)
+        dz = P["MPC_HOLD_DZ"]
+        sx, sy = (expo_deadzone(v, P["MPC_XY_MAN_EXPO"], dz) for v in self._sticks[:2])
+        sz = expo_deadzone(self._sticks[2], P["MPC_Z_MAN_EXPO"], dz)
+        sr = expo_deadzone(self._sticks[3], P["MPC_YAW_EXPO"], dz)
         yaw = self._yaw_hold = (self._yaw_hold + sr * math.radians(P["MPC_MAN_Y_MAX"]) * dt + math.pi) % (
             2 * math.pi
         ) - math.pi
@@ -101,22 +118,45 @@ class Manual:
             if not math.isfinite(self._stick_lock[2]):
                 self._stick_lock[2] = s.position_m[2]
             pos[2] = self._stick_lock[2]
-        if self.nav_state == "ALTCTL":
-            tilt = math.radians(P["MPC_MAN_TILT_MAX"])
-            ax, ay = math.tan(sx * tilt) * GRAVITY_M_S2, math.tan(sy * tilt) * GRAVITY_M_S2
+        if self.nav_state == "ALTCTL":  # StickTiltXY: the raw sticks (MC_MAN_TILT_TAU 0: unfiltered)
+            xy = np.array(self._sticks[:2], dtype=float)
+            xy /= max(1.0, float(np.hypot(*xy)))
+            ax, ay = xy * math.tan(math.radians(P["MPC_MAN_TILT_MAX"])) * GRAVITY_M_S2
             acc[0], acc[1] = c * ax - sn * ay, sn * ax + c * ay
             return pos, vel, acc
-        if sx != 0.0 or sy != 0.0:
-            v = P["MPC_VEL_MANUAL"]
-            vel[0], vel[1] = (c * sx - sn * sy) * v, (sn * sx + c * sy) * v
-            self._stick_lock[:2] = math.nan
-        else:
-            if not math.isfinite(self._stick_lock[0]):
-                if float(np.hypot(*s.velocity_m_s[:2])) > P["MPC_HOLD_MAX_XY"]:
-                    vel[0] = vel[1] = 0.0  # brake first, then hold where it stops
-                    return pos, vel, acc
-                self._stick_lock[:2] = s.position_m[:2]
-            pos[:2] = self._stick_lock[:2]
+        pos[:2], vel[:2], acc[:2] = self._stick_acceleration_xy(dt, s, np.array([sx, sy]), c, sn)
         return pos, vel, acc
+
+    def _stick_acceleration_xy(self, dt: float, s: VehicleState, stick: Array, c: float, sn: float):
+        """PX4 v1.16's ``StickAccelerationXY::generateSetpoints``: the horizontal (position, velocity, acceleration)
+        setpoints of Position mode from the expo'd sticks ``stick`` (2,), the heading's cos ``c`` and sin ``sn``."""
+        P = self._params
+        acc_scale, vel_scale = 2.0 * P["MPC_ACC_HOR"], P["MPC_VEL_MANUAL"]  # x2: with the drag, the mean is half
+        stick = stick / max(1.0, float(np.hypot(*stick)))
+        stick = np.array([c * stick[0] - sn * stick[1], sn * stick[0] + c * stick[1]])  # into the heading's frame
+        step = P["MPC_JERK_MAX"] * dt  # the jerk limit: the acceleration's slew rate
+        self._stick_acc = self._stick_acc + np.clip(stick * acc_scale - self._stick_acc, -step, step)
+        centred = float(stick @ stick) < 1.2e-7  # FLT_EPSILON
+        boost = max(2.0, math.sqrt(vel_scale)) if centred else 1.0  # the brake boost, filtered over 0.8 s
+        self._brake_boost += dt / (dt + 0.8) * (boost - self._brake_boost)
+        speed = float(np.hypot(*self._stick_vel))
+        unit = self._stick_vel / speed if speed > 0.0 else np.zeros(2)
+        drag = acc_scale / vel_scale * self._brake_boost * unit * sqrt_linear(speed)
+        a = self._stick_acc.copy()
+        if float(a @ a) < 1.2e-7 and speed**2 < float(drag @ drag) * dt * dt:
+            drag[:] = 0.0  # the drag would reverse the velocity: stop instead
+            self._stick_vel = np.zeros(2)
+        a -= drag
+        a_max = math.tan(math.radians(P["MPC_TILTMAX_AIR"])) * GRAVITY_M_S2
+        a *= min(1.0, a_max / max(float(np.hypot(*a)), 1e-12))
+        self._stick_vel = self._stick_vel + a * dt
+        moving = float(self._stick_vel @ self._stick_vel) > 1.2e-7
+        locked = bool(np.isfinite(self._stick_lock[:2]).any())
+        if not moving and not locked:
+            self._stick_lock[:2] = s.position_m[:2]
+        elif moving and locked:
+            self._stick_lock[:2] = math.nan
+            self._stick_vel = s.velocity_m_s[:2].copy()  # PX4: the position loop's velocity setpoint
+        return self._stick_lock[:2].copy(), self._stick_vel.copy(), a
 
     manual_handlers: dict[str, Callable] = {"MANUAL_CONTROL": _on_manual_control}

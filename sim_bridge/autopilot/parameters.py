@@ -57,9 +57,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MIS_DIST_1WP", PARAM_REAL32, 10000.0, -1.0, 100000.0),  # m, home to the first waypoint at most
     ParamSpec("MIS_TAKEOFF_ALT", PARAM_REAL32, 2.5, 0.0, 1000.0),  # m above home
     ParamSpec("MPC_ACC_DOWN_MAX", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto modes, m/s^2
-    ParamSpec("MPC_ACC_HOR", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto modes, m/s^2 (also braking distance)
+    ParamSpec("MPC_ACC_HOR", PARAM_REAL32, 3.0, 0.5, 15.0),  # auto and Position modes, m/s^2 (also braking distance)
     ParamSpec("MPC_ACC_UP_MAX", PARAM_REAL32, 4.0, 0.5, 15.0),  # auto modes, m/s^2
-    ParamSpec("MPC_HOLD_MAX_XY", PARAM_REAL32, 0.8, 0.0, 3.0),  # m/s: Position mode holds below this speed
+    ParamSpec("MPC_HOLD_DZ", PARAM_REAL32, 0.1, 0.0, 1.0),  # the sticks' deadzone in Position and Altitude
+    ParamSpec("MPC_HOLD_MAX_XY", PARAM_REAL32, 0.8, 0.0, 3.0),  # m/s: PX4's MPC_POS_MODE 0 only (not modelled)
+    ParamSpec("MPC_JERK_MAX", PARAM_REAL32, 8.0, 0.5, 500.0),  # m/s^3, Position mode's stick acceleration slew
     ParamSpec("MPC_LAND_ALT1", PARAM_REAL32, 10.0, 0.0, 122.0),  # m: below it the descent slows
     ParamSpec("MPC_LAND_ALT2", PARAM_REAL32, 5.0, 0.0, 122.0),  # m: below it MPC_LAND_SPEED
     ParamSpec("MPC_LAND_SPEED", PARAM_REAL32, 0.7, 0.1, 5.0),  # m/s
@@ -73,12 +75,15 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_USE_HTE", PARAM_INT32, 0, 0, 1, True),  # PX4 default 1; Towline needs 0 (see reference)
     ParamSpec("MPC_VEL_MANUAL", PARAM_REAL32, 10.0, 3.0, 20.0),  # m/s, Position mode full stick
     ParamSpec("MPC_XY_CRUISE", PARAM_REAL32, 5.0, 0.5, 20.0),  # auto modes, m/s
+    ParamSpec("MPC_XY_MAN_EXPO", PARAM_REAL32, 0.6, 0.0, 1.0),  # the horizontal sticks' expo
     ParamSpec("MPC_XY_P", PARAM_REAL32, 0.95, 0.0, 5.0),
     ParamSpec("MPC_XY_VEL_D_ACC", PARAM_REAL32, 0.2, 0.0, 2.0),
     ParamSpec("MPC_XY_VEL_I_ACC", PARAM_REAL32, 0.4, 0.0, 60.0),
     ParamSpec("MPC_XY_VEL_MAX", PARAM_REAL32, 12.0, 0.0, 20.0),
     ParamSpec("MPC_XY_VEL_P_ACC", PARAM_REAL32, 1.8, 0.1, 5.0),
     ParamSpec("MPC_YAWRAUTO_MAX", PARAM_REAL32, 45.0, 0.0, 360.0),  # deg/s, auto modes yaw slew
+    ParamSpec("MPC_YAW_EXPO", PARAM_REAL32, 0.6, 0.0, 1.0),  # the yaw stick's expo
+    ParamSpec("MPC_Z_MAN_EXPO", PARAM_REAL32, 0.6, 0.0, 1.0),  # the throttle stick's expo
     ParamSpec("MPC_Z_P", PARAM_REAL32, 1.0, 0.0, 5.0),
     ParamSpec("MPC_Z_VEL_D_ACC", PARAM_REAL32, 0.0, 0.0, 2.0),
     ParamSpec("MPC_Z_VEL_I_ACC", PARAM_REAL32, 2.0, 0.0, 3.0),
