@@ -483,27 +483,6 @@ def _assert_answers(results: dict, truth_path: Path) -> None:
         assert np.all(np.abs(-p[near, 2] - 10.0) < 1.0)  # at the items' 10 m
 
 
-@pytest.mark.sitl
-def test_mavsdk_examples_against_the_embedded_autopilot(tmp_path):
-    from mission.netns import netns_available
-
-    if not netns_available():
-        pytest.skip("needs a network namespace of its own (root and ip): the examples use PX4's fixed ports")
-    sim = Simulator(tmp_path)
-    results: dict = {}
-    try:
-        _check_examples(sim, results)
-    finally:
-        sim.close()
-        print(
-            "\nMAVSDK examples (embedded):", {k: (v[0], round(v[1], 1)) for k, v in results.items()}, _answers(results)
-        )
-    _assert_answers(results, tmp_path / "sim" / "truth.npz")
-    for stats in json.loads((sim.out / "sim" / "sim_stats.json").read_text())["autopilots"]:
-        assert stats["handler_errors"] == 0 and stats["geofence_breaches"] == 0
-    _assert_fence_arrived(tmp_path / "sim" / "telemetry.tlog")
-
-
 def _assert_fence_arrived(tlog: Path) -> None:
     """The geofence example's polygon, in the run's tlog: four inclusion vertices 1e-4 deg about vehicle 1's home
     (the example's square), and the autopilot's MISSION_ACK ACCEPTED for the fence plan."""
@@ -524,29 +503,80 @@ def _assert_fence_arrived(tlog: Path) -> None:
         assert abs(abs(dlat) - 1e-4) < 2e-7 and abs(abs(dlon) - 1e-4) < 2e-7, (dlat, dlon)
 
 
-@pytest.mark.sitl
-@pytest.mark.px4
-def test_mavsdk_examples_against_px4_sitl(tmp_path):
-    """The same calls against PX4 v1.16 SITL on the same simulator: the same answers (the parameters' values, the
-    mission flown, back at home)."""
-    from px4_helpers import require_px4
-
-    from mission.netns import netns_available
-    from mission.px4_sitl import check_build
-
-    build = check_build(require_px4())
-    if not netns_available():
-        pytest.skip("needs a network namespace of its own (root and ip): PX4's ports are fixed")
-    sim = Simulator(tmp_path, px4_build=build)
+def _fly(out: Path, px4_build=None) -> dict:
+    """Every example, both lanes at once, against one simulator (the embedded autopilot, or PX4 v1.16 SITL with
+    ``px4_build``): what each printed and returned (``_run_lane``); the simulator's outputs under ``out/sim``."""
+    sim = Simulator(out, px4_build=px4_build)
     results: dict = {}
     try:
         _check_examples(sim, results)
     finally:
         sim.close()
-        print(
-            "\nMAVSDK examples (PX4 v1.16):", {k: (v[0], round(v[1], 1)) for k, v in results.items()}, _answers(results)
-        )
-    _assert_answers(results, tmp_path / "sim" / "truth.npz")
+        who = "PX4 v1.16" if px4_build is not None else "embedded"
+        print(f"\nMAVSDK examples ({who}):", {k: (v[0], round(v[1], 1)) for k, v in results.items()}, _answers(results))
+    return results
+
+
+@pytest.fixture(scope="module")
+def embedded_flight(tmp_path_factory):
+    """The examples against the embedded autopilot, started at once in a thread of their own (its output
+    directory and the flight's future).  They spend their time waiting on the vehicle (about 5 % of a core
+    over 105 s, the mission example's flight the longest), so the PX4 flight, which asks for this fixture
+    first, flies beside them instead of after them."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from mission.netns import netns_available
+
+    if not netns_available():
+        pytest.skip("needs a network namespace of its own (root and ip): the examples use PX4's fixed ports")
+    out = tmp_path_factory.mktemp("mavsdk_embedded")
+    with ThreadPoolExecutor(1) as pool:
+        yield out, pool.submit(_fly, out)
+
+
+@pytest.fixture(scope="module")
+def px4_flight(embedded_flight, tmp_path_factory):
+    """The same examples against PX4 v1.16 SITL on the same simulator (while the embedded flight goes on)."""
+    from px4_helpers import require_px4
+
+    from mission.px4_sitl import check_build
+
+    build = check_build(require_px4())
+    out = tmp_path_factory.mktemp("mavsdk_px4")
+    return out, _fly(out, px4_build=build)
+
+
+@pytest.mark.sitl
+@pytest.mark.px4
+def test_mavsdk_examples_against_px4_sitl(embedded_flight, px4_flight):
+    """The calls against PX4 v1.16 SITL: the answers PX4 gives (the parameters' values, the mission flown, back at
+    home), the same the embedded autopilot must give (the next test)."""
+    out, results = px4_flight
+    _assert_answers(results, out / "sim" / "truth.npz")
+
+
+@pytest.mark.sitl
+def test_mavsdk_examples_against_the_embedded_autopilot(embedded_flight):
+    out, flight = embedded_flight
+    results = flight.result(timeout=600)
+    _assert_answers(results, out / "sim" / "truth.npz")
+    for stats in json.loads((out / "sim" / "sim_stats.json").read_text())["autopilots"]:
+        assert stats["handler_errors"] == 0 and stats["geofence_breaches"] == 0
+    _assert_fence_arrived(out / "sim" / "telemetry.tlog")
+
+
+@pytest.mark.sitl
+@pytest.mark.px4
+def test_half_stick_in_position_mode_is_the_same_speed_on_both(embedded_flight, px4_flight):
+    """The manual-control example's half stick forward, 5 s after the switch to Position mode: the embedded
+    autopilot flies PX4 v1.16's stick law (``sim_bridge.autopilot.manual``: expo, StickAccelerationXY's drag), so
+    both give the speed that law's setpoint reaches by then: 2.09 m/s integrated from PX4's code (2.30 m/s is
+    its steady value, 0.2305 of MPC_VEL_MANUAL).  Measured, both at once: PX4 2.13 m/s, the embedded autopilot 2.18 m/s.
+    0.3 m/s: the examples' sleeps are on the wall clock, PX4's lockstep is not (at 0.9x real time the stick has
+    had 4.5 s: 1.97 m/s), and each velocity loop lags its setpoint by its own 0.1-0.2 s"""
+    emb = float(_value(embedded_flight[1].result(timeout=600)["manual_control"][2], "Velocity forward"))
+    px4 = float(_value(px4_flight[1]["manual_control"][2], "Velocity forward"))
+    assert abs(emb - px4) < 0.3, (emb, px4)
 
 
 def main() -> int:
