@@ -1,7 +1,7 @@
 """The field rehearsal on real PX4 v1.16 (issue 16): ``towline run --topology field`` puts each drone (its PX4
 and its agent), the payload (a PX4 sensor pod the server feeds over HIL, and ``towline payload-node``) and the
 server in network namespaces of their own on a bridge the run makes and removes; the payload stream is the
-pod's own EKF2 estimate, broadcast on the subnet.  One flight (about two minutes), then its summary, its
+pod's own EKF2 estimate, broadcast on the subnet.  One flight (about 100 s), then its summary, its
 network's removal and the unit parts (the topology's wiring, the pod's HIL link).
 
 Skipped without a PX4 build or without root (namespaces, veth, a bridge)."""
@@ -24,8 +24,9 @@ def rehearsal(tmp_path_factory):
         pytest.skip("the field topology needs root and iproute2's ip")
     build = require_px4()
     out = tmp_path_factory.mktemp("field") / "run"
-    return run_px4(build, "ch5_three_leaders_6dof", out, 30.0, "--topology", "field", "--set",
-                   "scenario.finish=land", timeout_s=600)  # fmt: skip
+    # the mission only: the landing after it is tests/test_px4_sitl.py's (the same agents and PX4s on loopback);
+    # here it cost 35 s of CI for no part of the field path that the mission does not already cross
+    return run_px4(build, "ch5_three_leaders_6dof", out, 30.0, "--topology", "field", timeout_s=600)
 
 
 def test_the_rehearsal_converges_on_the_pods_own_estimate(rehearsal):
@@ -53,8 +54,7 @@ def test_the_rehearsal_converges_on_the_pods_own_estimate(rehearsal):
     assert s["payload"]["final_attitude_error_deg"] < 4.0, s["payload"]
     assert s["cables"]["min_tension_N"] > 0.0
     assert s["px4"]["failsafes"] == 0, s["px4"]["unhappy"]
-    assert s["sitl"]["agent_exit_reasons"] == ["landed"] * 3
-    assert s["landing"]["all_landed_and_disarmed"] and s["landing"]["payload_on_ground"], s["landing"]
+    assert s["sitl"]["agent_exit_reasons"] == ["mission complete"] * 3
 
 
 def test_the_rehearsal_removes_its_network(rehearsal):
