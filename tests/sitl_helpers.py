@@ -212,6 +212,10 @@ class MavClient:
         self, bind_port: int = 0, dest: tuple[str, int] | None = None, sysid: int = 245, compid: int = 190
     ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # room for a burst between two pumps: the default (212,992 bytes) holds 256 small datagrams (832 bytes of
+        # kernel accounting each), and four parameter lists sent in one step are 4 x 68 (the kernel caps the ask
+        # at twice net.core.rmem_max)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.setblocking(False)
         self.sock.bind((HOST, bind_port))
         self.port = self.sock.getsockname()[1]
