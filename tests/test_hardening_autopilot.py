@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import HOST, LockstepSim, MavClient, find_free_instances, free_udp_port, make_autopilot, make_vehicle
+from sitl_helpers import HOST, LockstepSim, MavClient, find_free_instances, make_autopilot, make_vehicle
 
 import sim_bridge.autopilot.link as autopilot_link
 from sim_bridge.autopilot import (
@@ -50,13 +50,24 @@ def sim():
     """An armed point vehicle hovering 5 m up behind its autopilot, a client on its offboard port."""
     inst = find_free_instances(1, start=120)
     veh = make_vehicle((0.0, 0.0, -5.0))
-    ap = make_autopilot(inst, veh, start_armed=True, gcs_remote_port=free_udp_port())
+    gcs = _gcs_end()
+    ap = make_autopilot(inst, veh, start_armed=True, gcs_remote_port=gcs.getsockname()[1])
     s = LockstepSim([(ap, veh)])
     client = MavClient(bind_port=offboard_remote_port(inst), dest=(HOST, OFFBOARD_LOCAL_BASE + inst))
     s.clients.append(client)
     s.advance(0.05)
     yield s, client
     s.close()
+    gcs.close()
+
+
+def _gcs_end() -> socket.socket:
+    """The far end of the autopilot's GCS link, bound for the test's length: a port found free and closed again
+    (``free_udp_port``) is no reservation, and CI once handed it to one of the garbage test's own sockets, which
+    then got the GCS link's telemetry."""
+    sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sk.bind((HOST, 0))
+    return sk
 
 
 def _local(sysid, mask, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0), yaw=0.0, yaw_rate=0.0):
@@ -368,7 +379,8 @@ def test_garbage_from_any_number_of_sources_makes_no_peer(sim, junk):
 def test_peers_are_capped_counted_and_expire():
     inst = find_free_instances(1, start=140)
     veh = make_vehicle((0.0, 0.0, -5.0))
-    ap = make_autopilot(inst, veh, start_armed=True, gcs_remote_port=free_udp_port())
+    gcs = _gcs_end()
+    ap = make_autopilot(inst, veh, start_armed=True, gcs_remote_port=gcs.getsockname()[1])
     s = LockstepSim([(ap, veh)])
     socks = _sockets(MAX_PEERS + 5)
     try:
@@ -396,6 +408,7 @@ def test_peers_are_capped_counted_and_expire():
         for sk in socks:
             sk.close()
         s.close()
+        gcs.close()
 
 
 def test_at_saturation_the_horizontal_keeps_px4s_margin():
