@@ -37,6 +37,8 @@ from sim_bridge.vehicles import GRAVITY_M_S2, VehicleState
 
 Array = np.ndarray
 
+FLT_EPSILON = 1.2e-7  # PX4's "is zero" for a squared stick, acceleration or velocity (float32's epsilon)
+
 
 def expo_deadzone(v: float, e: float, dz: float) -> float:
     """PX4's ``math::expo_deadzone``: 0 within ``dz`` of the centre, rescaled to reach +-1 at full stick outside it,
@@ -45,6 +47,12 @@ def expo_deadzone(v: float, e: float, dz: float) -> float:
     x = 0.0 if abs(x) <= dz else math.copysign((abs(x) - dz) / (1.0 - dz), x)
     e = max(0.0, min(1.0, e))
     return (1.0 - e) * x + e * x**3
+
+
+def _into_heading(xy, c: float, sn: float) -> Array:
+    """Body-horizontal (forward, right) into NED (north, east) for a heading of cos ``c``, sin ``sn`` (PX4's
+    ``Sticks::rotateIntoHeadingFrameXY``)."""
+    return np.array([c * xy[0] - sn * xy[1], sn * xy[0] + c * xy[1]])
 
 
 def sqrt_linear(v: float) -> float:
@@ -121,8 +129,7 @@ class Manual:
         if self.nav_state == "ALTCTL":  # StickTiltXY: the raw sticks (MC_MAN_TILT_TAU 0: unfiltered)
             xy = np.array(self._sticks[:2], dtype=float)
             xy /= max(1.0, float(np.hypot(*xy)))
-            ax, ay = xy * math.tan(math.radians(P["MPC_MAN_TILT_MAX"])) * GRAVITY_M_S2
-            acc[0], acc[1] = c * ax - sn * ay, sn * ax + c * ay
+            acc[:2] = _into_heading(xy * math.tan(math.radians(P["MPC_MAN_TILT_MAX"])) * GRAVITY_M_S2, c, sn)
             return pos, vel, acc
         pos[:2], vel[:2], acc[:2] = self._stick_acceleration_xy(dt, s, np.array([sx, sy]), c, sn)
         return pos, vel, acc
@@ -133,24 +140,24 @@ class Manual:
         P = self._params
         acc_scale, vel_scale = 2.0 * P["MPC_ACC_HOR"], P["MPC_VEL_MANUAL"]  # x2: with the drag, the mean is half
         stick = stick / max(1.0, float(np.hypot(*stick)))
-        stick = np.array([c * stick[0] - sn * stick[1], sn * stick[0] + c * stick[1]])  # into the heading's frame
+        stick = _into_heading(stick, c, sn)
         step = P["MPC_JERK_MAX"] * dt  # the jerk limit: the acceleration's slew rate
         self._stick_acc = self._stick_acc + np.clip(stick * acc_scale - self._stick_acc, -step, step)
-        centred = float(stick @ stick) < 1.2e-7  # FLT_EPSILON
+        centred = float(stick @ stick) < FLT_EPSILON
         boost = max(2.0, math.sqrt(vel_scale)) if centred else 1.0  # the brake boost, filtered over 0.8 s
         self._brake_boost += dt / (dt + 0.8) * (boost - self._brake_boost)
         speed = float(np.hypot(*self._stick_vel))
         unit = self._stick_vel / speed if speed > 0.0 else np.zeros(2)
         drag = acc_scale / vel_scale * self._brake_boost * unit * sqrt_linear(speed)
         a = self._stick_acc.copy()
-        if float(a @ a) < 1.2e-7 and speed**2 < float(drag @ drag) * dt * dt:
+        if float(a @ a) < FLT_EPSILON and speed**2 < float(drag @ drag) * dt * dt:
             drag[:] = 0.0  # the drag would reverse the velocity: stop instead
             self._stick_vel = np.zeros(2)
         a -= drag
         a_max = math.tan(math.radians(P["MPC_TILTMAX_AIR"])) * GRAVITY_M_S2
         a *= min(1.0, a_max / max(float(np.hypot(*a)), 1e-12))
         self._stick_vel = self._stick_vel + a * dt
-        moving = float(self._stick_vel @ self._stick_vel) > 1.2e-7
+        moving = float(self._stick_vel @ self._stick_vel) > FLT_EPSILON
         locked = bool(np.isfinite(self._stick_lock[:2]).any())
         if not moving and not locked:
             self._stick_lock[:2] = s.position_m[:2]
