@@ -83,15 +83,26 @@ def test_winch_leader_flew_offboard_on_standard_messages(flown):
         elif m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
             setpoints += 1
         elif m.get_srcSystem() == 1 and m.name in ("WINCH_L", "WINCH_T"):
-            winch.setdefault(m.name, []).append((m.x, m.y, m.z))
+            winch.setdefault(m.name, []).append((m.time_usec * 1e-6, m.x, m.y, m.z))
     assert groups == {0, 1}  # torque and tensions
     assert setpoints > 90 * DURATION_S
     # the winch state in the tlog is the truth's (lengths m, applied tensions N)
     truth = np.load(out / "sim" / "truth.npz")
-    assert np.ptp(np.array(winch["WINCH_L"]), axis=0).max() > 0.05  # the cables moved with the step
-    lo, hi = truth["winch_length"].min(), truth["winch_length"].max()
-    assert lo - 1e-6 <= np.min(winch["WINCH_L"]) and np.max(winch["WINCH_L"]) <= hi + 1e-6
-    assert np.min(winch["WINCH_T"]) >= 0.0
+    t_l, lengths = np.array(winch["WINCH_L"])[:, 0], np.array(winch["WINCH_L"])[:, 1:]
+    assert np.ptp(lengths, axis=0).max() > 0.05  # the cables moved with the step
+    # the server sends the winch state at its own rate and logs the truth every few steps, so a DEBUG_VECT sample
+    # falls between two truth samples (CI once saw one 2.2e-6 m above the truth's largest sample): each sample is
+    # the truth interpolated at its time_usec.  Linear interpolation errs by at most h^2/8 max|l''|, about
+    # max|second difference|/8; a quarter of the second difference allows twice that where the step kinks the
+    # lengths, plus float32 rounding (DEBUG_VECT's fields; 2.4e-7 m at 2 m).  Measured: 3.4e-6 m against 0.6 mm
+    tt, tl = truth["t_s"], truth["winch_length"]
+    in_span = (t_l >= tt[0]) & (t_l <= tt[-1])
+    assert in_span.mean() > 0.95, (t_l[[0, -1]], tt[[0, -1]])  # the two clocks are one (the sim's)
+    tol = np.abs(np.diff(tl, 2, axis=0)).max() / 4 + 5e-7
+    for j in range(3):
+        err = np.abs(lengths[in_span, j] - np.interp(t_l[in_span], tt, tl[:, j]))
+        assert err.max() <= tol, (j, err.max(), tol)
+    assert np.min(np.array(winch["WINCH_T"])[:, 1:]) >= 0.0
 
 
 def test_with_exact_sensors_ten_followers_reach_the_reference_as_the_study_does(tmp_path):
