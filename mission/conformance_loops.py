@@ -242,7 +242,7 @@ class Px4Loop:
         )
         from sim_bridge.px4_hil import HilNoise, Px4HilLink
         from towline.geo import geodetic_from_ned
-        from towline.geomagnetic import earth_field_ned_gauss
+        from towline.geomagnetic import px4_table_field_ned_gauss
         from towline.wiring import HIL_PORT_BASE
 
         self.dt = sc.rates.physics_dt_s
@@ -251,8 +251,8 @@ class Px4Loop:
         self.out = out
         s = sc.scenario
         origin = (s.origin_lat_deg, s.origin_lon_deg, s.origin_alt_m)
-        lat, lon, alt = geodetic_from_ned(vehicle.state().position_m, origin)
-        self.link = Px4HilLink(0, HIL_PORT_BASE, origin, earth_field_ned_gauss(lat, lon, alt), noise=HilNoise(),
+        lat, lon, _ = geodetic_from_ned(vehicle.state().position_m, origin)
+        self.link = Px4HilLink(0, HIL_PORT_BASE, origin, px4_table_field_ned_gauss(lat, lon), noise=HilNoise(),
                                seed=s.seed, gravity_m_s2=sc.payload.gravity_m_s2)  # fmt: skip
         self.hil_every = int(round(1.0 / (hil_sensor_rate_hz * self.dt)))
         self.params = mission_params(sc)

@@ -17,7 +17,7 @@ PX4 SITL with an external simulator (``PX4_SIM_MODEL=none_iris``) runs ``simulat
   quad-x motors in [0, 1] (zeros disarmed), ``mode`` bit 128 armed, ``flags`` bit 1 lockstep.
 
 Sensor models (``HilNoise``), body FRD, world NED: accel ``R^T (a - g e3) + n`` (specific force, an upright
-body at rest reads ``[0, 0, -g]``), gyro ``Omega + n``, mag ``R^T B + n`` with ``B`` the WMM field at home
+body at rest reads ``[0, 0, -g]``), gyro ``Omega + n``, mag ``R^T B + n`` with ``B`` the field PX4's tables give at home
 (``towline.geomagnetic``), barometer from the ISA at the vehicle's MSL altitude (``origin_alt_m - z``: the
 same altitude HIL_GPS reports, so baro and GNSS heights agree), white noise on each; GNSS position and
 velocity white noise (RTK grade by default: the agents' cable geometry comes from these positions).
@@ -488,21 +488,25 @@ def hil_sensor_every(sc: Scenario, vehicle: str, hil_sensor_rate_hz: float) -> i
 
 class Px4HilFleet:
     """The server as the simulator of ``len(start_positions)`` PX4 instances: instance i connects to TCP
-    ``port_base + i`` (``Px4HilLink``), each with its home's WMM field.  ``exchange(k, t, states)`` is a lockstep
-    step's sensor half (HIL_SENSOR at t every ``every``-th step, then every PX4's HIL_ACTUATOR_CONTROLS);
+    ``port_base + i`` (``Px4HilLink``), each with the field PX4 expects at its home.  ``exchange(k, t, states)``
+    is a lockstep step's sensor half (HIL_SENSOR at t every ``every``-th step, then every PX4's
+    HIL_ACTUATOR_CONTROLS);
     ``controls[i]`` are vehicle i's motor commands in [0, 1] afterwards."""
 
     def __init__(self, start_positions, origin: tuple[float, float, float], every: int, *, port_base: int, noise,
                  seed: int, gravity_m_s2: float, mag_year: float | None, timeout_s: float, tap=None,
                  host: str = "127.0.0.1"):  # fmt: skip
-        from towline.geomagnetic import earth_field_ned_gauss
+        from towline.geomagnetic import earth_field_ned_gauss, px4_table_field_ned_gauss
 
         self.every, self.timeout_s = every, timeout_s
         self.links: list[Px4HilLink] = []
         try:
             for i, pos in enumerate(start_positions):
                 lat, lon, alt = geodetic_from_ned(pos, origin)
-                field_ned = earth_field_ned_gauss(lat, lon, alt, mag_year)
+                # the field PX4 expects (its own tables, as PX4's simulators serve), unless a WMM year is asked
+                # for: that field differs from the tables by their age and grid (towline.geomagnetic)
+                field_ned = px4_table_field_ned_gauss(lat, lon) if mag_year is None else earth_field_ned_gauss(
+                    lat, lon, alt, mag_year)  # fmt: skip
                 self.links.append(Px4HilLink(i, port_base + i, origin, field_ned, host=host, noise=noise, seed=seed,
                                              gravity_m_s2=gravity_m_s2, tap=tap))  # fmt: skip
         except OSError:

@@ -76,7 +76,10 @@ class ServerOptions:
     hil_sensor_rate_hz: float = 250.0  # HIL_SENSOR rate (PX4 sets IMU_INTEG_RATE 250); a multiple of 1/dt
     lockstep_timeout_s: float = 1.0  # wall seconds to wait for a HIL_ACTUATOR_CONTROLS before holding the last
     hil_noise: object | None = None  # sim_bridge.px4_hil.HilNoise; None: its defaults
-    mag_year: float | None = None  # decimal year of the WMM field; None: today
+    # the magnetometers' field: None, PX4 v1.16's own tables (what its EKF2 expects: a heading without bias); a
+    # decimal year, the WMM's field then (PX4's tables differ from it: 0.38 deg of declination at the default
+    # home at the end of 2026, a heading error EKF2 carries; towline.geomagnetic)
+    mag_year: float | None = None
     vehicle_fault: FaultSpec | None = None  # issue 7: faults on each autopilot's offboard link, both directions
     # issue 5, the chapter 6 winch leader: its airborne start, from its law (the IKP is agents' code, so the caller
     # solves it): the body state (13,) relative to the payload at the origin and the law's hover command there

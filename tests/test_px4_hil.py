@@ -8,9 +8,9 @@ HIL_SENSOR with a HIL_ACTUATOR_CONTROLS (lockstep flag set, armed) as PX4's simu
 
 Expected values come from PX4's source, typed in here:
 * ``10016_none_iris`` (ROMFS/px4fmu_common/init.d-posix/airframes): CA_ROTOR0..3 PX/PY/KM -> ``PX4_ROTORS``.
-* ``geo_magnetic_tables.hpp`` (src/lib/world_magnetic_model; WMM-2020 tables generated for 2023.9315): the four
-  grid corners around the default home (52.0 N, 4.37 E) -> ``PX4_MAG_CORNERS``, interpolated exactly as
-  ``geo_mag_declination.cpp`` ``get_table_data`` does.
+* PX4 v1.16's own log (a ULog of ``towline run --autopilot px4`` at the default home, 52.0 N 4.37 E): the field
+  EKF2 expects there, ``estimator_status.mag_inclination_ref_deg`` and ``mag_strength_ref_gs``, and the declination
+  EKF2 saved on disarm (``EKF2_MAG_DECL``, from its tables) -> ``PX4_FIELD_AT_HOME``.
 * ``SimulatorMavlink.cpp``: the HIL_SENSOR field groups PX4 reads (accel 0b111, gyro 0b111000, mag 0b111000000,
   baro 0b1101000000000), HIL_STATE_QUATERNION requested with interval 5000 us, ``id`` 0 sets PX4's clock.
 
@@ -44,26 +44,10 @@ G = 9.81
 # --- PX4's numbers (see the module docstring) -----------------------------------------------------------------
 # (PX, PY, KM) of rotors 0..3 = motors 1..4 = HIL_ACTUATOR_CONTROLS.controls[0..3]
 PX4_ROTORS = ((0.1515, 0.245, 0.05), (-0.1515, -0.1875, 0.05), (0.1515, -0.245, -0.05), (-0.1515, 0.1875, -0.05))
-# geo_magnetic_tables.hpp rows LAT 50 and 60, columns LON 0 and 10: declination and inclination in 1e-4 rad,
-# strength in 1e-4 gauss (the table's "milli-Gauss * 10")
-PX4_MAG_CORNERS = {
-    "declination": {(50, 0): 168, (50, 10): 670, (60, 0): 6, (60, 10): 754},
-    "inclination": {(50, 0): 11387, (50, 10): 11494, (60, 0): 12678, (60, 10): 12728},
-    "strength": {(50, 0): 4861, (50, 10): 4913, (60, 0): 5119, (60, 10): 5147},
-}
-PX4_TABLE_YEAR = 2023.9315
+# (declination deg, inclination deg, strength gauss) PX4 v1.16 expects at 52.0 N, 4.37 E (module docstring)
+PX4_FIELD_AT_HOME = (2.2476184, 66.96834, 0.49355432)
 PX4_ACCEL, PX4_GYRO, PX4_MAG, PX4_BARO = 0b111, 0b111000, 0b111000000, 0b1101000000000
 PX4_DIFF_PRESSURE = 0b10000000000
-
-
-def px4_table_lookup(table: dict, lat: float, lon: float) -> float:
-    """PX4 get_table_data: bilinear between the 10-degree grid corners SW, SE, NE, NW."""
-    lat0, lon0 = math.floor(lat / 10) * 10, math.floor(lon / 10) * 10
-    sw, se = table[(lat0, lon0)], table[(lat0, lon0 + 10)]
-    nw, ne = table[(lat0 + 10, lon0)], table[(lat0 + 10, lon0 + 10)]
-    ls, lo = (lat - lat0) / 10, (lon - lon0) / 10
-    lo_row, hi_row = lo * (se - sw) + sw, lo * (ne - nw) + nw
-    return ls * (hi_row - lo_row) + lo_row
 
 
 # --- ports, scenario, server ----------------------------------------------------------------------------------
@@ -100,7 +84,7 @@ class ServerThread:
         opts = ServerOptions(
             vehicle="jsbsim", autopilot="px4", out_dir=tmp_path / "sim", hil_port_base=self.base,
             lockstep_timeout_s=lockstep_timeout_s, monitor_dest=(HOST, free_udp_port()),
-            payload_stream_dest=(HOST, free_udp_port()), mag_year=PX4_TABLE_YEAR, stats_interval_s=1.0,
+            payload_stream_dest=(HOST, free_udp_port()), stats_interval_s=1.0,
         )  # fmt: skip
         self.server = SimServer(self.sc, opts)
         self.result: dict | None = None
@@ -304,7 +288,7 @@ def test_protocol_rates_groups_and_clock(make_server):
 
 @pytest.mark.sitl
 def test_sensors_at_rest_match_px4_expectations(make_server):
-    """On the ground, level: specific force, gyro, WMM field vs PX4's own table at the GPS home, baro vs GPS."""
+    """On the ground, level: specific force, gyro, the field vs what PX4 expects at the GPS home, baro vs GPS."""
     srv = make_server()
     c = Px4LikeClient(srv.port(0))
     c.hello()
@@ -332,21 +316,21 @@ def test_sensors_at_rest_match_px4_expectations(make_server):
     # a vehicle at rest reads minus gravity along down: the specific force (noise ~0.03 m/s^2 averages out)
     np.testing.assert_allclose(np.mean(acc, axis=0), [0.0, 0.0, -G], atol=0.05)
     np.testing.assert_allclose(np.mean(gyro, axis=0), 0.0, atol=2e-3)
-    # the field at home against PX4's table lookup at the GPS position PX4 itself would use
+    # the field at home against what PX4 expects there (at the GPS position PX4 itself would use)
     lat, lon = c.last_gps.lat * 1e-7, c.last_gps.lon * 1e-7
     assert (lat, lon) == pytest.approx((52.0, 4.37), abs=1e-4)  # free_flight's origin, one vehicle
     b = np.mean(mag_ned, axis=0)
     decl = math.degrees(math.atan2(b[1], b[0]))
     incl = math.degrees(math.atan2(b[2], math.hypot(b[0], b[1])))
     strength = float(np.linalg.norm(b))
-    px4 = {k: px4_table_lookup(v, lat, lon) for k, v in PX4_MAG_CORNERS.items()}
-    # Tolerances: PX4's 10-degree bilinear table differs from the WMM between its nodes (here ~0.1 deg of
-    # declination, ~0.2 deg of inclination, ~0.1 % of strength); PX4's own checks allow 20 deg of inclination
-    # (EKF2_MAG_CHK_INC) and 0.2 G of strength (EKF2_MAG_CHK_STR), and a declination error becomes a heading error
-    # of the same size, so 0.3 deg / 0.5 deg / 1 % keep both the checks and the heading honest.
-    assert decl == pytest.approx(math.degrees(px4["declination"] * 1e-4), abs=0.3)
-    assert incl == pytest.approx(math.degrees(px4["inclination"] * 1e-4), abs=0.5)
-    assert strength == pytest.approx(px4["strength"] * 1e-4, rel=0.01)
+    # Tolerances: the mean of 200 magnetometer samples with 0.002 G of white noise per axis is 1.5e-4 G off at
+    # one sigma, i.e. 0.04 deg of declination (against a horizontal field of 0.19 G), 0.02 deg of inclination and
+    # 0.03 % of strength; four sigma of each.  A declination error is a heading error of the same size in EKF2:
+    # the WMM's own field today (0.38 deg from PX4's tables here) fails this
+    decl_px4, incl_px4, strength_px4 = PX4_FIELD_AT_HOME
+    assert decl == pytest.approx(decl_px4, abs=0.17)
+    assert incl == pytest.approx(incl_px4, abs=0.08)
+    assert strength == pytest.approx(strength_px4, rel=0.0012)
     # barometer and GNSS agree on the height (EKF2 fuses both); GPS noise is cm-level
     assert np.mean(baro_alt) == pytest.approx(np.mean(gps_alt), abs=0.3)
 
