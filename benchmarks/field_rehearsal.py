@@ -5,11 +5,12 @@ namespace holding its PX4 and its agent, the payload a namespace holding a PX4 s
 
     sudo python benchmarks/field_rehearsal.py [--scenario ch5_three_leaders_6dof] [--duration 30] [--px4 DIR]
 
-Prints, per topology: the final position and attitude errors, the settling time, the cables' least tension,
-the real-time factor, the payload stream's rate at the agents, the agents' loop latency (a sample's arrival to
-the setpoint it produced, p50 / p99) and, for the field run, how far the pod's EKF2 was from the truth over the
-mission (position and attitude, RMS and max: the stream's own error) and how often the payload node stopped
-the stream.  Each run sits in a network namespace of its own (``mission.netns``); both need root and PX4."""
+Prints, per topology: the final position and attitude errors (and the attitude's RMS and max over the last
+10 s), the settling time, the cables' least tension, the real-time factor, the payload stream's rate at the
+agents, the agents' loop latency (a sample's arrival to the setpoint it produced, p50 / p99) and, for the field
+run, how far the pod's EKF2 was from the truth over the mission (position and attitude, RMS and max: the
+stream's own error) and how often the payload node stopped the stream.  Each run sits in a network namespace
+of its own (``mission.netns``); both need root and PX4."""
 
 from __future__ import annotations
 
@@ -72,6 +73,18 @@ def pod_error(out: Path) -> dict:
             "att_rms_deg": float(np.sqrt(np.mean(da**2))), "att_max_deg": float(da.max())}  # fmt: skip
 
 
+def late_attitude(out: Path, last_s: float = 10.0) -> dict:
+    """The payload's attitude error against the reference (truth, the trace) over the mission's last ``last_s``:
+    RMS and max, deg (a steadier figure of the wander than the final instant)."""
+    from towline.attitude import mrp_to_dcm, quat_to_dcm, rotation_angle_rad
+
+    d = np.load(out / "trace.npz")
+    sel = d["t_s"] >= d["t_s"][-1] - last_s
+    e = np.array([np.degrees(rotation_angle_rad(mrp_to_dcm(r).T @ quat_to_dcm(q)))
+                  for r, q in zip(d["reference_mrp"][sel], d["payload_quat_wxyz"][sel], strict=True)])  # fmt: skip
+    return {"rms_deg": float(np.sqrt(np.mean(e**2))), "max_deg": float(e.max())}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="ch5_three_leaders_6dof")
@@ -106,6 +119,10 @@ def main() -> None:
              ("failed", lambda s: "yes" if s.get("failed") else "no", "s")]  # fmt: skip
     for name, get, f in lines:
         print(f"{name:34s} {g(get(rows['loopback']), f):>12s} {g(get(rows['field']), f):>12s}")
+    late = {k: late_attitude(out / k) for k in rows}
+    for key, label in (("rms_deg", "RMS"), ("max_deg", "max")):
+        name = f"attitude error, last 10 s {label} (deg)"
+        print(f"{name:34s} {late['loopback'][key]:>12.2f} {late['field'][key]:>12.2f}")
     node = rows["field"]["sitl"].get("payload_node", {})
     print(f"\nfield: the pod's EKF2 against the truth over the mission: position RMS {pe['pos_rms_m']:.3f} m "
           f"(max {pe['pos_max_m']:.3f}), attitude RMS {pe['att_rms_deg']:.2f} deg (max {pe['att_max_deg']:.2f}); "

@@ -45,11 +45,13 @@ def test_the_rehearsal_converges_on_the_pods_own_estimate(rehearsal):
     # below real time on two cores (measured 197 Hz at a real-time factor of 0.786, i.e. 250.6 Hz on the
     # mission clock; CI's 189 Hz failed a wall-clock 200), so the bound of tests/test_sitl_run.py: 0.96 of it
     assert s["sitl"]["payload_stream_rate_hz"] >= 0.96 * 250.0 * s["sitl"]["realtime_factor"], s["sitl"]
-    # converged: the loopback PX4 run of the same mission ends 1.8 cm / 0.45 deg off (tests/test_px4_sitl.py
-    # asserts 5 cm / 2 deg there); through the pod's EKF2 the payload's pose carries the estimator's error
-    # (measured 1.6 cm RMS / 0.56 deg RMS, 1.05 deg at most, against the truth over the mission; the run itself
-    # ended 1.8 cm / 0.50 deg off: benchmarks/field_rehearsal.py), so those bounds doubled: 10 cm / 4 deg,
-    # still a converged run after a 3.7 m / 60 deg step
+    # converged: the loopback PX4 run of the same mission ends 1.0 cm / 0.76 deg off (tests/test_px4_sitl.py
+    # asserts 5 cm / 2 deg there; over its last 10 s the attitude wanders 1.05 deg RMS, 1.64 at most); through
+    # the pod's EKF2 the payload's pose carries the estimator's error (measured 1.5 cm RMS / 0.33 deg RMS, 0.65 deg
+    # at most, against the truth over the mission; the run itself ended 0.5 cm / 0.78 deg off, its last 10 s 1.37
+    # deg RMS and 2.02 at most: benchmarks/field_rehearsal.py), so those bounds doubled: 10 cm / 4 deg, still a
+    # converged run after a 3.7 m / 60 deg step.  (Before the server served PX4's own magnetic tables the pod's
+    # yaw was 0.3-0.9 deg off and runs ended up to 2.95 deg off.)
     assert s["payload"]["final_position_error_m"] < 0.10, s["payload"]
     assert s["payload"]["final_attitude_error_deg"] < 4.0, s["payload"]
     assert s["cables"]["min_tension_N"] > 0.0
