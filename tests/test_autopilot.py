@@ -535,6 +535,37 @@ def test_offboard_loss_holds_at_the_braking_point(make_sim):
     assert any("offboard lost" in t for t in text)
 
 
+def test_a_failsafe_keeps_the_users_intention_in_current_mode(make_sim):
+    """PX4's CURRENT_MODE (streams/CURRENT_MODE.hpp): custom_mode is the nav state, intended_custom_mode the user's
+    intention (vehicle_status.nav_state_user_intention).  An offboard loss flies Hold while the intention stays
+    Offboard (what the agents' takeover watch tells a failsafe by), until the user asks for a mode."""
+    from pymavlink.dialects.v20 import development
+
+    sim, client = make_sim(start=(0.0, 0.0, -3.0), armed=True)
+    ap = sim.ap
+    client.mav = development.MAVLink(None, srcSystem=client.mav.srcSystem, srcComponent=client.mav.srcComponent)
+    client.mav.robust_parsing = True
+    offboard, hold = 6 << 16, 4 << 16 | 3 << 24
+    sp = sp_local(ap.sysid, MASK_VELOCITY)
+    start_offboard(sim, client, sp)
+    client.command_long(ap.sysid, R.MAV_CMD_SET_MESSAGE_INTERVAL, 436, 100_000)
+    client.send(sp)
+    m = sim.wait_for(client, "CURRENT_MODE", timeout_s=0.6)
+    assert m is not None and m.custom_mode == m.intended_custom_mode == offboard
+    while ap.nav_state == "OFFBOARD":  # no more setpoints: COM_OF_LOSS_T later the failsafe's Hold
+        sim.advance(0.01)
+    m = sim.wait_for(client, "CURRENT_MODE", lambda m: m.custom_mode == hold, timeout_s=0.6)
+    assert m is not None and m.intended_custom_mode == offboard
+    hb = sim.wait_for(client, "HEARTBEAT", timeout_s=1.5)
+    assert hb is not None and hb.system_status == R.MAV_STATE_CRITICAL  # vehicle_status.failsafe
+    # the user asks for Hold: that ends the failsafe, and Hold is the intention now
+    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 4, 3) == ACCEPTED
+    m = sim.wait_for(client, "CURRENT_MODE", lambda m: m.intended_custom_mode == hold, timeout_s=0.6)
+    assert m is not None and m.custom_mode == hold
+    hb = sim.wait_for(client, "HEARTBEAT", timeout_s=1.5)
+    assert hb is not None and hb.system_status == R.MAV_STATE_ACTIVE
+
+
 # ----------------------------------------------------------------------------- parameters
 def test_parameters_are_served_and_used(make_sim):
     sim, client = make_sim(start=(0.0, 0.0, -3.0), armed=True)

@@ -59,8 +59,8 @@ TRIMMED_STREAMS_HZ = {"set_rate_attitude_euler": -1.0, "set_rate_fixedwing_metri
 # The vehicle's mode, watched for a pilot's takeover (issue 16): HEARTBEAT is 1 Hz on PX4 and PX4 refuses to
 # change its rate (MavlinkReceiver::set_message_interval), so a mode switch could go unseen for a second;
 # CURRENT_MODE (#436, PX4 v1.15 on) goes out when vehicle_status changes, at most at the rate asked for here.
-# The embedded autopilot sends it as PX4 v1.16 does (its intended mode always the current one) and a HEARTBEAT
-# on every link at once when its mode changes.
+# The embedded autopilot sends it as PX4 v1.16 does (the intended mode a failsafe's interrupted one) and a
+# HEARTBEAT on every link at once when its mode changes.
 MODE_MESSAGES = ("HEARTBEAT", "CURRENT_MODE")
 CURRENT_MODE_INTERVAL_US = 20_000  # 50 Hz at most: a takeover seen within 20 ms of PX4's commander publishing it
 # HEARTBEAT.system_status of an armed autopilot in a failsafe (PX4: MAV_STATE_CRITICAL while vehicle_status.failsafe,

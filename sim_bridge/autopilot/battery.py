@@ -62,8 +62,7 @@ class Battery:
         self._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Battery {words}: {100 * r:.0f} % remaining")
         if level == 1 or act not in (2, 3) or not self.armed or self.landed:
             return
-        self.last_failsafe_t = self._t
-        self.failsafe_active = True
+        self._begin_failsafe()
         if level == 2 and act == 3 and self._start_rtl() == mavlink.MAV_RESULT_ACCEPTED:
             return
         if self.nav_state != "AUTO_LAND":

@@ -246,6 +246,8 @@ class EmbeddedAutopilot(
         # a failsafe's mode holds (PX4's vehicle_status.failsafe: HEARTBEAT system_status CRITICAL while armed), until
         # a commanded mode change or the disarm clears it (PX4's ClearCondition::OnModeChangeOrDisarm)
         self.failsafe_active = False
+        # the mode the user asked for, kept while a failsafe flies another (PX4's nav_state_user_intention)
+        self.intended_custom_mode: int | None = None
         self.mode_changes: list[tuple[float, str]] = []
         self.ftp_requests = 0  # MAVLink FTP requests answered (all with PX4's answers for no file: ftp.py)
         self._ftp_last: dict[str, bytes] = {}  # link name -> the last FTP answer (resent to a retry)

@@ -96,8 +96,7 @@ class Manual:
         if self.nav_state not in ("POSCTL", "ALTCTL") or self._sticks_fresh():
             return
         act = int(self._params["NAV_RCL_ACT"])
-        self.last_failsafe_t = self._t
-        self.failsafe_active = True
+        self._begin_failsafe()
         self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: manual control lost")
         if act == 6 and self.armed:
             self._disarm("failsafe")

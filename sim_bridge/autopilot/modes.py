@@ -129,6 +129,15 @@ class FlightModes:
         self._status_dirty = True
         self._statustext(mavlink.MAV_SEVERITY_INFO, f"Disarmed by {reason}")
 
+    def _begin_failsafe(self) -> None:
+        """A failsafe takes the vehicle: the modes from now on are the failsafe's, and the user's intention stays
+        the mode it interrupted (PX4: vehicle_status.nav_state_user_intention, CURRENT_MODE's intended_custom_mode)
+        until a mode asked for or the disarm ends the failsafe."""
+        if not self.failsafe_active:
+            self.intended_custom_mode = self.custom_mode
+        self.last_failsafe_t = self._t
+        self.failsafe_active = True
+
     def _request_mode(self, target: str) -> int:
         """A mode commanded over a link (DO_SET_MODE / SET_MODE): accepted, it ends a failsafe's mode (PX4: the
         user intention changed, the failsafe's OnModeChangeOrDisarm actions cleared)."""
@@ -228,8 +237,7 @@ class FlightModes:
         # offboard loss -> COM_OBL_RC_ACT
         if self.nav_state == "OFFBOARD" and (self._setpoint is None or self._t - self._setpoint.t > P["COM_OF_LOSS_T"]):
             self.offboard_loss_events += 1
-            self.last_failsafe_t = self._t
-            self.failsafe_active = True  # the disarm below clears it again
+            self._begin_failsafe()  # the disarm below clears it again
             act = int(P["COM_OBL_RC_ACT"])
             if act in (6, 7) and self.armed:
                 self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost, disarming")

@@ -366,10 +366,11 @@ class Telemetry:
 
     def _msg_current_mode(self):
         """PX4's CURRENT_MODE stream: the MAV_STANDARD_MODE of the nav state, its custom mode, and the one the user
-        asked for (PX4's nav_state_user_intention; the same here: no failsafe keeps an intention apart)."""
+        asked for (PX4's nav_state_user_intention: during a failsafe the mode it interrupted)."""
+        intended = self.intended_custom_mode if self.failsafe_active else None
         return development.MAVLink_current_mode_message(
             STANDARD_MODES.get(self.nav_state, development.MAV_STANDARD_MODE_NON_STANDARD), self.custom_mode,
-            self.custom_mode,
+            self.custom_mode if intended is None else intended,
         )  # fmt: skip
 
     def _msg_highres_imu(self):
