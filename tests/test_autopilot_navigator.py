@@ -290,6 +290,30 @@ def test_orbit_circles_at_the_commanded_radius_and_speed(sim_factory):
     assert ang[-1] > ang[0]  # positive velocity: clockwise seen from above (north to east)
 
 
+def test_orbit_execution_status_while_orbiting(sim_factory):
+    """PX4's ORBIT_EXECUTION_STATUS (FlightTaskOrbit::sendTelemetry, 5 Hz on an onboard link): only while the
+    orbit runs; the radius signed as the velocity, frame 0 (global), the centre in 1e7 deg, the altitude AMSL."""
+    sim, client = sim_factory()
+    ap = sim.ap
+    take_off(sim, client, 10.0)
+    assert client.take("ORBIT_EXECUTION_STATUS") == []  # no orbit yet
+    c = sim.vehicle.position_m.copy()
+    assert command(sim, client, R.MAV_CMD_DO_ORBIT, 8.0, -2.0, 0, NAN, NAN, NAN, NAN) == ACCEPTED
+    client.take("ORBIT_EXECUTION_STATUS")
+    sim.advance(2.0)
+    got = client.take("ORBIT_EXECUTION_STATUS")
+    assert 9 <= len(got) <= 11  # 5 Hz over 2 s, give or take the phase of the first
+    lat, lon, alt = ap.geodetic(c)
+    m = got[-1]
+    assert m.radius == pytest.approx(-8.0) and m.frame == R.MAV_FRAME_GLOBAL  # counter-clockwise: negative
+    assert (m.x, m.y) == (round(lat * 1e7), round(lon * 1e7)) and m.z == pytest.approx(alt, abs=1e-3)
+    assert 0 < got[-1].time_usec - got[0].time_usec <= 2_000_000
+    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 4, 3) == ACCEPTED  # Hold
+    client.take("ORBIT_EXECUTION_STATUS")
+    sim.advance(1.0)
+    assert client.take("ORBIT_EXECUTION_STATUS") == []
+
+
 # ----------------------------------------------------------------------------- the rest of the surface
 def test_version_time_flight_information_and_imu_rate(sim_factory):
     sim, client = sim_factory()

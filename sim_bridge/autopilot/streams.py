@@ -41,6 +41,7 @@ STREAM_IDS: dict[str, int] = {
     "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
     "SCALED_IMU": mavlink.MAVLINK_MSG_ID_SCALED_IMU,
     "CURRENT_MODE": development.MAVLINK_MSG_ID_CURRENT_MODE,
+    "ORBIT_EXECUTION_STATUS": mavlink.MAVLINK_MSG_ID_ORBIT_EXECUTION_STATUS,
 }
 
 STREAM_NAMES = {v: k for k, v in STREAM_IDS.items()}
@@ -63,6 +64,8 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "HIGHRES_IMU": 0.0,  # off until SET_MESSAGE_INTERVAL asks (MAVSDK's set_rate_imu)
     "SCALED_IMU": 0.0,
     "CURRENT_MODE": 0.5,  # PX4 v1.16 SITL, measured on both links; sent only on a vehicle_status publication
+    # PX4 v1.16 mavlink_main.cpp (onboard 5, normal 2 Hz); sent only while an orbit publishes orbit_status
+    "ORBIT_EXECUTION_STATUS": 5.0,
 }
 
 NORMAL_RATES_HZ: dict[str, float] = {
@@ -83,6 +86,7 @@ NORMAL_RATES_HZ: dict[str, float] = {
     "HIGHRES_IMU": 0.0,
     "SCALED_IMU": 0.0,
     "CURRENT_MODE": 0.5,
+    "ORBIT_EXECUTION_STATUS": 2.0,
 }
 
 STATUS_PUBLISH_S = 0.5  # PX4's Commander publishes vehicle_status on a change and at least this often (2 Hz)
@@ -190,6 +194,8 @@ class Telemetry:
                     continue
                 if name == "CURRENT_MODE" and self._status_pubs == self._current_mode_sent.get(link.name):
                     continue  # PX4's stream sends only a new vehicle_status (so ~2 Hz at most unless it changes)
+                if name == "ORBIT_EXECUTION_STATUS" and self.nav_state != "ORBIT":
+                    continue  # PX4's FlightTaskOrbit publishes orbit_status only while it runs
                 nd = link.next_due[name] + iv
                 link.next_due[name] = nd if nd > self._t else self._t + iv
                 if name == "CURRENT_MODE":
@@ -373,6 +379,17 @@ class Telemetry:
             self.custom_mode if intended is None else intended,
         )  # fmt: skip
 
+    def _msg_orbit_execution_status(self):
+        """PX4's FlightTaskOrbit::sendTelemetry through its ORBIT_EXECUTION_STATUS stream: the radius signed as the
+        velocity (positive clockwise), frame 0 (MAV_FRAME_GLOBAL), the centre's latitude and longitude in 1e7 deg
+        and the orbit's altitude AMSL (m); time_usec is PX4's boot time."""
+        lat, lon, alt = self.geodetic(self._orbit_center)
+        radius = math.copysign(self._orbit_r, self._orbit_v) if self._orbit_v != 0.0 else self._orbit_r
+        return mavlink.MAVLink_orbit_execution_status_message(
+            self._time_boot_ms() * 1000, float(radius), mavlink.MAV_FRAME_GLOBAL, int(round(lat * 1e7)),
+            int(round(lon * 1e7)), float(alt),
+        )  # fmt: skip
+
     def _msg_highres_imu(self):
         s = self._state
         f = self._specific_force_body(s)
@@ -416,4 +433,5 @@ class Telemetry:
         mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: _msg_highres_imu,
         mavlink.MAVLINK_MSG_ID_SCALED_IMU: _msg_scaled_imu,
         development.MAVLINK_MSG_ID_CURRENT_MODE: _msg_current_mode,
+        mavlink.MAVLINK_MSG_ID_ORBIT_EXECUTION_STATUS: _msg_orbit_execution_status,
     }
