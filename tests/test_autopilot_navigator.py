@@ -292,7 +292,9 @@ def test_orbit_circles_at_the_commanded_radius_and_speed(sim_factory):
 
 def test_orbit_execution_status_while_orbiting(sim_factory):
     """PX4's ORBIT_EXECUTION_STATUS (FlightTaskOrbit::sendTelemetry, 5 Hz on an onboard link): only while the
-    orbit runs; the radius signed as the velocity, frame 0 (global), the centre in 1e7 deg, the altitude AMSL."""
+    orbit runs; the radius signed as the velocity, frame 0 (global), the centre in 1e7 deg, the altitude AMSL.
+    (PX4 v1.16 SITL measured on its GCS link during MAVSDK's do_orbit at +2 m/s: 2.00 Hz for the 20 s of the
+    orbit only, radius +10.0, frame 0, the centre's lat/lon, z 490.5 m AMSL, time_usec its boot time.)"""
     sim, client = sim_factory()
     ap = sim.ap
     take_off(sim, client, 10.0)
