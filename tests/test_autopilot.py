@@ -218,11 +218,20 @@ def test_every_command_is_acknowledged(make_sim):
     check(R.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 100000, expect=UNSUPPORTED)
     check(R.MAV_CMD_GET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_LOCAL_POSITION_NED, expect=ACCEPTED)
     assert client.take("MESSAGE_INTERVAL")[-1].interval_us == 33333  # PX4 onboard profile: 30 Hz
-    # modes
+    # modes, disarmed: PX4 v1.16 takes any, and arming in one whose requirements are not met is what it refuses
+    # (measured on its SITL over its GCS link: each of these ACCEPTED, its HEARTBEAT in the mode, then the arming
+    # TEMPORARILY_REJECTED)
     check(R.MAV_CMD_DO_SET_MODE, 1, 4, 3, expect=ACCEPTED)  # hold
-    check(R.MAV_CMD_DO_SET_MODE, 1, 3, 0, expect=TEMP_REJECTED)  # POSCTL needs MANUAL_CONTROL (none yet)
-    check(R.MAV_CMD_DO_SET_MODE, 1, 4, 4, expect=TEMP_REJECTED)  # mission: none
-    check(R.MAV_CMD_DO_SET_MODE, 1, 6, 0, expect=TEMP_REJECTED)  # offboard without setpoints
+    # Position and Altitude without MANUAL_CONTROL, Mission without a mission, Return on the ground
+    for main, sub in ((3, 0), (2, 0), (4, 4), (4, 5)):
+        check(R.MAV_CMD_DO_SET_MODE, 1, main, sub, expect=ACCEPTED)
+        assert decode_px4_custom_mode(ap.custom_mode) == (main, sub) and not ap.armed
+        check(R.MAV_CMD_COMPONENT_ARM_DISARM, 1, expect=TEMP_REJECTED)
+    check(R.MAV_CMD_DO_SET_MODE, 1, 6, 0, expect=ACCEPTED)  # Offboard without setpoints: taken, and Hold flown
+    assert decode_px4_custom_mode(ap.custom_mode) == HOLD_MODE
+    check(R.MAV_CMD_DO_SET_MODE, 1, 4, 6, expect=ACCEPTED)  # Land on the ground: taken, the arming refused
+    check(R.MAV_CMD_COMPONENT_ARM_DISARM, 1, expect=TEMP_REJECTED)
+    check(R.MAV_CMD_DO_SET_MODE, 1, 4, 3, expect=ACCEPTED)  # hold again: it arms there
     check(R.MAV_CMD_DO_SET_MODE, 0, 4, 3, expect=UNSUPPORTED)  # base mode without the custom flag
     check(R.MAV_CMD_DO_SET_MODE, 1, 42, 0, expect=UNSUPPORTED)
     # arming
@@ -336,7 +345,9 @@ def test_offboard_refused_without_a_setpoint_stream(make_sim):
     sim, client = make_sim()
     ap = sim.ap
     hold_sp = sp_local(ap.sysid, MASK_VELOCITY)
-    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 6, 0) == TEMP_REJECTED
+    # disarmed, PX4 takes Offboard without a stream and stays in Hold (measured on PX4 v1.16 SITL: ACCEPTED, its
+    # HEARTBEAT Hold); armed, the mode change is refused (test_force_bit_acceleration_is_rejected)
+    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 6, 0) == ACCEPTED and ap.nav_state == "AUTO_LOITER"
     stream(sim, client, hold_sp, 0.3, rate_hz=20.0)
     assert 5.0 <= ap.setpoint_rate_hz("offboard") <= 7.0  # 6 in the last second
     assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 6, 0) == ACCEPTED
@@ -349,9 +360,9 @@ def test_offboard_refused_without_a_setpoint_stream(make_sim):
     client.send(hold_sp)
     assert command(sim, client, R.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
     assert command(sim, client, R.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED
-    sim.advance(1.0)  # lost -> hold; then switching back needs a fresh stream
+    sim.advance(1.0)  # lost -> hold; then flying Offboard again needs a fresh stream
     assert ap.nav_state == "AUTO_LOITER" and ap.offboard_loss_events == 1
-    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 6, 0) == TEMP_REJECTED
+    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 6, 0) == ACCEPTED and ap.nav_state == "AUTO_LOITER"
 
 
 def test_force_bit_acceleration_is_rejected(make_sim):

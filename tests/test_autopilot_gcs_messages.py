@@ -110,8 +110,10 @@ def lockstep():
 def test_set_mode_is_do_set_mode_as_px4_takes_it(lockstep):
     sim, client, ap = lockstep
     R = mavlink
-    assert _set_mode(sim, client, ap, 4, 4) == R.MAV_RESULT_TEMPORARILY_REJECTED  # AUTO.MISSION, no mission
-    assert _set_mode(sim, client, ap, 3) == R.MAV_RESULT_TEMPORARILY_REJECTED  # POSCTL without sticks
+    # disarmed, PX4 takes any mode (measured on PX4 v1.16 SITL): AUTO.MISSION without a mission, POSCTL without
+    # sticks; the arming in them is what it refuses
+    assert _set_mode(sim, client, ap, 4, 4) == R.MAV_RESULT_ACCEPTED and ap.nav_state == "AUTO_MISSION"
+    assert _set_mode(sim, client, ap, 3) == R.MAV_RESULT_ACCEPTED and ap.nav_state == "POSCTL"
     assert _set_mode(sim, client, ap, 4, 2) == R.MAV_RESULT_ACCEPTED and ap.nav_state == "AUTO_TAKEOFF"
     assert _set_mode(sim, client, ap, 4, 3) == R.MAV_RESULT_ACCEPTED and ap.nav_state == "AUTO_LOITER"
     assert _set_mode(sim, client, ap, 4, 6, target=ap.sysid + 1) is None and ap.nav_state == "AUTO_LOITER"

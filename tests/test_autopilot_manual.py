@@ -45,10 +45,10 @@ def expo_stick(stick: float, expo: float = 0.6, dz: float = 0.1) -> float:
 def test_position_mode_flies_the_sticks_and_fails_over_to_return(sim_factory):  # noqa: F811
     sim, client = sim_factory()
     ap = sim.ap
-    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 3, 0) == TEMP_REJECTED  # no sticks yet
-    sticks(sim, client, 0.3)
+    # disarmed, Position is taken without sticks (PX4 v1.16, measured) and the arming in it refused until they come
     assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 3, 0) == ACCEPTED
     assert ap.nav_state == "POSCTL"
+    assert command(sim, client, R.MAV_CMD_COMPONENT_ARM_DISARM, 1) == TEMP_REJECTED
     sticks(sim, client, 0.3)
     assert command(sim, client, R.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
     rec = []

@@ -165,8 +165,10 @@ def test_mission_protocol_upload_download_clear_and_acks(sim_factory):
     client.send(R.MAVLink_mission_clear_all_message(ap.sysid, 1, R.MAV_MISSION_TYPE_ALL))
     assert sim.wait_for(client, "MISSION_ACK", timeout_s=0.3).type == R.MAV_MISSION_ACCEPTED
     assert [download(sim, client, t)[0] for t in (0, 1, 2)] == [0, 0, 0]
-    # the empty mission cannot be started (PX4: no valid mission)
-    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 4, 4) == TEMP_REJECTED
+    # the empty mission cannot be flown (PX4: no valid mission): disarmed, Mission is taken and the arming refused
+    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 4, 4) == ACCEPTED
+    assert command(sim, client, R.MAV_CMD_COMPONENT_ARM_DISARM, 1) == TEMP_REJECTED and not ap.armed
+    assert command(sim, client, R.MAV_CMD_DO_SET_MODE, 1, 4, 3) == ACCEPTED
     # log listing with no logs: one LOG_ENTRY, num_logs 0 (PX4's answer)
     client.send(R.MAVLink_log_request_list_message(ap.sysid, 1, 0, 0xFFFF))
     entry = sim.wait_for(client, "LOG_ENTRY", timeout_s=0.3)

@@ -79,22 +79,30 @@ class Manual:
         return self._sticks_t is not None and self._t - self._sticks_t <= self._params["COM_RC_LOSS_T"]
 
     def _request_manual(self, nav: str) -> int:
+        if not self.armed:  # PX4 takes any mode disarmed; arming then needs the sticks (FlightModes._arming_check)
+            self._select_disarmed(nav)
+            self.failsafe_active = False
+            return mavlink.MAV_RESULT_ACCEPTED
         if not self._sticks_fresh():
             self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to this mode needs manual control (no RC)")
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         self.failsafe_active = False  # the user's mode change ends the failsafe's (PX4: user takeover)
         if self.nav_state != nav:
             self._set_nav(nav)
-            s = self._state
-            self._stick_lock = np.full(3, np.nan)  # PX4's activate(): no lock, the velocity as it is
-            self._stick_vel = s.velocity_m_s[:2].copy() if s is not None else np.zeros(2)
-            self._stick_acc = np.zeros(2)
-            self._yaw_hold = self._current_yaw()
+            self._enter_manual()
         return mavlink.MAV_RESULT_ACCEPTED
 
+    def _enter_manual(self) -> None:
+        """PX4's activate() of a stick mode's flight task: no lock, the velocity as it is."""
+        s = self._state
+        self._stick_lock = np.full(3, np.nan)
+        self._stick_vel = s.velocity_m_s[:2].copy() if s is not None else np.zeros(2)
+        self._stick_acc = np.zeros(2)
+        self._yaw_hold = self._current_yaw()
+
     def _step_manual_loss(self) -> None:
-        if self.nav_state not in ("POSCTL", "ALTCTL") or self._sticks_fresh():
-            return
+        if not self.armed or self.nav_state not in ("POSCTL", "ALTCTL") or self._sticks_fresh():
+            return  # (disarmed, PX4's failsafes take no action: a mode selected on the ground waits for its arming)
         act = int(self._params["NAV_RCL_ACT"])
         self._begin_failsafe()
         self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: manual control lost")

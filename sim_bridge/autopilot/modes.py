@@ -44,6 +44,11 @@ STANDARD_MODES: dict[str, int] = {
 }
 
 MANUAL_NAV = ("POSCTL", "ALTCTL")  # the nav states that fly MANUAL_CONTROL's sticks
+# PX4's mode_requirements.cpp: the modes that set mode_req_prevent_arming (of those flown here)
+PREVENT_ARMING = ("AUTO_RTL", "AUTO_LAND", "ORBIT")
+# the modes a disarmed vehicle selects without their armed-time checks (the others' own code already takes them
+# disarmed: Hold, Takeoff, Land; Mission without a valid mission too, with one it starts as when armed)
+DISARMED_AS_IS = ("AUTO_RTL", "POSCTL", "ALTCTL")
 
 
 def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
@@ -92,8 +97,15 @@ class FlightModes:
             return "no valid local position"
         if not self.landed:
             return "not landed"
+        # the mode's own requirements, as PX4's mode_requirements.cpp lists them for arming in it
+        if self.nav_state in PREVENT_ARMING:
+            return f"{self.nav_state} does not allow arming"
         if self.nav_state == "OFFBOARD" and not self._offboard_signal():
             return "no offboard signal"
+        if self.nav_state == "AUTO_MISSION" and (why := self._mission_problem()) is not None:
+            return why
+        if self.nav_state in MANUAL_NAV and not self._sticks_fresh():
+            return "no manual control input"
         return None
 
     def _arm(self) -> None:
@@ -112,6 +124,8 @@ class FlightModes:
             self._yaw_hold = self.home_yaw_rad
             if self.nav_state == "AUTO_TAKEOFF":  # armed in takeoff mode: climb from here
                 self._hold_ned[2] = self._takeoff_z
+        if self.nav_state in MANUAL_NAV:  # armed in a stick mode (selected disarmed): its controller starts here
+            self._enter_manual()
         self._status_dirty = True
         self._statustext(mavlink.MAV_SEVERITY_INFO, "Armed by external command")
         self._send_all(self._msg_home_position)
@@ -140,11 +154,32 @@ class FlightModes:
 
     def _request_mode(self, target: str) -> int:
         """A mode commanded over a link (DO_SET_MODE / SET_MODE): accepted, it ends a failsafe's mode (PX4: the
-        user intention changed, the failsafe's OnModeChangeOrDisarm actions cleared)."""
+        user intention changed, the failsafe's OnModeChangeOrDisarm actions cleared).  Disarmed, any mode is taken
+        as it is (PX4's UserModeIntention::change: "Always allow mode change while disarmed"; measured on PX4 v1.16
+        SITL: Mission without a mission, Position and Altitude without sticks, Return on the ground all ACCEPTED and
+        reported as the mode; Offboard without setpoints ACCEPTED and reported as Hold), and arming in it is what
+        checks it (``_arming_check``)."""
+        if not self.armed and (target in DISARMED_AS_IS or target == "AUTO_MISSION" and self._mission_problem()):
+            self._select_disarmed(target)
+            self.failsafe_active = False
+            return mavlink.MAV_RESULT_ACCEPTED
+        if not self.armed and target == "OFFBOARD" and not self._offboard_signal():
+            # PX4 v1.16 SITL, measured: ACCEPTED, and its HEARTBEAT goes on reporting Hold (no signal to fly)
+            if self.nav_state != "AUTO_LOITER":
+                self._enter_hold()
+            self.failsafe_active = False
+            return mavlink.MAV_RESULT_ACCEPTED
         result = self._commanded_mode(target)
         if result == mavlink.MAV_RESULT_ACCEPTED:
             self.failsafe_active = False
         return result
+
+    def _select_disarmed(self, nav: str) -> None:
+        """A disarmed vehicle in mode ``nav``, waiting where it stands for the arming that starts it."""
+        self._set_nav(nav)
+        if self._state is not None:
+            self._hold_ned = self._state.position_m.copy()
+        self._yaw_hold = self._current_yaw()
 
     def _commanded_mode(self, target: str) -> int:
         if target == "OFFBOARD":

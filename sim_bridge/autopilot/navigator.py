@@ -190,18 +190,24 @@ class Navigator:
         self._send_all(self._msg_mission_current)
         return True
 
-    def _start_mission(self) -> int:
+    def _mission_problem(self) -> str | None:
+        """Why the uploaded mission cannot fly (None: it can)."""
         items = self._plans[MISSION]
         if not any(it.command in NAV_POSITION for it in items):
-            self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Mission rejected: no valid mission available")
-            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            return "no valid mission available"
         first = next((it for it in items if it.command in NAV_POSITION and (it.x != 0 or it.y != 0)), None)
         limit = self._params["MIS_DIST_1WP"]
         if first is not None and limit > 0 and self._state is not None:
             d = float(np.hypot(*(self._item_ned(first, self.home_ned_m)[:2] - self.home_ned_m[:2])))
             if d > limit:  # PX4's feasibility check (MissionFeasibilityChecker::checkDistanceToFirstWaypoint)
-                self._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"First waypoint too far away: {d:.0f} m")
-                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+                return f"first waypoint too far away: {d:.0f} m"
+        return None
+
+    def _start_mission(self) -> int:
+        why = self._mission_problem()
+        if why is not None:
+            self._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Mission rejected: {why}")
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         if self._mis_done:  # a finished mission starts over
             self._mis_current, self._mis_done = 0, False
         self._set_nav("AUTO_MISSION")
