@@ -164,7 +164,9 @@ class FlightModes:
             self.failsafe_active = False
             return mavlink.MAV_RESULT_ACCEPTED
         if not self.armed and target == "OFFBOARD" and not self._offboard_signal():
-            # PX4 v1.16 SITL, measured: ACCEPTED, and its HEARTBEAT goes on reporting Hold (no signal to fly)
+            # PX4 v1.16 SITL, measured: ACCEPTED, and its HEARTBEAT goes on reporting Hold (no signal to fly).  PX4
+            # keeps Offboard as the intention and refuses the arming; here no intention is kept apart while
+            # disarmed, so the arming in Hold is taken (a difference left: docs/ground-stations.md)
             if self.nav_state != "AUTO_LOITER":
                 self._enter_hold()
             self.failsafe_active = False
