@@ -81,7 +81,6 @@ class Manual:
     def _request_manual(self, nav: str) -> int:
         if not self.armed:  # PX4 takes any mode disarmed; arming then needs the sticks (FlightModes._arming_check)
             self._select_disarmed(nav)
-            self.failsafe_active = False
             return mavlink.MAV_RESULT_ACCEPTED
         if not self._sticks_fresh():
             self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to this mode needs manual control (no RC)")
@@ -106,7 +105,7 @@ class Manual:
         act = int(self._params["NAV_RCL_ACT"])
         self._begin_failsafe()
         self._statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: manual control lost")
-        if act == 6 and self.armed:
+        if act == 6:  # (armed: the check above)
             self._disarm("failsafe")
             self._enter_hold()
         elif act == 3:

@@ -161,7 +161,6 @@ class FlightModes:
         checks it (``_arming_check``)."""
         if not self.armed and (target in DISARMED_AS_IS or target == "AUTO_MISSION" and self._mission_problem()):
             self._select_disarmed(target)
-            self.failsafe_active = False
             return mavlink.MAV_RESULT_ACCEPTED
         if not self.armed and target == "OFFBOARD" and not self._offboard_signal():
             # PX4 v1.16 SITL, measured: ACCEPTED, and its HEARTBEAT goes on reporting Hold (no signal to fly).  PX4
@@ -177,7 +176,9 @@ class FlightModes:
         return result
 
     def _select_disarmed(self, nav: str) -> None:
-        """A disarmed vehicle in mode ``nav``, waiting where it stands for the arming that starts it."""
+        """A disarmed vehicle in mode ``nav``, waiting where it stands for the arming that starts it (a mode asked
+        for: it ends a failsafe's)."""
+        self.failsafe_active = False
         self._set_nav(nav)
         if self._state is not None:
             self._hold_ned = self._state.position_m.copy()
